@@ -1,0 +1,373 @@
+//! The CPU reference backend: plain loops that follow the layer definitions
+//! literally, accumulating in f64. It is the oracle the GPU backend is tested
+//! against, and the fallback where no adapter exists.
+
+use std::sync::Arc;
+
+use crate::error::Result;
+use crate::localization::Half;
+use crate::model::{same_pool_padding, Activation, Layer, MapShape, Stage};
+use crate::weights::ModelWeights;
+use crate::window::Window;
+
+use super::{Backend, StageOutputs};
+
+/// Per-layer reference operations on one feature map, channel-major
+/// (`data[(c * height + y) * width + x]`).
+pub mod ops {
+    use super::*;
+
+    /// 2-D convolution, square kernel, stride 1, symmetric zero padding.
+    /// `weight` is PyTorch's `[out, in, k, k]`.
+    ///
+    /// Written as the definition: each output is the bias plus the dot product
+    /// of the filter `weight[co]` with the input patch under it, gathered in the
+    /// filter's (ci, ky, kx) order, zero where the patch leaves the input.
+    pub fn conv2d(
+        input: &[f64],
+        shape: MapShape,
+        weight: &[f32],
+        bias: &[f32],
+        out_channels: usize,
+        kernel: usize,
+        padding: usize,
+    ) -> (Vec<f64>, MapShape) {
+        let out_shape = MapShape {
+            channels: out_channels,
+            height: shape.height + 2 * padding + 1 - kernel,
+            width: shape.width + 2 * padding + 1 - kernel,
+        };
+        let taps = shape.channels * kernel * kernel;
+        let mut patch = vec![0.0f64; taps];
+        let mut out = vec![0.0f64; out_shape.len()];
+        let plane = out_shape.height * out_shape.width;
+        for y in 0..out_shape.height {
+            for x in 0..out_shape.width {
+                for ci in 0..shape.channels {
+                    for ky in 0..kernel {
+                        for kx in 0..kernel {
+                            let sy = (y + ky) as isize - padding as isize;
+                            let sx = (x + kx) as isize - padding as isize;
+                            let inside = sy >= 0
+                                && sx >= 0
+                                && (sy as usize) < shape.height
+                                && (sx as usize) < shape.width;
+                            patch[(ci * kernel + ky) * kernel + kx] = if inside {
+                                input[(ci * shape.height + sy as usize) * shape.width + sx as usize]
+                            } else {
+                                0.0
+                            };
+                        }
+                    }
+                }
+                for co in 0..out_channels {
+                    out[co * plane + y * out_shape.width + x] =
+                        bias[co] as f64 + dot(&weight[co * taps..][..taps], &patch);
+                }
+            }
+        }
+        (out, out_shape)
+    }
+
+    /// Batch normalization in eval mode: `(x - mean) / sqrt(var + eps) * gamma + beta`.
+    #[allow(clippy::too_many_arguments)]
+    pub fn batch_norm(
+        data: &mut [f64],
+        shape: MapShape,
+        gamma: &[f32],
+        beta: &[f32],
+        mean: &[f32],
+        var: &[f32],
+        eps: f64,
+    ) {
+        let plane = shape.height * shape.width;
+        for c in 0..shape.channels {
+            let scale = gamma[c] as f64 / (var[c] as f64 + eps).sqrt();
+            for v in &mut data[c * plane..(c + 1) * plane] {
+                *v = (*v - mean[c] as f64) * scale + beta[c] as f64;
+            }
+        }
+    }
+
+    pub fn relu(data: &mut [f64]) {
+        for v in data {
+            *v = v.max(0.0);
+        }
+    }
+
+    /// Max pooling with TensorFlow 'same' padding; padded cells never win.
+    pub fn max_pool_same(
+        input: &[f64],
+        shape: MapShape,
+        size: usize,
+        stride: usize,
+    ) -> (Vec<f64>, MapShape) {
+        let (pad_y, _) = same_pool_padding(shape.height, size, stride);
+        let (pad_x, _) = same_pool_padding(shape.width, size, stride);
+        let out_shape = MapShape {
+            channels: shape.channels,
+            height: shape.height.div_ceil(stride),
+            width: shape.width.div_ceil(stride),
+        };
+        let mut out = Vec::with_capacity(out_shape.len());
+        for c in 0..shape.channels {
+            for oy in 0..out_shape.height {
+                for ox in 0..out_shape.width {
+                    let mut best = f64::NEG_INFINITY;
+                    for ky in 0..size {
+                        for kx in 0..size {
+                            let y = (oy * stride + ky) as isize - pad_y as isize;
+                            let x = (ox * stride + kx) as isize - pad_x as isize;
+                            if y >= 0
+                                && x >= 0
+                                && (y as usize) < shape.height
+                                && (x as usize) < shape.width
+                            {
+                                best = best.max(
+                                    input[(c * shape.height + y as usize) * shape.width
+                                        + x as usize],
+                                );
+                            }
+                        }
+                    }
+                    out.push(best);
+                }
+            }
+        }
+        (out, out_shape)
+    }
+
+    /// Dense layer over a batch: `inputs` is `[batch][in_features]` flat,
+    /// `weight` PyTorch's `[out, in]`. Returns `[batch][out_features]` flat.
+    pub fn dense(inputs: &[f64], in_features: usize, weight: &[f32], bias: &[f32]) -> Vec<f64> {
+        let out_features = bias.len();
+        let batch = inputs.len() / in_features;
+        let mut out = vec![0.0f64; batch * out_features];
+        // Row-outer so each weight row is read from memory once per batch.
+        for (o, row) in weight.chunks_exact(in_features).enumerate() {
+            for b in 0..batch {
+                let x = &inputs[b * in_features..(b + 1) * in_features];
+                out[b * out_features + o] = bias[o] as f64 + dot(row, x);
+            }
+        }
+        out
+    }
+
+    /// Dot product in f64 with eight independent partial sums (summed in a fixed
+    /// order), so the adds pipeline instead of waiting on one another.
+    pub fn dot(w: &[f32], x: &[f64]) -> f64 {
+        let mut lanes = [0.0f64; 8];
+        let (wc, xc) = (w.chunks_exact(8), x.chunks_exact(8));
+        let (wr, xr) = (wc.remainder(), xc.remainder());
+        for (w8, x8) in wc.zip(xc) {
+            for i in 0..8 {
+                lanes[i] += w8[i] as f64 * x8[i];
+            }
+        }
+        let tail: f64 = wr.iter().zip(xr).map(|(a, b)| *a as f64 * b).sum();
+        lanes.iter().sum::<f64>() + tail
+    }
+
+    pub fn sigmoid(data: &mut [f64]) {
+        for v in data {
+            *v = 1.0 / (1.0 + (-*v).exp());
+        }
+    }
+
+    /// Softmax over each consecutive group of `classes` values.
+    pub fn softmax(data: &mut [f64], classes: usize) {
+        for row in data.chunks_exact_mut(classes) {
+            let max = row.iter().cloned().fold(f64::NEG_INFINITY, f64::max);
+            let mut sum = 0.0;
+            for v in row.iter_mut() {
+                *v = (*v - max).exp();
+                sum += *v;
+            }
+            for v in row.iter_mut() {
+                *v /= sum;
+            }
+        }
+    }
+
+    pub fn activate(data: &mut [f64], activation: Activation, classes: usize) {
+        match activation {
+            Activation::Identity => {}
+            Activation::Relu => relu(data),
+            Activation::Sigmoid => sigmoid(data),
+            Activation::Softmax => softmax(data, classes),
+        }
+    }
+}
+
+/// Windows per thread per pass: bounds the f64 feature maps held at once
+/// (~0.3 MB per window after conv2) while letting each dense weight row serve
+/// many windows.
+const SUB_BATCH: usize = 32;
+
+/// The reference backend.
+pub struct CpuBackend {
+    weights: Arc<ModelWeights>,
+    threads: usize,
+}
+
+impl CpuBackend {
+    /// Uses every available core.
+    pub fn new(weights: Arc<ModelWeights>) -> Self {
+        let threads = std::thread::available_parallelism().map_or(1, |n| n.get());
+        Self::with_threads(weights, threads)
+    }
+
+    pub fn with_threads(weights: Arc<ModelWeights>, threads: usize) -> Self {
+        CpuBackend {
+            weights,
+            threads: threads.max(1),
+        }
+    }
+
+    /// Runs one stage on a batch of windows; returns `[batch][stage outputs]` flat.
+    pub fn run_stage(&self, stage: &Stage, windows: &[&Window]) -> Vec<f64> {
+        let w = &self.weights;
+        let tensor = |layer: &str, t: &str| &w.tensor(&format!("{}.{layer}.{t}", stage.name)).data;
+        let eps = w.metadata.bn_eps;
+        // Feature maps per window until flatten, then one flat batch matrix.
+        let mut maps: Vec<Vec<f64>> = windows
+            .iter()
+            .map(|w| w.values().iter().map(|v| *v as f64).collect())
+            .collect();
+        let mut shape = stage.input;
+        let mut flat: Option<(Vec<f64>, usize)> = None;
+        for layer in &stage.layers {
+            match layer {
+                Layer::Conv2d {
+                    name,
+                    out_channels,
+                    kernel,
+                    padding,
+                    ..
+                } => {
+                    let (weight, bias) = (tensor(name, "weight"), tensor(name, "bias"));
+                    let mut next_shape = shape;
+                    for m in maps.iter_mut() {
+                        let (out, s) =
+                            ops::conv2d(m, shape, weight, bias, *out_channels, *kernel, *padding);
+                        *m = out;
+                        next_shape = s;
+                    }
+                    shape = next_shape;
+                }
+                Layer::BatchNorm { name, .. } => {
+                    for m in maps.iter_mut() {
+                        ops::batch_norm(
+                            m,
+                            shape,
+                            tensor(name, "weight"),
+                            tensor(name, "bias"),
+                            tensor(name, "running_mean"),
+                            tensor(name, "running_var"),
+                            eps,
+                        );
+                    }
+                }
+                Layer::Relu => match &mut flat {
+                    Some((x, _)) => ops::relu(x),
+                    None => maps.iter_mut().for_each(|m| ops::relu(m)),
+                },
+                Layer::MaxPool { size, stride } => {
+                    let mut next_shape = shape;
+                    for m in maps.iter_mut() {
+                        let (out, s) = ops::max_pool_same(m, shape, *size, *stride);
+                        *m = out;
+                        next_shape = s;
+                    }
+                    shape = next_shape;
+                }
+                Layer::Dropout { .. } => {}
+                Layer::Flatten => {
+                    // Maps are already channel-major: flattening is concatenation.
+                    let features = shape.len();
+                    flat = Some((std::mem::take(&mut maps).concat(), features));
+                }
+                Layer::Dense {
+                    name,
+                    in_features,
+                    out_features,
+                    activation,
+                } => {
+                    let (x, features) = flat.as_mut().expect("dense follows flatten (validated)");
+                    debug_assert_eq!(*features, *in_features);
+                    let mut y = ops::dense(
+                        x,
+                        *in_features,
+                        tensor(name, "weight"),
+                        tensor(name, "bias"),
+                    );
+                    ops::activate(&mut y, *activation, *out_features);
+                    *x = y;
+                    *features = *out_features;
+                }
+            }
+        }
+        flat.expect("stage ends in a dense layer (validated)").0
+    }
+
+    /// Both stages for one contiguous run of windows, in sub-batches.
+    fn infer_serial(&self, windows: &[Window]) -> Vec<StageOutputs> {
+        let model = &self.weights.model;
+        let mut results = Vec::with_capacity(windows.len());
+        for chunk in windows.chunks(SUB_BATCH) {
+            let refs: Vec<&Window> = chunk.iter().collect();
+            let root_len = model.root.output_len();
+            let root = self.run_stage(&model.root, &refs);
+            let mut outputs: Vec<StageOutputs> = root
+                .chunks_exact(root_len)
+                .map(|r| StageOutputs {
+                    root: r.iter().map(|v| *v as f32).collect(),
+                    leaf: None,
+                })
+                .collect();
+            if !model.leaves.is_empty() {
+                for half in [Half::Upper, Half::Lower] {
+                    let leaf = &model.leaves[half.leaf_index()];
+                    let members: Vec<usize> = (0..chunk.len())
+                        .filter(|&i| Half::from_p_upper(outputs[i].root[0]) == half)
+                        .collect();
+                    if members.is_empty() {
+                        continue;
+                    }
+                    let subset: Vec<&Window> = members.iter().map(|&i| &chunk[i]).collect();
+                    let probs = self.run_stage(leaf, &subset);
+                    for (&i, p) in members.iter().zip(probs.chunks_exact(leaf.output_len())) {
+                        outputs[i].leaf =
+                            Some((half.leaf_index(), p.iter().map(|v| *v as f32).collect()));
+                    }
+                }
+            }
+            results.extend(outputs);
+        }
+        results
+    }
+}
+
+impl Backend for CpuBackend {
+    fn describe(&self) -> String {
+        format!("cpu reference ({} threads, f64 accumulation)", self.threads)
+    }
+
+    fn infer(&self, windows: &[Window]) -> Result<Vec<StageOutputs>> {
+        if windows.is_empty() {
+            return Ok(Vec::new());
+        }
+        let per_thread = windows.len().div_ceil(self.threads).max(1);
+        let parts: Vec<Vec<StageOutputs>> = std::thread::scope(|scope| {
+            let handles: Vec<_> = windows
+                .chunks(per_thread)
+                .map(|part| scope.spawn(move || self.infer_serial(part)))
+                .collect();
+            handles
+                .into_iter()
+                .map(|h| h.join().expect("CPU inference thread panicked"))
+                .collect()
+        });
+        Ok(parts.concat())
+    }
+}

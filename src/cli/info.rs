@@ -1,0 +1,59 @@
+use std::path::PathBuf;
+use std::process::ExitCode;
+
+use rlcnn::model::{Architecture, Model};
+use rlcnn::ModelWeights;
+
+#[derive(clap::Args, Debug)]
+pub struct Args {
+    /// A weights file to describe; without it, the RL-CNN architecture is shown.
+    #[arg(long)]
+    weights: Option<PathBuf>,
+}
+
+fn print_model(model: &Model) {
+    println!(
+        "model: {} ({} parameters)",
+        model.architecture,
+        model.parameter_count()
+    );
+    for stage in model.stages() {
+        println!(
+            "  stage `{}` ({} parameters), input {}×{}×{}",
+            stage.name,
+            stage.parameter_count(),
+            stage.input.height,
+            stage.input.width,
+            stage.input.channels
+        );
+        let shapes = stage.shapes().expect("built-in models are consistent");
+        for (layer, shape) in stage.layers.iter().zip(shapes) {
+            println!(
+                "    {:<36} → {:<10} {:>12}",
+                layer.kind(),
+                shape.to_string(),
+                layer.parameter_count()
+            );
+        }
+    }
+}
+
+pub fn run(args: Args) -> rlcnn::Result<ExitCode> {
+    match &args.weights {
+        Some(path) => {
+            let weights = ModelWeights::load(path)?;
+            println!(
+                "weights: {} (stored as {})",
+                path.display(),
+                weights.stored_as.as_str()
+            );
+            print_model(&weights.model);
+            println!("metadata:");
+            for (k, v) in weights.metadata.to_map() {
+                println!("  {k} = {v}");
+            }
+        }
+        None => print_model(&Model::new(Architecture::RlCnn)),
+    }
+    Ok(ExitCode::SUCCESS)
+}

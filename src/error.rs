@@ -1,0 +1,60 @@
+//! The library's typed errors. The CLI renders them once; the library never prints.
+
+use std::path::PathBuf;
+
+/// Everything that can go wrong in rlcnn.
+#[derive(Debug, thiserror::Error)]
+pub enum Error {
+    #[error("{path}: {source}")]
+    Io {
+        path: PathBuf,
+        #[source]
+        source: std::io::Error,
+    },
+
+    /// The file is not readable as safetensors at all (truncated, corrupt header, …).
+    #[error("{path}: not a readable safetensors weights file: {reason}")]
+    CorruptWeights { path: PathBuf, reason: String },
+
+    /// The file parses, but its tensors or metadata do not describe the model.
+    /// Every problem found is listed, not just the first.
+    #[error("{path}: {} problem(s) with the weights:\n  - {}", .problems.len(), .problems.join("\n  - "))]
+    InvalidWeights {
+        path: PathBuf,
+        problems: Vec<String>,
+    },
+
+    /// An input file that cannot be used (wrong shape, dtype, truncated, …).
+    #[error("{path}: {reason}")]
+    InvalidInput { path: PathBuf, reason: String },
+
+    /// A bad argument or combination of arguments.
+    #[error("{0}")]
+    InvalidArgument(String),
+
+    /// No GPU adapter could be found or the chosen one cannot run the model.
+    #[error("{0}")]
+    NoAdapter(String),
+
+    /// A failure on the GPU: device lost, out of memory, validation error.
+    #[error("GPU error: {0}")]
+    Gpu(String),
+}
+
+impl Error {
+    pub(crate) fn io(path: impl Into<PathBuf>, source: std::io::Error) -> Self {
+        Error::Io {
+            path: path.into(),
+            source,
+        }
+    }
+
+    pub(crate) fn input(path: impl Into<PathBuf>, reason: impl Into<String>) -> Self {
+        Error::InvalidInput {
+            path: path.into(),
+            reason: reason.into(),
+        }
+    }
+}
+
+pub type Result<T, E = Error> = std::result::Result<T, E>;

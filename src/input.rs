@@ -1,0 +1,180 @@
+//! Reading windows from files.
+
+use std::fs::File;
+use std::io::{BufReader, Read};
+use std::path::{Path, PathBuf};
+
+use crate::error::{Error, Result};
+use crate::model::{AXES, WINDOW_SAMPLES};
+use crate::window::{Window, WINDOW_VALUES};
+
+enum Values {
+    F32(npyz::NpyReader<f32, BufReader<File>>),
+    F64(npyz::NpyReader<f64, BufReader<File>>),
+}
+
+/// Pre-segmented windows from an NPY file of shape `[N, 400, 6]`, f32 or f64,
+/// read a chunk at a time so the file never has to fit in memory.
+pub struct NpyWindows {
+    path: PathBuf,
+    values: Values,
+    total: usize,
+    read: usize,
+}
+
+/// Byte offset of the data in an NPY file: magic (6) + version (2) + header
+/// length (2 bytes in v1, 4 in v2/v3) + header.
+fn npy_data_offset(path: &Path) -> Result<u64> {
+    let mut f = File::open(path).map_err(|e| Error::io(path, e))?;
+    let mut head = [0u8; 12];
+    let n = read_up_to(&mut f, &mut head).map_err(|e| Error::io(path, e))?;
+    if n < 10 || &head[..6] != b"\x93NUMPY" {
+        return Err(Error::input(path, "not an NPY file (no \\x93NUMPY magic)"));
+    }
+    match head[6] {
+        1 => Ok(10 + u16::from_le_bytes([head[8], head[9]]) as u64),
+        2 | 3 if n == 12 => {
+            Ok(12 + u32::from_le_bytes([head[8], head[9], head[10], head[11]]) as u64)
+        }
+        v => Err(Error::input(path, format!("unsupported NPY version {v}"))),
+    }
+}
+
+fn read_up_to(r: &mut impl Read, buf: &mut [u8]) -> std::io::Result<usize> {
+    let mut n = 0;
+    while n < buf.len() {
+        match r.read(&mut buf[n..])? {
+            0 => break,
+            k => n += k,
+        }
+    }
+    Ok(n)
+}
+
+impl NpyWindows {
+    /// Opens and checks the header and the file size against it.
+    pub fn open(path: impl AsRef<Path>) -> Result<Self> {
+        let path = path.as_ref();
+        let offset = npy_data_offset(path)?;
+        let file = File::open(path).map_err(|e| Error::io(path, e))?;
+        let file_len = file.metadata().map_err(|e| Error::io(path, e))?.len();
+        let npy = npyz::NpyFile::new(BufReader::new(file))
+            .map_err(|e| Error::input(path, format!("unreadable NPY header: {e}")))?;
+        let shape = npy.shape().to_vec();
+        if shape.len() != 3 || shape[1] != WINDOW_SAMPLES as u64 || shape[2] != AXES as u64 {
+            return Err(Error::input(
+                path,
+                format!("array has shape {shape:?}, expected [N, {WINDOW_SAMPLES}, {AXES}] (windows × samples × axes)"),
+            ));
+        }
+        if npy.order() == npyz::Order::Fortran {
+            return Err(Error::input(
+                path,
+                "array is in Fortran order; save it C-contiguous (np.ascontiguousarray)",
+            ));
+        }
+        let dtype = npy.dtype();
+        let type_str = match &dtype {
+            npyz::DType::Plain(t) => t.to_string(),
+            other => format!("{other:?}"),
+        };
+        let item_bytes = match type_str.as_str() {
+            "<f4" | ">f4" => 4,
+            "<f8" | ">f8" => 8,
+            _ => {
+                return Err(Error::input(
+                    path,
+                    format!("array has dtype {type_str}, expected float32 or float64"),
+                ))
+            }
+        };
+        let total = shape[0] as usize;
+        let expected_len = offset + total as u64 * WINDOW_VALUES as u64 * item_bytes;
+        if file_len < expected_len {
+            let whole = (file_len.saturating_sub(offset)) / (WINDOW_VALUES as u64 * item_bytes);
+            return Err(Error::input(
+                path,
+                format!(
+                    "truncated: the header declares {total} windows ({expected_len} bytes) but the file has {file_len} bytes ({whole} whole windows)"
+                ),
+            ));
+        }
+        if file_len > expected_len {
+            return Err(Error::input(
+                path,
+                format!(
+                    "{} bytes after the {total} windows the header declares",
+                    file_len - expected_len
+                ),
+            ));
+        }
+        let bad_dtype = |e: npyz::DTypeError| Error::input(path, e.to_string());
+        let values = if item_bytes == 4 {
+            Values::F32(npy.data::<f32>().map_err(bad_dtype)?)
+        } else {
+            Values::F64(npy.data::<f64>().map_err(bad_dtype)?)
+        };
+        Ok(NpyWindows {
+            path: path.to_path_buf(),
+            values,
+            total,
+            read: 0,
+        })
+    }
+
+    /// Number of windows in the file.
+    pub fn len(&self) -> usize {
+        self.total
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.total == 0
+    }
+
+    /// The next up to `max` windows; empty at the end of the file.
+    pub fn next_chunk(&mut self, max: usize) -> Result<Vec<Window>> {
+        let n = max.min(self.total - self.read);
+        let mut windows = Vec::with_capacity(n);
+        for _ in 0..n {
+            let mut values = Vec::with_capacity(WINDOW_VALUES);
+            for _ in 0..WINDOW_VALUES {
+                let v = match &mut self.values {
+                    Values::F32(r) => r.next(),
+                    Values::F64(r) => r.next().map(|r| r.map(|v| v as f32)),
+                };
+                match v {
+                    Some(Ok(v)) => values.push(v),
+                    Some(Err(e)) => return Err(Error::io(&self.path, e)),
+                    None => {
+                        return Err(Error::input(
+                            &self.path,
+                            format!("ended inside window {} of {}", self.read, self.total),
+                        ))
+                    }
+                }
+            }
+            windows.push(Window::from_values(values).expect("read exactly one window"));
+            self.read += 1;
+        }
+        Ok(windows)
+    }
+}
+
+/// Writes windows as an NPY `[N, 400, 6]` f32 file (test data, segment output).
+pub fn write_npy_windows(path: impl AsRef<Path>, windows: &[Window]) -> Result<()> {
+    use npyz::WriterBuilder;
+    let path = path.as_ref();
+    let file = File::create(path).map_err(|e| Error::io(path, e))?;
+    let mut writer = npyz::WriteOptions::new()
+        .default_dtype()
+        .shape(&[windows.len() as u64, WINDOW_SAMPLES as u64, AXES as u64])
+        .writer(std::io::BufWriter::new(file))
+        .begin_nd()
+        .map_err(|e| Error::io(path, e))?;
+    for w in windows {
+        writer
+            .extend(w.values().iter().copied())
+            .map_err(|e| Error::io(path, e))?;
+    }
+    writer.finish().map_err(|e| Error::io(path, e))
+}

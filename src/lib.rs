@@ -1,0 +1,25 @@
+//! rlcnn: the RL-CNN collision localizer (root CNN: upper/lower half; leaf CNN:
+//! one of four radial regions in that half) on the CPU and on any GPU through
+//! wgpu.
+//!
+//! The layers of the crate follow the data: [`model`] (the architecture as
+//! data) → [`weights`] (safetensors in, validated tensors out) → [`backend`]
+//! (CPU reference, GPU) → [`localizer`] (validation, normalization, routing
+//! results into [`Localization`]s) → [`input`] / [`output`] (files).
+
+pub mod backend;
+pub mod error;
+pub mod input;
+pub mod localization;
+pub mod localizer;
+pub mod model;
+pub mod output;
+pub mod rng;
+pub mod weights;
+pub mod window;
+
+pub use error::{Error, Result};
+pub use localization::{Half, Localization, Region};
+pub use localizer::{Localizer, Scored};
+pub use weights::ModelWeights;
+pub use window::{Rejection, Window};

@@ -1,0 +1,80 @@
+//! The public entry point: raw windows in, one answer per window out.
+
+use std::sync::Arc;
+
+use crate::backend::cpu::CpuBackend;
+use crate::backend::Backend;
+use crate::error::Result;
+use crate::localization::Localization;
+use crate::weights::ModelWeights;
+use crate::window::{Rejection, Window};
+
+/// The answer for one window: a localization, or why there is none.
+pub type Scored = std::result::Result<Localization, Rejection>;
+
+/// Validates, normalizes (as the weights' metadata says) and localizes windows.
+///
+/// ```
+/// use std::sync::Arc;
+/// use rlcnn::{Localizer, Window, model::Architecture};
+/// use rlcnn::weights::{InitOptions, ModelWeights};
+/// let weights = Arc::new(ModelWeights::random(Architecture::RlCnn, InitOptions { seed: 3, randomize_statistics: false }));
+/// let localizer = Localizer::cpu(weights);
+/// let window = Window::from_values(vec![0.5; 2400]).unwrap();
+/// let answers = localizer.localize(vec![window]).unwrap();
+/// assert!(answers[0].is_ok());
+/// ```
+pub struct Localizer {
+    weights: Arc<ModelWeights>,
+    backend: Box<dyn Backend>,
+}
+
+impl Localizer {
+    pub fn new(weights: Arc<ModelWeights>, backend: Box<dyn Backend>) -> Self {
+        Localizer { weights, backend }
+    }
+
+    /// A localizer on the CPU reference backend.
+    pub fn cpu(weights: Arc<ModelWeights>) -> Self {
+        let backend = Box::new(CpuBackend::new(weights.clone()));
+        Localizer::new(weights, backend)
+    }
+
+    pub fn weights(&self) -> &ModelWeights {
+        &self.weights
+    }
+
+    pub fn backend(&self) -> &dyn Backend {
+        self.backend.as_ref()
+    }
+
+    /// One answer per input window, in input order. Windows with non-finite
+    /// values are rejected; the others are normalized and scored.
+    pub fn localize(&self, windows: Vec<Window>) -> Result<Vec<Scored>> {
+        let mut answers: Vec<Option<Scored>> = Vec::with_capacity(windows.len());
+        let mut valid = Vec::with_capacity(windows.len());
+        let mut valid_at = Vec::with_capacity(windows.len());
+        for (i, mut window) in windows.into_iter().enumerate() {
+            match window.first_non_finite() {
+                Some((sample, axis)) => {
+                    answers.push(Some(Err(Rejection::NonFinite { sample, axis })))
+                }
+                None => {
+                    self.weights.metadata.normalization.apply(&mut window);
+                    valid.push(window);
+                    valid_at.push(i);
+                    answers.push(None);
+                }
+            }
+        }
+        let outputs = self.backend.infer(&valid)?;
+        let architecture = self.weights.model.architecture;
+        for (i, out) in valid_at.into_iter().zip(outputs) {
+            answers[i] = Some(Ok(out.localization(architecture)));
+        }
+        Ok(answers
+            .into_iter()
+            .map(|a| a.expect("every window answered"))
+            .collect())
+    }
+}

@@ -1,0 +1,19 @@
+//! The `rlcnn` command line: a thin layer over the library. Errors are
+//! rendered here, once.
+
+mod cli;
+
+use std::process::ExitCode;
+
+use clap::Parser;
+
+fn main() -> ExitCode {
+    let args = cli::Cli::parse();
+    match cli::run(args) {
+        Ok(code) => code,
+        Err(e) => {
+            eprintln!("error: {e}");
+            ExitCode::from(cli::EXIT_FAILURE)
+        }
+    }
+}

@@ -1,0 +1,458 @@
+//! The string metadata of a weights file: what scoring must reproduce from training.
+
+use std::collections::BTreeMap;
+
+use crate::model::{Architecture, AXES, AXIS_NAMES, REGIONS, WINDOW_SAMPLES};
+use crate::window::Window;
+
+/// Metadata keys, documented in README.md ("Weights format").
+pub mod keys {
+    pub const FORMAT: &str = "format";
+    pub const FORMAT_VERSION: &str = "format_version";
+    pub const ARCHITECTURE: &str = "architecture";
+    pub const FLATTEN: &str = "flatten";
+    pub const BN_EPS: &str = "bn_eps";
+    pub const SAMPLE_RATE_HZ: &str = "sample_rate_hz";
+    pub const WINDOW_SAMPLES: &str = "window_samples";
+    pub const PRE_TRIGGER_SAMPLES: &str = "pre_trigger_samples";
+    pub const AXES: &str = "axes";
+    pub const NORMALIZATION: &str = "normalization";
+    pub const NORMALIZATION_MIN: &str = "normalization_min";
+    pub const NORMALIZATION_MAX: &str = "normalization_max";
+    pub const CLASSES: &str = "classes";
+    pub const PROVENANCE: &str = "provenance";
+    pub const DATASET: &str = "dataset";
+    pub const CASE: &str = "case";
+    pub const EPOCHS: &str = "epochs";
+    pub const VAL_ACCURACY: &str = "val_accuracy";
+    pub const SEED: &str = "seed";
+    pub const COMMAND: &str = "command";
+}
+
+/// The value of `format`.
+pub const FORMAT_NAME: &str = "rlcnn";
+/// The value of `format_version` this build writes and reads.
+pub const FORMAT_VERSION: u32 = 1;
+
+/// How a recorded window becomes model input. Scoring applies the one recorded
+/// in the weights, so it matches what training saw.
+#[derive(Clone, Debug, PartialEq)]
+pub enum Normalization {
+    /// Inputs are already in model units.
+    None,
+    /// Per-axis min-max fitted on the training set: `(x - min) / (max - min)`;
+    /// values outside the fitted range map outside [0, 1] and are kept.
+    MinMax { min: [f64; AXES], max: [f64; AXES] },
+    /// Per-window, per-axis min-max to [0, 1]; a constant axis maps to 0.
+    WindowMinMax,
+}
+
+impl Normalization {
+    pub fn kind(&self) -> &'static str {
+        match self {
+            Normalization::None => "none",
+            Normalization::MinMax { .. } => "minmax",
+            Normalization::WindowMinMax => "window-minmax",
+        }
+    }
+
+    /// Normalizes a window in place. The window must hold finite values.
+    pub fn apply(&self, window: &mut Window) {
+        match self {
+            Normalization::None => {}
+            Normalization::MinMax { min, max } => {
+                for row in window.values_mut().chunks_exact_mut(AXES) {
+                    for (axis, v) in row.iter_mut().enumerate() {
+                        *v = ((*v as f64 - min[axis]) / (max[axis] - min[axis])) as f32;
+                    }
+                }
+            }
+            Normalization::WindowMinMax => {
+                let mut lo = [f32::INFINITY; AXES];
+                let mut hi = [f32::NEG_INFINITY; AXES];
+                for row in window.values().chunks_exact(AXES) {
+                    for (axis, v) in row.iter().enumerate() {
+                        lo[axis] = lo[axis].min(*v);
+                        hi[axis] = hi[axis].max(*v);
+                    }
+                }
+                for row in window.values_mut().chunks_exact_mut(AXES) {
+                    for (axis, v) in row.iter_mut().enumerate() {
+                        let span = (hi[axis] - lo[axis]) as f64;
+                        *v = if span > 0.0 {
+                            ((*v - lo[axis]) as f64 / span) as f32
+                        } else {
+                            0.0
+                        };
+                    }
+                }
+            }
+        }
+    }
+}
+
+/// Where the weights came from.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Provenance {
+    /// `true` for weights written by `rlcnn init-weights`.
+    pub untrained: bool,
+    pub dataset: Option<String>,
+    pub case: Option<u32>,
+    pub epochs: Option<u32>,
+    pub val_accuracy: Option<f64>,
+    pub seed: Option<u64>,
+    /// The command that produced the file, to reproduce it.
+    pub command: Option<String>,
+}
+
+impl Provenance {
+    pub fn untrained(seed: u64) -> Self {
+        Provenance {
+            untrained: true,
+            dataset: None,
+            case: None,
+            epochs: None,
+            val_accuracy: None,
+            seed: Some(seed),
+            command: None,
+        }
+    }
+}
+
+/// Everything a weights file says besides its tensors.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Metadata {
+    pub architecture: Architecture,
+    pub bn_eps: f64,
+    pub sample_rate_hz: f64,
+    pub window_samples: usize,
+    pub pre_trigger_samples: usize,
+    pub axes: Vec<String>,
+    pub normalization: Normalization,
+    pub classes: Vec<String>,
+    pub provenance: Provenance,
+    /// Keys this version does not know, kept so a load/save round trip loses nothing.
+    pub extra: BTreeMap<String, String>,
+}
+
+/// The order the flattened conv features are in, in the file.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum FlattenOrder {
+    /// PyTorch: feature = c·H·W + h·W + w.
+    Chw,
+    /// Keras: feature = (h·W + w)·C + c.
+    Hwc,
+}
+
+/// Class names of the eight regions, in output order.
+pub fn region_class_names() -> Vec<String> {
+    (1..=REGIONS).map(|i| format!("R{i}")).collect()
+}
+
+impl Metadata {
+    /// Defaults for a model on the paper's sensor setup: 1 500 Hz, 400-sample
+    /// windows with 30 samples before the onset, no normalization.
+    pub fn paper_defaults(architecture: Architecture, provenance: Provenance) -> Self {
+        Metadata {
+            architecture,
+            bn_eps: 1e-5,
+            sample_rate_hz: 1500.0,
+            window_samples: WINDOW_SAMPLES,
+            pre_trigger_samples: 30,
+            axes: AXIS_NAMES.iter().map(|s| s.to_string()).collect(),
+            normalization: Normalization::None,
+            classes: region_class_names(),
+            provenance,
+            extra: BTreeMap::new(),
+        }
+    }
+
+    /// The string map stored in the file (`flatten` is always written as `chw`).
+    pub fn to_map(&self) -> BTreeMap<String, String> {
+        let mut m = self.extra.clone();
+        let mut put = |k: &str, v: String| {
+            m.insert(k.to_string(), v);
+        };
+        put(keys::FORMAT, FORMAT_NAME.into());
+        put(keys::FORMAT_VERSION, FORMAT_VERSION.to_string());
+        put(keys::ARCHITECTURE, self.architecture.as_str().into());
+        put(keys::FLATTEN, "chw".into());
+        put(keys::BN_EPS, self.bn_eps.to_string());
+        put(keys::SAMPLE_RATE_HZ, self.sample_rate_hz.to_string());
+        put(keys::WINDOW_SAMPLES, self.window_samples.to_string());
+        put(
+            keys::PRE_TRIGGER_SAMPLES,
+            self.pre_trigger_samples.to_string(),
+        );
+        put(keys::AXES, self.axes.join(","));
+        put(keys::NORMALIZATION, self.normalization.kind().into());
+        if let Normalization::MinMax { min, max } = &self.normalization {
+            put(keys::NORMALIZATION_MIN, join_floats(min));
+            put(keys::NORMALIZATION_MAX, join_floats(max));
+        }
+        put(keys::CLASSES, self.classes.join(","));
+        let p = &self.provenance;
+        put(
+            keys::PROVENANCE,
+            if p.untrained { "untrained" } else { "trained" }.into(),
+        );
+        let mut opt = |k: &str, v: Option<String>| {
+            if let Some(v) = v {
+                m.insert(k.to_string(), v);
+            }
+        };
+        opt(keys::DATASET, p.dataset.clone());
+        opt(keys::CASE, p.case.map(|v| v.to_string()));
+        opt(keys::EPOCHS, p.epochs.map(|v| v.to_string()));
+        opt(keys::VAL_ACCURACY, p.val_accuracy.map(|v| v.to_string()));
+        opt(keys::SEED, p.seed.map(|v| v.to_string()));
+        opt(keys::COMMAND, p.command.clone());
+        m
+    }
+
+    /// Parses the stored string map. Every problem is appended to `problems`;
+    /// the result is `None` when any required key is unusable.
+    pub fn from_map(
+        map: &BTreeMap<String, String>,
+        problems: &mut Vec<String>,
+    ) -> Option<(Metadata, FlattenOrder)> {
+        let mut p = Parser { map, problems };
+        if let Some(f) = p.optional(keys::FORMAT) {
+            if f != FORMAT_NAME {
+                p.problem(format!(
+                    "metadata `format` is {f:?}, expected {FORMAT_NAME:?}"
+                ));
+            }
+        }
+        if let Some(v) = p.optional(keys::FORMAT_VERSION) {
+            if v.parse::<u32>().ok() != Some(FORMAT_VERSION) {
+                p.problem(format!(
+                    "metadata `format_version` is {v:?}; this build reads version {FORMAT_VERSION}"
+                ));
+            }
+        }
+        let architecture = p.parse_with(
+            keys::ARCHITECTURE,
+            "one of rl-cnn, dcnn, bn-dcnn",
+            Architecture::parse,
+        );
+        let flatten = match p.optional(keys::FLATTEN) {
+            None | Some("chw") => Some(FlattenOrder::Chw),
+            Some("hwc") => Some(FlattenOrder::Hwc),
+            Some(other) => {
+                p.problem(format!(
+                    "metadata `flatten` is {other:?}, expected \"chw\" or \"hwc\""
+                ));
+                None
+            }
+        };
+        let bn_eps = p.number(keys::BN_EPS, |v| v > 0.0, "a positive number");
+        let sample_rate_hz = p.number(keys::SAMPLE_RATE_HZ, |v| v > 0.0, "a positive number");
+        let window_samples = p.integer(
+            keys::WINDOW_SAMPLES,
+            |v| v == WINDOW_SAMPLES as u64,
+            "400 (the model's input length)",
+        );
+        let pre_trigger_samples = p.integer(
+            keys::PRE_TRIGGER_SAMPLES,
+            |v| v < WINDOW_SAMPLES as u64,
+            "fewer than 400",
+        );
+        let axes = p.list(keys::AXES, AXES);
+        if let Some(axes) = &axes {
+            if axes.iter().map(String::as_str).ne(AXIS_NAMES) {
+                p.problem(format!(
+                    "metadata `axes` is {:?}, expected {:?}",
+                    axes.join(","),
+                    AXIS_NAMES.join(",")
+                ));
+            }
+        }
+        let classes = p.list(keys::CLASSES, REGIONS);
+        let normalization = match p.required(keys::NORMALIZATION) {
+            None => None,
+            Some("none") => Some(Normalization::None),
+            Some("window-minmax") => Some(Normalization::WindowMinMax),
+            Some("minmax") => {
+                let min = p.floats(keys::NORMALIZATION_MIN);
+                let max = p.floats(keys::NORMALIZATION_MAX);
+                match (min, max) {
+                    (Some(min), Some(max)) => {
+                        let bad: Vec<_> = (0..AXES)
+                            .filter(|&a| max[a] <= min[a])
+                            .map(|a| AXIS_NAMES[a])
+                            .collect();
+                        if bad.is_empty() {
+                            Some(Normalization::MinMax { min, max })
+                        } else {
+                            p.problem(format!("metadata normalization: max must exceed min on every axis; not on {}", bad.join(", ")));
+                            None
+                        }
+                    }
+                    _ => None,
+                }
+            }
+            Some(other) => {
+                p.problem(format!(
+                    "metadata `normalization` is {other:?}, expected none, minmax or window-minmax"
+                ));
+                None
+            }
+        };
+        let untrained = match p.required(keys::PROVENANCE) {
+            Some("untrained") => Some(true),
+            Some("trained") => Some(false),
+            Some(other) => {
+                p.problem(format!(
+                    "metadata `provenance` is {other:?}, expected \"trained\" or \"untrained\""
+                ));
+                None
+            }
+            None => None,
+        };
+        let provenance = untrained.map(|untrained| Provenance {
+            untrained,
+            dataset: p.optional(keys::DATASET).map(str::to_string),
+            case: p.optional_parse(keys::CASE),
+            epochs: p.optional_parse(keys::EPOCHS),
+            val_accuracy: p.optional_parse(keys::VAL_ACCURACY),
+            seed: p.optional_parse(keys::SEED),
+            command: p.optional(keys::COMMAND).map(str::to_string),
+        });
+        let known = [
+            keys::FORMAT,
+            keys::FORMAT_VERSION,
+            keys::ARCHITECTURE,
+            keys::FLATTEN,
+            keys::BN_EPS,
+            keys::SAMPLE_RATE_HZ,
+            keys::WINDOW_SAMPLES,
+            keys::PRE_TRIGGER_SAMPLES,
+            keys::AXES,
+            keys::NORMALIZATION,
+            keys::NORMALIZATION_MIN,
+            keys::NORMALIZATION_MAX,
+            keys::CLASSES,
+            keys::PROVENANCE,
+            keys::DATASET,
+            keys::CASE,
+            keys::EPOCHS,
+            keys::VAL_ACCURACY,
+            keys::SEED,
+            keys::COMMAND,
+        ];
+        let extra = map
+            .iter()
+            .filter(|(k, _)| !known.contains(&k.as_str()))
+            .map(|(k, v)| (k.clone(), v.clone()))
+            .collect();
+        Some((
+            Metadata {
+                architecture: architecture?,
+                bn_eps: bn_eps?,
+                sample_rate_hz: sample_rate_hz?,
+                window_samples: window_samples? as usize,
+                pre_trigger_samples: pre_trigger_samples? as usize,
+                axes: axes?,
+                normalization: normalization?,
+                classes: classes?,
+                provenance: provenance?,
+                extra,
+            },
+            flatten?,
+        ))
+    }
+}
+
+fn join_floats(values: &[f64]) -> String {
+    values
+        .iter()
+        .map(|v| v.to_string())
+        .collect::<Vec<_>>()
+        .join(",")
+}
+
+struct Parser<'a> {
+    map: &'a BTreeMap<String, String>,
+    problems: &'a mut Vec<String>,
+}
+
+impl<'a> Parser<'a> {
+    fn problem(&mut self, p: String) {
+        self.problems.push(p);
+    }
+
+    fn optional(&self, key: &str) -> Option<&'a str> {
+        self.map.get(key).map(String::as_str)
+    }
+
+    fn required(&mut self, key: &str) -> Option<&'a str> {
+        let v = self.optional(key);
+        if v.is_none() {
+            self.problem(format!("metadata `{key}` is missing"));
+        }
+        v
+    }
+
+    fn parse_with<T>(
+        &mut self,
+        key: &str,
+        expected: &str,
+        parse: impl Fn(&str) -> Option<T>,
+    ) -> Option<T> {
+        let raw = self.required(key)?;
+        let v = parse(raw.trim());
+        if v.is_none() {
+            self.problem(format!("metadata `{key}` is {raw:?}, expected {expected}"));
+        }
+        v
+    }
+
+    fn number(&mut self, key: &str, ok: impl Fn(f64) -> bool, expected: &str) -> Option<f64> {
+        self.parse_with(key, expected, |s| {
+            s.parse::<f64>().ok().filter(|v| v.is_finite() && ok(*v))
+        })
+    }
+
+    fn integer(&mut self, key: &str, ok: impl Fn(u64) -> bool, expected: &str) -> Option<u64> {
+        self.parse_with(key, expected, |s| s.parse::<u64>().ok().filter(|v| ok(*v)))
+    }
+
+    fn optional_parse<T: std::str::FromStr>(&mut self, key: &str) -> Option<T> {
+        let raw = self.optional(key)?;
+        let v = raw.trim().parse().ok();
+        if v.is_none() {
+            self.problem(format!("metadata `{key}` is {raw:?}, which does not parse"));
+        }
+        v
+    }
+
+    fn list(&mut self, key: &str, len: usize) -> Option<Vec<String>> {
+        let raw = self.required(key)?;
+        let items: Vec<String> = raw.split(',').map(|s| s.trim().to_string()).collect();
+        if items.len() != len || items.iter().any(String::is_empty) {
+            self.problem(format!(
+                "metadata `{key}` is {raw:?}, expected {len} comma-separated names"
+            ));
+            return None;
+        }
+        Some(items)
+    }
+
+    fn floats(&mut self, key: &str) -> Option<[f64; AXES]> {
+        let raw = self.required(key)?;
+        let parsed: Option<Vec<f64>> = raw
+            .split(',')
+            .map(|s| s.trim().parse::<f64>().ok().filter(|v| v.is_finite()))
+            .collect();
+        match parsed {
+            Some(v) if v.len() == AXES => Some(v.try_into().expect("length checked")),
+            _ => {
+                self.problem(format!(
+                    "metadata `{key}` is {raw:?}, expected {AXES} comma-separated finite numbers"
+                ));
+                None
+            }
+        }
+    }
+}

@@ -1,0 +1,383 @@
+//! Model weights: one safetensors file with PyTorch `state_dict` names and
+//! layouts, plus string metadata (see [`Metadata`]).
+
+mod init;
+mod metadata;
+
+use std::collections::BTreeMap;
+use std::path::Path;
+
+use half::f16;
+use safetensors::tensor::{Dtype, TensorView};
+use safetensors::SafeTensors;
+
+pub use init::InitOptions;
+pub use metadata::{keys, region_class_names, FlattenOrder, Metadata, Normalization, Provenance};
+
+use crate::error::{Error, Result};
+use crate::model::{Architecture, Layer, Model, Shape};
+
+/// The element type tensors are stored with in the file.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum StorageDtype {
+    F32,
+    F16,
+}
+
+impl StorageDtype {
+    pub fn as_str(&self) -> &'static str {
+        match self {
+            StorageDtype::F32 => "f32",
+            StorageDtype::F16 => "f16",
+        }
+    }
+}
+
+/// A dense f32 tensor in PyTorch layout (row-major over `shape`).
+#[derive(Clone, Debug, PartialEq)]
+pub struct Tensor {
+    pub shape: Vec<usize>,
+    pub data: Vec<f32>,
+}
+
+/// Tensors whose presence in a PyTorch `state_dict` is expected but which
+/// inference does not use.
+fn is_ignored_tensor(name: &str) -> bool {
+    name.ends_with(".num_batches_tracked")
+}
+
+/// A loaded, validated model: description, metadata and every tensor in f32.
+///
+/// Tensors are held in channel-major flatten order (PyTorch's) whatever the
+/// file said; a Keras-ordered `fc1` is permuted once at load time.
+#[derive(Clone, Debug)]
+pub struct ModelWeights {
+    pub model: Model,
+    pub metadata: Metadata,
+    /// How the tensors were stored in the file they came from.
+    pub stored_as: StorageDtype,
+    tensors: BTreeMap<String, Tensor>,
+}
+
+impl ModelWeights {
+    /// Reads and validates a weights file.
+    pub fn load(path: impl AsRef<Path>) -> Result<Self> {
+        let path = path.as_ref();
+        let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
+        Self::from_bytes(&bytes, path)
+    }
+
+    /// Parses and validates weights already in memory; `origin` names them in errors.
+    pub fn from_bytes(bytes: &[u8], origin: &Path) -> Result<Self> {
+        let corrupt = |reason: String| Error::CorruptWeights {
+            path: origin.to_path_buf(),
+            reason,
+        };
+        let (_, header) = SafeTensors::read_metadata(bytes).map_err(|e| corrupt(e.to_string()))?;
+        let st = SafeTensors::deserialize(bytes).map_err(|e| corrupt(e.to_string()))?;
+        let raw_meta: BTreeMap<String, String> = header
+            .metadata()
+            .clone()
+            .unwrap_or_default()
+            .into_iter()
+            .collect();
+
+        let mut problems = Vec::new();
+        let parsed = Metadata::from_map(&raw_meta, &mut problems);
+        // Without a readable architecture, check the tensors against the one
+        // their names suggest, so one run still reports every problem.
+        let architecture = parsed
+            .as_ref()
+            .map(|(m, _)| m.architecture)
+            .unwrap_or_else(|| guess_architecture(&st));
+        let model = Model::new(architecture);
+        let tensors = read_tensors(&st, &model, &mut problems);
+        let stored_as = stored_dtype(&st);
+
+        let invalid = |problems| Error::InvalidWeights {
+            path: origin.to_path_buf(),
+            problems,
+        };
+        let (Some((metadata, flatten)), Some(mut tensors)) = (parsed, tensors) else {
+            return Err(invalid(problems));
+        };
+        if !problems.is_empty() {
+            return Err(invalid(problems));
+        }
+        if flatten == FlattenOrder::Hwc {
+            permute_flatten_hwc_to_chw(&model, &mut tensors);
+        }
+        Ok(ModelWeights {
+            model,
+            metadata,
+            stored_as,
+            tensors,
+        })
+    }
+
+    /// Builds weights from tensors in memory (e.g. from a trainer); validates
+    /// names, shapes and values like [`ModelWeights::load`].
+    pub fn from_tensors(metadata: Metadata, tensors: BTreeMap<String, Tensor>) -> Result<Self> {
+        let model = Model::new(metadata.architecture);
+        let mut problems = Vec::new();
+        let expected: BTreeMap<String, Vec<usize>> = model
+            .stages()
+            .flat_map(|s| s.tensors())
+            .map(|t| (t.name, t.shape))
+            .collect();
+        for (name, shape) in &expected {
+            match tensors.get(name) {
+                None => problems.push(format!(
+                    "tensor `{name}` is missing (expected shape {shape:?})"
+                )),
+                Some(t) if &t.shape != shape || t.data.len() != shape.iter().product::<usize>() => {
+                    problems.push(format!(
+                        "tensor `{name}` has shape {:?}, expected {shape:?}",
+                        t.shape
+                    ))
+                }
+                _ => {}
+            }
+        }
+        for name in tensors.keys().filter(|n| !expected.contains_key(*n)) {
+            problems.push(format!(
+                "tensor `{name}` is not part of a {} model",
+                model.architecture
+            ));
+        }
+        problems.extend(tensors.iter().filter_map(|(name, t)| check_values(name, t)));
+        if problems.is_empty() {
+            Ok(ModelWeights {
+                model,
+                metadata,
+                stored_as: StorageDtype::F32,
+                tensors,
+            })
+        } else {
+            Err(Error::InvalidWeights {
+                path: "<in memory>".into(),
+                problems,
+            })
+        }
+    }
+
+    /// The tensor of that full name (e.g. `root.fc1.weight`).
+    ///
+    /// # Panics
+    /// If the model has no such tensor: every name from the model description
+    /// exists after a successful load.
+    pub fn tensor(&self, name: &str) -> &Tensor {
+        self.tensors
+            .get(name)
+            .unwrap_or_else(|| panic!("validated weights lack tensor {name}"))
+    }
+
+    /// Mutable access, for tests and tools that edit a model (e.g. to force routing).
+    pub fn tensor_mut(&mut self, name: &str) -> Option<&mut Tensor> {
+        self.tensors.get_mut(name)
+    }
+
+    pub fn tensors(&self) -> impl Iterator<Item = (&String, &Tensor)> {
+        self.tensors.iter()
+    }
+
+    /// Writes the weights to `path` in `dtype`, through a temporary file renamed
+    /// at the end so a crash never leaves a half-written file under that name.
+    pub fn save(&self, path: impl AsRef<Path>, dtype: StorageDtype) -> Result<()> {
+        let path = path.as_ref();
+        let encoded: Vec<(String, Vec<u8>, Vec<usize>)> = self
+            .tensors
+            .iter()
+            .map(|(name, t)| {
+                let bytes = match dtype {
+                    StorageDtype::F32 => bytemuck::cast_slice(&t.data).to_vec(),
+                    StorageDtype::F16 => t
+                        .data
+                        .iter()
+                        .flat_map(|v| f16::from_f32(*v).to_le_bytes())
+                        .collect(),
+                };
+                (name.clone(), bytes, t.shape.clone())
+            })
+            .collect();
+        let st_dtype = match dtype {
+            StorageDtype::F32 => Dtype::F32,
+            StorageDtype::F16 => Dtype::F16,
+        };
+        let views: Vec<(String, TensorView)> = encoded
+            .iter()
+            .map(|(name, bytes, shape)| {
+                let view = TensorView::new(st_dtype, shape.clone(), bytes)
+                    .expect("sizes match by construction");
+                (name.clone(), view)
+            })
+            .collect();
+        let meta = self.metadata.to_map().into_iter().collect();
+        let tmp = path.with_extension("safetensors.partial");
+        safetensors::serialize_to_file(views, Some(meta), &tmp).map_err(|e| match e {
+            safetensors::SafeTensorError::IoError(io) => Error::io(&tmp, io),
+            other => Error::InvalidArgument(format!(
+                "{}: cannot serialize weights: {other}",
+                tmp.display()
+            )),
+        })?;
+        std::fs::rename(&tmp, path).map_err(|e| Error::io(path, e))
+    }
+}
+
+/// Checks values that no shape check catches: NaN/Inf anywhere, negative
+/// batch-norm variances.
+fn check_values(name: &str, t: &Tensor) -> Option<String> {
+    if let Some(first) = t.data.iter().position(|v| !v.is_finite()) {
+        let bad = t.data.iter().filter(|v| !v.is_finite()).count();
+        Some(format!(
+            "tensor `{name}` holds {bad} non-finite value(s), the first at flat index {first}"
+        ))
+    } else if name.ends_with(".running_var") && t.data.iter().any(|v| *v < 0.0) {
+        Some(format!("tensor `{name}` holds negative variances"))
+    } else {
+        None
+    }
+}
+
+fn guess_architecture(st: &SafeTensors) -> Architecture {
+    let names = st.names();
+    if names
+        .iter()
+        .any(|n| n.starts_with("upper.") || n.starts_with("lower."))
+    {
+        Architecture::RlCnn
+    } else if names.iter().any(|n| n.contains(".bn1.")) {
+        Architecture::BnDcnn
+    } else {
+        Architecture::Dcnn
+    }
+}
+
+fn stored_dtype(st: &SafeTensors) -> StorageDtype {
+    let any_f32 = st.iter().any(|(_, v)| v.dtype() == Dtype::F32);
+    if any_f32 {
+        StorageDtype::F32
+    } else {
+        StorageDtype::F16
+    }
+}
+
+/// Reads every tensor the model expects, converting to f32, appending a problem
+/// for each missing, misshapen, mistyped or unexpected tensor.
+fn read_tensors(
+    st: &SafeTensors,
+    model: &Model,
+    problems: &mut Vec<String>,
+) -> Option<BTreeMap<String, Tensor>> {
+    let start = problems.len();
+    let mut tensors = BTreeMap::new();
+    let expected: Vec<_> = model.stages().flat_map(|s| s.tensors()).collect();
+    for spec in &expected {
+        let view = match st.tensor(&spec.name) {
+            Ok(v) => v,
+            Err(_) => {
+                problems.push(format!(
+                    "tensor `{}` is missing (expected shape {:?})",
+                    spec.name, spec.shape
+                ));
+                continue;
+            }
+        };
+        if view.shape() != spec.shape.as_slice() {
+            problems.push(format!(
+                "tensor `{}` has shape {:?}, expected {:?}",
+                spec.name,
+                view.shape(),
+                spec.shape
+            ));
+            continue;
+        }
+        let data: Vec<f32> = match view.dtype() {
+            Dtype::F32 => view
+                .data()
+                .chunks_exact(4)
+                .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
+                .collect(),
+            Dtype::F16 => view
+                .data()
+                .chunks_exact(2)
+                .map(|b| f16::from_le_bytes([b[0], b[1]]).to_f32())
+                .collect(),
+            other => {
+                problems.push(format!(
+                    "tensor `{}` has dtype {other:?}, expected F32 or F16",
+                    spec.name
+                ));
+                continue;
+            }
+        };
+        let tensor = Tensor {
+            shape: spec.shape.clone(),
+            data,
+        };
+        problems.extend(check_values(&spec.name, &tensor));
+        tensors.insert(spec.name.clone(), tensor);
+    }
+    let mut unknown: Vec<&str> = st
+        .names()
+        .into_iter()
+        .filter(|n| !is_ignored_tensor(n) && !expected.iter().any(|s| s.name == *n))
+        .collect();
+    unknown.sort_unstable();
+    for name in unknown {
+        problems.push(format!(
+            "tensor `{name}` is not part of a {} model (unknown extra tensors are refused so a mislabelled file is caught)",
+            model.architecture
+        ));
+    }
+    (problems.len() == start).then_some(tensors)
+}
+
+/// Reorders the columns of the first dense layer after each flatten from
+/// Keras' (h, w, c) feature order to PyTorch's (c, h, w).
+fn permute_flatten_hwc_to_chw(model: &Model, tensors: &mut BTreeMap<String, Tensor>) {
+    for stage in model.stages() {
+        let shapes = stage.shapes().expect("model description is consistent");
+        let Some(flatten_at) = stage
+            .layers
+            .iter()
+            .position(|l| matches!(l, Layer::Flatten))
+        else {
+            continue;
+        };
+        let Shape::Map(map) = (if flatten_at == 0 {
+            Shape::Map(stage.input)
+        } else {
+            shapes[flatten_at - 1]
+        }) else {
+            continue;
+        };
+        let Some(Layer::Dense { name, .. }) = stage.layers[flatten_at + 1..]
+            .iter()
+            .find(|l| matches!(l, Layer::Dense { .. }))
+        else {
+            continue;
+        };
+        let t = tensors
+            .get_mut(&format!("{}.{name}.weight", stage.name))
+            .expect("validated");
+        let features = map.len();
+        let (c_n, h_n, w_n) = (map.channels, map.height, map.width);
+        let mut permuted = vec![0.0f32; t.data.len()];
+        for (row_in, row_out) in t
+            .data
+            .chunks_exact(features)
+            .zip(permuted.chunks_exact_mut(features))
+        {
+            for c in 0..c_n {
+                for h in 0..h_n {
+                    for w in 0..w_n {
+                        row_out[(c * h_n + h) * w_n + w] = row_in[(h * w_n + w) * c_n + c];
+                    }
+                }
+            }
+        }
+        t.data = permuted;
+    }
+}

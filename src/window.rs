@@ -1,0 +1,73 @@
+//! One input window: 400 samples × 6 axes, time-major, as the model sees it.
+
+use crate::model::{AXES, AXIS_NAMES, WINDOW_SAMPLES};
+
+/// Values in one window.
+pub const WINDOW_VALUES: usize = WINDOW_SAMPLES * AXES;
+
+/// 400 × 6 values, sample-major (`values[sample * 6 + axis]`), axis order
+/// ax, ay, az, gx, gy, gz. Before [`crate::weights::Normalization::apply`] these
+/// are recorded values; after it, the model input.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Window {
+    values: Vec<f32>,
+}
+
+impl Window {
+    /// Takes exactly [`WINDOW_VALUES`] values; returns them back otherwise.
+    pub fn from_values(values: Vec<f32>) -> Result<Self, Vec<f32>> {
+        if values.len() == WINDOW_VALUES {
+            Ok(Window { values })
+        } else {
+            Err(values)
+        }
+    }
+
+    pub fn values(&self) -> &[f32] {
+        &self.values
+    }
+
+    pub fn values_mut(&mut self) -> &mut [f32] {
+        &mut self.values
+    }
+
+    pub fn value(&self, sample: usize, axis: usize) -> f32 {
+        self.values[sample * AXES + axis]
+    }
+
+    /// The first (sample, axis) holding NaN or ±Inf.
+    pub fn first_non_finite(&self) -> Option<(usize, usize)> {
+        self.values
+            .iter()
+            .position(|v| !v.is_finite())
+            .map(|i| (i / AXES, i % AXES))
+    }
+}
+
+/// Why a window got no localization. Each rejected window still gets an output row.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub enum Rejection {
+    /// NaN or ±Inf in the recorded values.
+    NonFinite { sample: usize, axis: usize },
+}
+
+impl Rejection {
+    /// A short machine-friendly code for summaries.
+    pub fn code(&self) -> &'static str {
+        match self {
+            Rejection::NonFinite { .. } => "non-finite",
+        }
+    }
+}
+
+impl std::fmt::Display for Rejection {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            Rejection::NonFinite { sample, axis } => write!(
+                f,
+                "non-finite value (NaN or Inf) at sample {sample}, axis {}",
+                AXIS_NAMES[*axis]
+            ),
+        }
+    }
+}

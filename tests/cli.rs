@@ -1,0 +1,254 @@
+//! The `rlcnn` binary end to end: init-weights, score, info, and bad input.
+
+mod common;
+
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
+
+use npyz::WriterBuilder;
+use rlcnn::input::write_npy_windows;
+
+fn rlcnn(args: &[&str]) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_rlcnn"))
+        .args(args)
+        .output()
+        .expect("run rlcnn")
+}
+
+fn s(p: &Path) -> &str {
+    p.to_str().unwrap()
+}
+
+fn stderr(o: &Output) -> String {
+    String::from_utf8_lossy(&o.stderr).into_owned()
+}
+
+fn init_weights(dir: &Path) -> PathBuf {
+    let w = dir.join("w.safetensors");
+    let o = rlcnn(&[
+        "init-weights",
+        "--seed",
+        "5",
+        "--out",
+        s(&w),
+        "--dtype",
+        "f16",
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    w
+}
+
+fn write_f64_npy(path: &Path, shape: &[u64], values: &[f64]) {
+    let mut w = npyz::WriteOptions::new()
+        .default_dtype()
+        .shape(shape)
+        .writer(std::io::BufWriter::new(
+            std::fs::File::create(path).unwrap(),
+        ))
+        .begin_nd()
+        .unwrap();
+    w.extend(values.iter().copied()).unwrap();
+    w.finish().unwrap();
+}
+
+#[test]
+fn init_weights_then_score_writes_one_row_per_window() {
+    let dir = tempfile::tempdir().unwrap();
+    let weights = init_weights(dir.path());
+    let mut windows = common::random_windows(6, 1);
+    windows[3].values_mut()[17 * 6 + 4] = f32::NAN;
+    let input = dir.path().join("in.npy");
+    write_npy_windows(&input, &windows).unwrap();
+    let out = dir.path().join("out.csv");
+    let o = rlcnn(&[
+        "score",
+        "--weights",
+        s(&weights),
+        "--input",
+        s(&input),
+        "--output",
+        s(&out),
+        "--backend",
+        "cpu",
+        "--batch-size",
+        "4",
+    ]);
+    assert_eq!(
+        o.status.code(),
+        Some(3),
+        "rejected windows give exit code 3: {}",
+        stderr(&o)
+    );
+    let csv = std::fs::read_to_string(&out).unwrap();
+    let lines: Vec<&str> = csv.lines().collect();
+    assert_eq!(
+        lines[0],
+        "index,p_upper,half,p_leaf_1,p_leaf_2,p_leaf_3,p_leaf_4,region,p_region,reason"
+    );
+    assert_eq!(lines.len(), 7);
+    assert_eq!(
+        lines[4],
+        "3,,,,,,,,,\"non-finite value (NaN or Inf) at sample 17, axis gy\""
+    );
+    for (i, line) in lines[1..].iter().enumerate() {
+        let cols: Vec<&str> = line.split(',').collect();
+        assert_eq!(cols[0], i.to_string());
+        if i == 3 {
+            continue;
+        }
+        assert_eq!(cols.len(), 10);
+        let p_upper: f32 = cols[1].parse().unwrap();
+        assert_eq!(cols[2], if p_upper >= 0.5 { "U" } else { "L" });
+        let leaf: Vec<f32> = cols[3..7].iter().map(|c| c.parse().unwrap()).collect();
+        assert!((leaf.iter().sum::<f32>() - 1.0).abs() < 1e-5);
+        let region: usize = cols[7].trim_start_matches('R').parse().unwrap();
+        assert!(if cols[2] == "U" {
+            (1..=4).contains(&region)
+        } else {
+            (5..=8).contains(&region)
+        });
+        assert_eq!(cols[9], "");
+    }
+    assert!(!dir.path().join("out.csv.partial").exists());
+
+    // Same input, byte-identical output; JSON Lines carries the same rows.
+    let out2 = dir.path().join("out2.csv");
+    rlcnn(&[
+        "score",
+        "--weights",
+        s(&weights),
+        "--input",
+        s(&input),
+        "--output",
+        s(&out2),
+        "--backend",
+        "cpu",
+        "-q",
+    ]);
+    assert_eq!(std::fs::read(&out2).unwrap(), csv.as_bytes());
+    let o = rlcnn(&[
+        "score",
+        "--weights",
+        s(&weights),
+        "--input",
+        s(&input),
+        "--format",
+        "jsonl",
+        "--backend",
+        "cpu",
+    ]);
+    let jsonl = String::from_utf8(o.stdout).unwrap();
+    let rows: Vec<serde_json::Value> = jsonl
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect();
+    assert_eq!(rows.len(), 6);
+    assert_eq!(rows[3]["reason_code"], "non-finite");
+    assert_eq!(
+        rows[0]["region"].as_str().unwrap(),
+        lines[1].split(',').nth(7).unwrap()
+    );
+}
+
+#[test]
+fn f64_windows_are_accepted() {
+    let dir = tempfile::tempdir().unwrap();
+    let weights = init_weights(dir.path());
+    let input = dir.path().join("f64.npy");
+    write_f64_npy(&input, &[2, 400, 6], &common::random_vec(4800, 3, 0.0, 1.0));
+    let o = rlcnn(&[
+        "score",
+        "--weights",
+        s(&weights),
+        "--input",
+        s(&input),
+        "--backend",
+        "cpu",
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert_eq!(String::from_utf8(o.stdout).unwrap().lines().count(), 3);
+}
+
+#[test]
+fn bad_inputs_fail_with_a_message_naming_the_file_and_problem() {
+    let dir = tempfile::tempdir().unwrap();
+    let weights = init_weights(dir.path());
+    let wrong_shape = dir.path().join("wrong_shape.npy");
+    write_f64_npy(&wrong_shape, &[2, 400, 5], &vec![0.0; 4000]);
+    let int_dtype = dir.path().join("ints.npy");
+    {
+        let mut w = npyz::WriteOptions::new()
+            .default_dtype()
+            .shape(&[1, 400, 6])
+            .writer(std::io::BufWriter::new(
+                std::fs::File::create(&int_dtype).unwrap(),
+            ))
+            .begin_nd()
+            .unwrap();
+        w.extend(vec![1i32; 2400]).unwrap();
+        w.finish().unwrap();
+    }
+    let truncated = dir.path().join("truncated.npy");
+    write_npy_windows(&truncated, &common::random_windows(3, 2)).unwrap();
+    let bytes = std::fs::read(&truncated).unwrap();
+    std::fs::write(&truncated, &bytes[..bytes.len() - 100]).unwrap();
+    let text = dir.path().join("text.npy");
+    std::fs::write(&text, "index,ax\n1,2\n").unwrap();
+    let missing = dir.path().join("missing.npy");
+    let cases: [(&Path, &str); 5] = [
+        (&wrong_shape, "expected [N, 400, 6]"),
+        (&int_dtype, "expected float32 or float64"),
+        (&truncated, "truncated: the header declares 3 windows"),
+        (&text, "not an NPY file"),
+        (&missing, "No such file"),
+    ];
+    for (input, needle) in cases {
+        let out = dir.path().join("out.csv");
+        let o = rlcnn(&[
+            "score",
+            "--weights",
+            s(&weights),
+            "--input",
+            s(input),
+            "--output",
+            s(&out),
+            "--backend",
+            "cpu",
+        ]);
+        let err = stderr(&o);
+        assert_eq!(o.status.code(), Some(1), "{err}");
+        assert!(
+            err.contains(s(input)) && err.contains(needle),
+            "{input:?}: {err}"
+        );
+        assert!(!err.contains("panicked"), "{err}");
+        assert!(!out.exists() && !dir.path().join("out.csv.partial").exists());
+    }
+    let o = rlcnn(&[
+        "score",
+        "--weights",
+        s(&dir.path().join("nope.safetensors")),
+        "--input",
+        s(&truncated),
+    ]);
+    assert_eq!(o.status.code(), Some(1));
+    assert!(stderr(&o).contains("nope.safetensors"));
+}
+
+#[test]
+fn info_describes_the_model_and_the_weights() {
+    let dir = tempfile::tempdir().unwrap();
+    let weights = init_weights(dir.path());
+    let o = rlcnn(&["info", "--weights", s(&weights)]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let text = String::from_utf8(o.stdout).unwrap();
+    for needle in [
+        "rl-cnn (39578441 parameters)",
+        "13108224",
+        "provenance = untrained",
+        "stored as f16",
+        "100×2×64",
+    ] {
+        assert!(text.contains(needle), "{needle:?} not in\n{text}");
+    }
+}

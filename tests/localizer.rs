@@ -1,0 +1,126 @@
+//! Two-stage routing and window validation through the public API (CPU backend).
+
+mod common;
+
+use std::sync::Arc;
+
+use rlcnn::backend::cpu::CpuBackend;
+use rlcnn::backend::Backend;
+use rlcnn::model::Architecture;
+use rlcnn::weights::Normalization;
+use rlcnn::{Half, Localizer, Rejection, Window};
+
+fn force_root(weights: &mut rlcnn::ModelWeights, bias: f32) {
+    weights.tensor_mut("root.fc3.bias").unwrap().data[0] = bias;
+}
+
+#[test]
+fn routing_runs_the_leaf_of_the_half_the_root_chose() {
+    let windows = common::random_windows(5, 2);
+    for (bias, half) in [(50.0, Half::Upper), (-50.0, Half::Lower)] {
+        let mut w = common::random_weights(Architecture::RlCnn, 8);
+        force_root(&mut w, bias);
+        let w = Arc::new(w);
+        let cpu = CpuBackend::new(w.clone());
+        let outputs = cpu.infer(&windows).unwrap();
+        let leaf = cpu.run_stage(
+            &w.model.leaves[half.leaf_index()],
+            &windows.iter().collect::<Vec<_>>(),
+        );
+        for (i, out) in outputs.iter().enumerate() {
+            let (ran, probs) = out.leaf.as_ref().unwrap();
+            assert_eq!(*ran, half.leaf_index());
+            for (a, b) in probs.iter().zip(&leaf[i * 4..i * 4 + 4]) {
+                assert_eq!(*a, *b as f32);
+            }
+            let l = out.localization(Architecture::RlCnn);
+            assert_eq!(l.half, half);
+            assert_eq!(l.region.half(), half);
+        }
+    }
+}
+
+#[test]
+fn thread_count_does_not_change_results() {
+    let w = Arc::new(common::random_weights(Architecture::RlCnn, 9));
+    let windows = common::random_windows(7, 3);
+    let one = CpuBackend::with_threads(w.clone(), 1)
+        .infer(&windows)
+        .unwrap();
+    let three = CpuBackend::with_threads(w, 3).infer(&windows).unwrap();
+    assert_eq!(one, three);
+}
+
+#[test]
+fn non_finite_windows_are_rejected_and_the_rest_scored_in_order() {
+    let w = Arc::new(common::random_weights(Architecture::RlCnn, 10));
+    let localizer = Localizer::cpu(w.clone());
+    let mut windows = common::random_windows(4, 4);
+    windows[1].values_mut()[0] = f32::INFINITY;
+    windows[2].values_mut()[399 * 6 + 5] = f32::NAN;
+    let alone = localizer.localize(vec![windows[3].clone()]).unwrap();
+    let answers = localizer.localize(windows).unwrap();
+    assert_eq!(answers.len(), 4);
+    assert_eq!(answers[1], Err(Rejection::NonFinite { sample: 0, axis: 0 }));
+    assert_eq!(
+        answers[2],
+        Err(Rejection::NonFinite {
+            sample: 399,
+            axis: 5
+        })
+    );
+    assert!(answers[0].is_ok());
+    assert_eq!(answers[3], alone[0]);
+}
+
+#[test]
+fn recorded_normalization_is_applied_before_the_model() {
+    let mut w = common::random_weights(Architecture::RlCnn, 11);
+    let min = [-10.0, -8.0, -6.0, -4.0, -2.0, -1.0];
+    let max = [10.0, 8.0, 6.0, 4.0, 2.0, 1.0];
+    let raw = common::random_windows(3, 5);
+    // Recorded values whose min-max normalization is exactly the raw windows.
+    let recorded: Vec<Window> = raw
+        .iter()
+        .map(|win| {
+            let v = win
+                .values()
+                .iter()
+                .enumerate()
+                .map(|(i, x)| (*x as f64 * (max[i % 6] - min[i % 6]) + min[i % 6]) as f32)
+                .collect();
+            Window::from_values(v).unwrap()
+        })
+        .collect();
+    let plain = Localizer::cpu(Arc::new(w.clone())).localize(raw).unwrap();
+    w.metadata.normalization = Normalization::MinMax { min, max };
+    let normalized = Localizer::cpu(Arc::new(w)).localize(recorded).unwrap();
+    for (a, b) in plain.iter().zip(&normalized) {
+        let (a, b) = (a.as_ref().unwrap(), b.as_ref().unwrap());
+        assert!(
+            (a.p_upper - b.p_upper).abs() < 1e-5,
+            "{} vs {}",
+            a.p_upper,
+            b.p_upper
+        );
+        assert_eq!(a.region, b.region);
+    }
+}
+
+#[test]
+fn single_stage_baselines_localize_eight_regions() {
+    let w = Arc::new(common::random_weights(Architecture::BnDcnn, 12));
+    let outputs = CpuBackend::new(w)
+        .infer(&common::random_windows(3, 6))
+        .unwrap();
+    for out in outputs {
+        assert_eq!(out.root.len(), 8);
+        assert!(out.leaf.is_none());
+        assert!((out.root.iter().sum::<f32>() - 1.0).abs() < 1e-5);
+        let l = out.localization(Architecture::BnDcnn);
+        let best = out.root.iter().cloned().fold(f32::MIN, f32::max);
+        assert_eq!(out.root[l.region.index()], best);
+        assert_eq!(l.p_region, best);
+        assert!((l.p_upper - out.root[..4].iter().sum::<f32>()).abs() < 1e-7);
+    }
+}
