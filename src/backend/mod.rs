@@ -4,6 +4,7 @@
 //! the GPU backend runs the same description through WGSL.
 
 pub mod cpu;
+pub mod gpu;
 
 use crate::error::Result;
 use crate::localization::Localization;

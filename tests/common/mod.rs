@@ -38,3 +38,99 @@ pub fn random_f32(n: usize, seed: u64, lo: f64, hi: f64) -> Vec<f32> {
         .map(|v| v as f32)
         .collect()
 }
+
+use std::sync::{Arc, OnceLock};
+
+use rlcnn::backend::gpu::{AdapterRequest, GpuContext};
+
+/// One device per test binary. Fails (never skips) without an adapter.
+pub fn gpu() -> Arc<GpuContext> {
+    static CTX: OnceLock<Arc<GpuContext>> = OnceLock::new();
+    CTX.get_or_init(|| {
+        GpuContext::new(&AdapterRequest::default()).unwrap_or_else(|e| {
+            panic!(
+                "this test needs a GPU adapter; on a machine without a GPU install lavapipe \
+                 (Debian: apt-get install mesa-vulkan-drivers) — {e}"
+            )
+        })
+    })
+    .clone()
+}
+
+/// Tolerance on probabilities, GPU (f32) against the CPU reference (f64 accumulation).
+pub const ABS_TOL: f32 = 1e-5;
+pub const REL_TOL: f32 = 1e-4;
+
+pub fn close(a: f32, b: f32) -> bool {
+    (a - b).abs() <= ABS_TOL + REL_TOL * b.abs()
+}
+
+/// Asserts every value of `got` is within abs + rel tolerance of `want`.
+pub fn assert_all_close(what: &str, got: &[f32], want: &[f64]) {
+    assert_eq!(got.len(), want.len(), "{what}: length");
+    let mut worst = (0usize, 0.0f64);
+    for (i, (g, w)) in got.iter().zip(want).enumerate() {
+        let diff = (*g as f64 - w).abs();
+        if diff > worst.1 {
+            worst = (i, diff);
+        }
+        assert!(
+            diff <= ABS_TOL as f64 + REL_TOL as f64 * w.abs(),
+            "{what}: at {i}: gpu {g} vs cpu {w} (diff {diff})"
+        );
+    }
+    eprintln!("{what}: {} values, max abs diff {:.3e} at {}", got.len(), worst.1, worst.0);
+}
+
+/// How two backends' outputs compare, per column, and which region
+/// disagreements fall on near-ties (allowed).
+#[derive(Debug, Default)]
+pub struct Agreement {
+    pub max_abs_p_upper: f32,
+    pub max_abs_p_leaf: f32,
+    pub near_ties: usize,
+    pub windows: usize,
+}
+
+/// Checks GPU against CPU outputs: probabilities within tolerance wherever
+/// both ran the same leaf, and identical regions except at near-ties
+/// (P(upper) within 1e-5 of 0.5, or the top two leaf probabilities within 1e-5).
+pub fn assert_agree(
+    architecture: rlcnn::model::Architecture,
+    gpu: &[rlcnn::backend::StageOutputs],
+    cpu: &[rlcnn::backend::StageOutputs],
+) -> Agreement {
+    assert_eq!(gpu.len(), cpu.len());
+    let mut a = Agreement {
+        windows: gpu.len(),
+        ..Default::default()
+    };
+    for (i, (g, c)) in gpu.iter().zip(cpu).enumerate() {
+        let lc = c.localization(architecture);
+        let near_half = (c.root[0] - 0.5).abs() < 1e-5 && c.root.len() == 1;
+        let mut sorted = lc.p_leaf;
+        sorted.sort_by(|x, y| y.partial_cmp(x).unwrap());
+        let near_tie = near_half || sorted[0] - sorted[1] < 1e-5;
+        for (x, y) in g.root.iter().zip(&c.root) {
+            a.max_abs_p_upper = a.max_abs_p_upper.max((x - y).abs());
+            assert!(close(*x, *y), "window {i}: root gpu {x} vs cpu {y}");
+        }
+        match (&g.leaf, &c.leaf) {
+            (Some((gl, gp)), Some((cl, cp))) if gl == cl => {
+                for (x, y) in gp.iter().zip(cp) {
+                    a.max_abs_p_leaf = a.max_abs_p_leaf.max((x - y).abs());
+                    assert!(close(*x, *y), "window {i}: leaf gpu {x} vs cpu {y}");
+                }
+            }
+            (None, None) => {}
+            _ => assert!(near_half, "window {i}: leaves differ ({:?} vs {:?}) without a near-tie", g.leaf, c.leaf),
+        }
+        let lg = g.localization(architecture);
+        if lg.region != lc.region {
+            assert!(near_tie, "window {i}: region {} vs {} without a near-tie", lg.region, lc.region);
+            a.near_ties += 1;
+        }
+    }
+    eprintln!("{a:?}");
+    a
+}

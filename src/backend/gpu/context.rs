@@ -1,0 +1,228 @@
+//! Adapter discovery and selection, device creation, and turning wgpu's
+//! asynchronous errors into typed ones.
+
+use std::sync::{Arc, Mutex};
+
+use crate::error::{Error, Result};
+
+/// What `rlcnn info` shows of an adapter.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct AdapterSummary {
+    pub name: String,
+    pub backend: String,
+    pub device_type: String,
+    pub driver: String,
+    pub driver_info: String,
+}
+
+impl AdapterSummary {
+    fn of(info: &wgpu::AdapterInfo) -> Self {
+        AdapterSummary {
+            name: info.name.clone(),
+            backend: format!("{:?}", info.backend),
+            device_type: format!("{:?}", info.device_type),
+            driver: info.driver.clone(),
+            driver_info: info.driver_info.clone(),
+        }
+    }
+}
+
+impl std::fmt::Display for AdapterSummary {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "{} ({}, {}, driver {} {})", self.name, self.backend, self.device_type, self.driver, self.driver_info)
+    }
+}
+
+/// How to pick the adapter. Unset fields fall back to wgpu's environment
+/// variables `WGPU_ADAPTER_NAME` and `WGPU_POWER_PREF`; `WGPU_BACKEND` limits
+/// which backends are searched.
+#[derive(Clone, Debug, Default)]
+pub struct AdapterRequest {
+    /// Case-insensitive substring of the adapter name (`--adapter`).
+    pub name: Option<String>,
+}
+
+const HOW_TO_GET_ONE: &str = "install a Vulkan driver: on Debian/Ubuntu `apt-get install mesa-vulkan-drivers` \
+provides lavapipe, a software Vulkan adapter; or use `--backend cpu`";
+
+fn instance() -> wgpu::Instance {
+    wgpu::Instance::new(wgpu::InstanceDescriptor::new_without_display_handle_from_env())
+}
+
+fn backends() -> wgpu::Backends {
+    wgpu::Backends::from_env().unwrap_or(wgpu::Backends::all())
+}
+
+/// Every adapter wgpu finds on the backends `WGPU_BACKEND` allows.
+pub fn list_adapters() -> Vec<AdapterSummary> {
+    let instance = instance();
+    pollster::block_on(instance.enumerate_adapters(backends()))
+        .iter()
+        .map(|a| AdapterSummary::of(&a.get_info()))
+        .collect()
+}
+
+/// Preference order when nothing else decides: real GPUs before software ones.
+fn rank(device_type: wgpu::DeviceType, power: Option<wgpu::PowerPreference>) -> u8 {
+    use wgpu::DeviceType::*;
+    match (power, device_type) {
+        (Some(wgpu::PowerPreference::LowPower), IntegratedGpu) => 0,
+        (Some(wgpu::PowerPreference::LowPower), DiscreteGpu) => 1,
+        (_, DiscreteGpu) => 0,
+        (_, IntegratedGpu) => 1,
+        (_, VirtualGpu) => 2,
+        (_, Other) => 3,
+        (_, Cpu) => 4,
+    }
+}
+
+fn choose_adapter(instance: &wgpu::Instance, request: &AdapterRequest) -> Result<wgpu::Adapter> {
+    let adapters = pollster::block_on(instance.enumerate_adapters(backends()));
+    if adapters.is_empty() {
+        let limited = std::env::var("WGPU_BACKEND").map(|b| format!(" (WGPU_BACKEND={b})")).unwrap_or_default();
+        return Err(Error::NoAdapter(format!("no GPU adapter found{limited}; {HOW_TO_GET_ONE}")));
+    }
+    // Filter by name ourselves: wgpu's own WGPU_ADAPTER_NAME handling panics
+    // when nothing matches.
+    let wanted = request.name.clone().or_else(|| std::env::var("WGPU_ADAPTER_NAME").ok());
+    let mut candidates: Vec<wgpu::Adapter> = match &wanted {
+        Some(name) => {
+            let needle = name.to_lowercase();
+            let matching: Vec<_> = adapters
+                .iter()
+                .filter(|a| a.get_info().name.to_lowercase().contains(&needle))
+                .cloned()
+                .collect();
+            if matching.is_empty() {
+                let found: Vec<String> = adapters.iter().map(|a| AdapterSummary::of(&a.get_info()).to_string()).collect();
+                return Err(Error::NoAdapter(format!(
+                    "no adapter name contains {name:?}; found: {}",
+                    found.join("; ")
+                )));
+            }
+            matching
+        }
+        None => adapters,
+    };
+    let power = wgpu::PowerPreference::from_env();
+    candidates.sort_by_key(|a| rank(a.get_info().device_type, power));
+    Ok(candidates.remove(0))
+}
+
+/// A device and queue on the chosen adapter, with errors captured instead of
+/// wgpu's default panic.
+pub struct GpuContext {
+    pub device: wgpu::Device,
+    pub queue: wgpu::Queue,
+    pub adapter: AdapterSummary,
+    pub limits: wgpu::Limits,
+    /// Errors no scope caught, and device loss, as reported by wgpu's callbacks.
+    async_errors: Arc<Mutex<Vec<String>>>,
+}
+
+impl GpuContext {
+    /// Picks an adapter as `request` and the environment say and opens a
+    /// device with every limit the adapter offers (the model's dense weights
+    /// need more than WebGPU's defaults).
+    pub fn new(request: &AdapterRequest) -> Result<Arc<Self>> {
+        let instance = instance();
+        let adapter = choose_adapter(&instance, request)?;
+        let summary = AdapterSummary::of(&adapter.get_info());
+        let limits = adapter.limits();
+        let (device, queue) = pollster::block_on(adapter.request_device(&wgpu::DeviceDescriptor {
+            label: Some("rlcnn"),
+            required_features: wgpu::Features::empty(),
+            required_limits: limits.clone(),
+            memory_hints: wgpu::MemoryHints::Performance,
+            ..Default::default()
+        }))
+        .map_err(|e| Error::Gpu(format!("cannot open a device on {summary}: {e}")))?;
+        let async_errors = Arc::new(Mutex::new(Vec::new()));
+        let sink = async_errors.clone();
+        device.on_uncaptured_error(Arc::new(move |e: wgpu::Error| {
+            sink.lock().unwrap_or_else(|p| p.into_inner()).push(e.to_string());
+        }));
+        let sink = async_errors.clone();
+        device.set_device_lost_callback(move |reason, message| {
+            sink.lock()
+                .unwrap_or_else(|p| p.into_inner())
+                .push(format!("device lost ({reason:?}): {message}"));
+        });
+        Ok(Arc::new(GpuContext {
+            device,
+            queue,
+            adapter: summary,
+            limits,
+            async_errors,
+        }))
+    }
+
+    /// Runs `f` inside out-of-memory and validation error scopes and turns
+    /// anything they caught, or any asynchronous error, into [`Error::Gpu`].
+    pub fn checked<T>(&self, what: &str, f: impl FnOnce() -> Result<T>) -> Result<T> {
+        let oom = self.device.push_error_scope(wgpu::ErrorFilter::OutOfMemory);
+        let validation = self.device.push_error_scope(wgpu::ErrorFilter::Validation);
+        let value = f();
+        let validation = pollster::block_on(validation.pop());
+        let oom = pollster::block_on(oom.pop());
+        if let Some(e) = oom {
+            return Err(Error::Gpu(format!("{what}: out of device memory: {e}")));
+        }
+        if let Some(e) = validation {
+            return Err(Error::Gpu(format!("{what}: {e}")));
+        }
+        self.take_async_error(what)?;
+        value
+    }
+
+    fn take_async_error(&self, what: &str) -> Result<()> {
+        let mut errors = self.async_errors.lock().unwrap_or_else(|p| p.into_inner());
+        if errors.is_empty() {
+            Ok(())
+        } else {
+            let all = errors.drain(..).collect::<Vec<_>>().join("; ");
+            Err(Error::Gpu(format!("{what}: {all}")))
+        }
+    }
+
+    /// Blocks until the queue is idle.
+    pub fn wait(&self, what: &str) -> Result<()> {
+        self.device
+            .poll(wgpu::PollType::wait_indefinitely())
+            .map_err(|e| Error::Gpu(format!("{what}: {e}")))?;
+        self.take_async_error(what)
+    }
+
+    /// Copies `bytes` bytes from the start of `buffer` back to the host.
+    pub fn read_back(&self, buffer: &wgpu::Buffer, bytes: u64) -> Result<Vec<u8>> {
+        let staging = self.device.create_buffer(&wgpu::BufferDescriptor {
+            label: Some("read-back"),
+            size: bytes.max(4),
+            usage: wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST,
+            mapped_at_creation: false,
+        });
+        let mut encoder = self.device.create_command_encoder(&Default::default());
+        encoder.copy_buffer_to_buffer(buffer, 0, &staging, 0, bytes.max(4));
+        self.queue.submit([encoder.finish()]);
+        self.map_and_read(&staging, bytes)
+    }
+
+    /// Maps an already-filled MAP_READ buffer and copies its first `bytes` bytes.
+    pub fn map_and_read(&self, staging: &wgpu::Buffer, bytes: u64) -> Result<Vec<u8>> {
+        let slice = staging.slice(..bytes.max(4));
+        let (tx, rx) = std::sync::mpsc::channel();
+        slice.map_async(wgpu::MapMode::Read, move |r| {
+            let _ = tx.send(r);
+        });
+        self.wait("reading results back")?;
+        rx.recv()
+            .map_err(|_| Error::Gpu("result mapping was never answered".into()))?
+            .map_err(|e| Error::Gpu(format!("cannot map the results: {e}")))?;
+        let data = slice
+            .get_mapped_range()
+            .map_err(|e| Error::Gpu(format!("cannot read the mapped results: {e}")))?[..bytes as usize]
+            .to_vec();
+        staging.unmap();
+        Ok(data)
+    }
+}

@@ -1,0 +1,565 @@
+//! The GPU backend: weights uploaded once, buffers preallocated for a maximum
+//! batch, and per batch one submission running root → routing → both leaves.
+
+use std::sync::{Arc, Mutex};
+
+use crate::backend::{Backend, StageOutputs};
+use crate::error::{Error, Result};
+use crate::model::{Activation, Architecture, Layer, Shape, Stage, UPPER_THRESHOLD};
+use crate::weights::ModelWeights;
+use crate::window::{Window, WINDOW_VALUES};
+
+use super::context::GpuContext;
+use super::params::*;
+use super::pipelines::{scratch_buffer, storage_buffer, uniform_buffer, Pipelines, Step};
+use super::shaders::Kernel;
+
+/// Batch size the engine is built for unless told otherwise; larger inputs
+/// are scored in chunks of this many windows.
+pub const DEFAULT_MAX_BATCH: u32 = 256;
+
+/// Batch norm in eval mode as a per-channel affine map `x · scale + shift`,
+/// computed once in f64 at load time.
+pub fn fold_batch_norm(gamma: &[f32], beta: &[f32], mean: &[f32], var: &[f32], eps: f64) -> (Vec<f32>, Vec<f32>) {
+    let scale: Vec<f64> = gamma.iter().zip(var).map(|(g, v)| *g as f64 / (*v as f64 + eps).sqrt()).collect();
+    let shift = beta.iter().zip(mean).zip(&scale).map(|((b, m), s)| (*b as f64 - *m as f64 * s) as f32).collect();
+    (scale.into_iter().map(|s| s as f32).collect(), shift)
+}
+
+/// Where a stage's last activation goes.
+#[derive(Clone, Copy)]
+struct HeadTarget {
+    scatter_offset: u32,
+    result_offset: u32,
+    leaf_slot: u32,
+    leaf_id: u32,
+}
+
+/// Which activation buffer a layer reads or writes.
+#[derive(Clone, Copy, PartialEq, Eq, Debug)]
+enum Loc {
+    Input,
+    Ping,
+    Pong,
+}
+
+impl Loc {
+    fn next(self) -> Loc {
+        match self {
+            Loc::Ping => Loc::Pong,
+            _ => Loc::Ping,
+        }
+    }
+}
+
+/// Buffers shared by every step, plus what building the steps creates.
+struct Builder<'a> {
+    ctx: &'a GpuContext,
+    pipelines: &'a Pipelines,
+    weights: &'a ModelWeights,
+    input: &'a wgpu::Buffer,
+    ping: &'a wgpu::Buffer,
+    pong: &'a wgpu::Buffer,
+    batch_info: &'a wgpu::Buffer,
+    indices: &'a wgpu::Buffer,
+    results: &'a wgpu::Buffer,
+    /// Weight and parameter buffers, kept alive for the bind groups.
+    owned: Vec<wgpu::Buffer>,
+}
+
+impl Builder<'_> {
+    fn buf(&self, loc: Loc) -> &wgpu::Buffer {
+        match loc {
+            Loc::Input => self.input,
+            Loc::Ping => self.ping,
+            Loc::Pong => self.pong,
+        }
+    }
+
+    fn tensor(&mut self, stage: &Stage, layer: &str, name: &str) -> wgpu::Buffer {
+        let full = format!("{}.{layer}.{name}", stage.name);
+        storage_buffer(&self.ctx.device, &full, &self.weights.tensor(&full).data)
+    }
+
+    fn step<P: bytemuck::Pod>(&mut self, kernel: Kernel, label: String, params: &P, rest: &[&wgpu::Buffer], size: DispatchSize) -> Step {
+        let params = uniform_buffer(&self.ctx.device, &label, params);
+        let mut buffers = vec![&params];
+        buffers.extend_from_slice(rest);
+        let bind_group = self.pipelines.bind(&self.ctx.device, kernel, &buffers);
+        drop(buffers);
+        self.owned.push(params);
+        Step {
+            kernel,
+            bind_group,
+            size,
+            label,
+        }
+    }
+
+    /// Translates a stage description into kernel launches.
+    fn compile(&mut self, stage: &Stage, batch_slot: u32, gather_offset: u32, head: HeadTarget) -> Result<Vec<Step>> {
+        let shapes = stage.shapes().map_err(Error::InvalidArgument)?;
+        let eps = self.weights.metadata.bn_eps;
+        let mut steps = Vec::new();
+        let mut loc = Loc::Input;
+        let mut shape = Shape::Map(stage.input);
+        let mut skip_relu = false;
+        for (i, layer) in stage.layers.iter().enumerate() {
+            let out_shape = shapes[i];
+            let label = |what: &str| format!("{}.{what}", stage.name);
+            match layer {
+                Layer::Conv2d {
+                    name,
+                    in_channels,
+                    out_channels,
+                    kernel,
+                    padding,
+                } => {
+                    let (Shape::Map(m), Shape::Map(o)) = (shape, out_shape) else { unreachable!("validated") };
+                    let params = Conv2dParams {
+                        in_channels: *in_channels as u32,
+                        height: m.height as u32,
+                        width: m.width as u32,
+                        out_channels: *out_channels as u32,
+                        kernel: *kernel as u32,
+                        padding: *padding as u32,
+                        out_height: o.height as u32,
+                        out_width: o.width as u32,
+                        batch_slot,
+                        gather_offset: if loc == Loc::Input { gather_offset } else { NONE },
+                        _pad: [0; 2],
+                    };
+                    let (w, b) = (self.tensor(stage, name, "weight"), self.tensor(stage, name, "bias"));
+                    let out = loc.next();
+                    let (src, dst) = (self.buf(loc).clone(), self.buf(out).clone());
+                    let (bi, idx) = (self.batch_info.clone(), self.indices.clone());
+                    steps.push(self.step(
+                        Kernel::Conv2d,
+                        label(name),
+                        &params,
+                        &[&bi, &idx, &src, &w, &b, &dst],
+                        DispatchSize::Elementwise { per_window: o.len() as u32 },
+                    ));
+                    self.owned.extend([w, b]);
+                    loc = out;
+                }
+                Layer::BatchNorm { name, channels } => {
+                    let Shape::Map(m) = shape else { unreachable!("validated") };
+                    let t = |n: &str| &self.weights.tensor(&format!("{}.{name}.{n}", stage.name)).data;
+                    let (gamma, beta, mean, var) = (t("weight"), t("bias"), t("running_mean"), t("running_var"));
+                    let (scale, shift) = fold_batch_norm(gamma, beta, mean, var, eps);
+                    debug_assert_eq!(scale.len(), *channels);
+                    // ReLU right after batch norm runs in the same kernel.
+                    let fuse = matches!(stage.layers.get(i + 1), Some(Layer::Relu));
+                    skip_relu = fuse;
+                    let params = BatchNormParams {
+                        channels: *channels as u32,
+                        plane: (m.height * m.width) as u32,
+                        batch_slot,
+                        relu: fuse as u32,
+                    };
+                    let scale = storage_buffer(&self.ctx.device, "bn scale", &scale);
+                    let shift = storage_buffer(&self.ctx.device, "bn shift", &shift);
+                    let (bi, data) = (self.batch_info.clone(), self.buf(loc).clone());
+                    steps.push(self.step(
+                        Kernel::BatchNorm,
+                        label(name),
+                        &params,
+                        &[&bi, &scale, &shift, &data],
+                        DispatchSize::Elementwise { per_window: m.len() as u32 },
+                    ));
+                    self.owned.extend([scale, shift]);
+                }
+                Layer::Relu => {
+                    if std::mem::take(&mut skip_relu) {
+                        continue;
+                    }
+                    let params = ActivationParams {
+                        per_window: shape.len() as u32,
+                        batch_slot,
+                        scatter_offset: NONE,
+                        result_offset: 0,
+                        leaf_slot: NONE,
+                        leaf_id: 0,
+                        result_stride: RESULT_STRIDE,
+                        _pad: 0,
+                    };
+                    let (bi, data) = (self.batch_info.clone(), self.buf(loc).clone());
+                    steps.push(self.step(
+                        Kernel::Relu,
+                        label("relu"),
+                        &params,
+                        &[&bi, &data],
+                        DispatchSize::Elementwise { per_window: shape.len() as u32 },
+                    ));
+                }
+                Layer::MaxPool { size, stride } => {
+                    let (Shape::Map(m), Shape::Map(o)) = (shape, out_shape) else { unreachable!("validated") };
+                    let (pad_top, _) = crate::model::same_pool_padding(m.height, *size, *stride);
+                    let (pad_left, _) = crate::model::same_pool_padding(m.width, *size, *stride);
+                    let params = MaxPoolParams {
+                        channels: m.channels as u32,
+                        height: m.height as u32,
+                        width: m.width as u32,
+                        out_height: o.height as u32,
+                        out_width: o.width as u32,
+                        size: *size as u32,
+                        stride: *stride as u32,
+                        pad_top: pad_top as u32,
+                        pad_left: pad_left as u32,
+                        batch_slot,
+                        _pad: [0; 2],
+                    };
+                    let out = loc.next();
+                    let (bi, src, dst) = (self.batch_info.clone(), self.buf(loc).clone(), self.buf(out).clone());
+                    steps.push(self.step(
+                        Kernel::MaxPool,
+                        label("pool"),
+                        &params,
+                        &[&bi, &src, &dst],
+                        DispatchSize::Elementwise { per_window: o.len() as u32 },
+                    ));
+                    loc = out;
+                }
+                Layer::Dropout { .. } | Layer::Flatten => {}
+                Layer::Dense {
+                    name,
+                    in_features,
+                    out_features,
+                    activation,
+                } => {
+                    if in_features % 4 != 0 {
+                        return Err(Error::InvalidArgument(format!(
+                            "{}.{name}: the GPU dense kernel needs in_features divisible by 4, got {in_features}",
+                            stage.name
+                        )));
+                    }
+                    let params = DenseParams {
+                        in_features: *in_features as u32,
+                        out_features: *out_features as u32,
+                        batch_slot,
+                        relu: (*activation == Activation::Relu) as u32,
+                    };
+                    let (w, b) = (self.tensor(stage, name, "weight"), self.tensor(stage, name, "bias"));
+                    let out = loc.next();
+                    let (bi, src, dst) = (self.batch_info.clone(), self.buf(loc).clone(), self.buf(out).clone());
+                    steps.push(self.step(
+                        Kernel::Dense,
+                        label(name),
+                        &params,
+                        &[&bi, &src, &w, &b, &dst],
+                        DispatchSize::Dense { rows: *out_features as u32 },
+                    ));
+                    self.owned.extend([w, b]);
+                    loc = out;
+                    let head_kernel = match activation {
+                        Activation::Sigmoid => Some(Kernel::SigmoidHead),
+                        Activation::Softmax => Some(Kernel::SoftmaxHead),
+                        _ => None,
+                    };
+                    if let Some(kernel) = head_kernel {
+                        let params = ActivationParams {
+                            per_window: *out_features as u32,
+                            batch_slot,
+                            scatter_offset: head.scatter_offset,
+                            result_offset: head.result_offset,
+                            leaf_slot: head.leaf_slot,
+                            leaf_id: head.leaf_id,
+                            result_stride: RESULT_STRIDE,
+                            _pad: 0,
+                        };
+                        let (bi, idx, src, res) = (self.batch_info.clone(), self.indices.clone(), self.buf(loc).clone(), self.results.clone());
+                        steps.push(self.step(
+                            kernel,
+                            label(&format!("{name}.{activation}")),
+                            &params,
+                            &[&bi, &idx, &src, &res],
+                            DispatchSize::Elementwise { per_window: 1 },
+                        ));
+                    }
+                }
+            }
+            shape = out_shape;
+        }
+        Ok(steps)
+    }
+}
+
+/// Buffers the engine holds, preallocated for `max_batch` windows.
+struct Buffers {
+    input: wgpu::Buffer,
+    batch_info: wgpu::Buffer,
+    results: wgpu::Buffer,
+    staging: wgpu::Buffer,
+    dispatch_args: wgpu::Buffer,
+    /// Kept alive for the bind groups.
+    _others: Vec<wgpu::Buffer>,
+}
+
+/// RL-CNN (or a single-stage baseline) on a wgpu device.
+pub struct GpuBackend {
+    ctx: Arc<GpuContext>,
+    pipelines: Pipelines,
+    architecture: Architecture,
+    max_batch: u32,
+    buffers: Buffers,
+    root: Vec<Step>,
+    route: Option<Step>,
+    /// Upper then lower leaf; their workgroup counts come from `dispatch_args`.
+    leaves: Vec<Vec<Step>>,
+    /// One batch at a time: the buffers are shared.
+    busy: Mutex<()>,
+}
+
+/// Bytes of the largest single tensor, which must fit one storage binding.
+fn largest_tensor_bytes(weights: &ModelWeights) -> (String, u64) {
+    weights
+        .tensors()
+        .map(|(n, t)| (n.clone(), t.data.len() as u64 * 4))
+        .max_by_key(|(_, b)| *b)
+        .unwrap_or_default()
+}
+
+/// The largest activation of any stage, in floats per window.
+fn largest_activation(weights: &ModelWeights) -> u64 {
+    weights
+        .model
+        .stages()
+        .flat_map(|s| s.shapes().unwrap_or_default())
+        .map(|s| s.len() as u64)
+        .max()
+        .unwrap_or(1)
+}
+
+impl GpuBackend {
+    /// Uploads the weights and builds every kernel launch. `max_batch` is
+    /// lowered if the adapter's buffer limits cannot hold that many windows.
+    pub fn new(ctx: Arc<GpuContext>, weights: &ModelWeights, max_batch: u32) -> Result<Self> {
+        weights.model.validate().map_err(Error::InvalidArgument)?;
+        let limits = &ctx.limits;
+        let binding_limit = (limits.max_storage_buffer_binding_size as u64).min(limits.max_buffer_size);
+        let (name, bytes) = largest_tensor_bytes(weights);
+        if bytes > binding_limit {
+            return Err(Error::NoAdapter(format!(
+                "adapter {} cannot hold the model: tensor {name} needs {bytes} bytes in one storage binding, \
+                 the adapter allows {} (max_storage_buffer_binding_size) and {} (max_buffer_size)",
+                ctx.adapter, limits.max_storage_buffer_binding_size, limits.max_buffer_size
+            )));
+        }
+        let per_window = largest_activation(weights);
+        // Indices inside the kernels are u32: keep every activation buffer
+        // below 2^31 values.
+        let fit = (binding_limit / (per_window * 4)).min((1u64 << 31) / per_window);
+        let max_batch = (max_batch as u64).min(fit).max(1) as u32;
+        if fit == 0 {
+            return Err(Error::NoAdapter(format!(
+                "adapter {} cannot hold one window's activations ({} bytes per binding allowed)",
+                ctx.adapter, binding_limit
+            )));
+        }
+        let pipelines = ctx.checked("compiling the shaders", || Ok(Pipelines::new(&ctx.device)))?;
+        let (buffers, root, route, leaves) = ctx.checked("uploading the model", || Self::build(&ctx, &pipelines, weights, max_batch, per_window))?;
+        Ok(GpuBackend {
+            architecture: weights.model.architecture,
+            ctx,
+            pipelines,
+            max_batch,
+            buffers,
+            root,
+            route,
+            leaves,
+            busy: Mutex::new(()),
+        })
+    }
+
+    #[allow(clippy::type_complexity)]
+    fn build(
+        ctx: &GpuContext,
+        pipelines: &Pipelines,
+        weights: &ModelWeights,
+        max_batch: u32,
+        per_window: u64,
+    ) -> Result<(Buffers, Vec<Step>, Option<Step>, Vec<Vec<Step>>)> {
+        let device = &ctx.device;
+        let b = max_batch as u64;
+        let usage = wgpu::BufferUsages::empty();
+        let input = scratch_buffer(device, "input windows", b * WINDOW_VALUES as u64 * 4, usage);
+        let ping = scratch_buffer(device, "activations ping", b * per_window * 4, usage);
+        let pong = scratch_buffer(device, "activations pong", b * per_window * 4, usage);
+        let batch_info = scratch_buffer(device, "batch info", 16, usage);
+        let indices = scratch_buffer(device, "leaf window lists", 2 * b * 4, usage);
+        let results = scratch_buffer(device, "results", b * RESULT_STRIDE as u64 * 4, usage);
+        let staging = device.create_buffer(&wgpu::BufferDescriptor {
+            label: Some("results read-back"),
+            size: b * RESULT_STRIDE as u64 * 4,
+            usage: wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST,
+            mapped_at_creation: false,
+        });
+        let mut builder = Builder {
+            ctx,
+            pipelines,
+            weights,
+            input: &input,
+            ping: &ping,
+            pong: &pong,
+            batch_info: &batch_info,
+            indices: &indices,
+            results: &results,
+            owned: Vec::new(),
+        };
+        let model = &weights.model;
+        let root = builder.compile(
+            &model.root,
+            0,
+            NONE,
+            HeadTarget {
+                scatter_offset: NONE,
+                result_offset: 0,
+                leaf_slot: NONE,
+                leaf_id: 0,
+            },
+        )?;
+        let mut leaves = Vec::new();
+        for (leaf_id, leaf) in model.leaves.iter().enumerate() {
+            let list_offset = leaf_id as u32 * max_batch;
+            leaves.push(builder.compile(
+                leaf,
+                1 + leaf_id as u32,
+                list_offset,
+                HeadTarget {
+                    scatter_offset: list_offset,
+                    result_offset: 1,
+                    leaf_slot: LEAF_SLOT,
+                    leaf_id: leaf_id as u32,
+                },
+            )?);
+        }
+        let mut owned = std::mem::take(&mut builder.owned);
+        let (route, dispatch_args) = if leaves.is_empty() {
+            (None, scratch_buffer(device, "dispatch args", 16, wgpu::BufferUsages::INDIRECT))
+        } else {
+            // Every leaf has the same kernel sequence; the plan lists it once.
+            let plan: Vec<PlanEntry> = leaves[0].iter().map(Step::plan_entry).collect();
+            let plan_buffer = storage_buffer(device, "leaf dispatch plan", &plan);
+            let dispatch_args = scratch_buffer(device, "dispatch args", (2 * plan.len() as u64 * 12).max(16), wgpu::BufferUsages::INDIRECT);
+            let params = RoutingParams {
+                result_stride: RESULT_STRIDE,
+                lower_offset: max_batch,
+                plan_len: plan.len() as u32,
+                threshold: UPPER_THRESHOLD,
+            };
+            let params_buffer = uniform_buffer(device, "routing", &params);
+            let bind_group = pipelines.bind(device, Kernel::Route, &[&params_buffer, &batch_info, &indices, &results, &plan_buffer, &dispatch_args]);
+            owned.extend([plan_buffer, params_buffer]);
+            (
+                Some(Step {
+                    kernel: Kernel::Route,
+                    bind_group,
+                    size: DispatchSize::Single,
+                    label: "routing".into(),
+                }),
+                dispatch_args,
+            )
+        };
+        owned.extend([ping, pong, indices]);
+        Ok((
+            Buffers {
+                input,
+                batch_info,
+                results,
+                staging,
+                dispatch_args,
+                _others: owned,
+            },
+            root,
+            route,
+            leaves,
+        ))
+    }
+
+    /// The batch size buffers were allocated for.
+    pub fn max_batch(&self) -> u32 {
+        self.max_batch
+    }
+
+    pub fn context(&self) -> &GpuContext {
+        &self.ctx
+    }
+
+    /// Every kernel launch of one batch, in order, with its label.
+    pub fn step_labels(&self) -> Vec<String> {
+        self.root
+            .iter()
+            .chain(self.route.iter())
+            .chain(self.leaves.iter().flatten())
+            .map(|s| s.label.clone())
+            .collect()
+    }
+
+    fn infer_chunk(&self, windows: &[Window]) -> Result<Vec<StageOutputs>> {
+        let n = windows.len() as u32;
+        let queue = &self.ctx.queue;
+        let values: Vec<f32> = windows.iter().flat_map(|w| w.values().iter().copied()).collect();
+        queue.write_buffer(&self.buffers.input, 0, bytemuck::cast_slice(&values));
+        queue.write_buffer(&self.buffers.batch_info, 0, bytemuck::cast_slice(&[n, 0, 0, 0]));
+        let mut encoder = self.ctx.device.create_command_encoder(&Default::default());
+        {
+            let mut pass = encoder.begin_compute_pass(&wgpu::ComputePassDescriptor {
+                label: Some("root"),
+                timestamp_writes: None,
+            });
+            for step in &self.root {
+                step.dispatch(&self.pipelines, &mut pass, n);
+            }
+            if let Some(route) = &self.route {
+                route.dispatch(&self.pipelines, &mut pass, n);
+            }
+        }
+        if !self.leaves.is_empty() {
+            let mut pass = encoder.begin_compute_pass(&wgpu::ComputePassDescriptor {
+                label: Some("leaves"),
+                timestamp_writes: None,
+            });
+            let mut slot = 0u64;
+            for leaf in &self.leaves {
+                for step in leaf {
+                    step.dispatch_indirect(&self.pipelines, &mut pass, &self.buffers.dispatch_args, slot * 12);
+                    slot += 1;
+                }
+            }
+        }
+        let bytes = n as u64 * RESULT_STRIDE as u64 * 4;
+        encoder.copy_buffer_to_buffer(&self.buffers.results, 0, &self.buffers.staging, 0, bytes);
+        queue.submit([encoder.finish()]);
+        let raw = self.ctx.map_and_read(&self.buffers.staging, bytes)?;
+        let results: &[f32] = bytemuck::cast_slice(&raw);
+        Ok(results
+            .chunks_exact(RESULT_STRIDE as usize)
+            .map(|r| match self.architecture {
+                Architecture::RlCnn => StageOutputs {
+                    root: vec![r[0]],
+                    leaf: Some((r[LEAF_SLOT as usize] as usize, r[1..5].to_vec())),
+                },
+                Architecture::Dcnn | Architecture::BnDcnn => StageOutputs {
+                    root: r.to_vec(),
+                    leaf: None,
+                },
+            })
+            .collect())
+    }
+}
+
+impl Backend for GpuBackend {
+    fn describe(&self) -> String {
+        format!("gpu: {} (max batch {})", self.ctx.adapter, self.max_batch)
+    }
+
+    fn infer(&self, windows: &[Window]) -> Result<Vec<StageOutputs>> {
+        let _guard = self.busy.lock().unwrap_or_else(|p| p.into_inner());
+        let mut out = Vec::with_capacity(windows.len());
+        for chunk in windows.chunks(self.max_batch as usize) {
+            out.extend(self.ctx.checked("scoring a batch", || self.infer_chunk(chunk))?);
+        }
+        Ok(out)
+    }
+}

@@ -1,0 +1,12 @@
+//! The wgpu backend: hand-written WGSL kernels (`shaders/`) for every layer,
+//! root → leaf routing on the GPU, one submission per batch.
+
+mod context;
+mod engine;
+pub mod ops;
+pub mod params;
+mod pipelines;
+pub mod shaders;
+
+pub use context::{list_adapters, AdapterRequest, AdapterSummary, GpuContext};
+pub use engine::{fold_batch_norm, GpuBackend, DEFAULT_MAX_BATCH};

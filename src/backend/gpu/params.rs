@@ -1,0 +1,152 @@
+//! Uniform parameter blocks, laid out exactly as the WGSL structs (all u32 or
+//! f32, padded to 16 bytes).
+
+use bytemuck::{Pod, Zeroable};
+
+/// Marks "no index list" / "no leaf slot" (WGSL `NONE`).
+pub const NONE: u32 = u32::MAX;
+
+/// Floats per window in the results buffer (WGSL `result_stride`).
+pub const RESULT_STRIDE: u32 = 8;
+/// Where a two-stage result records which leaf ran.
+pub const LEAF_SLOT: u32 = 5;
+
+#[repr(C)]
+#[derive(Clone, Copy, Debug, Pod, Zeroable)]
+pub struct Conv2dParams {
+    pub in_channels: u32,
+    pub height: u32,
+    pub width: u32,
+    pub out_channels: u32,
+    pub kernel: u32,
+    pub padding: u32,
+    pub out_height: u32,
+    pub out_width: u32,
+    pub batch_slot: u32,
+    pub gather_offset: u32,
+    pub _pad: [u32; 2],
+}
+
+#[repr(C)]
+#[derive(Clone, Copy, Debug, Pod, Zeroable)]
+pub struct BatchNormParams {
+    pub channels: u32,
+    pub plane: u32,
+    pub batch_slot: u32,
+    pub relu: u32,
+}
+
+#[repr(C)]
+#[derive(Clone, Copy, Debug, Pod, Zeroable)]
+pub struct MaxPoolParams {
+    pub channels: u32,
+    pub height: u32,
+    pub width: u32,
+    pub out_height: u32,
+    pub out_width: u32,
+    pub size: u32,
+    pub stride: u32,
+    pub pad_top: u32,
+    pub pad_left: u32,
+    pub batch_slot: u32,
+    pub _pad: [u32; 2],
+}
+
+#[repr(C)]
+#[derive(Clone, Copy, Debug, Pod, Zeroable)]
+pub struct DenseParams {
+    pub in_features: u32,
+    pub out_features: u32,
+    pub batch_slot: u32,
+    pub relu: u32,
+}
+
+#[repr(C)]
+#[derive(Clone, Copy, Debug, Pod, Zeroable)]
+pub struct ActivationParams {
+    pub per_window: u32,
+    pub batch_slot: u32,
+    pub scatter_offset: u32,
+    pub result_offset: u32,
+    pub leaf_slot: u32,
+    pub leaf_id: u32,
+    pub result_stride: u32,
+    pub _pad: u32,
+}
+
+#[repr(C)]
+#[derive(Clone, Copy, Debug, Pod, Zeroable)]
+pub struct RoutingParams {
+    pub result_stride: u32,
+    pub lower_offset: u32,
+    pub plan_len: u32,
+    pub threshold: f32,
+}
+
+/// How one leaf kernel's workgroup count follows from its window count (WGSL `PlanEntry`).
+#[repr(C)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Pod, Zeroable)]
+pub struct PlanEntry {
+    pub mode: u32,
+    pub per_window: u32,
+    pub divisor: u32,
+    pub fixed_x: u32,
+}
+
+/// Threads per workgroup of the elementwise kernels (WGSL `WORKGROUP`).
+pub const WORKGROUP: u32 = 64;
+/// Windows per dense workgroup (WGSL `TILE` in dense.wgsl).
+pub const DENSE_TILE: u32 = 8;
+/// Largest workgroup count per dispatch dimension WebGPU guarantees.
+pub const MAX_WORKGROUPS: u32 = 65_535;
+
+/// The workgroup count of a dispatch, as a function of its window count.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum DispatchSize {
+    /// One invocation per value, `per_window` values per window.
+    Elementwise { per_window: u32 },
+    /// Dense layer: one workgroup per output row and tile of windows.
+    Dense { rows: u32 },
+    /// A single workgroup (routing).
+    Single,
+}
+
+impl DispatchSize {
+    /// Workgroups (x, y, z) for `windows` windows; y > 1 only when x would
+    /// exceed the per-dimension limit.
+    pub fn workgroups(&self, windows: u32) -> (u32, u32, u32) {
+        match *self {
+            DispatchSize::Elementwise { per_window } => {
+                let n = (windows as u64 * per_window as u64).div_ceil(WORKGROUP as u64);
+                let y = n.div_ceil(MAX_WORKGROUPS as u64);
+                (n.min(MAX_WORKGROUPS as u64) as u32, y.max(1) as u32, 1)
+            }
+            DispatchSize::Dense { rows } => (rows, windows.div_ceil(DENSE_TILE).max(1), 1),
+            DispatchSize::Single => (1, 1, 1),
+        }
+    }
+
+    /// The same rule for the routing kernel to apply on the GPU.
+    pub fn plan_entry(&self) -> PlanEntry {
+        match *self {
+            DispatchSize::Elementwise { per_window } => PlanEntry {
+                mode: 0,
+                per_window,
+                divisor: WORKGROUP,
+                fixed_x: 0,
+            },
+            DispatchSize::Dense { rows } => PlanEntry {
+                mode: 1,
+                per_window: 1,
+                divisor: DENSE_TILE,
+                fixed_x: rows,
+            },
+            DispatchSize::Single => PlanEntry {
+                mode: 1,
+                per_window: 1,
+                divisor: u32::MAX,
+                fixed_x: 1,
+            },
+        }
+    }
+}

@@ -1,0 +1,130 @@
+//! The WGSL kernels: sources embedded from `shaders/`, their entry points and
+//! bindings, and naga validation that needs no GPU.
+
+/// Definitions shared by every kernel, prepended to each file.
+const COMMON: &str = include_str!("../../../shaders/common.wgsl");
+
+/// One operation family per file.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+pub enum ShaderFile {
+    Conv2d,
+    BatchNorm,
+    MaxPool,
+    Dense,
+    Activation,
+    Routing,
+}
+
+impl ShaderFile {
+    pub const ALL: [ShaderFile; 6] = [
+        ShaderFile::Conv2d,
+        ShaderFile::BatchNorm,
+        ShaderFile::MaxPool,
+        ShaderFile::Dense,
+        ShaderFile::Activation,
+        ShaderFile::Routing,
+    ];
+
+    pub fn file_name(&self) -> &'static str {
+        match self {
+            ShaderFile::Conv2d => "conv2d.wgsl",
+            ShaderFile::BatchNorm => "batch_norm.wgsl",
+            ShaderFile::MaxPool => "max_pool.wgsl",
+            ShaderFile::Dense => "dense.wgsl",
+            ShaderFile::Activation => "activation.wgsl",
+            ShaderFile::Routing => "routing.wgsl",
+        }
+    }
+
+    fn body(&self) -> &'static str {
+        match self {
+            ShaderFile::Conv2d => include_str!("../../../shaders/conv2d.wgsl"),
+            ShaderFile::BatchNorm => include_str!("../../../shaders/batch_norm.wgsl"),
+            ShaderFile::MaxPool => include_str!("../../../shaders/max_pool.wgsl"),
+            ShaderFile::Dense => include_str!("../../../shaders/dense.wgsl"),
+            ShaderFile::Activation => include_str!("../../../shaders/activation.wgsl"),
+            ShaderFile::Routing => include_str!("../../../shaders/routing.wgsl"),
+        }
+    }
+
+    /// The complete WGSL module: the common definitions, then the file.
+    pub fn source(&self) -> String {
+        format!("{COMMON}\n{}", self.body())
+    }
+}
+
+/// One compute entry point.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+pub enum Kernel {
+    Conv2d,
+    BatchNorm,
+    MaxPool,
+    Dense,
+    Relu,
+    SigmoidHead,
+    SoftmaxHead,
+    Route,
+}
+
+impl Kernel {
+    pub const ALL: [Kernel; 8] = [
+        Kernel::Conv2d,
+        Kernel::BatchNorm,
+        Kernel::MaxPool,
+        Kernel::Dense,
+        Kernel::Relu,
+        Kernel::SigmoidHead,
+        Kernel::SoftmaxHead,
+        Kernel::Route,
+    ];
+
+    pub fn file(&self) -> ShaderFile {
+        match self {
+            Kernel::Conv2d => ShaderFile::Conv2d,
+            Kernel::BatchNorm => ShaderFile::BatchNorm,
+            Kernel::MaxPool => ShaderFile::MaxPool,
+            Kernel::Dense => ShaderFile::Dense,
+            Kernel::Relu | Kernel::SigmoidHead | Kernel::SoftmaxHead => ShaderFile::Activation,
+            Kernel::Route => ShaderFile::Routing,
+        }
+    }
+
+    pub fn entry_point(&self) -> &'static str {
+        match self {
+            Kernel::Conv2d => "conv2d",
+            Kernel::BatchNorm => "batch_norm",
+            Kernel::MaxPool => "max_pool",
+            Kernel::Dense => "dense",
+            Kernel::Relu => "relu",
+            Kernel::SigmoidHead => "sigmoid_head",
+            Kernel::SoftmaxHead => "softmax_head",
+            Kernel::Route => "route",
+        }
+    }
+
+    /// The binding numbers the entry point uses, in order; bind groups list
+    /// their buffers in this order (binding 0 is always the uniform params).
+    pub fn bindings(&self) -> &'static [u32] {
+        match self {
+            Kernel::Conv2d => &[0, 1, 2, 3, 4, 5, 6],
+            Kernel::BatchNorm => &[0, 1, 2, 3, 4],
+            Kernel::MaxPool => &[0, 1, 2, 3],
+            Kernel::Dense => &[0, 1, 2, 3, 4, 5],
+            Kernel::Relu => &[0, 1, 3],
+            Kernel::SigmoidHead | Kernel::SoftmaxHead => &[0, 1, 2, 3, 4],
+            Kernel::Route => &[0, 1, 2, 3, 4, 5],
+        }
+    }
+}
+
+/// Parses and validates one shader file with naga, as wgpu would before
+/// creating a pipeline. Returns the message naga gives, naming the file.
+pub fn validate(file: ShaderFile) -> Result<naga::Module, String> {
+    let source = file.source();
+    let module = naga::front::wgsl::parse_str(&source)
+        .map_err(|e| format!("{}: {}", file.file_name(), e.emit_to_string(&source)))?;
+    naga::valid::Validator::new(naga::valid::ValidationFlags::all(), naga::valid::Capabilities::default())
+        .validate(&module)
+        .map_err(|e| format!("{}: {}", file.file_name(), e.emit_to_string(&source)))?;
+    Ok(module)
+}

@@ -1,0 +1,132 @@
+//! The whole two-stage inference on the GPU against the CPU reference:
+//! batch sizes 1, 3, 64 and 67, routed all-up, all-down and mixed, f32 and f16
+//! weight files, chunked inputs, and the single-stage baselines.
+
+mod common;
+
+use std::sync::Arc;
+
+use rlcnn::backend::cpu::CpuBackend;
+use rlcnn::backend::gpu::{AdapterRequest, GpuBackend, GpuContext};
+use rlcnn::backend::Backend;
+use rlcnn::model::Architecture;
+use rlcnn::weights::StorageDtype;
+use rlcnn::{Error, ModelWeights, Window};
+
+/// Shifts the root's last bias so the median window of `windows` sits at
+/// P(upper) = 0.5: about half the batch routes each way.
+fn balance_root(weights: &mut ModelWeights, windows: &[Window]) {
+    let cpu = CpuBackend::new(Arc::new(weights.clone()));
+    let mut logits: Vec<f32> = cpu
+        .infer(windows)
+        .unwrap()
+        .iter()
+        .map(|o| (o.root[0] as f64 / (1.0 - o.root[0] as f64)).ln() as f32)
+        .collect();
+    logits.sort_by(|a, b| a.partial_cmp(b).unwrap());
+    // Between two windows' logits, so no window sits on the threshold.
+    let mid = logits.len() / 2;
+    let cut = if logits.len() > 1 { (logits[mid - 1] + logits[mid]) / 2.0 } else { logits[0] - 1.0 };
+    weights.tensor_mut("root.fc3.bias").unwrap().data[0] -= cut;
+}
+
+fn compare(weights: &ModelWeights, windows: &[Window], max_batch: u32) -> (Vec<rlcnn::backend::StageOutputs>, common::Agreement) {
+    let gpu = GpuBackend::new(common::gpu(), weights, max_batch).unwrap();
+    let got = gpu.infer(windows).unwrap();
+    let want = CpuBackend::new(Arc::new(weights.clone())).infer(windows).unwrap();
+    let agreement = common::assert_agree(weights.model.architecture, &got, &want);
+    (got, agreement)
+}
+
+fn leaves_used(outputs: &[rlcnn::backend::StageOutputs]) -> (usize, usize) {
+    let up = outputs.iter().filter(|o| o.leaf.as_ref().unwrap().0 == 0).count();
+    (up, outputs.len() - up)
+}
+
+#[test]
+fn mixed_routing_at_several_batch_sizes() {
+    let base = common::random_weights(Architecture::RlCnn, 21);
+    for (n, seed) in [(1usize, 1u64), (3, 2), (64, 3), (67, 4)] {
+        let windows = common::random_windows(n, seed);
+        let mut w = base.clone();
+        balance_root(&mut w, &windows);
+        let (got, a) = compare(&w, &windows, 256);
+        let (up, down) = leaves_used(&got);
+        eprintln!("batch {n}: {up} up, {down} down, {} near-ties", a.near_ties);
+        if n > 1 {
+            assert!(up > 0 && down > 0, "batch {n} should route both ways: {up} up, {down} down");
+        }
+    }
+}
+
+#[test]
+fn all_up_and_all_down() {
+    let windows = common::random_windows(5, 7);
+    for (bias, want_leaf) in [(40.0, 0usize), (-40.0, 1)] {
+        let mut w = common::random_weights(Architecture::RlCnn, 22);
+        w.tensor_mut("root.fc3.bias").unwrap().data[0] = bias;
+        let (got, _) = compare(&w, &windows, 256);
+        assert!(got.iter().all(|o| o.leaf.as_ref().unwrap().0 == want_leaf));
+    }
+}
+
+#[test]
+fn inputs_larger_than_the_batch_are_scored_in_chunks() {
+    let windows = common::random_windows(21, 8);
+    let mut w = common::random_weights(Architecture::RlCnn, 23);
+    balance_root(&mut w, &windows);
+    let (chunked, _) = compare(&w, &windows, 8);
+    let whole = GpuBackend::new(common::gpu(), &w, 64).unwrap().infer(&windows).unwrap();
+    assert_eq!(chunked, whole, "chunking changes nothing");
+}
+
+#[test]
+fn f16_weight_files_match_the_cpu_on_the_same_file() {
+    let dir = tempfile::tempdir().unwrap();
+    let windows = common::random_windows(6, 9);
+    let mut w = common::random_weights(Architecture::RlCnn, 24);
+    balance_root(&mut w, &windows);
+    for dtype in [StorageDtype::F16, StorageDtype::F32] {
+        let path = dir.path().join(format!("w-{}.safetensors", dtype.as_str()));
+        w.save(&path, dtype).unwrap();
+        let loaded = ModelWeights::load(&path).unwrap();
+        assert_eq!(loaded.stored_as, dtype);
+        compare(&loaded, &windows, 256);
+    }
+}
+
+#[test]
+fn single_stage_baselines_run_on_the_gpu() {
+    let windows = common::random_windows(3, 10);
+    for arch in [Architecture::Dcnn, Architecture::BnDcnn] {
+        let w = common::random_weights(arch, 25);
+        let (got, _) = compare(&w, &windows, 256);
+        assert!(got.iter().all(|o| o.root.len() == 8 && o.leaf.is_none()));
+    }
+}
+
+#[test]
+fn an_adapter_name_matching_nothing_is_an_error_listing_the_adapters() {
+    let err = match GpuContext::new(&AdapterRequest {
+        name: Some("no-such-adapter-xyz".into()),
+    }) {
+        Err(e) => e,
+        Ok(_) => panic!("a name matching nothing must fail"),
+    };
+    assert!(matches!(err, Error::NoAdapter(_)));
+    let text = err.to_string();
+    assert!(text.contains("no-such-adapter-xyz") && text.contains("found:"), "{text}");
+}
+
+#[test]
+fn max_batch_respects_the_adapter_binding_limit() {
+    let ctx = common::gpu();
+    let w = common::random_weights(Architecture::RlCnn, 26);
+    let gpu = GpuBackend::new(ctx.clone(), &w, 1_000_000).unwrap();
+    let per_window_bytes = 64 * 400 * 6 * 4u64;
+    assert!(gpu.max_batch() as u64 * per_window_bytes <= ctx.limits.max_storage_buffer_binding_size as u64);
+    assert!(gpu.max_batch() >= 1);
+    let labels = gpu.step_labels();
+    assert!(labels.contains(&"root.conv1".to_string()) && labels.contains(&"routing".to_string()));
+    assert!(labels.contains(&"lower.fc2.softmax".to_string()), "{labels:?}");
+}

@@ -1,0 +1,179 @@
+//! Each WGSL kernel on its own against the CPU reference, on random inputs,
+//! several shapes (odd sizes included) and more than one batch size.
+
+mod common;
+
+use rlcnn::backend::cpu::ops;
+use rlcnn::backend::gpu::ops::GpuOps;
+use rlcnn::backend::gpu::params::DispatchSize;
+use rlcnn::backend::gpu::fold_batch_norm;
+use rlcnn::model::MapShape;
+
+fn gpu_ops() -> GpuOps {
+    GpuOps::new(common::gpu()).unwrap()
+}
+
+fn shape(channels: usize, height: usize, width: usize) -> MapShape {
+    MapShape { channels, height, width }
+}
+
+fn to_f64(v: &[f32]) -> Vec<f64> {
+    v.iter().map(|x| *x as f64).collect()
+}
+
+#[test]
+fn conv2d_matches_cpu() {
+    let gpu = gpu_ops();
+    let cases = [(shape(1, 7, 5), 3, 1), (shape(3, 9, 4), 5, 3), (shape(64, 11, 3), 64, 1), (shape(2, 1, 1), 3, 2)];
+    for (i, (s, cout, batch)) in cases.into_iter().enumerate() {
+        let seed = 100 + i as u64 * 10;
+        let input = common::random_f32(batch * s.len(), seed, -1.0, 1.0);
+        let weight = common::random_f32(cout * s.channels * 9, seed + 1, -0.5, 0.5);
+        let bias = common::random_f32(cout, seed + 2, -0.5, 0.5);
+        let got = gpu.conv2d(&input, batch as u32, s, &weight, &bias, cout, 3, 1).unwrap();
+        let want: Vec<f64> = input
+            .chunks_exact(s.len())
+            .flat_map(|w| ops::conv2d(&to_f64(w), s, &weight, &bias, cout, 3, 1).0)
+            .collect();
+        common::assert_all_close(&format!("conv2d {s:?} batch {batch}"), &got, &want);
+    }
+}
+
+#[test]
+fn batch_norm_matches_cpu_with_and_without_relu() {
+    let gpu = gpu_ops();
+    for (i, (s, batch)) in [(shape(3, 5, 7), 2), (shape(64, 4, 3), 1)].into_iter().enumerate() {
+        let seed = 200 + i as u64 * 10;
+        let data = common::random_f32(batch * s.len(), seed, -2.0, 2.0);
+        let gamma = common::random_f32(s.channels, seed + 1, 0.5, 1.5);
+        let beta = common::random_f32(s.channels, seed + 2, -0.5, 0.5);
+        let mean = common::random_f32(s.channels, seed + 3, -0.5, 0.5);
+        let var = common::random_f32(s.channels, seed + 4, 0.1, 2.0);
+        let eps = 1e-3;
+        let (scale, shift) = fold_batch_norm(&gamma, &beta, &mean, &var, eps);
+        for relu in [false, true] {
+            let got = gpu.batch_norm(&data, batch as u32, s, &scale, &shift, relu).unwrap();
+            let mut want = Vec::new();
+            for w in data.chunks_exact(s.len()) {
+                let mut x = to_f64(w);
+                ops::batch_norm(&mut x, s, &gamma, &beta, &mean, &var, eps);
+                if relu {
+                    ops::relu(&mut x);
+                }
+                want.extend(x);
+            }
+            common::assert_all_close(&format!("batch norm {s:?} relu {relu}"), &got, &want);
+        }
+    }
+}
+
+#[test]
+fn max_pool_matches_cpu_at_odd_sizes() {
+    let gpu = gpu_ops();
+    for (i, (s, batch)) in [(shape(2, 7, 5), 3), (shape(1, 3, 3), 1), (shape(64, 200, 3), 2), (shape(5, 1, 1), 2)].into_iter().enumerate() {
+        // Negative values: a padded zero would win if padding took part.
+        let input = common::random_f32(batch * s.len(), 300 + i as u64, -3.0, -0.1);
+        let got = gpu.max_pool(&input, batch as u32, s, 2, 2).unwrap();
+        let want: Vec<f64> = input.chunks_exact(s.len()).flat_map(|w| ops::max_pool_same(&to_f64(w), s, 2, 2).0).collect();
+        common::assert_all_close(&format!("max pool {s:?}"), &got, &want);
+    }
+}
+
+#[test]
+fn dense_matches_cpu_for_batches_across_tiles() {
+    let gpu = gpu_ops();
+    for (i, (inf, outf, batch, relu)) in [(12, 5, 1, false), (16, 3, 3, true), (1024, 4, 9, false), (128, 7, 17, true), (12_800, 2, 2, true)]
+        .into_iter()
+        .enumerate()
+    {
+        let seed = 400 + i as u64 * 10;
+        let x = common::random_f32(batch * inf, seed, -1.0, 1.0);
+        let w = common::random_f32(outf * inf, seed + 1, -0.1, 0.1);
+        let b = common::random_f32(outf, seed + 2, -0.5, 0.5);
+        let got = gpu.dense(&x, batch as u32, inf, &w, &b, relu).unwrap();
+        let mut want = ops::dense(&to_f64(&x), inf, &w, &b);
+        if relu {
+            ops::relu(&mut want);
+        }
+        common::assert_all_close(&format!("dense {inf}→{outf} batch {batch}"), &got, &want);
+    }
+}
+
+#[test]
+fn relu_sigmoid_and_softmax_heads_match_cpu() {
+    let gpu = gpu_ops();
+    let data = common::random_f32(130, 500, -2.0, 2.0);
+    let mut want = to_f64(&data);
+    ops::relu(&mut want);
+    common::assert_all_close("relu", &gpu.relu(&data).unwrap(), &want);
+
+    let stride = rlcnn::backend::gpu::params::RESULT_STRIDE as usize;
+    for (batch, classes) in [(3usize, 4usize), (70, 8)] {
+        let logits = common::random_f32(batch * classes, 501 + batch as u64, -20.0, 20.0);
+        let got = gpu.head(true, &logits, batch as u32, classes, 0, None).unwrap();
+        let mut want = to_f64(&logits);
+        ops::softmax(&mut want, classes);
+        let got_probs: Vec<f32> = got.chunks_exact(stride).flat_map(|r| r[..classes].to_vec()).collect();
+        common::assert_all_close(&format!("softmax {classes} batch {batch}"), &got_probs, &want);
+    }
+    let logits = common::random_f32(5, 502, -30.0, 30.0);
+    let got = gpu.head(false, &logits, 5, 1, 0, None).unwrap();
+    let mut want = to_f64(&logits);
+    ops::sigmoid(&mut want);
+    let got_p: Vec<f32> = got.chunks_exact(stride).map(|r| r[0]).collect();
+    common::assert_all_close("sigmoid", &got_p, &want);
+
+    // Scattered: compact row k lands at window scatter[k], with the leaf id.
+    let logits = common::random_f32(2 * 4, 503, -3.0, 3.0);
+    let got = gpu.head(true, &logits, 2, 4, 1, Some(&[4, 1])).unwrap();
+    let mut want = to_f64(&logits);
+    ops::softmax(&mut want, 4);
+    common::assert_all_close("scattered row 0", &got[4 * stride + 1..4 * stride + 5], &want[..4]);
+    common::assert_all_close("scattered row 1", &got[stride + 1..stride + 5], &want[4..]);
+    assert_eq!(got[4 * stride + 5], 1.0, "leaf id recorded");
+    assert_eq!(got[0], 0.0, "windows not routed here stay untouched");
+}
+
+#[test]
+fn routing_compacts_in_order_and_writes_dispatch_args() {
+    let gpu = gpu_ops();
+    let plan = [
+        DispatchSize::Elementwise { per_window: 153_600 },
+        DispatchSize::Dense { rows: 1024 },
+        DispatchSize::Elementwise { per_window: 1 },
+    ];
+    let cases: Vec<Vec<f32>> = vec![
+        vec![0.9, 0.1, 0.5, 0.4999, 0.7],
+        vec![0.6; 7],
+        vec![0.2; 3],
+        common::random_f32(300, 600, 0.0, 1.0), // more than one 256-window chunk
+        vec![0.5],
+    ];
+    for p in cases {
+        let routed = gpu.route(&p, &plan).unwrap();
+        let up: Vec<u32> = (0..p.len() as u32).filter(|&b| p[b as usize] >= 0.5).collect();
+        let down: Vec<u32> = (0..p.len() as u32).filter(|&b| p[b as usize] < 0.5).collect();
+        assert_eq!(routed.upper, up);
+        assert_eq!(routed.lower, down);
+        for (k, size) in plan.iter().enumerate() {
+            for (leaf, count) in [(0, up.len()), (1, down.len())] {
+                let got = routed.dispatch_args[leaf * plan.len() + k];
+                let want = size.workgroups(count as u32);
+                if count == 0 {
+                    assert_eq!(got[0], 0, "an empty leaf dispatches nothing");
+                } else {
+                    assert_eq!(got, [want.0, want.1, want.2], "entry {k}, leaf {leaf}, {count} windows");
+                }
+            }
+        }
+    }
+}
+
+#[test]
+fn workgroup_counts_stay_within_the_per_dimension_limit() {
+    // conv1 of 4 096 windows: 629 M invocations.
+    let (x, y, z) = DispatchSize::Elementwise { per_window: 153_600 }.workgroups(4096);
+    assert!(x <= 65_535 && y <= 65_535 && z == 1);
+    assert!(x as u64 * y as u64 * 64 >= 4096 * 153_600);
+    assert_eq!(DispatchSize::Dense { rows: 1024 }.workgroups(4096), (1024, 512, 1));
+}
