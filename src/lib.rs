@@ -15,6 +15,7 @@ pub mod localizer;
 pub mod model;
 pub mod output;
 pub mod rng;
+pub mod verify;
 pub mod weights;
 pub mod window;
 

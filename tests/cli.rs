@@ -252,3 +252,156 @@ fn info_describes_the_model_and_the_weights() {
         assert!(text.contains(needle), "{needle:?} not in\n{text}");
     }
 }
+
+#[test]
+fn gpu_scoring_agrees_with_cpu_and_verify_passes() {
+    let dir = tempfile::tempdir().unwrap();
+    let weights = init_weights(dir.path());
+    let input = dir.path().join("in.npy");
+    write_npy_windows(&input, &common::random_windows(5, 11)).unwrap();
+    let run = |backend: &str| {
+        let o = rlcnn(&[
+            "score",
+            "--weights",
+            s(&weights),
+            "--input",
+            s(&input),
+            "--backend",
+            backend,
+        ]);
+        assert!(o.status.success(), "{backend}: {}", stderr(&o));
+        (String::from_utf8(o.stdout.clone()).unwrap(), stderr(&o))
+    };
+    let (gpu, gpu_err) = run("gpu");
+    let (cpu, _) = run("cpu");
+    assert!(gpu_err.contains("backend: gpu"), "{gpu_err}");
+    // Auto takes a hardware GPU; with only a software adapter (lavapipe, as in
+    // CI) it takes the faster CPU reference unless an adapter is named.
+    let (_, auto_err) = run("auto");
+    let software_only = rlcnn::backend::gpu::list_adapters()
+        .iter()
+        .all(|a| a.software);
+    let expected = if software_only {
+        "backend: cpu"
+    } else {
+        "backend: gpu"
+    };
+    assert!(auto_err.contains(expected), "auto: {auto_err}");
+    if software_only {
+        let o = rlcnn(&[
+            "score",
+            "--weights",
+            s(&weights),
+            "--input",
+            s(&input),
+            "--adapter",
+            "llvmpipe",
+        ]);
+        assert!(
+            stderr(&o).contains("backend: gpu"),
+            "a named adapter is used: {}",
+            stderr(&o)
+        );
+        assert_eq!(String::from_utf8(o.stdout).unwrap(), gpu);
+    }
+    let regions = |csv: &str| {
+        csv.lines()
+            .map(|l| l.split(',').nth(7).unwrap().to_string())
+            .collect::<Vec<_>>()
+    };
+    assert_eq!(regions(&gpu), regions(&cpu));
+
+    let o = rlcnn(&["verify", "--weights", s(&weights), "--input", s(&input)]);
+    let out = String::from_utf8(o.stdout.clone()).unwrap();
+    assert!(o.status.success(), "{out}{}", stderr(&o));
+    assert!(
+        out.contains("verify: PASS") && out.contains("p_leaf_4"),
+        "{out}"
+    );
+    // A tolerance nothing can meet makes verify fail with its own exit code.
+    let o = rlcnn(&[
+        "verify",
+        "--weights",
+        s(&weights),
+        "--input",
+        s(&input),
+        "--abs-tol",
+        "0",
+        "--rel-tol",
+        "0",
+    ]);
+    let out = String::from_utf8(o.stdout.clone()).unwrap();
+    if out.contains("values beyond tolerance: 0\n") {
+        assert!(o.status.success());
+    } else {
+        assert_eq!(o.status.code(), Some(4), "{out}");
+    }
+}
+
+#[test]
+fn adapter_selection_errors_are_clear() {
+    let dir = tempfile::tempdir().unwrap();
+    let weights = init_weights(dir.path());
+    let input = dir.path().join("in.npy");
+    write_npy_windows(&input, &common::random_windows(1, 12)).unwrap();
+    let o = rlcnn(&[
+        "score",
+        "--weights",
+        s(&weights),
+        "--input",
+        s(&input),
+        "--backend",
+        "gpu",
+        "--adapter",
+        "no-such-gpu",
+    ]);
+    assert_eq!(o.status.code(), Some(1));
+    let err = stderr(&o);
+    assert!(
+        err.contains("no adapter name contains \"no-such-gpu\"") && err.contains("found:"),
+        "{err}"
+    );
+    assert!(!err.contains("panicked"), "{err}");
+    // No adapter at all (a backend this machine lacks): say how to get one.
+    let o = Command::new(env!("CARGO_BIN_EXE_rlcnn"))
+        .args([
+            "score",
+            "--weights",
+            s(&weights),
+            "--input",
+            s(&input),
+            "--backend",
+            "gpu",
+        ])
+        .env("WGPU_BACKEND", "dx12")
+        .output()
+        .unwrap();
+    let err = stderr(&o);
+    assert_eq!(o.status.code(), Some(1), "{err}");
+    assert!(
+        err.contains("no GPU adapter found") && err.contains("mesa-vulkan-drivers"),
+        "{err}"
+    );
+    // Auto falls back to the CPU reference then.
+    let o = Command::new(env!("CARGO_BIN_EXE_rlcnn"))
+        .args(["score", "--weights", s(&weights), "--input", s(&input)])
+        .env("WGPU_BACKEND", "dx12")
+        .output()
+        .unwrap();
+    assert!(
+        o.status.success() && stderr(&o).contains("backend: cpu"),
+        "{}",
+        stderr(&o)
+    );
+}
+
+#[test]
+fn info_lists_the_compute_adapters() {
+    let o = rlcnn(&["info"]);
+    let text = String::from_utf8(o.stdout).unwrap();
+    assert!(o.status.success());
+    assert!(
+        text.contains("compute adapters (") && text.contains("backend Vulkan"),
+        "{text}"
+    );
+}

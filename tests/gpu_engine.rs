@@ -26,20 +26,33 @@ fn balance_root(weights: &mut ModelWeights, windows: &[Window]) {
     logits.sort_by(|a, b| a.partial_cmp(b).unwrap());
     // Between two windows' logits, so no window sits on the threshold.
     let mid = logits.len() / 2;
-    let cut = if logits.len() > 1 { (logits[mid - 1] + logits[mid]) / 2.0 } else { logits[0] - 1.0 };
+    let cut = if logits.len() > 1 {
+        (logits[mid - 1] + logits[mid]) / 2.0
+    } else {
+        logits[0] - 1.0
+    };
     weights.tensor_mut("root.fc3.bias").unwrap().data[0] -= cut;
 }
 
-fn compare(weights: &ModelWeights, windows: &[Window], max_batch: u32) -> (Vec<rlcnn::backend::StageOutputs>, common::Agreement) {
+fn compare(
+    weights: &ModelWeights,
+    windows: &[Window],
+    max_batch: u32,
+) -> (Vec<rlcnn::backend::StageOutputs>, common::Agreement) {
     let gpu = GpuBackend::new(common::gpu(), weights, max_batch).unwrap();
     let got = gpu.infer(windows).unwrap();
-    let want = CpuBackend::new(Arc::new(weights.clone())).infer(windows).unwrap();
+    let want = CpuBackend::new(Arc::new(weights.clone()))
+        .infer(windows)
+        .unwrap();
     let agreement = common::assert_agree(weights.model.architecture, &got, &want);
     (got, agreement)
 }
 
 fn leaves_used(outputs: &[rlcnn::backend::StageOutputs]) -> (usize, usize) {
-    let up = outputs.iter().filter(|o| o.leaf.as_ref().unwrap().0 == 0).count();
+    let up = outputs
+        .iter()
+        .filter(|o| o.leaf.as_ref().unwrap().0 == 0)
+        .count();
     (up, outputs.len() - up)
 }
 
@@ -54,7 +67,10 @@ fn mixed_routing_at_several_batch_sizes() {
         let (up, down) = leaves_used(&got);
         eprintln!("batch {n}: {up} up, {down} down, {} near-ties", a.near_ties);
         if n > 1 {
-            assert!(up > 0 && down > 0, "batch {n} should route both ways: {up} up, {down} down");
+            assert!(
+                up > 0 && down > 0,
+                "batch {n} should route both ways: {up} up, {down} down"
+            );
         }
     }
 }
@@ -76,7 +92,10 @@ fn inputs_larger_than_the_batch_are_scored_in_chunks() {
     let mut w = common::random_weights(Architecture::RlCnn, 23);
     balance_root(&mut w, &windows);
     let (chunked, _) = compare(&w, &windows, 8);
-    let whole = GpuBackend::new(common::gpu(), &w, 64).unwrap().infer(&windows).unwrap();
+    let whole = GpuBackend::new(common::gpu(), &w, 64)
+        .unwrap()
+        .infer(&windows)
+        .unwrap();
     assert_eq!(chunked, whole, "chunking changes nothing");
 }
 
@@ -115,7 +134,10 @@ fn an_adapter_name_matching_nothing_is_an_error_listing_the_adapters() {
     };
     assert!(matches!(err, Error::NoAdapter(_)));
     let text = err.to_string();
-    assert!(text.contains("no-such-adapter-xyz") && text.contains("found:"), "{text}");
+    assert!(
+        text.contains("no-such-adapter-xyz") && text.contains("found:"),
+        "{text}"
+    );
 }
 
 #[test]
@@ -124,9 +146,14 @@ fn max_batch_respects_the_adapter_binding_limit() {
     let w = common::random_weights(Architecture::RlCnn, 26);
     let gpu = GpuBackend::new(ctx.clone(), &w, 1_000_000).unwrap();
     let per_window_bytes = 64 * 400 * 6 * 4u64;
-    assert!(gpu.max_batch() as u64 * per_window_bytes <= ctx.limits.max_storage_buffer_binding_size as u64);
+    assert!(
+        gpu.max_batch() as u64 * per_window_bytes <= ctx.limits.max_storage_buffer_binding_size
+    );
     assert!(gpu.max_batch() >= 1);
     let labels = gpu.step_labels();
     assert!(labels.contains(&"root.conv1".to_string()) && labels.contains(&"routing".to_string()));
-    assert!(labels.contains(&"lower.fc2.softmax".to_string()), "{labels:?}");
+    assert!(
+        labels.contains(&"lower.fc2.softmax".to_string()),
+        "{labels:?}"
+    );
 }

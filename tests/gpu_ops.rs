@@ -4,9 +4,9 @@
 mod common;
 
 use rlcnn::backend::cpu::ops;
+use rlcnn::backend::gpu::fold_batch_norm;
 use rlcnn::backend::gpu::ops::GpuOps;
 use rlcnn::backend::gpu::params::DispatchSize;
-use rlcnn::backend::gpu::fold_batch_norm;
 use rlcnn::model::MapShape;
 
 fn gpu_ops() -> GpuOps {
@@ -14,7 +14,11 @@ fn gpu_ops() -> GpuOps {
 }
 
 fn shape(channels: usize, height: usize, width: usize) -> MapShape {
-    MapShape { channels, height, width }
+    MapShape {
+        channels,
+        height,
+        width,
+    }
 }
 
 fn to_f64(v: &[f32]) -> Vec<f64> {
@@ -24,13 +28,20 @@ fn to_f64(v: &[f32]) -> Vec<f64> {
 #[test]
 fn conv2d_matches_cpu() {
     let gpu = gpu_ops();
-    let cases = [(shape(1, 7, 5), 3, 1), (shape(3, 9, 4), 5, 3), (shape(64, 11, 3), 64, 1), (shape(2, 1, 1), 3, 2)];
+    let cases = [
+        (shape(1, 7, 5), 3, 1),
+        (shape(3, 9, 4), 5, 3),
+        (shape(64, 11, 3), 64, 1),
+        (shape(2, 1, 1), 3, 2),
+    ];
     for (i, (s, cout, batch)) in cases.into_iter().enumerate() {
         let seed = 100 + i as u64 * 10;
         let input = common::random_f32(batch * s.len(), seed, -1.0, 1.0);
         let weight = common::random_f32(cout * s.channels * 9, seed + 1, -0.5, 0.5);
         let bias = common::random_f32(cout, seed + 2, -0.5, 0.5);
-        let got = gpu.conv2d(&input, batch as u32, s, &weight, &bias, cout, 3, 1).unwrap();
+        let got = gpu
+            .conv2d(&input, batch as u32, s, &weight, &bias, cout, 3, 1)
+            .unwrap();
         let want: Vec<f64> = input
             .chunks_exact(s.len())
             .flat_map(|w| ops::conv2d(&to_f64(w), s, &weight, &bias, cout, 3, 1).0)
@@ -42,7 +53,10 @@ fn conv2d_matches_cpu() {
 #[test]
 fn batch_norm_matches_cpu_with_and_without_relu() {
     let gpu = gpu_ops();
-    for (i, (s, batch)) in [(shape(3, 5, 7), 2), (shape(64, 4, 3), 1)].into_iter().enumerate() {
+    for (i, (s, batch)) in [(shape(3, 5, 7), 2), (shape(64, 4, 3), 1)]
+        .into_iter()
+        .enumerate()
+    {
         let seed = 200 + i as u64 * 10;
         let data = common::random_f32(batch * s.len(), seed, -2.0, 2.0);
         let gamma = common::random_f32(s.channels, seed + 1, 0.5, 1.5);
@@ -52,7 +66,9 @@ fn batch_norm_matches_cpu_with_and_without_relu() {
         let eps = 1e-3;
         let (scale, shift) = fold_batch_norm(&gamma, &beta, &mean, &var, eps);
         for relu in [false, true] {
-            let got = gpu.batch_norm(&data, batch as u32, s, &scale, &shift, relu).unwrap();
+            let got = gpu
+                .batch_norm(&data, batch as u32, s, &scale, &shift, relu)
+                .unwrap();
             let mut want = Vec::new();
             for w in data.chunks_exact(s.len()) {
                 let mut x = to_f64(w);
@@ -70,11 +86,22 @@ fn batch_norm_matches_cpu_with_and_without_relu() {
 #[test]
 fn max_pool_matches_cpu_at_odd_sizes() {
     let gpu = gpu_ops();
-    for (i, (s, batch)) in [(shape(2, 7, 5), 3), (shape(1, 3, 3), 1), (shape(64, 200, 3), 2), (shape(5, 1, 1), 2)].into_iter().enumerate() {
+    for (i, (s, batch)) in [
+        (shape(2, 7, 5), 3),
+        (shape(1, 3, 3), 1),
+        (shape(64, 200, 3), 2),
+        (shape(5, 1, 1), 2),
+    ]
+    .into_iter()
+    .enumerate()
+    {
         // Negative values: a padded zero would win if padding took part.
         let input = common::random_f32(batch * s.len(), 300 + i as u64, -3.0, -0.1);
         let got = gpu.max_pool(&input, batch as u32, s, 2, 2).unwrap();
-        let want: Vec<f64> = input.chunks_exact(s.len()).flat_map(|w| ops::max_pool_same(&to_f64(w), s, 2, 2).0).collect();
+        let want: Vec<f64> = input
+            .chunks_exact(s.len())
+            .flat_map(|w| ops::max_pool_same(&to_f64(w), s, 2, 2).0)
+            .collect();
         common::assert_all_close(&format!("max pool {s:?}"), &got, &want);
     }
 }
@@ -82,9 +109,15 @@ fn max_pool_matches_cpu_at_odd_sizes() {
 #[test]
 fn dense_matches_cpu_for_batches_across_tiles() {
     let gpu = gpu_ops();
-    for (i, (inf, outf, batch, relu)) in [(12, 5, 1, false), (16, 3, 3, true), (1024, 4, 9, false), (128, 7, 17, true), (12_800, 2, 2, true)]
-        .into_iter()
-        .enumerate()
+    for (i, (inf, outf, batch, relu)) in [
+        (12, 5, 1, false),
+        (16, 3, 3, true),
+        (1024, 4, 9, false),
+        (128, 7, 17, true),
+        (12_800, 2, 2, true),
+    ]
+    .into_iter()
+    .enumerate()
     {
         let seed = 400 + i as u64 * 10;
         let x = common::random_f32(batch * inf, seed, -1.0, 1.0);
@@ -110,11 +143,20 @@ fn relu_sigmoid_and_softmax_heads_match_cpu() {
     let stride = rlcnn::backend::gpu::params::RESULT_STRIDE as usize;
     for (batch, classes) in [(3usize, 4usize), (70, 8)] {
         let logits = common::random_f32(batch * classes, 501 + batch as u64, -20.0, 20.0);
-        let got = gpu.head(true, &logits, batch as u32, classes, 0, None).unwrap();
+        let got = gpu
+            .head(true, &logits, batch as u32, classes, 0, None)
+            .unwrap();
         let mut want = to_f64(&logits);
         ops::softmax(&mut want, classes);
-        let got_probs: Vec<f32> = got.chunks_exact(stride).flat_map(|r| r[..classes].to_vec()).collect();
-        common::assert_all_close(&format!("softmax {classes} batch {batch}"), &got_probs, &want);
+        let got_probs: Vec<f32> = got
+            .chunks_exact(stride)
+            .flat_map(|r| r[..classes].to_vec())
+            .collect();
+        common::assert_all_close(
+            &format!("softmax {classes} batch {batch}"),
+            &got_probs,
+            &want,
+        );
     }
     let logits = common::random_f32(5, 502, -30.0, 30.0);
     let got = gpu.head(false, &logits, 5, 1, 0, None).unwrap();
@@ -128,7 +170,11 @@ fn relu_sigmoid_and_softmax_heads_match_cpu() {
     let got = gpu.head(true, &logits, 2, 4, 1, Some(&[4, 1])).unwrap();
     let mut want = to_f64(&logits);
     ops::softmax(&mut want, 4);
-    common::assert_all_close("scattered row 0", &got[4 * stride + 1..4 * stride + 5], &want[..4]);
+    common::assert_all_close(
+        "scattered row 0",
+        &got[4 * stride + 1..4 * stride + 5],
+        &want[..4],
+    );
     common::assert_all_close("scattered row 1", &got[stride + 1..stride + 5], &want[4..]);
     assert_eq!(got[4 * stride + 5], 1.0, "leaf id recorded");
     assert_eq!(got[0], 0.0, "windows not routed here stay untouched");
@@ -138,7 +184,9 @@ fn relu_sigmoid_and_softmax_heads_match_cpu() {
 fn routing_compacts_in_order_and_writes_dispatch_args() {
     let gpu = gpu_ops();
     let plan = [
-        DispatchSize::Elementwise { per_window: 153_600 },
+        DispatchSize::Elementwise {
+            per_window: 153_600,
+        },
         DispatchSize::Dense { rows: 1024 },
         DispatchSize::Elementwise { per_window: 1 },
     ];
@@ -151,8 +199,12 @@ fn routing_compacts_in_order_and_writes_dispatch_args() {
     ];
     for p in cases {
         let routed = gpu.route(&p, &plan).unwrap();
-        let up: Vec<u32> = (0..p.len() as u32).filter(|&b| p[b as usize] >= 0.5).collect();
-        let down: Vec<u32> = (0..p.len() as u32).filter(|&b| p[b as usize] < 0.5).collect();
+        let up: Vec<u32> = (0..p.len() as u32)
+            .filter(|&b| p[b as usize] >= 0.5)
+            .collect();
+        let down: Vec<u32> = (0..p.len() as u32)
+            .filter(|&b| p[b as usize] < 0.5)
+            .collect();
         assert_eq!(routed.upper, up);
         assert_eq!(routed.lower, down);
         for (k, size) in plan.iter().enumerate() {
@@ -162,7 +214,11 @@ fn routing_compacts_in_order_and_writes_dispatch_args() {
                 if count == 0 {
                     assert_eq!(got[0], 0, "an empty leaf dispatches nothing");
                 } else {
-                    assert_eq!(got, [want.0, want.1, want.2], "entry {k}, leaf {leaf}, {count} windows");
+                    assert_eq!(
+                        got,
+                        [want.0, want.1, want.2],
+                        "entry {k}, leaf {leaf}, {count} windows"
+                    );
                 }
             }
         }
@@ -172,8 +228,14 @@ fn routing_compacts_in_order_and_writes_dispatch_args() {
 #[test]
 fn workgroup_counts_stay_within_the_per_dimension_limit() {
     // conv1 of 4 096 windows: 629 M invocations.
-    let (x, y, z) = DispatchSize::Elementwise { per_window: 153_600 }.workgroups(4096);
+    let (x, y, z) = DispatchSize::Elementwise {
+        per_window: 153_600,
+    }
+    .workgroups(4096);
     assert!(x <= 65_535 && y <= 65_535 && z == 1);
     assert!(x as u64 * y as u64 * 64 >= 4096 * 153_600);
-    assert_eq!(DispatchSize::Dense { rows: 1024 }.workgroups(4096), (1024, 512, 1));
+    assert_eq!(
+        DispatchSize::Dense { rows: 1024 }.workgroups(4096),
+        (1024, 512, 1)
+    );
 }

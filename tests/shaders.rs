@@ -15,8 +15,17 @@ fn every_shader_validates_with_naga() {
 fn every_kernel_entry_point_exists_in_its_file() {
     for kernel in Kernel::ALL {
         let module = validate(kernel.file()).unwrap();
-        let entry = module.entry_points.iter().find(|e| e.name == kernel.entry_point());
-        let entry = entry.unwrap_or_else(|| panic!("{:?} has no entry point {}", kernel.file(), kernel.entry_point()));
+        let entry = module
+            .entry_points
+            .iter()
+            .find(|e| e.name == kernel.entry_point());
+        let entry = entry.unwrap_or_else(|| {
+            panic!(
+                "{:?} has no entry point {}",
+                kernel.file(),
+                kernel.entry_point()
+            )
+        });
         assert_eq!(entry.stage, naga::ShaderStage::Compute);
     }
 }

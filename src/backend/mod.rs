@@ -47,3 +47,40 @@ pub trait Backend: Send + Sync {
     /// One [`StageOutputs`] per window, in order.
     fn infer(&self, windows: &[Window]) -> Result<Vec<StageOutputs>>;
 }
+
+/// Which backend to run on.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum BackendChoice {
+    /// The GPU when a hardware adapter exists (or one is named), else the CPU
+    /// reference: a software adapter such as lavapipe runs the WGSL about ten
+    /// times slower than the CPU backend, so it is used only when asked for.
+    Auto,
+    Cpu,
+    Gpu,
+}
+
+/// Builds the chosen backend for `weights`. With [`BackendChoice::Auto`], a
+/// missing or software-only adapter means the CPU; any other GPU failure is
+/// returned.
+pub fn build(
+    choice: BackendChoice,
+    weights: std::sync::Arc<crate::weights::ModelWeights>,
+    adapter: &gpu::AdapterRequest,
+    max_batch: u32,
+) -> Result<Box<dyn Backend>> {
+    let cpu =
+        || -> Result<Box<dyn Backend>> { Ok(Box::new(cpu::CpuBackend::new(weights.clone()))) };
+    match choice {
+        BackendChoice::Cpu => cpu(),
+        BackendChoice::Gpu => {
+            let ctx = gpu::GpuContext::new(adapter)?;
+            Ok(Box::new(gpu::GpuBackend::new(ctx, &weights, max_batch)?))
+        }
+        BackendChoice::Auto => match gpu::GpuContext::new(adapter) {
+            Err(crate::Error::NoAdapter(_)) => cpu(),
+            Err(e) => Err(e),
+            Ok(ctx) if ctx.adapter.software && !adapter.names_an_adapter() => cpu(),
+            Ok(ctx) => Ok(Box::new(gpu::GpuBackend::new(ctx, &weights, max_batch)?)),
+        },
+    }
+}

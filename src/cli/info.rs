@@ -55,5 +55,16 @@ pub fn run(args: Args) -> rlcnn::Result<ExitCode> {
         }
         None => print_model(&Model::new(Architecture::RlCnn)),
     }
+    let adapters = rlcnn::backend::gpu::list_adapters();
+    println!("compute adapters ({}):", adapters.len());
+    if adapters.is_empty() {
+        println!("  none: `--backend cpu` only. For a software Vulkan adapter install mesa-vulkan-drivers (lavapipe).");
+    }
+    for a in adapters {
+        println!(
+            "  {}  backend {}, type {}, driver {} {}",
+            a.name, a.backend, a.device_type, a.driver, a.driver_info
+        );
+    }
     Ok(ExitCode::SUCCESS)
 }

@@ -3,6 +3,7 @@
 mod info;
 mod init_weights;
 mod score;
+mod verify;
 
 use std::process::ExitCode;
 
@@ -12,6 +13,8 @@ use clap::{Parser, Subcommand, ValueEnum};
 pub const EXIT_FAILURE: u8 = 1;
 /// The run completed, but some windows were rejected (each has a row with its reason).
 pub const EXIT_REJECTED: u8 = 3;
+/// `verify` found differences beyond tolerance.
+pub const EXIT_MISMATCH: u8 = 4;
 
 #[derive(Parser, Debug)]
 #[command(
@@ -32,13 +35,54 @@ enum Command {
     Score(score::Args),
     /// Write randomly initialized (He-normal) weights marked `untrained`.
     InitWeights(init_weights::Args),
+    /// Run the GPU and the CPU reference on the same windows and compare them.
+    Verify(verify::Args),
 }
 
 /// Which backend runs the model.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
 pub enum BackendArg {
+    /// A hardware GPU when one exists (or `--adapter` names one), else the CPU reference.
+    Auto,
+    /// wgpu on the chosen adapter (honours WGPU_BACKEND, WGPU_ADAPTER_NAME, WGPU_POWER_PREF).
+    Gpu,
     /// The CPU reference (f64 accumulation, all cores).
     Cpu,
+}
+
+/// Options choosing and sizing the compute backend.
+#[derive(clap::Args, Debug, Clone)]
+pub struct BackendOptions {
+    #[arg(long, value_enum, default_value_t = BackendArg::Auto)]
+    pub backend: BackendArg,
+    /// Use the adapter whose name contains this (case-insensitive); overrides WGPU_ADAPTER_NAME.
+    #[arg(long)]
+    pub adapter: Option<String>,
+    /// Windows per GPU submission; buffers are allocated for this many (lowered
+    /// to what the adapter's limits allow).
+    #[arg(long, default_value_t = rlcnn::backend::gpu::DEFAULT_MAX_BATCH, value_parser = clap::value_parser!(u32).range(1..=65_535))]
+    pub max_batch: u32,
+}
+
+impl BackendOptions {
+    pub fn request(&self) -> rlcnn::backend::gpu::AdapterRequest {
+        rlcnn::backend::gpu::AdapterRequest {
+            name: self.adapter.clone(),
+        }
+    }
+
+    pub fn build(
+        &self,
+        weights: std::sync::Arc<rlcnn::ModelWeights>,
+    ) -> rlcnn::Result<Box<dyn rlcnn::backend::Backend>> {
+        use rlcnn::backend::BackendChoice;
+        let choice = match self.backend {
+            BackendArg::Auto => BackendChoice::Auto,
+            BackendArg::Gpu => BackendChoice::Gpu,
+            BackendArg::Cpu => BackendChoice::Cpu,
+        };
+        rlcnn::backend::build(choice, weights, &self.request(), self.max_batch)
+    }
 }
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
@@ -75,5 +119,6 @@ pub fn run(cli: Cli) -> rlcnn::Result<ExitCode> {
         Command::Info(a) => info::run(a),
         Command::Score(a) => score::run(a),
         Command::InitWeights(a) => init_weights::run(a),
+        Command::Verify(a) => verify::run(a),
     }
 }

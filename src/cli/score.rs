@@ -9,7 +9,7 @@ use rlcnn::input::NpyWindows;
 use rlcnn::output::{OutputFormat, RowWriter};
 use rlcnn::{Error, Localizer, ModelWeights};
 
-use super::{BackendArg, FormatArg, EXIT_REJECTED};
+use super::{BackendOptions, FormatArg, EXIT_REJECTED};
 
 #[derive(clap::Args, Debug)]
 pub struct Args {
@@ -25,9 +25,9 @@ pub struct Args {
     output: Option<PathBuf>,
     #[arg(long, value_enum, default_value_t = FormatArg::Csv)]
     format: FormatArg,
-    #[arg(long, value_enum, default_value_t = BackendArg::Cpu)]
-    backend: BackendArg,
-    /// Windows per backend call.
+    #[command(flatten)]
+    backend: BackendOptions,
+    /// Windows read and passed to the backend at a time.
     #[arg(long, default_value_t = 256, value_parser = clap::value_parser!(u32).range(1..=1_000_000))]
     batch_size: u32,
     /// No summary on standard error.
@@ -49,9 +49,8 @@ fn partial_path(target: &Path) -> PathBuf {
 
 pub fn run(args: Args) -> rlcnn::Result<ExitCode> {
     let weights = Arc::new(ModelWeights::load(&args.weights)?);
-    let localizer = match args.backend {
-        BackendArg::Cpu => Localizer::cpu(weights),
-    };
+    let backend = args.backend.build(weights.clone())?;
+    let localizer = Localizer::new(weights, backend);
     let mut input = NpyWindows::open(&args.input)?;
     let total = input.len();
 

@@ -79,7 +79,12 @@ pub fn assert_all_close(what: &str, got: &[f32], want: &[f64]) {
             "{what}: at {i}: gpu {g} vs cpu {w} (diff {diff})"
         );
     }
-    eprintln!("{what}: {} values, max abs diff {:.3e} at {}", got.len(), worst.1, worst.0);
+    eprintln!(
+        "{what}: {} values, max abs diff {:.3e} at {}",
+        got.len(),
+        worst.1,
+        worst.0
+    );
 }
 
 /// How two backends' outputs compare, per column, and which region
@@ -123,11 +128,19 @@ pub fn assert_agree(
                 }
             }
             (None, None) => {}
-            _ => assert!(near_half, "window {i}: leaves differ ({:?} vs {:?}) without a near-tie", g.leaf, c.leaf),
+            _ => assert!(
+                near_half,
+                "window {i}: leaves differ ({:?} vs {:?}) without a near-tie",
+                g.leaf, c.leaf
+            ),
         }
         let lg = g.localization(architecture);
         if lg.region != lc.region {
-            assert!(near_tie, "window {i}: region {} vs {} without a near-tie", lg.region, lc.region);
+            assert!(
+                near_tie,
+                "window {i}: region {} vs {} without a near-tie",
+                lg.region, lc.region
+            );
             a.near_ties += 1;
         }
     }

@@ -13,6 +13,8 @@ pub struct AdapterSummary {
     pub device_type: String,
     pub driver: String,
     pub driver_info: String,
+    /// A software rasterizer (lavapipe, WARP, SwiftShader), not a GPU.
+    pub software: bool,
 }
 
 impl AdapterSummary {
@@ -23,13 +25,18 @@ impl AdapterSummary {
             device_type: format!("{:?}", info.device_type),
             driver: info.driver.clone(),
             driver_info: info.driver_info.clone(),
+            software: info.device_type == wgpu::DeviceType::Cpu,
         }
     }
 }
 
 impl std::fmt::Display for AdapterSummary {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        write!(f, "{} ({}, {}, driver {} {})", self.name, self.backend, self.device_type, self.driver, self.driver_info)
+        write!(
+            f,
+            "{} ({}, {}, driver {} {})",
+            self.name, self.backend, self.device_type, self.driver, self.driver_info
+        )
     }
 }
 
@@ -42,7 +49,15 @@ pub struct AdapterRequest {
     pub name: Option<String>,
 }
 
-const HOW_TO_GET_ONE: &str = "install a Vulkan driver: on Debian/Ubuntu `apt-get install mesa-vulkan-drivers` \
+impl AdapterRequest {
+    /// Whether the user named an adapter, here or in `WGPU_ADAPTER_NAME`.
+    pub fn names_an_adapter(&self) -> bool {
+        self.name.is_some() || std::env::var_os("WGPU_ADAPTER_NAME").is_some()
+    }
+}
+
+const HOW_TO_GET_ONE: &str =
+    "install a Vulkan driver: on Debian/Ubuntu `apt-get install mesa-vulkan-drivers` \
 provides lavapipe, a software Vulkan adapter; or use `--backend cpu`";
 
 fn instance() -> wgpu::Instance {
@@ -79,12 +94,19 @@ fn rank(device_type: wgpu::DeviceType, power: Option<wgpu::PowerPreference>) -> 
 fn choose_adapter(instance: &wgpu::Instance, request: &AdapterRequest) -> Result<wgpu::Adapter> {
     let adapters = pollster::block_on(instance.enumerate_adapters(backends()));
     if adapters.is_empty() {
-        let limited = std::env::var("WGPU_BACKEND").map(|b| format!(" (WGPU_BACKEND={b})")).unwrap_or_default();
-        return Err(Error::NoAdapter(format!("no GPU adapter found{limited}; {HOW_TO_GET_ONE}")));
+        let limited = std::env::var("WGPU_BACKEND")
+            .map(|b| format!(" (WGPU_BACKEND={b})"))
+            .unwrap_or_default();
+        return Err(Error::NoAdapter(format!(
+            "no GPU adapter found{limited}; {HOW_TO_GET_ONE}"
+        )));
     }
     // Filter by name ourselves: wgpu's own WGPU_ADAPTER_NAME handling panics
     // when nothing matches.
-    let wanted = request.name.clone().or_else(|| std::env::var("WGPU_ADAPTER_NAME").ok());
+    let wanted = request
+        .name
+        .clone()
+        .or_else(|| std::env::var("WGPU_ADAPTER_NAME").ok());
     let mut candidates: Vec<wgpu::Adapter> = match &wanted {
         Some(name) => {
             let needle = name.to_lowercase();
@@ -94,7 +116,10 @@ fn choose_adapter(instance: &wgpu::Instance, request: &AdapterRequest) -> Result
                 .cloned()
                 .collect();
             if matching.is_empty() {
-                let found: Vec<String> = adapters.iter().map(|a| AdapterSummary::of(&a.get_info()).to_string()).collect();
+                let found: Vec<String> = adapters
+                    .iter()
+                    .map(|a| AdapterSummary::of(&a.get_info()).to_string())
+                    .collect();
                 return Err(Error::NoAdapter(format!(
                     "no adapter name contains {name:?}; found: {}",
                     found.join("; ")
@@ -105,7 +130,14 @@ fn choose_adapter(instance: &wgpu::Instance, request: &AdapterRequest) -> Result
         None => adapters,
     };
     let power = wgpu::PowerPreference::from_env();
-    candidates.sort_by_key(|a| rank(a.get_info().device_type, power));
+    // Among equals, native compute APIs before OpenGL.
+    candidates.sort_by_key(|a| {
+        let info = a.get_info();
+        (
+            rank(info.device_type, power),
+            info.backend == wgpu::Backend::Gl,
+        )
+    });
     Ok(candidates.remove(0))
 }
 
@@ -140,7 +172,9 @@ impl GpuContext {
         let async_errors = Arc::new(Mutex::new(Vec::new()));
         let sink = async_errors.clone();
         device.on_uncaptured_error(Arc::new(move |e: wgpu::Error| {
-            sink.lock().unwrap_or_else(|p| p.into_inner()).push(e.to_string());
+            sink.lock()
+                .unwrap_or_else(|p| p.into_inner())
+                .push(e.to_string());
         }));
         let sink = async_errors.clone();
         device.set_device_lost_callback(move |reason, message| {
@@ -220,7 +254,8 @@ impl GpuContext {
             .map_err(|e| Error::Gpu(format!("cannot map the results: {e}")))?;
         let data = slice
             .get_mapped_range()
-            .map_err(|e| Error::Gpu(format!("cannot read the mapped results: {e}")))?[..bytes as usize]
+            .map_err(|e| Error::Gpu(format!("cannot read the mapped results: {e}")))?
+            [..bytes as usize]
             .to_vec();
         staging.unmap();
         Ok(data)

@@ -20,9 +20,24 @@ pub const DEFAULT_MAX_BATCH: u32 = 256;
 
 /// Batch norm in eval mode as a per-channel affine map `x · scale + shift`,
 /// computed once in f64 at load time.
-pub fn fold_batch_norm(gamma: &[f32], beta: &[f32], mean: &[f32], var: &[f32], eps: f64) -> (Vec<f32>, Vec<f32>) {
-    let scale: Vec<f64> = gamma.iter().zip(var).map(|(g, v)| *g as f64 / (*v as f64 + eps).sqrt()).collect();
-    let shift = beta.iter().zip(mean).zip(&scale).map(|((b, m), s)| (*b as f64 - *m as f64 * s) as f32).collect();
+pub fn fold_batch_norm(
+    gamma: &[f32],
+    beta: &[f32],
+    mean: &[f32],
+    var: &[f32],
+    eps: f64,
+) -> (Vec<f32>, Vec<f32>) {
+    let scale: Vec<f64> = gamma
+        .iter()
+        .zip(var)
+        .map(|(g, v)| *g as f64 / (*v as f64 + eps).sqrt())
+        .collect();
+    let shift = beta
+        .iter()
+        .zip(mean)
+        .zip(&scale)
+        .map(|((b, m), s)| (*b as f64 - *m as f64 * s) as f32)
+        .collect();
     (scale.into_iter().map(|s| s as f32).collect(), shift)
 }
 
@@ -81,7 +96,14 @@ impl Builder<'_> {
         storage_buffer(&self.ctx.device, &full, &self.weights.tensor(&full).data)
     }
 
-    fn step<P: bytemuck::Pod>(&mut self, kernel: Kernel, label: String, params: &P, rest: &[&wgpu::Buffer], size: DispatchSize) -> Step {
+    fn step<P: bytemuck::Pod>(
+        &mut self,
+        kernel: Kernel,
+        label: String,
+        params: &P,
+        rest: &[&wgpu::Buffer],
+        size: DispatchSize,
+    ) -> Step {
         let params = uniform_buffer(&self.ctx.device, &label, params);
         let mut buffers = vec![&params];
         buffers.extend_from_slice(rest);
@@ -97,7 +119,13 @@ impl Builder<'_> {
     }
 
     /// Translates a stage description into kernel launches.
-    fn compile(&mut self, stage: &Stage, batch_slot: u32, gather_offset: u32, head: HeadTarget) -> Result<Vec<Step>> {
+    fn compile(
+        &mut self,
+        stage: &Stage,
+        batch_slot: u32,
+        gather_offset: u32,
+        head: HeadTarget,
+    ) -> Result<Vec<Step>> {
         let shapes = stage.shapes().map_err(Error::InvalidArgument)?;
         let eps = self.weights.metadata.bn_eps;
         let mut steps = Vec::new();
@@ -115,7 +143,9 @@ impl Builder<'_> {
                     kernel,
                     padding,
                 } => {
-                    let (Shape::Map(m), Shape::Map(o)) = (shape, out_shape) else { unreachable!("validated") };
+                    let (Shape::Map(m), Shape::Map(o)) = (shape, out_shape) else {
+                        unreachable!("validated")
+                    };
                     let params = Conv2dParams {
                         in_channels: *in_channels as u32,
                         height: m.height as u32,
@@ -126,10 +156,17 @@ impl Builder<'_> {
                         out_height: o.height as u32,
                         out_width: o.width as u32,
                         batch_slot,
-                        gather_offset: if loc == Loc::Input { gather_offset } else { NONE },
+                        gather_offset: if loc == Loc::Input {
+                            gather_offset
+                        } else {
+                            NONE
+                        },
                         _pad: [0; 2],
                     };
-                    let (w, b) = (self.tensor(stage, name, "weight"), self.tensor(stage, name, "bias"));
+                    let (w, b) = (
+                        self.tensor(stage, name, "weight"),
+                        self.tensor(stage, name, "bias"),
+                    );
                     let out = loc.next();
                     let (src, dst) = (self.buf(loc).clone(), self.buf(out).clone());
                     let (bi, idx) = (self.batch_info.clone(), self.indices.clone());
@@ -138,15 +175,25 @@ impl Builder<'_> {
                         label(name),
                         &params,
                         &[&bi, &idx, &src, &w, &b, &dst],
-                        DispatchSize::Elementwise { per_window: o.len() as u32 },
+                        DispatchSize::Elementwise {
+                            per_window: o.len() as u32,
+                        },
                     ));
                     self.owned.extend([w, b]);
                     loc = out;
                 }
                 Layer::BatchNorm { name, channels } => {
-                    let Shape::Map(m) = shape else { unreachable!("validated") };
-                    let t = |n: &str| &self.weights.tensor(&format!("{}.{name}.{n}", stage.name)).data;
-                    let (gamma, beta, mean, var) = (t("weight"), t("bias"), t("running_mean"), t("running_var"));
+                    let Shape::Map(m) = shape else {
+                        unreachable!("validated")
+                    };
+                    let t = |n: &str| {
+                        &self
+                            .weights
+                            .tensor(&format!("{}.{name}.{n}", stage.name))
+                            .data
+                    };
+                    let (gamma, beta, mean, var) =
+                        (t("weight"), t("bias"), t("running_mean"), t("running_var"));
                     let (scale, shift) = fold_batch_norm(gamma, beta, mean, var, eps);
                     debug_assert_eq!(scale.len(), *channels);
                     // ReLU right after batch norm runs in the same kernel.
@@ -166,7 +213,9 @@ impl Builder<'_> {
                         label(name),
                         &params,
                         &[&bi, &scale, &shift, &data],
-                        DispatchSize::Elementwise { per_window: m.len() as u32 },
+                        DispatchSize::Elementwise {
+                            per_window: m.len() as u32,
+                        },
                     ));
                     self.owned.extend([scale, shift]);
                 }
@@ -190,11 +239,15 @@ impl Builder<'_> {
                         label("relu"),
                         &params,
                         &[&bi, &data],
-                        DispatchSize::Elementwise { per_window: shape.len() as u32 },
+                        DispatchSize::Elementwise {
+                            per_window: shape.len() as u32,
+                        },
                     ));
                 }
                 Layer::MaxPool { size, stride } => {
-                    let (Shape::Map(m), Shape::Map(o)) = (shape, out_shape) else { unreachable!("validated") };
+                    let (Shape::Map(m), Shape::Map(o)) = (shape, out_shape) else {
+                        unreachable!("validated")
+                    };
                     let (pad_top, _) = crate::model::same_pool_padding(m.height, *size, *stride);
                     let (pad_left, _) = crate::model::same_pool_padding(m.width, *size, *stride);
                     let params = MaxPoolParams {
@@ -211,13 +264,19 @@ impl Builder<'_> {
                         _pad: [0; 2],
                     };
                     let out = loc.next();
-                    let (bi, src, dst) = (self.batch_info.clone(), self.buf(loc).clone(), self.buf(out).clone());
+                    let (bi, src, dst) = (
+                        self.batch_info.clone(),
+                        self.buf(loc).clone(),
+                        self.buf(out).clone(),
+                    );
                     steps.push(self.step(
                         Kernel::MaxPool,
                         label("pool"),
                         &params,
                         &[&bi, &src, &dst],
-                        DispatchSize::Elementwise { per_window: o.len() as u32 },
+                        DispatchSize::Elementwise {
+                            per_window: o.len() as u32,
+                        },
                     ));
                     loc = out;
                 }
@@ -240,15 +299,24 @@ impl Builder<'_> {
                         batch_slot,
                         relu: (*activation == Activation::Relu) as u32,
                     };
-                    let (w, b) = (self.tensor(stage, name, "weight"), self.tensor(stage, name, "bias"));
+                    let (w, b) = (
+                        self.tensor(stage, name, "weight"),
+                        self.tensor(stage, name, "bias"),
+                    );
                     let out = loc.next();
-                    let (bi, src, dst) = (self.batch_info.clone(), self.buf(loc).clone(), self.buf(out).clone());
+                    let (bi, src, dst) = (
+                        self.batch_info.clone(),
+                        self.buf(loc).clone(),
+                        self.buf(out).clone(),
+                    );
                     steps.push(self.step(
                         Kernel::Dense,
                         label(name),
                         &params,
                         &[&bi, &src, &w, &b, &dst],
-                        DispatchSize::Dense { rows: *out_features as u32 },
+                        DispatchSize::Dense {
+                            rows: *out_features as u32,
+                        },
                     ));
                     self.owned.extend([w, b]);
                     loc = out;
@@ -268,7 +336,12 @@ impl Builder<'_> {
                             result_stride: RESULT_STRIDE,
                             _pad: 0,
                         };
-                        let (bi, idx, src, res) = (self.batch_info.clone(), self.indices.clone(), self.buf(loc).clone(), self.results.clone());
+                        let (bi, idx, src, res) = (
+                            self.batch_info.clone(),
+                            self.indices.clone(),
+                            self.buf(loc).clone(),
+                            self.results.clone(),
+                        );
                         steps.push(self.step(
                             kernel,
                             label(&format!("{name}.{activation}")),
@@ -337,7 +410,9 @@ impl GpuBackend {
     pub fn new(ctx: Arc<GpuContext>, weights: &ModelWeights, max_batch: u32) -> Result<Self> {
         weights.model.validate().map_err(Error::InvalidArgument)?;
         let limits = &ctx.limits;
-        let binding_limit = (limits.max_storage_buffer_binding_size as u64).min(limits.max_buffer_size);
+        let binding_limit = limits
+            .max_storage_buffer_binding_size
+            .min(limits.max_buffer_size);
         let (name, bytes) = largest_tensor_bytes(weights);
         if bytes > binding_limit {
             return Err(Error::NoAdapter(format!(
@@ -358,7 +433,9 @@ impl GpuBackend {
             )));
         }
         let pipelines = ctx.checked("compiling the shaders", || Ok(Pipelines::new(&ctx.device)))?;
-        let (buffers, root, route, leaves) = ctx.checked("uploading the model", || Self::build(&ctx, &pipelines, weights, max_batch, per_window))?;
+        let (buffers, root, route, leaves) = ctx.checked("uploading the model", || {
+            Self::build(&ctx, &pipelines, weights, max_batch, per_window)
+        })?;
         Ok(GpuBackend {
             architecture: weights.model.architecture,
             ctx,
@@ -436,12 +513,20 @@ impl GpuBackend {
         }
         let mut owned = std::mem::take(&mut builder.owned);
         let (route, dispatch_args) = if leaves.is_empty() {
-            (None, scratch_buffer(device, "dispatch args", 16, wgpu::BufferUsages::INDIRECT))
+            (
+                None,
+                scratch_buffer(device, "dispatch args", 16, wgpu::BufferUsages::INDIRECT),
+            )
         } else {
             // Every leaf has the same kernel sequence; the plan lists it once.
             let plan: Vec<PlanEntry> = leaves[0].iter().map(Step::plan_entry).collect();
             let plan_buffer = storage_buffer(device, "leaf dispatch plan", &plan);
-            let dispatch_args = scratch_buffer(device, "dispatch args", (2 * plan.len() as u64 * 12).max(16), wgpu::BufferUsages::INDIRECT);
+            let dispatch_args = scratch_buffer(
+                device,
+                "dispatch args",
+                (2 * plan.len() as u64 * 12).max(16),
+                wgpu::BufferUsages::INDIRECT,
+            );
             let params = RoutingParams {
                 result_stride: RESULT_STRIDE,
                 lower_offset: max_batch,
@@ -449,7 +534,18 @@ impl GpuBackend {
                 threshold: UPPER_THRESHOLD,
             };
             let params_buffer = uniform_buffer(device, "routing", &params);
-            let bind_group = pipelines.bind(device, Kernel::Route, &[&params_buffer, &batch_info, &indices, &results, &plan_buffer, &dispatch_args]);
+            let bind_group = pipelines.bind(
+                device,
+                Kernel::Route,
+                &[
+                    &params_buffer,
+                    &batch_info,
+                    &indices,
+                    &results,
+                    &plan_buffer,
+                    &dispatch_args,
+                ],
+            );
             owned.extend([plan_buffer, params_buffer]);
             (
                 Some(Step {
@@ -499,9 +595,16 @@ impl GpuBackend {
     fn infer_chunk(&self, windows: &[Window]) -> Result<Vec<StageOutputs>> {
         let n = windows.len() as u32;
         let queue = &self.ctx.queue;
-        let values: Vec<f32> = windows.iter().flat_map(|w| w.values().iter().copied()).collect();
+        let values: Vec<f32> = windows
+            .iter()
+            .flat_map(|w| w.values().iter().copied())
+            .collect();
         queue.write_buffer(&self.buffers.input, 0, bytemuck::cast_slice(&values));
-        queue.write_buffer(&self.buffers.batch_info, 0, bytemuck::cast_slice(&[n, 0, 0, 0]));
+        queue.write_buffer(
+            &self.buffers.batch_info,
+            0,
+            bytemuck::cast_slice(&[n, 0, 0, 0]),
+        );
         let mut encoder = self.ctx.device.create_command_encoder(&Default::default());
         {
             let mut pass = encoder.begin_compute_pass(&wgpu::ComputePassDescriptor {
@@ -523,7 +626,12 @@ impl GpuBackend {
             let mut slot = 0u64;
             for leaf in &self.leaves {
                 for step in leaf {
-                    step.dispatch_indirect(&self.pipelines, &mut pass, &self.buffers.dispatch_args, slot * 12);
+                    step.dispatch_indirect(
+                        &self.pipelines,
+                        &mut pass,
+                        &self.buffers.dispatch_args,
+                        slot * 12,
+                    );
                     slot += 1;
                 }
             }
@@ -558,7 +666,10 @@ impl Backend for GpuBackend {
         let _guard = self.busy.lock().unwrap_or_else(|p| p.into_inner());
         let mut out = Vec::with_capacity(windows.len());
         for chunk in windows.chunks(self.max_batch as usize) {
-            out.extend(self.ctx.checked("scoring a batch", || self.infer_chunk(chunk))?);
+            out.extend(
+                self.ctx
+                    .checked("scoring a batch", || self.infer_chunk(chunk))?,
+            );
         }
         Ok(out)
     }

@@ -69,7 +69,12 @@ impl GpuOps {
     }
 
     fn output(&self, floats: usize) -> wgpu::Buffer {
-        scratch_buffer(&self.ctx.device, "output", floats as u64 * 4, wgpu::BufferUsages::empty())
+        scratch_buffer(
+            &self.ctx.device,
+            "output",
+            floats as u64 * 4,
+            wgpu::BufferUsages::empty(),
+        )
     }
 
     /// Convolution of `batch` maps of `shape` (channel-major, concatenated).
@@ -85,7 +90,10 @@ impl GpuOps {
         kernel: usize,
         padding: usize,
     ) -> Result<Vec<f32>> {
-        let (oh, ow) = (shape.height + 2 * padding + 1 - kernel, shape.width + 2 * padding + 1 - kernel);
+        let (oh, ow) = (
+            shape.height + 2 * padding + 1 - kernel,
+            shape.width + 2 * padding + 1 - kernel,
+        );
         let params = Conv2dParams {
             in_channels: shape.channels as u32,
             height: shape.height as u32,
@@ -110,11 +118,28 @@ impl GpuOps {
             &storage_buffer(d, "bias", bias),
             &out,
         ];
-        self.run(Kernel::Conv2d, &params, &buffers, DispatchSize::Elementwise { per_window: per_window as u32 }, batch, &out)
+        self.run(
+            Kernel::Conv2d,
+            &params,
+            &buffers,
+            DispatchSize::Elementwise {
+                per_window: per_window as u32,
+            },
+            batch,
+            &out,
+        )
     }
 
     /// Batch norm as the affine map the engine folds it into, optionally with ReLU.
-    pub fn batch_norm(&self, data: &[f32], batch: u32, shape: MapShape, scale: &[f32], shift: &[f32], relu: bool) -> Result<Vec<f32>> {
+    pub fn batch_norm(
+        &self,
+        data: &[f32],
+        batch: u32,
+        shape: MapShape,
+        scale: &[f32],
+        shift: &[f32],
+        relu: bool,
+    ) -> Result<Vec<f32>> {
         let params = BatchNormParams {
             channels: shape.channels as u32,
             plane: (shape.height * shape.width) as u32,
@@ -123,11 +148,32 @@ impl GpuOps {
         };
         let d = &self.ctx.device;
         let buf = storage_buffer(d, "data", data);
-        let buffers = [&self.batch_info(batch), &storage_buffer(d, "scale", scale), &storage_buffer(d, "shift", shift), &buf];
-        self.run(Kernel::BatchNorm, &params, &buffers, DispatchSize::Elementwise { per_window: shape.len() as u32 }, batch, &buf)
+        let buffers = [
+            &self.batch_info(batch),
+            &storage_buffer(d, "scale", scale),
+            &storage_buffer(d, "shift", shift),
+            &buf,
+        ];
+        self.run(
+            Kernel::BatchNorm,
+            &params,
+            &buffers,
+            DispatchSize::Elementwise {
+                per_window: shape.len() as u32,
+            },
+            batch,
+            &buf,
+        )
     }
 
-    pub fn max_pool(&self, input: &[f32], batch: u32, shape: MapShape, size: usize, stride: usize) -> Result<Vec<f32>> {
+    pub fn max_pool(
+        &self,
+        input: &[f32],
+        batch: u32,
+        shape: MapShape,
+        size: usize,
+        stride: usize,
+    ) -> Result<Vec<f32>> {
         let (oh, ow) = (shape.height.div_ceil(stride), shape.width.div_ceil(stride));
         let params = MaxPoolParams {
             channels: shape.channels as u32,
@@ -144,12 +190,33 @@ impl GpuOps {
         };
         let per_window = shape.channels * oh * ow;
         let out = self.output(batch as usize * per_window);
-        let buffers = [&self.batch_info(batch), &storage_buffer(&self.ctx.device, "input", input), &out];
-        self.run(Kernel::MaxPool, &params, &buffers, DispatchSize::Elementwise { per_window: per_window as u32 }, batch, &out)
+        let buffers = [
+            &self.batch_info(batch),
+            &storage_buffer(&self.ctx.device, "input", input),
+            &out,
+        ];
+        self.run(
+            Kernel::MaxPool,
+            &params,
+            &buffers,
+            DispatchSize::Elementwise {
+                per_window: per_window as u32,
+            },
+            batch,
+            &out,
+        )
     }
 
     /// `input` is `[batch][in_features]`, `weight` `[out][in]`.
-    pub fn dense(&self, input: &[f32], batch: u32, in_features: usize, weight: &[f32], bias: &[f32], relu: bool) -> Result<Vec<f32>> {
+    pub fn dense(
+        &self,
+        input: &[f32],
+        batch: u32,
+        in_features: usize,
+        weight: &[f32],
+        bias: &[f32],
+        relu: bool,
+    ) -> Result<Vec<f32>> {
         let out_features = bias.len();
         let params = DenseParams {
             in_features: in_features as u32,
@@ -159,8 +226,23 @@ impl GpuOps {
         };
         let d = &self.ctx.device;
         let out = self.output(batch as usize * out_features);
-        let buffers = [&self.batch_info(batch), &storage_buffer(d, "input", input), &storage_buffer(d, "weight", weight), &storage_buffer(d, "bias", bias), &out];
-        self.run(Kernel::Dense, &params, &buffers, DispatchSize::Dense { rows: out_features as u32 }, batch, &out)
+        let buffers = [
+            &self.batch_info(batch),
+            &storage_buffer(d, "input", input),
+            &storage_buffer(d, "weight", weight),
+            &storage_buffer(d, "bias", bias),
+            &out,
+        ];
+        self.run(
+            Kernel::Dense,
+            &params,
+            &buffers,
+            DispatchSize::Dense {
+                rows: out_features as u32,
+            },
+            batch,
+            &out,
+        )
     }
 
     pub fn relu(&self, data: &[f32]) -> Result<Vec<f32>> {
@@ -175,15 +257,37 @@ impl GpuOps {
             _pad: 0,
         };
         let buf = storage_buffer(&self.ctx.device, "data", data);
-        self.run(Kernel::Relu, &params, &[&self.batch_info(1), &buf], DispatchSize::Elementwise { per_window: data.len() as u32 }, 1, &buf)
+        self.run(
+            Kernel::Relu,
+            &params,
+            &[&self.batch_info(1), &buf],
+            DispatchSize::Elementwise {
+                per_window: data.len() as u32,
+            },
+            1,
+            &buf,
+        )
     }
 
     /// A stage head over `[batch][classes]` logits; returns the results buffer
     /// (RESULT_STRIDE floats per window, probabilities from `result_offset`),
     /// scattered through `scatter` when given.
-    pub fn head(&self, softmax: bool, logits: &[f32], batch: u32, classes: usize, result_offset: u32, scatter: Option<&[u32]>) -> Result<Vec<f32>> {
+    pub fn head(
+        &self,
+        softmax: bool,
+        logits: &[f32],
+        batch: u32,
+        classes: usize,
+        result_offset: u32,
+        scatter: Option<&[u32]>,
+    ) -> Result<Vec<f32>> {
         let d = &self.ctx.device;
-        let windows = scatter.map_or(batch as usize, |s| s.iter().max().map_or(0, |m| *m as usize + 1).max(batch as usize));
+        let windows = scatter.map_or(batch as usize, |s| {
+            s.iter()
+                .max()
+                .map_or(0, |m| *m as usize + 1)
+                .max(batch as usize)
+        });
         let results = self.output(windows * RESULT_STRIDE as usize);
         let params = ActivationParams {
             per_window: classes as u32,
@@ -196,9 +300,25 @@ impl GpuOps {
             _pad: 0,
         };
         let indices = storage_buffer(d, "indices", scatter.unwrap_or(&[0]));
-        let buffers = [&self.batch_info(batch), &indices, &storage_buffer(d, "logits", logits), &results];
-        let kernel = if softmax { Kernel::SoftmaxHead } else { Kernel::SigmoidHead };
-        self.run(kernel, &params, &buffers, DispatchSize::Elementwise { per_window: 1 }, batch, &results)
+        let buffers = [
+            &self.batch_info(batch),
+            &indices,
+            &storage_buffer(d, "logits", logits),
+            &results,
+        ];
+        let kernel = if softmax {
+            Kernel::SoftmaxHead
+        } else {
+            Kernel::SigmoidHead
+        };
+        self.run(
+            kernel,
+            &params,
+            &buffers,
+            DispatchSize::Elementwise { per_window: 1 },
+            batch,
+            &results,
+        )
     }
 
     /// Routes windows by P(upper) (`p_upper[b]`), with a dispatch plan.
@@ -212,23 +332,46 @@ impl GpuOps {
         let entries: Vec<PlanEntry> = plan.iter().map(DispatchSize::plan_entry).collect();
         let batch_info = storage_buffer(d, "batch info", &[n as u32, 0, 0, 0]);
         let indices = storage_buffer(d, "indices", &vec![u32::MAX; 2 * n.max(1)]);
-        let args = scratch_buffer(d, "args", (entries.len() * 24).max(16) as u64, wgpu::BufferUsages::INDIRECT);
+        let args = scratch_buffer(
+            d,
+            "args",
+            (entries.len() * 24).max(16) as u64,
+            wgpu::BufferUsages::INDIRECT,
+        );
         let params = RoutingParams {
             result_stride: RESULT_STRIDE,
             lower_offset: n as u32,
             plan_len: entries.len() as u32,
             threshold: crate::model::UPPER_THRESHOLD,
         };
-        let buffers = [&batch_info, &indices, &storage_buffer(d, "results", &results), &storage_buffer(d, "plan", &entries), &args];
-        self.run(Kernel::Route, &params, &buffers, DispatchSize::Single, n as u32, &args)?;
+        let buffers = [
+            &batch_info,
+            &indices,
+            &storage_buffer(d, "results", &results),
+            &storage_buffer(d, "plan", &entries),
+            &args,
+        ];
+        self.run(
+            Kernel::Route,
+            &params,
+            &buffers,
+            DispatchSize::Single,
+            n as u32,
+            &args,
+        )?;
         let info: Vec<u32> = bytemuck::cast_slice(&self.ctx.read_back(&batch_info, 16)?).to_vec();
-        let idx: Vec<u32> = bytemuck::cast_slice(&self.ctx.read_back(&indices, indices.size())?).to_vec();
+        let idx: Vec<u32> =
+            bytemuck::cast_slice(&self.ctx.read_back(&indices, indices.size())?).to_vec();
         let raw: Vec<u32> = bytemuck::cast_slice(&self.ctx.read_back(&args, args.size())?).to_vec();
         let (up, down) = (info[1] as usize, info[2] as usize);
         Ok(Routed {
             upper: idx[..up].to_vec(),
             lower: idx[n..n + down].to_vec(),
-            dispatch_args: raw.chunks_exact(3).take(2 * entries.len()).map(|c| [c[0], c[1], c[2]]).collect(),
+            dispatch_args: raw
+                .chunks_exact(3)
+                .take(2 * entries.len())
+                .map(|c| [c[0], c[1], c[2]])
+                .collect(),
         })
     }
 }

@@ -42,9 +42,19 @@ impl Pipelines {
     }
 
     /// A bind group with `buffers` at the kernel's bindings, in order.
-    pub fn bind(&self, device: &wgpu::Device, kernel: Kernel, buffers: &[&wgpu::Buffer]) -> wgpu::BindGroup {
+    pub fn bind(
+        &self,
+        device: &wgpu::Device,
+        kernel: Kernel,
+        buffers: &[&wgpu::Buffer],
+    ) -> wgpu::BindGroup {
         let bindings = kernel.bindings();
-        assert_eq!(bindings.len(), buffers.len(), "{kernel:?} takes {} buffers", bindings.len());
+        assert_eq!(
+            bindings.len(),
+            buffers.len(),
+            "{kernel:?} takes {} buffers",
+            bindings.len()
+        );
         let entries: Vec<wgpu::BindGroupEntry> = bindings
             .iter()
             .zip(buffers)
@@ -103,16 +113,26 @@ impl Step {
 }
 
 /// A read-only storage buffer holding `data`.
-pub fn storage_buffer<T: bytemuck::Pod>(device: &wgpu::Device, label: &str, data: &[T]) -> wgpu::Buffer {
+pub fn storage_buffer<T: bytemuck::Pod>(
+    device: &wgpu::Device,
+    label: &str,
+    data: &[T],
+) -> wgpu::Buffer {
     device.create_buffer_init(&wgpu::util::BufferInitDescriptor {
         label: Some(label),
         contents: bytemuck::cast_slice(data),
-        usage: wgpu::BufferUsages::STORAGE | wgpu::BufferUsages::COPY_DST | wgpu::BufferUsages::COPY_SRC,
+        usage: wgpu::BufferUsages::STORAGE
+            | wgpu::BufferUsages::COPY_DST
+            | wgpu::BufferUsages::COPY_SRC,
     })
 }
 
 /// A uniform buffer holding one parameter block.
-pub fn uniform_buffer<T: bytemuck::Pod>(device: &wgpu::Device, label: &str, params: &T) -> wgpu::Buffer {
+pub fn uniform_buffer<T: bytemuck::Pod>(
+    device: &wgpu::Device,
+    label: &str,
+    params: &T,
+) -> wgpu::Buffer {
     device.create_buffer_init(&wgpu::util::BufferInitDescriptor {
         label: Some(label),
         contents: bytemuck::bytes_of(params),
@@ -121,11 +141,19 @@ pub fn uniform_buffer<T: bytemuck::Pod>(device: &wgpu::Device, label: &str, para
 }
 
 /// A zeroed read-write storage buffer of `bytes` bytes.
-pub fn scratch_buffer(device: &wgpu::Device, label: &str, bytes: u64, extra: wgpu::BufferUsages) -> wgpu::Buffer {
+pub fn scratch_buffer(
+    device: &wgpu::Device,
+    label: &str,
+    bytes: u64,
+    extra: wgpu::BufferUsages,
+) -> wgpu::Buffer {
     device.create_buffer(&wgpu::BufferDescriptor {
         label: Some(label),
         size: bytes.max(16),
-        usage: wgpu::BufferUsages::STORAGE | wgpu::BufferUsages::COPY_DST | wgpu::BufferUsages::COPY_SRC | extra,
+        usage: wgpu::BufferUsages::STORAGE
+            | wgpu::BufferUsages::COPY_DST
+            | wgpu::BufferUsages::COPY_SRC
+            | extra,
         mapped_at_creation: false,
     })
 }

@@ -123,8 +123,11 @@ pub fn validate(file: ShaderFile) -> Result<naga::Module, String> {
     let source = file.source();
     let module = naga::front::wgsl::parse_str(&source)
         .map_err(|e| format!("{}: {}", file.file_name(), e.emit_to_string(&source)))?;
-    naga::valid::Validator::new(naga::valid::ValidationFlags::all(), naga::valid::Capabilities::default())
-        .validate(&module)
-        .map_err(|e| format!("{}: {}", file.file_name(), e.emit_to_string(&source)))?;
+    naga::valid::Validator::new(
+        naga::valid::ValidationFlags::all(),
+        naga::valid::Capabilities::default(),
+    )
+    .validate(&module)
+    .map_err(|e| format!("{}: {}", file.file_name(), e.emit_to_string(&source)))?;
     Ok(module)
 }
