@@ -52,7 +52,7 @@ pub trait Backend: Send + Sync {
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum BackendChoice {
     /// The GPU when a hardware adapter exists (or one is named), else the CPU
-    /// reference: a software adapter such as lavapipe runs the WGSL about ten
+    /// reference: a software adapter such as lavapipe runs the WGSL about five
     /// times slower than the CPU backend, so it is used only when asked for.
     Auto,
     Cpu,

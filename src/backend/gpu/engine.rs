@@ -163,10 +163,15 @@ impl Builder<'_> {
                         },
                         _pad: [0; 2],
                     };
-                    let (w, b) = (
-                        self.tensor(stage, name, "weight"),
-                        self.tensor(stage, name, "bias"),
+                    let full = format!("{}.{name}.weight", stage.name);
+                    let reordered = conv_weight_out_last(
+                        &self.weights.tensor(&full).data,
+                        *out_channels,
+                        *in_channels,
+                        *kernel,
                     );
+                    let w = storage_buffer(&self.ctx.device, &full, &reordered);
+                    let b = self.tensor(stage, name, "bias");
                     let out = loc.next();
                     let (src, dst) = (self.buf(loc).clone(), self.buf(out).clone());
                     let (bi, idx) = (self.batch_info.clone(), self.indices.clone());
@@ -176,7 +181,7 @@ impl Builder<'_> {
                         &params,
                         &[&bi, &idx, &src, &w, &b, &dst],
                         DispatchSize::Elementwise {
-                            per_window: o.len() as u32,
+                            per_window: conv_invocations_per_window(o.channels, o.height, o.width),
                         },
                     ));
                     self.owned.extend([w, b]);

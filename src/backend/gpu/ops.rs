@@ -114,7 +114,11 @@ impl GpuOps {
             &self.batch_info(batch),
             &storage_buffer(d, "indices", &[0u32]),
             &storage_buffer(d, "input", input),
-            &storage_buffer(d, "weight", weight),
+            &storage_buffer(
+                d,
+                "weight",
+                &conv_weight_out_last(weight, out_channels, shape.channels, kernel),
+            ),
             &storage_buffer(d, "bias", bias),
             &out,
         ];
@@ -123,7 +127,7 @@ impl GpuOps {
             &params,
             &buffers,
             DispatchSize::Elementwise {
-                per_window: per_window as u32,
+                per_window: conv_invocations_per_window(out_channels, oh, ow),
             },
             batch,
             &out,

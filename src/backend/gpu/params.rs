@@ -93,6 +93,39 @@ pub struct PlanEntry {
     pub fixed_x: u32,
 }
 
+/// Output channels per conv invocation (WGSL `CO_BLOCK` in conv2d.wgsl).
+pub const CONV_CO_BLOCK: u32 = 8;
+
+/// Conv invocations per window: one per output position and block of
+/// [`CONV_CO_BLOCK`] output channels.
+pub fn conv_invocations_per_window(
+    out_channels: usize,
+    out_height: usize,
+    out_width: usize,
+) -> u32 {
+    (out_channels.div_ceil(CONV_CO_BLOCK as usize) * out_height * out_width) as u32
+}
+
+/// Reorders PyTorch's conv weight `[out][in][k][k]` to the kernel's
+/// `[in][k][k][out']`, `out'` padded with zeros to a multiple of
+/// [`CONV_CO_BLOCK`].
+pub fn conv_weight_out_last(
+    weight: &[f32],
+    out_channels: usize,
+    in_channels: usize,
+    kernel: usize,
+) -> Vec<f32> {
+    let padded = out_channels.div_ceil(CONV_CO_BLOCK as usize) * CONV_CO_BLOCK as usize;
+    let taps = in_channels * kernel * kernel;
+    let mut out = vec![0.0f32; taps * padded];
+    for co in 0..out_channels {
+        for tap in 0..taps {
+            out[tap * padded + co] = weight[co * taps + tap];
+        }
+    }
+    out
+}
+
 /// Threads per workgroup of the elementwise kernels (WGSL `WORKGROUP`).
 pub const WORKGROUP: u32 = 64;
 /// Windows per dense workgroup (WGSL `TILE` in dense.wgsl).
