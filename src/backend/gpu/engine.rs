@@ -241,7 +241,7 @@ impl Builder<'_> {
                     let (bi, data) = (self.batch_info.clone(), self.buf(loc).clone());
                     steps.push(self.step(
                         Kernel::Relu,
-                        label("relu"),
+                        label(&format!("relu#{i}")),
                         &params,
                         &[&bi, &data],
                         DispatchSize::Elementwise {
@@ -276,7 +276,7 @@ impl Builder<'_> {
                     );
                     steps.push(self.step(
                         Kernel::MaxPool,
-                        label("pool"),
+                        label(&format!("pool#{i}")),
                         &params,
                         &[&bi, &src, &dst],
                         DispatchSize::Elementwise {
