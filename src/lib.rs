@@ -8,6 +8,7 @@
 //! results into [`Localization`]s) → [`input`] / [`output`] (files).
 
 pub mod backend;
+pub mod bench;
 pub mod error;
 pub mod input;
 pub mod localization;

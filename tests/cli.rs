@@ -405,3 +405,44 @@ fn info_lists_the_compute_adapters() {
         "{text}"
     );
 }
+
+#[test]
+fn bench_reports_latency_throughput_and_memory_as_json() {
+    let dir = tempfile::tempdir().unwrap();
+    let json = dir.path().join("bench.json");
+    let o = rlcnn(&[
+        "bench",
+        "--runs",
+        "3",
+        "--warmup",
+        "1",
+        "--batches",
+        "1,2",
+        "--budget-s",
+        "0.05",
+        "--max-batch",
+        "4",
+        "--json",
+        s(&json),
+    ]);
+    let out = String::from_utf8(o.stdout.clone()).unwrap();
+    assert!(o.status.success(), "{out}{}", stderr(&o));
+    assert!(
+        out.contains("adapter: ") && out.contains("p99") && out.contains("windows/s"),
+        "{out}"
+    );
+    let v: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
+    assert_eq!(v["latency_batch1"]["runs"], 3);
+    let p50 = v["latency_batch1"]["p50_ms"].as_f64().unwrap();
+    let max = v["latency_batch1"]["max_ms"].as_f64().unwrap();
+    assert!(p50 > 0.0 && p50 <= max);
+    assert_eq!(v["throughput"].as_array().unwrap().len(), 2);
+    assert!(
+        v["memory"]["model_bytes"].as_u64().unwrap() > 150_000_000,
+        "the f32 model is ~158 MB on the device"
+    );
+    assert_eq!(v["memory"]["max_batch"], 4);
+    let o = rlcnn(&["bench", "--budget-s", "0"]);
+    assert_eq!(o.status.code(), Some(1), "{}", stderr(&o));
+}

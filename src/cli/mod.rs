@@ -1,5 +1,6 @@
 //! Subcommands of `rlcnn`.
 
+mod bench;
 mod info;
 mod init_weights;
 mod score;
@@ -37,6 +38,8 @@ enum Command {
     InitWeights(init_weights::Args),
     /// Run the GPU and the CPU reference on the same windows and compare them.
     Verify(verify::Args),
+    /// Batch-1 latency, throughput per batch size and device memory.
+    Bench(bench::Args),
 }
 
 /// Which backend runs the model.
@@ -120,5 +123,6 @@ pub fn run(cli: Cli) -> rlcnn::Result<ExitCode> {
         Command::Score(a) => score::run(a),
         Command::InitWeights(a) => init_weights::run(a),
         Command::Verify(a) => verify::run(a),
+        Command::Bench(a) => bench::run(a),
     }
 }

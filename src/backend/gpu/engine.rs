@@ -363,6 +363,17 @@ impl Builder<'_> {
     }
 }
 
+/// Device memory the engine allocated.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct MemoryUse {
+    /// Weights and kernel parameters, uploaded once.
+    pub model_bytes: u64,
+    /// Input, activation, routing and result buffers for `max_batch` windows.
+    pub batch_bytes: u64,
+    /// What each window of `max_batch` costs in those buffers.
+    pub bytes_per_window: u64,
+}
+
 /// Buffers the engine holds, preallocated for `max_batch` windows.
 struct Buffers {
     input: wgpu::Buffer,
@@ -385,6 +396,7 @@ pub struct GpuBackend {
     route: Option<Step>,
     /// Upper then lower leaf; their workgroup counts come from `dispatch_args`.
     leaves: Vec<Vec<Step>>,
+    memory: MemoryUse,
     /// One batch at a time: the buffers are shared.
     busy: Mutex<()>,
 }
@@ -438,7 +450,7 @@ impl GpuBackend {
             )));
         }
         let pipelines = ctx.checked("compiling the shaders", || Ok(Pipelines::new(&ctx.device)))?;
-        let (buffers, root, route, leaves) = ctx.checked("uploading the model", || {
+        let (buffers, root, route, leaves, memory) = ctx.checked("uploading the model", || {
             Self::build(&ctx, &pipelines, weights, max_batch, per_window)
         })?;
         Ok(GpuBackend {
@@ -450,6 +462,7 @@ impl GpuBackend {
             root,
             route,
             leaves,
+            memory,
             busy: Mutex::new(()),
         })
     }
@@ -461,7 +474,7 @@ impl GpuBackend {
         weights: &ModelWeights,
         max_batch: u32,
         per_window: u64,
-    ) -> Result<(Buffers, Vec<Step>, Option<Step>, Vec<Vec<Step>>)> {
+    ) -> Result<(Buffers, Vec<Step>, Option<Step>, Vec<Vec<Step>>, MemoryUse)> {
         let device = &ctx.device;
         let b = max_batch as u64;
         let usage = wgpu::BufferUsages::empty();
@@ -516,6 +529,7 @@ impl GpuBackend {
                 },
             )?);
         }
+        let model_bytes: u64 = builder.owned.iter().map(|b| b.size()).sum();
         let mut owned = std::mem::take(&mut builder.owned);
         let (route, dispatch_args) = if leaves.is_empty() {
             (
@@ -562,6 +576,26 @@ impl GpuBackend {
                 dispatch_args,
             )
         };
+        let batch_buffers = [
+            &input,
+            &ping,
+            &pong,
+            &batch_info,
+            &indices,
+            &results,
+            &staging,
+            &dispatch_args,
+        ];
+        let batch_bytes: u64 = batch_buffers.iter().map(|b| b.size()).sum();
+        let memory = MemoryUse {
+            model_bytes,
+            batch_bytes,
+            bytes_per_window: (WINDOW_VALUES as u64
+                + 2 * per_window
+                + 2
+                + 2 * RESULT_STRIDE as u64)
+                * 4,
+        };
         owned.extend([ping, pong, indices]);
         Ok((
             Buffers {
@@ -575,7 +609,13 @@ impl GpuBackend {
             root,
             route,
             leaves,
+            memory,
         ))
+    }
+
+    /// Device memory held by the model and by the batch buffers.
+    pub fn memory(&self) -> MemoryUse {
+        self.memory
     }
 
     /// The batch size buffers were allocated for.

@@ -9,4 +9,4 @@ mod pipelines;
 pub mod shaders;
 
 pub use context::{list_adapters, AdapterRequest, AdapterSummary, GpuContext};
-pub use engine::{fold_batch_norm, GpuBackend, DEFAULT_MAX_BATCH};
+pub use engine::{fold_batch_norm, GpuBackend, MemoryUse, DEFAULT_MAX_BATCH};
