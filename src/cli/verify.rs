@@ -7,7 +7,7 @@ use rlcnn::input::NpyWindows;
 use rlcnn::verify::{compare, Tolerance, COLUMNS};
 use rlcnn::{Localizer, ModelWeights};
 
-use super::{BackendOptions, EXIT_MISMATCH};
+use super::EXIT_MISMATCH;
 
 #[derive(clap::Args, Debug)]
 pub struct Args {
@@ -30,18 +30,16 @@ pub struct Args {
 
 pub fn run(args: Args) -> rlcnn::Result<ExitCode> {
     let weights = Arc::new(ModelWeights::load(&args.weights)?);
-    let options = BackendOptions {
-        backend: super::BackendArg::Gpu,
-        adapter: args.adapter.clone(),
-        max_batch: args.max_batch,
+    let request = rlcnn::backend::gpu::AdapterRequest {
+        name: args.adapter.clone(),
     };
     let gpu = Localizer::new(
         weights.clone(),
         rlcnn::backend::build(
             BackendChoice::Gpu,
             weights.clone(),
-            &options.request(),
-            options.max_batch,
+            &request,
+            args.max_batch,
         )?,
     );
     let cpu = Localizer::new(weights.clone(), Box::new(CpuBackend::new(weights.clone())));
