@@ -189,6 +189,7 @@ fn routing_compacts_in_order_and_writes_dispatch_args() {
         },
         DispatchSize::Dense { rows: 1024 },
         DispatchSize::Elementwise { per_window: 1 },
+        DispatchSize::Single,
     ];
     let cases: Vec<Vec<f32>> = vec![
         vec![0.9, 0.1, 0.5, 0.4999, 0.7],

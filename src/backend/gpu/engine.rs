@@ -228,16 +228,7 @@ impl Builder<'_> {
                     if std::mem::take(&mut skip_relu) {
                         continue;
                     }
-                    let params = ActivationParams {
-                        per_window: shape.len() as u32,
-                        batch_slot,
-                        scatter_offset: NONE,
-                        result_offset: 0,
-                        leaf_slot: NONE,
-                        leaf_id: 0,
-                        result_stride: RESULT_STRIDE,
-                        _pad: 0,
-                    };
+                    let params = ActivationParams::relu(shape.len() as u32, batch_slot);
                     let (bi, data) = (self.batch_info.clone(), self.buf(loc).clone());
                     steps.push(self.step(
                         Kernel::Relu,

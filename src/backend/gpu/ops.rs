@@ -250,16 +250,7 @@ impl GpuOps {
     }
 
     pub fn relu(&self, data: &[f32]) -> Result<Vec<f32>> {
-        let params = ActivationParams {
-            per_window: data.len() as u32,
-            batch_slot: 0,
-            scatter_offset: NONE,
-            result_offset: 0,
-            leaf_slot: NONE,
-            leaf_id: 0,
-            result_stride: RESULT_STRIDE,
-            _pad: 0,
-        };
+        let params = ActivationParams::relu(data.len() as u32, 0);
         let buf = storage_buffer(&self.ctx.device, "data", data);
         self.run(
             Kernel::Relu,

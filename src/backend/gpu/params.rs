@@ -74,6 +74,22 @@ pub struct ActivationParams {
     pub _pad: u32,
 }
 
+impl ActivationParams {
+    /// In-place ReLU over `per_window` values per window: no scatter, no results.
+    pub fn relu(per_window: u32, batch_slot: u32) -> Self {
+        ActivationParams {
+            per_window,
+            batch_slot,
+            scatter_offset: NONE,
+            result_offset: 0,
+            leaf_slot: NONE,
+            leaf_id: 0,
+            result_stride: RESULT_STRIDE,
+            _pad: 0,
+        }
+    }
+}
+
 #[repr(C)]
 #[derive(Clone, Copy, Debug, Pod, Zeroable)]
 pub struct RoutingParams {
@@ -175,9 +191,9 @@ impl DispatchSize {
                 fixed_x: rows,
             },
             DispatchSize::Single => PlanEntry {
-                mode: 1,
-                per_window: 1,
-                divisor: u32::MAX,
+                mode: 2,
+                per_window: 0,
+                divisor: 1,
                 fixed_x: 1,
             },
         }
