@@ -157,3 +157,39 @@ fn max_batch_respects_the_adapter_binding_limit() {
         "{labels:?}"
     );
 }
+
+#[test]
+fn profiling_times_every_kernel_and_the_ceilings_are_positive() {
+    let windows = common::random_windows(4, 13);
+    let mut w = common::random_weights(Architecture::RlCnn, 27);
+    balance_root(&mut w, &windows);
+    let gpu = GpuBackend::new(common::gpu(), &w, 8).unwrap();
+    let times = gpu
+        .profile(&windows)
+        .unwrap()
+        .expect("lavapipe has timestamp queries");
+    let labels: Vec<String> = times.iter().map(|t| t.label.clone()).collect();
+    assert_eq!(labels, gpu.step_labels());
+    let windows_of = |label: &str| times.iter().find(|t| t.label == label).unwrap().windows;
+    assert_eq!(windows_of("root.conv1"), 4);
+    assert_eq!(windows_of("upper.fc1") + windows_of("lower.fc1"), 4);
+    assert!(times.iter().all(|t| t.ms >= 0.0 && t.ms.is_finite()));
+    assert!(
+        gpu.profile(&common::random_windows(9, 1)).is_err(),
+        "more than max_batch is refused"
+    );
+    let cost = gpu.inference_cost();
+    // Conv weights are padded to blocks of 8 output channels (64 already is one).
+    let stage_weights = |fc: u64| (576 + 36_864 + 13_107_200 + fc) * 4;
+    assert_eq!(
+        cost.weight_bytes,
+        stage_weights(131_072 + 128) + stage_weights(4_096)
+    );
+    // 147 MFLOP per inference, as the issue states (root + one leaf, convs and dense).
+    assert!(
+        (cost.flops_per_window as f64 / 1e6 - 146.7).abs() < 0.5,
+        "{cost:?}"
+    );
+    let c = gpu.ceilings().unwrap();
+    assert!(c.copy_gb_s > 0.0 && c.fma_gflop_s > 0.0, "{c:?}");
+}

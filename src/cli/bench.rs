@@ -37,6 +37,9 @@ pub struct Args {
     /// Buffers allocated for this many windows (larger batches go in chunks).
     #[arg(long, default_value_t = 4096)]
     max_batch: u32,
+    /// Batch sizes for the per-kernel device-time breakdown (GPU only).
+    #[arg(long, value_delimiter = ',', default_value = "1,256")]
+    profile_batches: Vec<usize>,
     /// Write every figure as JSON.
     #[arg(long)]
     json: Option<PathBuf>,
@@ -63,8 +66,9 @@ pub fn run(args: Args) -> rlcnn::Result<ExitCode> {
         "architecture": weights.model.architecture.as_str(),
         "host_threads": std::thread::available_parallelism().map_or(1, |n| n.get()),
     });
-    let backend: Box<dyn Backend> = match args.backend {
-        BackendArg::Cpu => Box::new(CpuBackend::new(weights.clone())),
+    let mut gpu_backend: Option<Arc<GpuBackend>> = None;
+    let backend: Arc<dyn Backend> = match args.backend {
+        BackendArg::Cpu => Arc::new(CpuBackend::new(weights.clone())),
         BackendArg::Gpu | BackendArg::Auto => {
             let ctx = GpuContext::new(&rlcnn::backend::gpu::AdapterRequest {
                 name: args.adapter.clone(),
@@ -91,7 +95,9 @@ pub fn run(args: Args) -> rlcnn::Result<ExitCode> {
                 "model_bytes": m.model_bytes, "batch_bytes": m.batch_bytes,
                 "bytes_per_window": m.bytes_per_window, "max_batch": gpu.max_batch(),
             });
-            Box::new(gpu)
+            let gpu = Arc::new(gpu);
+            gpu_backend = Some(gpu.clone());
+            gpu
         }
     };
     println!("backend: {}", backend.describe());
@@ -116,6 +122,9 @@ pub fn run(args: Args) -> rlcnn::Result<ExitCode> {
             _ => {}
         }
     }
+    if let Some(gpu) = &gpu_backend {
+        gpu_details(gpu, &args, &tput, &lat, &mut report)?;
+    }
     report["backend"] = serde_json::json!(backend.describe());
     report["latency_batch1"] = serde_json::to_value(&lat).expect("serializable");
     report["throughput"] = serde_json::to_value(&tput).expect("serializable");
@@ -127,4 +136,81 @@ pub fn run(args: Args) -> rlcnn::Result<ExitCode> {
         })?;
     }
     Ok(ExitCode::SUCCESS)
+}
+
+/// Per-kernel device times, the adapter's ceilings and the "floor" lines.
+fn gpu_details(
+    gpu: &GpuBackend,
+    args: &Args,
+    tput: &[rlcnn::bench::Throughput],
+    lat: &rlcnn::bench::Latency,
+    report: &mut serde_json::Value,
+) -> rlcnn::Result<()> {
+    let ceilings = gpu.ceilings()?;
+    println!(
+        "ceilings ({} clock): vec4 copy {:.2} GB/s, FMA loop {:.2} GFLOP/s",
+        ceilings.clock, ceilings.copy_gb_s, ceilings.fma_gflop_s
+    );
+    report["ceilings"] = serde_json::to_value(ceilings).expect("serializable");
+    let mut profiles = serde_json::Map::new();
+    for &batch in &args.profile_batches {
+        let batch = batch.min(gpu.max_batch() as usize).max(1);
+        let windows = rlcnn::bench::random_windows(batch, 3);
+        gpu.profile(&windows[..1])?; // warm-up
+        match gpu.profile(&windows)? {
+            None => {
+                println!("per-kernel device times: the adapter has no timestamp queries");
+                break;
+            }
+            Some(times) => {
+                println!("device time per kernel, batch {batch} (share of copy bandwidth and of FMA rate):");
+                let total: f64 = times.iter().map(|t| t.ms).sum();
+                for t in &times {
+                    println!(
+                        "  {:<22} {:>5} win {:>10.3} ms {:>9.2} GFLOP/s {:>6.1}% fma {:>8.2} GB/s weights {:>6.1}% copy",
+                        t.label,
+                        t.windows,
+                        t.ms,
+                        t.gflop_s,
+                        100.0 * t.gflop_s / ceilings.fma_gflop_s,
+                        t.weight_gb_s,
+                        100.0 * t.weight_gb_s / ceilings.copy_gb_s
+                    );
+                }
+                println!("  {:<22} {:>5} win {:>10.3} ms", "total", batch, total);
+                profiles.insert(
+                    batch.to_string(),
+                    serde_json::to_value(&times).expect("serializable"),
+                );
+            }
+        }
+    }
+    report["kernel_profiles"] = serde_json::Value::Object(profiles);
+    let cost = gpu.inference_cost();
+    let best = tput
+        .iter()
+        .filter_map(|t| t.windows_per_s)
+        .fold(0.0, f64::max);
+    let batch1_s = lat.p50_ms / 1e3;
+    let bw = cost.weight_bytes as f64 / batch1_s / 1e9;
+    let rate = cost.flops_per_window as f64 * best / 1e9;
+    println!(
+        "floor: one inference (root + one leaf) = {:.1} MFLOP and {:.1} MB of weights",
+        cost.flops_per_window as f64 / 1e6,
+        cost.weight_bytes as f64 / 1e6
+    );
+    println!(
+        "floor: batch 1 (p50) reads weights at {bw:.2} GB/s = {:.1}% of copy bandwidth; best throughput computes {rate:.2} GFLOP/s = {:.1}% of the FMA rate",
+        100.0 * bw / ceilings.copy_gb_s,
+        100.0 * rate / ceilings.fma_gflop_s
+    );
+    report["floor"] = serde_json::json!({
+        "flops_per_inference": cost.flops_per_window,
+        "weight_bytes_per_inference": cost.weight_bytes,
+        "batch1_weight_gb_s": bw,
+        "batch1_fraction_of_copy": bw / ceilings.copy_gb_s,
+        "best_throughput_gflop_s": rate,
+        "best_fraction_of_fma": rate / ceilings.fma_gflop_s,
+    });
+    Ok(())
 }

@@ -148,6 +148,8 @@ pub struct GpuContext {
     pub queue: wgpu::Queue,
     pub adapter: AdapterSummary,
     pub limits: wgpu::Limits,
+    /// Whether timestamp queries were enabled (for per-kernel device times).
+    pub timestamps: bool,
     /// Errors no scope caught, and device loss, as reported by wgpu's callbacks.
     async_errors: Arc<Mutex<Vec<String>>>,
 }
@@ -161,9 +163,11 @@ impl GpuContext {
         let adapter = choose_adapter(&instance, request)?;
         let summary = AdapterSummary::of(&adapter.get_info());
         let limits = adapter.limits();
+        // Timestamps only serve `bench`; take them where the adapter has them.
+        let features = adapter.features() & wgpu::Features::TIMESTAMP_QUERY;
         let (device, queue) = pollster::block_on(adapter.request_device(&wgpu::DeviceDescriptor {
             label: Some("rlcnn"),
-            required_features: wgpu::Features::empty(),
+            required_features: features,
             required_limits: limits.clone(),
             memory_hints: wgpu::MemoryHints::Performance,
             ..Default::default()
@@ -187,6 +191,7 @@ impl GpuContext {
             queue,
             adapter: summary,
             limits,
+            timestamps: features.contains(wgpu::Features::TIMESTAMP_QUERY),
             async_errors,
         }))
     }

@@ -11,8 +11,9 @@ use crate::window::{Window, WINDOW_VALUES};
 
 use super::context::GpuContext;
 use super::params::*;
-use super::pipelines::{scratch_buffer, storage_buffer, uniform_buffer, Pipelines, Step};
+use super::pipelines::{scratch_buffer, storage_buffer, uniform_buffer, Cost, Pipelines, Step};
 use super::shaders::Kernel;
+use super::timing::PassTimer;
 
 /// Batch size the engine is built for unless told otherwise; larger inputs
 /// are scored in chunks of this many windows.
@@ -115,6 +116,7 @@ impl Builder<'_> {
             bind_group,
             size,
             label,
+            cost: Default::default(),
         }
     }
 
@@ -184,6 +186,10 @@ impl Builder<'_> {
                             per_window: conv_invocations_per_window(o.channels, o.height, o.width),
                         },
                     ));
+                    steps.last_mut().expect("just pushed").cost = Cost {
+                        flops_per_window: 2 * (*in_channels * kernel * kernel * o.len()) as u64,
+                        weight_bytes: w.size(),
+                    };
                     self.owned.extend([w, b]);
                     loc = out;
                 }
@@ -314,6 +320,10 @@ impl Builder<'_> {
                             rows: *out_features as u32,
                         },
                     ));
+                    steps.last_mut().expect("just pushed").cost = Cost {
+                        flops_per_window: 2 * (*in_features * *out_features) as u64,
+                        weight_bytes: w.size(),
+                    };
                     self.owned.extend([w, b]);
                     loc = out;
                     let head_kernel = match activation {
@@ -352,6 +362,18 @@ impl Builder<'_> {
         }
         Ok(steps)
     }
+}
+
+/// One kernel's device time in a profiled batch.
+#[derive(Clone, Debug, serde::Serialize)]
+pub struct KernelTime {
+    pub label: String,
+    /// Windows it ran on (a leaf's share of the batch).
+    pub windows: u32,
+    pub ms: f64,
+    pub gflop_s: f64,
+    /// Weight bytes read / time, counting each weight once.
+    pub weight_gb_s: f64,
 }
 
 /// Device memory the engine allocated.
@@ -563,6 +585,7 @@ impl GpuBackend {
                     bind_group,
                     size: DispatchSize::Single,
                     label: "routing".into(),
+                    cost: Default::default(),
                 }),
                 dispatch_args,
             )
@@ -628,53 +651,167 @@ impl GpuBackend {
             .collect()
     }
 
-    fn infer_chunk(&self, windows: &[Window]) -> Result<Vec<StageOutputs>> {
+    fn upload(&self, windows: &[Window]) {
         let n = windows.len() as u32;
-        let queue = &self.ctx.queue;
         let values: Vec<f32> = windows
             .iter()
             .flat_map(|w| w.values().iter().copied())
             .collect();
+        let queue = &self.ctx.queue;
         queue.write_buffer(&self.buffers.input, 0, bytemuck::cast_slice(&values));
         queue.write_buffer(
             &self.buffers.batch_info,
             0,
             bytemuck::cast_slice(&[n, 0, 0, 0]),
         );
-        let mut encoder = self.ctx.device.create_command_encoder(&Default::default());
-        {
-            let mut pass = encoder.begin_compute_pass(&wgpu::ComputePassDescriptor {
-                label: Some("root"),
-                timestamp_writes: None,
-            });
-            for step in &self.root {
-                step.dispatch(&self.pipelines, &mut pass, n);
-            }
-            if let Some(route) = &self.route {
-                route.dispatch(&self.pipelines, &mut pass, n);
-            }
+    }
+
+    /// Every launch of one batch in order, with where its workgroup count
+    /// comes from: `None` for the host (root, routing), `Some(offset)` for the
+    /// indirect arguments the routing kernel wrote (leaves).
+    fn launches(&self) -> Vec<(&Step, Option<u64>)> {
+        let mut out: Vec<(&Step, Option<u64>)> = self
+            .root
+            .iter()
+            .chain(self.route.iter())
+            .map(|s| (s, None))
+            .collect();
+        for (slot, step) in self.leaves.iter().flatten().enumerate() {
+            out.push((step, Some(slot as u64 * 12)));
         }
-        if !self.leaves.is_empty() {
-            let mut pass = encoder.begin_compute_pass(&wgpu::ComputePassDescriptor {
-                label: Some("leaves"),
-                timestamp_writes: None,
-            });
-            let mut slot = 0u64;
-            for leaf in &self.leaves {
-                for step in leaf {
-                    step.dispatch_indirect(
-                        &self.pipelines,
-                        &mut pass,
-                        &self.buffers.dispatch_args,
-                        slot * 12,
-                    );
-                    slot += 1;
+        out
+    }
+
+    /// Records one batch of `n` windows: two passes (host-sized, then
+    /// indirect), or with a timer one timed pass per launch.
+    fn encode(&self, encoder: &mut wgpu::CommandEncoder, n: u32, timer: Option<&PassTimer>) {
+        let record =
+            |pass: &mut wgpu::ComputePass<'_>, step: &Step, indirect: Option<u64>| match indirect {
+                None => step.dispatch(&self.pipelines, pass, n),
+                Some(offset) => step.dispatch_indirect(
+                    &self.pipelines,
+                    pass,
+                    &self.buffers.dispatch_args,
+                    offset,
+                ),
+            };
+        let launches = self.launches();
+        match timer {
+            Some(t) => {
+                for (i, (step, indirect)) in launches.into_iter().enumerate() {
+                    let mut pass = encoder.begin_compute_pass(&wgpu::ComputePassDescriptor {
+                        label: Some(&step.label),
+                        timestamp_writes: Some(t.writes(i as u32)),
+                    });
+                    record(&mut pass, step, indirect);
+                }
+            }
+            None => {
+                for (label, indirect_pass) in [("root", false), ("leaves", true)] {
+                    let mut pass = encoder.begin_compute_pass(&wgpu::ComputePassDescriptor {
+                        label: Some(label),
+                        timestamp_writes: None,
+                    });
+                    for (step, indirect) in launches
+                        .iter()
+                        .filter(|(_, i)| i.is_some() == indirect_pass)
+                    {
+                        record(&mut pass, step, *indirect);
+                    }
                 }
             }
         }
+    }
+
+    /// Device time of every kernel for one batch (at most `max_batch`
+    /// windows), from timestamp queries; `None` when the adapter has none.
+    pub fn profile(&self, windows: &[Window]) -> Result<Option<Vec<KernelTime>>> {
+        if windows.is_empty() || windows.len() > self.max_batch as usize {
+            return Err(Error::InvalidArgument(format!(
+                "profiling takes 1 to {} windows, got {}",
+                self.max_batch,
+                windows.len()
+            )));
+        }
+        let launches = self.launches();
+        let Some(timer) = PassTimer::new(&self.ctx, launches.len() as u32) else {
+            return Ok(None);
+        };
+        let _guard = self.busy.lock().unwrap_or_else(|p| p.into_inner());
+        self.ctx.checked("profiling a batch", || {
+            let n = windows.len() as u32;
+            self.upload(windows);
+            let mut encoder = self.ctx.device.create_command_encoder(&Default::default());
+            self.encode(&mut encoder, n, Some(&timer));
+            timer.resolve(&mut encoder);
+            self.ctx.queue.submit([encoder.finish()]);
+            self.ctx.wait("profiling a batch")?;
+            let ms = timer.read_ms(&self.ctx)?;
+            let info: Vec<u32> =
+                bytemuck::cast_slice(&self.ctx.read_back(&self.buffers.batch_info, 16)?).to_vec();
+            let root_len = self.root.len() + self.route.is_some() as usize;
+            let leaf_len = self.leaves.first().map_or(0, Vec::len);
+            Ok(Some(
+                launches
+                    .iter()
+                    .zip(ms)
+                    .enumerate()
+                    .map(|(i, ((step, _), ms))| {
+                        let windows = if i < root_len {
+                            n
+                        } else {
+                            info[1 + (i - root_len) / leaf_len.max(1)]
+                        };
+                        let s = ms / 1e3;
+                        KernelTime {
+                            label: step.label.clone(),
+                            windows,
+                            ms,
+                            gflop_s: (step.cost.flops_per_window * windows as u64) as f64 / s / 1e9,
+                            weight_gb_s: if windows > 0 {
+                                step.cost.weight_bytes as f64 / s / 1e9
+                            } else {
+                                0.0
+                            },
+                        }
+                    })
+                    .collect(),
+            ))
+        })
+    }
+
+    /// FLOPs and weight bytes of one inference: the root plus one leaf.
+    pub fn inference_cost(&self) -> Cost {
+        let sum = |steps: &[Step]| {
+            steps.iter().fold(Cost::default(), |a, s| Cost {
+                flops_per_window: a.flops_per_window + s.cost.flops_per_window,
+                weight_bytes: a.weight_bytes + s.cost.weight_bytes,
+            })
+        };
+        let (root, leaf) = (
+            sum(&self.root),
+            self.leaves.first().map(|l| sum(l)).unwrap_or_default(),
+        );
+        Cost {
+            flops_per_window: root.flops_per_window + leaf.flops_per_window,
+            weight_bytes: root.weight_bytes + leaf.weight_bytes,
+        }
+    }
+
+    /// The adapter's streaming-copy bandwidth and FMA rate, measured now.
+    pub fn ceilings(&self) -> Result<super::ceiling::Ceilings> {
+        let _guard = self.busy.lock().unwrap_or_else(|p| p.into_inner());
+        super::ceiling::measure(&self.ctx, &self.pipelines)
+    }
+
+    fn infer_chunk(&self, windows: &[Window]) -> Result<Vec<StageOutputs>> {
+        let n = windows.len() as u32;
+        self.upload(windows);
+        let mut encoder = self.ctx.device.create_command_encoder(&Default::default());
+        self.encode(&mut encoder, n, None);
         let bytes = n as u64 * RESULT_STRIDE as u64 * 4;
         encoder.copy_buffer_to_buffer(&self.buffers.results, 0, &self.buffers.staging, 0, bytes);
-        queue.submit([encoder.finish()]);
+        self.ctx.queue.submit([encoder.finish()]);
         let raw = self.ctx.map_and_read(&self.buffers.staging, bytes)?;
         let results: &[f32] = bytemuck::cast_slice(&raw);
         Ok(results

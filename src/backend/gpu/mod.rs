@@ -1,12 +1,15 @@
 //! The wgpu backend: hand-written WGSL kernels (`shaders/`) for every layer,
 //! root → leaf routing on the GPU, one submission per batch.
 
+pub mod ceiling;
 mod context;
 mod engine;
 pub mod ops;
 pub mod params;
 mod pipelines;
+pub use pipelines::Cost;
 pub mod shaders;
+mod timing;
 
 pub use context::{list_adapters, AdapterRequest, AdapterSummary, GpuContext};
-pub use engine::{fold_batch_norm, GpuBackend, MemoryUse, DEFAULT_MAX_BATCH};
+pub use engine::{fold_batch_norm, GpuBackend, KernelTime, MemoryUse, DEFAULT_MAX_BATCH};

@@ -52,6 +52,7 @@ impl GpuOps {
                 bind_group: self.pipelines.bind(device, kernel, &all),
                 size,
                 label: kernel.entry_point().into(),
+                cost: Default::default(),
             };
             let mut encoder = device.create_command_encoder(&Default::default());
             {

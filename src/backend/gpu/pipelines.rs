@@ -75,6 +75,15 @@ impl Pipelines {
     }
 }
 
+/// What one window costs a kernel, for stating its speed.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct Cost {
+    /// Floating-point operations per window (an FMA counts 2).
+    pub flops_per_window: u64,
+    /// Weight bytes the kernel reads, once per dispatch at best.
+    pub weight_bytes: u64,
+}
+
 /// One recorded kernel launch.
 pub struct Step {
     pub kernel: Kernel,
@@ -82,6 +91,7 @@ pub struct Step {
     pub size: DispatchSize,
     /// What it computes, e.g. `root.conv1`, for timings and errors.
     pub label: String,
+    pub cost: Cost,
 }
 
 impl Step {

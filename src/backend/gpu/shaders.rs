@@ -13,16 +13,18 @@ pub enum ShaderFile {
     Dense,
     Activation,
     Routing,
+    Ceiling,
 }
 
 impl ShaderFile {
-    pub const ALL: [ShaderFile; 6] = [
+    pub const ALL: [ShaderFile; 7] = [
         ShaderFile::Conv2d,
         ShaderFile::BatchNorm,
         ShaderFile::MaxPool,
         ShaderFile::Dense,
         ShaderFile::Activation,
         ShaderFile::Routing,
+        ShaderFile::Ceiling,
     ];
 
     pub fn file_name(&self) -> &'static str {
@@ -33,6 +35,7 @@ impl ShaderFile {
             ShaderFile::Dense => "dense.wgsl",
             ShaderFile::Activation => "activation.wgsl",
             ShaderFile::Routing => "routing.wgsl",
+            ShaderFile::Ceiling => "ceiling.wgsl",
         }
     }
 
@@ -44,6 +47,7 @@ impl ShaderFile {
             ShaderFile::Dense => include_str!("../../../shaders/dense.wgsl"),
             ShaderFile::Activation => include_str!("../../../shaders/activation.wgsl"),
             ShaderFile::Routing => include_str!("../../../shaders/routing.wgsl"),
+            ShaderFile::Ceiling => include_str!("../../../shaders/ceiling.wgsl"),
         }
     }
 
@@ -64,10 +68,12 @@ pub enum Kernel {
     SigmoidHead,
     SoftmaxHead,
     Route,
+    CopyVec4,
+    FmaLoop,
 }
 
 impl Kernel {
-    pub const ALL: [Kernel; 8] = [
+    pub const ALL: [Kernel; 10] = [
         Kernel::Conv2d,
         Kernel::BatchNorm,
         Kernel::MaxPool,
@@ -76,6 +82,8 @@ impl Kernel {
         Kernel::SigmoidHead,
         Kernel::SoftmaxHead,
         Kernel::Route,
+        Kernel::CopyVec4,
+        Kernel::FmaLoop,
     ];
 
     pub fn file(&self) -> ShaderFile {
@@ -86,6 +94,7 @@ impl Kernel {
             Kernel::Dense => ShaderFile::Dense,
             Kernel::Relu | Kernel::SigmoidHead | Kernel::SoftmaxHead => ShaderFile::Activation,
             Kernel::Route => ShaderFile::Routing,
+            Kernel::CopyVec4 | Kernel::FmaLoop => ShaderFile::Ceiling,
         }
     }
 
@@ -99,6 +108,8 @@ impl Kernel {
             Kernel::SigmoidHead => "sigmoid_head",
             Kernel::SoftmaxHead => "softmax_head",
             Kernel::Route => "route",
+            Kernel::CopyVec4 => "copy_vec4",
+            Kernel::FmaLoop => "fma_loop",
         }
     }
 
@@ -113,6 +124,8 @@ impl Kernel {
             Kernel::Relu => &[0, 1, 3],
             Kernel::SigmoidHead | Kernel::SoftmaxHead => &[0, 1, 2, 3, 4],
             Kernel::Route => &[0, 1, 2, 3, 4, 5],
+            Kernel::CopyVec4 => &[0, 1, 2],
+            Kernel::FmaLoop => &[0, 2],
         }
     }
 }
