@@ -115,6 +115,8 @@ fn dense_matches_cpu_for_batches_across_tiles() {
         (1024, 4, 9, false),
         (128, 7, 17, true),
         (12_800, 2, 2, true),
+        (64, 1, 8, false),
+        (32, 9, 16, true),
     ]
     .into_iter()
     .enumerate()
@@ -237,6 +239,6 @@ fn workgroup_counts_stay_within_the_per_dimension_limit() {
     assert!(x as u64 * y as u64 * 64 >= 4096 * 153_600);
     assert_eq!(
         DispatchSize::Dense { rows: 1024 }.workgroups(4096),
-        (1024, 512, 1)
+        (256, 512, 1)
     );
 }

@@ -110,16 +110,20 @@ pub struct PlanEntry {
 }
 
 /// Output channels per conv invocation (WGSL `CO_BLOCK` in conv2d.wgsl).
-pub const CONV_CO_BLOCK: u32 = 8;
+pub const CONV_CO_BLOCK: u32 = 16;
+/// Consecutive output positions per conv invocation (WGSL `POS_BLOCK`).
+pub const CONV_POS_BLOCK: u32 = 4;
 
-/// Conv invocations per window: one per output position and block of
-/// [`CONV_CO_BLOCK`] output channels.
+/// Conv invocations per window: one per block of [`CONV_POS_BLOCK`] output
+/// positions and [`CONV_CO_BLOCK`] output channels.
 pub fn conv_invocations_per_window(
     out_channels: usize,
     out_height: usize,
     out_width: usize,
 ) -> u32 {
-    (out_channels.div_ceil(CONV_CO_BLOCK as usize) * out_height * out_width) as u32
+    let blocks = out_channels.div_ceil(CONV_CO_BLOCK as usize);
+    let groups = (out_height * out_width).div_ceil(CONV_POS_BLOCK as usize);
+    (blocks * groups) as u32
 }
 
 /// Reorders PyTorch's conv weight `[out][in][k][k]` to the kernel's
@@ -146,6 +150,8 @@ pub fn conv_weight_out_last(
 pub const WORKGROUP: u32 = 64;
 /// Windows per dense workgroup (WGSL `TILE` in dense.wgsl).
 pub const DENSE_TILE: u32 = 8;
+/// Output rows per dense workgroup (WGSL `ROWS` in dense.wgsl).
+pub const DENSE_ROWS: u32 = 4;
 /// Largest workgroup count per dispatch dimension WebGPU guarantees.
 pub const MAX_WORKGROUPS: u32 = 65_535;
 
@@ -154,7 +160,7 @@ pub const MAX_WORKGROUPS: u32 = 65_535;
 pub enum DispatchSize {
     /// One invocation per value, `per_window` values per window.
     Elementwise { per_window: u32 },
-    /// Dense layer: one workgroup per output row and tile of windows.
+    /// Dense layer: one workgroup per block of output rows and tile of windows.
     Dense { rows: u32 },
     /// A single workgroup (routing).
     Single,
@@ -170,7 +176,11 @@ impl DispatchSize {
                 let y = n.div_ceil(MAX_WORKGROUPS as u64);
                 (n.min(MAX_WORKGROUPS as u64) as u32, y.max(1) as u32, 1)
             }
-            DispatchSize::Dense { rows } => (rows, windows.div_ceil(DENSE_TILE).max(1), 1),
+            DispatchSize::Dense { rows } => (
+                rows.div_ceil(DENSE_ROWS),
+                windows.div_ceil(DENSE_TILE).max(1),
+                1,
+            ),
             DispatchSize::Single => (1, 1, 1),
         }
     }
@@ -188,7 +198,7 @@ impl DispatchSize {
                 mode: 1,
                 per_window: 1,
                 divisor: DENSE_TILE,
-                fixed_x: rows,
+                fixed_x: rows.div_ceil(DENSE_ROWS),
             },
             DispatchSize::Single => PlanEntry {
                 mode: 2,
