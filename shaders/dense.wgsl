@@ -1,4 +1,6 @@
 // Dense layer: out[b][o] = act(bias[o] + Σ_i weight[o][i] · in[b][i]).
+// Weights are read through `load_w(row, i)`: the i-th vec4 of row `row`, in
+// f32 whatever the storage (f32, packed f16, or int8 with a per-row scale).
 // One workgroup per block of ROWS = 4 output rows (workgroup_id.x) and tile
 // of TILE = 8 windows (workgroup_id.y). The 64 invocations stride over the
 // inputs in vec4s; per step each loads the 4 rows' weight vec4s once and uses
@@ -20,7 +22,8 @@ struct DenseParams {
 @group(0) @binding(0) var<uniform> p: DenseParams;
 @group(0) @binding(1) var<storage, read> batch_info: array<u32>;
 @group(0) @binding(2) var<storage, read> input: array<vec4<f32>>;
-@group(0) @binding(3) var<storage, read> weight: array<vec4<f32>>;
+// Binding 3 (the weights) and `load_w` come from the dense_weights_*.wgsl
+// file of the engine's precision, prepended to this one.
 @group(0) @binding(4) var<storage, read> bias: array<f32>;
 @group(0) @binding(5) var<storage, read_write> output: array<f32>;
 
@@ -39,10 +42,10 @@ fn dense(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index)
     let in4 = p.in_features / 4u;
     let last_row = p.out_features - 1u;
     // Rows past the last read the last row again; their sums are dropped.
-    let r0 = min(o0, last_row) * in4;
-    let r1 = min(o0 + 1u, last_row) * in4;
-    let r2 = min(o0 + 2u, last_row) * in4;
-    let r3 = min(o0 + 3u, last_row) * in4;
+    let r0 = min(o0, last_row);
+    let r1 = min(o0 + 1u, last_row);
+    let r2 = min(o0 + 2u, last_row);
+    let r3 = min(o0 + 3u, last_row);
     let tile = min(TILE, max(batch, b0) - b0);
     // Windows past the batch read the last window again; dropped likewise.
     let last = max(batch, 1u) - 1u;
@@ -65,14 +68,14 @@ fn dense(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index)
     if tile <= 1u {
         // One window (batch-1 latency): weight bandwidth is all that matters.
         for (var i = lid; i < in4; i += WORKGROUP) {
-            a0 += rows4(weight[r0 + i], weight[r1 + i], weight[r2 + i], weight[r3 + i], input[x0 + i]);
+            a0 += rows4(load_w(r0, i), load_w(r1, i), load_w(r2, i), load_w(r3, i), input[x0 + i]);
         }
     } else {
         for (var i = lid; i < in4; i += WORKGROUP) {
-            let w0 = weight[r0 + i];
-            let w1 = weight[r1 + i];
-            let w2 = weight[r2 + i];
-            let w3 = weight[r3 + i];
+            let w0 = load_w(r0, i);
+            let w1 = load_w(r1, i);
+            let w2 = load_w(r2, i);
+            let w3 = load_w(r3, i);
             a0 += rows4(w0, w1, w2, w3, input[x0 + i]);
             a1 += rows4(w0, w1, w2, w3, input[x1 + i]);
             a2 += rows4(w0, w1, w2, w3, input[x2 + i]);

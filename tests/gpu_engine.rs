@@ -193,3 +193,43 @@ fn profiling_times_every_kernel_and_the_ceilings_are_positive() {
     let c = gpu.ceilings().unwrap();
     assert!(c.copy_gb_s > 0.0 && c.fma_gflop_s > 0.0, "{c:?}");
 }
+
+#[test]
+fn reduced_precision_costs_little_accuracy() {
+    use rlcnn::backend::gpu::params::Precision;
+    let windows = common::random_windows(12, 14);
+    let mut w = common::random_weights(Architecture::RlCnn, 28);
+    balance_root(&mut w, &windows);
+    let want = CpuBackend::new(Arc::new(w.clone()))
+        .infer(&windows)
+        .unwrap();
+    // Bounds a few times what was measured on lavapipe (f16 1.3e-4, int8 2.8e-3).
+    for (precision, bound) in [(Precision::F16, 1e-3f32), (Precision::Int8, 2e-2)] {
+        let gpu = GpuBackend::with_precision(common::gpu(), &w, 16, precision).unwrap();
+        let got = gpu.infer(&windows).unwrap();
+        let mut max_diff = 0.0f32;
+        let mut same_region = 0;
+        for (g, c) in got.iter().zip(&want) {
+            max_diff = max_diff.max((g.root[0] - c.root[0]).abs());
+            if let (Some((gl, gp)), Some((cl, cp))) = (&g.leaf, &c.leaf) {
+                if gl == cl {
+                    for (a, b) in gp.iter().zip(cp) {
+                        max_diff = max_diff.max((a - b).abs());
+                    }
+                }
+            }
+            same_region += (g.localization(Architecture::RlCnn).region
+                == c.localization(Architecture::RlCnn).region) as usize;
+        }
+        eprintln!("{precision:?}: max probability difference {max_diff:.2e}, regions agree {same_region}/12");
+        assert!(
+            max_diff > 0.0,
+            "{precision:?} must actually change the weights"
+        );
+        assert!(max_diff < bound, "{precision:?}: {max_diff}");
+        assert!(
+            same_region >= 11,
+            "{precision:?}: {same_region}/12 regions agree"
+        );
+    }
+}

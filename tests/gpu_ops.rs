@@ -6,7 +6,9 @@ mod common;
 use rlcnn::backend::cpu::ops;
 use rlcnn::backend::gpu::fold_batch_norm;
 use rlcnn::backend::gpu::ops::GpuOps;
-use rlcnn::backend::gpu::params::DispatchSize;
+use rlcnn::backend::gpu::params::{
+    dequantize_int8_rows, quantize_int8_rows, DispatchSize, Precision,
+};
 use rlcnn::model::MapShape;
 
 fn gpu_ops() -> GpuOps {
@@ -125,7 +127,9 @@ fn dense_matches_cpu_for_batches_across_tiles() {
         let x = common::random_f32(batch * inf, seed, -1.0, 1.0);
         let w = common::random_f32(outf * inf, seed + 1, -0.1, 0.1);
         let b = common::random_f32(outf, seed + 2, -0.5, 0.5);
-        let got = gpu.dense(&x, batch as u32, inf, &w, &b, relu).unwrap();
+        let got = gpu
+            .dense(&x, batch as u32, inf, &w, &b, relu, Precision::F32)
+            .unwrap();
         let mut want = ops::dense(&to_f64(&x), inf, &w, &b);
         if relu {
             ops::relu(&mut want);
@@ -241,4 +245,41 @@ fn workgroup_counts_stay_within_the_per_dimension_limit() {
         DispatchSize::Dense { rows: 1024 }.workgroups(4096),
         (256, 512, 1)
     );
+}
+
+#[test]
+fn reduced_precision_dense_matches_cpu_on_the_weights_it_stores() {
+    // f16 and int8 change the weights, not the arithmetic: against the CPU on
+    // the rounded / dequantized weights the usual tolerance holds.
+    let gpu = gpu_ops();
+    for (i, (inf, outf, batch)) in [(12_800usize, 6usize, 1usize), (1024, 5, 3), (64, 9, 10)]
+        .into_iter()
+        .enumerate()
+    {
+        let seed = 700 + i as u64 * 10;
+        let x = common::random_f32(batch * inf, seed, 0.0, 1.0);
+        let w = common::random_f32(outf * inf, seed + 1, -0.05, 0.05);
+        let b = common::random_f32(outf, seed + 2, -0.5, 0.5);
+        let rounded: Vec<f32> = w.iter().map(|v| half::f16::from_f32(*v).to_f32()).collect();
+        let (packed, row_max) = quantize_int8_rows(&w, inf);
+        let dequantized = dequantize_int8_rows(&packed, &row_max, inf);
+        for (precision, effective) in [(Precision::F16, &rounded), (Precision::Int8, &dequantized)]
+        {
+            let got = gpu
+                .dense(&x, batch as u32, inf, &w, &b, false, precision)
+                .unwrap();
+            let want = ops::dense(&to_f64(&x), inf, effective, &b);
+            common::assert_all_close(
+                &format!("dense {precision:?} {inf}→{outf} batch {batch}"),
+                &got,
+                &want,
+            );
+        }
+        // The quantization itself stays within half a step per weight.
+        for (r, row) in w.chunks_exact(inf).enumerate() {
+            for (v, q) in row.iter().zip(&dequantized[r * inf..]) {
+                assert!((v - q).abs() <= row_max[r] / 127.0 * 0.5 + 1e-7);
+            }
+        }
+    }
 }

@@ -67,6 +67,7 @@ pub fn build(
     weights: std::sync::Arc<crate::weights::ModelWeights>,
     adapter: &gpu::AdapterRequest,
     max_batch: u32,
+    precision: gpu::params::Precision,
 ) -> Result<Box<dyn Backend>> {
     let cpu =
         || -> Result<Box<dyn Backend>> { Ok(Box::new(cpu::CpuBackend::new(weights.clone()))) };
@@ -74,13 +75,17 @@ pub fn build(
         BackendChoice::Cpu => cpu(),
         BackendChoice::Gpu => {
             let ctx = gpu::GpuContext::new(adapter)?;
-            Ok(Box::new(gpu::GpuBackend::new(ctx, &weights, max_batch)?))
+            Ok(Box::new(gpu::GpuBackend::with_precision(
+                ctx, &weights, max_batch, precision,
+            )?))
         }
         BackendChoice::Auto => match gpu::GpuContext::new(adapter) {
             Err(crate::Error::NoAdapter(_)) => cpu(),
             Err(e) => Err(e),
             Ok(ctx) if ctx.adapter.software && !adapter.names_an_adapter() => cpu(),
-            Ok(ctx) => Ok(Box::new(gpu::GpuBackend::new(ctx, &weights, max_batch)?)),
+            Ok(ctx) => Ok(Box::new(gpu::GpuBackend::with_precision(
+                ctx, &weights, max_batch, precision,
+            )?)),
         },
     }
 }

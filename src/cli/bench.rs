@@ -34,6 +34,9 @@ pub struct Args {
     /// Seconds per batch size.
     #[arg(long, default_value_t = 5.0)]
     budget_s: f64,
+    /// Storage of the dense weights on the GPU.
+    #[arg(long, value_enum, default_value_t = super::PrecisionArg::F32)]
+    precision: super::PrecisionArg,
     /// Buffers allocated for this many windows (larger batches go in chunks).
     #[arg(long, default_value_t = 4096)]
     max_batch: u32,
@@ -73,7 +76,8 @@ pub fn run(args: Args) -> rlcnn::Result<ExitCode> {
             let ctx = GpuContext::new(&rlcnn::backend::gpu::AdapterRequest {
                 name: args.adapter.clone(),
             })?;
-            let gpu = GpuBackend::new(ctx, &weights, args.max_batch)?;
+            let gpu =
+                GpuBackend::with_precision(ctx, &weights, args.max_batch, args.precision.into())?;
             let a = &gpu.context().adapter;
             println!(
                 "adapter: {} (backend {}, {}, driver {} {})",

@@ -65,6 +65,31 @@ pub struct BackendOptions {
     /// to what the adapter's limits allow).
     #[arg(long, default_value_t = rlcnn::backend::gpu::DEFAULT_MAX_BATCH, value_parser = clap::value_parser!(u32).range(1..=65_535))]
     pub max_batch: u32,
+    /// Storage of the dense weights on the GPU (f32 accumulation in every case).
+    #[arg(long, value_enum, default_value_t = PrecisionArg::F32)]
+    pub precision: PrecisionArg,
+}
+
+/// How the GPU stores dense weights.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
+pub enum PrecisionArg {
+    /// f32 everywhere.
+    F32,
+    /// Every dense layer in f16.
+    F16,
+    /// fc1 as int8 with a scale per output row; other layers f32.
+    Int8,
+}
+
+impl From<PrecisionArg> for rlcnn::backend::gpu::params::Precision {
+    fn from(p: PrecisionArg) -> Self {
+        use rlcnn::backend::gpu::params::Precision;
+        match p {
+            PrecisionArg::F32 => Precision::F32,
+            PrecisionArg::F16 => Precision::F16,
+            PrecisionArg::Int8 => Precision::Int8,
+        }
+    }
 }
 
 impl BackendOptions {
@@ -84,7 +109,13 @@ impl BackendOptions {
             BackendArg::Gpu => BackendChoice::Gpu,
             BackendArg::Cpu => BackendChoice::Cpu,
         };
-        rlcnn::backend::build(choice, weights, &self.request(), self.max_batch)
+        rlcnn::backend::build(
+            choice,
+            weights,
+            &self.request(),
+            self.max_batch,
+            self.precision.into(),
+        )
     }
 }
 

@@ -20,6 +20,9 @@ pub struct Args {
     adapter: Option<String>,
     #[arg(long, default_value_t = rlcnn::backend::gpu::DEFAULT_MAX_BATCH)]
     max_batch: u32,
+    /// Storage of the GPU's dense weights: f16 and int8 show their accuracy cost here.
+    #[arg(long, value_enum, default_value_t = super::PrecisionArg::F32)]
+    precision: super::PrecisionArg,
     /// Absolute tolerance on probabilities.
     #[arg(long, default_value_t = Tolerance::default().abs)]
     abs_tol: f32,
@@ -40,6 +43,7 @@ pub fn run(args: Args) -> rlcnn::Result<ExitCode> {
             weights.clone(),
             &request,
             args.max_batch,
+            args.precision.into(),
         )?,
     );
     let cpu = Localizer::new(weights.clone(), Box::new(CpuBackend::new(weights.clone())));

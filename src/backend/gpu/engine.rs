@@ -11,7 +11,9 @@ use crate::window::{Window, WINDOW_VALUES};
 
 use super::context::GpuContext;
 use super::params::*;
-use super::pipelines::{scratch_buffer, storage_buffer, uniform_buffer, Cost, Pipelines, Step};
+use super::pipelines::{
+    dense_weight_buffers, scratch_buffer, storage_buffer, uniform_buffer, Cost, Pipelines, Step,
+};
 use super::shaders::Kernel;
 use super::timing::PassTimer;
 
@@ -79,6 +81,7 @@ struct Builder<'a> {
     batch_info: &'a wgpu::Buffer,
     indices: &'a wgpu::Buffer,
     results: &'a wgpu::Buffer,
+    precision: Precision,
     /// Weight and parameter buffers, kept alive for the bind groups.
     owned: Vec<wgpu::Buffer>,
 }
@@ -134,6 +137,7 @@ impl Builder<'_> {
         let mut loc = Loc::Input;
         let mut shape = Shape::Map(stage.input);
         let mut skip_relu = false;
+        let mut first_dense = true;
         for (i, layer) in stage.layers.iter().enumerate() {
             let out_shape = shapes[i];
             let label = |what: &str| format!("{}.{what}", stage.name);
@@ -301,30 +305,45 @@ impl Builder<'_> {
                         batch_slot,
                         relu: (*activation == Activation::Relu) as u32,
                     };
-                    let (w, b) = (
-                        self.tensor(stage, name, "weight"),
-                        self.tensor(stage, name, "bias"),
+                    // int8 applies to the first dense layer (fc1), f16 to all.
+                    let precision = match self.precision {
+                        Precision::Int8 if first_dense => Precision::Int8,
+                        Precision::Int8 => Precision::F32,
+                        p => p,
+                    };
+                    first_dense = false;
+                    let full = format!("{}.{name}.weight", stage.name);
+                    let weight_buffers = dense_weight_buffers(
+                        &self.ctx.device,
+                        &full,
+                        &self.weights.tensor(&full).data,
+                        *in_features,
+                        precision,
                     );
+                    let b = self.tensor(stage, name, "bias");
                     let out = loc.next();
                     let (bi, src, dst) = (
                         self.batch_info.clone(),
                         self.buf(loc).clone(),
                         self.buf(out).clone(),
                     );
+                    let mut bound = vec![&bi, &src, &weight_buffers[0], &b, &dst];
+                    bound.extend(weight_buffers.get(1));
                     steps.push(self.step(
-                        Kernel::Dense,
+                        Kernel::Dense(precision),
                         label(name),
                         &params,
-                        &[&bi, &src, &w, &b, &dst],
+                        &bound,
                         DispatchSize::Dense {
                             rows: *out_features as u32,
                         },
                     ));
                     steps.last_mut().expect("just pushed").cost = Cost {
                         flops_per_window: 2 * (*in_features * *out_features) as u64,
-                        weight_bytes: w.size(),
+                        weight_bytes: weight_buffers.iter().map(|w| w.size()).sum(),
                     };
-                    self.owned.extend([w, b]);
+                    self.owned.extend(weight_buffers);
+                    self.owned.push(b);
                     loc = out;
                     let head_kernel = match activation {
                         Activation::Sigmoid => Some(Kernel::SigmoidHead),
@@ -410,6 +429,7 @@ pub struct GpuBackend {
     /// Upper then lower leaf; their workgroup counts come from `dispatch_args`.
     leaves: Vec<Vec<Step>>,
     memory: MemoryUse,
+    precision: Precision,
     /// One batch at a time: the buffers are shared.
     busy: Mutex<()>,
 }
@@ -438,6 +458,16 @@ impl GpuBackend {
     /// Uploads the weights and builds every kernel launch. `max_batch` is
     /// lowered if the adapter's buffer limits cannot hold that many windows.
     pub fn new(ctx: Arc<GpuContext>, weights: &ModelWeights, max_batch: u32) -> Result<Self> {
+        Self::with_precision(ctx, weights, max_batch, Precision::F32)
+    }
+
+    /// As [`GpuBackend::new`], storing the dense weights in `precision`.
+    pub fn with_precision(
+        ctx: Arc<GpuContext>,
+        weights: &ModelWeights,
+        max_batch: u32,
+        precision: Precision,
+    ) -> Result<Self> {
         weights.model.validate().map_err(Error::InvalidArgument)?;
         let limits = &ctx.limits;
         let binding_limit = limits
@@ -462,9 +492,11 @@ impl GpuBackend {
                 ctx.adapter, binding_limit
             )));
         }
-        let pipelines = ctx.checked("compiling the shaders", || Ok(Pipelines::new(&ctx.device)))?;
+        let pipelines = ctx.checked("compiling the shaders", || {
+            Ok(Pipelines::new(&ctx.device, &[Precision::F32, precision]))
+        })?;
         let (buffers, root, route, leaves, memory) = ctx.checked("uploading the model", || {
-            Self::build(&ctx, &pipelines, weights, max_batch, per_window)
+            Self::build(&ctx, &pipelines, weights, max_batch, per_window, precision)
         })?;
         Ok(GpuBackend {
             architecture: weights.model.architecture,
@@ -476,6 +508,7 @@ impl GpuBackend {
             route,
             leaves,
             memory,
+            precision,
             busy: Mutex::new(()),
         })
     }
@@ -487,6 +520,7 @@ impl GpuBackend {
         weights: &ModelWeights,
         max_batch: u32,
         per_window: u64,
+        precision: Precision,
     ) -> Result<(Buffers, Vec<Step>, Option<Step>, Vec<Vec<Step>>, MemoryUse)> {
         let device = &ctx.device;
         let b = max_batch as u64;
@@ -513,6 +547,7 @@ impl GpuBackend {
             batch_info: &batch_info,
             indices: &indices,
             results: &results,
+            precision,
             owned: Vec::new(),
         };
         let model = &weights.model;
@@ -832,7 +867,12 @@ impl GpuBackend {
 
 impl Backend for GpuBackend {
     fn describe(&self) -> String {
-        format!("gpu: {} (max batch {})", self.ctx.adapter, self.max_batch)
+        format!(
+            "gpu: {} (max batch {}, {} dense weights)",
+            self.ctx.adapter,
+            self.max_batch,
+            self.precision.as_str()
+        )
     }
 
     fn infer(&self, windows: &[Window]) -> Result<Vec<StageOutputs>> {

@@ -9,7 +9,9 @@ use crate::model::{same_pool_padding, MapShape};
 
 use super::context::GpuContext;
 use super::params::*;
-use super::pipelines::{scratch_buffer, storage_buffer, uniform_buffer, Pipelines, Step};
+use super::pipelines::{
+    dense_weight_buffers, scratch_buffer, storage_buffer, uniform_buffer, Pipelines, Step,
+};
 use super::shaders::Kernel;
 
 /// Runs single kernels on one device.
@@ -29,7 +31,12 @@ pub struct Routed {
 
 impl GpuOps {
     pub fn new(ctx: Arc<GpuContext>) -> Result<Self> {
-        let pipelines = ctx.checked("compiling the shaders", || Ok(Pipelines::new(&ctx.device)))?;
+        let pipelines = ctx.checked("compiling the shaders", || {
+            Ok(Pipelines::new(
+                &ctx.device,
+                &[Precision::F32, Precision::F16, Precision::Int8],
+            ))
+        })?;
         Ok(GpuOps { ctx, pipelines })
     }
 
@@ -213,6 +220,7 @@ impl GpuOps {
     }
 
     /// `input` is `[batch][in_features]`, `weight` `[out][in]`.
+    #[allow(clippy::too_many_arguments)]
     pub fn dense(
         &self,
         input: &[f32],
@@ -221,6 +229,7 @@ impl GpuOps {
         weight: &[f32],
         bias: &[f32],
         relu: bool,
+        precision: Precision,
     ) -> Result<Vec<f32>> {
         let out_features = bias.len();
         let params = DenseParams {
@@ -231,15 +240,16 @@ impl GpuOps {
         };
         let d = &self.ctx.device;
         let out = self.output(batch as usize * out_features);
-        let buffers = [
-            &self.batch_info(batch),
-            &storage_buffer(d, "input", input),
-            &storage_buffer(d, "weight", weight),
-            &storage_buffer(d, "bias", bias),
-            &out,
-        ];
+        let weights = dense_weight_buffers(d, "weight", weight, in_features, precision);
+        let (info, input, bias) = (
+            self.batch_info(batch),
+            storage_buffer(d, "input", input),
+            storage_buffer(d, "bias", bias),
+        );
+        let mut buffers = vec![&info, &input, &weights[0], &bias, &out];
+        buffers.extend(weights.get(1));
         self.run(
-            Kernel::Dense,
+            Kernel::Dense(precision),
             &params,
             &buffers,
             DispatchSize::Dense {

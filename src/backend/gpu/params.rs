@@ -3,6 +3,78 @@
 
 use bytemuck::{Pod, Zeroable};
 
+/// How the engine stores dense weights on the device.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Default)]
+pub enum Precision {
+    /// f32 everywhere.
+    #[default]
+    F32,
+    /// Every dense layer's weights as f16, unpacked to f32 in the shader.
+    F16,
+    /// fc1 (the 12 800-wide layer, 99 % of the weight bytes) as int8 with one
+    /// scale per output row; the other dense layers in f32.
+    Int8,
+}
+
+impl Precision {
+    pub fn as_str(&self) -> &'static str {
+        match self {
+            Precision::F32 => "f32",
+            Precision::F16 => "f16",
+            Precision::Int8 => "int8",
+        }
+    }
+}
+
+/// Packs f32 weights as f16 pairs, low half first (WGSL `unpack2x16float`).
+pub fn pack_f16(weights: &[f32]) -> Vec<u32> {
+    weights
+        .chunks(2)
+        .map(|pair| {
+            let lo = half::f16::from_f32(pair[0]).to_bits() as u32;
+            let hi = pair
+                .get(1)
+                .map_or(0, |v| half::f16::from_f32(*v).to_bits() as u32);
+            lo | (hi << 16)
+        })
+        .collect()
+}
+
+/// Quantizes `[rows][cols]` weights to int8 per row: q = round(w / max|row| · 127),
+/// four per u32, lowest byte first (WGSL `unpack4x8snorm`). Returns the packed
+/// values and each row's max |w| (the dequantization scale).
+pub fn quantize_int8_rows(weights: &[f32], cols: usize) -> (Vec<u32>, Vec<f32>) {
+    let mut packed = Vec::with_capacity(weights.len() / 4 + 1);
+    let mut row_max = Vec::with_capacity(weights.len() / cols.max(1));
+    for row in weights.chunks_exact(cols) {
+        let max = row.iter().fold(0.0f32, |m, v| m.max(v.abs()));
+        row_max.push(max);
+        let scale = if max > 0.0 { 127.0 / max } else { 0.0 };
+        for quad in row.chunks(4) {
+            let mut word = 0u32;
+            for (k, v) in quad.iter().enumerate() {
+                let q = (v * scale).round().clamp(-127.0, 127.0) as i8;
+                word |= (q as u8 as u32) << (8 * k);
+            }
+            packed.push(word);
+        }
+    }
+    (packed, row_max)
+}
+
+/// The weights the int8 kernel effectively uses (for exact host-side checks).
+pub fn dequantize_int8_rows(packed: &[u32], row_max: &[f32], cols: usize) -> Vec<f32> {
+    let words_per_row = cols.div_ceil(4);
+    let mut out = Vec::with_capacity(row_max.len() * cols);
+    for (r, max) in row_max.iter().enumerate() {
+        for c in 0..cols {
+            let byte = (packed[r * words_per_row + c / 4] >> (8 * (c % 4))) as u8 as i8;
+            out.push((byte as f32 / 127.0).max(-1.0) * max);
+        }
+    }
+    out
+}
+
 /// Marks "no index list" / "no leaf slot" (WGSL `NONE`).
 pub const NONE: u32 = u32::MAX;
 

@@ -5,7 +5,7 @@ use std::collections::HashMap;
 
 use wgpu::util::DeviceExt;
 
-use super::params::{DispatchSize, PlanEntry};
+use super::params::{DispatchSize, PlanEntry, Precision};
 use super::shaders::{Kernel, ShaderFile};
 
 pub struct Pipelines {
@@ -13,9 +13,17 @@ pub struct Pipelines {
 }
 
 impl Pipelines {
-    pub fn new(device: &wgpu::Device) -> Self {
+    /// Compiles every kernel, with the dense kernel in each of `dense`
+    /// precisions only: an adapter lacking what one precision needs can still
+    /// run the others.
+    pub fn new(device: &wgpu::Device, dense: &[Precision]) -> Self {
+        let wanted = |f: &ShaderFile| match f {
+            ShaderFile::Dense(p) => dense.contains(p),
+            _ => true,
+        };
         let modules: HashMap<ShaderFile, wgpu::ShaderModule> = ShaderFile::ALL
             .iter()
+            .filter(|f| wanted(f))
             .map(|f| {
                 let module = device.create_shader_module(wgpu::ShaderModuleDescriptor {
                     label: Some(f.file_name()),
@@ -26,6 +34,7 @@ impl Pipelines {
             .collect();
         let pipelines = Kernel::ALL
             .iter()
+            .filter(|k| wanted(&k.file()))
             .map(|k| {
                 let pipeline = device.create_compute_pipeline(&wgpu::ComputePipelineDescriptor {
                     label: Some(k.entry_point()),
@@ -166,4 +175,27 @@ pub fn scratch_buffer(
             | extra,
         mapped_at_creation: false,
     })
+}
+
+/// A dense layer's weight buffers in `precision`: the weights (binding 3)
+/// and, for int8, the per-row scales (binding 6).
+pub fn dense_weight_buffers(
+    device: &wgpu::Device,
+    label: &str,
+    weight: &[f32],
+    in_features: usize,
+    precision: super::params::Precision,
+) -> Vec<wgpu::Buffer> {
+    use super::params::{pack_f16, quantize_int8_rows, Precision};
+    match precision {
+        Precision::F32 => vec![storage_buffer(device, label, weight)],
+        Precision::F16 => vec![storage_buffer(device, label, &pack_f16(weight))],
+        Precision::Int8 => {
+            let (packed, row_max) = quantize_int8_rows(weight, in_features);
+            vec![
+                storage_buffer(device, label, &packed),
+                storage_buffer(device, label, &row_max),
+            ]
+        }
+    }
 }

@@ -4,24 +4,29 @@
 /// Definitions shared by every kernel, prepended to each file.
 const COMMON: &str = include_str!("../../../shaders/common.wgsl");
 
-/// One operation family per file.
+use super::params::Precision;
+
+/// One operation family per file; the dense family has one weight-format
+/// file per [`Precision`], prepended to `dense.wgsl`.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
 pub enum ShaderFile {
     Conv2d,
     BatchNorm,
     MaxPool,
-    Dense,
+    Dense(Precision),
     Activation,
     Routing,
     Ceiling,
 }
 
 impl ShaderFile {
-    pub const ALL: [ShaderFile; 7] = [
+    pub const ALL: [ShaderFile; 9] = [
         ShaderFile::Conv2d,
         ShaderFile::BatchNorm,
         ShaderFile::MaxPool,
-        ShaderFile::Dense,
+        ShaderFile::Dense(Precision::F32),
+        ShaderFile::Dense(Precision::F16),
+        ShaderFile::Dense(Precision::Int8),
         ShaderFile::Activation,
         ShaderFile::Routing,
         ShaderFile::Ceiling,
@@ -32,7 +37,9 @@ impl ShaderFile {
             ShaderFile::Conv2d => "conv2d.wgsl",
             ShaderFile::BatchNorm => "batch_norm.wgsl",
             ShaderFile::MaxPool => "max_pool.wgsl",
-            ShaderFile::Dense => "dense.wgsl",
+            ShaderFile::Dense(Precision::F32) => "dense.wgsl + dense_weights_f32.wgsl",
+            ShaderFile::Dense(Precision::F16) => "dense.wgsl + dense_weights_f16.wgsl",
+            ShaderFile::Dense(Precision::Int8) => "dense.wgsl + dense_weights_int8.wgsl",
             ShaderFile::Activation => "activation.wgsl",
             ShaderFile::Routing => "routing.wgsl",
             ShaderFile::Ceiling => "ceiling.wgsl",
@@ -44,16 +51,32 @@ impl ShaderFile {
             ShaderFile::Conv2d => include_str!("../../../shaders/conv2d.wgsl"),
             ShaderFile::BatchNorm => include_str!("../../../shaders/batch_norm.wgsl"),
             ShaderFile::MaxPool => include_str!("../../../shaders/max_pool.wgsl"),
-            ShaderFile::Dense => include_str!("../../../shaders/dense.wgsl"),
+            ShaderFile::Dense(_) => include_str!("../../../shaders/dense.wgsl"),
             ShaderFile::Activation => include_str!("../../../shaders/activation.wgsl"),
             ShaderFile::Routing => include_str!("../../../shaders/routing.wgsl"),
             ShaderFile::Ceiling => include_str!("../../../shaders/ceiling.wgsl"),
         }
     }
 
-    /// The complete WGSL module: the common definitions, then the file.
+    /// A file prepended to the body, if any.
+    fn prelude(&self) -> &'static str {
+        match self {
+            ShaderFile::Dense(Precision::F32) => {
+                include_str!("../../../shaders/dense_weights_f32.wgsl")
+            }
+            ShaderFile::Dense(Precision::F16) => {
+                include_str!("../../../shaders/dense_weights_f16.wgsl")
+            }
+            ShaderFile::Dense(Precision::Int8) => {
+                include_str!("../../../shaders/dense_weights_int8.wgsl")
+            }
+            _ => "",
+        }
+    }
+
+    /// The complete WGSL module: the common definitions, the prelude, then the file.
     pub fn source(&self) -> String {
-        format!("{COMMON}\n{}", self.body())
+        format!("{COMMON}\n{}\n{}", self.prelude(), self.body())
     }
 }
 
@@ -63,7 +86,7 @@ pub enum Kernel {
     Conv2d,
     BatchNorm,
     MaxPool,
-    Dense,
+    Dense(Precision),
     Relu,
     SigmoidHead,
     SoftmaxHead,
@@ -73,11 +96,13 @@ pub enum Kernel {
 }
 
 impl Kernel {
-    pub const ALL: [Kernel; 10] = [
+    pub const ALL: [Kernel; 12] = [
         Kernel::Conv2d,
         Kernel::BatchNorm,
         Kernel::MaxPool,
-        Kernel::Dense,
+        Kernel::Dense(Precision::F32),
+        Kernel::Dense(Precision::F16),
+        Kernel::Dense(Precision::Int8),
         Kernel::Relu,
         Kernel::SigmoidHead,
         Kernel::SoftmaxHead,
@@ -91,7 +116,7 @@ impl Kernel {
             Kernel::Conv2d => ShaderFile::Conv2d,
             Kernel::BatchNorm => ShaderFile::BatchNorm,
             Kernel::MaxPool => ShaderFile::MaxPool,
-            Kernel::Dense => ShaderFile::Dense,
+            Kernel::Dense(precision) => ShaderFile::Dense(*precision),
             Kernel::Relu | Kernel::SigmoidHead | Kernel::SoftmaxHead => ShaderFile::Activation,
             Kernel::Route => ShaderFile::Routing,
             Kernel::CopyVec4 | Kernel::FmaLoop => ShaderFile::Ceiling,
@@ -103,7 +128,7 @@ impl Kernel {
             Kernel::Conv2d => "conv2d",
             Kernel::BatchNorm => "batch_norm",
             Kernel::MaxPool => "max_pool",
-            Kernel::Dense => "dense",
+            Kernel::Dense(_) => "dense",
             Kernel::Relu => "relu",
             Kernel::SigmoidHead => "sigmoid_head",
             Kernel::SoftmaxHead => "softmax_head",
@@ -120,7 +145,8 @@ impl Kernel {
             Kernel::Conv2d => &[0, 1, 2, 3, 4, 5, 6],
             Kernel::BatchNorm => &[0, 1, 2, 3, 4],
             Kernel::MaxPool => &[0, 1, 2, 3],
-            Kernel::Dense => &[0, 1, 2, 3, 4, 5],
+            Kernel::Dense(Precision::Int8) => &[0, 1, 2, 3, 4, 5, 6],
+            Kernel::Dense(_) => &[0, 1, 2, 3, 4, 5],
             Kernel::Relu => &[0, 1, 3],
             Kernel::SigmoidHead | Kernel::SoftmaxHead => &[0, 1, 2, 3, 4],
             Kernel::Route => &[0, 1, 2, 3, 4, 5],
@@ -136,9 +162,11 @@ pub fn validate(file: ShaderFile) -> Result<naga::Module, String> {
     let source = file.source();
     let module = naga::front::wgsl::parse_str(&source)
         .map_err(|e| format!("{}: {}", file.file_name(), e.emit_to_string(&source)))?;
+    // unpack2x16float (f16 dense weights) needs this capability, which
+    // wgpu grants on Vulkan, Metal and DX12; no `shader-f16` feature.
     naga::valid::Validator::new(
         naga::valid::ValidationFlags::all(),
-        naga::valid::Capabilities::default(),
+        naga::valid::Capabilities::SHADER_FLOAT16_IN_FLOAT32,
     )
     .validate(&module)
     .map_err(|e| format!("{}: {}", file.file_name(), e.emit_to_string(&source)))?;
