@@ -1,0 +1,82 @@
+//! Criterion benches of the measurements `rlcnn bench` reports: batch-1
+//! latency and throughput at a few batch sizes, on the GPU (every precision)
+//! and on the CPU reference, plus the two ceiling micro-kernels. Random
+//! (untrained) weights; timings are end to end through `Backend::infer`.
+//!
+//! `cargo bench` (all) or `cargo bench -- gpu/f32` (a filter). Batch sizes
+//! come from RLCNN_BENCH_BATCHES (default "1,8": a software adapter such as
+//! lavapipe needs ~0.5 s per batch of 8).
+
+use std::sync::Arc;
+use std::time::Duration;
+
+use criterion::{criterion_group, criterion_main, BenchmarkId, Criterion, Throughput};
+use rlcnn::backend::cpu::CpuBackend;
+use rlcnn::backend::gpu::params::Precision;
+use rlcnn::backend::gpu::{AdapterRequest, GpuBackend, GpuContext};
+use rlcnn::backend::Backend;
+use rlcnn::bench::random_windows;
+use rlcnn::model::Architecture;
+use rlcnn::weights::{InitOptions, ModelWeights};
+
+fn batches() -> Vec<usize> {
+    std::env::var("RLCNN_BENCH_BATCHES")
+        .unwrap_or_else(|_| "1,8".into())
+        .split(',')
+        .filter_map(|s| s.trim().parse().ok())
+        .collect()
+}
+
+fn weights() -> Arc<ModelWeights> {
+    Arc::new(ModelWeights::random(
+        Architecture::RlCnn,
+        InitOptions {
+            seed: 1,
+            randomize_statistics: false,
+        },
+    ))
+}
+
+fn run_group(c: &mut Criterion, name: &str, backend: &dyn Backend) {
+    let mut group = c.benchmark_group(name);
+    group
+        .sample_size(10)
+        .warm_up_time(Duration::from_millis(500))
+        .measurement_time(Duration::from_secs(3));
+    for batch in batches() {
+        let windows = random_windows(batch, 7);
+        group.throughput(Throughput::Elements(batch as u64));
+        group.bench_with_input(BenchmarkId::from_parameter(batch), &windows, |b, w| {
+            b.iter(|| backend.infer(w).expect("inference"))
+        });
+    }
+    group.finish();
+}
+
+fn gpu(c: &mut Criterion) {
+    let weights = weights();
+    let ctx = GpuContext::new(&AdapterRequest::default())
+        .expect("the GPU benches need an adapter (Debian: apt-get install mesa-vulkan-drivers)");
+    let max_batch = batches().into_iter().max().unwrap_or(1) as u32;
+    for precision in [Precision::F32, Precision::F16, Precision::Int8] {
+        let backend = GpuBackend::with_precision(ctx.clone(), &weights, max_batch, precision)
+            .expect("engine");
+        run_group(c, &format!("gpu/{}", precision.as_str()), &backend);
+        if precision == Precision::F32 {
+            let mut group = c.benchmark_group("gpu/ceilings");
+            group.sample_size(10);
+            group.bench_function("copy+fma", |b| {
+                b.iter(|| backend.ceilings().expect("ceilings"))
+            });
+            group.finish();
+        }
+    }
+}
+
+fn cpu(c: &mut Criterion) {
+    let backend = CpuBackend::new(weights());
+    run_group(c, "cpu", &backend);
+}
+
+criterion_group!(benches, gpu, cpu);
+criterion_main!(benches);
