@@ -26,8 +26,10 @@ struct Conv2dParams {
     // NONE, or the offset in `indices` of the list of input windows to read
     // (a leaf's first layer gathers its windows from the whole batch).
     gather_offset: u32,
+    // 1: ReLU on the output. The host folds a following batch norm into the
+    // weights and bias, so conv + batch norm + ReLU is this one kernel.
+    relu: u32,
     _pad0: u32,
-    _pad1: u32,
 }
 
 @group(0) @binding(0) var<uniform> p: Conv2dParams;
@@ -61,7 +63,11 @@ fn store(out_base: u32, pos: u32, block: u32, a0: vec4<f32>, a1: vec4<f32>, a2: 
     for (var k = 0u; k < CO_BLOCK; k++) {
         let co = block * CO_BLOCK + k;
         if co < p.out_channels {
-            output[out_base + co * plane + pos] = a[k / 4u][k % 4u] + bias[co];
+            var v = a[k / 4u][k % 4u] + bias[co];
+            if p.relu != 0u {
+                v = max(v, 0.0);
+            }
+            output[out_base + co * plane + pos] = v;
         }
     }
 }

@@ -136,10 +136,17 @@ impl Builder<'_> {
         let mut steps = Vec::new();
         let mut loc = Loc::Input;
         let mut shape = Shape::Map(stage.input);
-        let mut skip_relu = false;
+        // Layers already done by the kernel of an earlier layer (batch norm
+        // folded into a conv, ReLU fused into a conv or batch norm).
+        let mut skip = 0usize;
         let mut first_dense = true;
         for (i, layer) in stage.layers.iter().enumerate() {
             let out_shape = shapes[i];
+            if skip > 0 {
+                skip -= 1;
+                shape = out_shape;
+                continue;
+            }
             let label = |what: &str| format!("{}.{what}", stage.name);
             match layer {
                 Layer::Conv2d {
@@ -152,6 +159,30 @@ impl Builder<'_> {
                     let (Shape::Map(m), Shape::Map(o)) = (shape, out_shape) else {
                         unreachable!("validated")
                     };
+                    // Batch norm right after the conv is folded into its
+                    // weights and bias at load time; a ReLU after that runs
+                    // in the conv's store.
+                    let folded_bn = match stage.layers.get(i + 1) {
+                        Some(Layer::BatchNorm { name: bn, .. }) => {
+                            let t = |n: &str| {
+                                &self
+                                    .weights
+                                    .tensor(&format!("{}.{bn}.{n}", stage.name))
+                                    .data
+                            };
+                            Some(fold_batch_norm(
+                                t("weight"),
+                                t("bias"),
+                                t("running_mean"),
+                                t("running_var"),
+                                eps,
+                            ))
+                        }
+                        _ => None,
+                    };
+                    let relu_at = i + 1 + folded_bn.is_some() as usize;
+                    let relu = matches!(stage.layers.get(relu_at), Some(Layer::Relu));
+                    skip = folded_bn.is_some() as usize + relu as usize;
                     let params = Conv2dParams {
                         in_channels: *in_channels as u32,
                         height: m.height as u32,
@@ -167,17 +198,27 @@ impl Builder<'_> {
                         } else {
                             NONE
                         },
-                        _pad: [0; 2],
+                        relu: relu as u32,
+                        _pad: 0,
                     };
                     let full = format!("{}.{name}.weight", stage.name);
-                    let reordered = conv_weight_out_last(
-                        &self.weights.tensor(&full).data,
-                        *out_channels,
-                        *in_channels,
-                        *kernel,
-                    );
+                    let mut weight = self.weights.tensor(&full).data.clone();
+                    let mut bias = self
+                        .weights
+                        .tensor(&format!("{}.{name}.bias", stage.name))
+                        .data
+                        .clone();
+                    if let Some((scale, shift)) = &folded_bn {
+                        let per_filter = weight.len() / out_channels;
+                        for (co, filter) in weight.chunks_exact_mut(per_filter).enumerate() {
+                            filter.iter_mut().for_each(|v| *v *= scale[co]);
+                            bias[co] = bias[co] * scale[co] + shift[co];
+                        }
+                    }
+                    let reordered =
+                        conv_weight_out_last(&weight, *out_channels, *in_channels, *kernel);
                     let w = storage_buffer(&self.ctx.device, &full, &reordered);
-                    let b = self.tensor(stage, name, "bias");
+                    let b = storage_buffer(&self.ctx.device, "conv bias", &bias);
                     let out = loc.next();
                     let (src, dst) = (self.buf(loc).clone(), self.buf(out).clone());
                     let (bi, idx) = (self.batch_info.clone(), self.indices.clone());
@@ -213,7 +254,7 @@ impl Builder<'_> {
                     debug_assert_eq!(scale.len(), *channels);
                     // ReLU right after batch norm runs in the same kernel.
                     let fuse = matches!(stage.layers.get(i + 1), Some(Layer::Relu));
-                    skip_relu = fuse;
+                    skip = fuse as usize;
                     let params = BatchNormParams {
                         channels: *channels as u32,
                         plane: (m.height * m.width) as u32,
@@ -235,9 +276,6 @@ impl Builder<'_> {
                     self.owned.extend([scale, shift]);
                 }
                 Layer::Relu => {
-                    if std::mem::take(&mut skip_relu) {
-                        continue;
-                    }
                     let params = ActivationParams::relu(shape.len() as u32, batch_slot);
                     let (bi, data) = (self.batch_info.clone(), self.buf(loc).clone());
                     steps.push(self.step(

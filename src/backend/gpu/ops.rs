@@ -113,7 +113,8 @@ impl GpuOps {
             out_width: ow as u32,
             batch_slot: 0,
             gather_offset: NONE,
-            _pad: [0; 2],
+            relu: 0,
+            _pad: 0,
         };
         let d = &self.ctx.device;
         let per_window = out_channels * oh * ow;

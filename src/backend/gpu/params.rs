@@ -96,7 +96,9 @@ pub struct Conv2dParams {
     pub out_width: u32,
     pub batch_slot: u32,
     pub gather_offset: u32,
-    pub _pad: [u32; 2],
+    /// 1: ReLU on the output (after the folded batch norm).
+    pub relu: u32,
+    pub _pad: u32,
 }
 
 #[repr(C)]
