@@ -422,6 +422,8 @@ fn bench_reports_latency_throughput_and_memory_as_json() {
         "0.05",
         "--max-batch",
         "4",
+        "--profile-batches",
+        "1",
         "--json",
         s(&json),
     ]);
@@ -443,6 +445,18 @@ fn bench_reports_latency_throughput_and_memory_as_json() {
         "the f32 model is ~158 MB on the device"
     );
     assert_eq!(v["memory"]["max_batch"], 4);
+    let model = v["memory"]["model_bytes"].as_u64().unwrap();
+    let b2 = v["memory"]["model_plus_batch_bytes"]["2"].as_u64().unwrap();
+    let b1 = v["memory"]["model_plus_batch_bytes"]["1"].as_u64().unwrap();
+    assert!(
+        b1 > model && b2 - b1 == b1 - model,
+        "linear in B: {model} {b1} {b2}"
+    );
+    assert!(v["ceilings"]["fma_gflop_s"].as_f64().unwrap() > 0.0);
+    assert!(v["kernel_profiles"]["1"]
+        .as_array()
+        .is_some_and(|k| !k.is_empty()));
+    assert!(v["floor"]["flops_per_inference"].as_u64().unwrap() > 140_000_000);
     let o = rlcnn(&["bench", "--budget-s", "0"]);
     assert_eq!(o.status.code(), Some(1), "{}", stderr(&o));
 }

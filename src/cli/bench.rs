@@ -127,6 +127,29 @@ pub fn run(args: Args) -> rlcnn::Result<ExitCode> {
         }
     }
     if let Some(gpu) = &gpu_backend {
+        // Device memory a batch of B takes, beside the model: B windows' share
+        // of the batch buffers (chunks never exceed max_batch).
+        let m = gpu.memory();
+        let per_batch: serde_json::Map<String, serde_json::Value> = args
+            .batches
+            .iter()
+            .map(|&b| {
+                let windows = b.min(gpu.max_batch() as usize) as u64;
+                (
+                    b.to_string(),
+                    serde_json::json!(m.model_bytes + windows * m.bytes_per_window),
+                )
+            })
+            .collect();
+        println!(
+            "device memory, model + batch of B: {}",
+            per_batch
+                .iter()
+                .map(|(b, v)| format!("B={b}: {:.1} MB", v.as_u64().unwrap_or(0) as f64 / 1e6))
+                .collect::<Vec<_>>()
+                .join(", ")
+        );
+        report["memory"]["model_plus_batch_bytes"] = serde_json::Value::Object(per_batch);
         gpu_details(gpu, &args, &tput, &lat, &mut report)?;
     }
     report["backend"] = serde_json::json!(backend.describe());
