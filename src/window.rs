@@ -49,6 +49,12 @@ impl Window {
 pub enum Rejection {
     /// NaN or ±Inf in the recorded values.
     NonFinite { sample: usize, axis: usize },
+    /// The collision is too close to the start or end of its recording for
+    /// a whole window.
+    TooCloseToEdge {
+        onset_sample: usize,
+        recording_samples: usize,
+    },
 }
 
 impl Rejection {
@@ -56,6 +62,7 @@ impl Rejection {
     pub fn code(&self) -> &'static str {
         match self {
             Rejection::NonFinite { .. } => "non-finite",
+            Rejection::TooCloseToEdge { .. } => "too-close-to-edge",
         }
     }
 }
@@ -67,6 +74,14 @@ impl std::fmt::Display for Rejection {
                 f,
                 "non-finite value (NaN or Inf) at sample {sample}, axis {}",
                 AXIS_NAMES[*axis]
+            ),
+            Rejection::TooCloseToEdge {
+                onset_sample,
+                recording_samples,
+            } => write!(
+                f,
+                "onset at sample {onset_sample} is too close to the start or end of the recording \
+                 ({recording_samples} samples) for a whole window"
             ),
         }
     }

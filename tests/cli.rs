@@ -460,3 +460,78 @@ fn bench_reports_latency_throughput_and_memory_as_json() {
     let o = rlcnn(&["bench", "--budget-s", "0"]);
     assert_eq!(o.status.code(), Some(1), "{}", stderr(&o));
 }
+
+#[test]
+fn segment_then_score_recordings_in_a_folder() {
+    let dir = tempfile::tempdir().unwrap();
+    let rec_dir = dir.path().join("recordings");
+    std::fs::create_dir(&rec_dir).unwrap();
+    let header = "t,ax,ay,az,gx,gy,gz";
+    std::fs::write(
+        rec_dir.join("a.csv"),
+        common::csv_of(
+            &common::synthetic_recording(3_000, &[800, 1_900], 1),
+            header,
+        ),
+    )
+    .unwrap();
+    std::fs::write(
+        rec_dir.join("b.csv"),
+        common::csv_of(
+            &common::synthetic_recording(2_000, &[1_000, 1_800], 2),
+            header,
+        ),
+    )
+    .unwrap();
+    std::fs::write(rec_dir.join("c.csv"), "t,ax\n0,1\n").unwrap();
+    let (windows, index) = (dir.path().join("w.npy"), dir.path().join("index.csv"));
+    let o = rlcnn(&[
+        "segment",
+        s(&rec_dir),
+        "--output",
+        s(&windows),
+        "--index",
+        s(&index),
+    ]);
+    let err = stderr(&o);
+    assert_eq!(
+        o.status.code(),
+        Some(3),
+        "a failed file and an edge collision: {err}"
+    );
+    assert!(
+        err.contains("c.csv") && err.contains("missing column"),
+        "{err}"
+    );
+    let text = std::fs::read_to_string(&index).unwrap();
+    let rows: Vec<Vec<String>> = text
+        .lines()
+        .skip(1)
+        .map(|l| l.split(',').map(String::from).collect())
+        .collect();
+    assert_eq!(rows.len(), 4, "{text}");
+    let onsets: Vec<i64> = rows.iter().map(|r| r[2].parse().unwrap()).collect();
+    for (got, want) in onsets.iter().zip([800, 1_900, 1_000, 1_800]) {
+        assert!((got - want).abs() <= 2, "{text}");
+    }
+    assert!(rows[0][1].ends_with("a.csv") && rows[2][1].ends_with("b.csv"));
+    assert_eq!(rows[3][0], "", "1 800 + 370 > 2 000: no window");
+    assert!(rows[3][4].contains("too close"), "{text}");
+    assert_eq!(rows[2][0], "2");
+    let weights = init_weights(dir.path());
+    let o = rlcnn(&[
+        "score",
+        "--weights",
+        s(&weights),
+        "--input",
+        s(&windows),
+        "--backend",
+        "cpu",
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert_eq!(
+        String::from_utf8(o.stdout).unwrap().lines().count(),
+        4,
+        "header + 3 windows"
+    );
+}

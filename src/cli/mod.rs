@@ -4,6 +4,7 @@ mod bench;
 mod info;
 mod init_weights;
 mod score;
+mod segment;
 mod verify;
 
 use std::process::ExitCode;
@@ -40,6 +41,8 @@ enum Command {
     Verify(verify::Args),
     /// Batch-1 latency, throughput per batch size and device memory.
     Bench(bench::Args),
+    /// Find collisions in continuous recordings and write their windows (NPY) and an index (CSV).
+    Segment(segment::Args),
 }
 
 /// Which backend runs the model.
@@ -155,5 +158,6 @@ pub fn run(cli: Cli) -> rlcnn::Result<ExitCode> {
         Command::InitWeights(a) => init_weights::run(a),
         Command::Verify(a) => verify::run(a),
         Command::Bench(a) => bench::run(a),
+        Command::Segment(a) => segment::run(a),
     }
 }

@@ -147,3 +147,55 @@ pub fn assert_agree(
     eprintln!("{a:?}");
     a
 }
+
+/// Sample rate of the synthetic recordings (the paper's IMU).
+pub const RATE: f64 = 1500.0;
+
+/// Gravity on z, sensor noise on every axis, and at each onset a lightly
+/// damped vibration (two modes, different axes) starting at that sample.
+pub fn synthetic_recording(
+    samples: usize,
+    onsets: &[usize],
+    seed: u64,
+) -> rlcnn::recording::Recording {
+    let mut rng = SplitMix64::new(seed);
+    let noise = 0.02;
+    let data = (0..samples)
+        .map(|t| {
+            let mut s = [0f32; 6];
+            for (a, v) in s.iter_mut().enumerate() {
+                let base = if a == 2 { 9.81 } else { 0.0 };
+                *v = (base + noise * rng.normal()) as f32;
+            }
+            for (k, &onset) in onsets.iter().enumerate() {
+                if t >= onset {
+                    let dt = (t - onset) as f64 / RATE;
+                    let env = 3.0 * (-dt / 0.03).exp();
+                    let phase = 0.3 * k as f64;
+                    s[0] += (env * (2.0 * std::f64::consts::PI * 120.0 * dt + phase).sin()) as f32;
+                    s[1] += (0.5 * env * (2.0 * std::f64::consts::PI * 45.0 * dt).sin()) as f32;
+                    s[4] += (0.8 * env * (2.0 * std::f64::consts::PI * 60.0 * dt).sin()) as f32;
+                }
+            }
+            s
+        })
+        .collect();
+    rlcnn::recording::Recording {
+        source: "synthetic".into(),
+        sample_rate_hz: RATE,
+        start_time_s: 0.0,
+        samples: data,
+    }
+}
+
+pub fn csv_of(rec: &rlcnn::recording::Recording, header: &str) -> String {
+    let mut out = format!("{header}\n");
+    for (i, s) in rec.samples.iter().enumerate() {
+        let t = i as f64 / rec.sample_rate_hz;
+        out += &format!(
+            "{t},{},{},{},{},{},{}\n",
+            s[0], s[1], s[2], s[3], s[4], s[5]
+        );
+    }
+    out
+}
