@@ -51,6 +51,16 @@ fn read_up_to(r: &mut impl Read, buf: &mut [u8]) -> std::io::Result<usize> {
     Ok(n)
 }
 
+/// The shape in an NPY file's header (after checking it is NPY at all).
+pub fn npy_shape(path: impl AsRef<Path>) -> Result<Vec<u64>> {
+    let path = path.as_ref();
+    npy_data_offset(path)?;
+    let file = File::open(path).map_err(|e| Error::io(path, e))?;
+    let npy = npyz::NpyFile::new(BufReader::new(file))
+        .map_err(|e| Error::input(path, format!("unreadable NPY header: {e}")))?;
+    Ok(npy.shape().to_vec())
+}
+
 impl NpyWindows {
     /// Opens and checks the header and the file size against it.
     pub fn open(path: impl AsRef<Path>) -> Result<Self> {

@@ -12,10 +12,34 @@ pub enum OutputFormat {
 }
 
 /// CSV column names, in order.
-pub const CSV_COLUMNS: [&str; 10] = [
-    "index", "p_upper", "half", "p_leaf_1", "p_leaf_2", "p_leaf_3", "p_leaf_4", "region",
-    "p_region", "reason",
+pub const CSV_COLUMNS: [&str; 14] = [
+    "index",
+    "source",
+    "window",
+    "onset_sample",
+    "onset_time_s",
+    "p_upper",
+    "half",
+    "p_leaf_1",
+    "p_leaf_2",
+    "p_leaf_3",
+    "p_leaf_4",
+    "region",
+    "p_region",
+    "reason",
 ];
+
+/// Where a row's window came from.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Provenance {
+    /// The input file.
+    pub source: String,
+    /// Window index within that file (pre-segmented NPY) or collision index
+    /// within that recording.
+    pub window: usize,
+    /// For recordings: the onset sample and time, seconds.
+    pub onset: Option<(usize, f64)>,
+}
 
 /// Writes rows in one format; the CSV header goes before the first row.
 pub struct RowWriter<W: Write> {
@@ -51,41 +75,62 @@ impl<W: Write> RowWriter<W> {
         Ok(())
     }
 
-    pub fn write_row(&mut self, index: usize, scored: &Scored) -> io::Result<()> {
+    pub fn write_row(
+        &mut self,
+        index: usize,
+        from: &Provenance,
+        scored: &Scored,
+    ) -> io::Result<()> {
         self.write_header()?;
-        match (self.format, scored) {
-            (OutputFormat::Csv, Ok(l)) => writeln!(
-                self.out,
-                "{index},{},{},{},{},{},{},{},{},",
-                l.p_upper,
-                l.half,
-                l.p_leaf[0],
-                l.p_leaf[1],
-                l.p_leaf[2],
-                l.p_leaf[3],
-                l.region,
-                l.p_region
-            ),
-            (OutputFormat::Csv, Err(r)) => {
-                writeln!(self.out, "{index},,,,,,,,,{}", csv_quote(&r.to_string()))
+        let (onset_sample, onset_time) = match from.onset {
+            Some((s, t)) => (s.to_string(), format!("{t:.6}")),
+            None => (String::new(), String::new()),
+        };
+        match self.format {
+            OutputFormat::Csv => {
+                let source = csv_quote(&from.source);
+                let w = from.window;
+                match scored {
+                    Ok(l) => writeln!(
+                        self.out,
+                        "{index},{source},{w},{onset_sample},{onset_time},{},{},{},{},{},{},{},{},",
+                        l.p_upper,
+                        l.half,
+                        l.p_leaf[0],
+                        l.p_leaf[1],
+                        l.p_leaf[2],
+                        l.p_leaf[3],
+                        l.region,
+                        l.p_region
+                    ),
+                    Err(r) => writeln!(
+                        self.out,
+                        "{index},{source},{w},{onset_sample},{onset_time},,,,,,,,,{}",
+                        csv_quote(&r.to_string())
+                    ),
+                }
             }
-            (OutputFormat::Jsonl, Ok(l)) => writeln!(
-                self.out,
-                "{}",
-                serde_json::json!({
-                    "index": index,
-                    "p_upper": l.p_upper,
-                    "half": l.half.label(),
-                    "p_leaf": l.p_leaf,
-                    "region": l.region.to_string(),
-                    "p_region": l.p_region,
-                })
-            ),
-            (OutputFormat::Jsonl, Err(r)) => writeln!(
-                self.out,
-                "{}",
-                serde_json::json!({ "index": index, "reason": r.to_string(), "reason_code": r.code() })
-            ),
+            OutputFormat::Jsonl => {
+                let mut row = serde_json::json!({ "index": index, "source": from.source, "window": from.window });
+                if let Some((sample, time)) = from.onset {
+                    row["onset_sample"] = sample.into();
+                    row["onset_time_s"] = time.into();
+                }
+                match scored {
+                    Ok(l) => {
+                        row["p_upper"] = l.p_upper.into();
+                        row["half"] = l.half.label().into();
+                        row["p_leaf"] = serde_json::json!(l.p_leaf);
+                        row["region"] = l.region.to_string().into();
+                        row["p_region"] = l.p_region.into();
+                    }
+                    Err(r) => {
+                        row["reason"] = r.to_string().into();
+                        row["reason_code"] = r.code().into();
+                    }
+                }
+                writeln!(self.out, "{row}")
+            }
         }
     }
 

@@ -83,31 +83,35 @@ fn init_weights_then_score_writes_one_row_per_window() {
     let lines: Vec<&str> = csv.lines().collect();
     assert_eq!(
         lines[0],
-        "index,p_upper,half,p_leaf_1,p_leaf_2,p_leaf_3,p_leaf_4,region,p_region,reason"
+        "index,source,window,onset_sample,onset_time_s,p_upper,half,p_leaf_1,p_leaf_2,p_leaf_3,p_leaf_4,region,p_region,reason"
     );
     assert_eq!(lines.len(), 7);
-    assert_eq!(
-        lines[4],
-        "3,,,,,,,,,\"non-finite value (NaN or Inf) at sample 17, axis gy\""
-    );
+    let mut rejected_row = vec!["3".to_string(), s(&input).to_string(), "3".into()];
+    rejected_row.extend(std::iter::repeat_n(String::new(), 10));
+    rejected_row.push("\"non-finite value (NaN or Inf) at sample 17, axis gy\"".into());
+    assert_eq!(lines[4], rejected_row.join(","));
     for (i, line) in lines[1..].iter().enumerate() {
         let cols: Vec<&str> = line.split(',').collect();
         assert_eq!(cols[0], i.to_string());
         if i == 3 {
             continue;
         }
-        assert_eq!(cols.len(), 10);
-        let p_upper: f32 = cols[1].parse().unwrap();
-        assert_eq!(cols[2], if p_upper >= 0.5 { "U" } else { "L" });
-        let leaf: Vec<f32> = cols[3..7].iter().map(|c| c.parse().unwrap()).collect();
+        assert_eq!(cols.len(), 14);
+        assert_eq!(
+            (cols[1], cols[2], cols[3], cols[4]),
+            (s(&input), i.to_string().as_str(), "", "")
+        );
+        let p_upper: f32 = cols[5].parse().unwrap();
+        assert_eq!(cols[6], if p_upper >= 0.5 { "U" } else { "L" });
+        let leaf: Vec<f32> = cols[7..11].iter().map(|c| c.parse().unwrap()).collect();
         assert!((leaf.iter().sum::<f32>() - 1.0).abs() < 1e-5);
-        let region: usize = cols[7].trim_start_matches('R').parse().unwrap();
-        assert!(if cols[2] == "U" {
+        let region: usize = cols[11].trim_start_matches('R').parse().unwrap();
+        assert!(if cols[6] == "U" {
             (1..=4).contains(&region)
         } else {
             (5..=8).contains(&region)
         });
-        assert_eq!(cols[9], "");
+        assert_eq!(cols[13], "");
     }
     assert!(!dir.path().join("out.csv.partial").exists());
 
@@ -146,7 +150,7 @@ fn init_weights_then_score_writes_one_row_per_window() {
     assert_eq!(rows[3]["reason_code"], "non-finite");
     assert_eq!(
         rows[0]["region"].as_str().unwrap(),
-        lines[1].split(',').nth(7).unwrap()
+        lines[1].split(',').nth(11).unwrap()
     );
 }
 
@@ -306,7 +310,7 @@ fn gpu_scoring_agrees_with_cpu_and_verify_passes() {
     }
     let regions = |csv: &str| {
         csv.lines()
-            .map(|l| l.split(',').nth(7).unwrap().to_string())
+            .map(|l| l.split(',').nth(11).unwrap().to_string())
             .collect::<Vec<_>>()
     };
     assert_eq!(regions(&gpu), regions(&cpu));
@@ -533,5 +537,46 @@ fn segment_then_score_recordings_in_a_folder() {
         String::from_utf8(o.stdout).unwrap().lines().count(),
         4,
         "header + 3 windows"
+    );
+
+    // The recordings scored directly: every collision a row, with provenance;
+    // the unreadable file is reported and the others go on (exit 3).
+    let o = rlcnn(&[
+        "score",
+        "--weights",
+        s(&weights),
+        "--input",
+        s(&rec_dir),
+        "--backend",
+        "cpu",
+    ]);
+    assert_eq!(o.status.code(), Some(3), "{}", stderr(&o));
+    assert!(
+        stderr(&o).contains("input failed") && stderr(&o).contains("c.csv"),
+        "{}",
+        stderr(&o)
+    );
+    let out = String::from_utf8(o.stdout).unwrap();
+    let rows: Vec<Vec<&str>> = out
+        .lines()
+        .skip(1)
+        .map(|l| l.split(',').collect())
+        .collect();
+    assert_eq!(rows.len(), 4, "{out}");
+    assert!(rows[0][1].ends_with("a.csv") && rows[3][1].ends_with("b.csv"));
+    assert_eq!(
+        (rows[2][2], rows[3][2]),
+        ("0", "1"),
+        "collision index within its recording"
+    );
+    assert!((rows[1][3].parse::<i64>().unwrap() - 1_900).abs() <= 2);
+    let t: f64 = rows[1][4].parse().unwrap();
+    assert!(
+        (t - 1_900.0 / 1500.0).abs() < 3.0 / 1500.0,
+        "onset time {t}"
+    );
+    assert!(
+        rows[0][11].starts_with('R') && rows[3][11].is_empty() && rows[3][13].contains("too close"),
+        "{out}"
     );
 }

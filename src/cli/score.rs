@@ -6,8 +6,11 @@ use std::sync::Arc;
 use std::time::Instant;
 
 use rlcnn::input::NpyWindows;
-use rlcnn::output::{OutputFormat, RowWriter};
+use rlcnn::output::{OutputFormat, Provenance, RowWriter};
+use rlcnn::recording::CsvColumns;
+use rlcnn::segment::{segment, DetectorParams};
 use rlcnn::{Error, Localizer, ModelWeights};
+use rlcnn::{Scored, Window};
 
 use super::{BackendOptions, FormatArg, EXIT_REJECTED};
 
@@ -16,9 +19,20 @@ pub struct Args {
     /// Weights file (safetensors).
     #[arg(long)]
     weights: PathBuf,
-    /// Pre-segmented windows: NPY [N, 400, 6], f32 or f64.
+    /// Inputs, one or more (files or folders): pre-segmented windows (NPY
+    /// [N, 400, 6], f32/f64) or continuous recordings (CSV, or NPY [T, 6]),
+    /// which are segmented first. A folder means its .csv and .npy files.
+    #[arg(long, num_args = 1.., required = true)]
+    input: Vec<PathBuf>,
+    /// Sample rate of NPY recordings (default: the weights' rate).
     #[arg(long)]
-    input: PathBuf,
+    rate_hz: Option<f64>,
+    /// CSV column names, NAME=COLUMN pairs, e.g. t=time,ax=acc_x.
+    #[arg(long, default_value = "")]
+    columns: String,
+    /// Collision threshold of the segmenter, in robust noise scales.
+    #[arg(long, default_value_t = DetectorParams::default().threshold_k)]
+    threshold_k: f64,
     /// Output file; standard output when absent. Written to a temporary file
     /// and renamed when complete.
     #[arg(long)]
@@ -47,12 +61,93 @@ fn partial_path(target: &Path) -> PathBuf {
     target.with_file_name(name)
 }
 
+/// Why scoring a file stopped: its input (the run goes on with the next
+/// file), or the backend or the output (the run stops).
+enum FileError {
+    Input(Error),
+    Fatal(Error),
+}
+
+/// Scores one input file, writing its rows. Returns (windows, rejected).
+fn score_file(
+    file: &Path,
+    args: &Args,
+    localizer: &Localizer,
+    writer: &mut dyn FnMut(&Provenance, &Scored) -> rlcnn::Result<()>,
+) -> Result<(usize, usize), FileError> {
+    use FileError::{Fatal, Input};
+    let source = file.display().to_string();
+    let meta = &localizer.weights().metadata;
+    let is_windows = file.extension().and_then(|e| e.to_str()) == Some("npy")
+        && rlcnn::input::npy_shape(file).map_err(Input)?.len() == 3;
+    let (mut count, mut rejected) = (0usize, 0usize);
+    let mut emit =
+        |from: Provenance,
+         scored: Scored,
+         writer: &mut dyn FnMut(&Provenance, &Scored) -> rlcnn::Result<()>| {
+            count += 1;
+            rejected += scored.is_err() as usize;
+            writer(&from, &scored)
+        };
+    if is_windows {
+        let mut input = NpyWindows::open(file).map_err(Input)?;
+        let mut window = 0;
+        loop {
+            let chunk = input.next_chunk(args.batch_size as usize).map_err(Input)?;
+            if chunk.is_empty() {
+                break;
+            }
+            for scored in localizer.localize(chunk).map_err(Fatal)? {
+                emit(
+                    Provenance {
+                        source: source.clone(),
+                        window,
+                        onset: None,
+                    },
+                    scored,
+                    writer,
+                )
+                .map_err(Fatal)?;
+                window += 1;
+            }
+        }
+    } else {
+        let rate = args.rate_hz.unwrap_or(meta.sample_rate_hz);
+        let columns = CsvColumns::with_mapping(&args.columns).map_err(Fatal)?;
+        let recording = super::segment::read_recording(file, &columns, rate).map_err(Input)?;
+        let params = DetectorParams {
+            threshold_k: args.threshold_k,
+            ..DetectorParams::default()
+        };
+        let segments = segment(&recording, &params, meta.pre_trigger_samples);
+        for (batch_no, batch) in segments.chunks(args.batch_size as usize).enumerate() {
+            let cut: Vec<Window> = batch
+                .iter()
+                .filter_map(|s| s.window.as_ref().ok().cloned())
+                .collect();
+            let mut scored = localizer.localize(cut).map_err(Fatal)?.into_iter();
+            for (k, seg) in batch.iter().enumerate() {
+                let answer = match &seg.window {
+                    Ok(_) => scored.next().expect("one answer per cut window"),
+                    Err(reason) => Err(reason.clone()),
+                };
+                let from = Provenance {
+                    source: source.clone(),
+                    window: batch_no * args.batch_size as usize + k,
+                    onset: Some((seg.onset_sample, recording.time_s(seg.onset_sample))),
+                };
+                emit(from, answer, writer).map_err(Fatal)?;
+            }
+        }
+    }
+    Ok((count, rejected))
+}
+
 pub fn run(args: Args) -> rlcnn::Result<ExitCode> {
     let weights = Arc::new(ModelWeights::load(&args.weights)?);
     let backend = args.backend.build(weights.clone())?;
     let localizer = Localizer::new(weights, backend);
-    let mut input = NpyWindows::open(&args.input)?;
-    let total = input.len();
+    let files = super::segment::expand_inputs(&args.input)?;
 
     let (sink, pending): (Box<dyn Write>, Option<PendingOutput>) = match &args.output {
         Some(target) => {
@@ -84,18 +179,31 @@ pub fn run(args: Args) -> rlcnn::Result<ExitCode> {
     writer.write_header().map_err(io_err)?;
 
     let started = Instant::now();
-    let (mut index, mut rejected) = (0usize, 0usize);
+    let (mut index, mut total, mut rejected) = (0usize, 0usize, 0usize);
+    let mut failures: Vec<Error> = Vec::new();
     let result = (|| -> rlcnn::Result<()> {
-        loop {
-            let chunk = input.next_chunk(args.batch_size as usize)?;
-            if chunk.is_empty() {
-                break;
-            }
-            for scored in localizer.localize(chunk)? {
-                rejected += scored.is_err() as usize;
-                writer.write_row(index, &scored).map_err(io_err)?;
+        for file in &files {
+            let mut write = |from: &Provenance, scored: &Scored| -> rlcnn::Result<()> {
+                writer.write_row(index, from, scored).map_err(io_err)?;
                 index += 1;
+                Ok(())
+            };
+            match score_file(file, &args, &localizer, &mut write) {
+                Ok((n, r)) => {
+                    total += n;
+                    rejected += r;
+                }
+                Err(FileError::Fatal(e)) => return Err(e),
+                Err(FileError::Input(e)) => failures.push(e),
             }
+        }
+        if failures.len() == files.len() {
+            // Nothing could be read: an error, not an empty result.
+            return Err(failures.remove(0));
+        }
+        // Some inputs failed, the others were scored: say which, always.
+        for e in &failures {
+            eprintln!("input failed: {e}");
         }
         writer.into_inner().flush().map_err(io_err)
     })();
@@ -114,13 +222,15 @@ pub fn run(args: Args) -> rlcnn::Result<ExitCode> {
     let secs = started.elapsed().as_secs_f64();
     if !args.quiet {
         eprintln!(
-            "scored {} of {total} windows ({rejected} rejected) in {secs:.2} s, {:.1} windows/s, backend: {}",
+            "scored {} of {total} windows ({rejected} rejected) from {} of {} input(s) in {secs:.2} s, {:.1} windows/s, backend: {}",
             total - rejected,
+            files.len() - failures.len(),
+            files.len(),
             total as f64 / secs.max(1e-9),
             localizer.backend().describe()
         );
     }
-    Ok(if rejected > 0 {
+    Ok(if rejected > 0 || !failures.is_empty() {
         ExitCode::from(EXIT_REJECTED)
     } else {
         ExitCode::SUCCESS
