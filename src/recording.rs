@@ -233,3 +233,48 @@ pub fn check_rate(recording: &Recording, model_rate_hz: f64) -> Result<()> {
     }
     Ok(())
 }
+
+/// A deterministic 1-of-N split of input files, so N machines (a Slurm job
+/// array, a Kubernetes indexed Job) cover a data set exactly once: file `f`
+/// belongs to shard `FNV-1a(file name) mod N`. Hashing the file name, not the
+/// path or the position in a listing, gives the same split however each
+/// machine mounts or lists the data.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Shard {
+    /// 1-based, as on the command line (`--shard 3/8`).
+    pub index: u32,
+    pub count: u32,
+}
+
+impl Shard {
+    /// Parses `K/N` with 1 ≤ K ≤ N.
+    pub fn parse(s: &str) -> Result<Self> {
+        let bad = || {
+            Error::InvalidArgument(format!(
+                "--shard {s:?}: expected K/N with 1 ≤ K ≤ N, e.g. 3/8"
+            ))
+        };
+        let (k, n) = s.split_once('/').ok_or_else(bad)?;
+        let (index, count): (u32, u32) = (
+            k.trim().parse().map_err(|_| bad())?,
+            n.trim().parse().map_err(|_| bad())?,
+        );
+        if index == 0 || index > count {
+            return Err(bad());
+        }
+        Ok(Shard { index, count })
+    }
+
+    pub fn contains(&self, path: &Path) -> bool {
+        let name = path
+            .file_name()
+            .map(|n| n.to_string_lossy().into_owned())
+            .unwrap_or_default();
+        let mut hash: u64 = 0xcbf2_9ce4_8422_2325;
+        for byte in name.bytes() {
+            hash ^= byte as u64;
+            hash = hash.wrapping_mul(0x0000_0100_0000_01b3);
+        }
+        hash % self.count as u64 == (self.index - 1) as u64
+    }
+}

@@ -580,3 +580,62 @@ fn segment_then_score_recordings_in_a_folder() {
         "{out}"
     );
 }
+
+#[test]
+fn shards_cover_the_inputs_exactly_once() {
+    let dir = tempfile::tempdir().unwrap();
+    let weights = init_weights(dir.path());
+    let data = dir.path().join("windows");
+    std::fs::create_dir(&data).unwrap();
+    for i in 0..7 {
+        write_npy_windows(
+            data.join(format!("part{i}.npy")),
+            &common::random_windows(1, 40 + i),
+        )
+        .unwrap();
+    }
+    let mut seen: Vec<String> = Vec::new();
+    for k in 1..=3 {
+        let shard = format!("{k}/3");
+        let o = rlcnn(&[
+            "score",
+            "--weights",
+            s(&weights),
+            "--input",
+            s(&data),
+            "--backend",
+            "cpu",
+            "--shard",
+            &shard,
+        ]);
+        assert!(o.status.success(), "{shard}: {}", stderr(&o));
+        let out = String::from_utf8(o.stdout).unwrap();
+        assert!(
+            out.starts_with("index,source"),
+            "every shard writes a header"
+        );
+        seen.extend(
+            out.lines()
+                .skip(1)
+                .map(|l| l.split(',').nth(1).unwrap().to_string()),
+        );
+    }
+    seen.sort();
+    let mut all: Vec<String> = (0..7)
+        .map(|i| data.join(format!("part{i}.npy")).display().to_string())
+        .collect();
+    all.sort();
+    assert_eq!(seen, all, "each file in exactly one shard");
+    for bad in ["0/3", "4/3", "x", "1/0"] {
+        let o = rlcnn(&[
+            "score",
+            "--weights",
+            s(&weights),
+            "--input",
+            s(&data),
+            "--shard",
+            bad,
+        ]);
+        assert_eq!(o.status.code(), Some(1), "{bad}");
+    }
+}

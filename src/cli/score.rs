@@ -30,6 +30,10 @@ pub struct Args {
     /// CSV column names, NAME=COLUMN pairs, e.g. t=time,ax=acc_x.
     #[arg(long, default_value = "")]
     columns: String,
+    /// Score only shard K of N of the input files (K/N, 1-based), for N machines
+    /// sharing a data set; see the README for running and merging.
+    #[arg(long)]
+    shard: Option<String>,
     /// Collision threshold of the segmenter, in robust noise scales.
     #[arg(long, default_value_t = DetectorParams::default().threshold_k)]
     threshold_k: f64,
@@ -147,7 +151,17 @@ pub fn run(args: Args) -> rlcnn::Result<ExitCode> {
     let weights = Arc::new(ModelWeights::load(&args.weights)?);
     let backend = args.backend.build(weights.clone())?;
     let localizer = Localizer::new(weights, backend);
-    let files = super::segment::expand_inputs(&args.input)?;
+    let mut files = super::segment::expand_inputs(&args.input)?;
+    if files.is_empty() {
+        return Err(Error::InvalidArgument(
+            "no input files (a folder holds no .csv or .npy)".into(),
+        ));
+    }
+    if let Some(shard) = &args.shard {
+        // A shard may get no file: it then writes an empty (header-only) result.
+        let shard = rlcnn::recording::Shard::parse(shard)?;
+        files.retain(|f| shard.contains(f));
+    }
 
     let (sink, pending): (Box<dyn Write>, Option<PendingOutput>) = match &args.output {
         Some(target) => {
@@ -197,7 +211,7 @@ pub fn run(args: Args) -> rlcnn::Result<ExitCode> {
                 Err(FileError::Input(e)) => failures.push(e),
             }
         }
-        if failures.len() == files.len() {
+        if !files.is_empty() && failures.len() == files.len() {
             // Nothing could be read: an error, not an empty result.
             return Err(failures.remove(0));
         }
