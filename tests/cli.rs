@@ -541,6 +541,7 @@ fn segment_then_score_recordings_in_a_folder() {
 
     // The recordings scored directly: every collision a row, with provenance;
     // the unreadable file is reported and the others go on (exit 3).
+    let summary = dir.path().join("summary.json");
     let o = rlcnn(&[
         "score",
         "--weights",
@@ -549,8 +550,20 @@ fn segment_then_score_recordings_in_a_folder() {
         s(&rec_dir),
         "--backend",
         "cpu",
+        "--summary-json",
+        s(&summary),
     ]);
     assert_eq!(o.status.code(), Some(3), "{}", stderr(&o));
+    let sj: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&summary).unwrap()).unwrap();
+    let counts = (
+        sj["windows"].as_u64(),
+        sj["scored"].as_u64(),
+        sj["inputs_failed"].as_u64(),
+    );
+    assert_eq!(counts, (Some(4), Some(3), Some(1)), "{sj}");
+    assert_eq!(sj["rejected_by_reason"]["too-close-to-edge"], 1);
+    assert!(stderr(&o).contains("1 too-close-to-edge"), "{}", stderr(&o));
     assert!(
         stderr(&o).contains("input failed") && stderr(&o).contains("c.csv"),
         "{}",

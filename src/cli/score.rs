@@ -48,9 +48,12 @@ pub struct Args {
     /// Windows read and passed to the backend at a time.
     #[arg(long, default_value_t = 256, value_parser = clap::value_parser!(u32).range(1..=1_000_000))]
     batch_size: u32,
-    /// No summary on standard error.
+    /// No progress bar and no summary on standard error (failed inputs are still reported).
     #[arg(short, long)]
     quiet: bool,
+    /// Write the run's summary as JSON.
+    #[arg(long)]
+    summary_json: Option<PathBuf>,
 }
 
 /// The output file under construction: rows go to `<name>.partial`, renamed on success.
@@ -72,25 +75,44 @@ enum FileError {
     Fatal(Error),
 }
 
-/// Scores one input file, writing its rows. Returns (windows, rejected).
+/// What a run scored, for the summary.
+#[derive(Default)]
+struct Tally {
+    windows: usize,
+    rejected_by_reason: std::collections::BTreeMap<&'static str, usize>,
+}
+
+impl Tally {
+    fn count(&mut self, scored: &Scored) {
+        self.windows += 1;
+        if let Err(r) = scored {
+            *self.rejected_by_reason.entry(r.code()).or_default() += 1;
+        }
+    }
+
+    fn rejected(&self) -> usize {
+        self.rejected_by_reason.values().sum()
+    }
+}
+
+/// Scores one input file, writing its rows and counting them in `tally`.
 fn score_file(
     file: &Path,
     args: &Args,
     localizer: &Localizer,
     writer: &mut dyn FnMut(&Provenance, &Scored) -> rlcnn::Result<()>,
-) -> Result<(usize, usize), FileError> {
+    tally: &mut Tally,
+) -> Result<(), FileError> {
     use FileError::{Fatal, Input};
     let source = file.display().to_string();
     let meta = &localizer.weights().metadata;
     let is_windows = file.extension().and_then(|e| e.to_str()) == Some("npy")
         && rlcnn::input::npy_shape(file).map_err(Input)?.len() == 3;
-    let (mut count, mut rejected) = (0usize, 0usize);
     let mut emit =
         |from: Provenance,
          scored: Scored,
          writer: &mut dyn FnMut(&Provenance, &Scored) -> rlcnn::Result<()>| {
-            count += 1;
-            rejected += scored.is_err() as usize;
+            tally.count(&scored);
             writer(&from, &scored)
         };
     if is_windows {
@@ -144,7 +166,7 @@ fn score_file(
             }
         }
     }
-    Ok((count, rejected))
+    Ok(())
 }
 
 pub fn run(args: Args) -> rlcnn::Result<ExitCode> {
@@ -193,8 +215,20 @@ pub fn run(args: Args) -> rlcnn::Result<ExitCode> {
     writer.write_header().map_err(io_err)?;
 
     let started = Instant::now();
-    let (mut index, mut total, mut rejected) = (0usize, 0usize, 0usize);
+    let mut index = 0usize;
+    let mut tally = Tally::default();
     let mut failures: Vec<Error> = Vec::new();
+    let progress = if args.quiet {
+        indicatif::ProgressBar::hidden()
+    } else {
+        // Draws only when stderr is a terminal.
+        let bar = indicatif::ProgressBar::new(files.len() as u64);
+        bar.set_style(
+            indicatif::ProgressStyle::with_template("{bar:30} {pos}/{len} files  {msg}  ETA {eta}")
+                .expect("valid template"),
+        );
+        bar
+    };
     let result = (|| -> rlcnn::Result<()> {
         for file in &files {
             let mut write = |from: &Provenance, scored: &Scored| -> rlcnn::Result<()> {
@@ -202,11 +236,15 @@ pub fn run(args: Args) -> rlcnn::Result<ExitCode> {
                 index += 1;
                 Ok(())
             };
-            match score_file(file, &args, &localizer, &mut write) {
-                Ok((n, r)) => {
-                    total += n;
-                    rejected += r;
-                }
+            let outcome = score_file(file, &args, &localizer, &mut write, &mut tally);
+            progress.inc(1);
+            progress.set_message(format!(
+                "{} windows, {:.1} windows/s",
+                tally.windows,
+                tally.windows as f64 / started.elapsed().as_secs_f64().max(1e-9)
+            ));
+            match outcome {
+                Ok(()) => {}
                 Err(FileError::Fatal(e)) => return Err(e),
                 Err(FileError::Input(e)) => failures.push(e),
             }
@@ -221,6 +259,7 @@ pub fn run(args: Args) -> rlcnn::Result<ExitCode> {
         }
         writer.into_inner().flush().map_err(io_err)
     })();
+    progress.finish_and_clear();
     if let Err(e) = result {
         if let Some(p) = &pending {
             let _ = std::fs::remove_file(&p.partial);
@@ -234,13 +273,39 @@ pub fn run(args: Args) -> rlcnn::Result<ExitCode> {
         })?;
     }
     let secs = started.elapsed().as_secs_f64();
+    let rejected = tally.rejected();
+    let summary = serde_json::json!({
+        "windows": tally.windows,
+        "scored": tally.windows - rejected,
+        "rejected": rejected,
+        "rejected_by_reason": tally.rejected_by_reason,
+        "inputs": files.len(),
+        "inputs_failed": failures.len(),
+        "failed": failures.iter().map(|e| e.to_string()).collect::<Vec<_>>(),
+        "seconds": secs,
+        "windows_per_s": tally.windows as f64 / secs.max(1e-9),
+        "backend": localizer.backend().describe(),
+    });
+    if let Some(path) = &args.summary_json {
+        std::fs::write(path, format!("{summary:#}\n")).map_err(|e| Error::Io {
+            path: path.clone(),
+            source: e,
+        })?;
+    }
     if !args.quiet {
+        let reasons: Vec<String> = tally
+            .rejected_by_reason
+            .iter()
+            .map(|(k, v)| format!("{v} {k}"))
+            .collect();
         eprintln!(
-            "scored {} of {total} windows ({rejected} rejected) from {} of {} input(s) in {secs:.2} s, {:.1} windows/s, backend: {}",
-            total - rejected,
+            "scored {} of {} windows ({rejected} rejected{}) from {} of {} input(s) in {secs:.2} s, {:.1} windows/s, backend: {}",
+            tally.windows - rejected,
+            tally.windows,
+            if reasons.is_empty() { String::new() } else { format!(": {}", reasons.join(", ")) },
             files.len() - failures.len(),
             files.len(),
-            total as f64 / secs.max(1e-9),
+            tally.windows as f64 / secs.max(1e-9),
             localizer.backend().describe()
         );
     }
