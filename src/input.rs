@@ -8,6 +8,16 @@ use crate::error::{Error, Result};
 use crate::model::{AXES, WINDOW_SAMPLES};
 use crate::window::{Window, WINDOW_VALUES};
 
+/// Axis order of a pre-segmented NPY file.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Default)]
+pub enum Layout {
+    /// `[N, 400, 6]`: samples, then axes (the model's order).
+    #[default]
+    SamplesFirst,
+    /// `[N, 6, 400]`: axes, then samples.
+    ChannelsFirst,
+}
+
 enum Values {
     F32(npyz::NpyReader<f32, BufReader<File>>),
     F64(npyz::NpyReader<f64, BufReader<File>>),
@@ -17,6 +27,7 @@ enum Values {
 /// read a chunk at a time so the file never has to fit in memory.
 pub struct NpyWindows {
     path: PathBuf,
+    layout: Layout,
     values: Values,
     total: usize,
     read: usize,
@@ -64,6 +75,11 @@ pub fn npy_shape(path: impl AsRef<Path>) -> Result<Vec<u64>> {
 impl NpyWindows {
     /// Opens and checks the header and the file size against it.
     pub fn open(path: impl AsRef<Path>) -> Result<Self> {
+        Self::open_with_layout(path, Layout::SamplesFirst)
+    }
+
+    /// Opens `[N, 400, 6]` (samples first) or `[N, 6, 400]` (channels first).
+    pub fn open_with_layout(path: impl AsRef<Path>, layout: Layout) -> Result<Self> {
         let path = path.as_ref();
         let offset = npy_data_offset(path)?;
         let file = File::open(path).map_err(|e| Error::io(path, e))?;
@@ -71,10 +87,18 @@ impl NpyWindows {
         let npy = npyz::NpyFile::new(BufReader::new(file))
             .map_err(|e| Error::input(path, format!("unreadable NPY header: {e}")))?;
         let shape = npy.shape().to_vec();
-        if shape.len() != 3 || shape[1] != WINDOW_SAMPLES as u64 || shape[2] != AXES as u64 {
+        let (rows, cols, what) = match layout {
+            Layout::SamplesFirst => (WINDOW_SAMPLES, AXES, "windows × samples × axes"),
+            Layout::ChannelsFirst => (
+                AXES,
+                WINDOW_SAMPLES,
+                "windows × axes × samples, --layout channels-first",
+            ),
+        };
+        if shape.len() != 3 || shape[1] != rows as u64 || shape[2] != cols as u64 {
             return Err(Error::input(
                 path,
-                format!("array has shape {shape:?}, expected [N, {WINDOW_SAMPLES}, {AXES}] (windows × samples × axes)"),
+                format!("array has shape {shape:?}, expected [N, {rows}, {cols}] ({what})"),
             ));
         }
         if npy.order() == npyz::Order::Fortran {
@@ -126,6 +150,7 @@ impl NpyWindows {
         };
         Ok(NpyWindows {
             path: path.to_path_buf(),
+            layout,
             values,
             total,
             read: 0,
@@ -162,6 +187,11 @@ impl NpyWindows {
                         ))
                     }
                 }
+            }
+            if self.layout == Layout::ChannelsFirst {
+                values = (0..WINDOW_VALUES)
+                    .map(|i| values[(i % AXES) * WINDOW_SAMPLES + i / AXES])
+                    .collect();
             }
             windows.push(Window::from_values(values).expect("read exactly one window"));
             self.read += 1;

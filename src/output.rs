@@ -9,7 +9,15 @@ use crate::localizer::Scored;
 pub enum OutputFormat {
     Csv,
     Jsonl,
+    /// NPY `[N, 6]` float32, one row per window: p_upper, p_leaf_1..4, region
+    /// number (1–8); NaN throughout for a rejected window. Written at the end.
+    Npy,
 }
+
+/// Columns of the NPY output.
+pub const NPY_COLUMNS: [&str; 6] = [
+    "p_upper", "p_leaf_1", "p_leaf_2", "p_leaf_3", "p_leaf_4", "region",
+];
 
 /// CSV column names, in order.
 pub const CSV_COLUMNS: [&str; 14] = [
@@ -46,6 +54,8 @@ pub struct RowWriter<W: Write> {
     format: OutputFormat,
     out: W,
     header_done: bool,
+    /// NPY rows, held until `finish` (the header needs the row count).
+    npy_rows: Vec<f32>,
 }
 
 fn csv_quote(s: &str) -> String {
@@ -62,6 +72,7 @@ impl<W: Write> RowWriter<W> {
             format,
             out,
             header_done: false,
+            npy_rows: Vec::new(),
         }
     }
 
@@ -87,6 +98,17 @@ impl<W: Write> RowWriter<W> {
             None => (String::new(), String::new()),
         };
         match self.format {
+            OutputFormat::Npy => {
+                match scored {
+                    Ok(l) => {
+                        self.npy_rows.push(l.p_upper);
+                        self.npy_rows.extend(l.p_leaf);
+                        self.npy_rows.push(l.region.number() as f32);
+                    }
+                    Err(_) => self.npy_rows.extend([f32::NAN; 6]),
+                }
+                Ok(())
+            }
             OutputFormat::Csv => {
                 let source = csv_quote(&from.source);
                 let w = from.window;
@@ -134,7 +156,19 @@ impl<W: Write> RowWriter<W> {
         }
     }
 
-    pub fn into_inner(self) -> W {
-        self.out
+    /// Writes what is held back (the NPY array) and returns the sink.
+    pub fn finish(mut self) -> io::Result<W> {
+        if self.format == OutputFormat::Npy {
+            use npyz::WriterBuilder;
+            let rows = (self.npy_rows.len() / NPY_COLUMNS.len()) as u64;
+            let mut w = npyz::WriteOptions::new()
+                .default_dtype()
+                .shape(&[rows, NPY_COLUMNS.len() as u64])
+                .writer(&mut self.out)
+                .begin_nd()?;
+            w.extend(self.npy_rows.iter().copied())?;
+            w.finish()?;
+        }
+        Ok(self.out)
     }
 }

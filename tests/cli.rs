@@ -652,3 +652,96 @@ fn shards_cover_the_inputs_exactly_once() {
         assert_eq!(o.status.code(), Some(1), "{bad}");
     }
 }
+
+#[test]
+fn channels_first_windows_score_like_their_transpose() {
+    let dir = tempfile::tempdir().unwrap();
+    let weights = init_weights(dir.path());
+    let windows = common::random_windows(3, 50);
+    let samples_first = dir.path().join("sf.npy");
+    write_npy_windows(&samples_first, &windows).unwrap();
+    let channels_first = dir.path().join("cf.npy");
+    let transposed: Vec<f64> = windows
+        .iter()
+        .flat_map(|w| (0..6).flat_map(move |a| (0..400).map(move |t| w.value(t, a) as f64)))
+        .collect();
+    write_f64_npy(&channels_first, &[3, 6, 400], &transposed);
+    let run = |input: &Path, layout: &str| {
+        let o = rlcnn(&[
+            "score",
+            "--weights",
+            s(&weights),
+            "--input",
+            s(input),
+            "--backend",
+            "cpu",
+            "--layout",
+            layout,
+        ]);
+        assert!(o.status.success(), "{}", stderr(&o));
+        let out = String::from_utf8(o.stdout).unwrap();
+        out.lines()
+            .map(|l| l.split(',').skip(5).collect::<Vec<_>>().join(","))
+            .collect::<Vec<_>>()
+    };
+    assert_eq!(
+        run(&samples_first, "samples-first"),
+        run(&channels_first, "channels-first")
+    );
+    let o = rlcnn(&[
+        "score",
+        "--weights",
+        s(&weights),
+        "--input",
+        s(&channels_first),
+        "--backend",
+        "cpu",
+    ]);
+    assert_eq!(o.status.code(), Some(1));
+    assert!(
+        stderr(&o).contains("expected [N, 400, 6]"),
+        "{}",
+        stderr(&o)
+    );
+}
+
+#[test]
+fn npy_output_holds_the_probabilities_row_for_row() {
+    let dir = tempfile::tempdir().unwrap();
+    let weights = init_weights(dir.path());
+    let mut windows = common::random_windows(4, 60);
+    windows[2].values_mut()[5] = f32::NAN;
+    let input = dir.path().join("in.npy");
+    write_npy_windows(&input, &windows).unwrap();
+    let (npy, csv) = (dir.path().join("p.npy"), dir.path().join("p.csv"));
+    for (out, format) in [(&npy, "npy"), (&csv, "csv")] {
+        let o = rlcnn(&[
+            "score",
+            "--weights",
+            s(&weights),
+            "--input",
+            s(&input),
+            "--backend",
+            "cpu",
+            "--format",
+            format,
+            "--output",
+            s(out),
+        ]);
+        assert_eq!(o.status.code(), Some(3), "{}", stderr(&o));
+    }
+    let file = npyz::NpyFile::new(std::fs::File::open(&npy).unwrap()).unwrap();
+    assert_eq!(file.shape(), &[4, 6]);
+    let values: Vec<f32> = file.into_vec().unwrap();
+    let text = std::fs::read_to_string(&csv).unwrap();
+    for (row, line) in values.chunks_exact(6).zip(text.lines().skip(1)) {
+        let cols: Vec<&str> = line.split(',').collect();
+        if cols[5].is_empty() {
+            assert!(row.iter().all(|v| v.is_nan()));
+            continue;
+        }
+        assert_eq!(row[0].to_string(), cols[5]);
+        assert_eq!(row[4].to_string(), cols[10]);
+        assert_eq!(format!("R{}", row[5]), cols[11]);
+    }
+}

@@ -126,6 +126,8 @@ impl BackendOptions {
 pub enum FormatArg {
     Csv,
     Jsonl,
+    /// Probabilities only, NPY [N, 6] float32 (see the README).
+    Npy,
 }
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]

@@ -24,6 +24,9 @@ pub struct Args {
     /// which are segmented first. A folder means its .csv and .npy files.
     #[arg(long, num_args = 1.., required = true)]
     input: Vec<PathBuf>,
+    /// Axis order of pre-segmented NPY windows.
+    #[arg(long, value_enum, default_value_t = LayoutArg::SamplesFirst)]
+    layout: LayoutArg,
     /// Sample rate of NPY recordings (default: the weights' rate).
     #[arg(long)]
     rate_hz: Option<f64>,
@@ -54,6 +57,14 @@ pub struct Args {
     /// Write the run's summary as JSON.
     #[arg(long)]
     summary_json: Option<PathBuf>,
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+pub enum LayoutArg {
+    /// [N, 400, 6]
+    SamplesFirst,
+    /// [N, 6, 400]
+    ChannelsFirst,
 }
 
 /// The output file under construction: rows go to `<name>.partial`, renamed on success.
@@ -116,7 +127,11 @@ fn score_file(
             writer(&from, &scored)
         };
     if is_windows {
-        let mut input = NpyWindows::open(file).map_err(Input)?;
+        let layout = match args.layout {
+            LayoutArg::SamplesFirst => rlcnn::input::Layout::SamplesFirst,
+            LayoutArg::ChannelsFirst => rlcnn::input::Layout::ChannelsFirst,
+        };
+        let mut input = NpyWindows::open_with_layout(file, layout).map_err(Input)?;
         let mut window = 0;
         loop {
             let chunk = input.next_chunk(args.batch_size as usize).map_err(Input)?;
@@ -210,6 +225,7 @@ pub fn run(args: Args) -> rlcnn::Result<ExitCode> {
     let format = match args.format {
         FormatArg::Csv => OutputFormat::Csv,
         FormatArg::Jsonl => OutputFormat::Jsonl,
+        FormatArg::Npy => OutputFormat::Npy,
     };
     let mut writer = RowWriter::new(format, sink);
     writer.write_header().map_err(io_err)?;
@@ -257,7 +273,10 @@ pub fn run(args: Args) -> rlcnn::Result<ExitCode> {
         for e in &failures {
             eprintln!("input failed: {e}");
         }
-        writer.into_inner().flush().map_err(io_err)
+        writer
+            .finish()
+            .and_then(|mut out| out.flush())
+            .map_err(io_err)
     })();
     progress.finish_and_clear();
     if let Err(e) = result {
