@@ -27,17 +27,31 @@ pub type Scored = std::result::Result<Localization, Rejection>;
 pub struct Localizer {
     weights: Arc<ModelWeights>,
     backend: Box<dyn Backend>,
+    /// Per-axis full scale of the sensor, in recorded units; windows reaching
+    /// it are rejected as clipped. `None`: no check.
+    full_scale: Option<[f32; crate::model::AXES]>,
 }
 
 impl Localizer {
     pub fn new(weights: Arc<ModelWeights>, backend: Box<dyn Backend>) -> Self {
-        Localizer { weights, backend }
+        Localizer {
+            weights,
+            backend,
+            full_scale: None,
+        }
     }
 
     /// A localizer on the CPU reference backend.
     pub fn cpu(weights: Arc<ModelWeights>) -> Self {
         let backend = Box::new(CpuBackend::new(weights.clone()));
         Localizer::new(weights, backend)
+    }
+
+    /// Rejects windows whose values reach the sensor's full scale (per axis,
+    /// in the recording's units, before normalization).
+    pub fn with_full_scale(mut self, full_scale: [f32; crate::model::AXES]) -> Self {
+        self.full_scale = Some(full_scale);
+        self
     }
 
     pub fn weights(&self) -> &ModelWeights {
@@ -55,11 +69,18 @@ impl Localizer {
         let mut valid = Vec::with_capacity(windows.len());
         let mut valid_at = Vec::with_capacity(windows.len());
         for (i, mut window) in windows.into_iter().enumerate() {
-            match window.first_non_finite() {
-                Some((sample, axis)) => {
+            let clipped = self
+                .full_scale
+                .as_ref()
+                .and_then(|fs| window.first_clipped(fs));
+            match (window.first_non_finite(), clipped) {
+                (Some((sample, axis)), _) => {
                     answers.push(Some(Err(Rejection::NonFinite { sample, axis })))
                 }
-                None => {
+                (None, Some((sample, axis))) => {
+                    answers.push(Some(Err(Rejection::Clipped { sample, axis })))
+                }
+                (None, None) => {
                     self.weights.metadata.normalization.apply(&mut window);
                     valid.push(window);
                     valid_at.push(i);

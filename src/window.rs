@@ -35,6 +35,15 @@ impl Window {
         self.values[sample * AXES + axis]
     }
 
+    /// The first (sample, axis) whose magnitude reaches `full_scale[axis]`.
+    pub fn first_clipped(&self, full_scale: &[f32; AXES]) -> Option<(usize, usize)> {
+        self.values
+            .iter()
+            .enumerate()
+            .position(|(i, v)| v.abs() >= full_scale[i % AXES])
+            .map(|i| (i / AXES, i % AXES))
+    }
+
     /// The first (sample, axis) holding NaN or ±Inf.
     pub fn first_non_finite(&self) -> Option<(usize, usize)> {
         self.values
@@ -49,6 +58,9 @@ impl Window {
 pub enum Rejection {
     /// NaN or ±Inf in the recorded values.
     NonFinite { sample: usize, axis: usize },
+    /// A value at or beyond the sensor's full scale: the sensor clipped, and
+    /// the waveform is not the one the model learnt.
+    Clipped { sample: usize, axis: usize },
     /// The collision is too close to the start or end of its recording for
     /// a whole window.
     TooCloseToEdge {
@@ -62,6 +74,7 @@ impl Rejection {
     pub fn code(&self) -> &'static str {
         match self {
             Rejection::NonFinite { .. } => "non-finite",
+            Rejection::Clipped { .. } => "clipped",
             Rejection::TooCloseToEdge { .. } => "too-close-to-edge",
         }
     }
@@ -73,6 +86,11 @@ impl std::fmt::Display for Rejection {
             Rejection::NonFinite { sample, axis } => write!(
                 f,
                 "non-finite value (NaN or Inf) at sample {sample}, axis {}",
+                AXIS_NAMES[*axis]
+            ),
+            Rejection::Clipped { sample, axis } => write!(
+                f,
+                "sensor clipped: value at or beyond full scale at sample {sample}, axis {}",
                 AXIS_NAMES[*axis]
             ),
             Rejection::TooCloseToEdge {

@@ -745,3 +745,43 @@ fn npy_output_holds_the_probabilities_row_for_row() {
         assert_eq!(format!("R{}", row[5]), cols[11]);
     }
 }
+
+#[test]
+fn full_scale_options_reject_clipped_windows() {
+    let dir = tempfile::tempdir().unwrap();
+    let weights = init_weights(dir.path());
+    let input = dir.path().join("in.npy");
+    write_npy_windows(&input, &common::random_windows(2, 70)).unwrap();
+    // Values are in [0, 1): a full scale of 0.5 on the accelerometer clips both.
+    let o = rlcnn(&[
+        "score",
+        "--weights",
+        s(&weights),
+        "--input",
+        s(&input),
+        "--backend",
+        "cpu",
+        "--accel-full-scale",
+        "0.5",
+    ]);
+    assert_eq!(o.status.code(), Some(3), "{}", stderr(&o));
+    let out = String::from_utf8(o.stdout).unwrap();
+    assert_eq!(
+        out.lines().filter(|l| l.contains("sensor clipped")).count(),
+        2,
+        "{out}"
+    );
+    assert!(stderr(&o).contains("2 clipped"), "{}", stderr(&o));
+    let o = rlcnn(&[
+        "score",
+        "--weights",
+        s(&weights),
+        "--input",
+        s(&input),
+        "--backend",
+        "cpu",
+        "--gyro-full-scale",
+        "2",
+    ]);
+    assert!(o.status.success(), "nothing reaches 2: {}", stderr(&o));
+}

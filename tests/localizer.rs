@@ -124,3 +124,23 @@ fn single_stage_baselines_localize_eight_regions() {
         assert!((l.p_upper - out.root[..4].iter().sum::<f32>()).abs() < 1e-7);
     }
 }
+
+#[test]
+fn windows_reaching_full_scale_are_rejected_as_clipped() {
+    let w = Arc::new(common::random_weights(Architecture::RlCnn, 13));
+    let localizer = Localizer::cpu(w).with_full_scale([0.99, 0.99, 0.99, 2.0, 2.0, 2.0]);
+    let mut windows = common::random_windows(3, 7);
+    for v in windows.iter_mut().flat_map(|w| w.values_mut().iter_mut()) {
+        *v = v.min(0.98); // below full scale everywhere...
+    }
+    windows[1].values_mut()[10 * 6 + 2] = -0.99; // ...but one value on the limit (az)
+    let answers = localizer.localize(windows).unwrap();
+    assert!(answers[0].is_ok() && answers[2].is_ok());
+    assert_eq!(
+        answers[1],
+        Err(Rejection::Clipped {
+            sample: 10,
+            axis: 2
+        })
+    );
+}

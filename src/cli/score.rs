@@ -24,6 +24,13 @@ pub struct Args {
     /// which are segmented first. A folder means its .csv and .npy files.
     #[arg(long, num_args = 1.., required = true)]
     input: Vec<PathBuf>,
+    /// Accelerometer full scale (recorded units, e.g. 156.9 for ±16 g in m/s²):
+    /// windows reaching it are rejected as clipped.
+    #[arg(long)]
+    accel_full_scale: Option<f32>,
+    /// Gyroscope full scale (recorded units): windows reaching it are rejected as clipped.
+    #[arg(long)]
+    gyro_full_scale: Option<f32>,
     /// Axis order of pre-segmented NPY windows.
     #[arg(long, value_enum, default_value_t = LayoutArg::SamplesFirst)]
     layout: LayoutArg,
@@ -187,7 +194,19 @@ fn score_file(
 pub fn run(args: Args) -> rlcnn::Result<ExitCode> {
     let weights = Arc::new(ModelWeights::load(&args.weights)?);
     let backend = args.backend.build(weights.clone())?;
-    let localizer = Localizer::new(weights, backend);
+    let mut localizer = Localizer::new(weights, backend);
+    if args.accel_full_scale.is_some() || args.gyro_full_scale.is_some() {
+        let (a, g) = (
+            args.accel_full_scale.unwrap_or(f32::INFINITY),
+            args.gyro_full_scale.unwrap_or(f32::INFINITY),
+        );
+        if !(a > 0.0 && g > 0.0) {
+            return Err(Error::InvalidArgument(
+                "full scales must be positive".into(),
+            ));
+        }
+        localizer = localizer.with_full_scale([a, a, a, g, g, g]);
+    }
     let mut files = super::segment::expand_inputs(&args.input)?;
     if files.is_empty() {
         return Err(Error::InvalidArgument(
