@@ -765,7 +765,7 @@ fn full_scale_options_reject_clipped_windows() {
         "0.5",
     ]);
     assert_eq!(o.status.code(), Some(3), "{}", stderr(&o));
-    let out = String::from_utf8(o.stdout).unwrap();
+    let out = String::from_utf8(o.stdout.clone()).unwrap();
     assert_eq!(
         out.lines().filter(|l| l.contains("sensor clipped")).count(),
         2,
