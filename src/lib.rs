@@ -17,6 +17,7 @@ pub mod model;
 pub mod output;
 pub mod recording;
 pub mod rng;
+pub mod resample;
 pub mod segment;
 pub mod verify;
 pub mod weights;

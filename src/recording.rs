@@ -80,62 +80,155 @@ impl CsvColumns {
 /// Relative tolerance between the rate a time column shows and the expected one.
 pub const RATE_TOLERANCE: f64 = 0.01;
 
-/// Reads a CSV recording. The sample rate is measured from the time column
-/// (median step); time must increase strictly.
-pub fn read_csv(path: &Path, columns: &CsvColumns) -> Result<Recording> {
-    let file = File::open(path).map_err(|e| Error::io(path, e))?;
-    let mut reader = csv::ReaderBuilder::new()
-        .trim(csv::Trim::All)
-        .from_reader(BufReader::new(file));
-    let headers = reader
-        .headers()
-        .map_err(|e| Error::input(path, format!("unreadable CSV header: {e}")))?
-        .clone();
-    if headers.is_empty() || headers.iter().all(str::is_empty) {
-        return Err(Error::input(path, "empty file: no CSV header"));
+/// Rows a CSV source reads ahead at open to measure the sample rate
+/// (median step), so the rate is known before the first chunk is handed out.
+pub const RATE_PROBE_ROWS: usize = 4096;
+
+/// One IMU sample, axis order ax, ay, az, gx, gy, gz.
+pub type Sample = [f32; AXES];
+
+/// A recording read a chunk at a time, so a file of any length streams
+/// through segmentation in bounded memory.
+pub trait SampleSource: Send {
+    /// The file the samples come from.
+    fn source(&self) -> &Path;
+    fn sample_rate_hz(&self) -> f64;
+    /// Time of sample 0, seconds.
+    fn start_time_s(&self) -> f64;
+    /// Appends up to `max` samples to `out` and returns how many: 0 at the end.
+    fn read_chunk(&mut self, max: usize, out: &mut Vec<Sample>) -> Result<usize>;
+}
+
+impl<S: SampleSource + ?Sized> SampleSource for Box<S> {
+    fn source(&self) -> &Path {
+        (**self).source()
     }
-    let find = |name: &str| headers.iter().position(|h| h == name);
-    let wanted: Vec<&str> = std::iter::once(columns.time.as_str())
-        .chain(columns.axes.iter().map(String::as_str))
-        .collect();
-    let missing: Vec<&str> = wanted
-        .iter()
-        .copied()
-        .filter(|n| find(n).is_none())
-        .collect();
-    if !missing.is_empty() {
-        return Err(Error::input(
-            path,
-            format!(
-                "missing column(s) {}; the header has: {} (map other names with --columns, e.g. t=time,ax=acc_x)",
-                missing.join(", "),
-                headers.iter().collect::<Vec<_>>().join(", ")
-            ),
-        ));
+    fn sample_rate_hz(&self) -> f64 {
+        (**self).sample_rate_hz()
     }
-    let idx: Vec<usize> = wanted.iter().map(|n| find(n).expect("checked")).collect();
-    let mut times = Vec::new();
-    let mut samples = Vec::new();
-    for (row, record) in reader.records().enumerate() {
-        let line = row + 2; // 1-based, after the header
-        let record = record.map_err(|e| Error::input(path, format!("line {line}: {e}")))?;
+    fn start_time_s(&self) -> f64 {
+        (**self).start_time_s()
+    }
+    fn read_chunk(&mut self, max: usize, out: &mut Vec<Sample>) -> Result<usize> {
+        (**self).read_chunk(max, out)
+    }
+}
+
+/// A CSV recording with a header, streamed row by row. Time must increase
+/// strictly; the rate is the median step of the first [`RATE_PROBE_ROWS`] rows.
+pub struct CsvSource {
+    path: PathBuf,
+    reader: csv::Reader<BufReader<File>>,
+    /// Column index of time and the six axes in the file.
+    columns: [usize; AXES + 1],
+    names: [String; AXES + 1],
+    record: csv::StringRecord,
+    /// The last line read (1-based, the header is line 1).
+    line: usize,
+    previous_time_s: Option<f64>,
+    read_ahead: std::collections::VecDeque<Sample>,
+    sample_rate_hz: f64,
+    start_time_s: f64,
+}
+
+impl CsvSource {
+    pub fn open(path: &Path, columns: &CsvColumns) -> Result<Self> {
+        let file = File::open(path).map_err(|e| Error::io(path, e))?;
+        let mut reader = csv::ReaderBuilder::new()
+            .trim(csv::Trim::All)
+            .from_reader(BufReader::new(file));
+        let headers = reader
+            .headers()
+            .map_err(|e| Error::input(path, format!("unreadable CSV header: {e}")))?
+            .clone();
+        if headers.is_empty() || headers.iter().all(str::is_empty) {
+            return Err(Error::input(path, "empty file: no CSV header"));
+        }
+        let names: [String; AXES + 1] = std::array::from_fn(|k| {
+            if k == 0 {
+                columns.time.clone()
+            } else {
+                columns.axes[k - 1].clone()
+            }
+        });
+        let find = |name: &str| headers.iter().position(|h| h == name);
+        let missing: Vec<&str> = names
+            .iter()
+            .map(String::as_str)
+            .filter(|n| find(n).is_none())
+            .collect();
+        if !missing.is_empty() {
+            return Err(Error::input(
+                path,
+                format!(
+                    "missing column(s) {}; the header has: {} (map other names with --columns, e.g. t=time,ax=acc_x)",
+                    missing.join(", "),
+                    headers.iter().collect::<Vec<_>>().join(", ")
+                ),
+            ));
+        }
+        let mut source = CsvSource {
+            path: path.to_path_buf(),
+            reader,
+            columns: std::array::from_fn(|k| find(&names[k]).expect("checked")),
+            names,
+            record: csv::StringRecord::new(),
+            line: 1,
+            previous_time_s: None,
+            read_ahead: Default::default(),
+            sample_rate_hz: 0.0,
+            start_time_s: 0.0,
+        };
+        let mut times = Vec::new();
+        while times.len() < RATE_PROBE_ROWS {
+            match source.next_row()? {
+                Some((t, sample)) => {
+                    times.push(t);
+                    source.read_ahead.push_back(sample);
+                }
+                None => break,
+            }
+        }
+        if times.len() < 2 {
+            return Err(Error::input(
+                path,
+                format!("{} data row(s): a recording needs at least 2", times.len()),
+            ));
+        }
+        let mut steps: Vec<f64> = times.windows(2).map(|w| w[1] - w[0]).collect();
+        steps.sort_by(f64::total_cmp);
+        source.sample_rate_hz = 1.0 / steps[steps.len() / 2];
+        source.start_time_s = times[0];
+        Ok(source)
+    }
+
+    fn next_row(&mut self) -> Result<Option<(f64, Sample)>> {
+        let more = self
+            .reader
+            .read_record(&mut self.record)
+            .map_err(|e| Error::input(&self.path, format!("line {}: {e}", self.line + 1)))?;
+        if !more {
+            return Ok(None);
+        }
+        self.line += 1;
+        let line = self.line;
         let mut values = [0f64; AXES + 1];
-        for (k, &col) in idx.iter().enumerate() {
-            let text = record.get(col).unwrap_or("");
+        for (k, &col) in self.columns.iter().enumerate() {
+            let text = self.record.get(col).unwrap_or("");
             values[k] = text.parse::<f64>().map_err(|_| {
                 Error::input(
-                    path,
+                    &self.path,
                     format!(
                         "line {line}, column {:?}: {text:?} is not a number",
-                        wanted[k]
+                        self.names[k]
                     ),
                 )
             })?;
         }
-        if let Some(prev) = times.last() {
-            if values[0] <= *prev {
+        if let Some(prev) = self.previous_time_s {
+            if values[0] <= prev {
                 return Err(Error::input(
-                    path,
+                    &self.path,
                     format!(
                         "line {line}: time {} does not increase (previous {prev})",
                         values[0]
@@ -143,91 +236,146 @@ pub fn read_csv(path: &Path, columns: &CsvColumns) -> Result<Recording> {
                 ));
             }
         }
-        times.push(values[0]);
-        let mut s = [0f32; AXES];
-        for a in 0..AXES {
-            s[a] = values[a + 1] as f32;
+        self.previous_time_s = Some(values[0]);
+        Ok(Some((
+            values[0],
+            std::array::from_fn(|a| values[a + 1] as f32),
+        )))
+    }
+}
+
+impl SampleSource for CsvSource {
+    fn source(&self) -> &Path {
+        &self.path
+    }
+    fn sample_rate_hz(&self) -> f64 {
+        self.sample_rate_hz
+    }
+    fn start_time_s(&self) -> f64 {
+        self.start_time_s
+    }
+    fn read_chunk(&mut self, max: usize, out: &mut Vec<Sample>) -> Result<usize> {
+        let mut n = 0;
+        while n < max {
+            let sample = match self.read_ahead.pop_front() {
+                Some(s) => s,
+                None => match self.next_row()? {
+                    Some((_, s)) => s,
+                    None => break,
+                },
+            };
+            out.push(sample);
+            n += 1;
         }
-        samples.push(s);
+        Ok(n)
     }
-    if samples.len() < 2 {
-        return Err(Error::input(
-            path,
-            format!(
-                "{} data row(s): a recording needs at least 2",
-                samples.len()
-            ),
-        ));
+}
+
+/// An NPY `[T, 6]` recording (f32 or f64, C order) taken at a known rate,
+/// streamed value by value. Its size is checked against the header at open.
+pub struct NpySource {
+    npy: crate::input::OpenNpy,
+    remaining: u64,
+    sample_rate_hz: f64,
+}
+
+impl NpySource {
+    pub fn open(path: &Path, sample_rate_hz: f64) -> Result<Self> {
+        let npy = crate::input::OpenNpy::open(path, |shape| {
+            (shape.len() == 2 && shape[1] == AXES as u64)
+                .then_some(())
+                .ok_or_else(|| format!("expected [T, {AXES}] (samples × axes)"))
+        })?;
+        let samples = npy.shape[0];
+        npy.check_length("samples", samples, AXES as u64)?;
+        Ok(NpySource {
+            npy,
+            remaining: samples,
+            sample_rate_hz,
+        })
     }
-    let mut steps: Vec<f64> = times.windows(2).map(|w| w[1] - w[0]).collect();
-    steps.sort_by(f64::total_cmp);
-    let step = steps[steps.len() / 2];
+}
+
+impl SampleSource for NpySource {
+    fn source(&self) -> &Path {
+        &self.npy.path
+    }
+    fn sample_rate_hz(&self) -> f64 {
+        self.sample_rate_hz
+    }
+    fn start_time_s(&self) -> f64 {
+        0.0
+    }
+    fn read_chunk(&mut self, max: usize, out: &mut Vec<Sample>) -> Result<usize> {
+        let n = (max as u64).min(self.remaining) as usize;
+        for _ in 0..n {
+            let mut s = [0f32; AXES];
+            for v in s.iter_mut() {
+                *v = match self.npy.values.next_value() {
+                    Some(Ok(v)) => v,
+                    Some(Err(e)) => return Err(Error::io(&self.npy.path, e)),
+                    None => {
+                        return Err(Error::input(
+                            &self.npy.path,
+                            "ended before the samples its header declares",
+                        ))
+                    }
+                };
+            }
+            out.push(s);
+        }
+        self.remaining -= n as u64;
+        Ok(n)
+    }
+}
+
+/// Opens a recording by extension: `.npy` at `npy_rate_hz`, anything else as CSV.
+pub fn open_recording(
+    path: &Path,
+    columns: &CsvColumns,
+    npy_rate_hz: f64,
+) -> Result<Box<dyn SampleSource>> {
+    Ok(match path.extension().and_then(|e| e.to_str()) {
+        Some("npy") => Box::new(NpySource::open(path, npy_rate_hz)?),
+        _ => Box::new(CsvSource::open(path, columns)?),
+    })
+}
+
+/// Reads a whole source into memory.
+pub fn read_all(mut source: impl SampleSource) -> Result<Recording> {
+    let mut samples = Vec::new();
+    while source.read_chunk(1 << 16, &mut samples)? > 0 {}
     Ok(Recording {
-        source: path.to_path_buf(),
-        sample_rate_hz: 1.0 / step,
-        start_time_s: times[0],
+        source: source.source().to_path_buf(),
+        sample_rate_hz: source.sample_rate_hz(),
+        start_time_s: source.start_time_s(),
         samples,
     })
 }
 
-/// Reads an NPY `[T, 6]` recording (f32 or f64) taken at `sample_rate_hz`.
+/// Reads a whole CSV recording (see [`CsvSource`]).
+pub fn read_csv(path: &Path, columns: &CsvColumns) -> Result<Recording> {
+    read_all(CsvSource::open(path, columns)?)
+}
+
+/// Reads a whole NPY `[T, 6]` recording (see [`NpySource`]).
 pub fn read_npy(path: &Path, sample_rate_hz: f64) -> Result<Recording> {
-    let file = File::open(path).map_err(|e| Error::io(path, e))?;
-    let npy = npyz::NpyFile::new(BufReader::new(file))
-        .map_err(|e| Error::input(path, format!("unreadable NPY: {e}")))?;
-    let shape = npy.shape().to_vec();
-    if shape.len() != 2 || shape[1] != AXES as u64 {
-        return Err(Error::input(
-            path,
-            format!("array has shape {shape:?}, expected [T, {AXES}] (samples × axes)"),
-        ));
-    }
-    if npy.order() == npyz::Order::Fortran {
-        return Err(Error::input(
-            path,
-            "array is in Fortran order; save it C-contiguous",
-        ));
-    }
-    let truncated =
-        |e: std::io::Error| Error::input(path, format!("truncated or unreadable data: {e}"));
-    let values: Vec<f64> = match npy.dtype() {
-        npyz::DType::Plain(t) if t.to_string().ends_with("f4") => npy
-            .into_vec::<f32>()
-            .map_err(truncated)?
-            .into_iter()
-            .map(f64::from)
-            .collect(),
-        npyz::DType::Plain(t) if t.to_string().ends_with("f8") => {
-            npy.into_vec::<f64>().map_err(truncated)?
-        }
-        other => {
-            return Err(Error::input(
-                path,
-                format!("array has dtype {other:?}, expected float32 or float64"),
-            ))
-        }
-    };
-    let samples = values
-        .chunks_exact(AXES)
-        .map(|c| std::array::from_fn(|a| c[a] as f32))
-        .collect();
-    Ok(Recording {
-        source: path.to_path_buf(),
-        sample_rate_hz,
-        start_time_s: 0.0,
-        samples,
-    })
+    read_all(NpySource::open(path, sample_rate_hz)?)
 }
 
 /// Checks a recording's rate against the model's.
 pub fn check_rate(recording: &Recording, model_rate_hz: f64) -> Result<()> {
-    let ratio = recording.sample_rate_hz / model_rate_hz;
+    check_source_rate(&recording.source, recording.sample_rate_hz, model_rate_hz)
+}
+
+/// Refuses a rate more than [`RATE_TOLERANCE`] away from the model's.
+pub fn check_source_rate(source: &Path, rate_hz: f64, model_rate_hz: f64) -> Result<()> {
+    let ratio = rate_hz / model_rate_hz;
     if (ratio - 1.0).abs() > RATE_TOLERANCE {
         return Err(Error::input(
-            &recording.source,
+            source,
             format!(
-                "sampled at {:.3} Hz, the model at {model_rate_hz} Hz (resampling is not implemented yet)",
-                recording.sample_rate_hz
+                "sampled at {rate_hz:.3} Hz, the model at {model_rate_hz} Hz; pass --resample to resample it to the model's rate"
             ),
         ));
     }

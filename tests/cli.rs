@@ -785,3 +785,114 @@ fn full_scale_options_reject_clipped_windows() {
     ]);
     assert!(o.status.success(), "nothing reaches 2: {}", stderr(&o));
 }
+
+#[test]
+fn recordings_at_another_rate_need_resample_and_keep_their_sample_numbers() {
+    let dir = tempfile::tempdir().unwrap();
+    let weights = init_weights(dir.path());
+    let fast = dir.path().join("fast.csv");
+    let rec = common::synthetic_recording_at(12_000, &[3_000, 8_000], 4, 3_000.0);
+    std::fs::write(&fast, common::csv_of(&rec, "t,ax,ay,az,gx,gy,gz")).unwrap();
+    let score = |extra: &[&str]| {
+        let mut a = vec![
+            "score",
+            "--weights",
+            s(&weights),
+            "--input",
+            s(&fast),
+            "--backend",
+            "cpu",
+            "-q",
+        ];
+        a.extend_from_slice(extra);
+        rlcnn(&a)
+    };
+    let o = score(&[]);
+    assert_eq!(o.status.code(), Some(1), "{}", stderr(&o));
+    assert!(
+        stderr(&o).contains("fast.csv") && stderr(&o).contains("--resample"),
+        "{}",
+        stderr(&o)
+    );
+    let o = score(&["--resample"]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let out = String::from_utf8(o.stdout).unwrap();
+    let rows: Vec<Vec<&str>> = out
+        .lines()
+        .skip(1)
+        .map(|l| l.split(',').collect())
+        .collect();
+    assert_eq!(rows.len(), 2, "{out}");
+    for (row, want) in rows.iter().zip([3_000i64, 8_000]) {
+        // Onsets in the file's own 3 000 Hz samples (±2 model samples = ±4 here).
+        let onset: i64 = row[3].parse().unwrap();
+        assert!((onset - want).abs() <= 4, "{out}");
+        let t: f64 = row[4].parse().unwrap();
+        assert!((t - want as f64 / 3_000.0).abs() < 3.0 / 1_500.0, "{out}");
+        assert!(row[11].starts_with('R'), "{out}");
+    }
+}
+
+#[test]
+fn a_file_failing_part_way_keeps_the_rows_before_the_failure() {
+    let dir = tempfile::tempdir().unwrap();
+    let weights = init_weights(dir.path());
+    // Two noise blocks and a bit: the first collision is decided and scored
+    // before the reader reaches the bad line.
+    let rec = common::synthetic_recording(150_000, &[2_000, 149_000], 6);
+    let mut text = common::csv_of(&rec, "t,ax,ay,az,gx,gy,gz");
+    let bad_line = 140_000;
+    let at = text.match_indices('\n').nth(bad_line - 2).unwrap().0 + 1;
+    text.insert_str(at, "0.0,oops,0,0,0,0,0\n");
+    let path = dir.path().join("late.csv");
+    std::fs::write(&path, text).unwrap();
+    let o = rlcnn(&[
+        "score",
+        "--weights",
+        s(&weights),
+        "--input",
+        s(&path),
+        "--backend",
+        "cpu",
+        "-q",
+    ]);
+    // The only input failed: an error, and no output file is left behind.
+    let err = stderr(&o);
+    assert_eq!(o.status.code(), Some(1), "{err}");
+    assert!(
+        err.contains("late.csv")
+            && err.contains(&format!("line {bad_line}"))
+            && err.contains("oops"),
+        "{err}"
+    );
+    // Beside a good file, the run goes on: the rows before the failure stay.
+    let good = dir.path().join("good.csv");
+    std::fs::write(
+        &good,
+        common::csv_of(
+            &common::synthetic_recording(3_000, &[1_000], 1),
+            "t,ax,ay,az,gx,gy,gz",
+        ),
+    )
+    .unwrap();
+    let o = rlcnn(&[
+        "score",
+        "--weights",
+        s(&weights),
+        "--input",
+        s(&good),
+        s(&path),
+        "--backend",
+        "cpu",
+    ]);
+    assert_eq!(o.status.code(), Some(3), "{}", stderr(&o));
+    assert!(stderr(&o).contains("input failed"), "{}", stderr(&o));
+    let out = String::from_utf8(o.stdout).unwrap();
+    let sources: Vec<&str> = out
+        .lines()
+        .skip(1)
+        .map(|l| l.split(',').nth(1).unwrap())
+        .collect();
+    assert_eq!(sources.len(), 2, "{out}");
+    assert!(sources[0].ends_with("good.csv") && sources[1].ends_with("late.csv"));
+}

@@ -2,13 +2,15 @@ use std::fs::File;
 use std::io::{BufWriter, Write};
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
+use std::sync::mpsc::{sync_channel, SyncSender};
 use std::sync::Arc;
 use std::time::Instant;
 
 use rlcnn::input::NpyWindows;
 use rlcnn::output::{OutputFormat, Provenance, RowWriter};
 use rlcnn::recording::CsvColumns;
-use rlcnn::segment::{segment, DetectorParams};
+use rlcnn::resample::AtModelRate;
+use rlcnn::segment::{DetectorParams, Segment, Segmenter};
 use rlcnn::{Error, Localizer, ModelWeights};
 use rlcnn::{Scored, Window};
 
@@ -37,6 +39,10 @@ pub struct Args {
     /// Sample rate of NPY recordings (default: the weights' rate).
     #[arg(long)]
     rate_hz: Option<f64>,
+    /// Resample recordings at another rate to the model's (Kaiser-windowed
+    /// sinc, anti-aliased; see the README). Without it such a recording fails.
+    #[arg(long)]
+    resample: bool,
     /// CSV column names, NAME=COLUMN pairs, e.g. t=time,ax=acc_x.
     #[arg(long, default_value = "")]
     columns: String,
@@ -113,7 +119,90 @@ impl Tally {
     }
 }
 
+/// What the reading thread hands to the scoring thread.
+enum Batch {
+    /// Pre-segmented windows, in file order.
+    Windows(Vec<Window>),
+    /// Detected collisions, in onset order.
+    Segments(Vec<Segment>),
+}
+
+/// Samples read from a recording at a time. With `--batch-size` windows in
+/// flight (two batches queued), this bounds what a file of any size keeps in
+/// memory to a few MB beyond the model.
+const RECORDING_CHUNK_SAMPLES: usize = 1 << 16;
+const QUEUED_BATCHES: usize = 2;
+
+/// Reads `file` into batches on its own thread while the caller scores the
+/// previous batch. Stops early if the receiver hangs up.
+fn read_batches(
+    file: &Path,
+    args: &Args,
+    meta: &rlcnn::weights::Metadata,
+    tx: SyncSender<rlcnn::Result<Batch>>,
+    recording: Option<AtModelRate>,
+) {
+    let batch_size = args.batch_size as usize;
+    let result = (|| -> rlcnn::Result<()> {
+        let Some(mut recording) = recording else {
+            let layout = match args.layout {
+                LayoutArg::SamplesFirst => rlcnn::input::Layout::SamplesFirst,
+                LayoutArg::ChannelsFirst => rlcnn::input::Layout::ChannelsFirst,
+            };
+            let mut input = NpyWindows::open_with_layout(file, layout)?;
+            loop {
+                let chunk = input.next_chunk(batch_size)?;
+                if chunk.is_empty() || tx.send(Ok(Batch::Windows(chunk))).is_err() {
+                    return Ok(());
+                }
+            }
+        };
+        let params = DetectorParams {
+            threshold_k: args.threshold_k,
+            ..DetectorParams::default()
+        };
+        let mut segmenter = Some(Segmenter::new(params, meta.pre_trigger_samples));
+        let mut samples = Vec::with_capacity(RECORDING_CHUNK_SAMPLES);
+        let mut ready: Vec<Segment> = Vec::new();
+        while let Some(mut active) = segmenter.take() {
+            samples.clear();
+            let read = recording
+                .source
+                .read_chunk(RECORDING_CHUNK_SAMPLES, &mut samples);
+            let read = match read {
+                Ok(n) => n,
+                Err(e) => {
+                    // The collisions decided before the failure still get their rows.
+                    if !ready.is_empty() && tx.send(Ok(Batch::Segments(ready))).is_err() {
+                        return Ok(());
+                    }
+                    return Err(e);
+                }
+            };
+            if read == 0 {
+                ready.extend(active.finish());
+            } else {
+                ready.extend(active.push(&samples));
+                segmenter = Some(active);
+            }
+            while ready.len() >= batch_size || (segmenter.is_none() && !ready.is_empty()) {
+                let rest = ready.split_off(batch_size.min(ready.len()));
+                let batch = std::mem::replace(&mut ready, rest);
+                if tx.send(Ok(Batch::Segments(batch))).is_err() {
+                    return Ok(());
+                }
+            }
+        }
+        Ok(())
+    })();
+    if let Err(e) = result {
+        let _ = tx.send(Err(e));
+    }
+}
+
 /// Scores one input file, writing its rows and counting them in `tally`.
+/// A file that fails part-way keeps the rows of the collisions before the
+/// failure, and is reported as failed.
 fn score_file(
     file: &Path,
     args: &Args,
@@ -126,69 +215,71 @@ fn score_file(
     let meta = &localizer.weights().metadata;
     let is_windows = file.extension().and_then(|e| e.to_str()) == Some("npy")
         && rlcnn::input::npy_shape(file).map_err(Input)?.len() == 3;
-    let mut emit =
-        |from: Provenance,
-         scored: Scored,
-         writer: &mut dyn FnMut(&Provenance, &Scored) -> rlcnn::Result<()>| {
+    // Opened here so the rate and start time are known before reading starts.
+    let recording = if is_windows {
+        None
+    } else {
+        let columns = CsvColumns::with_mapping(&args.columns).map_err(Fatal)?;
+        let npy_rate = args.rate_hz.unwrap_or(meta.sample_rate_hz);
+        Some(
+            AtModelRate::open(file, &columns, npy_rate, meta.sample_rate_hz, args.resample)
+                .map_err(Input)?,
+        )
+    };
+    let timing = recording.as_ref().map(|r| {
+        (
+            r.source.start_time_s(),
+            r.source.sample_rate_hz(),
+            r.input_samples_per_sample,
+        )
+    });
+    let (tx, rx) = sync_channel(QUEUED_BATCHES);
+    std::thread::scope(|scope| {
+        scope.spawn(|| read_batches(file, args, meta, tx, recording));
+        let mut window = 0usize;
+        let mut emit = |onset: Option<usize>, scored: Scored| -> rlcnn::Result<()> {
+            let from = Provenance {
+                source: source.clone(),
+                window,
+                onset: onset
+                    .zip(timing)
+                    .map(|(o, (start_s, rate_hz, per_sample))| {
+                        (
+                            (o as f64 * per_sample).round() as usize,
+                            start_s + o as f64 / rate_hz,
+                        )
+                    }),
+            };
+            window += 1;
             tally.count(&scored);
             writer(&from, &scored)
         };
-    if is_windows {
-        let layout = match args.layout {
-            LayoutArg::SamplesFirst => rlcnn::input::Layout::SamplesFirst,
-            LayoutArg::ChannelsFirst => rlcnn::input::Layout::ChannelsFirst,
-        };
-        let mut input = NpyWindows::open_with_layout(file, layout).map_err(Input)?;
-        let mut window = 0;
-        loop {
-            let chunk = input.next_chunk(args.batch_size as usize).map_err(Input)?;
-            if chunk.is_empty() {
-                break;
-            }
-            for scored in localizer.localize(chunk).map_err(Fatal)? {
-                emit(
-                    Provenance {
-                        source: source.clone(),
-                        window,
-                        onset: None,
-                    },
-                    scored,
-                    writer,
-                )
-                .map_err(Fatal)?;
-                window += 1;
+        // Leaving the loop early drops `rx`, which stops the reader.
+        for batch in rx {
+            match batch.map_err(Input)? {
+                Batch::Windows(windows) => {
+                    for scored in localizer.localize(windows).map_err(Fatal)? {
+                        emit(None, scored).map_err(Fatal)?;
+                    }
+                }
+                Batch::Segments(segments) => {
+                    let cut: Vec<Window> = segments
+                        .iter()
+                        .filter_map(|s| s.window.as_ref().ok().cloned())
+                        .collect();
+                    let mut scored = localizer.localize(cut).map_err(Fatal)?.into_iter();
+                    for seg in segments {
+                        let answer = match seg.window {
+                            Ok(_) => scored.next().expect("one answer per cut window"),
+                            Err(reason) => Err(reason),
+                        };
+                        emit(Some(seg.onset_sample), answer).map_err(Fatal)?;
+                    }
+                }
             }
         }
-    } else {
-        let rate = args.rate_hz.unwrap_or(meta.sample_rate_hz);
-        let columns = CsvColumns::with_mapping(&args.columns).map_err(Fatal)?;
-        let recording = super::segment::read_recording(file, &columns, rate).map_err(Input)?;
-        let params = DetectorParams {
-            threshold_k: args.threshold_k,
-            ..DetectorParams::default()
-        };
-        let segments = segment(&recording, &params, meta.pre_trigger_samples);
-        for (batch_no, batch) in segments.chunks(args.batch_size as usize).enumerate() {
-            let cut: Vec<Window> = batch
-                .iter()
-                .filter_map(|s| s.window.as_ref().ok().cloned())
-                .collect();
-            let mut scored = localizer.localize(cut).map_err(Fatal)?.into_iter();
-            for (k, seg) in batch.iter().enumerate() {
-                let answer = match &seg.window {
-                    Ok(_) => scored.next().expect("one answer per cut window"),
-                    Err(reason) => Err(reason.clone()),
-                };
-                let from = Provenance {
-                    source: source.clone(),
-                    window: batch_no * args.batch_size as usize + k,
-                    onset: Some((seg.onset_sample, recording.time_s(seg.onset_sample))),
-                };
-                emit(from, answer, writer).map_err(Fatal)?;
-            }
-        }
-    }
-    Ok(())
+        Ok(())
+    })
 }
 
 pub fn run(args: Args) -> rlcnn::Result<ExitCode> {

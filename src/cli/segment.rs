@@ -3,8 +3,9 @@ use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 
 use rlcnn::input::write_npy_windows;
-use rlcnn::recording::{check_rate, read_csv, read_npy, CsvColumns, Recording};
-use rlcnn::segment::{segment, DetectorParams};
+use rlcnn::recording::CsvColumns;
+use rlcnn::resample::AtModelRate;
+use rlcnn::segment::{DetectorParams, Segmenter};
 use rlcnn::{Error, ModelWeights};
 
 use super::EXIT_REJECTED;
@@ -31,6 +32,9 @@ pub struct Args {
     /// Samples before the onset in each window (default: the weights', else 30).
     #[arg(long)]
     pre_trigger_samples: Option<usize>,
+    /// Resample recordings at another rate to the model's (see the README).
+    #[arg(long)]
+    resample: bool,
     /// CSV column names, NAME=COLUMN pairs, e.g. t=time,ax=acc_x.
     #[arg(long, default_value = "")]
     columns: String,
@@ -43,6 +47,9 @@ pub struct Args {
     /// Samples after an onset during which no other onset is taken.
     #[arg(long, default_value_t = DetectorParams::default().refractory_samples)]
     refractory_samples: usize,
+    /// Samples per block over which the noise scale is estimated.
+    #[arg(long, default_value_t = DetectorParams::default().noise_block_samples)]
+    noise_block_samples: usize,
 }
 
 /// Expands folders into their .csv and .npy files, sorted by name.
@@ -67,13 +74,44 @@ pub fn expand_inputs(inputs: &[PathBuf]) -> rlcnn::Result<Vec<PathBuf>> {
     Ok(files)
 }
 
-pub fn read_recording(path: &Path, columns: &CsvColumns, rate_hz: f64) -> rlcnn::Result<Recording> {
-    let recording = match path.extension().and_then(|e| e.to_str()) {
-        Some("npy") => read_npy(path, rate_hz)?,
-        _ => read_csv(path, columns)?,
-    };
-    check_rate(&recording, rate_hz)?;
-    Ok(recording)
+type Cut = (usize, f64, Result<rlcnn::Window, rlcnn::Rejection>);
+
+/// Streams one recording through the segmenter: (onset in the file's own
+/// samples, onset time, window or reason) per collision.
+fn segment_file(
+    file: &Path,
+    columns: &CsvColumns,
+    rate_hz: f64,
+    resample: bool,
+    params: DetectorParams,
+    pre_trigger_samples: usize,
+) -> rlcnn::Result<Vec<Cut>> {
+    let mut recording = AtModelRate::open(file, columns, rate_hz, rate_hz, resample)?;
+    let (start_s, model_rate) = (
+        recording.source.start_time_s(),
+        recording.source.sample_rate_hz(),
+    );
+    let mut segmenter = Segmenter::new(params, pre_trigger_samples);
+    let mut segments = Vec::new();
+    let mut chunk = Vec::new();
+    loop {
+        chunk.clear();
+        if recording.source.read_chunk(1 << 16, &mut chunk)? == 0 {
+            break;
+        }
+        segments.extend(segmenter.push(&chunk));
+    }
+    segments.extend(segmenter.finish());
+    Ok(segments
+        .into_iter()
+        .map(|s| {
+            (
+                recording.input_sample(s.onset_sample),
+                start_s + s.onset_sample as f64 / model_rate,
+                s.window,
+            )
+        })
+        .collect())
 }
 
 pub fn run(args: Args) -> rlcnn::Result<ExitCode> {
@@ -101,6 +139,7 @@ pub fn run(args: Args) -> rlcnn::Result<ExitCode> {
         threshold_k: args.threshold_k,
         baseline_samples: args.baseline_samples,
         refractory_samples: args.refractory_samples,
+        noise_block_samples: args.noise_block_samples,
         ..DetectorParams::default()
     };
     let files = expand_inputs(&args.inputs)?;
@@ -112,19 +151,19 @@ pub fn run(args: Args) -> rlcnn::Result<ExitCode> {
         .map_err(csv_err)?;
     let (mut rejected, mut failed) = (0usize, 0usize);
     for file in &files {
-        let recording = match read_recording(file, &columns, rate_hz) {
-            Ok(r) => r,
+        let segments = match segment_file(file, &columns, rate_hz, args.resample, params, pre) {
+            Ok(s) => s,
             Err(e) => {
                 eprintln!("skipped: {e}");
                 failed += 1;
                 continue;
             }
         };
-        for seg in segment(&recording, &params, pre) {
+        for (onset_sample, time_s, window) in segments {
             let source = file.display().to_string();
-            let time = format!("{:.6}", recording.time_s(seg.onset_sample));
-            let onset = seg.onset_sample.to_string();
-            match seg.window {
+            let time = format!("{time_s:.6}");
+            let onset = onset_sample.to_string();
+            match window {
                 Ok(w) => {
                     index
                         .write_record([windows.len().to_string(), source, onset, time, "ok".into()])

@@ -158,6 +158,16 @@ pub fn synthetic_recording(
     onsets: &[usize],
     seed: u64,
 ) -> rlcnn::recording::Recording {
+    synthetic_recording_at(samples, onsets, seed, RATE)
+}
+
+/// [`synthetic_recording`] sampled at `rate_hz` (the bursts keep their frequencies).
+pub fn synthetic_recording_at(
+    samples: usize,
+    onsets: &[usize],
+    seed: u64,
+    rate_hz: f64,
+) -> rlcnn::recording::Recording {
     let mut rng = SplitMix64::new(seed);
     let noise = 0.02;
     let data = (0..samples)
@@ -169,7 +179,7 @@ pub fn synthetic_recording(
             }
             for (k, &onset) in onsets.iter().enumerate() {
                 if t >= onset {
-                    let dt = (t - onset) as f64 / RATE;
+                    let dt = (t - onset) as f64 / rate_hz;
                     let env = 3.0 * (-dt / 0.03).exp();
                     let phase = 0.3 * k as f64;
                     s[0] += (env * (2.0 * std::f64::consts::PI * 120.0 * dt + phase).sin()) as f32;
@@ -182,7 +192,7 @@ pub fn synthetic_recording(
         .collect();
     rlcnn::recording::Recording {
         source: "synthetic".into(),
-        sample_rate_hz: RATE,
+        sample_rate_hz: rate_hz,
         start_time_s: 0.0,
         samples: data,
     }

@@ -1,0 +1,222 @@
+//! Resampling a recording to the model's rate (`--resample`).
+//!
+//! The filter: a Kaiser-windowed sinc (β = 8, about −80 dB stop band) with its
+//! cut-off at 0.45 × the lower of the two rates, so everything above the
+//! output's Nyquist frequency is removed before it can alias (at 1 500 Hz out:
+//! flat to about 600 Hz, stop band from 750 Hz). It spans 12 zero crossings
+//! either side of each output sample, its taps are normalized to a DC gain of
+//! exactly 1 (gravity stays 9.81), and the recording's first and last samples
+//! are repeated beyond its ends, so the ends show no step a detector would take
+//! for a collision. Output sample `n` lies at time `start + n / out_rate`, the
+//! same instant as input position `n × in_rate / out_rate`.
+
+use std::collections::VecDeque;
+use std::path::Path;
+
+use crate::error::{Error, Result};
+use crate::recording::{Sample, SampleSource};
+
+const KAISER_BETA: f64 = 8.0;
+const ZERO_CROSSINGS: f64 = 12.0;
+const CUTOFF_FRACTION: f64 = 0.45;
+/// Table points per input sample; taps are interpolated linearly between them.
+const TABLE_STEPS: usize = 256;
+
+/// Zeroth-order modified Bessel function of the first kind (power series).
+fn bessel_i0(x: f64) -> f64 {
+    let (mut sum, mut term, q) = (1.0, 1.0, x * x / 4.0);
+    for k in 1..64 {
+        term *= q / (k * k) as f64;
+        sum += term;
+        if term < sum * 1e-17 {
+            break;
+        }
+    }
+    sum
+}
+
+/// A source resampled to `output_rate_hz` (see the module documentation).
+pub struct Resampler<S> {
+    inner: S,
+    ratio: f64,
+    output_rate_hz: f64,
+    /// Filter half-width in input samples.
+    half_width: usize,
+    /// The kernel at distances 0, 1/TABLE_STEPS, … half_width input samples.
+    table: Vec<f64>,
+    /// Input samples from absolute index `buffer_start` on.
+    buffer: VecDeque<Sample>,
+    buffer_start: usize,
+    first: Option<Sample>,
+    input_done: bool,
+    input_len: usize,
+    next_output: usize,
+}
+
+impl<S: SampleSource> Resampler<S> {
+    pub fn new(inner: S, output_rate_hz: f64) -> Result<Self> {
+        let input_rate = inner.sample_rate_hz();
+        if !(input_rate.is_finite() && input_rate > 0.0 && output_rate_hz > 0.0) {
+            return Err(Error::input(
+                inner.source(),
+                format!("cannot resample from {input_rate} Hz to {output_rate_hz} Hz"),
+            ));
+        }
+        // Cut-off in cycles per input sample.
+        let cutoff = CUTOFF_FRACTION * input_rate.min(output_rate_hz) / input_rate;
+        let half_width = (ZERO_CROSSINGS / (2.0 * cutoff)).ceil() as usize;
+        let table = (0..=half_width * TABLE_STEPS)
+            .map(|i| {
+                let u = i as f64 / TABLE_STEPS as f64;
+                let z = 2.0 * cutoff * u;
+                let sinc = if z == 0.0 {
+                    1.0
+                } else {
+                    (std::f64::consts::PI * z).sin() / (std::f64::consts::PI * z)
+                };
+                let r = u / half_width as f64;
+                let window =
+                    bessel_i0(KAISER_BETA * (1.0 - r * r).max(0.0).sqrt()) / bessel_i0(KAISER_BETA);
+                sinc * window
+            })
+            .collect();
+        Ok(Resampler {
+            inner,
+            ratio: input_rate / output_rate_hz,
+            output_rate_hz,
+            half_width,
+            table,
+            buffer: VecDeque::new(),
+            buffer_start: 0,
+            first: None,
+            input_done: false,
+            input_len: 0,
+            next_output: 0,
+        })
+    }
+
+    /// The input sample index at the same instant as output sample `n`.
+    pub fn input_position(&self, n: usize) -> f64 {
+        n as f64 * self.ratio
+    }
+
+    fn kernel(&self, distance: f64) -> f64 {
+        let x = distance.abs() * TABLE_STEPS as f64;
+        let i = x as usize;
+        if i + 1 >= self.table.len() {
+            return 0.0;
+        }
+        let f = x - i as f64;
+        self.table[i] * (1.0 - f) + self.table[i + 1] * f
+    }
+
+    /// Input sample `k`, the end samples repeated beyond the ends.
+    fn input(&self, k: isize) -> Sample {
+        if k < 0 {
+            return self.first.expect("a sample was read");
+        }
+        let k = (k as usize).min(self.input_len - 1);
+        self.buffer[k - self.buffer_start]
+    }
+
+    fn fill_to(&mut self, index: usize) -> Result<()> {
+        let mut chunk = Vec::new();
+        while !self.input_done && self.input_len <= index {
+            chunk.clear();
+            if self.inner.read_chunk(1 << 14, &mut chunk)? == 0 {
+                self.input_done = true;
+            }
+            if self.first.is_none() {
+                self.first = chunk.first().copied();
+            }
+            self.input_len += chunk.len();
+            self.buffer.extend(chunk.iter().copied());
+        }
+        Ok(())
+    }
+}
+
+impl<S: SampleSource> SampleSource for Resampler<S> {
+    fn source(&self) -> &Path {
+        self.inner.source()
+    }
+    fn sample_rate_hz(&self) -> f64 {
+        self.output_rate_hz
+    }
+    fn start_time_s(&self) -> f64 {
+        self.inner.start_time_s()
+    }
+    fn read_chunk(&mut self, max: usize, out: &mut Vec<Sample>) -> Result<usize> {
+        let hw = self.half_width as isize;
+        let mut n = 0;
+        while n < max {
+            let x = self.input_position(self.next_output);
+            let centre = x.floor() as isize;
+            self.fill_to((centre + hw).max(0) as usize)?;
+            // The last output lies at or before the last input sample.
+            if self.input_len == 0 || x > (self.input_len - 1) as f64 {
+                break;
+            }
+            let (mut acc, mut gain) = ([0f64; 6], 0f64);
+            for k in centre - hw + 1..=centre + hw {
+                let h = self.kernel(x - k as f64);
+                let s = self.input(k);
+                for (a, v) in acc.iter_mut().zip(s) {
+                    *a += h * v as f64;
+                }
+                gain += h;
+            }
+            out.push(std::array::from_fn(|a| (acc[a] / gain) as f32));
+            self.next_output += 1;
+            n += 1;
+            // Drop input no later output can reach.
+            let keep_from = (centre - hw).max(0) as usize;
+            while self.buffer_start < keep_from && self.buffer.len() > 1 {
+                self.buffer.pop_front();
+                self.buffer_start += 1;
+            }
+        }
+        Ok(n)
+    }
+}
+
+/// A recording opened at the model's rate.
+pub struct AtModelRate {
+    pub source: Box<dyn SampleSource>,
+    /// Input-file samples per model-rate sample (1 when not resampled), to
+    /// report onsets in the file's own sample numbers.
+    pub input_samples_per_sample: f64,
+}
+
+impl AtModelRate {
+    /// Opens `path` (see [`crate::recording::open_recording`]). A rate more
+    /// than [`crate::recording::RATE_TOLERANCE`] off the model's is refused
+    /// unless `resample`; with `resample`, any rate other than the model's is
+    /// resampled to it.
+    pub fn open(
+        path: &Path,
+        columns: &crate::recording::CsvColumns,
+        npy_rate_hz: f64,
+        model_rate_hz: f64,
+        resample: bool,
+    ) -> Result<Self> {
+        let source = crate::recording::open_recording(path, columns, npy_rate_hz)?;
+        let rate = source.sample_rate_hz();
+        if resample && (rate / model_rate_hz - 1.0).abs() > 1e-9 {
+            return Ok(AtModelRate {
+                source: Box::new(Resampler::new(source, model_rate_hz)?),
+                input_samples_per_sample: rate / model_rate_hz,
+            });
+        }
+        crate::recording::check_source_rate(path, rate, model_rate_hz)?;
+        Ok(AtModelRate {
+            source,
+            input_samples_per_sample: 1.0,
+        })
+    }
+
+    /// The input file's sample number of model-rate sample `n`.
+    pub fn input_sample(&self, n: usize) -> usize {
+        (n as f64 * self.input_samples_per_sample).round() as usize
+    }
+}
