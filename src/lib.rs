@@ -9,16 +9,23 @@
 
 pub mod backend;
 pub mod bench;
+pub mod dataset;
 pub mod error;
 pub mod input;
 pub mod localization;
 pub mod localizer;
+pub mod metrics;
 pub mod model;
 pub mod output;
+#[cfg(feature = "train")]
+pub mod plot;
 pub mod recording;
-pub mod rng;
 pub mod resample;
+pub mod rng;
 pub mod segment;
+pub mod synth;
+#[cfg(feature = "train")]
+pub mod train;
 pub mod verify;
 pub mod weights;
 pub mod window;

@@ -1,10 +1,13 @@
 //! Subcommands of `rlcnn`.
 
 mod bench;
+mod eval;
 mod info;
 mod init_weights;
 mod score;
 mod segment;
+mod synth;
+mod train;
 mod verify;
 
 use std::process::ExitCode;
@@ -43,6 +46,12 @@ enum Command {
     Bench(bench::Args),
     /// Find collisions in continuous recordings and write their windows (NPY) and an index (CSV).
     Segment(segment::Args),
+    /// Generate the synthetic collision data set (recordings, windows, labels, zero-shot cases).
+    Synth(synth::Args),
+    /// Train RL-CNN, DCNN or BN-DCNN on a case of a synthetic data set (needs `--features train`).
+    Train(train::Args),
+    /// Accuracy, F-scores and confusion matrices of weights on a case, through the engine.
+    Eval(eval::Args),
 }
 
 /// Which backend runs the model.
@@ -161,5 +170,8 @@ pub fn run(cli: Cli) -> rlcnn::Result<ExitCode> {
         Command::Verify(a) => verify::run(a),
         Command::Bench(a) => bench::run(a),
         Command::Segment(a) => segment::run(a),
+        Command::Synth(a) => synth::run(a),
+        Command::Train(a) => train::run(a),
+        Command::Eval(a) => eval::run(a),
     }
 }

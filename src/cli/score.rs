@@ -347,28 +347,40 @@ pub fn run(args: Args) -> rlcnn::Result<ExitCode> {
     let progress = if args.quiet {
         indicatif::ProgressBar::hidden()
     } else {
-        // Draws only when stderr is a terminal.
-        let bar = indicatif::ProgressBar::new(files.len() as u64);
+        // Draws only when stderr is a terminal. Its length is the input bytes,
+        // so one huge file and many small ones both give a meaningful ETA.
+        let bytes: u64 = files
+            .iter()
+            .map(|f| std::fs::metadata(f).map(|m| m.len()).unwrap_or(0))
+            .sum();
+        let bar = indicatif::ProgressBar::new(bytes.max(1));
         bar.set_style(
-            indicatif::ProgressStyle::with_template("{bar:30} {pos}/{len} files  {msg}  ETA {eta}")
-                .expect("valid template"),
+            indicatif::ProgressStyle::with_template(
+                "{bar:30} {bytes}/{total_bytes}  {msg}  ETA {eta}",
+            )
+            .expect("valid template"),
         );
         bar
     };
     let result = (|| -> rlcnn::Result<()> {
         for file in &files {
+            let show = |windows: usize| {
+                progress.set_message(format!(
+                    "{windows} windows, {:.1} windows/s",
+                    windows as f64 / started.elapsed().as_secs_f64().max(1e-9)
+                ))
+            };
             let mut write = |from: &Provenance, scored: &Scored| -> rlcnn::Result<()> {
                 writer.write_row(index, from, scored).map_err(io_err)?;
                 index += 1;
+                if index % 64 == 0 {
+                    show(index);
+                }
                 Ok(())
             };
             let outcome = score_file(file, &args, &localizer, &mut write, &mut tally);
-            progress.inc(1);
-            progress.set_message(format!(
-                "{} windows, {:.1} windows/s",
-                tally.windows,
-                tally.windows as f64 / started.elapsed().as_secs_f64().max(1e-9)
-            ));
+            progress.inc(std::fs::metadata(file).map(|m| m.len()).unwrap_or(0));
+            show(tally.windows);
             match outcome {
                 Ok(()) => {}
                 Err(FileError::Fatal(e)) => return Err(e),

@@ -1,0 +1,136 @@
+use std::path::PathBuf;
+use std::process::ExitCode;
+use std::sync::Arc;
+
+use rlcnn::metrics::Evaluation;
+use rlcnn::{Error, Localizer, ModelWeights};
+
+use super::BackendOptions;
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+pub enum SplitArg {
+    /// The case's zero-shot points (the paper's test set).
+    Test,
+    Validation,
+    Train,
+}
+
+#[derive(clap::Args, Debug)]
+pub struct Args {
+    #[arg(long)]
+    weights: PathBuf,
+    /// Data set folder written by `rlcnn synth`.
+    #[arg(long)]
+    data: PathBuf,
+    /// Zero-shot case (1–5); default: the case recorded in the weights.
+    #[arg(long)]
+    case: Option<usize>,
+    #[arg(long, value_enum, default_value_t = SplitArg::Test)]
+    split: SplitArg,
+    /// Write the figures as JSON.
+    #[arg(long)]
+    json: Option<PathBuf>,
+    /// Write the confusion matrices as PREFIX-regions.png and PREFIX-halves.png
+    /// (needs `--features train`).
+    #[arg(long)]
+    png_prefix: Option<PathBuf>,
+    #[command(flatten)]
+    backend: BackendOptions,
+}
+
+pub fn run(args: Args) -> rlcnn::Result<ExitCode> {
+    let weights = Arc::new(ModelWeights::load(&args.weights)?);
+    let case = args
+        .case
+        .or(weights.metadata.provenance.case.map(|c| c as usize))
+        .ok_or_else(|| {
+            Error::InvalidArgument(format!(
+                "{} records no case: pass --case 1..5",
+                args.weights.display()
+            ))
+        })?;
+    let set = rlcnn::dataset::read(&args.data)?;
+    let split = set.split(case)?;
+    let indices = match args.split {
+        SplitArg::Test => &split.test,
+        SplitArg::Validation => &split.validation,
+        SplitArg::Train => &split.train,
+    };
+    let backend = args.backend.build(weights.clone())?;
+    let localizer = Localizer::new(weights.clone(), backend);
+    let started = std::time::Instant::now();
+    let mut pairs = Vec::with_capacity(indices.len());
+    let mut rejected = 0usize;
+    for chunk in indices.chunks(256) {
+        let windows = chunk
+            .iter()
+            .map(|&i| set.examples[i].window.clone())
+            .collect();
+        for (answer, &i) in localizer.localize(windows)?.into_iter().zip(chunk) {
+            match answer {
+                Ok(l) => pairs.push((set.examples[i].region, l.region)),
+                Err(_) => rejected += 1,
+            }
+        }
+    }
+    let seconds = started.elapsed().as_secs_f64();
+    let evaluation = Evaluation::from_pairs(pairs);
+    let title = format!(
+        "{} on case {case}, {:?} split ({})",
+        weights.model.architecture,
+        args.split,
+        args.weights.display()
+    );
+    println!("{}", evaluation.to_markdown(&title));
+    println!(
+        "{rejected} window(s) rejected; {seconds:.2} s on {}",
+        localizer.backend().describe()
+    );
+    if let Some(path) = &args.json {
+        let json = serde_json::json!({
+            "weights": args.weights.display().to_string(),
+            "architecture": weights.model.architecture.to_string(),
+            "case": case,
+            "split": format!("{:?}", args.split).to_lowercase(),
+            "rejected": rejected,
+            "seconds": seconds,
+            "backend": localizer.backend().describe(),
+            "evaluation": evaluation,
+        });
+        std::fs::write(path, format!("{json:#}\n")).map_err(|e| Error::Io {
+            path: path.clone(),
+            source: e,
+        })?;
+    }
+    if let Some(prefix) = &args.png_prefix {
+        draw(prefix, &evaluation)?;
+    }
+    Ok(if rejected > 0 {
+        ExitCode::from(super::EXIT_REJECTED)
+    } else {
+        ExitCode::SUCCESS
+    })
+}
+
+#[cfg(feature = "train")]
+fn draw(prefix: &std::path::Path, evaluation: &Evaluation) -> rlcnn::Result<()> {
+    let with = |suffix: &str| {
+        let mut name = prefix.as_os_str().to_os_string();
+        name.push(suffix);
+        PathBuf::from(name)
+    };
+    let regions: Vec<String> = (1..=8).map(|i| format!("R{i}")).collect();
+    rlcnn::plot::confusion_png(&with("-regions.png"), &evaluation.regions, &regions)?;
+    rlcnn::plot::confusion_png(
+        &with("-halves.png"),
+        &evaluation.halves,
+        &["U".into(), "L".into()],
+    )
+}
+
+#[cfg(not(feature = "train"))]
+fn draw(_prefix: &std::path::Path, _evaluation: &Evaluation) -> rlcnn::Result<()> {
+    Err(Error::InvalidArgument(
+        "--png-prefix needs an rlcnn built with `--features train`".into(),
+    ))
+}

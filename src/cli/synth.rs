@@ -1,0 +1,109 @@
+use std::path::PathBuf;
+use std::process::ExitCode;
+
+use rlcnn::synth::{self, SynthParams};
+use rlcnn::Error;
+
+#[derive(clap::Args, Debug)]
+pub struct Args {
+    /// Folder for windows.npy, labels.csv, dataset.json and recordings/.
+    #[arg(long)]
+    out: PathBuf,
+    #[arg(long, default_value_t = SynthParams::default().seed)]
+    seed: u64,
+    /// Trials per collision point (48 points); 118 gives the paper's size.
+    #[arg(long, default_value_t = SynthParams::default().trials_per_point)]
+    trials_per_point: usize,
+    /// Every generator parameter from a JSON file (as in dataset.json's
+    /// "params"); --seed and --trials-per-point still apply on top.
+    #[arg(long)]
+    params: Option<PathBuf>,
+    /// Do not write the trial recordings (CSV), only the segmented data set.
+    #[arg(long)]
+    no_recordings: bool,
+    /// Draw one window per region (the outermost point's first trial) as PNG
+    /// (needs `--features train`).
+    #[arg(long)]
+    picture: Option<PathBuf>,
+}
+
+#[cfg(feature = "train")]
+fn draw(path: &std::path::Path, set: &synth::DataSet) -> rlcnn::Result<()> {
+    let panels: Vec<(String, &rlcnn::Window)> = (0..synth::REGIONS)
+        .filter_map(|r| {
+            let point = r * synth::POINTS_PER_REGION + synth::POINTS_PER_REGION - 1;
+            set.examples
+                .iter()
+                .find(|e| e.point == point)
+                .map(|e| (format!("{} p{point}", e.region), &e.window))
+        })
+        .collect();
+    rlcnn::plot::windows_png(path, &panels, 4)
+}
+
+#[cfg(not(feature = "train"))]
+fn draw(_path: &std::path::Path, _set: &synth::DataSet) -> rlcnn::Result<()> {
+    Err(Error::InvalidArgument(
+        "--picture needs an rlcnn built with `--features train`".into(),
+    ))
+}
+
+pub fn run(args: Args) -> rlcnn::Result<ExitCode> {
+    let mut params = match &args.params {
+        Some(path) => {
+            let text = std::fs::read_to_string(path).map_err(|e| Error::Io {
+                path: path.clone(),
+                source: e,
+            })?;
+            serde_json::from_str(&text).map_err(|e| Error::InvalidInput {
+                path: path.clone(),
+                reason: format!("not generator parameters: {e}"),
+            })?
+        }
+        None => SynthParams::default(),
+    };
+    params.seed = args.seed;
+    params.trials_per_point = args.trials_per_point;
+    if params.trials_per_point == 0 {
+        return Err(Error::InvalidArgument(
+            "--trials-per-point must be at least 1".into(),
+        ));
+    }
+    let recordings = args.out.join("recordings");
+    if !args.no_recordings {
+        std::fs::create_dir_all(&recordings).map_err(|e| Error::Io {
+            path: recordings.clone(),
+            source: e,
+        })?;
+    }
+    let progress = indicatif::ProgressBar::new((synth::POINTS * params.trials_per_point) as u64);
+    let set = synth::generate(&params, |trial| {
+        progress.inc(1);
+        if args.no_recordings {
+            return Ok(());
+        }
+        synth::write_recording_csv(
+            &recordings.join(trial.recording.source.clone()),
+            &trial.recording,
+        )
+    })?;
+    progress.finish_and_clear();
+    let manifest = rlcnn::dataset::write(&args.out, &params, &set)?;
+    if let Some(picture) = &args.picture {
+        draw(picture, &set)?;
+    }
+    eprintln!(
+        "{} windows from {} trials ({} dropped: not exactly one whole window) in {}",
+        manifest.windows,
+        synth::POINTS * params.trials_per_point,
+        manifest.dropped_trials,
+        args.out.display()
+    );
+    for c in &manifest.cases {
+        eprintln!(
+            "case {}: {} zero-shot windows (points {:?}), {} collision-point windows",
+            c.case, c.zero_shot_windows, c.zero_shot_points, c.collision_point_windows
+        );
+    }
+    Ok(ExitCode::SUCCESS)
+}

@@ -1,0 +1,172 @@
+use std::path::PathBuf;
+use std::process::ExitCode;
+
+use super::{ArchitectureArg, DtypeArg};
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+pub enum PresetArg {
+    /// AdamW 1e-4, batch 64, 12 epochs: converges on the synthetic data in CPU time.
+    Default,
+    /// The paper's Table 4 (Adam; 1e-6 for RL-CNN, 1e-5 for DCNN/BN-DCNN; batch 64).
+    Paper,
+}
+
+#[derive(clap::Args, Debug)]
+pub struct Args {
+    /// Data set folder written by `rlcnn synth`.
+    #[arg(long)]
+    data: PathBuf,
+    /// Zero-shot case (1–5): its collision points train, its zero-shot points are never seen.
+    #[arg(long, default_value_t = 1)]
+    case: usize,
+    #[arg(long, value_enum, default_value_t = ArchitectureArg::RlCnn)]
+    architecture: ArchitectureArg,
+    #[arg(long, value_enum, default_value_t = PresetArg::Default)]
+    preset: PresetArg,
+    /// Overrides the preset's epoch count.
+    #[arg(long)]
+    epochs: Option<usize>,
+    /// Overrides the preset's learning rate.
+    #[arg(long)]
+    learning_rate: Option<f64>,
+    #[arg(long)]
+    batch_size: Option<usize>,
+    #[arg(long, default_value_t = 1)]
+    seed: u64,
+    /// Use at most this many training windows (a quick run; evenly spaced).
+    #[arg(long)]
+    max_train_windows: Option<usize>,
+    /// Weights file out (safetensors).
+    #[arg(long)]
+    out: PathBuf,
+    #[arg(long, value_enum, default_value_t = DtypeArg::F32)]
+    dtype: DtypeArg,
+    /// Also write an f16 copy of the weights here (the shipped format).
+    #[arg(long)]
+    f16_copy: Option<PathBuf>,
+    /// No progress bar.
+    #[arg(short, long)]
+    quiet: bool,
+}
+
+#[cfg(not(feature = "train"))]
+pub fn run(_args: Args) -> rlcnn::Result<ExitCode> {
+    Err(rlcnn::Error::InvalidArgument(
+        "this rlcnn was built without training; build it with `cargo build --release --features train`".into(),
+    ))
+}
+
+#[cfg(feature = "train")]
+pub fn run(args: Args) -> rlcnn::Result<ExitCode> {
+    use rlcnn::train::{train, TrainConfig};
+    use rlcnn::weights::{Provenance, StorageDtype};
+    use std::sync::Arc;
+
+    let set = rlcnn::dataset::read(&args.data)?;
+    let split = set.split(args.case)?;
+    let pick = |indices: &[usize]| -> Vec<&rlcnn::synth::Example> {
+        indices.iter().map(|&i| &set.examples[i]).collect()
+    };
+    let mut train_set = pick(&split.train);
+    if let Some(max) = args.max_train_windows {
+        let step = train_set.len().div_ceil(max.max(1)).max(1);
+        train_set = train_set.into_iter().step_by(step).collect();
+    }
+    let validation = pick(&split.validation);
+    let architecture = args.architecture.into();
+    let mut config = match args.preset {
+        PresetArg::Default => TrainConfig::new(architecture),
+        PresetArg::Paper => TrainConfig::paper(architecture),
+    };
+    config.seed = args.seed;
+    if let Some(e) = args.epochs {
+        config.epochs = e;
+    }
+    if let Some(lr) = args.learning_rate {
+        config.learning_rate = lr;
+    }
+    if let Some(b) = args.batch_size {
+        config.batch_size = b;
+    }
+    let stages = rlcnn::model::Model::new(architecture).stages().count();
+    let progress = if args.quiet {
+        indicatif::ProgressBar::hidden()
+    } else {
+        let bar = indicatif::ProgressBar::new((stages * config.epochs) as u64);
+        bar.set_style(
+            indicatif::ProgressStyle::with_template(
+                "{bar:30} {pos}/{len} stage-epochs  {msg}  {elapsed} ETA {eta}",
+            )
+            .expect("valid template"),
+        );
+        bar
+    };
+    let started = std::time::Instant::now();
+    let command = std::env::args().collect::<Vec<_>>().join(" ");
+    let provenance = Provenance {
+        untrained: false,
+        dataset: Some(args.data.display().to_string()),
+        case: Some(args.case as u32),
+        epochs: None,
+        val_accuracy: None,
+        seed: Some(args.seed),
+        command: Some(command),
+    };
+    let trained = train(&config, &train_set, &validation, provenance, &mut |r| {
+        progress.inc(1);
+        progress.set_message(format!(
+            "{} epoch {}/{}: loss {:.4}, validation {:.2}%",
+            r.stage,
+            r.epoch,
+            r.epochs,
+            r.train_loss,
+            100.0 * r.validation_accuracy
+        ));
+        let line = format!(
+            "{} epoch {:>2}/{}: train loss {:.4}, validation accuracy {:.2}%{}",
+            r.stage,
+            r.epoch,
+            r.epochs,
+            r.train_loss,
+            100.0 * r.validation_accuracy,
+            if r.best { " (kept)" } else { "" }
+        );
+        progress.suspend(|| eprintln!("{line}"));
+    })?;
+    progress.finish_and_clear();
+    let seconds = started.elapsed().as_secs_f64();
+    // The whole model's validation accuracy, through the engine that ships.
+    let mut weights = trained.weights;
+    let localizer = rlcnn::Localizer::cpu(Arc::new(weights.clone()));
+    let windows: Vec<rlcnn::Window> = validation.iter().map(|e| e.window.clone()).collect();
+    let answers = localizer.localize(windows)?;
+    let correct = answers
+        .iter()
+        .zip(&validation)
+        .filter(|(a, e)| matches!(a, Ok(l) if l.region == e.region))
+        .count();
+    let val_accuracy = correct as f64 / validation.len().max(1) as f64;
+    weights.metadata.provenance.val_accuracy = Some(val_accuracy);
+    weights
+        .metadata
+        .extra
+        .insert("train_seconds".into(), format!("{seconds:.1}"));
+    let dtype = match args.dtype {
+        DtypeArg::F32 => StorageDtype::F32,
+        DtypeArg::F16 => StorageDtype::F16,
+    };
+    weights.save(&args.out, dtype)?;
+    if let Some(copy) = &args.f16_copy {
+        weights.save(copy, StorageDtype::F16)?;
+    }
+    eprintln!(
+        "trained {} on case {} ({} training, {} validation windows) in {seconds:.1} s; validation accuracy {:.2}% (8 regions, through the CPU engine); wrote {}",
+        weights.model.architecture,
+        args.case,
+        train_set.len(),
+        validation.len(),
+        100.0 * val_accuracy,
+        args.out.display()
+    );
+    Ok(ExitCode::SUCCESS)
+}

@@ -1,0 +1,476 @@
+//! Training RL-CNN, DCNN and BN-DCNN with candle (`--features train`).
+//!
+//! The network is built from the same [`Model`] description the engine runs,
+//! layer by layer, with the engine's tensor names, so a trained VarMap is a
+//! weights file without renaming. Two deliberate equivalences:
+//! - the 'same' max pool is zero padding after ReLU then a 2×2/2 pool
+//!   (candle's pool backward needs kernel = stride; ReLU outputs are ≥ 0, so
+//!   a zero pad never wins a max the engine's "padding never wins" would
+//!   have given to a real cell);
+//! - dropout (0.5, after the first pool) is active only in training.
+//!
+//! Protocol (paper Section 5.1): only a case's collision points train; an 8:2
+//! train/validation split selects the epoch (best validation accuracy); the
+//! case's zero-shot points are never seen. For RL-CNN the root trains on U/L
+//! and each leaf on its half's four regions, each with its own selection.
+//! Normalization is a per-axis min-max fitted on the training windows.
+
+use std::collections::BTreeMap;
+
+use candle_core::{DType, Device, Tensor as CTensor, D};
+use candle_nn::{Module, ModuleT, Optimizer, VarBuilder, VarMap};
+
+use crate::error::{Error, Result};
+use crate::localization::Half;
+use crate::model::{
+    same_pool_padding, Activation, Architecture, Layer, Model, Stage, AXES, WINDOW_SAMPLES,
+};
+use crate::rng::SplitMix64;
+use crate::synth::Example;
+use crate::weights::{Metadata, ModelWeights, Normalization, Provenance, Tensor};
+
+/// Training hyper-parameters.
+#[derive(Clone, Debug, PartialEq)]
+pub struct TrainConfig {
+    pub architecture: Architecture,
+    pub epochs: usize,
+    pub batch_size: usize,
+    pub learning_rate: f64,
+    pub weight_decay: f64,
+    pub seed: u64,
+}
+
+impl TrainConfig {
+    /// Defaults that converge on the synthetic data in CPU time: AdamW at
+    /// 1e-4, batch 64.
+    pub fn new(architecture: Architecture) -> Self {
+        TrainConfig {
+            architecture,
+            epochs: 12,
+            batch_size: 64,
+            learning_rate: 1e-4,
+            weight_decay: 1e-4,
+            seed: 1,
+        }
+    }
+
+    /// The paper's Table 4: Adam, batch 64, learning rate 1e-6 for RL-CNN and
+    /// 1e-5 for DCNN and BN-DCNN (the paper gives no epoch count; ours stays).
+    pub fn paper(architecture: Architecture) -> Self {
+        TrainConfig {
+            learning_rate: if architecture == Architecture::RlCnn {
+                1e-6
+            } else {
+                1e-5
+            },
+            weight_decay: 0.0,
+            ..TrainConfig::new(architecture)
+        }
+    }
+}
+
+/// What one epoch of one stage did, for progress reports.
+#[derive(Clone, Debug, PartialEq)]
+pub struct EpochReport {
+    pub stage: String,
+    pub epoch: usize,
+    pub epochs: usize,
+    pub train_loss: f64,
+    pub validation_accuracy: f64,
+    /// Whether this epoch is the best so far (its parameters are kept).
+    pub best: bool,
+}
+
+/// A trained model and how its stages were selected.
+pub struct Trained {
+    pub weights: ModelWeights,
+    /// Best validation accuracy per stage (stage name → accuracy).
+    pub stage_validation_accuracy: BTreeMap<String, f64>,
+    /// Epoch (1-based) each stage's kept parameters come from.
+    pub stage_best_epoch: BTreeMap<String, usize>,
+}
+
+fn candle_err(e: candle_core::Error) -> Error {
+    Error::InvalidArgument(format!("training: {e}"))
+}
+
+/// Per-axis min and max over the training windows.
+pub fn fit_min_max(examples: &[&Example]) -> Normalization {
+    let mut min = [f64::INFINITY; AXES];
+    let mut max = [f64::NEG_INFINITY; AXES];
+    for e in examples {
+        for row in e.window.values().chunks_exact(AXES) {
+            for a in 0..AXES {
+                min[a] = min[a].min(row[a] as f64);
+                max[a] = max[a].max(row[a] as f64);
+            }
+        }
+    }
+    for a in 0..AXES {
+        if !min[a].is_finite() {
+            (min[a], max[a]) = (0.0, 1.0); // no windows
+        } else if max[a] <= min[a] {
+            max[a] = min[a] + 1.0; // a constant axis maps to 0
+        }
+    }
+    Normalization::MinMax { min, max }
+}
+
+/// One stage as candle modules.
+enum Op {
+    Conv(candle_nn::Conv2d),
+    BatchNorm(candle_nn::BatchNorm),
+    Relu,
+    Pool { size: usize, stride: usize },
+    Dropout(f32),
+    Flatten,
+    Dense(candle_nn::Linear, Activation),
+}
+
+struct Net {
+    ops: Vec<Op>,
+}
+
+impl Net {
+    fn new(stage: &Stage, vb: VarBuilder, bn_eps: f64) -> candle_core::Result<Self> {
+        let vb = vb.pp(&stage.name);
+        let ops = stage
+            .layers
+            .iter()
+            .map(|layer| {
+                Ok(match layer {
+                    Layer::Conv2d {
+                        name,
+                        in_channels,
+                        out_channels,
+                        kernel,
+                        padding,
+                    } => Op::Conv(candle_nn::conv2d(
+                        *in_channels,
+                        *out_channels,
+                        *kernel,
+                        candle_nn::Conv2dConfig {
+                            padding: *padding,
+                            ..Default::default()
+                        },
+                        vb.pp(name),
+                    )?),
+                    Layer::BatchNorm { name, channels } => Op::BatchNorm(candle_nn::batch_norm(
+                        *channels,
+                        candle_nn::BatchNormConfig {
+                            eps: bn_eps,
+                            remove_mean: true,
+                            affine: true,
+                            momentum: 0.1,
+                        },
+                        vb.pp(name),
+                    )?),
+                    Layer::Relu => Op::Relu,
+                    Layer::MaxPool { size, stride } => Op::Pool {
+                        size: *size,
+                        stride: *stride,
+                    },
+                    Layer::Dropout { rate } => Op::Dropout(*rate),
+                    Layer::Flatten => Op::Flatten,
+                    Layer::Dense {
+                        name,
+                        in_features,
+                        out_features,
+                        activation,
+                    } => Op::Dense(
+                        candle_nn::linear(*in_features, *out_features, vb.pp(name))?,
+                        *activation,
+                    ),
+                })
+            })
+            .collect::<candle_core::Result<_>>()?;
+        Ok(Net { ops })
+    }
+
+    /// Logits: the last dense layer's activation (sigmoid, softmax) is left
+    /// to the loss.
+    fn forward(&self, x: &CTensor, train: bool) -> candle_core::Result<CTensor> {
+        let mut x = x.clone();
+        let last = self.ops.len() - 1;
+        for (i, op) in self.ops.iter().enumerate() {
+            x = match op {
+                Op::Conv(c) => c.forward(&x)?,
+                Op::BatchNorm(b) => b.forward_t(&x, train)?,
+                Op::Relu => x.relu()?,
+                Op::Pool { size, stride } => {
+                    let (h, w) = (x.dim(2)?, x.dim(3)?);
+                    let (top, bottom) = same_pool_padding(h, *size, *stride);
+                    let (left, right) = same_pool_padding(w, *size, *stride);
+                    x.pad_with_zeros(2, top, bottom)?
+                        .pad_with_zeros(3, left, right)?
+                        .max_pool2d_with_stride(*size, *stride)?
+                }
+                Op::Dropout(rate) if train => candle_nn::ops::dropout(&x, *rate)?,
+                Op::Dropout(_) => x,
+                Op::Flatten => x.flatten_from(1)?,
+                Op::Dense(l, activation) => {
+                    let y = l.forward(&x)?;
+                    match activation {
+                        _ if i == last => y,
+                        Activation::Relu => y.relu()?,
+                        Activation::Identity => y,
+                        Activation::Sigmoid => candle_nn::ops::sigmoid(&y)?,
+                        Activation::Softmax => candle_nn::ops::softmax_last_dim(&y)?,
+                    }
+                }
+            };
+        }
+        Ok(x)
+    }
+}
+
+/// Windows, normalized, as one flat buffer, and each one's class.
+struct StageData {
+    windows: Vec<f32>,
+    classes: Vec<u32>,
+}
+
+impl StageData {
+    fn len(&self) -> usize {
+        self.classes.len()
+    }
+
+    fn batch(&self, order: &[usize], device: &Device) -> candle_core::Result<(CTensor, CTensor)> {
+        let n = WINDOW_SAMPLES * AXES;
+        let mut data = Vec::with_capacity(order.len() * n);
+        for &i in order {
+            data.extend_from_slice(&self.windows[i * n..(i + 1) * n]);
+        }
+        let x = CTensor::from_vec(data, (order.len(), 1, WINDOW_SAMPLES, AXES), device)?;
+        let y: Vec<u32> = order.iter().map(|&i| self.classes[i]).collect();
+        Ok((x, CTensor::from_vec(y, order.len(), device)?))
+    }
+}
+
+fn stage_data(
+    examples: &[&Example],
+    normalization: &Normalization,
+    class_of: impl Fn(&Example) -> Option<u32>,
+) -> StageData {
+    let mut windows = Vec::new();
+    let mut classes = Vec::new();
+    for e in examples {
+        if let Some(c) = class_of(e) {
+            let mut w = e.window.clone();
+            normalization.apply(&mut w);
+            windows.extend_from_slice(w.values());
+            classes.push(c);
+        }
+    }
+    StageData { windows, classes }
+}
+
+fn binary(stage: &Stage) -> bool {
+    matches!(
+        stage.layers.last(),
+        Some(Layer::Dense {
+            out_features: 1,
+            ..
+        })
+    )
+}
+
+/// Loss and predictions of a batch of logits.
+fn loss_and_predictions(
+    logits: &CTensor,
+    classes: &CTensor,
+    is_binary: bool,
+) -> candle_core::Result<(CTensor, Vec<u32>)> {
+    if is_binary {
+        // Class 0 is U: the sigmoid's output is P(upper).
+        let logits = logits.squeeze(1)?;
+        let target = classes.to_dtype(DType::F32)?.affine(-1.0, 1.0)?;
+        let loss = candle_nn::loss::binary_cross_entropy_with_logit(&logits, &target)?;
+        let p: Vec<f32> = logits.to_vec1()?;
+        Ok((loss, p.iter().map(|&l| u32::from(l < 0.0)).collect()))
+    } else {
+        let loss = candle_nn::loss::cross_entropy(logits, classes)?;
+        let p: Vec<u32> = logits.argmax(D::Minus1)?.to_vec1()?;
+        Ok((loss, p))
+    }
+}
+
+fn accuracy(
+    net: &Net,
+    data: &StageData,
+    is_binary: bool,
+    device: &Device,
+) -> candle_core::Result<f64> {
+    if data.len() == 0 {
+        return Ok(0.0);
+    }
+    let mut correct = 0;
+    let all: Vec<usize> = (0..data.len()).collect();
+    for chunk in all.chunks(128) {
+        let (x, y) = data.batch(chunk, device)?;
+        let logits = net.forward(&x, false)?;
+        let (_, p) = loss_and_predictions(&logits, &y, is_binary)?;
+        let truth: Vec<u32> = y.to_vec1()?;
+        correct += p.iter().zip(&truth).filter(|(a, b)| a == b).count();
+    }
+    Ok(correct as f64 / data.len() as f64)
+}
+
+fn snapshot(varmap: &VarMap, prefix: &str) -> candle_core::Result<BTreeMap<String, Tensor>> {
+    let vars = varmap.data().lock().expect("varmap lock");
+    let mut out = BTreeMap::new();
+    for (name, var) in vars.iter() {
+        if name.starts_with(&format!("{prefix}.")) {
+            let t = var.as_tensor();
+            out.insert(
+                name.clone(),
+                Tensor {
+                    shape: t.dims().to_vec(),
+                    data: t.flatten_all()?.to_vec1::<f32>()?,
+                },
+            );
+        }
+    }
+    Ok(out)
+}
+
+/// Trains one stage; returns its best parameters, accuracy and epoch.
+#[allow(clippy::too_many_arguments)]
+fn train_stage(
+    stage: &Stage,
+    bn_eps: f64,
+    config: &TrainConfig,
+    train: &StageData,
+    validation: &StageData,
+    seed: u64,
+    on_epoch: &mut dyn FnMut(&EpochReport),
+) -> candle_core::Result<(BTreeMap<String, Tensor>, f64, usize)> {
+    let device = Device::Cpu;
+    let varmap = VarMap::new();
+    let vb = VarBuilder::from_varmap(&varmap, DType::F32, &device);
+    let net = Net::new(stage, vb, bn_eps)?;
+    let is_binary = binary(stage);
+    let mut optimizer = candle_nn::AdamW::new(
+        varmap.all_vars(),
+        candle_nn::ParamsAdamW {
+            lr: config.learning_rate,
+            weight_decay: config.weight_decay,
+            ..Default::default()
+        },
+    )?;
+    let mut rng = SplitMix64::new(seed);
+    let (mut best, mut best_accuracy, mut best_epoch) = (snapshot(&varmap, &stage.name)?, -1.0, 0);
+    for epoch in 1..=config.epochs {
+        let mut order: Vec<usize> = (0..train.len()).collect();
+        for i in (1..order.len()).rev() {
+            order.swap(i, (rng.next_u64() % (i as u64 + 1)) as usize);
+        }
+        let (mut loss_sum, mut batches) = (0.0, 0);
+        for chunk in order.chunks(config.batch_size) {
+            if chunk.len() < 2 {
+                continue; // batch norm needs two windows for a variance
+            }
+            let (x, y) = train.batch(chunk, &device)?;
+            let logits = net.forward(&x, true)?;
+            let (loss, _) = loss_and_predictions(&logits, &y, is_binary)?;
+            optimizer.backward_step(&loss)?;
+            loss_sum += loss.to_scalar::<f32>()? as f64;
+            batches += 1;
+        }
+        let validation_accuracy = accuracy(&net, validation, is_binary, &device)?;
+        let improved = validation_accuracy > best_accuracy;
+        if improved {
+            best = snapshot(&varmap, &stage.name)?;
+            best_accuracy = validation_accuracy;
+            best_epoch = epoch;
+        }
+        on_epoch(&EpochReport {
+            stage: stage.name.clone(),
+            epoch,
+            epochs: config.epochs,
+            train_loss: loss_sum / batches.max(1) as f64,
+            validation_accuracy,
+            best: improved,
+        });
+    }
+    Ok((best, best_accuracy.max(0.0), best_epoch))
+}
+
+/// Trains `config.architecture` on `train` (selection on `validation`).
+/// `provenance` is recorded in the weights (its `epochs` and
+/// `val_accuracy` are filled in here).
+pub fn train(
+    config: &TrainConfig,
+    train: &[&Example],
+    validation: &[&Example],
+    mut provenance: Provenance,
+    on_epoch: &mut dyn FnMut(&EpochReport),
+) -> Result<Trained> {
+    if train.is_empty() || config.epochs == 0 || config.batch_size < 2 {
+        return Err(Error::InvalidArgument(
+            "training needs windows, at least one epoch and a batch of at least 2".into(),
+        ));
+    }
+    let model = Model::new(config.architecture);
+    let normalization = fit_min_max(train);
+    let bn_eps = 1e-5;
+    let mut tensors = BTreeMap::new();
+    let mut stage_validation_accuracy = BTreeMap::new();
+    let mut stage_best_epoch = BTreeMap::new();
+    let upper = |e: &Example| e.region.half() == Half::Upper;
+    for (k, stage) in model.stages().enumerate() {
+        // Which windows a stage sees, and their class in its head.
+        let class_of = |e: &Example| -> Option<u32> {
+            match (model.leaves.len(), stage.name.as_str()) {
+                (0, _) => Some(e.region.index() as u32),
+                (_, "root") => Some(u32::from(!upper(e))),
+                (_, "upper") => upper(e).then(|| e.region.index() as u32),
+                _ => (!upper(e)).then(|| e.region.index() as u32 - 4),
+            }
+        };
+        let train_data = stage_data(train, &normalization, class_of);
+        let validation_data = stage_data(validation, &normalization, class_of);
+        if train_data.len() < 2 {
+            return Err(Error::InvalidArgument(format!(
+                "stage {}: fewer than 2 training windows",
+                stage.name
+            )));
+        }
+        let (best, acc, epoch) = train_stage(
+            stage,
+            bn_eps,
+            config,
+            &train_data,
+            &validation_data,
+            config.seed.wrapping_add(k as u64 * 0x9E37),
+            on_epoch,
+        )
+        .map_err(candle_err)?;
+        tensors.extend(best);
+        stage_validation_accuracy.insert(stage.name.clone(), acc);
+        stage_best_epoch.insert(stage.name.clone(), epoch);
+    }
+    provenance.untrained = false;
+    provenance.epochs = Some(config.epochs as u32);
+    provenance.seed = Some(config.seed);
+    let mut metadata = Metadata::paper_defaults(config.architecture, provenance);
+    metadata.bn_eps = bn_eps;
+    metadata.normalization = normalization;
+    for (stage, acc) in &stage_validation_accuracy {
+        metadata
+            .extra
+            .insert(format!("val_accuracy_{stage}"), format!("{acc:.6}"));
+    }
+    metadata
+        .extra
+        .insert("learning_rate".into(), format!("{}", config.learning_rate));
+    metadata
+        .extra
+        .insert("batch_size".into(), config.batch_size.to_string());
+    let weights = ModelWeights::from_tensors(metadata, tensors)?;
+    Ok(Trained {
+        weights,
+        stage_validation_accuracy,
+        stage_best_epoch,
+    })
+}
