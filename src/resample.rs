@@ -180,12 +180,32 @@ impl<S: SampleSource> SampleSource for Resampler<S> {
     }
 }
 
+/// Where model-rate sample `n` of a recording lies in its input file.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct OnsetClock {
+    /// Time of sample 0, seconds.
+    pub start_time_s: f64,
+    /// The rate the samples are at (the model's, when resampled).
+    pub sample_rate_hz: f64,
+    /// Input-file samples per sample (1 when not resampled).
+    pub input_samples_per_sample: f64,
+}
+
+impl OnsetClock {
+    /// (the input file's sample number, time in seconds) of sample `n`.
+    pub fn locate(&self, n: usize) -> (usize, f64) {
+        (
+            (n as f64 * self.input_samples_per_sample).round() as usize,
+            self.start_time_s + n as f64 / self.sample_rate_hz,
+        )
+    }
+}
+
 /// A recording opened at the model's rate.
 pub struct AtModelRate {
     pub source: Box<dyn SampleSource>,
-    /// Input-file samples per model-rate sample (1 when not resampled), to
-    /// report onsets in the file's own sample numbers.
-    pub input_samples_per_sample: f64,
+    /// To report onsets in the file's own sample numbers and time.
+    pub clock: OnsetClock,
 }
 
 impl AtModelRate {
@@ -202,21 +222,21 @@ impl AtModelRate {
     ) -> Result<Self> {
         let source = crate::recording::open_recording(path, columns, npy_rate_hz)?;
         let rate = source.sample_rate_hz();
-        if resample && (rate / model_rate_hz - 1.0).abs() > 1e-9 {
-            return Ok(AtModelRate {
-                source: Box::new(Resampler::new(source, model_rate_hz)?),
-                input_samples_per_sample: rate / model_rate_hz,
-            });
-        }
-        crate::recording::check_source_rate(path, rate, model_rate_hz)?;
-        Ok(AtModelRate {
-            source,
-            input_samples_per_sample: 1.0,
-        })
-    }
-
-    /// The input file's sample number of model-rate sample `n`.
-    pub fn input_sample(&self, n: usize) -> usize {
-        (n as f64 * self.input_samples_per_sample).round() as usize
+        let (source, input_samples_per_sample): (Box<dyn SampleSource>, f64) =
+            if resample && (rate / model_rate_hz - 1.0).abs() > 1e-9 {
+                (
+                    Box::new(Resampler::new(source, model_rate_hz)?),
+                    rate / model_rate_hz,
+                )
+            } else {
+                crate::recording::check_source_rate(path, rate, model_rate_hz)?;
+                (source, 1.0)
+            };
+        let clock = OnsetClock {
+            start_time_s: source.start_time_s(),
+            sample_rate_hz: source.sample_rate_hz(),
+            input_samples_per_sample,
+        };
+        Ok(AtModelRate { source, clock })
     }
 }

@@ -31,7 +31,7 @@
 //! 22.5° and R5–R8 in the lower half at −22.5°, −67.5°, −112.5°, −157.5°;
 //! 6 points per region, `point_spacing_mm` apart along the radius from
 //! `inner_radius_mm`. Each trial is a recording of `recording_samples` with
-//! one collision, segmented by the shipped [`Segmenter`]; a trial the
+//! one collision, segmented by the shipped [`Segmenter`](crate::segment::Segmenter); a trial the
 //! detector does not cut exactly one whole window from is dropped (the
 //! paper's "data cleaning") and counted.
 
@@ -41,7 +41,7 @@ use crate::localization::Region;
 use crate::model::AXES;
 use crate::recording::{Recording, Sample};
 use crate::rng::SplitMix64;
-use crate::segment::{DetectorParams, Segmenter};
+use crate::segment::{segment, DetectorParams};
 use crate::window::Window;
 
 pub const REGIONS: usize = 8;
@@ -347,12 +347,14 @@ pub struct Example {
 /// Segments a trial with the shipped detector: its one window, or none
 /// when the detector does not find exactly one whole window.
 pub fn cut(params: &SynthParams, trial: &Trial) -> Option<Example> {
-    let mut segmenter = Segmenter::new(DetectorParams::default(), params.pre_trigger_samples);
-    let mut segments = segmenter.push(&trial.recording.samples);
-    segments.extend(segmenter.finish());
-    match segments.as_slice() {
-        [only] => only.window.as_ref().ok().map(|w| Example {
-            window: w.clone(),
+    let mut segments = segment(
+        &trial.recording,
+        &DetectorParams::default(),
+        params.pre_trigger_samples,
+    );
+    match segments.pop() {
+        Some(only) if segments.is_empty() => only.window.ok().map(|window| Example {
+            window,
             point: trial.point.index,
             region: trial.point.region,
             trial: trial.trial,

@@ -275,23 +275,25 @@ fn binary(stage: &Stage) -> bool {
     )
 }
 
-/// Loss and predictions of a batch of logits.
-fn loss_and_predictions(
-    logits: &CTensor,
-    classes: &CTensor,
-    is_binary: bool,
-) -> candle_core::Result<(CTensor, Vec<u32>)> {
+/// The loss of a batch of logits (binary cross-entropy for the root's one
+/// output, cross-entropy otherwise).
+fn loss(logits: &CTensor, classes: &CTensor, is_binary: bool) -> candle_core::Result<CTensor> {
     if is_binary {
-        // Class 0 is U: the sigmoid's output is P(upper).
-        let logits = logits.squeeze(1)?;
+        // Class 0 is U and the logit is that of P(upper): the target is 1 − class.
         let target = classes.to_dtype(DType::F32)?.affine(-1.0, 1.0)?;
-        let loss = candle_nn::loss::binary_cross_entropy_with_logit(&logits, &target)?;
-        let p: Vec<f32> = logits.to_vec1()?;
-        Ok((loss, p.iter().map(|&l| u32::from(l < 0.0)).collect()))
+        candle_nn::loss::binary_cross_entropy_with_logit(&logits.squeeze(1)?, &target)
     } else {
-        let loss = candle_nn::loss::cross_entropy(logits, classes)?;
-        let p: Vec<u32> = logits.argmax(D::Minus1)?.to_vec1()?;
-        Ok((loss, p))
+        candle_nn::loss::cross_entropy(logits, classes)
+    }
+}
+
+/// The predicted class of each row of logits.
+fn predictions(logits: &CTensor, is_binary: bool) -> candle_core::Result<Vec<u32>> {
+    if is_binary {
+        let l: Vec<f32> = logits.squeeze(1)?.to_vec1()?;
+        Ok(l.iter().map(|&l| u32::from(l < 0.0)).collect())
+    } else {
+        logits.argmax(D::Minus1)?.to_vec1()
     }
 }
 
@@ -309,7 +311,7 @@ fn accuracy(
     for chunk in all.chunks(128) {
         let (x, y) = data.batch(chunk, device)?;
         let logits = net.forward(&x, false)?;
-        let (_, p) = loss_and_predictions(&logits, &y, is_binary)?;
+        let p = predictions(&logits, is_binary)?;
         let truth: Vec<u32> = y.to_vec1()?;
         correct += p.iter().zip(&truth).filter(|(a, b)| a == b).count();
     }
@@ -372,9 +374,9 @@ fn train_stage(
             }
             let (x, y) = train.batch(chunk, &device)?;
             let logits = net.forward(&x, true)?;
-            let (loss, _) = loss_and_predictions(&logits, &y, is_binary)?;
-            optimizer.backward_step(&loss)?;
-            loss_sum += loss.to_scalar::<f32>()? as f64;
+            let batch_loss = loss(&logits, &y, is_binary)?;
+            optimizer.backward_step(&batch_loss)?;
+            loss_sum += batch_loss.to_scalar::<f32>()? as f64;
             batches += 1;
         }
         let validation_accuracy = accuracy(&net, validation, is_binary, &device)?;

@@ -39,6 +39,12 @@ pub struct Args {
 }
 
 pub fn run(args: Args) -> rlcnn::Result<ExitCode> {
+    if args.png_prefix.is_some() && !cfg!(feature = "train") {
+        // Refused before the evaluation runs, not after.
+        return Err(Error::InvalidArgument(
+            "--png-prefix needs an rlcnn built with `--features train`".into(),
+        ));
+    }
     let weights = Arc::new(ModelWeights::load(&args.weights)?);
     let case = args
         .case
@@ -130,7 +136,5 @@ fn draw(prefix: &std::path::Path, evaluation: &Evaluation) -> rlcnn::Result<()> 
 
 #[cfg(not(feature = "train"))]
 fn draw(_prefix: &std::path::Path, _evaluation: &Evaluation) -> rlcnn::Result<()> {
-    Err(Error::InvalidArgument(
-        "--png-prefix needs an rlcnn built with `--features train`".into(),
-    ))
+    unreachable!("run() refuses --png-prefix without the train feature")
 }

@@ -206,6 +206,7 @@ fn read_batches(
 fn score_file(
     file: &Path,
     args: &Args,
+    columns: &CsvColumns,
     localizer: &Localizer,
     writer: &mut dyn FnMut(&Provenance, &Scored) -> rlcnn::Result<()>,
     tally: &mut Tally,
@@ -219,20 +220,13 @@ fn score_file(
     let recording = if is_windows {
         None
     } else {
-        let columns = CsvColumns::with_mapping(&args.columns).map_err(Fatal)?;
         let npy_rate = args.rate_hz.unwrap_or(meta.sample_rate_hz);
         Some(
-            AtModelRate::open(file, &columns, npy_rate, meta.sample_rate_hz, args.resample)
+            AtModelRate::open(file, columns, npy_rate, meta.sample_rate_hz, args.resample)
                 .map_err(Input)?,
         )
     };
-    let timing = recording.as_ref().map(|r| {
-        (
-            r.source.start_time_s(),
-            r.source.sample_rate_hz(),
-            r.input_samples_per_sample,
-        )
-    });
+    let clock = recording.as_ref().map(|r| r.clock);
     let (tx, rx) = sync_channel(QUEUED_BATCHES);
     std::thread::scope(|scope| {
         scope.spawn(|| read_batches(file, args, meta, tx, recording));
@@ -241,14 +235,7 @@ fn score_file(
             let from = Provenance {
                 source: source.clone(),
                 window,
-                onset: onset
-                    .zip(timing)
-                    .map(|(o, (start_s, rate_hz, per_sample))| {
-                        (
-                            (o as f64 * per_sample).round() as usize,
-                            start_s + o as f64 / rate_hz,
-                        )
-                    }),
+                onset: onset.zip(clock).map(|(o, clock)| clock.locate(o)),
             };
             window += 1;
             tally.count(&scored);
@@ -263,17 +250,25 @@ fn score_file(
                     }
                 }
                 Batch::Segments(segments) => {
-                    let cut: Vec<Window> = segments
-                        .iter()
-                        .filter_map(|s| s.window.as_ref().ok().cloned())
+                    // The windows move to the backend; each reason stays in place.
+                    let mut cut: Vec<Window> = Vec::with_capacity(segments.len());
+                    let outcomes: Vec<(usize, Option<rlcnn::Rejection>)> = segments
+                        .into_iter()
+                        .map(|seg| match seg.window {
+                            Ok(w) => {
+                                cut.push(w);
+                                (seg.onset_sample, None)
+                            }
+                            Err(reason) => (seg.onset_sample, Some(reason)),
+                        })
                         .collect();
                     let mut scored = localizer.localize(cut).map_err(Fatal)?.into_iter();
-                    for seg in segments {
-                        let answer = match seg.window {
-                            Ok(_) => scored.next().expect("one answer per cut window"),
-                            Err(reason) => Err(reason),
+                    for (onset, reason) in outcomes {
+                        let answer = match reason {
+                            None => scored.next().expect("one answer per cut window"),
+                            Some(reason) => Err(reason),
                         };
-                        emit(Some(seg.onset_sample), answer).map_err(Fatal)?;
+                        emit(Some(onset), answer).map_err(Fatal)?;
                     }
                 }
             }
@@ -310,6 +305,8 @@ pub fn run(args: Args) -> rlcnn::Result<ExitCode> {
         files.retain(|f| shard.contains(f));
     }
 
+    let columns = CsvColumns::with_mapping(&args.columns)?;
+
     let (sink, pending): (Box<dyn Write>, Option<PendingOutput>) = match &args.output {
         Some(target) => {
             let partial = partial_path(target);
@@ -344,16 +341,16 @@ pub fn run(args: Args) -> rlcnn::Result<ExitCode> {
     let mut index = 0usize;
     let mut tally = Tally::default();
     let mut failures: Vec<Error> = Vec::new();
+    let file_bytes: Vec<u64> = files
+        .iter()
+        .map(|f| std::fs::metadata(f).map(|m| m.len()).unwrap_or(0))
+        .collect();
     let progress = if args.quiet {
         indicatif::ProgressBar::hidden()
     } else {
         // Draws only when stderr is a terminal. Its length is the input bytes,
         // so one huge file and many small ones both give a meaningful ETA.
-        let bytes: u64 = files
-            .iter()
-            .map(|f| std::fs::metadata(f).map(|m| m.len()).unwrap_or(0))
-            .sum();
-        let bar = indicatif::ProgressBar::new(bytes.max(1));
+        let bar = indicatif::ProgressBar::new(file_bytes.iter().sum::<u64>().max(1));
         bar.set_style(
             indicatif::ProgressStyle::with_template(
                 "{bar:30} {bytes}/{total_bytes}  {msg}  ETA {eta}",
@@ -363,7 +360,7 @@ pub fn run(args: Args) -> rlcnn::Result<ExitCode> {
         bar
     };
     let result = (|| -> rlcnn::Result<()> {
-        for file in &files {
+        for (file, bytes) in files.iter().zip(&file_bytes) {
             let show = |windows: usize| {
                 progress.set_message(format!(
                     "{windows} windows, {:.1} windows/s",
@@ -378,8 +375,8 @@ pub fn run(args: Args) -> rlcnn::Result<ExitCode> {
                 }
                 Ok(())
             };
-            let outcome = score_file(file, &args, &localizer, &mut write, &mut tally);
-            progress.inc(std::fs::metadata(file).map(|m| m.len()).unwrap_or(0));
+            let outcome = score_file(file, &args, &columns, &localizer, &mut write, &mut tally);
+            progress.inc(*bytes);
             show(tally.windows);
             match outcome {
                 Ok(()) => {}

@@ -87,10 +87,6 @@ fn segment_file(
     pre_trigger_samples: usize,
 ) -> rlcnn::Result<Vec<Cut>> {
     let mut recording = AtModelRate::open(file, columns, rate_hz, rate_hz, resample)?;
-    let (start_s, model_rate) = (
-        recording.source.start_time_s(),
-        recording.source.sample_rate_hz(),
-    );
     let mut segmenter = Segmenter::new(params, pre_trigger_samples);
     let mut segments = Vec::new();
     let mut chunk = Vec::new();
@@ -105,11 +101,8 @@ fn segment_file(
     Ok(segments
         .into_iter()
         .map(|s| {
-            (
-                recording.input_sample(s.onset_sample),
-                start_s + s.onset_sample as f64 / model_rate,
-                s.window,
-            )
+            let (onset_sample, onset_time_s) = recording.clock.locate(s.onset_sample);
+            (onset_sample, onset_time_s, s.window)
         })
         .collect())
 }

@@ -43,12 +43,16 @@ fn draw(path: &std::path::Path, set: &synth::DataSet) -> rlcnn::Result<()> {
 
 #[cfg(not(feature = "train"))]
 fn draw(_path: &std::path::Path, _set: &synth::DataSet) -> rlcnn::Result<()> {
-    Err(Error::InvalidArgument(
-        "--picture needs an rlcnn built with `--features train`".into(),
-    ))
+    unreachable!("run() refuses --picture without the train feature")
 }
 
 pub fn run(args: Args) -> rlcnn::Result<ExitCode> {
+    if args.picture.is_some() && !cfg!(feature = "train") {
+        // Refused before anything is generated, not after.
+        return Err(Error::InvalidArgument(
+            "--picture needs an rlcnn built with `--features train`".into(),
+        ));
+    }
     let mut params = match &args.params {
         Some(path) => {
             let text = std::fs::read_to_string(path).map_err(|e| Error::Io {
