@@ -27,7 +27,7 @@ use crate::model::{
 };
 use crate::rng::SplitMix64;
 use crate::synth::Example;
-use crate::weights::{Metadata, ModelWeights, Normalization, Provenance, Tensor};
+use crate::weights::{InitOptions, Metadata, ModelWeights, Normalization, Provenance, Tensor};
 
 /// Training hyper-parameters.
 #[derive(Clone, Debug, PartialEq)]
@@ -189,13 +189,19 @@ impl Net {
 
     /// Logits: the last dense layer's activation (sigmoid, softmax) is left
     /// to the loss.
-    fn forward(&self, x: &CTensor, train: bool) -> candle_core::Result<CTensor> {
+    /// `dropout_rng` is `Some` in training: candle's CPU random numbers
+    /// cannot be seeded, so the dropout masks are drawn here, from the seed.
+    fn forward(
+        &self,
+        x: &CTensor,
+        mut dropout_rng: Option<&mut SplitMix64>,
+    ) -> candle_core::Result<CTensor> {
         let mut x = x.clone();
         let last = self.ops.len() - 1;
         for (i, op) in self.ops.iter().enumerate() {
             x = match op {
                 Op::Conv(c) => c.forward(&x)?,
-                Op::BatchNorm(b) => b.forward_t(&x, train)?,
+                Op::BatchNorm(b) => b.forward_t(&x, dropout_rng.is_some())?,
                 Op::Relu => x.relu()?,
                 Op::Pool { size, stride } => {
                     let (h, w) = (x.dim(2)?, x.dim(3)?);
@@ -205,8 +211,17 @@ impl Net {
                         .pad_with_zeros(3, left, right)?
                         .max_pool2d_with_stride(*size, *stride)?
                 }
-                Op::Dropout(rate) if train => candle_nn::ops::dropout(&x, *rate)?,
-                Op::Dropout(_) => x,
+                Op::Dropout(rate) => match dropout_rng.as_deref_mut() {
+                    Some(rng) => {
+                        let keep = 1.0 - *rate as f64;
+                        let scale = (1.0 / keep) as f32;
+                        let mask: Vec<f32> = (0..x.elem_count())
+                            .map(|_| if rng.uniform() < keep { scale } else { 0.0 })
+                            .collect();
+                        (x.clone() * CTensor::from_vec(mask, x.shape(), x.device())?)?
+                    }
+                    None => x,
+                },
                 Op::Flatten => x.flatten_from(1)?,
                 Op::Dense(l, activation) => {
                     let y = l.forward(&x)?;
@@ -310,7 +325,7 @@ fn accuracy(
     let all: Vec<usize> = (0..data.len()).collect();
     for chunk in all.chunks(128) {
         let (x, y) = data.batch(chunk, device)?;
-        let logits = net.forward(&x, false)?;
+        let logits = net.forward(&x, None)?;
         let p = predictions(&logits, is_binary)?;
         let truth: Vec<u32> = y.to_vec1()?;
         correct += p.iter().zip(&truth).filter(|(a, b)| a == b).count();
@@ -351,6 +366,23 @@ fn train_stage(
     let varmap = VarMap::new();
     let vb = VarBuilder::from_varmap(&varmap, DType::F32, &device);
     let net = Net::new(stage, vb, bn_eps)?;
+    // candle's CPU initializers cannot be seeded either: start from the
+    // engine's own seeded He-normal weights (`init-weights`), by name.
+    let initial = ModelWeights::random(
+        config.architecture,
+        InitOptions {
+            seed,
+            randomize_statistics: false,
+        },
+    );
+    for (name, var) in varmap.data().lock().expect("varmap lock").iter() {
+        let t = initial.tensor(name);
+        var.set(&CTensor::from_vec(
+            t.data.clone(),
+            t.shape.as_slice(),
+            &device,
+        )?)?;
+    }
     let is_binary = binary(stage);
     let mut optimizer = candle_nn::AdamW::new(
         varmap.all_vars(),
@@ -361,6 +393,7 @@ fn train_stage(
         },
     )?;
     let mut rng = SplitMix64::new(seed);
+    let mut dropout_rng = rng.fork(0xD80);
     let (mut best, mut best_accuracy, mut best_epoch) = (snapshot(&varmap, &stage.name)?, -1.0, 0);
     for epoch in 1..=config.epochs {
         let mut order: Vec<usize> = (0..train.len()).collect();
@@ -373,7 +406,7 @@ fn train_stage(
                 continue; // batch norm needs two windows for a variance
             }
             let (x, y) = train.batch(chunk, &device)?;
-            let logits = net.forward(&x, true)?;
+            let logits = net.forward(&x, Some(&mut dropout_rng))?;
             let batch_loss = loss(&logits, &y, is_binary)?;
             optimizer.backward_step(&batch_loss)?;
             loss_sum += batch_loss.to_scalar::<f32>()? as f64;
