@@ -83,6 +83,34 @@ impl fmt::Display for Activation {
     }
 }
 
+/// The cell of a [`Layer::Recurrent`], with PyTorch's gate order and equations.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum RecurrentCell {
+    /// Gates i, f, g, o: `c' = f·c + i·g`, `h' = o·tanh(c')`.
+    Lstm,
+    /// Gates r, z, n: `n = tanh(W_in x + b_in + r·(W_hn h + b_hn))`, `h' = (1 − z)·n + z·h`.
+    Gru,
+}
+
+impl RecurrentCell {
+    /// Gate rows per hidden unit in the stacked weight matrices.
+    pub fn gates(&self) -> usize {
+        match self {
+            RecurrentCell::Lstm => 4,
+            RecurrentCell::Gru => 3,
+        }
+    }
+}
+
+impl fmt::Display for RecurrentCell {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(match self {
+            RecurrentCell::Lstm => "LSTM",
+            RecurrentCell::Gru => "GRU",
+        })
+    }
+}
+
 /// One layer of a stage. Named layers own tensors `{stage}.{name}.*` in the weights file.
 #[derive(Clone, Debug, PartialEq)]
 pub enum Layer {
@@ -118,6 +146,27 @@ pub enum Layer {
         out_features: usize,
         activation: Activation,
     },
+    /// One recurrent layer over the window's time steps (a map with one
+    /// channel: `height` steps of `width` features), zero initial state. Its
+    /// output is the last hidden state; bidirectional layers concatenate the
+    /// forward direction's last state (after step T−1) with the backward
+    /// direction's (after step 0), as Keras' `Bidirectional(LSTM(n))` does.
+    Recurrent {
+        name: String,
+        cell: RecurrentCell,
+        input_size: usize,
+        hidden: usize,
+        bidirectional: bool,
+    },
+}
+
+/// The PyTorch suffix of a recurrent direction's tensors (`weight_ih_l0{suffix}`).
+pub fn direction_suffix(reverse: bool) -> &'static str {
+    if reverse {
+        "_reverse"
+    } else {
+        ""
+    }
 }
 
 /// A tensor a layer expects in the weights file, relative to its stage prefix.
@@ -183,6 +232,16 @@ impl Layer {
                 out_features,
                 activation,
             } => format!("{name}: dense {in_features}→{out_features} {activation}"),
+            Layer::Recurrent {
+                name,
+                cell,
+                hidden,
+                bidirectional,
+                ..
+            } => format!(
+                "{name}: {}{cell} {hidden} units, last state",
+                if *bidirectional { "bidirectional " } else { "" }
+            ),
         }
     }
 
@@ -222,6 +281,32 @@ impl Layer {
                 spec(name, "weight", vec![*out_features, *in_features]),
                 spec(name, "bias", vec![*out_features]),
             ],
+            Layer::Recurrent {
+                name,
+                cell,
+                input_size,
+                hidden,
+                bidirectional,
+            } => {
+                let rows = cell.gates() * hidden;
+                let directions: &[bool] = if *bidirectional {
+                    &[false, true]
+                } else {
+                    &[false]
+                };
+                directions
+                    .iter()
+                    .flat_map(|&reverse| {
+                        let d = direction_suffix(reverse);
+                        [
+                            spec(name, &format!("weight_ih_l0{d}"), vec![rows, *input_size]),
+                            spec(name, &format!("weight_hh_l0{d}"), vec![rows, *hidden]),
+                            spec(name, &format!("bias_ih_l0{d}"), vec![rows]),
+                            spec(name, &format!("bias_hh_l0{d}"), vec![rows]),
+                        ]
+                    })
+                    .collect()
+            }
             _ => Vec::new(),
         }
     }
@@ -296,6 +381,24 @@ impl Layer {
                     Ok(Shape::Vector(*out_features))
                 } else {
                     Err(format!("expects {in_features} input features, got {n}"))
+                }
+            }
+            (
+                Layer::Recurrent {
+                    input_size,
+                    hidden,
+                    bidirectional,
+                    ..
+                },
+                Shape::Map(m),
+            ) => {
+                if m.channels == 1 && m.width == *input_size && m.height > 0 {
+                    Ok(Shape::Vector(hidden * (1 + *bidirectional as usize)))
+                } else {
+                    Err(format!(
+                        "expects a sequence map of 1 channel × steps × {input_size} features, got {}×{}×{}",
+                        m.channels, m.height, m.width
+                    ))
                 }
             }
             (layer, s) => Err(format!(
@@ -405,14 +508,45 @@ pub enum Architecture {
     Dcnn,
     /// Single-stage baseline with batch norm.
     BnDcnn,
+    /// Recurrent baselines (Table 4): one layer of 30 units over the 400
+    /// steps, then a dense 8-way softmax.
+    Lstm,
+    BiLstm,
+    Gru,
+    BiGru,
 }
 
 impl Architecture {
-    pub const ALL: [Architecture; 3] = [
+    pub const ALL: [Architecture; 7] = [
         Architecture::RlCnn,
         Architecture::Dcnn,
         Architecture::BnDcnn,
+        Architecture::Lstm,
+        Architecture::BiLstm,
+        Architecture::Gru,
+        Architecture::BiGru,
     ];
+
+    /// Whether a root routes to leaves (RL-CNN) or one stage gives the 8 regions.
+    pub fn is_two_stage(&self) -> bool {
+        *self == Architecture::RlCnn
+    }
+
+    /// The recurrent cell and direction of the recurrent baselines.
+    pub fn recurrent(&self) -> Option<(RecurrentCell, bool)> {
+        match self {
+            Architecture::Lstm => Some((RecurrentCell::Lstm, false)),
+            Architecture::BiLstm => Some((RecurrentCell::Lstm, true)),
+            Architecture::Gru => Some((RecurrentCell::Gru, false)),
+            Architecture::BiGru => Some((RecurrentCell::Gru, true)),
+            _ => None,
+        }
+    }
+
+    /// The names [`Architecture::parse`] accepts, for messages.
+    pub fn names() -> String {
+        Self::ALL.map(|a| a.as_str()).join(", ")
+    }
 
     /// The name used in weights metadata and on the command line.
     pub fn as_str(&self) -> &'static str {
@@ -420,6 +554,10 @@ impl Architecture {
             Architecture::RlCnn => "rl-cnn",
             Architecture::Dcnn => "dcnn",
             Architecture::BnDcnn => "bn-dcnn",
+            Architecture::Lstm => "lstm",
+            Architecture::BiLstm => "bi-lstm",
+            Architecture::Gru => "gru",
+            Architecture::BiGru => "bi-gru",
         }
     }
 
@@ -474,6 +612,8 @@ const WINDOW_SHAPE: MapShape = MapShape {
     width: AXES,
 };
 const FLAT_FEATURES: usize = 64 * 100 * 2;
+/// Hidden units of the recurrent baselines (paper Table 4).
+pub const RECURRENT_HIDDEN: usize = 30;
 
 impl Model {
     pub fn new(architecture: Architecture) -> Self {
@@ -519,6 +659,28 @@ impl Model {
                         name: "root".into(),
                         input: WINDOW_SHAPE,
                         layers,
+                    },
+                    leaves: Vec::new(),
+                }
+            }
+            Architecture::Lstm | Architecture::BiLstm | Architecture::Gru | Architecture::BiGru => {
+                let (cell, bidirectional) = architecture.recurrent().expect("recurrent");
+                let features = RECURRENT_HIDDEN * (1 + bidirectional as usize);
+                Model {
+                    architecture,
+                    root: Stage {
+                        name: "root".into(),
+                        input: WINDOW_SHAPE,
+                        layers: vec![
+                            Layer::Recurrent {
+                                name: "rnn".into(),
+                                cell,
+                                input_size: AXES,
+                                hidden: RECURRENT_HIDDEN,
+                                bidirectional,
+                            },
+                            Layer::dense("fc", features, REGIONS, Activation::Softmax),
+                        ],
                     },
                     leaves: Vec::new(),
                 }

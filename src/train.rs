@@ -1,4 +1,5 @@
-//! Training RL-CNN, DCNN and BN-DCNN with candle (`--features train`).
+//! Training RL-CNN and its six baselines (DCNN, BN-DCNN, LSTM, BiLSTM, GRU,
+//! BiGRU) with candle (`--features train`).
 //!
 //! The network is built from the same [`Model`] description the engine runs,
 //! layer by layer, with the engine's tensor names, so a trained VarMap is a
@@ -13,7 +14,9 @@
 //! train/validation split selects the epoch (best validation accuracy); the
 //! case's zero-shot points are never seen. For RL-CNN the root trains on U/L
 //! and each leaf on its half's four regions, each with its own selection.
-//! Normalization is a per-axis min-max fitted on the training windows.
+//! Normalization is fitted on the training windows: a per-axis min-max to
+//! [0, 1] for the CNNs (the paper's), a per-axis standardization for the
+//! recurrent baselines.
 
 use std::collections::BTreeMap;
 
@@ -23,16 +26,29 @@ use candle_nn::{Module, ModuleT, Optimizer, VarBuilder, VarMap};
 use crate::error::{Error, Result};
 use crate::localization::Half;
 use crate::model::{
-    same_pool_padding, Activation, Architecture, Layer, Model, Stage, AXES, WINDOW_SAMPLES,
+    direction_suffix, same_pool_padding, Activation, Architecture, Layer, Model, RecurrentCell,
+    Stage, AXES, WINDOW_SAMPLES,
 };
 use crate::rng::SplitMix64;
 use crate::synth::Example;
 use crate::weights::{InitOptions, Metadata, ModelWeights, Normalization, Provenance, Tensor};
 
+/// How training windows are scaled before the network; the fitted
+/// parameters go into the weights' metadata, so scoring does the same.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum InputScaling {
+    /// Per-axis min-max to [0, 1] (the paper's).
+    MinMax,
+    /// Per-axis zero mean, unit variance.
+    Standard,
+}
+
 /// Training hyper-parameters.
 #[derive(Clone, Debug, PartialEq)]
 pub struct TrainConfig {
     pub architecture: Architecture,
+    /// Min-max for the CNNs, standardization for the recurrent baselines.
+    pub input_scaling: InputScaling,
     pub epochs: usize,
     pub batch_size: usize,
     pub learning_rate: f64,
@@ -42,20 +58,28 @@ pub struct TrainConfig {
 
 impl TrainConfig {
     /// Defaults that converge on the synthetic data in CPU time: AdamW at
-    /// 1e-4, batch 64.
+    /// 1e-4, batch 64, for the CNNs; AdamW at 1e-2, batch 16, for the
+    /// recurrent baselines, whose 30-unit cells learn nothing in the first
+    /// epochs at the CNNs' rate (measured: RESULTS.md).
     pub fn new(architecture: Architecture) -> Self {
+        let recurrent = architecture.recurrent().is_some();
         TrainConfig {
             architecture,
+            input_scaling: if recurrent {
+                InputScaling::Standard
+            } else {
+                InputScaling::MinMax
+            },
             epochs: 12,
-            batch_size: 64,
-            learning_rate: 1e-4,
+            batch_size: if recurrent { 16 } else { 64 },
+            learning_rate: if recurrent { 1e-2 } else { 1e-4 },
             weight_decay: 1e-4,
             seed: 1,
         }
     }
 
     /// The paper's Table 4: Adam, batch 64, learning rate 1e-6 for RL-CNN and
-    /// 1e-5 for DCNN and BN-DCNN (the paper gives no epoch count; ours stays).
+    /// 1e-5 for the six baselines (the paper gives no epoch count; ours stays).
     pub fn paper(architecture: Architecture) -> Self {
         TrainConfig {
             learning_rate: if architecture == Architecture::RlCnn {
@@ -64,6 +88,7 @@ impl TrainConfig {
                 1e-5
             },
             weight_decay: 0.0,
+            batch_size: 64,
             ..TrainConfig::new(architecture)
         }
     }
@@ -116,6 +141,35 @@ pub fn fit_min_max(examples: &[&Example]) -> Normalization {
     Normalization::MinMax { min, max }
 }
 
+/// Per-axis mean and standard deviation over the training windows.
+pub fn fit_standard(examples: &[&Example]) -> Normalization {
+    let mut sum = [0.0f64; AXES];
+    let mut sum_sq = [0.0f64; AXES];
+    let mut n = 0usize;
+    for e in examples {
+        for row in e.window.values().chunks_exact(AXES) {
+            for a in 0..AXES {
+                sum[a] += row[a] as f64;
+                sum_sq[a] += (row[a] as f64).powi(2);
+            }
+            n += 1;
+        }
+    }
+    let mut mean = [0.0; AXES];
+    let mut std = [1.0; AXES];
+    for a in 0..AXES {
+        if n > 0 {
+            mean[a] = sum[a] / n as f64;
+            let var = (sum_sq[a] / n as f64 - mean[a] * mean[a]).max(0.0);
+            // A constant axis keeps scale 1 (it maps to 0).
+            if var.sqrt() > 1e-12 * mean[a].abs().max(1.0) {
+                std[a] = var.sqrt();
+            }
+        }
+    }
+    Normalization::Standard { mean, std }
+}
+
 /// One stage as candle modules.
 enum Op {
     Conv(candle_nn::Conv2d),
@@ -125,6 +179,88 @@ enum Op {
     Dropout(f32),
     Flatten,
     Dense(candle_nn::Linear, Activation),
+    Recurrent(Recurrent),
+}
+
+/// A recurrent layer's variables, one entry per direction, and its cell.
+/// Written out rather than taken from `candle_nn::rnn`, whose GRU cannot
+/// name a reverse direction's tensors (`*_reverse`) as PyTorch and the
+/// engine do; the equations are the engine's (`cpu::ops::recurrent`).
+struct Recurrent {
+    cell: RecurrentCell,
+    /// (w_ihᵀ, w_hhᵀ, b_ih, b_hh, reverse) per direction.
+    directions: Vec<(CTensor, CTensor, CTensor, CTensor, bool)>,
+}
+
+impl Recurrent {
+    fn new(
+        cell: RecurrentCell,
+        input_size: usize,
+        hidden: usize,
+        bidirectional: bool,
+        vb: VarBuilder,
+    ) -> candle_core::Result<Self> {
+        let rows = cell.gates() * hidden;
+        let init = candle_nn::Init::Const(0.0); // replaced by the seeded init
+        let directions = [false, true][..1 + bidirectional as usize]
+            .iter()
+            .map(|&reverse| {
+                let d = direction_suffix(reverse);
+                Ok((
+                    vb.get_with_hints((rows, input_size), &format!("weight_ih_l0{d}"), init)?,
+                    vb.get_with_hints((rows, hidden), &format!("weight_hh_l0{d}"), init)?,
+                    vb.get_with_hints(rows, &format!("bias_ih_l0{d}"), init)?,
+                    vb.get_with_hints(rows, &format!("bias_hh_l0{d}"), init)?,
+                    reverse,
+                ))
+            })
+            .collect::<candle_core::Result<_>>()?;
+        Ok(Recurrent { cell, directions })
+    }
+
+    /// `x` is `[batch, 1, steps, features]`; returns the last hidden state of
+    /// each direction, concatenated: `[batch, hidden · directions]`.
+    fn forward(&self, x: &CTensor) -> candle_core::Result<CTensor> {
+        let (batch, _, steps, _) = x.dims4()?;
+        // Input slices carry no gradient, so cutting them per step costs nothing
+        // in the backward pass (slicing a projected [batch, steps, gates]
+        // tensor instead would pad every step's gradient to full size).
+        let inputs: Vec<CTensor> = (0..steps)
+            .map(|t| x.narrow(2, t, 1)?.flatten_from(1)?.contiguous())
+            .collect::<candle_core::Result<_>>()?;
+        let mut outputs = Vec::with_capacity(self.directions.len());
+        for (w_ih, w_hh, b_ih, b_hh, reverse) in &self.directions {
+            let hidden = w_hh.dim(1)?;
+            let (w_ih_t, w_hh_t) = (w_ih.t()?, w_hh.t()?);
+            let mut h = CTensor::zeros((batch, hidden), DType::F32, x.device())?;
+            let mut c = h.clone();
+            for s in 0..steps {
+                let t = if *reverse { steps - 1 - s } else { s };
+                let gx = inputs[t].matmul(&w_ih_t)?.broadcast_add(b_ih)?;
+                let gh = h.matmul(&w_hh_t)?.broadcast_add(b_hh)?;
+                match self.cell {
+                    RecurrentCell::Lstm => {
+                        let g = (gx + gh)?.chunk(4, 1)?;
+                        let i = candle_nn::ops::sigmoid(&g[0])?;
+                        let f = candle_nn::ops::sigmoid(&g[1])?;
+                        let o = candle_nn::ops::sigmoid(&g[3])?;
+                        c = ((f * &c)? + (i * g[2].tanh()?)?)?;
+                        h = (o * c.tanh()?)?;
+                    }
+                    RecurrentCell::Gru => {
+                        let (gx, gh) = (gx.chunk(3, 1)?, gh.chunk(3, 1)?);
+                        let r = candle_nn::ops::sigmoid(&(&gx[0] + &gh[0])?)?;
+                        let z = candle_nn::ops::sigmoid(&(&gx[1] + &gh[1])?)?;
+                        let n = (&gx[2] + (r * &gh[2])?)?.tanh()?;
+                        // (1 − z)·n + z·h
+                        h = (&n + (z * (&h - &n)?)?)?;
+                    }
+                }
+            }
+            outputs.push(h);
+        }
+        CTensor::cat(&outputs, 1)
+    }
 }
 
 struct Net {
@@ -181,6 +317,19 @@ impl Net {
                         candle_nn::linear(*in_features, *out_features, vb.pp(name))?,
                         *activation,
                     ),
+                    Layer::Recurrent {
+                        name,
+                        cell,
+                        input_size,
+                        hidden,
+                        bidirectional,
+                    } => Op::Recurrent(Recurrent::new(
+                        *cell,
+                        *input_size,
+                        *hidden,
+                        *bidirectional,
+                        vb.pp(name),
+                    )?),
                 })
             })
             .collect::<candle_core::Result<_>>()?;
@@ -223,6 +372,7 @@ impl Net {
                     None => x,
                 },
                 Op::Flatten => x.flatten_from(1)?,
+                Op::Recurrent(r) => r.forward(&x)?,
                 Op::Dense(l, activation) => {
                     let y = l.forward(&x)?;
                     match activation {
@@ -447,7 +597,12 @@ pub fn train(
         ));
     }
     let model = Model::new(config.architecture);
-    let normalization = fit_min_max(train);
+    // The CNNs take the paper's [0, 1] inputs; the recurrent baselines get
+    // zero-mean, unit-variance inputs, without which they did not learn.
+    let normalization = match config.input_scaling {
+        InputScaling::MinMax => fit_min_max(train),
+        InputScaling::Standard => fit_standard(train),
+    };
     let bn_eps = 1e-5;
     let mut tensors = BTreeMap::new();
     let mut stage_validation_accuracy = BTreeMap::new();

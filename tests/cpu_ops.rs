@@ -167,3 +167,66 @@ fn activations() {
     ops::relu(&mut r);
     assert_eq!(r, vec![0.0, 2.0]);
 }
+
+fn sig(v: f64) -> f64 {
+    1.0 / (1.0 + (-v).exp())
+}
+
+#[test]
+fn lstm_steps_follow_the_gate_equations() {
+    use rlcnn::model::RecurrentCell;
+    // One hidden unit, one input; gate rows i, f, g, o.
+    let w_ih = [0.5f32, -0.3, 0.8, 1.2];
+    let w_hh = [0.2f32, 0.4, -0.6, 0.1];
+    let b_ih = [0.1f32, 0.2, -0.1, 0.0];
+    let b_hh = [0.0f32, 0.3, 0.05, -0.2];
+    let w = ops::RecurrentWeights {
+        w_ih: &w_ih,
+        w_hh: &w_hh,
+        b_ih: &b_ih,
+        b_hh: &b_hh,
+    };
+    let xs = [1.0, -2.0];
+    let (mut h, mut c) = (0.0f64, 0.0f64);
+    for x in xs {
+        let g =
+            |k: usize| w_ih[k] as f64 * x + b_ih[k] as f64 + w_hh[k] as f64 * h + b_hh[k] as f64;
+        c = sig(g(1)) * c + sig(g(0)) * g(2).tanh();
+        h = sig(g(3)) * c.tanh();
+    }
+    let got = ops::recurrent(&xs, 1, RecurrentCell::Lstm, 1, w, false);
+    assert_relative_eq!(got[0], h, epsilon = 1e-12);
+    // Reverse reads the steps from the last to the first.
+    let reversed = ops::recurrent(&[-2.0, 1.0], 1, RecurrentCell::Lstm, 1, w, false);
+    let backward = ops::recurrent(&xs, 1, RecurrentCell::Lstm, 1, w, true);
+    assert_eq!(reversed, backward);
+    assert!((reversed[0] - got[0]).abs() > 1e-3, "order must matter");
+}
+
+#[test]
+fn gru_candidate_gate_applies_r_to_the_recurrent_term_with_its_bias() {
+    use rlcnn::model::RecurrentCell;
+    // Gate rows r, z, n. From h = 0, b_hn still enters the candidate as r · b_hn.
+    let w_ih = [0.7f32, -0.4, 0.9];
+    let w_hh = [0.3f32, 0.5, -0.8];
+    let b_ih = [0.0f32, 0.1, 0.2];
+    let b_hh = [0.2f32, -0.1, 0.6];
+    let w = ops::RecurrentWeights {
+        w_ih: &w_ih,
+        w_hh: &w_hh,
+        b_ih: &b_ih,
+        b_hh: &b_hh,
+    };
+    let xs = [0.5, 1.5, -1.0];
+    let mut h = 0.0f64;
+    for x in xs {
+        let gx = |k: usize| w_ih[k] as f64 * x + b_ih[k] as f64;
+        let gh = |k: usize| w_hh[k] as f64 * h + b_hh[k] as f64;
+        let r = sig(gx(0) + gh(0));
+        let z = sig(gx(1) + gh(1));
+        let n = (gx(2) + r * gh(2)).tanh();
+        h = (1.0 - z) * n + z * h;
+    }
+    let got = ops::recurrent(&xs, 1, RecurrentCell::Gru, 1, w, false);
+    assert_relative_eq!(got[0], h, epsilon = 1e-12);
+}

@@ -233,3 +233,43 @@ fn reduced_precision_costs_little_accuracy() {
         );
     }
 }
+
+#[test]
+fn recurrent_baselines_run_on_the_gpu_at_two_batch_sizes_and_every_precision() {
+    use rlcnn::backend::gpu::params::Precision;
+    // Standardized-like inputs (the recurrent baselines' normalization):
+    // uniform [0, 1) windows shifted to straddle zero.
+    let windows: Vec<Window> = common::random_windows(5, 40)
+        .into_iter()
+        .map(|w| Window::from_values(w.values().iter().map(|v| 3.0 * v - 1.5).collect()).unwrap())
+        .collect();
+    for (k, arch) in [
+        Architecture::Lstm,
+        Architecture::BiLstm,
+        Architecture::Gru,
+        Architecture::BiGru,
+    ]
+    .into_iter()
+    .enumerate()
+    {
+        let w = common::random_weights(arch, 60 + k as u64);
+        for max_batch in [2, 256] {
+            let (got, _) = compare(&w, &windows, max_batch);
+            assert!(got.iter().all(|o| o.root.len() == 8 && o.leaf.is_none()));
+            // The windows differ, and so must their answers.
+            assert_ne!(got[0].root, got[1].root, "{arch}");
+        }
+        let cpu = CpuBackend::new(Arc::new(w.clone()))
+            .infer(&windows)
+            .unwrap();
+        for precision in [Precision::F16, Precision::Int8] {
+            let gpu = GpuBackend::with_precision(common::gpu(), &w, 8, precision).unwrap();
+            let got = gpu.infer(&windows).unwrap();
+            for (g, c) in got.iter().zip(&cpu) {
+                for (x, y) in g.root.iter().zip(&c.root) {
+                    assert!((x - y).abs() < 2e-2, "{arch} {precision:?}: {x} vs {y}");
+                }
+            }
+        }
+    }
+}

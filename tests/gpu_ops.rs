@@ -283,3 +283,69 @@ fn reduced_precision_dense_matches_cpu_on_the_weights_it_stores() {
         }
     }
 }
+
+#[test]
+fn recurrent_matches_cpu_for_both_cells_and_directions() {
+    use rlcnn::backend::gpu::params::recurrent_out_stride;
+    use rlcnn::model::RecurrentCell;
+    let gpu = gpu_ops();
+    // (cell, steps, input, hidden, bidirectional, batch): hidden 30 is the
+    // baselines'; 3 and 5 leave padding; 64 × 4 gates = 256 rows, the most
+    // the kernel holds, 4 rows per invocation.
+    let cases = [
+        (RecurrentCell::Lstm, 40, 6, 30, false, 3),
+        (RecurrentCell::Gru, 40, 6, 30, true, 2),
+        (RecurrentCell::Lstm, 9, 2, 5, true, 5),
+        (RecurrentCell::Gru, 17, 3, 3, false, 1),
+        (RecurrentCell::Lstm, 6, 6, 64, true, 2),
+    ];
+    for (k, (cell, steps, input, hidden, bi, batch)) in cases.into_iter().enumerate() {
+        let seed = 900 + k as u64 * 10;
+        let x = common::random_f32(batch * steps * input, seed, 0.0, 1.0);
+        let rows = cell.gates() * hidden;
+        let dirs = 1 + bi as usize;
+        let tensors: Vec<[Vec<f32>; 4]> = (0..dirs as u64)
+            .map(|d| {
+                let s = seed + 1 + d * 4;
+                [
+                    common::random_f32(rows * input, s, -0.8, 0.8),
+                    common::random_f32(rows * hidden, s + 1, -0.5, 0.5),
+                    common::random_f32(rows, s + 2, -0.3, 0.3),
+                    common::random_f32(rows, s + 3, -0.3, 0.3),
+                ]
+            })
+            .collect();
+        let weights: Vec<ops::RecurrentWeights> = tensors
+            .iter()
+            .map(|[w_ih, w_hh, b_ih, b_hh]| ops::RecurrentWeights {
+                w_ih,
+                w_hh,
+                b_ih,
+                b_hh,
+            })
+            .collect();
+        let got = gpu
+            .recurrent(&x, batch as u32, steps, input, cell, hidden, &weights)
+            .unwrap();
+        let stride = recurrent_out_stride(hidden * dirs);
+        let mut want = Vec::new();
+        for seq in x.chunks_exact(steps * input) {
+            for (d, w) in weights.iter().enumerate() {
+                want.extend(ops::recurrent(
+                    &to_f64(seq),
+                    input,
+                    cell,
+                    hidden,
+                    *w,
+                    d == 1,
+                ));
+            }
+            want.extend(std::iter::repeat_n(0.0, stride - hidden * dirs));
+        }
+        common::assert_all_close(
+            &format!("{cell} steps {steps} input {input} hidden {hidden} bidirectional {bi} batch {batch}"),
+            &got,
+            &want,
+        );
+    }
+}

@@ -67,6 +67,38 @@ fn baselines_are_single_stage_eight_region_models() {
 }
 
 #[test]
+fn recurrent_baselines_have_30_units_and_pytorch_tensor_names() {
+    // (architecture, parameters): gates·30·(6 + 30) + 2·gates·30 per
+    // direction, then the dense 8-way head.
+    for (arch, recurrent, head) in [
+        (Architecture::Lstm, 4_560, 248),
+        (Architecture::BiLstm, 9_120, 488),
+        (Architecture::Gru, 3_420, 248),
+        (Architecture::BiGru, 6_840, 488),
+    ] {
+        let model = Model::new(arch);
+        model.validate().unwrap();
+        assert!(model.leaves.is_empty() && !model.has_batch_norm());
+        assert_eq!(counts(&model.root), vec![recurrent, head], "{arch}");
+        let shapes = model.root.shapes().unwrap();
+        let features = if arch.recurrent().unwrap().1 { 60 } else { 30 };
+        assert_eq!(shapes[0], rlcnn::model::Shape::Vector(features), "{arch}");
+        let names: Vec<String> = model.root.tensors().into_iter().map(|t| t.name).collect();
+        assert!(names.contains(&"root.rnn.weight_hh_l0".to_string()));
+        assert_eq!(
+            names.contains(&"root.rnn.bias_ih_l0_reverse".to_string()),
+            arch.recurrent().unwrap().1,
+            "{arch}"
+        );
+        assert_eq!(Architecture::parse(arch.as_str()), Some(arch));
+    }
+    let mut model = Model::new(Architecture::Gru);
+    model.root.input.width = 5;
+    let err = model.validate().unwrap_err();
+    assert!(err.contains("6 features"), "{err}");
+}
+
+#[test]
 fn inconsistent_descriptions_are_refused() {
     let mut model = Model::new(Architecture::RlCnn);
     model.root.layers[0] = Layer::conv("conv1", 2, 64);

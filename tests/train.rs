@@ -117,3 +117,152 @@ fn training_learns_and_the_engine_agrees_with_candle() {
         "candle {candle_accuracy} vs engine {engine_accuracy}"
     );
 }
+
+/// The engine's recurrent reference against a second implementation:
+/// candle-nn's own LSTM and GRU (PyTorch's equations), on random weights
+/// and sequences, the reverse direction as candle on the reversed sequence.
+#[test]
+fn engine_recurrent_cells_match_candle_nn() {
+    use candle_core::{DType, Device, Tensor};
+    use candle_nn::rnn::{GRUConfig, LSTMConfig, RNN};
+    use candle_nn::{VarBuilder, VarMap};
+    use rlcnn::backend::cpu::ops;
+    use rlcnn::model::RecurrentCell;
+    use rlcnn::rng::SplitMix64;
+
+    let (steps, input, hidden, batch) = (50, 6, 30, 3);
+    let mut rng = SplitMix64::new(77);
+    let mut random = |n: usize, scale: f64| -> Vec<f32> {
+        (0..n)
+            .map(|_| rng.uniform_in(-scale, scale) as f32)
+            .collect()
+    };
+    for cell in [RecurrentCell::Lstm, RecurrentCell::Gru] {
+        let rows = cell.gates() * hidden;
+        let (w_ih, w_hh) = (random(rows * input, 0.6), random(rows * hidden, 0.3));
+        let (b_ih, b_hh) = (random(rows, 0.3), random(rows, 0.3));
+        let x = random(batch * steps * input, 2.0);
+        let device = Device::Cpu;
+        let varmap = VarMap::new();
+        let vb = VarBuilder::from_varmap(&varmap, DType::F32, &device);
+        let states: Vec<Vec<f32>> = {
+            let last_h = |seq: &Tensor| -> Vec<f32> {
+                match cell {
+                    RecurrentCell::Lstm => {
+                        let l =
+                            candle_nn::rnn::lstm(input, hidden, LSTMConfig::default(), vb.clone())
+                                .unwrap();
+                        l.seq(seq)
+                            .unwrap()
+                            .last()
+                            .unwrap()
+                            .h()
+                            .flatten_all()
+                            .unwrap()
+                            .to_vec1()
+                            .unwrap()
+                    }
+                    RecurrentCell::Gru => {
+                        let g =
+                            candle_nn::rnn::gru(input, hidden, GRUConfig::default(), vb.clone())
+                                .unwrap();
+                        g.seq(seq)
+                            .unwrap()
+                            .last()
+                            .unwrap()
+                            .h()
+                            .flatten_all()
+                            .unwrap()
+                            .to_vec1()
+                            .unwrap()
+                    }
+                }
+            };
+            // Create the variables, then overwrite them with ours.
+            let probe = Tensor::zeros((1, 1, input), DType::F32, &device).unwrap();
+            last_h(&probe);
+            for (name, data, shape) in [
+                ("weight_ih_l0", &w_ih, vec![rows, input]),
+                ("weight_hh_l0", &w_hh, vec![rows, hidden]),
+                ("bias_ih_l0", &b_ih, vec![rows]),
+                ("bias_hh_l0", &b_hh, vec![rows]),
+            ] {
+                let vars = varmap.data().lock().unwrap();
+                vars[name]
+                    .set(&Tensor::from_vec(data.clone(), shape, &device).unwrap())
+                    .unwrap();
+            }
+            let forward = Tensor::from_vec(x.clone(), (batch, steps, input), &device).unwrap();
+            let reversed: Vec<f32> = x
+                .chunks_exact(steps * input)
+                .flat_map(|seq| {
+                    seq.chunks_exact(input)
+                        .rev()
+                        .flatten()
+                        .copied()
+                        .collect::<Vec<_>>()
+                })
+                .collect();
+            let reversed = Tensor::from_vec(reversed, (batch, steps, input), &device).unwrap();
+            vec![last_h(&forward), last_h(&reversed)]
+        };
+        let w = ops::RecurrentWeights {
+            w_ih: &w_ih,
+            w_hh: &w_hh,
+            b_ih: &b_ih,
+            b_hh: &b_hh,
+        };
+        for (direction, candle) in states.iter().enumerate() {
+            for (b, seq) in x.chunks_exact(steps * input).enumerate() {
+                let seq: Vec<f64> = seq.iter().map(|v| *v as f64).collect();
+                let ours = ops::recurrent(&seq, input, cell, hidden, w, direction == 1);
+                for (j, (o, c)) in ours.iter().zip(&candle[b * hidden..][..hidden]).enumerate() {
+                    assert!(
+                        (o - *c as f64).abs() < 1e-4,
+                        "{cell} direction {direction} window {b} unit {j}: engine {o} vs candle {c}"
+                    );
+                }
+            }
+        }
+    }
+}
+
+/// A recurrent baseline learns on the synthetic data (standardized inputs)
+/// and the engine computes what candle trained.
+#[test]
+fn a_gru_learns_and_the_engine_agrees_with_candle() {
+    let params = SynthParams {
+        trials_per_point: 3,
+        ..SynthParams::default()
+    };
+    let set = synth::generate(&params, |_| Ok(())).unwrap();
+    let all: Vec<_> = set.examples.iter().collect();
+    let config = TrainConfig {
+        epochs: 8,
+        ..TrainConfig::new(Architecture::Gru)
+    };
+    let trained = train(&config, &all, &all, provenance(), &mut |_| {}).unwrap();
+    assert!(matches!(
+        trained.weights.metadata.normalization,
+        Normalization::Standard { .. }
+    ));
+    let candle_accuracy = trained.stage_validation_accuracy["root"];
+    assert!(
+        candle_accuracy > 0.25,
+        "8 regions after 8 epochs: {candle_accuracy}"
+    );
+    let localizer = Localizer::cpu(Arc::new(trained.weights));
+    let answers = localizer
+        .localize(all.iter().map(|e| e.window.clone()).collect())
+        .unwrap();
+    let correct = answers
+        .iter()
+        .zip(&all)
+        .filter(|(a, e)| a.as_ref().unwrap().region == e.region)
+        .count();
+    let engine_accuracy = correct as f64 / all.len() as f64;
+    assert!(
+        (engine_accuracy - candle_accuracy).abs() <= 2.0 / all.len() as f64,
+        "candle {candle_accuracy} vs engine {engine_accuracy}"
+    );
+}

@@ -67,6 +67,54 @@ fn f32_round_trip_keeps_every_tensor_and_key() {
 }
 
 #[test]
+fn recurrent_weights_and_standardization_round_trip_and_the_cell_is_recognized() {
+    let dir = tempfile::tempdir().unwrap();
+    for arch in [
+        Architecture::Lstm,
+        Architecture::BiLstm,
+        Architecture::Gru,
+        Architecture::BiGru,
+    ] {
+        let mut w = common::random_weights(arch, 3);
+        w.metadata.normalization = Normalization::Standard {
+            mean: [0.1, -0.2, 9.8, 0.0, 0.01, -0.01],
+            std: [0.5, 1.5, 2.0, 0.1, 0.02, 0.03],
+        };
+        let path = dir.path().join(format!("{arch}.safetensors"));
+        w.save(&path, StorageDtype::F32).unwrap();
+        let back = ModelWeights::load(&path).unwrap();
+        assert_eq!(back.metadata, w.metadata);
+        for (name, t) in w.tensors() {
+            assert_eq!(back.tensor(name), t, "{name}");
+        }
+        // Without the architecture key the file is refused, and its tensors
+        // are checked against the cell and direction their names and shapes
+        // show: the missing key is the only problem reported.
+        let (raw, mut meta) = to_raw(&w);
+        meta.remove("architecture");
+        let bare = dir.path().join(format!("{arch}-bare.safetensors"));
+        write_raw(&bare, &raw, meta);
+        let p = problems(ModelWeights::load(&bare).unwrap_err());
+        assert!(
+            p.len() == 1 && p[0].contains("architecture"),
+            "{arch}: {p:?}"
+        );
+    }
+    let mut w = common::random_weights(Architecture::Gru, 3);
+    w.metadata.normalization = Normalization::Standard {
+        mean: [0.0; 6],
+        std: [1.0, 1.0, 0.0, 1.0, 1.0, 1.0],
+    };
+    let path = dir.path().join("zero-std.safetensors");
+    w.save(&path, StorageDtype::F32).unwrap();
+    let all = problems(ModelWeights::load(&path).unwrap_err()).join("\n");
+    assert!(
+        all.contains("std must be positive") && all.contains("az"),
+        "{all}"
+    );
+}
+
+#[test]
 fn f16_files_load_as_their_rounded_values() {
     let dir = tempfile::tempdir().unwrap();
     let w = common::random_weights(Architecture::BnDcnn, 2);

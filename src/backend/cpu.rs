@@ -6,7 +6,9 @@ use std::sync::Arc;
 
 use crate::error::Result;
 use crate::localization::Half;
-use crate::model::{same_pool_padding, Activation, Layer, MapShape, Stage};
+use crate::model::{
+    direction_suffix, same_pool_padding, Activation, Layer, MapShape, RecurrentCell, Stage,
+};
 use crate::weights::ModelWeights;
 use crate::window::Window;
 
@@ -168,6 +170,62 @@ pub mod ops {
         lanes.iter().sum::<f64>() + tail
     }
 
+    /// The stacked weights of one direction of a recurrent layer, PyTorch
+    /// layout: `w_ih` `[gates·hidden, input]`, `w_hh` `[gates·hidden, hidden]`,
+    /// gate blocks in the cell's order (LSTM i, f, g, o; GRU r, z, n).
+    #[derive(Clone, Copy)]
+    pub struct RecurrentWeights<'a> {
+        pub w_ih: &'a [f32],
+        pub w_hh: &'a [f32],
+        pub b_ih: &'a [f32],
+        pub b_hh: &'a [f32],
+    }
+
+    /// Runs one direction of a recurrent layer over `sequence` (`[step][input]`
+    /// flat) from a zero state and returns the last hidden state: after the
+    /// last step, or with `reverse` after step 0.
+    pub fn recurrent(
+        sequence: &[f64],
+        input_size: usize,
+        cell: RecurrentCell,
+        hidden: usize,
+        w: RecurrentWeights<'_>,
+        reverse: bool,
+    ) -> Vec<f64> {
+        let rows = cell.gates() * hidden;
+        let steps = sequence.len() / input_size;
+        let mut h = vec![0.0f64; hidden];
+        let mut c = vec![0.0f64; hidden];
+        let mut pre_x = vec![0.0f64; rows];
+        let mut pre_h = vec![0.0f64; rows];
+        let sig = |v: f64| 1.0 / (1.0 + (-v).exp());
+        for s in 0..steps {
+            let t = if reverse { steps - 1 - s } else { s };
+            let x = &sequence[t * input_size..(t + 1) * input_size];
+            for r in 0..rows {
+                pre_x[r] = w.b_ih[r] as f64 + dot(&w.w_ih[r * input_size..][..input_size], x);
+                pre_h[r] = w.b_hh[r] as f64 + dot(&w.w_hh[r * hidden..][..hidden], &h);
+            }
+            let gate = |k: usize, j: usize| pre_x[k * hidden + j] + pre_h[k * hidden + j];
+            for j in 0..hidden {
+                match cell {
+                    RecurrentCell::Lstm => {
+                        let (i, f) = (sig(gate(0, j)), sig(gate(1, j)));
+                        let (g, o) = (gate(2, j).tanh(), sig(gate(3, j)));
+                        c[j] = f * c[j] + i * g;
+                        h[j] = o * c[j].tanh();
+                    }
+                    RecurrentCell::Gru => {
+                        let (r, z) = (sig(gate(0, j)), sig(gate(1, j)));
+                        let n = (pre_x[2 * hidden + j] + r * pre_h[2 * hidden + j]).tanh();
+                        h[j] = (1.0 - z) * n + z * h[j];
+                    }
+                }
+            }
+        }
+        h
+    }
+
     pub fn sigmoid(data: &mut [f64]) {
         for v in data {
             *v = 1.0 / (1.0 + (-*v).exp());
@@ -282,6 +340,41 @@ impl CpuBackend {
                     shape = next_shape;
                 }
                 Layer::Dropout { .. } => {}
+                Layer::Recurrent {
+                    name,
+                    cell,
+                    input_size,
+                    hidden,
+                    bidirectional,
+                } => {
+                    let directions: &[bool] = if *bidirectional {
+                        &[false, true]
+                    } else {
+                        &[false]
+                    };
+                    let mut out = Vec::with_capacity(maps.len() * hidden * directions.len());
+                    for m in &maps {
+                        for &reverse in directions {
+                            let d = direction_suffix(reverse);
+                            let weights = ops::RecurrentWeights {
+                                w_ih: tensor(name, &format!("weight_ih_l0{d}")),
+                                w_hh: tensor(name, &format!("weight_hh_l0{d}")),
+                                b_ih: tensor(name, &format!("bias_ih_l0{d}")),
+                                b_hh: tensor(name, &format!("bias_hh_l0{d}")),
+                            };
+                            out.extend(ops::recurrent(
+                                m,
+                                *input_size,
+                                *cell,
+                                *hidden,
+                                weights,
+                                reverse,
+                            ));
+                        }
+                    }
+                    maps.clear();
+                    flat = Some((out, hidden * directions.len()));
+                }
                 Layer::Flatten => {
                     // Maps are already channel-major: flattening is concatenation.
                     let features = shape.len();

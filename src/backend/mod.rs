@@ -23,18 +23,15 @@ pub struct StageOutputs {
 impl StageOutputs {
     /// Interprets the outputs as a localization.
     pub fn localization(&self, architecture: Architecture) -> Localization {
-        match architecture {
-            Architecture::RlCnn => {
-                let (_, leaf) = self.leaf.as_ref().expect("two-stage output has a leaf");
-                let mut p_leaf = [0.0; REGIONS_PER_HALF];
-                p_leaf.copy_from_slice(leaf);
-                Localization::from_two_stage(self.root[0], p_leaf)
-            }
-            Architecture::Dcnn | Architecture::BnDcnn => {
-                let mut p = [0.0; REGIONS];
-                p.copy_from_slice(&self.root);
-                Localization::from_eight_regions(&p)
-            }
+        if architecture.is_two_stage() {
+            let (_, leaf) = self.leaf.as_ref().expect("two-stage output has a leaf");
+            let mut p_leaf = [0.0; REGIONS_PER_HALF];
+            p_leaf.copy_from_slice(leaf);
+            Localization::from_two_stage(self.root[0], p_leaf)
+        } else {
+            let mut p = [0.0; REGIONS];
+            p.copy_from_slice(&self.root);
+            Localization::from_eight_regions(&p)
         }
     }
 }

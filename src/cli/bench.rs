@@ -222,7 +222,12 @@ fn gpu_details(
     let bw = cost.weight_bytes as f64 / batch1_s / 1e9;
     let rate = cost.flops_per_window as f64 * best / 1e9;
     println!(
-        "floor: one inference (root + one leaf) = {:.1} MFLOP and {:.1} MB of weights",
+        "floor: one inference ({}) = {:.1} MFLOP and {:.3} MB of weights",
+        if gpu.architecture().is_two_stage() {
+            "root + one leaf"
+        } else {
+            "one stage"
+        },
         cost.flops_per_window as f64 / 1e6,
         cost.weight_bytes as f64 / 1e6
     );

@@ -29,7 +29,7 @@ fn print_model(model: &Model) {
         let shapes = stage.shapes().expect("built-in models are consistent");
         for (layer, shape) in stage.layers.iter().zip(shapes) {
             println!(
-                "    {:<36} → {:<10} {:>12}",
+                "    {:<44} → {:<10} {:>12}",
                 layer.kind(),
                 shape.to_string(),
                 layer.parameter_count()

@@ -48,7 +48,7 @@ enum Command {
     Segment(segment::Args),
     /// Generate the synthetic collision data set (recordings, windows, labels, zero-shot cases).
     Synth(synth::Args),
-    /// Train RL-CNN, DCNN or BN-DCNN on a case of a synthetic data set (needs `--features train`).
+    /// Train RL-CNN or one of its six baselines on a case of a synthetic data set (needs `--features train`).
     Train(train::Args),
     /// Accuracy, F-scores and confusion matrices of weights on a case, through the engine.
     Eval(eval::Args),
@@ -150,6 +150,10 @@ pub enum ArchitectureArg {
     RlCnn,
     Dcnn,
     BnDcnn,
+    Lstm,
+    BiLstm,
+    Gru,
+    BiGru,
 }
 
 impl From<ArchitectureArg> for rlcnn::model::Architecture {
@@ -158,6 +162,10 @@ impl From<ArchitectureArg> for rlcnn::model::Architecture {
             ArchitectureArg::RlCnn => rlcnn::model::Architecture::RlCnn,
             ArchitectureArg::Dcnn => rlcnn::model::Architecture::Dcnn,
             ArchitectureArg::BnDcnn => rlcnn::model::Architecture::BnDcnn,
+            ArchitectureArg::Lstm => rlcnn::model::Architecture::Lstm,
+            ArchitectureArg::BiLstm => rlcnn::model::Architecture::BiLstm,
+            ArchitectureArg::Gru => rlcnn::model::Architecture::Gru,
+            ArchitectureArg::BiGru => rlcnn::model::Architecture::BiGru,
         }
     }
 }

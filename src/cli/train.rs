@@ -5,10 +5,19 @@ use super::{ArchitectureArg, DtypeArg};
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
 pub enum PresetArg {
-    /// AdamW 1e-4, batch 64, 12 epochs: converges on the synthetic data in CPU time.
+    /// AdamW, 12 epochs; 1e-4, batch 64 for the CNNs; 1e-2, batch 16 for the
+    /// recurrent baselines: converges on the synthetic data in CPU time.
     Default,
-    /// The paper's Table 4 (Adam; 1e-6 for RL-CNN, 1e-5 for DCNN/BN-DCNN; batch 64).
+    /// The paper's Table 4 (Adam; 1e-6 for RL-CNN, 1e-5 for the baselines; batch 64).
     Paper,
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+pub enum InputScalingArg {
+    /// Per-axis min-max to [0, 1] (the paper's; the CNNs' default).
+    Minmax,
+    /// Per-axis zero mean, unit variance (the recurrent baselines' default).
+    Standard,
 }
 
 #[derive(clap::Args, Debug)]
@@ -31,6 +40,10 @@ pub struct Args {
     learning_rate: Option<f64>,
     #[arg(long)]
     batch_size: Option<usize>,
+    /// Overrides how the training windows are scaled (fitted on them and
+    /// recorded in the weights).
+    #[arg(long, value_enum)]
+    input_scaling: Option<InputScalingArg>,
     #[arg(long, default_value_t = 1)]
     seed: u64,
     /// Use at most this many training windows (a quick run; evenly spaced).
@@ -87,6 +100,12 @@ pub fn run(args: Args) -> rlcnn::Result<ExitCode> {
     }
     if let Some(b) = args.batch_size {
         config.batch_size = b;
+    }
+    if let Some(scaling) = args.input_scaling {
+        config.input_scaling = match scaling {
+            InputScalingArg::Minmax => rlcnn::train::InputScaling::MinMax,
+            InputScalingArg::Standard => rlcnn::train::InputScaling::Standard,
+        };
     }
     let stages = rlcnn::model::Model::new(architecture).stages().count();
     let progress = if args.quiet {

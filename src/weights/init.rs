@@ -18,6 +18,9 @@ pub struct InitOptions {
 
 impl ModelWeights {
     /// He-normal initialization (weights ~ N(0, 2/fan_in)), marked `untrained`.
+    /// Recurrent layers take PyTorch's initialization instead, weights and
+    /// biases ~ U(−1/√hidden, 1/√hidden): He-normal on 6 inputs would
+    /// saturate the gates from the first step.
     ///
     /// ```
     /// use rlcnn::model::Architecture;
@@ -29,6 +32,18 @@ impl ModelWeights {
         let model = Model::new(architecture);
         let mut tensors = BTreeMap::new();
         let root_rng = SplitMix64::new(options.seed);
+        // Tensor-name prefix of each recurrent layer → its hidden size.
+        let recurrent: Vec<(String, usize)> = model
+            .stages()
+            .flat_map(|s| {
+                s.layers.iter().filter_map(move |l| match l {
+                    crate::model::Layer::Recurrent { name, hidden, .. } => {
+                        Some((format!("{}.{name}.", s.name), *hidden))
+                    }
+                    _ => None,
+                })
+            })
+            .collect();
         for (i, spec) in model.stages().flat_map(|s| s.tensors()).enumerate() {
             // One stream per tensor: the values of a tensor do not depend on
             // which tensors come before it.
@@ -37,7 +52,16 @@ impl ModelWeights {
             let fan_in: usize = spec.shape[1..].iter().product::<usize>().max(1);
             let std = (2.0 / fan_in as f64).sqrt();
             let rand_stats = options.randomize_statistics;
-            let data: Vec<f32> = if spec.name.ends_with(".running_var") {
+            let recurrent_hidden = recurrent
+                .iter()
+                .find(|(prefix, _)| spec.name.starts_with(prefix))
+                .map(|(_, h)| *h);
+            let data: Vec<f32> = if let Some(hidden) = recurrent_hidden {
+                let bound = 1.0 / (hidden as f64).sqrt();
+                (0..n)
+                    .map(|_| rng.uniform_in(-bound, bound) as f32)
+                    .collect()
+            } else if spec.name.ends_with(".running_var") {
                 (0..n)
                     .map(|_| {
                         if rand_stats {

@@ -19,6 +19,8 @@ pub mod keys {
     pub const NORMALIZATION: &str = "normalization";
     pub const NORMALIZATION_MIN: &str = "normalization_min";
     pub const NORMALIZATION_MAX: &str = "normalization_max";
+    pub const NORMALIZATION_MEAN: &str = "normalization_mean";
+    pub const NORMALIZATION_STD: &str = "normalization_std";
     pub const CLASSES: &str = "classes";
     pub const PROVENANCE: &str = "provenance";
     pub const DATASET: &str = "dataset";
@@ -45,6 +47,10 @@ pub enum Normalization {
     MinMax { min: [f64; AXES], max: [f64; AXES] },
     /// Per-window, per-axis min-max to [0, 1]; a constant axis maps to 0.
     WindowMinMax,
+    /// Per-axis standardization fitted on the training set:
+    /// `(x - mean) / std`. The recurrent baselines use it: with min-max
+    /// inputs (spread ≈ 0.1 around 0.5) they did not learn (see RESULTS.md).
+    Standard { mean: [f64; AXES], std: [f64; AXES] },
 }
 
 impl Normalization {
@@ -53,6 +59,7 @@ impl Normalization {
             Normalization::None => "none",
             Normalization::MinMax { .. } => "minmax",
             Normalization::WindowMinMax => "window-minmax",
+            Normalization::Standard { .. } => "standard",
         }
     }
 
@@ -64,6 +71,13 @@ impl Normalization {
                 for row in window.values_mut().chunks_exact_mut(AXES) {
                     for (axis, v) in row.iter_mut().enumerate() {
                         *v = ((*v as f64 - min[axis]) / (max[axis] - min[axis])) as f32;
+                    }
+                }
+            }
+            Normalization::Standard { mean, std } => {
+                for row in window.values_mut().chunks_exact_mut(AXES) {
+                    for (axis, v) in row.iter_mut().enumerate() {
+                        *v = ((*v as f64 - mean[axis]) / std[axis]) as f32;
                     }
                 }
             }
@@ -190,6 +204,10 @@ impl Metadata {
             put(keys::NORMALIZATION_MIN, join_floats(min));
             put(keys::NORMALIZATION_MAX, join_floats(max));
         }
+        if let Normalization::Standard { mean, std } = &self.normalization {
+            put(keys::NORMALIZATION_MEAN, join_floats(mean));
+            put(keys::NORMALIZATION_STD, join_floats(std));
+        }
         put(keys::CLASSES, self.classes.join(","));
         let p = &self.provenance;
         put(
@@ -233,7 +251,7 @@ impl Metadata {
         }
         let architecture = p.parse_with(
             keys::ARCHITECTURE,
-            "one of rl-cnn, dcnn, bn-dcnn",
+            &format!("one of {}", Architecture::names()),
             Architecture::parse,
         );
         let flatten = match p.optional(keys::FLATTEN) {
@@ -292,9 +310,31 @@ impl Metadata {
                     _ => None,
                 }
             }
+            Some("standard") => {
+                let mean = p.floats(keys::NORMALIZATION_MEAN);
+                let std = p.floats(keys::NORMALIZATION_STD);
+                match (mean, std) {
+                    (Some(mean), Some(std)) => {
+                        let bad: Vec<_> = (0..AXES)
+                            .filter(|&a| std[a] <= 0.0)
+                            .map(|a| AXIS_NAMES[a])
+                            .collect();
+                        if bad.is_empty() {
+                            Some(Normalization::Standard { mean, std })
+                        } else {
+                            p.problem(format!(
+                                "metadata normalization: std must be positive on every axis; not on {}",
+                                bad.join(", ")
+                            ));
+                            None
+                        }
+                    }
+                    _ => None,
+                }
+            }
             Some(other) => {
                 p.problem(format!(
-                    "metadata `normalization` is {other:?}, expected none, minmax or window-minmax"
+                    "metadata `normalization` is {other:?}, expected none, minmax, window-minmax or standard"
                 ));
                 None
             }
@@ -331,6 +371,8 @@ impl Metadata {
             keys::AXES,
             keys::NORMALIZATION,
             keys::NORMALIZATION_MIN,
+            keys::NORMALIZATION_MEAN,
+            keys::NORMALIZATION_STD,
             keys::NORMALIZATION_MAX,
             keys::CLASSES,
             keys::PROVENANCE,

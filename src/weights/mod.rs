@@ -247,6 +247,17 @@ fn guess_architecture(st: &SafeTensors) -> Architecture {
         .any(|n| n.starts_with("upper.") || n.starts_with("lower."))
     {
         Architecture::RlCnn
+    } else if let Some((_, view)) = st.iter().find(|(n, _)| n.ends_with(".weight_hh_l0")) {
+        // [gates · hidden, hidden]: 4 gates for an LSTM, 3 for a GRU.
+        let shape = view.shape();
+        let lstm = shape.len() == 2 && shape[0] == 4 * shape[1];
+        let bidirectional = names.iter().any(|n| n.ends_with("_reverse"));
+        match (lstm, bidirectional) {
+            (true, false) => Architecture::Lstm,
+            (true, true) => Architecture::BiLstm,
+            (false, false) => Architecture::Gru,
+            (false, true) => Architecture::BiGru,
+        }
     } else if names.iter().any(|n| n.contains(".bn1.")) {
         Architecture::BnDcnn
     } else {

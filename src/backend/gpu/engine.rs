@@ -5,7 +5,9 @@ use std::sync::{Arc, Mutex};
 
 use crate::backend::{Backend, StageOutputs};
 use crate::error::{Error, Result};
-use crate::model::{Activation, Architecture, Layer, Shape, Stage, UPPER_THRESHOLD};
+use crate::model::{
+    direction_suffix, Activation, Architecture, Layer, RecurrentCell, Shape, Stage, UPPER_THRESHOLD,
+};
 use crate::weights::ModelWeights;
 use crate::window::{Window, WINDOW_VALUES};
 
@@ -140,6 +142,8 @@ impl Builder<'_> {
         // folded into a conv, ReLU fused into a conv or batch norm).
         let mut skip = 0usize;
         let mut first_dense = true;
+        // Row stride of the activation when a layer wrote padded rows.
+        let mut padded_stride: Option<usize> = None;
         for (i, layer) in stage.layers.iter().enumerate() {
             let out_shape = shapes[i];
             if skip > 0 {
@@ -325,20 +329,97 @@ impl Builder<'_> {
                     loc = out;
                 }
                 Layer::Dropout { .. } | Layer::Flatten => {}
+                Layer::Recurrent {
+                    name,
+                    cell,
+                    input_size,
+                    hidden,
+                    bidirectional,
+                } => {
+                    let Shape::Map(m) = shape else {
+                        unreachable!("validated")
+                    };
+                    if *hidden > RECURRENT_MAX_HIDDEN {
+                        return Err(Error::InvalidArgument(format!(
+                            "{}.{name}: the GPU recurrent kernel holds at most {RECURRENT_MAX_HIDDEN} hidden units, got {hidden}",
+                            stage.name
+                        )));
+                    }
+                    let directions = 1 + *bidirectional as usize;
+                    let stride = recurrent_out_stride(hidden * directions);
+                    let out = loc.next();
+                    for reverse in 0..directions {
+                        let d = direction_suffix(reverse == 1);
+                        let tensors = [
+                            self.tensor(stage, name, &format!("weight_ih_l0{d}")),
+                            self.tensor(stage, name, &format!("weight_hh_l0{d}")),
+                            self.tensor(stage, name, &format!("bias_ih_l0{d}")),
+                            self.tensor(stage, name, &format!("bias_hh_l0{d}")),
+                        ];
+                        let params = RecurrentParams {
+                            steps: m.height as u32,
+                            input_size: *input_size as u32,
+                            hidden: *hidden as u32,
+                            cell: match cell {
+                                RecurrentCell::Lstm => 0,
+                                RecurrentCell::Gru => 1,
+                            },
+                            reverse: reverse as u32,
+                            out_stride: stride as u32,
+                            out_offset: (reverse * hidden) as u32,
+                            zero_tail: (reverse + 1 == directions) as u32,
+                            batch_slot,
+                            gather_offset: if loc == Loc::Input {
+                                gather_offset
+                            } else {
+                                NONE
+                            },
+                            _pad: [0; 2],
+                        };
+                        let (bi, idx, src, dst) = (
+                            self.batch_info.clone(),
+                            self.indices.clone(),
+                            self.buf(loc).clone(),
+                            self.buf(out).clone(),
+                        );
+                        let [w_ih, w_hh, b_ih, b_hh] = &tensors;
+                        steps.push(self.step(
+                            Kernel::Recurrent,
+                            label(&format!(
+                                "{name}{}",
+                                if reverse == 1 { ".reverse" } else { "" }
+                            )),
+                            &params,
+                            &[&bi, &idx, &src, w_ih, w_hh, b_ih, b_hh, &dst],
+                            DispatchSize::WorkgroupPerWindow,
+                        ));
+                        let rows = cell.gates() * hidden;
+                        steps.last_mut().expect("just pushed").cost = Cost {
+                            flops_per_window: 2 * (m.height * rows * (input_size + hidden)) as u64,
+                            weight_bytes: tensors.iter().map(|t| t.size()).sum(),
+                        };
+                        self.owned.extend(tensors);
+                    }
+                    padded_stride = Some(stride);
+                    loc = out;
+                }
                 Layer::Dense {
                     name,
                     in_features,
                     out_features,
                     activation,
                 } => {
-                    if in_features % 4 != 0 {
+                    // A recurrent layer writes rows padded to whole vec4s
+                    // (zeros); the weights get matching zero columns.
+                    let in_stride = padded_stride.take().unwrap_or(*in_features);
+                    if in_stride % 4 != 0 {
                         return Err(Error::InvalidArgument(format!(
                             "{}.{name}: the GPU dense kernel needs in_features divisible by 4, got {in_features}",
                             stage.name
                         )));
                     }
                     let params = DenseParams {
-                        in_features: *in_features as u32,
+                        in_features: in_stride as u32,
                         out_features: *out_features as u32,
                         batch_slot,
                         relu: (*activation == Activation::Relu) as u32,
@@ -351,13 +432,23 @@ impl Builder<'_> {
                     };
                     first_dense = false;
                     let full = format!("{}.{name}.weight", stage.name);
-                    let weight_buffers = dense_weight_buffers(
-                        &self.ctx.device,
-                        &full,
-                        &self.weights.tensor(&full).data,
-                        *in_features,
-                        precision,
-                    );
+                    let weight = &self.weights.tensor(&full).data;
+                    let padded: Vec<f32>;
+                    let weight = if in_stride == *in_features {
+                        weight
+                    } else {
+                        padded = weight
+                            .chunks_exact(*in_features)
+                            .flat_map(|row| {
+                                row.iter()
+                                    .copied()
+                                    .chain(std::iter::repeat_n(0.0, in_stride - in_features))
+                            })
+                            .collect();
+                        &padded
+                    };
+                    let weight_buffers =
+                        dense_weight_buffers(&self.ctx.device, &full, weight, in_stride, precision);
                     let b = self.tensor(stage, name, "bias");
                     let out = loc.next();
                     let (bi, src, dst) = (
@@ -487,7 +578,7 @@ fn largest_activation(weights: &ModelWeights) -> u64 {
         .model
         .stages()
         .flat_map(|s| s.shapes().unwrap_or_default())
-        .map(|s| s.len() as u64)
+        .map(|s| recurrent_out_stride(s.len()) as u64)
         .max()
         .unwrap_or(1)
 }
@@ -705,6 +796,11 @@ impl GpuBackend {
         self.memory
     }
 
+    /// The network the engine runs.
+    pub fn architecture(&self) -> Architecture {
+        self.architecture
+    }
+
     /// The batch size buffers were allocated for.
     pub fn max_batch(&self) -> u32 {
         self.max_batch
@@ -889,15 +985,18 @@ impl GpuBackend {
         let results: &[f32] = bytemuck::cast_slice(&raw);
         Ok(results
             .chunks_exact(RESULT_STRIDE as usize)
-            .map(|r| match self.architecture {
-                Architecture::RlCnn => StageOutputs {
-                    root: vec![r[0]],
-                    leaf: Some((r[LEAF_SLOT as usize] as usize, r[1..5].to_vec())),
-                },
-                Architecture::Dcnn | Architecture::BnDcnn => StageOutputs {
-                    root: r.to_vec(),
-                    leaf: None,
-                },
+            .map(|r| {
+                if self.architecture.is_two_stage() {
+                    StageOutputs {
+                        root: vec![r[0]],
+                        leaf: Some((r[LEAF_SLOT as usize] as usize, r[1..5].to_vec())),
+                    }
+                } else {
+                    StageOutputs {
+                        root: r.to_vec(),
+                        leaf: None,
+                    }
+                }
             })
             .collect())
     }

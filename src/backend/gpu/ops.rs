@@ -179,6 +179,70 @@ impl GpuOps {
         )
     }
 
+    /// One recurrent layer over `batch` sequences of `steps` × `input_size`
+    /// values, one [`cpu::ops::RecurrentWeights`](crate::backend::cpu::ops::RecurrentWeights)
+    /// per direction (forward, then reverse). Returns `[batch][stride]` with
+    /// `stride` = [`recurrent_out_stride`]`(hidden · directions)`; the padding
+    /// starts as 7.0 so a test sees that the kernel zeroes it.
+    #[allow(clippy::too_many_arguments)]
+    pub fn recurrent(
+        &self,
+        input: &[f32],
+        batch: u32,
+        steps: usize,
+        input_size: usize,
+        cell: crate::model::RecurrentCell,
+        hidden: usize,
+        directions: &[crate::backend::cpu::ops::RecurrentWeights<'_>],
+    ) -> Result<Vec<f32>> {
+        let d = &self.ctx.device;
+        let stride = recurrent_out_stride(hidden * directions.len());
+        let out = storage_buffer(d, "output", &vec![7.0f32; batch as usize * stride]);
+        let (batch_info, indices, input) = (
+            self.batch_info(batch),
+            storage_buffer(d, "indices", &[0u32]),
+            storage_buffer(d, "input", input),
+        );
+        let mut result = Vec::new();
+        for (reverse, w) in directions.iter().enumerate() {
+            let params = RecurrentParams {
+                steps: steps as u32,
+                input_size: input_size as u32,
+                hidden: hidden as u32,
+                cell: match cell {
+                    crate::model::RecurrentCell::Lstm => 0,
+                    crate::model::RecurrentCell::Gru => 1,
+                },
+                reverse: reverse as u32,
+                out_stride: stride as u32,
+                out_offset: (reverse * hidden) as u32,
+                zero_tail: (reverse + 1 == directions.len()) as u32,
+                batch_slot: 0,
+                gather_offset: NONE,
+                _pad: [0; 2],
+            };
+            let buffers = [
+                &batch_info,
+                &indices,
+                &input,
+                &storage_buffer(d, "w_ih", w.w_ih),
+                &storage_buffer(d, "w_hh", w.w_hh),
+                &storage_buffer(d, "b_ih", w.b_ih),
+                &storage_buffer(d, "b_hh", w.b_hh),
+                &out,
+            ];
+            result = self.run(
+                Kernel::Recurrent,
+                &params,
+                &buffers,
+                DispatchSize::WorkgroupPerWindow,
+                batch,
+                &out,
+            )?;
+        }
+        Ok(result)
+    }
+
     pub fn max_pool(
         &self,
         input: &[f32],

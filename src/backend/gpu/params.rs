@@ -128,6 +128,33 @@ pub struct MaxPoolParams {
 
 #[repr(C)]
 #[derive(Clone, Copy, Debug, Pod, Zeroable)]
+pub struct RecurrentParams {
+    pub steps: u32,
+    pub input_size: u32,
+    pub hidden: u32,
+    /// 0: LSTM, 1: GRU.
+    pub cell: u32,
+    pub reverse: u32,
+    pub out_stride: u32,
+    pub out_offset: u32,
+    pub zero_tail: u32,
+    pub batch_slot: u32,
+    pub gather_offset: u32,
+    pub _pad: [u32; 2],
+}
+
+/// Largest hidden size the recurrent kernel holds in workgroup memory
+/// (WGSL `MAX_HIDDEN` in recurrent.wgsl).
+pub const RECURRENT_MAX_HIDDEN: usize = 64;
+
+/// Floats per row a recurrent layer writes: its outputs padded to whole
+/// vec4s, as the dense kernel reads them.
+pub fn recurrent_out_stride(features: usize) -> usize {
+    features.div_ceil(4) * 4
+}
+
+#[repr(C)]
+#[derive(Clone, Copy, Debug, Pod, Zeroable)]
 pub struct DenseParams {
     pub in_features: u32,
     pub out_features: u32,
@@ -238,6 +265,8 @@ pub enum DispatchSize {
     Dense { rows: u32 },
     /// A single workgroup (routing).
     Single,
+    /// One workgroup per window (the recurrent kernel).
+    WorkgroupPerWindow,
 }
 
 impl DispatchSize {
@@ -256,6 +285,10 @@ impl DispatchSize {
                 1,
             ),
             DispatchSize::Single => (1, 1, 1),
+            DispatchSize::WorkgroupPerWindow => DispatchSize::Elementwise {
+                per_window: WORKGROUP,
+            }
+            .workgroups(windows),
         }
     }
 
@@ -274,6 +307,10 @@ impl DispatchSize {
                 divisor: DENSE_TILE,
                 fixed_x: rows.div_ceil(DENSE_ROWS),
             },
+            DispatchSize::WorkgroupPerWindow => DispatchSize::Elementwise {
+                per_window: WORKGROUP,
+            }
+            .plan_entry(),
             DispatchSize::Single => PlanEntry {
                 mode: 2,
                 per_window: 0,

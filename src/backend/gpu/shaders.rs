@@ -17,10 +17,11 @@ pub enum ShaderFile {
     Activation,
     Routing,
     Ceiling,
+    Recurrent,
 }
 
 impl ShaderFile {
-    pub const ALL: [ShaderFile; 9] = [
+    pub const ALL: [ShaderFile; 10] = [
         ShaderFile::Conv2d,
         ShaderFile::BatchNorm,
         ShaderFile::MaxPool,
@@ -30,6 +31,7 @@ impl ShaderFile {
         ShaderFile::Activation,
         ShaderFile::Routing,
         ShaderFile::Ceiling,
+        ShaderFile::Recurrent,
     ];
 
     pub fn file_name(&self) -> &'static str {
@@ -43,6 +45,7 @@ impl ShaderFile {
             ShaderFile::Activation => "activation.wgsl",
             ShaderFile::Routing => "routing.wgsl",
             ShaderFile::Ceiling => "ceiling.wgsl",
+            ShaderFile::Recurrent => "recurrent.wgsl",
         }
     }
 
@@ -55,6 +58,7 @@ impl ShaderFile {
             ShaderFile::Activation => include_str!("../../../shaders/activation.wgsl"),
             ShaderFile::Routing => include_str!("../../../shaders/routing.wgsl"),
             ShaderFile::Ceiling => include_str!("../../../shaders/ceiling.wgsl"),
+            ShaderFile::Recurrent => include_str!("../../../shaders/recurrent.wgsl"),
         }
     }
 
@@ -93,10 +97,11 @@ pub enum Kernel {
     Route,
     CopyVec4,
     FmaLoop,
+    Recurrent,
 }
 
 impl Kernel {
-    pub const ALL: [Kernel; 12] = [
+    pub const ALL: [Kernel; 13] = [
         Kernel::Conv2d,
         Kernel::BatchNorm,
         Kernel::MaxPool,
@@ -109,6 +114,7 @@ impl Kernel {
         Kernel::Route,
         Kernel::CopyVec4,
         Kernel::FmaLoop,
+        Kernel::Recurrent,
     ];
 
     pub fn file(&self) -> ShaderFile {
@@ -120,6 +126,7 @@ impl Kernel {
             Kernel::Relu | Kernel::SigmoidHead | Kernel::SoftmaxHead => ShaderFile::Activation,
             Kernel::Route => ShaderFile::Routing,
             Kernel::CopyVec4 | Kernel::FmaLoop => ShaderFile::Ceiling,
+            Kernel::Recurrent => ShaderFile::Recurrent,
         }
     }
 
@@ -135,6 +142,7 @@ impl Kernel {
             Kernel::Route => "route",
             Kernel::CopyVec4 => "copy_vec4",
             Kernel::FmaLoop => "fma_loop",
+            Kernel::Recurrent => "recurrent",
         }
     }
 
@@ -152,6 +160,7 @@ impl Kernel {
             Kernel::Route => &[0, 1, 2, 3, 4, 5],
             Kernel::CopyVec4 => &[0, 1, 2],
             Kernel::FmaLoop => &[0, 2],
+            Kernel::Recurrent => &[0, 1, 2, 3, 4, 5, 6, 7, 8],
         }
     }
 }
