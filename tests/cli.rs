@@ -896,3 +896,46 @@ fn a_file_failing_part_way_keeps_the_rows_before_the_failure() {
     assert_eq!(sources.len(), 2, "{out}");
     assert!(sources[0].ends_with("good.csv") && sources[1].ends_with("late.csv"));
 }
+
+#[test]
+fn a_recurrent_baseline_scores_and_verifies_through_the_cli() {
+    let dir = tempfile::tempdir().unwrap();
+    let weights = dir.path().join("bigru.safetensors");
+    let o = rlcnn(&[
+        "init-weights",
+        "--architecture",
+        "bi-gru",
+        "--seed",
+        "9",
+        "--out",
+        s(&weights),
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let o = rlcnn(&["info", "--weights", s(&weights)]);
+    let info = String::from_utf8(o.stdout).unwrap();
+    assert!(
+        info.contains("bidirectional GRU 30 units") && info.contains("7328 parameters"),
+        "{info}"
+    );
+    let input = dir.path().join("in.npy");
+    write_npy_windows(&input, &common::random_windows(4, 21)).unwrap();
+    let o = rlcnn(&["verify", "--weights", s(&weights), "--input", s(&input)]);
+    let out = String::from_utf8(o.stdout.clone()).unwrap();
+    assert!(
+        o.status.success() && out.contains("verify: PASS"),
+        "{out}{}",
+        stderr(&o)
+    );
+    let o = rlcnn(&[
+        "score",
+        "--weights",
+        s(&weights),
+        "--input",
+        s(&input),
+        "--backend",
+        "cpu",
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    // A header, then one row per window.
+    assert_eq!(String::from_utf8(o.stdout).unwrap().lines().count(), 1 + 4);
+}

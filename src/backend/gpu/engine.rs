@@ -152,6 +152,15 @@ impl Builder<'_> {
                 continue;
             }
             let label = |what: &str| format!("{}.{what}", stage.name);
+            if padded_stride.is_some()
+                && !matches!(layer, Layer::Dense { .. } | Layer::Dropout { .. })
+            {
+                return Err(Error::InvalidArgument(format!(
+                    "{}: the GPU engine runs a recurrent layer's output only into a dense layer, not {}",
+                    stage.name,
+                    layer.kind()
+                )));
+            }
             match layer {
                 Layer::Conv2d {
                     name,
