@@ -57,6 +57,45 @@ fn shipped_weights_reach_the_stated_zero_shot_accuracy() {
     );
 }
 
+/// The recurrent baselines' weights in `results/` reach the accuracies
+/// RESULTS.md states (correct zero-shot windows of 944, through the CPU
+/// engine), with the standardization they were trained with.
+#[test]
+fn recurrent_baseline_results_reach_their_stated_accuracy() {
+    let params = SynthParams::default();
+    let set = synth::generate(&params, |_| Ok(())).unwrap();
+    for (file, architecture, case, stated) in [
+        ("results/lstm-case1.f32.safetensors", "lstm", 1, 382),
+        ("results/bilstm-case1.f32.safetensors", "bi-lstm", 1, 648),
+        ("results/gru-case1.f32.safetensors", "gru", 1, 908),
+        ("results/bigru-case1.f32.safetensors", "bi-gru", 1, 926),
+        ("results/lstm-case2.f32.safetensors", "lstm", 2, 580),
+        ("results/gru-case2.f32.safetensors", "gru", 2, 937),
+        ("results/bigru-case2.f32.safetensors", "bi-gru", 2, 935),
+    ] {
+        let split = synth::split_case(&params, &set.examples, case - 1);
+        let weights = Arc::new(ModelWeights::load(file).expect("results weights load"));
+        assert_eq!(weights.model.architecture.as_str(), architecture);
+        assert_eq!(weights.metadata.provenance.case, Some(case as u32));
+        assert!(matches!(
+            weights.metadata.normalization,
+            Normalization::Standard { .. }
+        ));
+        let windows = split
+            .test
+            .iter()
+            .map(|&i| set.examples[i].window.clone())
+            .collect();
+        let answers = Localizer::cpu(weights).localize(windows).unwrap();
+        let correct = answers
+            .iter()
+            .zip(&split.test)
+            .filter(|(a, &i)| a.as_ref().unwrap().region == set.examples[i].region)
+            .count();
+        assert_eq!(correct, stated, "{file}");
+    }
+}
+
 #[test]
 fn shipped_samples_hold_one_collision_each_and_are_localized() {
     let weights = Arc::new(ModelWeights::load(SHIPPED).unwrap());
