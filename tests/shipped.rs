@@ -70,6 +70,7 @@ fn recurrent_baseline_results_reach_their_stated_accuracy() {
         ("results/gru-case1.f32.safetensors", "gru", 1, 908),
         ("results/bigru-case1.f32.safetensors", "bi-gru", 1, 926),
         ("results/lstm-case2.f32.safetensors", "lstm", 2, 580),
+        ("results/bilstm-case2.f32.safetensors", "bi-lstm", 2, 685),
         ("results/gru-case2.f32.safetensors", "gru", 2, 937),
         ("results/bigru-case2.f32.safetensors", "bi-gru", 2, 935),
     ] {
