@@ -160,13 +160,22 @@ pub enum Layer {
     },
 }
 
-/// The PyTorch suffix of a recurrent direction's tensors (`weight_ih_l0{suffix}`).
-pub fn direction_suffix(reverse: bool) -> &'static str {
-    if reverse {
-        "_reverse"
+/// A recurrent layer's directions, forward first: `false` is forward,
+/// `true` reverse.
+pub fn recurrent_directions(bidirectional: bool) -> &'static [bool] {
+    if bidirectional {
+        &[false, true]
     } else {
-        ""
+        &[false]
     }
+}
+
+/// One direction's four tensor names, relative to the layer, in PyTorch's
+/// order and spelling: `weight_ih_l0`, `weight_hh_l0`, `bias_ih_l0`,
+/// `bias_hh_l0`, each with `_reverse` for the reverse direction.
+pub fn recurrent_tensor_names(reverse: bool) -> [String; 4] {
+    let d = if reverse { "_reverse" } else { "" };
+    ["weight_ih", "weight_hh", "bias_ih", "bias_hh"].map(|t| format!("{t}_l0{d}"))
 }
 
 /// A tensor a layer expects in the weights file, relative to its stage prefix.
@@ -289,22 +298,17 @@ impl Layer {
                 bidirectional,
             } => {
                 let rows = cell.gates() * hidden;
-                let directions: &[bool] = if *bidirectional {
-                    &[false, true]
-                } else {
-                    &[false]
-                };
-                directions
+                let shapes = [
+                    vec![rows, *input_size],
+                    vec![rows, *hidden],
+                    vec![rows],
+                    vec![rows],
+                ];
+                recurrent_directions(*bidirectional)
                     .iter()
-                    .flat_map(|&reverse| {
-                        let d = direction_suffix(reverse);
-                        [
-                            spec(name, &format!("weight_ih_l0{d}"), vec![rows, *input_size]),
-                            spec(name, &format!("weight_hh_l0{d}"), vec![rows, *hidden]),
-                            spec(name, &format!("bias_ih_l0{d}"), vec![rows]),
-                            spec(name, &format!("bias_hh_l0{d}"), vec![rows]),
-                        ]
-                    })
+                    .flat_map(|&reverse| recurrent_tensor_names(reverse).into_iter())
+                    .zip(shapes.iter().cycle())
+                    .map(|(tensor, shape)| spec(name, &tensor, shape.clone()))
                     .collect()
             }
             _ => Vec::new(),

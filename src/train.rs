@@ -26,8 +26,8 @@ use candle_nn::{Module, ModuleT, Optimizer, VarBuilder, VarMap};
 use crate::error::{Error, Result};
 use crate::localization::Half;
 use crate::model::{
-    direction_suffix, same_pool_padding, Activation, Architecture, Layer, Model, RecurrentCell,
-    Stage, AXES, WINDOW_SAMPLES,
+    recurrent_directions, recurrent_tensor_names, same_pool_padding, Activation, Architecture,
+    Layer, Model, RecurrentCell, Stage, AXES, WINDOW_SAMPLES,
 };
 use crate::rng::SplitMix64;
 use crate::synth::Example;
@@ -202,15 +202,15 @@ impl Recurrent {
     ) -> candle_core::Result<Self> {
         let rows = cell.gates() * hidden;
         let init = candle_nn::Init::Const(0.0); // replaced by the seeded init
-        let directions = [false, true][..1 + bidirectional as usize]
+        let directions = recurrent_directions(bidirectional)
             .iter()
             .map(|&reverse| {
-                let d = direction_suffix(reverse);
+                let [w_ih, w_hh, b_ih, b_hh] = recurrent_tensor_names(reverse);
                 Ok((
-                    vb.get_with_hints((rows, input_size), &format!("weight_ih_l0{d}"), init)?,
-                    vb.get_with_hints((rows, hidden), &format!("weight_hh_l0{d}"), init)?,
-                    vb.get_with_hints(rows, &format!("bias_ih_l0{d}"), init)?,
-                    vb.get_with_hints(rows, &format!("bias_hh_l0{d}"), init)?,
+                    vb.get_with_hints((rows, input_size), &w_ih, init)?,
+                    vb.get_with_hints((rows, hidden), &w_hh, init)?,
+                    vb.get_with_hints(rows, &b_ih, init)?,
+                    vb.get_with_hints(rows, &b_hh, init)?,
                     reverse,
                 ))
             })

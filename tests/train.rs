@@ -77,6 +77,28 @@ fn a_tiny_rl_cnn_run_writes_weights_the_engine_scores() {
     assert!(answers.iter().all(|a| a.is_ok()));
 }
 
+/// The engine's 8-region accuracy on `examples` is candle's `candle_accuracy`
+/// on the same windows, within 2 windows (float differences near ties).
+fn assert_engine_agrees(
+    weights: ModelWeights,
+    examples: &[&rlcnn::synth::Example],
+    candle_accuracy: f64,
+) {
+    let answers = Localizer::cpu(Arc::new(weights))
+        .localize(examples.iter().map(|e| e.window.clone()).collect())
+        .unwrap();
+    let correct = answers
+        .iter()
+        .zip(examples)
+        .filter(|(a, e)| a.as_ref().unwrap().region == e.region)
+        .count();
+    let engine_accuracy = correct as f64 / examples.len() as f64;
+    assert!(
+        (engine_accuracy - candle_accuracy).abs() <= 2.0 / examples.len() as f64,
+        "candle {candle_accuracy} vs engine {engine_accuracy}"
+    );
+}
+
 /// The candle network and the engine compute the same function: a trained
 /// stage's validation accuracy (candle, eval mode) equals the engine's on
 /// the same windows. Here for a single-stage BN-DCNN, whose head is the
@@ -102,20 +124,7 @@ fn training_learns_and_the_engine_agrees_with_candle() {
         candle_accuracy > 0.3,
         "8 regions after 3 epochs: {candle_accuracy}"
     );
-    let localizer = Localizer::cpu(Arc::new(trained.weights));
-    let answers = localizer
-        .localize(all.iter().map(|e| e.window.clone()).collect())
-        .unwrap();
-    let correct = answers
-        .iter()
-        .zip(&all)
-        .filter(|(a, e)| a.as_ref().unwrap().region == e.region)
-        .count();
-    let engine_accuracy = correct as f64 / all.len() as f64;
-    assert!(
-        (engine_accuracy - candle_accuracy).abs() <= 2.0 / all.len() as f64,
-        "candle {candle_accuracy} vs engine {engine_accuracy}"
-    );
+    assert_engine_agrees(trained.weights, &all, candle_accuracy);
 }
 
 /// The engine's recurrent reference against a second implementation:
@@ -251,18 +260,5 @@ fn a_gru_learns_and_the_engine_agrees_with_candle() {
         candle_accuracy > 0.25,
         "8 regions after 8 epochs: {candle_accuracy}"
     );
-    let localizer = Localizer::cpu(Arc::new(trained.weights));
-    let answers = localizer
-        .localize(all.iter().map(|e| e.window.clone()).collect())
-        .unwrap();
-    let correct = answers
-        .iter()
-        .zip(&all)
-        .filter(|(a, e)| a.as_ref().unwrap().region == e.region)
-        .count();
-    let engine_accuracy = correct as f64 / all.len() as f64;
-    assert!(
-        (engine_accuracy - candle_accuracy).abs() <= 2.0 / all.len() as f64,
-        "candle {candle_accuracy} vs engine {engine_accuracy}"
-    );
+    assert_engine_agrees(trained.weights, &all, candle_accuracy);
 }

@@ -7,7 +7,8 @@ use std::sync::Arc;
 use crate::error::Result;
 use crate::localization::Half;
 use crate::model::{
-    direction_suffix, same_pool_padding, Activation, Layer, MapShape, RecurrentCell, Stage,
+    recurrent_directions, recurrent_tensor_names, same_pool_padding, Activation, Layer, MapShape,
+    RecurrentCell, Stage,
 };
 use crate::weights::ModelWeights;
 use crate::window::Window;
@@ -347,21 +348,25 @@ impl CpuBackend {
                     hidden,
                     bidirectional,
                 } => {
-                    let directions: &[bool] = if *bidirectional {
-                        &[false, true]
-                    } else {
-                        &[false]
-                    };
+                    // Looked up once per batch, not per window.
+                    let directions: Vec<(bool, ops::RecurrentWeights)> =
+                        recurrent_directions(*bidirectional)
+                            .iter()
+                            .map(|&reverse| {
+                                let [w_ih, w_hh, b_ih, b_hh] =
+                                    recurrent_tensor_names(reverse).map(|t| tensor(name, &t));
+                                let weights = ops::RecurrentWeights {
+                                    w_ih,
+                                    w_hh,
+                                    b_ih,
+                                    b_hh,
+                                };
+                                (reverse, weights)
+                            })
+                            .collect();
                     let mut out = Vec::with_capacity(maps.len() * hidden * directions.len());
                     for m in &maps {
-                        for &reverse in directions {
-                            let d = direction_suffix(reverse);
-                            let weights = ops::RecurrentWeights {
-                                w_ih: tensor(name, &format!("weight_ih_l0{d}")),
-                                w_hh: tensor(name, &format!("weight_hh_l0{d}")),
-                                b_ih: tensor(name, &format!("bias_ih_l0{d}")),
-                                b_hh: tensor(name, &format!("bias_hh_l0{d}")),
-                            };
+                        for &(reverse, weights) in &directions {
                             out.extend(ops::recurrent(
                                 m,
                                 *input_size,

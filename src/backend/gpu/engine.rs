@@ -6,7 +6,8 @@ use std::sync::{Arc, Mutex};
 use crate::backend::{Backend, StageOutputs};
 use crate::error::{Error, Result};
 use crate::model::{
-    direction_suffix, Activation, Architecture, Layer, RecurrentCell, Shape, Stage, UPPER_THRESHOLD,
+    recurrent_directions, recurrent_tensor_names, Activation, Architecture, Layer, Shape, Stage,
+    UPPER_THRESHOLD,
 };
 use crate::weights::ModelWeights;
 use crate::window::{Window, WINDOW_VALUES};
@@ -354,37 +355,25 @@ impl Builder<'_> {
                             stage.name
                         )));
                     }
-                    let directions = 1 + *bidirectional as usize;
-                    let stride = recurrent_out_stride(hidden * directions);
+                    let directions = recurrent_directions(*bidirectional);
                     let out = loc.next();
-                    for reverse in 0..directions {
-                        let d = direction_suffix(reverse == 1);
-                        let tensors = [
-                            self.tensor(stage, name, &format!("weight_ih_l0{d}")),
-                            self.tensor(stage, name, &format!("weight_hh_l0{d}")),
-                            self.tensor(stage, name, &format!("bias_ih_l0{d}")),
-                            self.tensor(stage, name, &format!("bias_hh_l0{d}")),
-                        ];
-                        let params = RecurrentParams {
-                            steps: m.height as u32,
-                            input_size: *input_size as u32,
-                            hidden: *hidden as u32,
-                            cell: match cell {
-                                RecurrentCell::Lstm => 0,
-                                RecurrentCell::Gru => 1,
-                            },
-                            reverse: reverse as u32,
-                            out_stride: stride as u32,
-                            out_offset: (reverse * hidden) as u32,
-                            zero_tail: (reverse + 1 == directions) as u32,
+                    for &reverse in directions {
+                        let tensors =
+                            recurrent_tensor_names(reverse).map(|t| self.tensor(stage, name, &t));
+                        let params = RecurrentParams::direction(
+                            m.height,
+                            *input_size,
+                            *cell,
+                            *hidden,
+                            directions.len(),
+                            reverse,
                             batch_slot,
-                            gather_offset: if loc == Loc::Input {
+                            if loc == Loc::Input {
                                 gather_offset
                             } else {
                                 NONE
                             },
-                            _pad: [0; 2],
-                        };
+                        );
                         let (bi, idx, src, dst) = (
                             self.batch_info.clone(),
                             self.indices.clone(),
@@ -394,10 +383,7 @@ impl Builder<'_> {
                         let [w_ih, w_hh, b_ih, b_hh] = &tensors;
                         steps.push(self.step(
                             Kernel::Recurrent,
-                            label(&format!(
-                                "{name}{}",
-                                if reverse == 1 { ".reverse" } else { "" }
-                            )),
+                            label(&format!("{name}{}", if reverse { ".reverse" } else { "" })),
                             &params,
                             &[&bi, &idx, &src, w_ih, w_hh, b_ih, b_hh, &dst],
                             DispatchSize::WorkgroupPerWindow,
@@ -409,7 +395,7 @@ impl Builder<'_> {
                         };
                         self.owned.extend(tensors);
                     }
-                    padded_stride = Some(stride);
+                    padded_stride = Some(recurrent_out_stride(hidden * directions.len()));
                     loc = out;
                 }
                 Layer::Dense {

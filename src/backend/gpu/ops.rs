@@ -205,22 +205,16 @@ impl GpuOps {
         );
         let mut result = Vec::new();
         for (reverse, w) in directions.iter().enumerate() {
-            let params = RecurrentParams {
-                steps: steps as u32,
-                input_size: input_size as u32,
-                hidden: hidden as u32,
-                cell: match cell {
-                    crate::model::RecurrentCell::Lstm => 0,
-                    crate::model::RecurrentCell::Gru => 1,
-                },
-                reverse: reverse as u32,
-                out_stride: stride as u32,
-                out_offset: (reverse * hidden) as u32,
-                zero_tail: (reverse + 1 == directions.len()) as u32,
-                batch_slot: 0,
-                gather_offset: NONE,
-                _pad: [0; 2],
-            };
+            let params = RecurrentParams::direction(
+                steps,
+                input_size,
+                cell,
+                hidden,
+                directions.len(),
+                reverse == 1,
+                0,
+                NONE,
+            );
             let buffers = [
                 &batch_info,
                 &indices,

@@ -143,6 +143,41 @@ pub struct RecurrentParams {
     pub _pad: [u32; 2],
 }
 
+impl RecurrentParams {
+    /// The parameters of one direction (`reverse`) of a recurrent layer
+    /// with `directions` directions: each writes its `hidden` values at its
+    /// offset of a padded row, and the last one zeroes the padding.
+    #[allow(clippy::too_many_arguments)]
+    pub fn direction(
+        steps: usize,
+        input_size: usize,
+        cell: crate::model::RecurrentCell,
+        hidden: usize,
+        directions: usize,
+        reverse: bool,
+        batch_slot: u32,
+        gather_offset: u32,
+    ) -> Self {
+        let index = reverse as usize;
+        RecurrentParams {
+            steps: steps as u32,
+            input_size: input_size as u32,
+            hidden: hidden as u32,
+            cell: match cell {
+                crate::model::RecurrentCell::Lstm => 0,
+                crate::model::RecurrentCell::Gru => 1,
+            },
+            reverse: reverse as u32,
+            out_stride: recurrent_out_stride(hidden * directions) as u32,
+            out_offset: (index * hidden) as u32,
+            zero_tail: (index + 1 == directions) as u32,
+            batch_slot,
+            gather_offset,
+            _pad: [0; 2],
+        }
+    }
+}
+
 /// Largest hidden size the recurrent kernel holds in workgroup memory
 /// (WGSL `MAX_HIDDEN` in recurrent.wgsl).
 pub const RECURRENT_MAX_HIDDEN: usize = 64;
