@@ -12,20 +12,8 @@
 const TILE: u32 = 8u;
 const ROWS: u32 = 4u;
 
-struct DenseParams {
-    in_features: u32,
-    out_features: u32,
-    batch_slot: u32,
-    relu: u32,
-}
-
-@group(0) @binding(0) var<uniform> p: DenseParams;
-@group(0) @binding(1) var<storage, read> batch_info: array<u32>;
-@group(0) @binding(2) var<storage, read> input: array<vec4<f32>>;
-// Binding 3 (the weights) and `load_w` come from the dense_weights_*.wgsl
-// file of the engine's precision, prepended to this one.
-@group(0) @binding(4) var<storage, read> bias: array<f32>;
-@group(0) @binding(5) var<storage, read_write> output: array<f32>;
+// The parameters, the other bindings and `store_output` come from
+// dense_layer.wgsl, also prepended.
 
 var<workgroup> partial: array<array<vec4<f32>, TILE>, WORKGROUP>;
 
@@ -100,13 +88,8 @@ fn dense(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index)
     if lid < tile {
         let sums = partial[0][lid];
         for (var r = 0u; r < ROWS; r++) {
-            let o = o0 + r;
-            if o < p.out_features {
-                var v = sums[r] + bias[o];
-                if p.relu != 0u {
-                    v = max(v, 0.0);
-                }
-                output[(b0 + lid) * p.out_features + o] = v;
+            if o0 + r < p.out_features {
+                store_output(b0 + lid, o0 + r, sums[r]);
             }
         }
     }

@@ -7,6 +7,7 @@ mod common;
 use std::sync::Arc;
 
 use rlcnn::backend::cpu::CpuBackend;
+use rlcnn::backend::gpu::params::{KernelVariant, Precision};
 use rlcnn::backend::gpu::{AdapterRequest, GpuBackend, GpuContext};
 use rlcnn::backend::Backend;
 use rlcnn::model::Architecture;
@@ -88,6 +89,7 @@ fn all_up_and_all_down() {
 
 #[test]
 fn inputs_larger_than_the_batch_are_scored_in_chunks() {
+    // 21 windows in chunks of 8, 8 and 5, each against the CPU.
     let windows = common::random_windows(21, 8);
     let mut w = common::random_weights(Architecture::RlCnn, 23);
     balance_root(&mut w, &windows);
@@ -96,7 +98,62 @@ fn inputs_larger_than_the_batch_are_scored_in_chunks() {
         .unwrap()
         .infer(&windows)
         .unwrap();
-    assert_eq!(chunked, whole, "chunking changes nothing");
+    // Bit for bit where every chunk runs the same kernels as the whole batch
+    // (on lavapipe a chunk under 8 windows takes the tiled dense kernel, whose
+    // sums round differently): the first 16 windows.
+    assert_eq!(chunked[..16], whole[..16], "chunking changes nothing");
+    common::assert_agree(Architecture::RlCnn, &chunked, &whole);
+}
+
+#[test]
+fn both_dense_kernels_match_the_cpu_with_routing_across_tiles() {
+    // 3 windows fill part of one tile; 37 span three 16-window tiles of the
+    // subgroup kernel and five 8-window tiles of the tiled one, and each leaf
+    // gets its own GPU-side count.
+    let base = common::random_weights(Architecture::RlCnn, 26);
+    let cpu_of = |w: &ModelWeights, windows: &[Window]| {
+        CpuBackend::new(Arc::new(w.clone())).infer(windows).unwrap()
+    };
+    for (n, seed) in [(3usize, 31u64), (37, 32)] {
+        let windows = common::random_windows(n, seed);
+        let mut w = base.clone();
+        balance_root(&mut w, &windows);
+        let want = cpu_of(&w, &windows);
+        for (kernel, ctx) in common::kernel_variant_devices() {
+            let gpu = GpuBackend::with_kernel_variant(ctx, &w, 64, Precision::F32, kernel).unwrap();
+            assert_eq!(gpu.kernel_variant(), kernel);
+            let got = gpu.infer(&windows).unwrap();
+            let (up, down) = leaves_used(&got);
+            eprintln!("{kernel:?}, batch {n}: {up} up, {down} down");
+            assert!(up > 0 && down > 0, "batch {n} routes both ways");
+            common::assert_agree(Architecture::RlCnn, &got, &want);
+        }
+    }
+}
+
+#[test]
+fn the_subgroup_kernel_is_refused_without_8_lane_subgroups() {
+    let ctx = common::gpu();
+    let w = common::random_weights(Architecture::Dcnn, 27);
+    let result = GpuBackend::with_kernel_variant(
+        ctx.clone(),
+        &w,
+        4,
+        Precision::F32,
+        KernelVariant::Subgroup8,
+    );
+    match ctx.subgroup_size {
+        Some(8) => assert_eq!(result.unwrap().kernel_variant(), KernelVariant::Subgroup8),
+        _ => match result {
+            Err(Error::InvalidArgument(m)) => assert!(m.contains("8 lanes"), "{m}"),
+            Err(e) => panic!("wrong error: {e}"),
+            Ok(_) => panic!("accepted the subgroup kernel without 8-lane subgroups"),
+        },
+    }
+    // The preferred kernel follows the subgroup width.
+    assert_eq!(KernelVariant::preferred(Some(8)), KernelVariant::Subgroup8);
+    assert_eq!(KernelVariant::preferred(Some(32)), KernelVariant::Tiled);
+    assert_eq!(KernelVariant::preferred(None), KernelVariant::Tiled);
 }
 
 #[test]
@@ -150,7 +207,7 @@ fn max_batch_respects_the_adapter_binding_limit() {
         gpu.max_batch() as u64 * per_window_bytes <= ctx.limits.max_storage_buffer_binding_size
     );
     assert!(gpu.max_batch() >= 1);
-    let labels = gpu.step_labels();
+    let labels = gpu.step_labels(4);
     assert!(labels.contains(&"root.conv1".to_string()) && labels.contains(&"routing".to_string()));
     assert!(
         labels.contains(&"lower.fc2.softmax".to_string()),
@@ -169,7 +226,7 @@ fn profiling_times_every_kernel_and_the_ceilings_are_positive() {
         .unwrap()
         .expect("lavapipe has timestamp queries");
     let labels: Vec<String> = times.iter().map(|t| t.label.clone()).collect();
-    assert_eq!(labels, gpu.step_labels());
+    assert_eq!(labels, gpu.step_labels(4));
     let windows_of = |label: &str| times.iter().find(|t| t.label == label).unwrap().windows;
     assert_eq!(windows_of("root.conv1"), 4);
     assert_eq!(windows_of("upper.fc1") + windows_of("lower.fc1"), 4);
@@ -178,6 +235,15 @@ fn profiling_times_every_kernel_and_the_ceilings_are_positive() {
         gpu.profile(&common::random_windows(9, 1)).is_err(),
         "more than max_batch is refused"
     );
+    // From 8 windows lavapipe runs the subgroup dense kernel: still one
+    // launch per layer, each leaf on its own share.
+    let eight = common::random_windows(8, 14);
+    let times = gpu.profile(&eight).unwrap().unwrap();
+    let labels: Vec<String> = times.iter().map(|t| t.label.clone()).collect();
+    assert_eq!(labels, gpu.step_labels(8));
+    assert_eq!(labels.iter().filter(|l| *l == "root.fc1").count(), 1);
+    let windows_of = |label: &str| times.iter().find(|t| t.label == label).unwrap().windows;
+    assert_eq!(windows_of("upper.fc1") + windows_of("lower.fc1"), 8);
     let cost = gpu.inference_cost();
     // Conv weights are padded to blocks of 8 output channels (64 already is one).
     let stage_weights = |fc: u64| (576 + 36_864 + 13_107_200 + fc) * 4;
@@ -196,7 +262,6 @@ fn profiling_times_every_kernel_and_the_ceilings_are_positive() {
 
 #[test]
 fn reduced_precision_costs_little_accuracy() {
-    use rlcnn::backend::gpu::params::Precision;
     let windows = common::random_windows(12, 14);
     let mut w = common::random_weights(Architecture::RlCnn, 28);
     balance_root(&mut w, &windows);
@@ -236,7 +301,6 @@ fn reduced_precision_costs_little_accuracy() {
 
 #[test]
 fn recurrent_baselines_run_on_the_gpu_at_two_batch_sizes_and_every_precision() {
-    use rlcnn::backend::gpu::params::Precision;
     // Standardized-like inputs (the recurrent baselines' normalization):
     // uniform [0, 1) windows shifted to straddle zero.
     let windows: Vec<Window> = common::random_windows(5, 40)

@@ -7,7 +7,7 @@ use rlcnn::backend::cpu::ops;
 use rlcnn::backend::gpu::fold_batch_norm;
 use rlcnn::backend::gpu::ops::GpuOps;
 use rlcnn::backend::gpu::params::{
-    dequantize_int8_rows, quantize_int8_rows, DispatchSize, Precision,
+    dequantize_int8_rows, quantize_int8_rows, DispatchSize, KernelVariant, Precision,
 };
 use rlcnn::model::MapShape;
 
@@ -29,26 +29,38 @@ fn to_f64(v: &[f32]) -> Vec<f64> {
 
 #[test]
 fn conv2d_matches_cpu() {
-    let gpu = gpu_ops();
+    // Both kernel variants. Tap counts odd (1 and 3 channels × 9) and even;
+    // planes that fill their last 4-position group or not, and (subgroup
+    // kernel) leave padding lanes; output channels in one block, a padded one,
+    // or four.
     let cases = [
         (shape(1, 7, 5), 3, 1),
         (shape(3, 9, 4), 5, 3),
         (shape(64, 11, 3), 64, 1),
         (shape(2, 1, 1), 3, 2),
+        (shape(5, 13, 3), 20, 3),
+        (shape(1, 40, 6), 64, 2),
     ];
-    for (i, (s, cout, batch)) in cases.into_iter().enumerate() {
-        let seed = 100 + i as u64 * 10;
-        let input = common::random_f32(batch * s.len(), seed, -1.0, 1.0);
-        let weight = common::random_f32(cout * s.channels * 9, seed + 1, -0.5, 0.5);
-        let bias = common::random_f32(cout, seed + 2, -0.5, 0.5);
-        let got = gpu
-            .conv2d(&input, batch as u32, s, &weight, &bias, cout, 3, 1)
-            .unwrap();
-        let want: Vec<f64> = input
-            .chunks_exact(s.len())
-            .flat_map(|w| ops::conv2d(&to_f64(w), s, &weight, &bias, cout, 3, 1).0)
-            .collect();
-        common::assert_all_close(&format!("conv2d {s:?} batch {batch}"), &got, &want);
+    for (variant, ctx) in common::kernel_variant_devices() {
+        let gpu = GpuOps::new(ctx).unwrap();
+        for (i, (s, cout, batch)) in cases.into_iter().enumerate() {
+            let seed = 100 + i as u64 * 10;
+            let input = common::random_f32(batch * s.len(), seed, -1.0, 1.0);
+            let weight = common::random_f32(cout * s.channels * 9, seed + 1, -0.5, 0.5);
+            let bias = common::random_f32(cout, seed + 2, -0.5, 0.5);
+            let got = gpu
+                .conv2d(&input, batch as u32, s, &weight, &bias, cout, 3, 1, variant)
+                .unwrap();
+            let want: Vec<f64> = input
+                .chunks_exact(s.len())
+                .flat_map(|w| ops::conv2d(&to_f64(w), s, &weight, &bias, cout, 3, 1).0)
+                .collect();
+            common::assert_all_close(
+                &format!("conv2d {variant:?} {s:?} batch {batch}"),
+                &got,
+                &want,
+            );
+        }
     }
 }
 
@@ -128,13 +140,67 @@ fn dense_matches_cpu_for_batches_across_tiles() {
         let w = common::random_f32(outf * inf, seed + 1, -0.1, 0.1);
         let b = common::random_f32(outf, seed + 2, -0.5, 0.5);
         let got = gpu
-            .dense(&x, batch as u32, inf, &w, &b, relu, Precision::F32)
+            .dense(
+                &x,
+                batch as u32,
+                inf,
+                &w,
+                &b,
+                relu,
+                Precision::F32,
+                KernelVariant::Tiled,
+            )
             .unwrap();
         let mut want = ops::dense(&to_f64(&x), inf, &w, &b);
         if relu {
             ops::relu(&mut want);
         }
         common::assert_all_close(&format!("dense {inf}→{outf} batch {batch}"), &got, &want);
+    }
+}
+
+#[test]
+fn subgroup_dense_kernel_matches_cpu_at_block_edges() {
+    // Blocks are 16 rows × 16 windows, workgroups 128 rows: sizes on, below
+    // and past those edges, so clamped reads and dropped stores are exercised.
+    let gpu = GpuOps::new(common::gpu_with_subgroups_of_8()).unwrap();
+    for (i, (inf, outf, batch, relu)) in [
+        (4, 16, 16, false),
+        (12, 5, 1, true),
+        (64, 17, 3, false),
+        (1024, 128, 17, true),
+        (36, 130, 33, false),
+        (12_800, 300, 2, true),
+        (8, 1, 40, false),
+    ]
+    .into_iter()
+    .enumerate()
+    {
+        let seed = 900 + i as u64 * 10;
+        let x = common::random_f32(batch * inf, seed, -1.0, 1.0);
+        let w = common::random_f32(outf * inf, seed + 1, -0.1, 0.1);
+        let b = common::random_f32(outf, seed + 2, -0.5, 0.5);
+        let got = gpu
+            .dense(
+                &x,
+                batch as u32,
+                inf,
+                &w,
+                &b,
+                relu,
+                Precision::F32,
+                KernelVariant::Subgroup8,
+            )
+            .unwrap();
+        let mut want = ops::dense(&to_f64(&x), inf, &w, &b);
+        if relu {
+            ops::relu(&mut want);
+        }
+        common::assert_all_close(
+            &format!("subgroup dense {inf}→{outf} batch {batch}"),
+            &got,
+            &want,
+        );
     }
 }
 
@@ -250,8 +316,12 @@ fn workgroup_counts_stay_within_the_per_dimension_limit() {
 #[test]
 fn reduced_precision_dense_matches_cpu_on_the_weights_it_stores() {
     // f16 and int8 change the weights, not the arithmetic: against the CPU on
-    // the rounded / dequantized weights the usual tolerance holds.
-    let gpu = gpu_ops();
+    // the rounded / dequantized weights the usual tolerance holds, with
+    // either dense kernel.
+    let devices: Vec<_> = common::kernel_variant_devices()
+        .into_iter()
+        .map(|(kernel, ctx)| (kernel, GpuOps::new(ctx).unwrap()))
+        .collect();
     for (i, (inf, outf, batch)) in [(12_800usize, 6usize, 1usize), (1024, 5, 3), (64, 9, 10)]
         .into_iter()
         .enumerate()
@@ -265,15 +335,18 @@ fn reduced_precision_dense_matches_cpu_on_the_weights_it_stores() {
         let dequantized = dequantize_int8_rows(&packed, &row_max, inf);
         for (precision, effective) in [(Precision::F16, &rounded), (Precision::Int8, &dequantized)]
         {
-            let got = gpu
-                .dense(&x, batch as u32, inf, &w, &b, false, precision)
-                .unwrap();
-            let want = ops::dense(&to_f64(&x), inf, effective, &b);
-            common::assert_all_close(
-                &format!("dense {precision:?} {inf}→{outf} batch {batch}"),
-                &got,
-                &want,
-            );
+            for (kernel, gpu) in &devices {
+                let kernel = *kernel;
+                let got = gpu
+                    .dense(&x, batch as u32, inf, &w, &b, false, precision, kernel)
+                    .unwrap();
+                let want = ops::dense(&to_f64(&x), inf, effective, &b);
+                common::assert_all_close(
+                    &format!("dense {precision:?} {kernel:?} {inf}→{outf} batch {batch}"),
+                    &got,
+                    &want,
+                );
+            }
         }
         // The quantization itself stays within half a step per weight.
         for (r, row) in w.chunks_exact(inf).enumerate() {

@@ -3,6 +3,7 @@ use std::process::ExitCode;
 use std::sync::Arc;
 use std::time::Duration;
 
+use rlcnn::backend::gpu::params::KernelVariant;
 use rlcnn::backend::gpu::{GpuBackend, GpuContext};
 use rlcnn::backend::{cpu::CpuBackend, Backend};
 use rlcnn::bench::{latency, throughput};
@@ -11,6 +12,13 @@ use rlcnn::weights::InitOptions;
 use rlcnn::{Error, ModelWeights};
 
 use super::BackendArg;
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+enum KernelVariantArg {
+    Auto,
+    Tiled,
+    Subgroup8,
+}
 
 #[derive(clap::Args, Debug)]
 pub struct Args {
@@ -37,6 +45,10 @@ pub struct Args {
     /// Storage of the dense weights on the GPU.
     #[arg(long, value_enum, default_value_t = super::PrecisionArg::F32)]
     precision: super::PrecisionArg,
+    /// Kernel for the dense layers: `auto` takes the adapter's preferred one
+    /// (`subgroup8` where subgroups are 8 lanes, as on lavapipe; else `tiled`).
+    #[arg(long, value_enum, default_value_t = KernelVariantArg::Auto)]
+    kernels: KernelVariantArg,
     /// Buffers allocated for this many windows (larger batches go in chunks).
     #[arg(long, default_value_t = 4096)]
     max_batch: u32,
@@ -76,8 +88,18 @@ pub fn run(args: Args) -> rlcnn::Result<ExitCode> {
             let ctx = GpuContext::new(&rlcnn::backend::gpu::AdapterRequest {
                 name: args.adapter.clone(),
             })?;
-            let gpu =
-                GpuBackend::with_precision(ctx, &weights, args.max_batch, args.precision.into())?;
+            let kernels = match args.kernels {
+                KernelVariantArg::Auto => KernelVariant::preferred(ctx.subgroup_size),
+                KernelVariantArg::Tiled => KernelVariant::Tiled,
+                KernelVariantArg::Subgroup8 => KernelVariant::Subgroup8,
+            };
+            let gpu = GpuBackend::with_kernel_variant(
+                ctx,
+                &weights,
+                args.max_batch,
+                args.precision.into(),
+                kernels,
+            )?;
             let a = &gpu.context().adapter;
             println!(
                 "adapter: {} (backend {}, {}, driver {} {})",
@@ -95,6 +117,7 @@ pub fn run(args: Args) -> rlcnn::Result<ExitCode> {
                 "name": a.name, "backend": a.backend, "device_type": a.device_type,
                 "driver": a.driver, "driver_info": a.driver_info, "software": a.software,
             });
+            report["kernels"] = serde_json::json!(gpu.kernel_variant().as_str());
             report["memory"] = serde_json::json!({
                 "model_bytes": m.model_bytes, "batch_bytes": m.batch_bytes,
                 "bytes_per_window": m.bytes_per_window, "max_batch": gpu.max_batch(),

@@ -41,6 +41,7 @@ pub fn random_f32(n: usize, seed: u64, lo: f64, hi: f64) -> Vec<f32> {
 
 use std::sync::{Arc, OnceLock};
 
+use rlcnn::backend::gpu::params::KernelVariant;
 use rlcnn::backend::gpu::{AdapterRequest, GpuContext};
 
 /// One device per test binary. Fails (never skips) without an adapter.
@@ -55,6 +56,42 @@ pub fn gpu() -> Arc<GpuContext> {
         })
     })
     .clone()
+}
+
+/// A device whose subgroups are exactly 8 lanes, for the subgroup dense
+/// kernel: the default adapter if it has them, else lavapipe by name. Fails
+/// (never skips) without one.
+pub fn gpu_with_subgroups_of_8() -> Arc<GpuContext> {
+    static CTX: OnceLock<Arc<GpuContext>> = OnceLock::new();
+    CTX.get_or_init(|| {
+        let default = gpu();
+        if default.subgroup_size == Some(8) {
+            return default;
+        }
+        let how = "the subgroup dense kernel is tested on lavapipe (8-lane subgroups on AVX2); \
+                   install it (Debian: apt-get install mesa-vulkan-drivers)";
+        let ctx = GpuContext::new(&AdapterRequest {
+            name: Some("llvmpipe".into()),
+        })
+        .unwrap_or_else(|e| panic!("{how} — {e}"));
+        assert_eq!(
+            ctx.subgroup_size,
+            Some(8),
+            "{how}; {} has subgroups of {:?} lanes",
+            ctx.adapter,
+            ctx.subgroup_size
+        );
+        ctx
+    })
+    .clone()
+}
+
+/// Each dense kernel with a device that runs it.
+pub fn kernel_variant_devices() -> Vec<(KernelVariant, Arc<GpuContext>)> {
+    vec![
+        (KernelVariant::Tiled, gpu()),
+        (KernelVariant::Subgroup8, gpu_with_subgroups_of_8()),
+    ]
 }
 
 /// Tolerance on probabilities, GPU (f32) against the CPU reference (f64 accumulation).

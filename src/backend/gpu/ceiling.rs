@@ -8,11 +8,12 @@ use crate::error::Result;
 
 use super::context::GpuContext;
 use super::params::DispatchSize;
-use super::pipelines::{scratch_buffer, uniform_buffer, Pipelines, Step};
+use super::pipelines::{scratch_buffer, uniform_buffer, Pipelines, Step, ALL_BATCHES};
 use super::shaders::Kernel;
 use super::timing::PassTimer;
 
-/// What the two micro-kernels reached, best of three runs each.
+/// What the two micro-kernels reached, best of seven runs each (on a shared
+/// VM a single short run is often slowed by a neighbour).
 #[derive(Clone, Copy, Debug, Serialize)]
 pub struct Ceilings {
     /// Bytes read + written per second by the vec4 copy, in GB/s.
@@ -60,9 +61,9 @@ fn time_once(
     }
 }
 
-fn best_of_three(f: impl Fn() -> Result<f64>) -> Result<f64> {
+fn best_of_seven(f: impl Fn() -> Result<f64>) -> Result<f64> {
     let mut best = f64::INFINITY;
-    for _ in 0..3 {
+    for _ in 0..7 {
         best = best.min(f()?);
     }
     Ok(best)
@@ -90,9 +91,10 @@ pub fn measure(ctx: &GpuContext, pipelines: &Pipelines) -> Result<Ceilings> {
             size: DispatchSize::Elementwise { per_window: 1 },
             label: "copy_vec4".into(),
             cost: Default::default(),
+            batches: ALL_BATCHES,
         };
         time_once(ctx, pipelines, &copy, n)?; // warm-up
-        let copy_s = best_of_three(|| time_once(ctx, pipelines, &copy, n))?;
+        let copy_s = best_of_seven(|| time_once(ctx, pipelines, &copy, n))?;
 
         let invocations: u32 = 64 * 4096;
         let out = scratch_buffer(
@@ -122,6 +124,7 @@ pub fn measure(ctx: &GpuContext, pipelines: &Pipelines) -> Result<Ceilings> {
             size: DispatchSize::Elementwise { per_window: 1 },
             label: "fma_loop".into(),
             cost: Default::default(),
+            batches: ALL_BATCHES,
         };
         // Grow the loop until one run takes ≥ 20 ms, so launch cost is noise.
         let mut step = fma_step(iterations);
@@ -129,7 +132,7 @@ pub fn measure(ctx: &GpuContext, pipelines: &Pipelines) -> Result<Ceilings> {
             iterations *= 2;
             step = fma_step(iterations);
         }
-        let fma_s = best_of_three(|| time_once(ctx, pipelines, &step, invocations))?;
+        let fma_s = best_of_seven(|| time_once(ctx, pipelines, &step, invocations))?;
         let flops = invocations as f64 * iterations as f64 * 8.0 * 4.0 * 2.0;
         Ok(Ceilings {
             copy_gb_s: 2.0 * bytes as f64 / copy_s / 1e9,

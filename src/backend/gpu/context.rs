@@ -150,6 +150,9 @@ pub struct GpuContext {
     pub limits: wgpu::Limits,
     /// Whether timestamp queries were enabled (for per-kernel device times).
     pub timestamps: bool,
+    /// The subgroup width, when wgpu's `SUBGROUP` feature was enabled and the
+    /// adapter has one fixed width (it selects the dense kernel).
+    pub subgroup_size: Option<u32>,
     /// Errors no scope caught, and device loss, as reported by wgpu's callbacks.
     async_errors: Arc<Mutex<Vec<String>>>,
 }
@@ -163,8 +166,14 @@ impl GpuContext {
         let adapter = choose_adapter(&instance, request)?;
         let summary = AdapterSummary::of(&adapter.get_info());
         let limits = adapter.limits();
-        // Timestamps only serve `bench`; take them where the adapter has them.
-        let features = adapter.features() & wgpu::Features::TIMESTAMP_QUERY;
+        // Timestamps only serve `bench`, subgroups one dense kernel; take them
+        // where the adapter has them.
+        let features =
+            adapter.features() & (wgpu::Features::TIMESTAMP_QUERY | wgpu::Features::SUBGROUP);
+        let info = adapter.get_info();
+        let subgroup_size = (features.contains(wgpu::Features::SUBGROUP)
+            && info.subgroup_min_size == info.subgroup_max_size)
+            .then_some(info.subgroup_min_size);
         let (device, queue) = pollster::block_on(adapter.request_device(&wgpu::DeviceDescriptor {
             label: Some("rlcnn"),
             required_features: features,
@@ -192,6 +201,7 @@ impl GpuContext {
             adapter: summary,
             limits,
             timestamps: features.contains(wgpu::Features::TIMESTAMP_QUERY),
+            subgroup_size,
             async_errors,
         }))
     }

@@ -16,6 +16,7 @@ use super::context::GpuContext;
 use super::params::*;
 use super::pipelines::{
     dense_weight_buffers, scratch_buffer, storage_buffer, uniform_buffer, Cost, Pipelines, Step,
+    ALL_BATCHES,
 };
 use super::shaders::Kernel;
 use super::timing::PassTimer;
@@ -73,6 +74,15 @@ impl Loc {
     }
 }
 
+/// One kernel launch of a batch.
+struct Launch<'a> {
+    step: &'a Step,
+    /// Offset of its indirect dispatch arguments; `None`: sized on the host.
+    indirect: Option<u64>,
+    /// The leaf it belongs to, if any.
+    leaf: Option<usize>,
+}
+
 /// Buffers shared by every step, plus what building the steps creates.
 struct Builder<'a> {
     ctx: &'a GpuContext,
@@ -85,6 +95,7 @@ struct Builder<'a> {
     indices: &'a wgpu::Buffer,
     results: &'a wgpu::Buffer,
     precision: Precision,
+    kernels: KernelVariant,
     /// Weight and parameter buffers, kept alive for the bind groups.
     owned: Vec<wgpu::Buffer>,
 }
@@ -123,6 +134,7 @@ impl Builder<'_> {
             size,
             label,
             cost: Default::default(),
+            batches: ALL_BATCHES,
         }
     }
 
@@ -236,14 +248,22 @@ impl Builder<'_> {
                     let out = loc.next();
                     let (src, dst) = (self.buf(loc).clone(), self.buf(out).clone());
                     let (bi, idx) = (self.batch_info.clone(), self.indices.clone());
+                    let (conv_kernel, per_window) = match self.kernels {
+                        KernelVariant::Tiled => (
+                            Kernel::Conv2d,
+                            conv_invocations_per_window(o.channels, o.height, o.width),
+                        ),
+                        KernelVariant::Subgroup8 => (
+                            Kernel::Conv2dSubgroup,
+                            conv_subgroup_invocations_per_window(o.channels, o.height, o.width),
+                        ),
+                    };
                     steps.push(self.step(
-                        Kernel::Conv2d,
+                        conv_kernel,
                         label(name),
                         &params,
                         &[&bi, &idx, &src, &w, &b, &dst],
-                        DispatchSize::Elementwise {
-                            per_window: conv_invocations_per_window(o.channels, o.height, o.width),
-                        },
+                        DispatchSize::Elementwise { per_window },
                     ));
                     steps.last_mut().expect("just pushed").cost = Cost {
                         flops_per_window: 2 * (*in_channels * kernel * kernel * o.len()) as u64,
@@ -453,19 +473,37 @@ impl Builder<'_> {
                     );
                     let mut bound = vec![&bi, &src, &weight_buffers[0], &b, &dst];
                     bound.extend(weight_buffers.get(1));
-                    steps.push(self.step(
+                    let rows = *out_features as u32;
+                    let cost = Cost {
+                        flops_per_window: 2 * (*in_features * *out_features) as u64,
+                        weight_bytes: weight_buffers.iter().map(|w| w.size()).sum(),
+                    };
+                    let mut tiled = self.step(
                         Kernel::Dense(precision),
                         label(name),
                         &params,
                         &bound,
-                        DispatchSize::Dense {
-                            rows: *out_features as u32,
-                        },
-                    ));
-                    steps.last_mut().expect("just pushed").cost = Cost {
-                        flops_per_window: 2 * (*in_features * *out_features) as u64,
-                        weight_bytes: weight_buffers.iter().map(|w| w.size()).sum(),
-                    };
+                        DispatchSize::Dense { rows },
+                    );
+                    tiled.cost = cost;
+                    // A 16-row block would mostly idle on the small heads,
+                    // and a 16-window tile on small batches.
+                    if self.kernels == KernelVariant::Subgroup8 && rows >= 16 {
+                        tiled.batches = 0..=DENSE_SUBGROUP_MIN_BATCH - 1;
+                        let mut subgroup = self.step(
+                            Kernel::DenseSubgroup(precision),
+                            label(name),
+                            &params,
+                            &bound,
+                            DispatchSize::DenseSubgroup { rows },
+                        );
+                        subgroup.cost = cost;
+                        subgroup.batches = DENSE_SUBGROUP_MIN_BATCH..=u32::MAX;
+                        steps.push(tiled);
+                        steps.push(subgroup);
+                    } else {
+                        steps.push(tiled);
+                    }
                     self.owned.extend(weight_buffers);
                     self.owned.push(b);
                     loc = out;
@@ -554,6 +592,7 @@ pub struct GpuBackend {
     leaves: Vec<Vec<Step>>,
     memory: MemoryUse,
     precision: Precision,
+    kernels: KernelVariant,
     /// One batch at a time: the buffers are shared.
     busy: Mutex<()>,
 }
@@ -592,7 +631,32 @@ impl GpuBackend {
         max_batch: u32,
         precision: Precision,
     ) -> Result<Self> {
+        let kernels = KernelVariant::preferred(ctx.subgroup_size);
+        Self::with_kernel_variant(ctx, weights, max_batch, precision, kernels)
+    }
+
+    /// As [`GpuBackend::with_precision`], running the `kernels` variant of
+    /// the dense and convolution kernels instead of the one the adapter
+    /// prefers (to compare them, or to test both on one adapter).
+    pub fn with_kernel_variant(
+        ctx: Arc<GpuContext>,
+        weights: &ModelWeights,
+        max_batch: u32,
+        precision: Precision,
+        kernels: KernelVariant,
+    ) -> Result<Self> {
         weights.model.validate().map_err(Error::InvalidArgument)?;
+        if kernels == KernelVariant::Subgroup8 && ctx.subgroup_size != Some(8) {
+            return Err(Error::InvalidArgument(format!(
+                "the {} kernels need subgroups of exactly 8 lanes; adapter {} has {}",
+                kernels.as_str(),
+                ctx.adapter,
+                ctx.subgroup_size.map_or_else(
+                    || "no fixed subgroup size (or no SUBGROUP feature)".to_string(),
+                    |n| format!("{n}-lane subgroups")
+                )
+            )));
+        }
         let limits = &ctx.limits;
         let binding_limit = limits
             .max_storage_buffer_binding_size
@@ -617,10 +681,16 @@ impl GpuBackend {
             )));
         }
         let pipelines = ctx.checked("compiling the shaders", || {
-            Ok(Pipelines::new(&ctx.device, &[Precision::F32, precision]))
+            Ok(Pipelines::new(
+                &ctx.device,
+                &[Precision::F32, precision],
+                kernels == KernelVariant::Subgroup8,
+            ))
         })?;
         let (buffers, root, route, leaves, memory) = ctx.checked("uploading the model", || {
-            Self::build(&ctx, &pipelines, weights, max_batch, per_window, precision)
+            Self::build(
+                &ctx, &pipelines, weights, max_batch, per_window, precision, kernels,
+            )
         })?;
         Ok(GpuBackend {
             architecture: weights.model.architecture,
@@ -633,6 +703,7 @@ impl GpuBackend {
             leaves,
             memory,
             precision,
+            kernels,
             busy: Mutex::new(()),
         })
     }
@@ -645,6 +716,7 @@ impl GpuBackend {
         max_batch: u32,
         per_window: u64,
         precision: Precision,
+        kernels: KernelVariant,
     ) -> Result<(Buffers, Vec<Step>, Option<Step>, Vec<Vec<Step>>, MemoryUse)> {
         let device = &ctx.device;
         let b = max_batch as u64;
@@ -672,6 +744,7 @@ impl GpuBackend {
             indices: &indices,
             results: &results,
             precision,
+            kernels,
             owned: Vec::new(),
         };
         let model = &weights.model;
@@ -745,6 +818,7 @@ impl GpuBackend {
                     size: DispatchSize::Single,
                     label: "routing".into(),
                     cost: Default::default(),
+                    batches: ALL_BATCHES,
                 }),
                 dispatch_args,
             )
@@ -796,6 +870,11 @@ impl GpuBackend {
         self.architecture
     }
 
+    /// The variant of the dense and convolution kernels it runs.
+    pub fn kernel_variant(&self) -> KernelVariant {
+        self.kernels
+    }
+
     /// The batch size buffers were allocated for.
     pub fn max_batch(&self) -> u32 {
         self.max_batch
@@ -805,13 +884,11 @@ impl GpuBackend {
         &self.ctx
     }
 
-    /// Every kernel launch of one batch, in order, with its label.
-    pub fn step_labels(&self) -> Vec<String> {
-        self.root
+    /// Every kernel launch of a batch of `windows`, in order, with its label.
+    pub fn step_labels(&self, windows: u32) -> Vec<String> {
+        self.launches(windows)
             .iter()
-            .chain(self.route.iter())
-            .chain(self.leaves.iter().flatten())
-            .map(|s| s.label.clone())
+            .map(|l| l.step.label.clone())
             .collect()
     }
 
@@ -830,44 +907,57 @@ impl GpuBackend {
         );
     }
 
-    /// Every launch of one batch in order, with where its workgroup count
-    /// comes from: `None` for the host (root, routing), `Some(offset)` for the
-    /// indirect arguments the routing kernel wrote (leaves).
-    fn launches(&self) -> Vec<(&Step, Option<u64>)> {
-        let mut out: Vec<(&Step, Option<u64>)> = self
+    /// Every launch of a batch of `n` windows in order, with where its
+    /// workgroup count comes from: `None` for the host (root, routing),
+    /// `Some(offset)` for the indirect arguments the routing kernel wrote
+    /// (leaves; every leaf step has a slot, used or not).
+    fn launches(&self, n: u32) -> Vec<Launch<'_>> {
+        let mut out: Vec<Launch<'_>> = self
             .root
             .iter()
             .chain(self.route.iter())
-            .map(|s| (s, None))
+            .map(|step| Launch {
+                step,
+                indirect: None,
+                leaf: None,
+            })
             .collect();
-        for (slot, step) in self.leaves.iter().flatten().enumerate() {
-            out.push((step, Some(slot as u64 * 12)));
+        let mut slot = 0u64;
+        for (leaf, steps) in self.leaves.iter().enumerate() {
+            for step in steps {
+                out.push(Launch {
+                    step,
+                    indirect: Some(slot * 12),
+                    leaf: Some(leaf),
+                });
+                slot += 1;
+            }
         }
+        out.retain(|l| l.step.batches.contains(&n));
         out
     }
 
     /// Records one batch of `n` windows: two passes (host-sized, then
     /// indirect), or with a timer one timed pass per launch.
     fn encode(&self, encoder: &mut wgpu::CommandEncoder, n: u32, timer: Option<&PassTimer>) {
-        let record =
-            |pass: &mut wgpu::ComputePass<'_>, step: &Step, indirect: Option<u64>| match indirect {
-                None => step.dispatch(&self.pipelines, pass, n),
-                Some(offset) => step.dispatch_indirect(
-                    &self.pipelines,
-                    pass,
-                    &self.buffers.dispatch_args,
-                    offset,
-                ),
-            };
-        let launches = self.launches();
+        let record = |pass: &mut wgpu::ComputePass<'_>, launch: &Launch<'_>| match launch.indirect {
+            None => launch.step.dispatch(&self.pipelines, pass, n),
+            Some(offset) => launch.step.dispatch_indirect(
+                &self.pipelines,
+                pass,
+                &self.buffers.dispatch_args,
+                offset,
+            ),
+        };
+        let launches = self.launches(n);
         match timer {
             Some(t) => {
-                for (i, (step, indirect)) in launches.into_iter().enumerate() {
+                for (i, launch) in launches.iter().enumerate() {
                     let mut pass = encoder.begin_compute_pass(&wgpu::ComputePassDescriptor {
-                        label: Some(&step.label),
+                        label: Some(&launch.step.label),
                         timestamp_writes: Some(t.writes(i as u32)),
                     });
-                    record(&mut pass, step, indirect);
+                    record(&mut pass, launch);
                 }
             }
             None => {
@@ -876,11 +966,11 @@ impl GpuBackend {
                         label: Some(label),
                         timestamp_writes: None,
                     });
-                    for (step, indirect) in launches
+                    for launch in launches
                         .iter()
-                        .filter(|(_, i)| i.is_some() == indirect_pass)
+                        .filter(|l| l.indirect.is_some() == indirect_pass)
                     {
-                        record(&mut pass, step, *indirect);
+                        record(&mut pass, launch);
                     }
                 }
             }
@@ -897,13 +987,13 @@ impl GpuBackend {
                 windows.len()
             )));
         }
-        let launches = self.launches();
+        let n = windows.len() as u32;
+        let launches = self.launches(n);
         let Some(timer) = PassTimer::new(&self.ctx, launches.len() as u32) else {
             return Ok(None);
         };
         let _guard = self.busy.lock().unwrap_or_else(|p| p.into_inner());
         self.ctx.checked("profiling a batch", || {
-            let n = windows.len() as u32;
             self.upload(windows);
             let mut encoder = self.ctx.device.create_command_encoder(&Default::default());
             self.encode(&mut encoder, n, Some(&timer));
@@ -913,18 +1003,15 @@ impl GpuBackend {
             let ms = timer.read_ms(&self.ctx)?;
             let info: Vec<u32> =
                 bytemuck::cast_slice(&self.ctx.read_back(&self.buffers.batch_info, 16)?).to_vec();
-            let root_len = self.root.len() + self.route.is_some() as usize;
-            let leaf_len = self.leaves.first().map_or(0, Vec::len);
             Ok(Some(
                 launches
                     .iter()
                     .zip(ms)
-                    .enumerate()
-                    .map(|(i, ((step, _), ms))| {
-                        let windows = if i < root_len {
-                            n
-                        } else {
-                            info[1 + (i - root_len) / leaf_len.max(1)]
+                    .map(|(launch, ms)| {
+                        let step = launch.step;
+                        let windows = match launch.leaf {
+                            None => n,
+                            Some(leaf) => info[1 + leaf],
                         };
                         let s = ms / 1e3;
                         KernelTime {
@@ -946,11 +1033,15 @@ impl GpuBackend {
 
     /// FLOPs and weight bytes of one inference: the root plus one leaf.
     pub fn inference_cost(&self) -> Cost {
+        // A layer with a small- and a large-batch step counts once.
         let sum = |steps: &[Step]| {
-            steps.iter().fold(Cost::default(), |a, s| Cost {
-                flops_per_window: a.flops_per_window + s.cost.flops_per_window,
-                weight_bytes: a.weight_bytes + s.cost.weight_bytes,
-            })
+            steps
+                .iter()
+                .filter(|s| s.batches.contains(&1))
+                .fold(Cost::default(), |a, s| Cost {
+                    flops_per_window: a.flops_per_window + s.cost.flops_per_window,
+                    weight_bytes: a.weight_bytes + s.cost.weight_bytes,
+                })
         };
         let (root, leaf) = (
             sum(&self.root),
@@ -1000,10 +1091,11 @@ impl GpuBackend {
 impl Backend for GpuBackend {
     fn describe(&self) -> String {
         format!(
-            "gpu: {} (max batch {}, {} dense weights)",
+            "gpu: {} (max batch {}, {} dense weights, {} kernels)",
             self.ctx.adapter,
             self.max_batch,
-            self.precision.as_str()
+            self.precision.as_str(),
+            self.kernels.as_str()
         )
     }
 

@@ -4,13 +4,14 @@
 
 use std::sync::Arc;
 
-use crate::error::Result;
+use crate::error::{Error, Result};
 use crate::model::{same_pool_padding, MapShape};
 
 use super::context::GpuContext;
 use super::params::*;
 use super::pipelines::{
     dense_weight_buffers, scratch_buffer, storage_buffer, uniform_buffer, Pipelines, Step,
+    ALL_BATCHES,
 };
 use super::shaders::Kernel;
 
@@ -35,6 +36,7 @@ impl GpuOps {
             Ok(Pipelines::new(
                 &ctx.device,
                 &[Precision::F32, Precision::F16, Precision::Int8],
+                ctx.subgroup_size == Some(8),
             ))
         })?;
         Ok(GpuOps { ctx, pipelines })
@@ -60,6 +62,7 @@ impl GpuOps {
                 size,
                 label: kernel.entry_point().into(),
                 cost: Default::default(),
+                batches: ALL_BATCHES,
             };
             let mut encoder = device.create_command_encoder(&Default::default());
             {
@@ -70,6 +73,16 @@ impl GpuOps {
             let bytes = self.ctx.read_back(read, read.size())?;
             Ok(bytemuck::cast_slice(&bytes).to_vec())
         })
+    }
+
+    fn check_variant(&self, variant: KernelVariant) -> Result<()> {
+        if variant == KernelVariant::Subgroup8 && self.ctx.subgroup_size != Some(8) {
+            return Err(Error::InvalidArgument(format!(
+                "adapter {} has no 8-lane subgroups",
+                self.ctx.adapter
+            )));
+        }
+        Ok(())
     }
 
     fn batch_info(&self, batch: u32) -> wgpu::Buffer {
@@ -85,7 +98,8 @@ impl GpuOps {
         )
     }
 
-    /// Convolution of `batch` maps of `shape` (channel-major, concatenated).
+    /// Convolution of `batch` maps of `shape` (channel-major, concatenated),
+    /// by the `variant` kernel.
     #[allow(clippy::too_many_arguments)]
     pub fn conv2d(
         &self,
@@ -97,7 +111,9 @@ impl GpuOps {
         out_channels: usize,
         kernel: usize,
         padding: usize,
+        variant: KernelVariant,
     ) -> Result<Vec<f32>> {
+        self.check_variant(variant)?;
         let (oh, ow) = (
             shape.height + 2 * padding + 1 - kernel,
             shape.width + 2 * padding + 1 - kernel,
@@ -131,13 +147,21 @@ impl GpuOps {
             &storage_buffer(d, "bias", bias),
             &out,
         ];
+        let (kernel, per_window) = match variant {
+            KernelVariant::Tiled => (
+                Kernel::Conv2d,
+                conv_invocations_per_window(out_channels, oh, ow),
+            ),
+            KernelVariant::Subgroup8 => (
+                Kernel::Conv2dSubgroup,
+                conv_subgroup_invocations_per_window(out_channels, oh, ow),
+            ),
+        };
         self.run(
-            Kernel::Conv2d,
+            kernel,
             &params,
             &buffers,
-            DispatchSize::Elementwise {
-                per_window: conv_invocations_per_window(out_channels, oh, ow),
-            },
+            DispatchSize::Elementwise { per_window },
             batch,
             &out,
         )
@@ -278,7 +302,9 @@ impl GpuOps {
         )
     }
 
-    /// `input` is `[batch][in_features]`, `weight` `[out][in]`.
+    /// `input` is `[batch][in_features]`, `weight` `[out][in]`, run by
+    /// `kernel` whatever the row count (the engine keeps small layers on the
+    /// tiled kernel).
     #[allow(clippy::too_many_arguments)]
     pub fn dense(
         &self,
@@ -289,7 +315,9 @@ impl GpuOps {
         bias: &[f32],
         relu: bool,
         precision: Precision,
+        kernel: KernelVariant,
     ) -> Result<Vec<f32>> {
+        self.check_variant(kernel)?;
         let out_features = bias.len();
         let params = DenseParams {
             in_features: in_features as u32,
@@ -307,16 +335,15 @@ impl GpuOps {
         );
         let mut buffers = vec![&info, &input, &weights[0], &bias, &out];
         buffers.extend(weights.get(1));
-        self.run(
-            Kernel::Dense(precision),
-            &params,
-            &buffers,
-            DispatchSize::Dense {
-                rows: out_features as u32,
-            },
-            batch,
-            &out,
-        )
+        let rows = out_features as u32;
+        let (kernel, size) = match kernel {
+            KernelVariant::Tiled => (Kernel::Dense(precision), DispatchSize::Dense { rows }),
+            KernelVariant::Subgroup8 => (
+                Kernel::DenseSubgroup(precision),
+                DispatchSize::DenseSubgroup { rows },
+            ),
+        };
+        self.run(kernel, &params, &buffers, size, batch, &out)
     }
 
     pub fn relu(&self, data: &[f32]) -> Result<Vec<f32>> {

@@ -26,6 +26,42 @@ impl Precision {
     }
 }
 
+/// Which variant of the dense and convolution kernels the engine runs.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Default)]
+pub enum KernelVariant {
+    /// dense.wgsl (4 rows × 8 windows per workgroup, the 64 invocations
+    /// splitting the inputs and reducing in workgroup memory) and conv2d.wgsl.
+    /// Runs anywhere.
+    #[default]
+    Tiled,
+    /// dense_subgroup.wgsl and conv2d_subgroup.wgsl: each lane loads a
+    /// different value and shares it with `subgroupBroadcast`. Needs wgpu's
+    /// `SUBGROUP` feature and subgroups of exactly 8 lanes (lavapipe on
+    /// AVX2), where loads, made lane by lane, set the speed. Dense layers of
+    /// fewer than 16 rows, and every dense layer in batches under
+    /// [`DENSE_SUBGROUP_MIN_BATCH`], keep the tiled kernel.
+    Subgroup8,
+}
+
+impl KernelVariant {
+    pub fn as_str(&self) -> &'static str {
+        match self {
+            KernelVariant::Tiled => "tiled",
+            KernelVariant::Subgroup8 => "subgroup8",
+        }
+    }
+
+    /// The faster variant this adapter can run: `Subgroup8` where subgroups
+    /// are 8 lanes, which on the adapters we know means a CPU rasterizer.
+    pub fn preferred(subgroup_size: Option<u32>) -> Self {
+        if subgroup_size == Some(8) {
+            KernelVariant::Subgroup8
+        } else {
+            KernelVariant::Tiled
+        }
+    }
+}
+
 /// Packs f32 weights as f16 pairs, low half first (WGSL `unpack2x16float`).
 pub fn pack_f16(weights: &[f32]) -> Vec<u32> {
     weights
@@ -262,6 +298,20 @@ pub fn conv_invocations_per_window(
     (blocks * groups) as u32
 }
 
+/// The same for conv2d_subgroup.wgsl, whose position groups are padded to
+/// whole 8-lane subgroups per channel block.
+pub fn conv_subgroup_invocations_per_window(
+    out_channels: usize,
+    out_height: usize,
+    out_width: usize,
+) -> u32 {
+    let blocks = out_channels.div_ceil(CONV_CO_BLOCK as usize);
+    let groups = (out_height * out_width)
+        .div_ceil(CONV_POS_BLOCK as usize)
+        .next_multiple_of(8);
+    (blocks * groups) as u32
+}
+
 /// Reorders PyTorch's conv weight `[out][in][k][k]` to the kernel's
 /// `[in][k][k][out']`, `out'` padded with zeros to a multiple of
 /// [`CONV_CO_BLOCK`].
@@ -288,6 +338,14 @@ pub const WORKGROUP: u32 = 64;
 pub const DENSE_TILE: u32 = 8;
 /// Output rows per dense workgroup (WGSL `ROWS` in dense.wgsl).
 pub const DENSE_ROWS: u32 = 4;
+/// Output rows per workgroup of dense_subgroup.wgsl (8 subgroups × `BLOCK_ROWS`).
+pub const DENSE_SUBGROUP_ROWS: u32 = 128;
+/// Windows per workgroup of dense_subgroup.wgsl (WGSL `BLOCK_WINDOWS`).
+pub const DENSE_SUBGROUP_TILE: u32 = 16;
+/// Host-side batch size from which the engine runs `KernelVariant::Subgroup8`;
+/// below it the tiled kernel, which at batch 1 streams the weights faster
+/// (measured on lavapipe, BENCHMARKS.md).
+pub const DENSE_SUBGROUP_MIN_BATCH: u32 = 8;
 /// Largest workgroup count per dispatch dimension WebGPU guarantees.
 pub const MAX_WORKGROUPS: u32 = 65_535;
 
@@ -298,6 +356,8 @@ pub enum DispatchSize {
     Elementwise { per_window: u32 },
     /// Dense layer: one workgroup per block of output rows and tile of windows.
     Dense { rows: u32 },
+    /// The same for dense_subgroup.wgsl's larger blocks.
+    DenseSubgroup { rows: u32 },
     /// A single workgroup (routing).
     Single,
     /// One workgroup per window (the recurrent kernel).
@@ -317,6 +377,11 @@ impl DispatchSize {
             DispatchSize::Dense { rows } => (
                 rows.div_ceil(DENSE_ROWS),
                 windows.div_ceil(DENSE_TILE).max(1),
+                1,
+            ),
+            DispatchSize::DenseSubgroup { rows } => (
+                rows.div_ceil(DENSE_SUBGROUP_ROWS),
+                windows.div_ceil(DENSE_SUBGROUP_TILE).max(1),
                 1,
             ),
             DispatchSize::Single => (1, 1, 1),
@@ -341,6 +406,12 @@ impl DispatchSize {
                 per_window: 1,
                 divisor: DENSE_TILE,
                 fixed_x: rows.div_ceil(DENSE_ROWS),
+            },
+            DispatchSize::DenseSubgroup { rows } => PlanEntry {
+                mode: 1,
+                per_window: 1,
+                divisor: DENSE_SUBGROUP_TILE,
+                fixed_x: rows.div_ceil(DENSE_SUBGROUP_ROWS),
             },
             DispatchSize::WorkgroupPerWindow => DispatchSize::Elementwise {
                 per_window: WORKGROUP,

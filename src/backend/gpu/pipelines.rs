@@ -13,12 +13,14 @@ pub struct Pipelines {
 }
 
 impl Pipelines {
-    /// Compiles every kernel, with the dense kernel in each of `dense`
-    /// precisions only: an adapter lacking what one precision needs can still
-    /// run the others.
-    pub fn new(device: &wgpu::Device, dense: &[Precision]) -> Self {
+    /// Compiles every kernel, with the dense kernels in each of `dense`
+    /// precisions only (an adapter lacking what one precision needs can still
+    /// run the others), and the subgroup kernel only where `subgroups`.
+    pub fn new(device: &wgpu::Device, dense: &[Precision], subgroups: bool) -> Self {
         let wanted = |f: &ShaderFile| match f {
             ShaderFile::Dense(p) => dense.contains(p),
+            ShaderFile::DenseSubgroup(p) => subgroups && dense.contains(p),
+            ShaderFile::Conv2dSubgroup => subgroups,
             _ => true,
         };
         let modules: HashMap<ShaderFile, wgpu::ShaderModule> = ShaderFile::ALL
@@ -101,7 +103,13 @@ pub struct Step {
     /// What it computes, e.g. `root.conv1`, for timings and errors.
     pub label: String,
     pub cost: Cost,
+    /// The host-side batch sizes it runs for: a layer can have one step for
+    /// small batches and another for large ones.
+    pub batches: std::ops::RangeInclusive<u32>,
 }
+
+/// Every batch size.
+pub const ALL_BATCHES: std::ops::RangeInclusive<u32> = 0..=u32::MAX;
 
 impl Step {
     /// Records the step with a workgroup count computed on the host.

@@ -6,14 +6,18 @@ const COMMON: &str = include_str!("../../../shaders/common.wgsl");
 
 use super::params::Precision;
 
-/// One operation family per file; the dense family has one weight-format
-/// file per [`Precision`], prepended to `dense.wgsl`.
+/// One operation family per file. The dense and conv families have two
+/// kernels each, a portable one and one for 8-lane subgroups
+/// (`*_subgroup.wgsl`), sharing a prepended `*_layer.wgsl`; the dense ones
+/// are also prepended with one weight-format file per [`Precision`].
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
 pub enum ShaderFile {
     Conv2d,
+    Conv2dSubgroup,
     BatchNorm,
     MaxPool,
     Dense(Precision),
+    DenseSubgroup(Precision),
     Activation,
     Routing,
     Ceiling,
@@ -21,13 +25,17 @@ pub enum ShaderFile {
 }
 
 impl ShaderFile {
-    pub const ALL: [ShaderFile; 10] = [
+    pub const ALL: [ShaderFile; 14] = [
         ShaderFile::Conv2d,
+        ShaderFile::Conv2dSubgroup,
         ShaderFile::BatchNorm,
         ShaderFile::MaxPool,
         ShaderFile::Dense(Precision::F32),
         ShaderFile::Dense(Precision::F16),
         ShaderFile::Dense(Precision::Int8),
+        ShaderFile::DenseSubgroup(Precision::F32),
+        ShaderFile::DenseSubgroup(Precision::F16),
+        ShaderFile::DenseSubgroup(Precision::Int8),
         ShaderFile::Activation,
         ShaderFile::Routing,
         ShaderFile::Ceiling,
@@ -37,11 +45,21 @@ impl ShaderFile {
     pub fn file_name(&self) -> &'static str {
         match self {
             ShaderFile::Conv2d => "conv2d.wgsl",
+            ShaderFile::Conv2dSubgroup => "conv2d_subgroup.wgsl",
             ShaderFile::BatchNorm => "batch_norm.wgsl",
             ShaderFile::MaxPool => "max_pool.wgsl",
             ShaderFile::Dense(Precision::F32) => "dense.wgsl + dense_weights_f32.wgsl",
             ShaderFile::Dense(Precision::F16) => "dense.wgsl + dense_weights_f16.wgsl",
             ShaderFile::Dense(Precision::Int8) => "dense.wgsl + dense_weights_int8.wgsl",
+            ShaderFile::DenseSubgroup(Precision::F32) => {
+                "dense_subgroup.wgsl + dense_weights_f32.wgsl"
+            }
+            ShaderFile::DenseSubgroup(Precision::F16) => {
+                "dense_subgroup.wgsl + dense_weights_f16.wgsl"
+            }
+            ShaderFile::DenseSubgroup(Precision::Int8) => {
+                "dense_subgroup.wgsl + dense_weights_int8.wgsl"
+            }
             ShaderFile::Activation => "activation.wgsl",
             ShaderFile::Routing => "routing.wgsl",
             ShaderFile::Ceiling => "ceiling.wgsl",
@@ -52,9 +70,11 @@ impl ShaderFile {
     fn body(&self) -> &'static str {
         match self {
             ShaderFile::Conv2d => include_str!("../../../shaders/conv2d.wgsl"),
+            ShaderFile::Conv2dSubgroup => include_str!("../../../shaders/conv2d_subgroup.wgsl"),
             ShaderFile::BatchNorm => include_str!("../../../shaders/batch_norm.wgsl"),
             ShaderFile::MaxPool => include_str!("../../../shaders/max_pool.wgsl"),
             ShaderFile::Dense(_) => include_str!("../../../shaders/dense.wgsl"),
+            ShaderFile::DenseSubgroup(_) => include_str!("../../../shaders/dense_subgroup.wgsl"),
             ShaderFile::Activation => include_str!("../../../shaders/activation.wgsl"),
             ShaderFile::Routing => include_str!("../../../shaders/routing.wgsl"),
             ShaderFile::Ceiling => include_str!("../../../shaders/ceiling.wgsl"),
@@ -62,25 +82,37 @@ impl ShaderFile {
         }
     }
 
-    /// A file prepended to the body, if any.
-    fn prelude(&self) -> &'static str {
+    /// Files prepended to the body, if any.
+    fn prelude(&self) -> [&'static str; 2] {
+        const LAYER: &str = include_str!("../../../shaders/dense_layer.wgsl");
         match self {
-            ShaderFile::Dense(Precision::F32) => {
-                include_str!("../../../shaders/dense_weights_f32.wgsl")
+            ShaderFile::Dense(p) | ShaderFile::DenseSubgroup(p) => [
+                match p {
+                    Precision::F32 => include_str!("../../../shaders/dense_weights_f32.wgsl"),
+                    Precision::F16 => include_str!("../../../shaders/dense_weights_f16.wgsl"),
+                    Precision::Int8 => include_str!("../../../shaders/dense_weights_int8.wgsl"),
+                },
+                LAYER,
+            ],
+            ShaderFile::Conv2d | ShaderFile::Conv2dSubgroup => {
+                [include_str!("../../../shaders/conv2d_layer.wgsl"), ""]
             }
-            ShaderFile::Dense(Precision::F16) => {
-                include_str!("../../../shaders/dense_weights_f16.wgsl")
-            }
-            ShaderFile::Dense(Precision::Int8) => {
-                include_str!("../../../shaders/dense_weights_int8.wgsl")
-            }
-            _ => "",
+            _ => ["", ""],
         }
     }
 
-    /// The complete WGSL module: the common definitions, the prelude, then the file.
+    /// Whether the file needs wgpu's `SUBGROUP` feature.
+    pub fn needs_subgroups(&self) -> bool {
+        matches!(
+            self,
+            ShaderFile::DenseSubgroup(_) | ShaderFile::Conv2dSubgroup
+        )
+    }
+
+    /// The complete WGSL module: the common definitions, the preludes, then the file.
     pub fn source(&self) -> String {
-        format!("{COMMON}\n{}\n{}", self.prelude(), self.body())
+        let [a, b] = self.prelude();
+        format!("{COMMON}\n{a}\n{b}\n{}", self.body())
     }
 }
 
@@ -88,9 +120,11 @@ impl ShaderFile {
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
 pub enum Kernel {
     Conv2d,
+    Conv2dSubgroup,
     BatchNorm,
     MaxPool,
     Dense(Precision),
+    DenseSubgroup(Precision),
     Relu,
     SigmoidHead,
     SoftmaxHead,
@@ -101,13 +135,17 @@ pub enum Kernel {
 }
 
 impl Kernel {
-    pub const ALL: [Kernel; 13] = [
+    pub const ALL: [Kernel; 17] = [
         Kernel::Conv2d,
+        Kernel::Conv2dSubgroup,
         Kernel::BatchNorm,
         Kernel::MaxPool,
         Kernel::Dense(Precision::F32),
         Kernel::Dense(Precision::F16),
         Kernel::Dense(Precision::Int8),
+        Kernel::DenseSubgroup(Precision::F32),
+        Kernel::DenseSubgroup(Precision::F16),
+        Kernel::DenseSubgroup(Precision::Int8),
         Kernel::Relu,
         Kernel::SigmoidHead,
         Kernel::SoftmaxHead,
@@ -120,9 +158,11 @@ impl Kernel {
     pub fn file(&self) -> ShaderFile {
         match self {
             Kernel::Conv2d => ShaderFile::Conv2d,
+            Kernel::Conv2dSubgroup => ShaderFile::Conv2dSubgroup,
             Kernel::BatchNorm => ShaderFile::BatchNorm,
             Kernel::MaxPool => ShaderFile::MaxPool,
             Kernel::Dense(precision) => ShaderFile::Dense(*precision),
+            Kernel::DenseSubgroup(precision) => ShaderFile::DenseSubgroup(*precision),
             Kernel::Relu | Kernel::SigmoidHead | Kernel::SoftmaxHead => ShaderFile::Activation,
             Kernel::Route => ShaderFile::Routing,
             Kernel::CopyVec4 | Kernel::FmaLoop => ShaderFile::Ceiling,
@@ -133,9 +173,11 @@ impl Kernel {
     pub fn entry_point(&self) -> &'static str {
         match self {
             Kernel::Conv2d => "conv2d",
+            Kernel::Conv2dSubgroup => "conv2d_subgroup",
             Kernel::BatchNorm => "batch_norm",
             Kernel::MaxPool => "max_pool",
             Kernel::Dense(_) => "dense",
+            Kernel::DenseSubgroup(_) => "dense_subgroup",
             Kernel::Relu => "relu",
             Kernel::SigmoidHead => "sigmoid_head",
             Kernel::SoftmaxHead => "softmax_head",
@@ -150,11 +192,13 @@ impl Kernel {
     /// their buffers in this order (binding 0 is always the uniform params).
     pub fn bindings(&self) -> &'static [u32] {
         match self {
-            Kernel::Conv2d => &[0, 1, 2, 3, 4, 5, 6],
+            Kernel::Conv2d | Kernel::Conv2dSubgroup => &[0, 1, 2, 3, 4, 5, 6],
             Kernel::BatchNorm => &[0, 1, 2, 3, 4],
             Kernel::MaxPool => &[0, 1, 2, 3],
-            Kernel::Dense(Precision::Int8) => &[0, 1, 2, 3, 4, 5, 6],
-            Kernel::Dense(_) => &[0, 1, 2, 3, 4, 5],
+            Kernel::Dense(Precision::Int8) | Kernel::DenseSubgroup(Precision::Int8) => {
+                &[0, 1, 2, 3, 4, 5, 6]
+            }
+            Kernel::Dense(_) | Kernel::DenseSubgroup(_) => &[0, 1, 2, 3, 4, 5],
             Kernel::Relu => &[0, 1, 3],
             Kernel::SigmoidHead | Kernel::SoftmaxHead => &[0, 1, 2, 3, 4],
             Kernel::Route => &[0, 1, 2, 3, 4, 5],
@@ -173,11 +217,20 @@ pub fn validate(file: ShaderFile) -> Result<naga::Module, String> {
         .map_err(|e| format!("{}: {}", file.file_name(), e.emit_to_string(&source)))?;
     // unpack2x16float (f16 dense weights) needs this capability, which
     // wgpu grants on Vulkan, Metal and DX12; no `shader-f16` feature.
-    naga::valid::Validator::new(
-        naga::valid::ValidationFlags::all(),
-        naga::valid::Capabilities::SHADER_FLOAT16_IN_FLOAT32,
-    )
-    .validate(&module)
-    .map_err(|e| format!("{}: {}", file.file_name(), e.emit_to_string(&source)))?;
+    let mut capabilities = naga::valid::Capabilities::SHADER_FLOAT16_IN_FLOAT32;
+    if file.needs_subgroups() {
+        // What wgpu's SUBGROUP feature grants compute shaders.
+        capabilities |= naga::valid::Capabilities::SUBGROUP;
+    }
+    let mut validator =
+        naga::valid::Validator::new(naga::valid::ValidationFlags::all(), capabilities);
+    if file.needs_subgroups() {
+        validator
+            .subgroup_stages(naga::valid::ShaderStages::COMPUTE)
+            .subgroup_operations(naga::valid::SubgroupOperationSet::all());
+    }
+    validator
+        .validate(&module)
+        .map_err(|e| format!("{}: {}", file.file_name(), e.emit_to_string(&source)))?;
     Ok(module)
 }
