@@ -7,7 +7,7 @@ use rlcnn::backend::cpu::ops;
 use rlcnn::backend::gpu::fold_batch_norm;
 use rlcnn::backend::gpu::ops::GpuOps;
 use rlcnn::backend::gpu::params::{
-    dequantize_int8_rows, quantize_int8_rows, DispatchSize, KernelVariant, Precision,
+    dequantize_int8_rows, quantize_int8_rows, DispatchSize, Precision,
 };
 use rlcnn::model::MapShape;
 
@@ -122,8 +122,11 @@ fn max_pool_matches_cpu_at_odd_sizes() {
 
 #[test]
 fn dense_matches_cpu_for_batches_across_tiles() {
-    let gpu = gpu_ops();
-    for (i, (inf, outf, batch, relu)) in [
+    // Both kernel variants. The tiled kernel works in 4 rows × 8 windows, the
+    // subgroup one in 16 rows × 16 windows (workgroups of 128 rows): sizes on,
+    // below and past those edges, so clamped reads and dropped stores are
+    // exercised.
+    let cases = [
         (12, 5, 1, false),
         (16, 3, 3, true),
         (1024, 4, 9, false),
@@ -131,76 +134,33 @@ fn dense_matches_cpu_for_batches_across_tiles() {
         (12_800, 2, 2, true),
         (64, 1, 8, false),
         (32, 9, 16, true),
-    ]
-    .into_iter()
-    .enumerate()
-    {
-        let seed = 400 + i as u64 * 10;
-        let x = common::random_f32(batch * inf, seed, -1.0, 1.0);
-        let w = common::random_f32(outf * inf, seed + 1, -0.1, 0.1);
-        let b = common::random_f32(outf, seed + 2, -0.5, 0.5);
-        let got = gpu
-            .dense(
-                &x,
-                batch as u32,
-                inf,
-                &w,
-                &b,
-                relu,
-                Precision::F32,
-                KernelVariant::Tiled,
-            )
-            .unwrap();
-        let mut want = ops::dense(&to_f64(&x), inf, &w, &b);
-        if relu {
-            ops::relu(&mut want);
-        }
-        common::assert_all_close(&format!("dense {inf}→{outf} batch {batch}"), &got, &want);
-    }
-}
-
-#[test]
-fn subgroup_dense_kernel_matches_cpu_at_block_edges() {
-    // Blocks are 16 rows × 16 windows, workgroups 128 rows: sizes on, below
-    // and past those edges, so clamped reads and dropped stores are exercised.
-    let gpu = GpuOps::new(common::gpu_with_subgroups_of_8()).unwrap();
-    for (i, (inf, outf, batch, relu)) in [
         (4, 16, 16, false),
-        (12, 5, 1, true),
         (64, 17, 3, false),
         (1024, 128, 17, true),
         (36, 130, 33, false),
         (12_800, 300, 2, true),
         (8, 1, 40, false),
-    ]
-    .into_iter()
-    .enumerate()
-    {
-        let seed = 900 + i as u64 * 10;
-        let x = common::random_f32(batch * inf, seed, -1.0, 1.0);
-        let w = common::random_f32(outf * inf, seed + 1, -0.1, 0.1);
-        let b = common::random_f32(outf, seed + 2, -0.5, 0.5);
-        let got = gpu
-            .dense(
-                &x,
-                batch as u32,
-                inf,
-                &w,
-                &b,
-                relu,
-                Precision::F32,
-                KernelVariant::Subgroup8,
-            )
-            .unwrap();
-        let mut want = ops::dense(&to_f64(&x), inf, &w, &b);
-        if relu {
-            ops::relu(&mut want);
+    ];
+    for (variant, ctx) in common::kernel_variant_devices() {
+        let gpu = GpuOps::new(ctx).unwrap();
+        for (i, (inf, outf, batch, relu)) in cases.into_iter().enumerate() {
+            let seed = 400 + i as u64 * 10;
+            let x = common::random_f32(batch * inf, seed, -1.0, 1.0);
+            let w = common::random_f32(outf * inf, seed + 1, -0.1, 0.1);
+            let b = common::random_f32(outf, seed + 2, -0.5, 0.5);
+            let got = gpu
+                .dense(&x, batch as u32, inf, &w, &b, relu, Precision::F32, variant)
+                .unwrap();
+            let mut want = ops::dense(&to_f64(&x), inf, &w, &b);
+            if relu {
+                ops::relu(&mut want);
+            }
+            common::assert_all_close(
+                &format!("dense {variant:?} {inf}→{outf} batch {batch}"),
+                &got,
+                &want,
+            );
         }
-        common::assert_all_close(
-            &format!("subgroup dense {inf}→{outf} batch {batch}"),
-            &got,
-            &want,
-        );
     }
 }
 
