@@ -3,7 +3,9 @@
 //! and on the CPU reference, plus the two ceiling micro-kernels. Random
 //! (untrained) weights; timings are end to end through `Backend::infer`.
 //!
-//! `cargo bench` (all) or `cargo bench -- gpu/f32` (a filter). Batch sizes
+//! `cargo bench` (all) or `cargo bench -- gpu/f32` (a filter). On an adapter
+//! that prefers the subgroup kernels (lavapipe), `gpu/f32-tiled` times the
+//! portable ones beside them. Batch sizes
 //! come from RLCNN_BENCH_BATCHES (default "1,8": a software adapter such as
 //! lavapipe needs ~0.5 s per batch of 8).
 
@@ -12,7 +14,7 @@ use std::time::Duration;
 
 use criterion::{criterion_group, criterion_main, BenchmarkId, Criterion, Throughput};
 use rlcnn::backend::cpu::CpuBackend;
-use rlcnn::backend::gpu::params::Precision;
+use rlcnn::backend::gpu::params::{KernelVariant, Precision};
 use rlcnn::backend::gpu::{AdapterRequest, GpuBackend, GpuContext};
 use rlcnn::backend::Backend;
 use rlcnn::bench::random_windows;
@@ -62,6 +64,18 @@ fn gpu(c: &mut Criterion) {
         let backend = GpuBackend::with_precision(ctx.clone(), &weights, max_batch, precision)
             .expect("engine");
         run_group(c, &format!("gpu/{}", precision.as_str()), &backend);
+        if precision == Precision::F32 && backend.kernel_variant() != KernelVariant::Tiled {
+            // The portable kernels too, where the adapter prefers others.
+            let tiled = GpuBackend::with_kernel_variant(
+                ctx.clone(),
+                &weights,
+                max_batch,
+                precision,
+                KernelVariant::Tiled,
+            )
+            .expect("engine");
+            run_group(c, "gpu/f32-tiled", &tiled);
+        }
         if precision == Precision::F32 {
             let mut group = c.benchmark_group("gpu/ceilings");
             group.sample_size(10);
