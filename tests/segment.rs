@@ -170,3 +170,40 @@ fn bad_recordings_name_the_file_line_and_problem() {
         .contains("expected [T, 6]"));
     assert!(CsvColumns::with_mapping("q=foo").is_err());
 }
+
+#[test]
+fn a_short_noise_block_hands_windows_over_while_streaming() {
+    // The controller example's setting: 15-sample chunks, 800-sample noise
+    // blocks. Each shipped sample's collision comes out of `push`, within one
+    // block of its window being complete, and equals the offline segmentation.
+    let params = DetectorParams {
+        noise_block_samples: 800,
+        ..DetectorParams::default()
+    };
+    let mut files: Vec<_> = std::fs::read_dir("weights/samples")
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .filter(|p| p.extension().is_some_and(|x| x == "csv"))
+        .collect();
+    files.sort();
+    assert_eq!(files.len(), 8);
+    for path in files {
+        let recording = read_csv(&path, &CsvColumns::default()).unwrap();
+        let mut segmenter = rlcnn::segment::Segmenter::new(params, 30);
+        let mut pushed = 0;
+        let mut streamed = Vec::new();
+        for chunk in recording.samples.chunks(15) {
+            pushed += chunk.len();
+            for s in segmenter.push(chunk) {
+                let window_end = s.onset_sample - 30 + WINDOW_SAMPLES;
+                assert!(pushed >= window_end && pushed - window_end <= 800 + 15);
+                streamed.push(s);
+            }
+        }
+        assert!(segmenter.finish().is_empty(), "{}", path.display());
+        assert_eq!(streamed.len(), 1, "{}", path.display());
+        let offline = segment(&recording, &params, 30);
+        assert_eq!(streamed, offline, "{}", path.display());
+        assert!(streamed[0].window.is_ok());
+    }
+}
