@@ -408,6 +408,11 @@ fn info_lists_the_compute_adapters() {
         text.contains("compute adapters (") && text.contains("backend Vulkan"),
         "{text}"
     );
+    // Lavapipe (CI) says which kernel variant its subgroups select.
+    assert!(
+        text.contains("subgroups of 8 lanes (subgroup8 kernels)"),
+        "{text}"
+    );
 }
 
 #[test]

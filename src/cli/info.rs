@@ -61,8 +61,14 @@ pub fn run(args: Args) -> rlcnn::Result<ExitCode> {
         println!("  none: `--backend cpu` only. For a software Vulkan adapter install mesa-vulkan-drivers (lavapipe).");
     }
     for a in adapters {
+        let subgroups = match a.subgroup_lanes {
+            Some((8, 8)) => ", subgroups of 8 lanes (subgroup8 kernels)".to_string(),
+            Some((lo, hi)) if lo == hi => format!(", subgroups of {lo} lanes"),
+            Some((lo, hi)) => format!(", subgroups of {lo}-{hi} lanes"),
+            None => String::new(),
+        };
         println!(
-            "  {}  backend {}, type {}, driver {} {}",
+            "  {}  backend {}, type {}, driver {} {}{subgroups}",
             a.name, a.backend, a.device_type, a.driver, a.driver_info
         );
     }

@@ -15,11 +15,20 @@ pub struct AdapterSummary {
     pub driver_info: String,
     /// A software rasterizer (lavapipe, WARP, SwiftShader), not a GPU.
     pub software: bool,
+    /// Subgroup width range (min, max) where the adapter has wgpu's
+    /// `SUBGROUP` feature.
+    pub subgroup_lanes: Option<(u32, u32)>,
 }
 
 impl AdapterSummary {
-    fn of(info: &wgpu::AdapterInfo) -> Self {
+    fn of(adapter: &wgpu::Adapter) -> Self {
+        let info = adapter.get_info();
+        let subgroup_lanes = adapter
+            .features()
+            .contains(wgpu::Features::SUBGROUP)
+            .then_some((info.subgroup_min_size, info.subgroup_max_size));
         AdapterSummary {
+            subgroup_lanes,
             name: info.name.clone(),
             backend: format!("{:?}", info.backend),
             device_type: format!("{:?}", info.device_type),
@@ -73,7 +82,7 @@ pub fn list_adapters() -> Vec<AdapterSummary> {
     let instance = instance();
     pollster::block_on(instance.enumerate_adapters(backends()))
         .iter()
-        .map(|a| AdapterSummary::of(&a.get_info()))
+        .map(|a| AdapterSummary::of(a))
         .collect()
 }
 
@@ -118,7 +127,7 @@ fn choose_adapter(instance: &wgpu::Instance, request: &AdapterRequest) -> Result
             if matching.is_empty() {
                 let found: Vec<String> = adapters
                     .iter()
-                    .map(|a| AdapterSummary::of(&a.get_info()).to_string())
+                    .map(|a| AdapterSummary::of(a).to_string())
                     .collect();
                 return Err(Error::NoAdapter(format!(
                     "no adapter name contains {name:?}; found: {}",
@@ -164,16 +173,16 @@ impl GpuContext {
     pub fn new(request: &AdapterRequest) -> Result<Arc<Self>> {
         let instance = instance();
         let adapter = choose_adapter(&instance, request)?;
-        let summary = AdapterSummary::of(&adapter.get_info());
+        let summary = AdapterSummary::of(&adapter);
         let limits = adapter.limits();
         // Timestamps only serve `bench`, subgroups one dense kernel; take them
         // where the adapter has them.
         let features =
             adapter.features() & (wgpu::Features::TIMESTAMP_QUERY | wgpu::Features::SUBGROUP);
-        let info = adapter.get_info();
-        let subgroup_size = (features.contains(wgpu::Features::SUBGROUP)
-            && info.subgroup_min_size == info.subgroup_max_size)
-            .then_some(info.subgroup_min_size);
+        let subgroup_size = summary
+            .subgroup_lanes
+            .filter(|(min, max)| min == max)
+            .map(|(lanes, _)| lanes);
         let (device, queue) = pollster::block_on(adapter.request_device(&wgpu::DeviceDescriptor {
             label: Some("rlcnn"),
             required_features: features,
