@@ -73,6 +73,20 @@ fn recurrent_baseline_results_reach_their_stated_accuracy() {
         ("results/bilstm-case2.f32.safetensors", "bi-lstm", 2, 685),
         ("results/gru-case2.f32.safetensors", "gru", 2, 937),
         ("results/bigru-case2.f32.safetensors", "bi-gru", 2, 935),
+        ("results/lstm-case3.f32.safetensors", "lstm", 3, 532),
+        ("results/bilstm-case3.f32.safetensors", "bi-lstm", 3, 471),
+        ("results/gru-case3.f32.safetensors", "gru", 3, 941),
+        ("results/bigru-case3.f32.safetensors", "bi-gru", 3, 942),
+        ("results/lstm-case4.f32.safetensors", "lstm", 4, 627),
+        ("results/bilstm-case4.f32.safetensors", "bi-lstm", 4, 609),
+        ("results/gru-case4.f32.safetensors", "gru", 4, 929),
+        ("results/bigru-case4.f32.safetensors", "bi-gru", 4, 933),
+        ("results/lstm-case5.f32.safetensors", "lstm", 5, 590),
+        ("results/bilstm-case5.f32.safetensors", "bi-lstm", 5, 744),
+        ("results/gru-case5.f32.safetensors", "gru", 5, 923),
+        ("results/bigru-case5.f32.safetensors", "bi-gru", 5, 939),
+        ("results/gru-case1-seed2.f32.safetensors", "gru", 1, 905),
+        ("results/gru-case1-seed3.f32.safetensors", "gru", 1, 924),
     ] {
         let split = synth::split_case(&params, &set.examples, case - 1);
         let weights = Arc::new(ModelWeights::load(file).expect("results weights load"));
