@@ -82,7 +82,7 @@ pub fn list_adapters() -> Vec<AdapterSummary> {
     let instance = instance();
     pollster::block_on(instance.enumerate_adapters(backends()))
         .iter()
-        .map(|a| AdapterSummary::of(a))
+        .map(AdapterSummary::of)
         .collect()
 }
 
