@@ -215,6 +215,22 @@ impl GpuContext {
         }))
     }
 
+    /// Refuses a kernel variant the device cannot run.
+    pub fn check_variant(&self, variant: super::params::KernelVariant) -> Result<()> {
+        if variant == super::params::KernelVariant::Subgroup8 && self.subgroup_size != Some(8) {
+            return Err(Error::InvalidArgument(format!(
+                "the {} kernels need subgroups of exactly 8 lanes; adapter {} has {}",
+                variant.as_str(),
+                self.adapter,
+                self.subgroup_size.map_or_else(
+                    || "no fixed subgroup size (or no SUBGROUP feature)".to_string(),
+                    |n| format!("{n}-lane subgroups")
+                )
+            )));
+        }
+        Ok(())
+    }
+
     /// Runs `f` inside out-of-memory and validation error scopes and turns
     /// anything they caught, or any asynchronous error, into [`Error::Gpu`].
     pub fn checked<T>(&self, what: &str, f: impl FnOnce() -> Result<T>) -> Result<T> {

@@ -248,18 +248,10 @@ impl Builder<'_> {
                     let out = loc.next();
                     let (src, dst) = (self.buf(loc).clone(), self.buf(out).clone());
                     let (bi, idx) = (self.batch_info.clone(), self.indices.clone());
-                    let (conv_kernel, per_window) = match self.kernels {
-                        KernelVariant::Tiled => (
-                            Kernel::Conv2d,
-                            conv_invocations_per_window(o.channels, o.height, o.width),
-                        ),
-                        KernelVariant::Subgroup8 => (
-                            Kernel::Conv2dSubgroup,
-                            conv_subgroup_invocations_per_window(o.channels, o.height, o.width),
-                        ),
-                    };
+                    let per_window =
+                        conv_invocations_per_window(o.channels, o.height, o.width, self.kernels);
                     steps.push(self.step(
-                        conv_kernel,
+                        self.kernels.conv_kernel(),
                         label(name),
                         &params,
                         &[&bi, &idx, &src, &w, &b, &dst],
@@ -646,17 +638,7 @@ impl GpuBackend {
         kernels: KernelVariant,
     ) -> Result<Self> {
         weights.model.validate().map_err(Error::InvalidArgument)?;
-        if kernels == KernelVariant::Subgroup8 && ctx.subgroup_size != Some(8) {
-            return Err(Error::InvalidArgument(format!(
-                "the {} kernels need subgroups of exactly 8 lanes; adapter {} has {}",
-                kernels.as_str(),
-                ctx.adapter,
-                ctx.subgroup_size.map_or_else(
-                    || "no fixed subgroup size (or no SUBGROUP feature)".to_string(),
-                    |n| format!("{n}-lane subgroups")
-                )
-            )));
-        }
+        ctx.check_variant(kernels)?;
         let limits = &ctx.limits;
         let binding_limit = limits
             .max_storage_buffer_binding_size

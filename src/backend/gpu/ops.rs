@@ -4,7 +4,7 @@
 
 use std::sync::Arc;
 
-use crate::error::{Error, Result};
+use crate::error::Result;
 use crate::model::{same_pool_padding, MapShape};
 
 use super::context::GpuContext;
@@ -75,16 +75,6 @@ impl GpuOps {
         })
     }
 
-    fn check_variant(&self, variant: KernelVariant) -> Result<()> {
-        if variant == KernelVariant::Subgroup8 && self.ctx.subgroup_size != Some(8) {
-            return Err(Error::InvalidArgument(format!(
-                "adapter {} has no 8-lane subgroups",
-                self.ctx.adapter
-            )));
-        }
-        Ok(())
-    }
-
     fn batch_info(&self, batch: u32) -> wgpu::Buffer {
         storage_buffer(&self.ctx.device, "batch info", &[batch, 0, 0, 0])
     }
@@ -113,7 +103,7 @@ impl GpuOps {
         padding: usize,
         variant: KernelVariant,
     ) -> Result<Vec<f32>> {
-        self.check_variant(variant)?;
+        self.ctx.check_variant(variant)?;
         let (oh, ow) = (
             shape.height + 2 * padding + 1 - kernel,
             shape.width + 2 * padding + 1 - kernel,
@@ -147,18 +137,9 @@ impl GpuOps {
             &storage_buffer(d, "bias", bias),
             &out,
         ];
-        let (kernel, per_window) = match variant {
-            KernelVariant::Tiled => (
-                Kernel::Conv2d,
-                conv_invocations_per_window(out_channels, oh, ow),
-            ),
-            KernelVariant::Subgroup8 => (
-                Kernel::Conv2dSubgroup,
-                conv_subgroup_invocations_per_window(out_channels, oh, ow),
-            ),
-        };
+        let per_window = conv_invocations_per_window(out_channels, oh, ow, variant);
         self.run(
-            kernel,
+            variant.conv_kernel(),
             &params,
             &buffers,
             DispatchSize::Elementwise { per_window },
@@ -317,7 +298,7 @@ impl GpuOps {
         precision: Precision,
         kernel: KernelVariant,
     ) -> Result<Vec<f32>> {
-        self.check_variant(kernel)?;
+        self.ctx.check_variant(kernel)?;
         let out_features = bias.len();
         let params = DenseParams {
             in_features: in_features as u32,

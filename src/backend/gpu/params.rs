@@ -287,28 +287,23 @@ pub const CONV_CO_BLOCK: u32 = 16;
 pub const CONV_POS_BLOCK: u32 = 4;
 
 /// Conv invocations per window: one per block of [`CONV_POS_BLOCK`] output
-/// positions and [`CONV_CO_BLOCK`] output channels.
+/// positions and [`CONV_CO_BLOCK`] output channels. The subgroup kernel pads
+/// each channel block's position groups to whole 8-lane subgroups (WGSL
+/// `conv_site`'s `group_multiple`).
 pub fn conv_invocations_per_window(
     out_channels: usize,
     out_height: usize,
     out_width: usize,
+    variant: KernelVariant,
 ) -> u32 {
-    let blocks = out_channels.div_ceil(CONV_CO_BLOCK as usize);
-    let groups = (out_height * out_width).div_ceil(CONV_POS_BLOCK as usize);
-    (blocks * groups) as u32
-}
-
-/// The same for conv2d_subgroup.wgsl, whose position groups are padded to
-/// whole 8-lane subgroups per channel block.
-pub fn conv_subgroup_invocations_per_window(
-    out_channels: usize,
-    out_height: usize,
-    out_width: usize,
-) -> u32 {
+    let group_multiple = match variant {
+        KernelVariant::Tiled => 1,
+        KernelVariant::Subgroup8 => 8,
+    };
     let blocks = out_channels.div_ceil(CONV_CO_BLOCK as usize);
     let groups = (out_height * out_width)
         .div_ceil(CONV_POS_BLOCK as usize)
-        .next_multiple_of(8);
+        .next_multiple_of(group_multiple);
     (blocks * groups) as u32
 }
 

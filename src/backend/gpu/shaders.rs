@@ -209,6 +209,16 @@ impl Kernel {
     }
 }
 
+impl super::params::KernelVariant {
+    /// The convolution kernel of this variant.
+    pub fn conv_kernel(&self) -> Kernel {
+        match self {
+            super::params::KernelVariant::Tiled => Kernel::Conv2d,
+            super::params::KernelVariant::Subgroup8 => Kernel::Conv2dSubgroup,
+        }
+    }
+}
+
 /// Parses and validates one shader file with naga, as wgpu would before
 /// creating a pipeline. Returns the message naga gives, naming the file.
 pub fn validate(file: ShaderFile) -> Result<naga::Module, String> {
