@@ -20,6 +20,7 @@ pub mod output;
 #[cfg(feature = "train")]
 pub mod plot;
 pub mod recording;
+pub mod report;
 pub mod resample;
 pub mod rng;
 pub mod segment;

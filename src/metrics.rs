@@ -2,7 +2,7 @@
 //! regions (Table 5), F-score per region (Table 6), F-score for U and L
 //! (Table 7), and the confusion matrices behind them.
 
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 
 use crate::localization::{Half, Region};
 
@@ -18,7 +18,7 @@ use crate::localization::{Half, Region};
 /// assert_eq!(c.recall(0), 0.5);
 /// assert_eq!(c.precision(1), 0.5);
 /// ```
-#[derive(Clone, Debug, PartialEq, Eq, Serialize)]
+#[derive(Clone, Debug, PartialEq, Eq, Serialize, Deserialize)]
 pub struct Confusion {
     /// `counts[truth][prediction]`.
     pub counts: Vec<Vec<u64>>,
@@ -115,11 +115,27 @@ pub struct Evaluation {
 impl Evaluation {
     /// From (truth, prediction) region pairs; halves follow from regions.
     pub fn from_pairs(pairs: impl IntoIterator<Item = (Region, Region)>) -> Self {
-        let (mut regions, mut halves) = (Confusion::new(8), Confusion::new(2));
-        let half = |r: Region| usize::from(r.half() == Half::Lower);
+        let mut regions = Confusion::new(8);
         for (truth, predicted) in pairs {
             regions.add(truth.index(), predicted.index());
-            halves.add(half(truth), half(predicted));
+        }
+        Self::from_regions(regions)
+    }
+
+    /// From an 8×8 region confusion matrix (`counts[truth][prediction]`,
+    /// R1…R8); the halves' matrix and every figure follow from it.
+    ///
+    /// # Panics
+    /// When `regions` is not 8×8 (callers reading files check that first).
+    pub fn from_regions(regions: Confusion) -> Self {
+        assert_eq!(regions.classes(), 8, "a region confusion matrix is 8×8");
+        let half =
+            |i: usize| usize::from(Region::from_index(i).expect("index < 8").half() == Half::Lower);
+        let mut halves = Confusion::new(2);
+        for (truth, row) in regions.counts.iter().enumerate() {
+            for (predicted, &n) in row.iter().enumerate() {
+                halves.counts[half(truth)][half(predicted)] += n;
+            }
         }
         Evaluation {
             windows: regions.total(),

@@ -4,6 +4,7 @@ mod bench;
 mod eval;
 mod info;
 mod init_weights;
+mod report;
 mod score;
 mod segment;
 mod synth;
@@ -52,6 +53,8 @@ enum Command {
     Train(train::Args),
     /// Accuracy, F-scores and confusion matrices of weights on a case, through the engine.
     Eval(eval::Args),
+    /// The paper's Tables 5–7 (Markdown) from `eval --json` files of several models and cases.
+    Report(report::Args),
 }
 
 /// Which backend runs the model.
@@ -181,5 +184,6 @@ pub fn run(cli: Cli) -> rlcnn::Result<ExitCode> {
         Command::Synth(a) => synth::run(a),
         Command::Train(a) => train::run(a),
         Command::Eval(a) => eval::run(a),
+        Command::Report(a) => report::run(a),
     }
 }
