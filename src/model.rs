@@ -565,6 +565,19 @@ impl Architecture {
         }
     }
 
+    /// The name the paper's tables give it.
+    pub fn paper_name(&self) -> &'static str {
+        match self {
+            Architecture::RlCnn => "RL-CNN",
+            Architecture::Dcnn => "DCNN",
+            Architecture::BnDcnn => "BN-DCNN",
+            Architecture::Lstm => "LSTM",
+            Architecture::BiLstm => "BiLSTM",
+            Architecture::Gru => "GRU",
+            Architecture::BiGru => "BiGRU",
+        }
+    }
+
     pub fn parse(s: &str) -> Option<Self> {
         Self::ALL.into_iter().find(|a| a.as_str() == s)
     }

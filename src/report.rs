@@ -99,19 +99,6 @@ impl CaseEvaluation {
     }
 }
 
-/// The paper's name of an architecture, as its tables write it.
-pub fn paper_name(architecture: Architecture) -> &'static str {
-    match architecture {
-        Architecture::RlCnn => "RL-CNN",
-        Architecture::Dcnn => "DCNN",
-        Architecture::BnDcnn => "BN-DCNN",
-        Architecture::Lstm => "LSTM",
-        Architecture::BiLstm => "BiLSTM",
-        Architecture::Gru => "GRU",
-        Architecture::BiGru => "BiGRU",
-    }
-}
-
 /// Evaluations of up to seven models on up to five cases, at most one per
 /// (model, case), rendered as the paper's Tables 5–7.
 ///
@@ -282,7 +269,7 @@ fn header(first: &str, models: &[Architecture]) -> String {
     let columns = first.split(" | ").count() + models.len();
     let mut out = format!("| {first} |");
     for &a in models {
-        out += &format!(" {} |", paper_name(a));
+        out += &format!(" {} |", a.paper_name());
     }
     out += "\n|";
     out += &" --- |".repeat(columns);
