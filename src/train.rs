@@ -54,6 +54,10 @@ pub struct TrainConfig {
     pub learning_rate: f64,
     pub weight_decay: f64,
     pub seed: u64,
+    /// Start the LSTM forget gates at this bias (Keras' `unit_forget_bias`
+    /// uses 1) instead of PyTorch's uniform draw, so that memory fades slowly
+    /// from the first step; `None` keeps PyTorch's. Ignored by other models.
+    pub lstm_forget_bias: Option<f32>,
 }
 
 impl TrainConfig {
@@ -75,6 +79,7 @@ impl TrainConfig {
             learning_rate: if recurrent { 1e-2 } else { 1e-4 },
             weight_decay: 1e-4,
             seed: 1,
+            lstm_forget_bias: None,
         }
     }
 
@@ -501,6 +506,51 @@ fn snapshot(varmap: &VarMap, prefix: &str) -> candle_core::Result<BTreeMap<Strin
     Ok(out)
 }
 
+/// The weights training starts from: the engine's seeded initialization
+/// (`init-weights`), with [`TrainConfig::lstm_forget_bias`] applied.
+///
+/// The forget-gate bias is split as PyTorch's two biases would carry it:
+/// `bias_ih` holds it and `bias_hh` is 0 in the forget block, so their sum,
+/// which is all the cell sees, is the bias asked for.
+pub fn initial_weights(config: &TrainConfig, seed: u64) -> ModelWeights {
+    let mut weights = ModelWeights::random(
+        config.architecture,
+        InitOptions {
+            seed,
+            randomize_statistics: false,
+        },
+    );
+    let (Some(bias), Some((RecurrentCell::Lstm, _))) =
+        (config.lstm_forget_bias, config.architecture.recurrent())
+    else {
+        return weights;
+    };
+    let recurrent: Vec<(String, usize)> = weights
+        .model
+        .stages()
+        .flat_map(|s| {
+            s.layers.iter().filter_map(move |l| match l {
+                Layer::Recurrent { name, hidden, .. } => {
+                    Some((format!("{}.{name}", s.name), *hidden))
+                }
+                _ => None,
+            })
+        })
+        .collect();
+    for (prefix, hidden) in recurrent {
+        for reverse in [false, true] {
+            let [_, _, b_ih, b_hh] = recurrent_tensor_names(reverse);
+            // Gate order i, f, g, o: the forget block is rows hidden..2·hidden.
+            for (tensor, value) in [(b_ih, bias), (b_hh, 0.0)] {
+                if let Some(t) = weights.tensor_mut(&format!("{prefix}.{tensor}")) {
+                    t.data[hidden..2 * hidden].fill(value);
+                }
+            }
+        }
+    }
+    weights
+}
+
 /// Trains one stage; returns its best parameters, accuracy and epoch.
 #[allow(clippy::too_many_arguments)]
 fn train_stage(
@@ -518,13 +568,7 @@ fn train_stage(
     let net = Net::new(stage, vb, bn_eps)?;
     // candle's CPU initializers cannot be seeded either: start from the
     // engine's own seeded He-normal weights (`init-weights`), by name.
-    let initial = ModelWeights::random(
-        config.architecture,
-        InitOptions {
-            seed,
-            randomize_statistics: false,
-        },
-    );
+    let initial = initial_weights(config, seed);
     for (name, var) in varmap.data().lock().expect("varmap lock").iter() {
         let t = initial.tensor(name);
         var.set(&CTensor::from_vec(

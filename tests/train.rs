@@ -262,3 +262,72 @@ fn a_gru_learns_and_the_engine_agrees_with_candle() {
     );
     assert_engine_agrees(trained.weights, &all, candle_accuracy);
 }
+
+#[test]
+fn lstm_forget_bias_sets_only_the_forget_gates() {
+    use rlcnn::train::initial_weights;
+    use rlcnn::weights::InitOptions;
+    let hidden = rlcnn::model::RECURRENT_HIDDEN;
+    for architecture in [Architecture::Lstm, Architecture::BiLstm] {
+        let config = TrainConfig {
+            lstm_forget_bias: Some(1.0),
+            ..TrainConfig::new(architecture)
+        };
+        let plain = ModelWeights::random(
+            architecture,
+            InitOptions {
+                seed: 4,
+                randomize_statistics: false,
+            },
+        );
+        let biased = initial_weights(&config, 4);
+        let mut checked = 0;
+        for (name, tensor) in biased.tensors() {
+            let before = &plain.tensor(name).data;
+            if name.contains(".bias_ih_l0") || name.contains(".bias_hh_l0") {
+                let hh = name.contains(".bias_hh_l0");
+                let other = name.replace(
+                    if hh { ".bias_hh_l0" } else { ".bias_ih_l0" },
+                    if hh { ".bias_ih_l0" } else { ".bias_hh_l0" },
+                );
+                let partner = &biased.tensor(&other).data;
+                for row in 0..4 * hidden {
+                    if (hidden..2 * hidden).contains(&row) {
+                        assert_eq!(tensor.data[row] + partner[row], 1.0, "{name} row {row}");
+                    } else {
+                        assert_eq!(tensor.data[row], before[row], "{name} row {row}");
+                    }
+                }
+                checked += 1;
+            } else {
+                assert_eq!(&tensor.data, before, "{name} must keep its initialization");
+            }
+        }
+        let directions = if architecture == Architecture::BiLstm {
+            2
+        } else {
+            1
+        };
+        assert_eq!(checked, 2 * directions, "{architecture:?}");
+        // Without the option the start is the engine's plain initialization.
+        let unbiased = initial_weights(&TrainConfig::new(architecture), 4);
+        for (name, tensor) in unbiased.tensors() {
+            assert_eq!(&tensor.data, &plain.tensor(name).data, "{name}");
+        }
+    }
+    // Other models ignore it.
+    let gru = TrainConfig {
+        lstm_forget_bias: Some(1.0),
+        ..TrainConfig::new(Architecture::Gru)
+    };
+    let plain = ModelWeights::random(
+        Architecture::Gru,
+        InitOptions {
+            seed: 4,
+            randomize_statistics: false,
+        },
+    );
+    for (name, tensor) in initial_weights(&gru, 4).tensors() {
+        assert_eq!(&tensor.data, &plain.tensor(name).data, "{name}");
+    }
+}

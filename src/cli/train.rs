@@ -46,6 +46,10 @@ pub struct Args {
     input_scaling: Option<InputScalingArg>,
     #[arg(long, default_value_t = 1)]
     seed: u64,
+    /// LSTM and BiLSTM only: start the forget gates at this bias (Keras uses
+    /// 1) instead of PyTorch's uniform draw.
+    #[arg(long)]
+    lstm_forget_bias: Option<f32>,
     /// Use at most this many training windows (a quick run; evenly spaced).
     #[arg(long)]
     max_train_windows: Option<usize>,
@@ -92,6 +96,18 @@ pub fn run(args: Args) -> rlcnn::Result<ExitCode> {
         PresetArg::Paper => TrainConfig::paper(architecture),
     };
     config.seed = args.seed;
+    if let Some(bias) = args.lstm_forget_bias {
+        if !matches!(
+            architecture.recurrent(),
+            Some((rlcnn::model::RecurrentCell::Lstm, _))
+        ) {
+            return Err(rlcnn::Error::InvalidArgument(format!(
+                "--lstm-forget-bias applies to lstm and bi-lstm, not {}",
+                architecture.as_str()
+            )));
+        }
+        config.lstm_forget_bias = Some(bias);
+    }
     if let Some(e) = args.epochs {
         config.epochs = e;
     }
