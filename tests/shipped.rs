@@ -87,6 +87,8 @@ fn recurrent_baseline_results_reach_their_stated_accuracy() {
         ("results/bigru-case5.f32.safetensors", "bi-gru", 5, 939),
         ("results/gru-case1-seed2.f32.safetensors", "gru", 1, 905),
         ("results/gru-case1-seed3.f32.safetensors", "gru", 1, 924),
+        ("results/lstm-fb1-case1.f32.safetensors", "lstm", 1, 524),
+        ("results/bilstm-fb1-case1.f32.safetensors", "bi-lstm", 1, 643),
     ] {
         let split = synth::split_case(&params, &set.examples, case - 1);
         let weights = Arc::new(ModelWeights::load(file).expect("results weights load"));
