@@ -64,34 +64,35 @@ fn shipped_weights_reach_the_stated_zero_shot_accuracy() {
 fn recurrent_baseline_results_reach_their_stated_accuracy() {
     let params = SynthParams::default();
     let set = synth::generate(&params, |_| Ok(())).unwrap();
-    for (file, architecture, case, stated) in [
-        ("results/lstm-case1.f32.safetensors", "lstm", 1, 382),
-        ("results/bilstm-case1.f32.safetensors", "bi-lstm", 1, 648),
-        ("results/gru-case1.f32.safetensors", "gru", 1, 908),
-        ("results/bigru-case1.f32.safetensors", "bi-gru", 1, 926),
-        ("results/lstm-case2.f32.safetensors", "lstm", 2, 580),
-        ("results/bilstm-case2.f32.safetensors", "bi-lstm", 2, 685),
-        ("results/gru-case2.f32.safetensors", "gru", 2, 937),
-        ("results/bigru-case2.f32.safetensors", "bi-gru", 2, 935),
-        ("results/lstm-case3.f32.safetensors", "lstm", 3, 532),
-        ("results/bilstm-case3.f32.safetensors", "bi-lstm", 3, 471),
-        ("results/gru-case3.f32.safetensors", "gru", 3, 941),
-        ("results/bigru-case3.f32.safetensors", "bi-gru", 3, 942),
-        ("results/lstm-case4.f32.safetensors", "lstm", 4, 627),
-        ("results/bilstm-case4.f32.safetensors", "bi-lstm", 4, 609),
-        ("results/gru-case4.f32.safetensors", "gru", 4, 929),
-        ("results/bigru-case4.f32.safetensors", "bi-gru", 4, 933),
-        ("results/lstm-case5.f32.safetensors", "lstm", 5, 590),
-        ("results/bilstm-case5.f32.safetensors", "bi-lstm", 5, 744),
-        ("results/gru-case5.f32.safetensors", "gru", 5, 923),
-        ("results/bigru-case5.f32.safetensors", "bi-gru", 5, 939),
-        ("results/gru-case1-seed2.f32.safetensors", "gru", 1, 905),
-        ("results/gru-case1-seed3.f32.safetensors", "gru", 1, 924),
-        ("results/lstm-fb1-case1.f32.safetensors", "lstm", 1, 524),
-        ("results/bilstm-fb1-case1.f32.safetensors", "bi-lstm", 1, 643),
+    for (name, architecture, case, stated) in [
+        ("lstm-case1", "lstm", 1, 382),
+        ("bilstm-case1", "bi-lstm", 1, 648),
+        ("gru-case1", "gru", 1, 908),
+        ("bigru-case1", "bi-gru", 1, 926),
+        ("lstm-case2", "lstm", 2, 580),
+        ("bilstm-case2", "bi-lstm", 2, 685),
+        ("gru-case2", "gru", 2, 937),
+        ("bigru-case2", "bi-gru", 2, 935),
+        ("lstm-case3", "lstm", 3, 532),
+        ("bilstm-case3", "bi-lstm", 3, 471),
+        ("gru-case3", "gru", 3, 941),
+        ("bigru-case3", "bi-gru", 3, 942),
+        ("lstm-case4", "lstm", 4, 627),
+        ("bilstm-case4", "bi-lstm", 4, 609),
+        ("gru-case4", "gru", 4, 929),
+        ("bigru-case4", "bi-gru", 4, 933),
+        ("lstm-case5", "lstm", 5, 590),
+        ("bilstm-case5", "bi-lstm", 5, 744),
+        ("gru-case5", "gru", 5, 923),
+        ("bigru-case5", "bi-gru", 5, 939),
+        ("gru-case1-seed2", "gru", 1, 905),
+        ("gru-case1-seed3", "gru", 1, 924),
+        ("lstm-fb1-case1", "lstm", 1, 524),
+        ("bilstm-fb1-case1", "bi-lstm", 1, 643),
     ] {
+        let file = format!("results/{name}.f32.safetensors");
         let split = synth::split_case(&params, &set.examples, case - 1);
-        let weights = Arc::new(ModelWeights::load(file).expect("results weights load"));
+        let weights = Arc::new(ModelWeights::load(&file).expect("results weights load"));
         assert_eq!(weights.model.architecture.as_str(), architecture);
         assert_eq!(weights.metadata.provenance.case, Some(case as u32));
         assert!(matches!(
