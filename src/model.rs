@@ -714,6 +714,24 @@ impl Model {
         self.stages().map(Stage::parameter_count).sum()
     }
 
+    /// Every recurrent layer: its tensor-name prefix (`root.rnn`), hidden
+    /// size and whether it is bidirectional.
+    pub fn recurrent_layers(&self) -> Vec<(String, usize, bool)> {
+        self.stages()
+            .flat_map(|s| {
+                s.layers.iter().filter_map(move |l| match l {
+                    Layer::Recurrent {
+                        name,
+                        hidden,
+                        bidirectional,
+                        ..
+                    } => Some((format!("{}.{name}", s.name), *hidden, *bidirectional)),
+                    _ => None,
+                })
+            })
+            .collect()
+    }
+
     pub fn has_batch_norm(&self) -> bool {
         self.stages().any(Stage::has_batch_norm)
     }

@@ -525,20 +525,8 @@ pub fn initial_weights(config: &TrainConfig, seed: u64) -> ModelWeights {
     else {
         return weights;
     };
-    let recurrent: Vec<(String, usize)> = weights
-        .model
-        .stages()
-        .flat_map(|s| {
-            s.layers.iter().filter_map(move |l| match l {
-                Layer::Recurrent { name, hidden, .. } => {
-                    Some((format!("{}.{name}", s.name), *hidden))
-                }
-                _ => None,
-            })
-        })
-        .collect();
-    for (prefix, hidden) in recurrent {
-        for reverse in [false, true] {
+    for (prefix, hidden, bidirectional) in weights.model.recurrent_layers() {
+        for &reverse in recurrent_directions(bidirectional) {
             let [_, _, b_ih, b_hh] = recurrent_tensor_names(reverse);
             // Gate order i, f, g, o: the forget block is rows hidden..2·hidden.
             for (tensor, value) in [(b_ih, bias), (b_hh, 0.0)] {

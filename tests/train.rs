@@ -263,23 +263,27 @@ fn a_gru_learns_and_the_engine_agrees_with_candle() {
     assert_engine_agrees(trained.weights, &all, candle_accuracy);
 }
 
+/// The engine's seeded initialization, which training starts from.
+fn plain_start(architecture: Architecture) -> ModelWeights {
+    ModelWeights::random(
+        architecture,
+        rlcnn::weights::InitOptions {
+            seed: 4,
+            randomize_statistics: false,
+        },
+    )
+}
+
 #[test]
 fn lstm_forget_bias_sets_only_the_forget_gates() {
     use rlcnn::train::initial_weights;
-    use rlcnn::weights::InitOptions;
     let hidden = rlcnn::model::RECURRENT_HIDDEN;
     for architecture in [Architecture::Lstm, Architecture::BiLstm] {
         let config = TrainConfig {
             lstm_forget_bias: Some(1.0),
             ..TrainConfig::new(architecture)
         };
-        let plain = ModelWeights::random(
-            architecture,
-            InitOptions {
-                seed: 4,
-                randomize_statistics: false,
-            },
-        );
+        let plain = plain_start(architecture);
         let biased = initial_weights(&config, 4);
         let mut checked = 0;
         for (name, tensor) in biased.tensors() {
@@ -320,13 +324,7 @@ fn lstm_forget_bias_sets_only_the_forget_gates() {
         lstm_forget_bias: Some(1.0),
         ..TrainConfig::new(Architecture::Gru)
     };
-    let plain = ModelWeights::random(
-        Architecture::Gru,
-        InitOptions {
-            seed: 4,
-            randomize_statistics: false,
-        },
-    );
+    let plain = plain_start(Architecture::Gru);
     for (name, tensor) in initial_weights(&gru, 4).tensors() {
         assert_eq!(&tensor.data, &plain.tensor(name).data, "{name}");
     }

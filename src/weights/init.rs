@@ -32,18 +32,7 @@ impl ModelWeights {
         let model = Model::new(architecture);
         let mut tensors = BTreeMap::new();
         let root_rng = SplitMix64::new(options.seed);
-        // Tensor-name prefix of each recurrent layer → its hidden size.
-        let recurrent: Vec<(String, usize)> = model
-            .stages()
-            .flat_map(|s| {
-                s.layers.iter().filter_map(move |l| match l {
-                    crate::model::Layer::Recurrent { name, hidden, .. } => {
-                        Some((format!("{}.{name}.", s.name), *hidden))
-                    }
-                    _ => None,
-                })
-            })
-            .collect();
+        let recurrent = model.recurrent_layers();
         for (i, spec) in model.stages().flat_map(|s| s.tensors()).enumerate() {
             // One stream per tensor: the values of a tensor do not depend on
             // which tensors come before it.
@@ -54,8 +43,12 @@ impl ModelWeights {
             let rand_stats = options.randomize_statistics;
             let recurrent_hidden = recurrent
                 .iter()
-                .find(|(prefix, _)| spec.name.starts_with(prefix))
-                .map(|(_, h)| *h);
+                .find(|(prefix, _, _)| {
+                    spec.name
+                        .strip_prefix(prefix.as_str())
+                        .is_some_and(|rest| rest.starts_with('.'))
+                })
+                .map(|(_, h, _)| *h);
             let data: Vec<f32> = if let Some(hidden) = recurrent_hidden {
                 let bound = 1.0 / (hidden as f64).sqrt();
                 (0..n)
