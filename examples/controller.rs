@@ -76,7 +76,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     for path in &recordings {
         let recording = read_csv(path, &CsvColumns::default())?;
         let rate_hz = recording.sample_rate_hz;
-        let mut segmenter = Segmenter::new(params, pre_trigger);
+        let mut segmenter = Segmenter::new(params, pre_trigger)?;
         let mut pushed = 0;
         let answer = |segment: Segment, pushed: usize| -> rlcnn::Result<()> {
             let name = path.display();

@@ -36,9 +36,20 @@ pub enum Error {
     #[error("{0}")]
     NoAdapter(String),
 
-    /// A failure on the GPU: device lost, out of memory, validation error.
+    /// A failure on the GPU: out of memory, validation error.
     #[error("GPU error: {0}")]
     Gpu(String),
+
+    /// The GPU device is gone (driver reset, device removed, `Device::destroy`).
+    /// The backend that saw it refuses every later batch; build a new one to go on.
+    #[error("GPU device lost while {what}: {reason} (build a new backend to go on)")]
+    DeviceLost { what: String, reason: String },
+
+    /// The GPU did not finish within the configured time. The backend that saw
+    /// it refuses every later batch (its buffers may still be in use); build a
+    /// new one to go on.
+    #[error("GPU did not finish {what} within {seconds} s (the GPU wait timeout; a hung or overloaded device)")]
+    GpuTimeout { what: String, seconds: f64 },
 }
 
 impl Error {

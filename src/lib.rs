@@ -5,17 +5,21 @@
 //! The layers of the crate follow the data: [`model`] (the architecture as
 //! data) → [`weights`] (safetensors in, validated tensors out) → [`backend`]
 //! (CPU reference, GPU) → [`localizer`] (validation, normalization, routing
-//! results into [`Localization`]s) → [`input`] / [`output`] (files).
+//! results into [`Localization`]s) → [`input`] / [`output`] (files, through
+//! [`files`], which never writes over an input and never leaves a half file).
 
 pub mod backend;
 pub mod bench;
+pub mod collisions;
 pub mod dataset;
 pub mod error;
+pub mod files;
 pub mod input;
 pub mod localization;
 pub mod localizer;
 pub mod metrics;
 pub mod model;
+pub mod npy;
 pub mod output;
 #[cfg(feature = "train")]
 pub mod plot;

@@ -1,8 +1,9 @@
-//! Writing one row per window: CSV or JSON Lines.
+//! Writing one row per window: CSV, JSON Lines or NPY.
 
-use std::io::{self, Write};
+use std::io::{self, Seek, Write};
 
 use crate::localizer::Scored;
+use crate::npy::NpyStreamWriter;
 
 /// Output formats of `rlcnn score`.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -49,13 +50,41 @@ pub struct Provenance {
     pub onset: Option<(usize, f64)>,
 }
 
-/// Writes rows in one format; the CSV header goes before the first row.
-pub struct RowWriter<W: Write> {
+/// Where rows go, in one format. The CSV header is written before the first
+/// row, or by [`RowSink::finish`] when there was none (a run with no windows
+/// still yields a well-formed file), so a run that fails before its first
+/// row writes nothing to a pipe.
+pub trait RowSink {
+    fn write_row(&mut self, index: usize, from: &Provenance, scored: &Scored) -> io::Result<()>;
+    /// Writes what is held back (an NPY header or array) and flushes.
+    fn finish(self: Box<Self>) -> io::Result<()>;
+}
+
+/// Rows to a stream that cannot seek (standard output): NPY rows are held in
+/// memory until [`RowSink::finish`], since the header needs their count
+/// (24 bytes a row).
+pub fn stream_rows<W: Write + 'static>(format: OutputFormat, out: W) -> Box<dyn RowSink> {
+    match format {
+        OutputFormat::Npy => Box::new(BufferedNpyRows {
+            out,
+            values: Vec::new(),
+        }),
+        _ => Box::new(TextRows::new(format, out)),
+    }
+}
+
+/// Rows to a file: NPY rows are streamed to it and the count patched into
+/// the header at the end, so memory stays flat whatever the row count.
+pub fn file_rows<W: Write + Seek + 'static>(
     format: OutputFormat,
     out: W,
-    header_done: bool,
-    /// NPY rows, held until `finish` (the header needs the row count).
-    npy_rows: Vec<f32>,
+) -> io::Result<Box<dyn RowSink>> {
+    Ok(match format {
+        OutputFormat::Npy => Box::new(StreamedNpyRows {
+            npy: NpyStreamWriter::new(out, &[NPY_COLUMNS.len() as u64])?,
+        }),
+        _ => Box::new(TextRows::new(format, out)),
+    })
 }
 
 fn csv_quote(s: &str) -> String {
@@ -66,109 +95,139 @@ fn csv_quote(s: &str) -> String {
     }
 }
 
-impl<W: Write> RowWriter<W> {
-    pub fn new(format: OutputFormat, out: W) -> Self {
-        RowWriter {
+/// The NPY row of one answer: p_upper, p_leaf_1..4, region number; NaN
+/// throughout for a rejected window.
+fn npy_row(scored: &Scored) -> [f32; 6] {
+    match scored {
+        Ok(l) => [
+            l.p_upper,
+            l.p_leaf[0],
+            l.p_leaf[1],
+            l.p_leaf[2],
+            l.p_leaf[3],
+            l.region.number() as f32,
+        ],
+        Err(_) => [f32::NAN; 6],
+    }
+}
+
+struct TextRows<W: Write> {
+    format: OutputFormat,
+    out: W,
+    header_done: bool,
+}
+
+impl<W: Write> TextRows<W> {
+    fn new(format: OutputFormat, out: W) -> Self {
+        TextRows {
             format,
             out,
             header_done: false,
-            npy_rows: Vec::new(),
         }
     }
 
-    /// Writes the CSV header if no row has been written yet (so an input with
-    /// no windows still yields a well-formed file).
-    pub fn write_header(&mut self) -> io::Result<()> {
+    fn header(&mut self) -> io::Result<()> {
         if !self.header_done && self.format == OutputFormat::Csv {
             writeln!(self.out, "{}", CSV_COLUMNS.join(","))?;
         }
         self.header_done = true;
         Ok(())
     }
+}
 
-    pub fn write_row(
-        &mut self,
-        index: usize,
-        from: &Provenance,
-        scored: &Scored,
-    ) -> io::Result<()> {
-        self.write_header()?;
+impl<W: Write> RowSink for TextRows<W> {
+    fn write_row(&mut self, index: usize, from: &Provenance, scored: &Scored) -> io::Result<()> {
+        self.header()?;
         let (onset_sample, onset_time) = match from.onset {
             Some((s, t)) => (s.to_string(), format!("{t:.6}")),
             None => (String::new(), String::new()),
         };
-        match self.format {
-            OutputFormat::Npy => {
-                match scored {
-                    Ok(l) => {
-                        self.npy_rows.push(l.p_upper);
-                        self.npy_rows.extend(l.p_leaf);
-                        self.npy_rows.push(l.region.number() as f32);
-                    }
-                    Err(_) => self.npy_rows.extend([f32::NAN; 6]),
-                }
-                Ok(())
+        if self.format == OutputFormat::Jsonl {
+            let mut row =
+                serde_json::json!({ "index": index, "source": from.source, "window": from.window });
+            if let Some((sample, time)) = from.onset {
+                row["onset_sample"] = sample.into();
+                row["onset_time_s"] = time.into();
             }
-            OutputFormat::Csv => {
-                let source = csv_quote(&from.source);
-                let w = from.window;
-                match scored {
-                    Ok(l) => writeln!(
-                        self.out,
-                        "{index},{source},{w},{onset_sample},{onset_time},{},{},{},{},{},{},{},{},",
-                        l.p_upper,
-                        l.half,
-                        l.p_leaf[0],
-                        l.p_leaf[1],
-                        l.p_leaf[2],
-                        l.p_leaf[3],
-                        l.region,
-                        l.p_region
-                    ),
-                    Err(r) => writeln!(
-                        self.out,
-                        "{index},{source},{w},{onset_sample},{onset_time},,,,,,,,,{}",
-                        csv_quote(&r.to_string())
-                    ),
+            match scored {
+                Ok(l) => {
+                    row["p_upper"] = l.p_upper.into();
+                    row["half"] = l.half.label().into();
+                    row["p_leaf"] = serde_json::json!(l.p_leaf);
+                    row["region"] = l.region.to_string().into();
+                    row["p_region"] = l.p_region.into();
+                }
+                Err(r) => {
+                    row["reason"] = r.to_string().into();
+                    row["reason_code"] = r.code().into();
                 }
             }
-            OutputFormat::Jsonl => {
-                let mut row = serde_json::json!({ "index": index, "source": from.source, "window": from.window });
-                if let Some((sample, time)) = from.onset {
-                    row["onset_sample"] = sample.into();
-                    row["onset_time_s"] = time.into();
-                }
-                match scored {
-                    Ok(l) => {
-                        row["p_upper"] = l.p_upper.into();
-                        row["half"] = l.half.label().into();
-                        row["p_leaf"] = serde_json::json!(l.p_leaf);
-                        row["region"] = l.region.to_string().into();
-                        row["p_region"] = l.p_region.into();
-                    }
-                    Err(r) => {
-                        row["reason"] = r.to_string().into();
-                        row["reason_code"] = r.code().into();
-                    }
-                }
-                writeln!(self.out, "{row}")
-            }
+            return writeln!(self.out, "{row}");
+        }
+        let source = csv_quote(&from.source);
+        let w = from.window;
+        match scored {
+            Ok(l) => writeln!(
+                self.out,
+                "{index},{source},{w},{onset_sample},{onset_time},{},{},{},{},{},{},{},{},",
+                l.p_upper,
+                l.half,
+                l.p_leaf[0],
+                l.p_leaf[1],
+                l.p_leaf[2],
+                l.p_leaf[3],
+                l.region,
+                l.p_region
+            ),
+            Err(r) => writeln!(
+                self.out,
+                "{index},{source},{w},{onset_sample},{onset_time},,,,,,,,,{}",
+                csv_quote(&r.to_string())
+            ),
         }
     }
 
-    /// Writes what is held back (the NPY array) and returns the sink.
-    pub fn finish(mut self) -> io::Result<W> {
-        if self.format == OutputFormat::Npy {
-            use npyz::WriterBuilder;
-            let rows = (self.npy_rows.len() / NPY_COLUMNS.len()) as u64;
-            let mut w = npyz::WriteOptions::new()
-                .default_dtype()
-                .shape(&[rows, NPY_COLUMNS.len() as u64])
-                .writer(&mut self.out)
-                .begin_nd()?;
-            w.extend(self.npy_rows.iter().copied())?;
-            w.finish()?;
-        }
-        Ok(self.out)
+    fn finish(mut self: Box<Self>) -> io::Result<()> {
+        self.header()?;
+        self.out.flush()
+    }
+}
+
+struct BufferedNpyRows<W: Write> {
+    out: W,
+    values: Vec<f32>,
+}
+
+impl<W: Write> RowSink for BufferedNpyRows<W> {
+    fn write_row(&mut self, _: usize, _: &Provenance, scored: &Scored) -> io::Result<()> {
+        self.values.extend(npy_row(scored));
+        Ok(())
+    }
+
+    fn finish(mut self: Box<Self>) -> io::Result<()> {
+        use npyz::WriterBuilder;
+        let rows = (self.values.len() / NPY_COLUMNS.len()) as u64;
+        let mut w = npyz::WriteOptions::new()
+            .default_dtype()
+            .shape(&[rows, NPY_COLUMNS.len() as u64])
+            .writer(&mut self.out)
+            .begin_nd()?;
+        w.extend(self.values.iter().copied())?;
+        w.finish()?;
+        self.out.flush()
+    }
+}
+
+struct StreamedNpyRows<W: Write + Seek> {
+    npy: NpyStreamWriter<W>,
+}
+
+impl<W: Write + Seek> RowSink for StreamedNpyRows<W> {
+    fn write_row(&mut self, _: usize, _: &Provenance, scored: &Scored) -> io::Result<()> {
+        self.npy.write_row(&npy_row(scored))
+    }
+
+    fn finish(self: Box<Self>) -> io::Result<()> {
+        self.npy.finish().map(|_| ())
     }
 }

@@ -84,8 +84,90 @@ pub const RATE_TOLERANCE: f64 = 0.01;
 /// (median step), so the rate is known before the first chunk is handed out.
 pub const RATE_PROBE_ROWS: usize = 4096;
 
+/// The unit of a CSV time column.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Default)]
+pub enum TimeUnit {
+    #[default]
+    Seconds,
+    Milliseconds,
+    Microseconds,
+    Nanoseconds,
+}
+
+impl TimeUnit {
+    pub const ALL: [TimeUnit; 4] = [
+        TimeUnit::Seconds,
+        TimeUnit::Milliseconds,
+        TimeUnit::Microseconds,
+        TimeUnit::Nanoseconds,
+    ];
+
+    /// Seconds per unit.
+    pub fn seconds(self) -> f64 {
+        match self {
+            TimeUnit::Seconds => 1.0,
+            TimeUnit::Milliseconds => 1e-3,
+            TimeUnit::Microseconds => 1e-6,
+            TimeUnit::Nanoseconds => 1e-9,
+        }
+    }
+
+    /// As `--time-unit` spells it.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            TimeUnit::Seconds => "s",
+            TimeUnit::Milliseconds => "ms",
+            TimeUnit::Microseconds => "us",
+            TimeUnit::Nanoseconds => "ns",
+        }
+    }
+}
+
+/// The default largest step between two samples, in sample periods, that
+/// still counts as continuous: beyond it the recording is split there.
+pub const DEFAULT_MAX_GAP_PERIODS: f64 = 1.5;
+
+/// How to read a CSV recording.
+#[derive(Clone, Debug, PartialEq)]
+pub struct CsvFormat {
+    pub columns: CsvColumns,
+    pub time_unit: TimeUnit,
+    /// A time step longer than this many sample periods (the median step)
+    /// is a gap: the samples after it form a new run (see [`SampleSource::next_run`]).
+    pub max_gap_periods: f64,
+}
+
+impl Default for CsvFormat {
+    fn default() -> Self {
+        CsvFormat {
+            columns: CsvColumns::default(),
+            time_unit: TimeUnit::Seconds,
+            max_gap_periods: DEFAULT_MAX_GAP_PERIODS,
+        }
+    }
+}
+
+impl From<CsvColumns> for CsvFormat {
+    fn from(columns: CsvColumns) -> Self {
+        CsvFormat {
+            columns,
+            ..CsvFormat::default()
+        }
+    }
+}
+
 /// One IMU sample, axis order ax, ay, az, gx, gy, gz.
 pub type Sample = [f32; AXES];
+
+/// Where a continuous run of samples starts in its recording: the first run
+/// at sample 0, a later one after each gap in the time column.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct RunStart {
+    /// The file's own sample number (0-based data row) of the run's first sample.
+    pub first_sample: usize,
+    /// Its time, seconds.
+    pub time_s: f64,
+}
 
 /// A recording read a chunk at a time, so a file of any length streams
 /// through segmentation in bounded memory.
@@ -95,8 +177,16 @@ pub trait SampleSource: Send {
     fn sample_rate_hz(&self) -> f64;
     /// Time of sample 0, seconds.
     fn start_time_s(&self) -> f64;
-    /// Appends up to `max` samples to `out` and returns how many: 0 at the end.
+    /// Appends up to `max` samples of the current run to `out` and returns
+    /// how many: 0 at the end of the run.
     fn read_chunk(&mut self, max: usize, out: &mut Vec<Sample>) -> Result<usize>;
+    /// After [`SampleSource::read_chunk`] returned 0: where the next run starts
+    /// when a gap in time ended the last one (reading then goes on with it),
+    /// or `None` at the end of the recording. Sources without a time column
+    /// have one run.
+    fn next_run(&mut self) -> Result<Option<RunStart>> {
+        Ok(None)
+    }
 }
 
 impl<S: SampleSource + ?Sized> SampleSource for Box<S> {
@@ -112,27 +202,57 @@ impl<S: SampleSource + ?Sized> SampleSource for Box<S> {
     fn read_chunk(&mut self, max: usize, out: &mut Vec<Sample>) -> Result<usize> {
         (**self).read_chunk(max, out)
     }
+    fn next_run(&mut self) -> Result<Option<RunStart>> {
+        (**self).next_run()
+    }
 }
 
-/// A CSV recording with a header, streamed row by row. Time must increase
-/// strictly; the rate is the median step of the first [`RATE_PROBE_ROWS`] rows.
+/// A CSV recording with a header, streamed row by row. Time must be finite
+/// and increase strictly; the rate is the median step of the first
+/// [`RATE_PROBE_ROWS`] rows. A step beyond [`CsvFormat::max_gap_periods`]
+/// periods ends a run (see [`SampleSource::next_run`]). An empty axis field is
+/// a dropped sample, read as NaN (the segmenter keeps it out of its
+/// statistics, and a window holding one is rejected as non-finite).
 pub struct CsvSource {
     path: PathBuf,
     reader: csv::Reader<BufReader<File>>,
     /// Column index of time and the six axes in the file.
     columns: [usize; AXES + 1],
     names: [String; AXES + 1],
+    seconds_per_unit: f64,
     record: csv::StringRecord,
     /// The last line read (1-based, the header is line 1).
     line: usize,
     previous_time_s: Option<f64>,
-    read_ahead: std::collections::VecDeque<Sample>,
+    /// Rows read but not handed out: (line, time, sample).
+    read_ahead: std::collections::VecDeque<(usize, f64, Sample)>,
     sample_rate_hz: f64,
     start_time_s: f64,
+    /// Steps longer than this, seconds, are gaps.
+    max_step_s: f64,
+    /// Rows handed out so far (the next row's sample number).
+    handed_out: usize,
+    /// Time of the last row handed out.
+    last_handed_time_s: Option<f64>,
+    /// A gap was found before the front of `read_ahead`: the run is over.
+    run_ended: Option<RunStart>,
 }
 
 impl CsvSource {
+    /// Opens with the default time unit (seconds) and gap tolerance.
     pub fn open(path: &Path, columns: &CsvColumns) -> Result<Self> {
+        Self::open_with(path, &CsvFormat::from(columns.clone()))
+    }
+
+    pub fn open_with(path: &Path, format: &CsvFormat) -> Result<Self> {
+        crate::files::require_regular_file(path)?;
+        if !(format.max_gap_periods.is_finite() && format.max_gap_periods > 1.0) {
+            return Err(Error::InvalidArgument(format!(
+                "the gap tolerance must be a finite number of sample periods above 1, not {}",
+                format.max_gap_periods
+            )));
+        }
+        let columns = &format.columns;
         let file = File::open(path).map_err(|e| Error::io(path, e))?;
         let mut reader = csv::ReaderBuilder::new()
             .trim(csv::Trim::All)
@@ -172,37 +292,49 @@ impl CsvSource {
             reader,
             columns: std::array::from_fn(|k| find(&names[k]).expect("checked")),
             names,
+            seconds_per_unit: format.time_unit.seconds(),
             record: csv::StringRecord::new(),
             line: 1,
             previous_time_s: None,
             read_ahead: Default::default(),
             sample_rate_hz: 0.0,
             start_time_s: 0.0,
+            max_step_s: f64::INFINITY,
+            handed_out: 0,
+            last_handed_time_s: None,
+            run_ended: None,
         };
-        let mut times = Vec::new();
-        while times.len() < RATE_PROBE_ROWS {
+        while source.read_ahead.len() < RATE_PROBE_ROWS {
             match source.next_row()? {
-                Some((t, sample)) => {
-                    times.push(t);
-                    source.read_ahead.push_back(sample);
-                }
+                Some(row) => source.read_ahead.push_back(row),
                 None => break,
             }
         }
-        if times.len() < 2 {
+        if source.read_ahead.len() < 2 {
             return Err(Error::input(
                 path,
-                format!("{} data row(s): a recording needs at least 2", times.len()),
+                format!(
+                    "{} data row(s): a recording needs at least 2",
+                    source.read_ahead.len()
+                ),
             ));
         }
+        let times: Vec<f64> = source.read_ahead.iter().map(|r| r.1).collect();
         let mut steps: Vec<f64> = times.windows(2).map(|w| w[1] - w[0]).collect();
         steps.sort_by(f64::total_cmp);
-        source.sample_rate_hz = 1.0 / steps[steps.len() / 2];
+        let period = steps[steps.len() / 2];
+        source.sample_rate_hz = 1.0 / period;
         source.start_time_s = times[0];
+        source.max_step_s = period * format.max_gap_periods;
         Ok(source)
     }
 
-    fn next_row(&mut self) -> Result<Option<(f64, Sample)>> {
+    /// The median time step, seconds.
+    pub fn period_s(&self) -> f64 {
+        1.0 / self.sample_rate_hz
+    }
+
+    fn next_row(&mut self) -> Result<Option<(usize, f64, Sample)>> {
         let more = self
             .reader
             .read_record(&mut self.record)
@@ -215,30 +347,47 @@ impl CsvSource {
         let mut values = [0f64; AXES + 1];
         for (k, &col) in self.columns.iter().enumerate() {
             let text = self.record.get(col).unwrap_or("");
-            values[k] = text.parse::<f64>().map_err(|_| {
-                Error::input(
-                    &self.path,
-                    format!(
-                        "line {line}, column {:?}: {text:?} is not a number",
-                        self.names[k]
-                    ),
-                )
-            })?;
+            values[k] = if text.is_empty() && k > 0 {
+                f64::NAN
+            } else {
+                text.parse::<f64>().map_err(|_| {
+                    Error::input(
+                        &self.path,
+                        format!(
+                            "line {line}, column {:?}: {text:?} is not a number",
+                            self.names[k]
+                        ),
+                    )
+                })?
+            };
+        }
+        let time_s = values[0] * self.seconds_per_unit;
+        if !time_s.is_finite() {
+            return Err(Error::input(
+                &self.path,
+                format!(
+                    "line {line}, column {:?}: time {:?} is not a finite number",
+                    self.names[0],
+                    self.record.get(self.columns[0]).unwrap_or("")
+                ),
+            ));
         }
         if let Some(prev) = self.previous_time_s {
-            if values[0] <= prev {
+            if time_s <= prev {
                 return Err(Error::input(
                     &self.path,
                     format!(
-                        "line {line}: time {} does not increase (previous {prev})",
-                        values[0]
+                        "line {line}: time {} does not increase (previous {})",
+                        values[0],
+                        prev / self.seconds_per_unit
                     ),
                 ));
             }
         }
-        self.previous_time_s = Some(values[0]);
+        self.previous_time_s = Some(time_s);
         Ok(Some((
-            values[0],
+            line,
+            time_s,
             std::array::from_fn(|a| values[a + 1] as f32),
         )))
     }
@@ -256,42 +405,73 @@ impl SampleSource for CsvSource {
     }
     fn read_chunk(&mut self, max: usize, out: &mut Vec<Sample>) -> Result<usize> {
         let mut n = 0;
-        while n < max {
-            let sample = match self.read_ahead.pop_front() {
-                Some(s) => s,
-                None => match self.next_row()? {
-                    Some((_, s)) => s,
+        while n < max && self.run_ended.is_none() {
+            if self.read_ahead.is_empty() {
+                match self.next_row()? {
+                    Some(row) => self.read_ahead.push_back(row),
                     None => break,
-                },
-            };
+                }
+            }
+            let &(_, time_s, sample) = self.read_ahead.front().expect("filled above");
+            if let Some(last) = self.last_handed_time_s {
+                if time_s - last > self.max_step_s {
+                    self.run_ended = Some(RunStart {
+                        first_sample: self.handed_out,
+                        time_s,
+                    });
+                    break;
+                }
+            }
+            self.read_ahead.pop_front();
+            self.last_handed_time_s = Some(time_s);
+            self.handed_out += 1;
             out.push(sample);
             n += 1;
         }
         Ok(n)
     }
+    fn next_run(&mut self) -> Result<Option<RunStart>> {
+        // Any sample of the current run still unread would be skipped.
+        if self.run_ended.is_none() && !self.read_ahead.is_empty() {
+            return Err(Error::InvalidArgument(format!(
+                "{}: next_run called before the run was read to its end",
+                self.path.display()
+            )));
+        }
+        let run = self.run_ended.take();
+        if run.is_some() {
+            // The gap is behind us: the new run's first step is measured from its first sample.
+            self.last_handed_time_s = None;
+        }
+        Ok(run)
+    }
 }
 
 /// An NPY `[T, 6]` recording (f32 or f64, C order) taken at a known rate,
-/// streamed value by value. Its size is checked against the header at open.
+/// streamed a chunk at a time. Its size is checked against the header at open.
 pub struct NpySource {
-    npy: crate::input::OpenNpy,
-    remaining: u64,
+    npy: crate::npy::NpyArray,
     sample_rate_hz: f64,
+    values: Vec<f32>,
 }
 
 impl NpySource {
     pub fn open(path: &Path, sample_rate_hz: f64) -> Result<Self> {
-        let npy = crate::input::OpenNpy::open(path, |shape| {
+        if !(sample_rate_hz.is_finite() && sample_rate_hz > 0.0) {
+            return Err(Error::InvalidArgument(format!(
+                "{}: the sample rate must be a positive number of Hz, not {sample_rate_hz}",
+                path.display()
+            )));
+        }
+        let npy = crate::npy::NpyArray::open(path, "samples", |shape| {
             (shape.len() == 2 && shape[1] == AXES as u64)
                 .then_some(())
                 .ok_or_else(|| format!("expected [T, {AXES}] (samples × axes)"))
         })?;
-        let samples = npy.shape[0];
-        npy.check_length("samples", samples, AXES as u64)?;
         Ok(NpySource {
             npy,
-            remaining: samples,
             sample_rate_hz,
+            values: Vec::new(),
         })
     }
 }
@@ -307,44 +487,53 @@ impl SampleSource for NpySource {
         0.0
     }
     fn read_chunk(&mut self, max: usize, out: &mut Vec<Sample>) -> Result<usize> {
-        let n = (max as u64).min(self.remaining) as usize;
-        for _ in 0..n {
-            let mut s = [0f32; AXES];
-            for v in s.iter_mut() {
-                *v = match self.npy.values.next_value() {
-                    Some(Ok(v)) => v,
-                    Some(Err(e)) => return Err(Error::io(&self.npy.path, e)),
-                    None => {
-                        return Err(Error::input(
-                            &self.npy.path,
-                            "ended before the samples its header declares",
-                        ))
-                    }
-                };
-            }
-            out.push(s);
-        }
-        self.remaining -= n as u64;
+        let n = (max as u64).min(self.npy.remaining() / AXES as u64) as usize;
+        self.values.clear();
+        self.npy.read_values(n * AXES, &mut self.values)?;
+        out.extend(
+            self.values
+                .chunks_exact(AXES)
+                .map(|v| std::array::from_fn(|a| v[a])),
+        );
         Ok(n)
     }
 }
 
-/// Opens a recording by extension: `.npy` at `npy_rate_hz`, anything else as CSV.
+/// Opens a recording by extension (case-insensitive): `.npy` at
+/// `npy_rate_hz`, anything else as CSV.
 pub fn open_recording(
     path: &Path,
-    columns: &CsvColumns,
+    format: &CsvFormat,
     npy_rate_hz: f64,
 ) -> Result<Box<dyn SampleSource>> {
-    Ok(match path.extension().and_then(|e| e.to_str()) {
-        Some("npy") => Box::new(NpySource::open(path, npy_rate_hz)?),
-        _ => Box::new(CsvSource::open(path, columns)?),
+    Ok(if has_extension(path, "npy") {
+        Box::new(NpySource::open(path, npy_rate_hz)?)
+    } else {
+        Box::new(CsvSource::open_with(path, format)?)
     })
 }
 
-/// Reads a whole source into memory.
+/// Whether `path` ends in `.ext`, whatever its case (`B.CSV`, `x.Npy`).
+pub fn has_extension(path: &Path, ext: &str) -> bool {
+    path.extension()
+        .and_then(|e| e.to_str())
+        .is_some_and(|e| e.eq_ignore_ascii_case(ext))
+}
+
+/// Reads a whole source into memory. A [`Recording`] is one continuous run:
+/// a gap in the time column is an error naming the sample where it is.
 pub fn read_all(mut source: impl SampleSource) -> Result<Recording> {
     let mut samples = Vec::new();
     while source.read_chunk(1 << 16, &mut samples)? > 0 {}
+    if let Some(run) = source.next_run()? {
+        return Err(Error::input(
+            source.source(),
+            format!(
+                "a gap in time before sample {} (t = {} s); read it as a stream (SampleSource::next_run) to keep the runs apart",
+                run.first_sample, run.time_s
+            ),
+        ));
+    }
     Ok(Recording {
         source: source.source().to_path_buf(),
         sample_rate_hz: source.sample_rate_hz(),
@@ -363,38 +552,142 @@ pub fn read_npy(path: &Path, sample_rate_hz: f64) -> Result<Recording> {
     read_all(NpySource::open(path, sample_rate_hz)?)
 }
 
-/// Checks a recording's rate against the model's.
+/// Checks a recording's rate against the model's (no resampling).
 pub fn check_rate(recording: &Recording, model_rate_hz: f64) -> Result<()> {
     check_source_rate(&recording.source, recording.sample_rate_hz, model_rate_hz)
 }
 
 /// Refuses a rate more than [`RATE_TOLERANCE`] away from the model's.
 pub fn check_source_rate(source: &Path, rate_hz: f64, model_rate_hz: f64) -> Result<()> {
-    let ratio = rate_hz / model_rate_hz;
-    if (ratio - 1.0).abs() > RATE_TOLERANCE {
-        return Err(Error::input(
-            source,
-            format!(
-                "sampled at {rate_hz:.3} Hz, the model at {model_rate_hz} Hz; pass --resample to resample it to the model's rate"
-            ),
-        ));
+    plan_rate(source, rate_hz, model_rate_hz, false, None).map(|_| ())
+}
+
+/// Whether a recording at `rate_hz` can be used by a model at
+/// `model_rate_hz`: as it is (within [`RATE_TOLERANCE`]: `Ok(false)`), or
+/// resampled when `resample` allows it and the ratio is within
+/// [`crate::resample::MAX_RATIO`] either way (`Ok(true)`). Otherwise the
+/// error says what would work, and only that: a time unit under which the
+/// time column gives a usable rate (when `time_unit` says which one the
+/// column was read in), `--resample`, or nothing.
+pub fn plan_rate(
+    source: &Path,
+    rate_hz: f64,
+    model_rate_hz: f64,
+    resample: bool,
+    time_unit: Option<TimeUnit>,
+) -> Result<bool> {
+    let usable = |rate: f64| -> Option<bool> {
+        let ratio = rate / model_rate_hz;
+        if (ratio - 1.0).abs() <= RATE_TOLERANCE {
+            Some(false)
+        } else if crate::resample::ratio_in_range(ratio) {
+            Some(true)
+        } else {
+            None
+        }
+    };
+    let as_is = usable(rate_hz);
+    match as_is {
+        Some(false) => return Ok(false),
+        Some(true) if resample => return Ok(true),
+        _ => {}
     }
-    Ok(())
+    let mut msg = format!(
+        "sampled at {} Hz, the model at {model_rate_hz} Hz",
+        fmt_rate(rate_hz)
+    );
+    // A time column in another unit shifts the rate by a power of 1 000;
+    // name the unit under which it would work, nearest the model's rate.
+    let other_unit = time_unit.and_then(|current| {
+        TimeUnit::ALL
+            .into_iter()
+            .filter(|u| *u != current)
+            .filter_map(|u| {
+                // Read in `current`, a step of x units was taken as x·current
+                // seconds; in `u` it is x·u seconds.
+                let rate = rate_hz * current.seconds() / u.seconds();
+                usable(rate).map(|needs_resample| (u, rate, needs_resample))
+            })
+            .min_by(|a, b| {
+                let off = |r: f64| (r / model_rate_hz).ln().abs();
+                off(a.1).total_cmp(&off(b.1))
+            })
+    });
+    if let Some((unit, rate, needs_resample)) = other_unit {
+        msg += &format!(
+            "; the time column looks like {} (that gives {} Hz): pass --time-unit {}{}",
+            unit_name(unit),
+            fmt_rate(rate),
+            unit.as_str(),
+            if needs_resample { " --resample" } else { "" }
+        );
+    } else if as_is == Some(true) {
+        msg += "; pass --resample to resample it to the model's rate";
+    } else {
+        let (lo, hi) = crate::resample::rate_range(model_rate_hz);
+        msg += &format!(
+            "; --resample handles {} to {} Hz (1/{max} to {max} times the model's rate), so this recording cannot be used{}",
+            fmt_rate(lo),
+            fmt_rate(hi),
+            if time_unit.is_some() {
+                " (check the time column's unit: --time-unit s|ms|us|ns)"
+            } else {
+                " (check --rate-hz)"
+            },
+            max = crate::resample::MAX_RATIO
+        );
+    }
+    Err(Error::input(source, msg))
+}
+
+fn unit_name(unit: TimeUnit) -> &'static str {
+    match unit {
+        TimeUnit::Seconds => "seconds",
+        TimeUnit::Milliseconds => "milliseconds",
+        TimeUnit::Microseconds => "microseconds",
+        TimeUnit::Nanoseconds => "nanoseconds",
+    }
+}
+
+/// A rate with enough digits to tell 1.5 mHz from 0 (`{:.3}` printed 0.000).
+fn fmt_rate(hz: f64) -> String {
+    if hz != 0.0 && hz.abs() < 0.1 {
+        format!("{hz:.3e}")
+    } else {
+        format!("{hz:.3}")
+    }
 }
 
 /// A deterministic 1-of-N split of input files, so N machines (a Slurm job
 /// array, a Kubernetes indexed Job) cover a data set exactly once: file `f`
 /// belongs to shard `FNV-1a(file name) mod N`. Hashing the file name, not the
 /// path or the position in a listing, gives the same split however each
-/// machine mounts or lists the data.
+/// machine mounts or lists the data. Only valid shards (1 ≤ K ≤ N) can be made.
+///
+/// ```
+/// use rlcnn::recording::Shard;
+/// let shard = Shard::new(3, 8).unwrap();
+/// assert_eq!((shard.index(), shard.count()), (3, 8));
+/// assert!(Shard::new(0, 0).is_err());
+/// assert_eq!(Shard::parse("3/8").unwrap(), shard);
+/// ```
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub struct Shard {
-    /// 1-based, as on the command line (`--shard 3/8`).
-    pub index: u32,
-    pub count: u32,
+    index: u32,
+    count: u32,
 }
 
 impl Shard {
+    /// Shard `index` (1-based, as on the command line) of `count`.
+    pub fn new(index: u32, count: u32) -> Result<Self> {
+        if index == 0 || index > count {
+            return Err(Error::InvalidArgument(format!(
+                "shard {index}/{count}: expected K/N with 1 ≤ K ≤ N, e.g. 3/8"
+            )));
+        }
+        Ok(Shard { index, count })
+    }
+
     /// Parses `K/N` with 1 ≤ K ≤ N.
     pub fn parse(s: &str) -> Result<Self> {
         let bad = || {
@@ -407,10 +700,16 @@ impl Shard {
             k.trim().parse().map_err(|_| bad())?,
             n.trim().parse().map_err(|_| bad())?,
         );
-        if index == 0 || index > count {
-            return Err(bad());
-        }
-        Ok(Shard { index, count })
+        Shard::new(index, count).map_err(|_| bad())
+    }
+
+    /// 1-based.
+    pub fn index(&self) -> u32 {
+        self.index
+    }
+
+    pub fn count(&self) -> u32 {
+        self.count
     }
 
     pub fn contains(&self, path: &Path) -> bool {

@@ -14,7 +14,22 @@ use std::collections::VecDeque;
 use std::path::Path;
 
 use crate::error::{Error, Result};
-use crate::recording::{Sample, SampleSource};
+use crate::recording::{RunStart, Sample, SampleSource};
+
+/// The largest resampling ratio either way. Beyond it a recording is not a
+/// resampling job but a mistake (a time column in ms or ns, a wrong
+/// `--rate-hz`): 10⁹× up-sampling would run for days.
+pub const MAX_RATIO: f64 = 16.0;
+
+/// Whether input rate / output rate `ratio` is within 1/[`MAX_RATIO`] to [`MAX_RATIO`].
+pub fn ratio_in_range(ratio: f64) -> bool {
+    ratio.is_finite() && (1.0 / MAX_RATIO..=MAX_RATIO).contains(&ratio)
+}
+
+/// The input rates that can be resampled to `output_rate_hz`.
+pub fn rate_range(output_rate_hz: f64) -> (f64, f64) {
+    (output_rate_hz / MAX_RATIO, output_rate_hz * MAX_RATIO)
+}
 
 const KAISER_BETA: f64 = 8.0;
 const ZERO_CROSSINGS: f64 = 12.0;
@@ -56,10 +71,18 @@ pub struct Resampler<S> {
 impl<S: SampleSource> Resampler<S> {
     pub fn new(inner: S, output_rate_hz: f64) -> Result<Self> {
         let input_rate = inner.sample_rate_hz();
-        if !(input_rate.is_finite() && input_rate > 0.0 && output_rate_hz > 0.0) {
+        if !(input_rate.is_finite()
+            && input_rate > 0.0
+            && output_rate_hz.is_finite()
+            && output_rate_hz > 0.0
+            && ratio_in_range(input_rate / output_rate_hz))
+        {
+            let (lo, hi) = rate_range(output_rate_hz);
             return Err(Error::input(
                 inner.source(),
-                format!("cannot resample from {input_rate} Hz to {output_rate_hz} Hz"),
+                format!(
+                    "cannot resample from {input_rate} Hz to {output_rate_hz} Hz: the input rate must be within {lo} to {hi} Hz (1/{MAX_RATIO} to {MAX_RATIO} times the output rate)"
+                ),
             ));
         }
         // Cut-off in cycles per input sample.
@@ -140,6 +163,20 @@ impl<S: SampleSource> SampleSource for Resampler<S> {
     fn source(&self) -> &Path {
         self.inner.source()
     }
+    /// Each run of the input is resampled on its own (the filter never
+    /// reaches across a gap), its output starting at the run's first instant.
+    fn next_run(&mut self) -> Result<Option<RunStart>> {
+        let run = self.inner.next_run()?;
+        if run.is_some() {
+            self.buffer.clear();
+            self.buffer_start = 0;
+            self.first = None;
+            self.input_done = false;
+            self.input_len = 0;
+            self.next_output = 0;
+        }
+        Ok(run)
+    }
     fn sample_rate_hz(&self) -> f64 {
         self.output_rate_hz
     }
@@ -180,62 +217,83 @@ impl<S: SampleSource> SampleSource for Resampler<S> {
     }
 }
 
-/// Where model-rate sample `n` of a recording lies in its input file.
+/// Where model-rate sample `n` of a run lies in its input file.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct OnsetClock {
-    /// Time of sample 0, seconds.
+    /// Time of the run's first sample, seconds.
     pub start_time_s: f64,
     /// The rate the samples are at (the model's, when resampled).
     pub sample_rate_hz: f64,
     /// Input-file samples per sample (1 when not resampled).
     pub input_samples_per_sample: f64,
+    /// The input file's sample number of the run's first sample.
+    pub first_input_sample: usize,
 }
 
 impl OnsetClock {
-    /// (the input file's sample number, time in seconds) of sample `n`.
+    /// (the input file's sample number, time in seconds) of sample `n` of the run.
     pub fn locate(&self, n: usize) -> (usize, f64) {
         (
-            (n as f64 * self.input_samples_per_sample).round() as usize,
+            self.first_input_sample + (n as f64 * self.input_samples_per_sample).round() as usize,
             self.start_time_s + n as f64 / self.sample_rate_hz,
         )
     }
+
+    /// The clock of a later run of the same recording.
+    pub fn for_run(&self, run: RunStart) -> OnsetClock {
+        OnsetClock {
+            start_time_s: run.time_s,
+            first_input_sample: run.first_sample,
+            ..*self
+        }
+    }
+}
+
+/// How to open a recording: CSV format, the rate of NPY recordings, and
+/// whether a recording at another rate may be resampled.
+#[derive(Clone, Debug, PartialEq)]
+pub struct RecordingOptions {
+    pub csv: crate::recording::CsvFormat,
+    /// The rate of NPY recordings, which have no time column.
+    pub npy_rate_hz: f64,
+    pub resample: bool,
 }
 
 /// A recording opened at the model's rate.
 pub struct AtModelRate {
     pub source: Box<dyn SampleSource>,
-    /// To report onsets in the file's own sample numbers and time.
+    /// To report onsets in the file's own sample numbers and time (first run;
+    /// later runs: [`OnsetClock::for_run`]).
     pub clock: OnsetClock,
 }
 
 impl AtModelRate {
     /// Opens `path` (see [`crate::recording::open_recording`]). A rate more
     /// than [`crate::recording::RATE_TOLERANCE`] off the model's is refused
-    /// unless `resample`; with `resample`, any rate other than the model's is
-    /// resampled to it.
-    pub fn open(
-        path: &Path,
-        columns: &crate::recording::CsvColumns,
-        npy_rate_hz: f64,
-        model_rate_hz: f64,
-        resample: bool,
-    ) -> Result<Self> {
-        let source = crate::recording::open_recording(path, columns, npy_rate_hz)?;
+    /// unless `options.resample` and within [`MAX_RATIO`]; the error names
+    /// what would work (see [`crate::recording::plan_rate`]).
+    pub fn open(path: &Path, options: &RecordingOptions, model_rate_hz: f64) -> Result<Self> {
+        let source = crate::recording::open_recording(path, &options.csv, options.npy_rate_hz)?;
         let rate = source.sample_rate_hz();
-        let (source, input_samples_per_sample): (Box<dyn SampleSource>, f64) =
-            if resample && (rate / model_rate_hz - 1.0).abs() > 1e-9 {
-                (
-                    Box::new(Resampler::new(source, model_rate_hz)?),
-                    rate / model_rate_hz,
-                )
-            } else {
-                crate::recording::check_source_rate(path, rate, model_rate_hz)?;
-                (source, 1.0)
-            };
+        let time_unit =
+            (!crate::recording::has_extension(path, "npy")).then_some(options.csv.time_unit);
+        crate::recording::plan_rate(path, rate, model_rate_hz, options.resample, time_unit)?;
+        // With --resample, any rate other than the model's is resampled, even
+        // one within the tolerance.
+        let resample = options.resample && (rate / model_rate_hz - 1.0).abs() > 1e-9;
+        let (source, input_samples_per_sample): (Box<dyn SampleSource>, f64) = if resample {
+            (
+                Box::new(Resampler::new(source, model_rate_hz)?),
+                rate / model_rate_hz,
+            )
+        } else {
+            (source, 1.0)
+        };
         let clock = OnsetClock {
             start_time_s: source.start_time_s(),
             sample_rate_hz: source.sample_rate_hz(),
             input_samples_per_sample,
+            first_input_sample: 0,
         };
         Ok(AtModelRate { source, clock })
     }

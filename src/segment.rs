@@ -12,9 +12,20 @@
 //! rests for `refractory_samples` (one window per collision). σ is taken per
 //! block of `noise_block_samples` (about 44 s at 1 500 Hz), which lets a
 //! recording of any length stream through [`Segmenter`] in bounded memory.
+//!
+//! Non-finite samples (NaN or ±Inf in any acceleration axis, as dropped
+//! samples are often written, or values beyond f32's range) never enter the
+//! running mean or the noise estimate, and cannot start or extend an onset:
+//! the mean is taken over the finite samples among the last
+//! `baseline_samples`, and σ over the finite deviations of the block. A
+//! collision's window that holds a non-finite value in any axis is
+//! [`Rejection::NonFinite`], naming the sample and axis.
+//!
+//! [`Rejection::NonFinite`]: crate::window::Rejection::NonFinite
 
 use std::collections::VecDeque;
 
+use crate::error::{Error, Result};
 use crate::model::WINDOW_SAMPLES;
 use crate::recording::{Recording, Sample};
 use crate::window::Window;
@@ -45,9 +56,91 @@ impl Default for DetectorParams {
     }
 }
 
+impl DetectorParams {
+    /// The largest `baseline_samples`, `refractory_samples` and
+    /// `noise_block_samples` accepted: 2²² samples, 47 minutes at 1 500 Hz.
+    /// The segmenter holds about a block of deviations (8 bytes each) and a
+    /// baseline of accelerations (32 bytes each), so this bounds its memory
+    /// to about 270 MB.
+    pub const MAX_SAMPLES: usize = 1 << 22;
+
+    /// Refuses parameters that make no sense or cannot run: a threshold that
+    /// is not finite, below the backtracking level or above 10⁴ σ; zero or
+    /// more than [`DetectorParams::MAX_SAMPLES`] samples anywhere; a noise
+    /// block shorter than one window.
+    pub fn validate(&self) -> Result<()> {
+        let mut problems = Vec::new();
+        if !(self.backtrack_k.is_finite() && self.backtrack_k > 0.0) {
+            problems.push(format!(
+                "the backtracking level must be a positive number of noise scales, not {}",
+                self.backtrack_k
+            ));
+        }
+        if !(self.threshold_k.is_finite()
+            && self.threshold_k >= self.backtrack_k
+            && self.threshold_k <= 1e4)
+        {
+            problems.push(format!(
+                "--threshold-k must be a number of noise scales from {} (the backtracking level: below it noise alone starts collisions) to 10000, not {}",
+                self.backtrack_k, self.threshold_k
+            ));
+        }
+        for (name, value, min) in [
+            ("--baseline-samples", self.baseline_samples, 1),
+            ("--refractory-samples", self.refractory_samples, 1),
+            (
+                "--noise-block-samples",
+                self.noise_block_samples,
+                WINDOW_SAMPLES,
+            ),
+        ] {
+            if !(min..=Self::MAX_SAMPLES).contains(&value) {
+                problems.push(format!(
+                    "{name} must be from {min} to {} samples, not {value}",
+                    Self::MAX_SAMPLES
+                ));
+            }
+        }
+        if problems.is_empty() {
+            Ok(())
+        } else {
+            Err(Error::InvalidArgument(problems.join("; ")))
+        }
+    }
+}
+
+/// Neumaier's compensated sum: what rounding drops from the running sum is
+/// kept in `compensation`, so adding and then removing a value much larger
+/// than the others gives back their sum.
+#[derive(Clone, Copy, Debug, Default)]
+struct CompensatedSum {
+    sum: f64,
+    compensation: f64,
+}
+
+impl CompensatedSum {
+    fn add(&mut self, v: f64) {
+        let t = self.sum + v;
+        if self.sum.abs() >= v.abs() {
+            self.compensation += (self.sum - t) + v;
+        } else {
+            self.compensation += (v - t) + self.sum;
+        }
+        self.sum = t;
+    }
+
+    fn value(&self) -> f64 {
+        self.sum + self.compensation
+    }
+}
+
 /// Median of the norm of a 3-D standard normal vector.
 const CHI3_MEDIAN: f64 = 1.538;
 const MAX_BACKTRACK: usize = 10;
+/// A block with fewer finite deviations than this keeps the previous σ
+/// (or, with none, detects nothing): a median of a handful of samples is no
+/// noise estimate.
+const MIN_NOISE_SAMPLES: usize = 64;
 
 /// One detected collision.
 #[derive(Clone, Debug, PartialEq)]
@@ -64,7 +157,7 @@ pub struct Segment {
 ///
 /// ```
 /// use rlcnn::segment::{DetectorParams, Segmenter};
-/// let mut segmenter = Segmenter::new(DetectorParams::default(), 30);
+/// let mut segmenter = Segmenter::new(DetectorParams::default(), 30).unwrap();
 /// let quiet = vec![[0.0, 0.0, 9.81, 0.0, 0.0, 0.0]; 5000];
 /// assert!(segmenter.push(&quiet).is_empty());
 /// assert!(segmenter.finish().is_empty());
@@ -75,9 +168,13 @@ pub struct Segmenter {
     baseline: usize,
     /// Samples pushed so far.
     pushed: usize,
-    /// The last `baseline` accelerations and their running sum.
-    recent_accel: VecDeque<[f64; 3]>,
-    accel_sum: [f64; 3],
+    /// The last `baseline` accelerations (`None`: not finite), the running
+    /// sum of the finite ones (compensated) and their count.
+    recent_accel: VecDeque<Option<[f64; 3]>>,
+    accel_sum: [CompensatedSum; 3],
+    finite_in_baseline: usize,
+    /// Pushes since the running sum was last recomputed from scratch.
+    since_resum: usize,
     /// Samples from absolute index `history_start` on, for cutting windows.
     history: VecDeque<Sample>,
     history_start: usize,
@@ -94,15 +191,26 @@ pub struct Segmenter {
 }
 
 impl Segmenter {
-    pub fn new(params: DetectorParams, pre_trigger_samples: usize) -> Self {
-        let baseline = params.baseline_samples.max(1);
-        Segmenter {
+    /// A segmenter cutting windows with `pre_trigger_samples` before each
+    /// onset; refuses parameters [`DetectorParams::validate`] refuses and a
+    /// pre-trigger of a whole window or more.
+    pub fn new(params: DetectorParams, pre_trigger_samples: usize) -> Result<Self> {
+        params.validate()?;
+        if pre_trigger_samples >= WINDOW_SAMPLES {
+            return Err(Error::InvalidArgument(format!(
+                "the pre-trigger length must be below the window's {WINDOW_SAMPLES} samples, not {pre_trigger_samples}"
+            )));
+        }
+        let baseline = params.baseline_samples;
+        Ok(Segmenter {
             params,
             pre_trigger_samples,
             baseline,
             pushed: 0,
             recent_accel: VecDeque::with_capacity(baseline + 1),
-            accel_sum: [0.0; 3],
+            accel_sum: Default::default(),
+            finite_in_baseline: 0,
+            since_resum: 0,
             history: VecDeque::new(),
             history_start: 0,
             deviation: Vec::new(),
@@ -111,34 +219,71 @@ impl Segmenter {
             resume_at: baseline,
             previous_sigma: None,
             pending: VecDeque::new(),
-        }
+        })
+    }
+
+    /// Samples pushed so far.
+    pub fn samples_pushed(&self) -> usize {
+        self.pushed
+    }
+
+    /// The fewest samples in which a collision can be found with a whole
+    /// window: the baseline, then a window (less its pre-trigger part, which
+    /// may overlap the baseline).
+    pub fn min_useful_samples(&self) -> usize {
+        self.baseline + WINDOW_SAMPLES - self.pre_trigger_samples.min(self.baseline)
     }
 
     /// Feeds samples; returns the segments completed by them.
     pub fn push(&mut self, samples: &[Sample]) -> Vec<Segment> {
         let mut done = Vec::new();
-        let block = self.params.noise_block_samples.max(1);
+        let block = self.params.noise_block_samples;
         for s in samples {
+            let finite = s[..3].iter().all(|v| v.is_finite());
             let a: [f64; 3] = std::array::from_fn(|k| s[k] as f64);
             let t = self.pushed;
-            let d = if t >= self.baseline {
+            // NaN marks a deviation that does not exist: it is skipped by the
+            // noise estimate, never exceeds a threshold and stops backtracking.
+            let d = if t >= self.baseline && finite && self.finite_in_baseline > 0 {
+                let n = self.finite_in_baseline as f64;
                 a.iter()
                     .zip(&self.accel_sum)
-                    .map(|(v, sum)| (v - sum / self.baseline as f64).powi(2))
+                    .map(|(v, sum)| (v - sum.value() / n).powi(2))
                     .sum::<f64>()
                     .sqrt()
+            } else if t >= self.baseline {
+                f64::NAN
             } else {
                 0.0
             };
             self.deviation.push(d);
-            self.recent_accel.push_back(a);
-            for (sum, v) in self.accel_sum.iter_mut().zip(a) {
-                *sum += v;
+            self.recent_accel.push_back(finite.then_some(a));
+            if finite {
+                for (sum, v) in self.accel_sum.iter_mut().zip(a) {
+                    sum.add(v);
+                }
+                self.finite_in_baseline += 1;
             }
             if self.recent_accel.len() > self.baseline {
-                let old = self.recent_accel.pop_front().expect("non-empty");
-                for (sum, v) in self.accel_sum.iter_mut().zip(old) {
-                    *sum -= v;
+                if let Some(old) = self.recent_accel.pop_front().expect("non-empty") {
+                    for (sum, v) in self.accel_sum.iter_mut().zip(old) {
+                        sum.add(-v);
+                    }
+                    self.finite_in_baseline -= 1;
+                }
+            }
+            // A plain running sum that adds a huge value (1e30 is finite) and
+            // later subtracts it has lost every smaller term; the compensated
+            // sum keeps them, and recomputing once per baseline keeps any
+            // remaining drift from outliving one baseline.
+            self.since_resum += 1;
+            if self.since_resum >= self.baseline {
+                self.since_resum = 0;
+                self.accel_sum = Default::default();
+                for a in self.recent_accel.iter().flatten() {
+                    for (sum, v) in self.accel_sum.iter_mut().zip(a) {
+                        sum.add(*v);
+                    }
                 }
             }
             self.history.push_back(*s);
@@ -176,13 +321,25 @@ impl Segmenter {
         let w = self.baseline;
         let first = self.block_start.max(w);
         let d = |t: usize, this: &Self| this.deviation[t - this.deviation_start];
-        let sigma = sigma.unwrap_or_else(|| {
-            let mut block: Vec<f64> = self.deviation[first - self.deviation_start..].to_vec();
+        let sigma = sigma.or_else(|| {
+            let mut block: Vec<f64> = self.deviation[first - self.deviation_start..]
+                .iter()
+                .copied()
+                .filter(|d| d.is_finite())
+                .collect();
+            if block.len() < MIN_NOISE_SAMPLES {
+                return self.previous_sigma;
+            }
             let mid = block.len() / 2;
             let (_, median, _) = block.select_nth_unstable_by(mid, f64::total_cmp);
-            (*median / CHI3_MEDIAN).max(f64::MIN_POSITIVE)
+            Some((*median / CHI3_MEDIAN).max(f64::MIN_POSITIVE))
         });
-        self.previous_sigma = Some(sigma);
+        // No estimate (a block of almost nothing but non-finite samples, and
+        // none before it): nothing can be told from noise, so nothing is detected.
+        let sigma = sigma.unwrap_or(f64::INFINITY);
+        if sigma.is_finite() {
+            self.previous_sigma = Some(sigma);
+        }
         let (high, low) = (
             self.params.threshold_k * sigma,
             self.params.backtrack_k * sigma,
@@ -198,7 +355,7 @@ impl Segmenter {
                     onset -= 1;
                 }
                 self.pending.push_back(onset);
-                t = onset + self.params.refractory_samples.max(1);
+                t = onset + self.params.refractory_samples;
                 self.resume_at = t;
             } else {
                 t += 1;
@@ -225,7 +382,13 @@ impl Segmenter {
                         .range(from..from + WINDOW_SAMPLES)
                         .flat_map(|s| s.iter().copied())
                         .collect();
-                    Ok(Window::from_values(values).expect("400 × 6 values"))
+                    let window = Window::from_values(values).expect("400 × 6 values");
+                    match window.first_non_finite() {
+                        Some((sample, axis)) => {
+                            Err(crate::window::Rejection::NonFinite { sample, axis })
+                        }
+                        None => Ok(window),
+                    }
                 }
                 Some(_) if !at_end => break,
                 _ => Err(crate::window::Rejection::TooCloseToEdge {
@@ -258,11 +421,11 @@ impl Segmenter {
 }
 
 /// Onset samples of every collision in a whole recording, in order.
-pub fn detect_onsets(recording: &Recording, params: &DetectorParams) -> Vec<usize> {
-    segment(recording, params, 0)
+pub fn detect_onsets(recording: &Recording, params: &DetectorParams) -> Result<Vec<usize>> {
+    Ok(segment(recording, params, 0)?
         .into_iter()
         .map(|s| s.onset_sample)
-        .collect()
+        .collect())
 }
 
 /// Cuts the window of each onset: `pre_trigger_samples` before it, 400 in all.
@@ -270,9 +433,9 @@ pub fn segment(
     recording: &Recording,
     params: &DetectorParams,
     pre_trigger_samples: usize,
-) -> Vec<Segment> {
-    let mut segmenter = Segmenter::new(*params, pre_trigger_samples);
+) -> Result<Vec<Segment>> {
+    let mut segmenter = Segmenter::new(*params, pre_trigger_samples)?;
     let mut segments = segmenter.push(&recording.samples);
     segments.extend(segmenter.finish());
-    segments
+    Ok(segments)
 }

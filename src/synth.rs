@@ -345,14 +345,15 @@ pub struct Example {
 }
 
 /// Segments a trial with the shipped detector: its one window, or none
-/// when the detector does not find exactly one whole window.
-pub fn cut(params: &SynthParams, trial: &Trial) -> Option<Example> {
+/// when the detector does not find exactly one whole window. Fails only on
+/// parameters the segmenter refuses (a pre-trigger of a window or more).
+pub fn cut(params: &SynthParams, trial: &Trial) -> crate::Result<Option<Example>> {
     let mut segments = segment(
         &trial.recording,
         &DetectorParams::default(),
         params.pre_trigger_samples,
-    );
-    match segments.pop() {
+    )?;
+    Ok(match segments.pop() {
         Some(only) if segments.is_empty() => only.window.ok().map(|window| Example {
             window,
             point: trial.point.index,
@@ -362,7 +363,7 @@ pub fn cut(params: &SynthParams, trial: &Trial) -> Option<Example> {
             true_onset_sample: trial.true_onset_sample,
         }),
         _ => None,
-    }
+    })
 }
 
 /// The data set: every point's trials, segmented, in point-then-trial order.
@@ -384,7 +385,7 @@ pub fn generate(
         for t in 0..params.trials_per_point {
             let trial = trial(params, point, t);
             each(&trial)?;
-            match cut(params, &trial) {
+            match cut(params, &trial)? {
                 Some(e) => examples.push(e),
                 None => dropped += 1,
             }

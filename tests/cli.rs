@@ -338,7 +338,7 @@ fn gpu_scoring_agrees_with_cpu_and_verify_passes() {
     if out.contains("values beyond tolerance: 0\n") {
         assert!(o.status.success());
     } else {
-        assert_eq!(o.status.code(), Some(4), "{out}");
+        assert_eq!(o.status.code(), Some(5), "{out}");
     }
 }
 
@@ -467,7 +467,8 @@ fn bench_reports_latency_throughput_and_memory_as_json() {
         .is_some_and(|k| !k.is_empty()));
     assert!(v["floor"]["flops_per_inference"].as_u64().unwrap() > 140_000_000);
     let o = rlcnn(&["bench", "--budget-s", "0"]);
-    assert_eq!(o.status.code(), Some(1), "{}", stderr(&o));
+    assert_eq!(o.status.code(), Some(2), "a usage error: {}", stderr(&o));
+    assert!(stderr(&o).contains("--budget-s"), "{}", stderr(&o));
 }
 
 #[test]
@@ -505,8 +506,8 @@ fn segment_then_score_recordings_in_a_folder() {
     let err = stderr(&o);
     assert_eq!(
         o.status.code(),
-        Some(3),
-        "a failed file and an edge collision: {err}"
+        Some(4),
+        "a failed file (4 wins over the edge collision's 3): {err}"
     );
     assert!(
         err.contains("c.csv") && err.contains("missing column"),
@@ -545,7 +546,7 @@ fn segment_then_score_recordings_in_a_folder() {
     );
 
     // The recordings scored directly: every collision a row, with provenance;
-    // the unreadable file is reported and the others go on (exit 3).
+    // the unreadable file is reported and the others go on (exit 4).
     let summary = dir.path().join("summary.json");
     let o = rlcnn(&[
         "score",
@@ -558,7 +559,7 @@ fn segment_then_score_recordings_in_a_folder() {
         "--summary-json",
         s(&summary),
     ]);
-    assert_eq!(o.status.code(), Some(3), "{}", stderr(&o));
+    assert_eq!(o.status.code(), Some(4), "{}", stderr(&o));
     let sj: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(&summary).unwrap()).unwrap();
     let counts = (
@@ -890,7 +891,7 @@ fn a_file_failing_part_way_keeps_the_rows_before_the_failure() {
         "--backend",
         "cpu",
     ]);
-    assert_eq!(o.status.code(), Some(3), "{}", stderr(&o));
+    assert_eq!(o.status.code(), Some(4), "{}", stderr(&o));
     assert!(stderr(&o).contains("input failed"), "{}", stderr(&o));
     let out = String::from_utf8(o.stdout).unwrap();
     let sources: Vec<&str> = out

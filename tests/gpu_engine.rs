@@ -185,6 +185,7 @@ fn single_stage_baselines_run_on_the_gpu() {
 fn an_adapter_name_matching_nothing_is_an_error_listing_the_adapters() {
     let err = match GpuContext::new(&AdapterRequest {
         name: Some("no-such-adapter-xyz".into()),
+        ..Default::default()
     }) {
         Err(e) => e,
         Ok(_) => panic!("a name matching nothing must fail"),

@@ -17,7 +17,7 @@ fn every_onset_is_found_within_two_samples() {
     let onsets = [700, 2_000, 2_450, 4_100]; // 2 000 and 2 450: close together
     for seed in 0..5 {
         let rec = synthetic(5_000, &onsets, seed);
-        let found = detect_onsets(&rec, &DetectorParams::default());
+        let found = detect_onsets(&rec, &DetectorParams::default()).unwrap();
         assert_eq!(found.len(), onsets.len(), "seed {seed}: found {found:?}");
         for (f, o) in found.iter().zip(onsets) {
             assert!(
@@ -33,7 +33,9 @@ fn pure_noise_has_no_onset() {
     for seed in 0..5 {
         let rec = synthetic(30_000, &[], 100 + seed);
         assert!(
-            detect_onsets(&rec, &DetectorParams::default()).is_empty(),
+            detect_onsets(&rec, &DetectorParams::default())
+                .unwrap()
+                .is_empty(),
             "seed {seed}"
         );
     }
@@ -42,7 +44,7 @@ fn pure_noise_has_no_onset() {
 #[test]
 fn windows_hold_30_samples_before_the_onset_and_edges_are_rejected() {
     let rec = synthetic(3_000, &[320, 1_500, 2_800], 7);
-    let segs = segment(&rec, &DetectorParams::default(), 30);
+    let segs = segment(&rec, &DetectorParams::default(), 30).unwrap();
     assert_eq!(segs.len(), 3);
     let w = segs[1].window.as_ref().unwrap();
     let start = segs[1].onset_sample - 30;
@@ -106,7 +108,10 @@ fn csv_and_npy_recordings_read_back_and_segment_alike() {
     let from_npy = read_npy(&npy, RATE).unwrap();
     assert_eq!(from_npy.samples, rec.samples);
     let p = DetectorParams::default();
-    assert_eq!(detect_onsets(&from_npy, &p), detect_onsets(&from_csv, &p));
+    assert_eq!(
+        detect_onsets(&from_npy, &p).unwrap(),
+        detect_onsets(&from_csv, &p).unwrap()
+    );
 }
 
 #[test]
@@ -189,7 +194,7 @@ fn a_short_noise_block_hands_windows_over_while_streaming() {
     assert_eq!(files.len(), 8);
     for path in files {
         let recording = read_csv(&path, &CsvColumns::default()).unwrap();
-        let mut segmenter = rlcnn::segment::Segmenter::new(params, 30);
+        let mut segmenter = rlcnn::segment::Segmenter::new(params, 30).unwrap();
         let mut pushed = 0;
         let mut streamed = Vec::new();
         for chunk in recording.samples.chunks(15) {
@@ -202,7 +207,7 @@ fn a_short_noise_block_hands_windows_over_while_streaming() {
         }
         assert!(segmenter.finish().is_empty(), "{}", path.display());
         assert_eq!(streamed.len(), 1, "{}", path.display());
-        let offline = segment(&recording, &params, 30);
+        let offline = segment(&recording, &params, 30).unwrap();
         assert_eq!(streamed, offline, "{}", path.display());
         assert!(streamed[0].window.is_ok());
     }

@@ -129,7 +129,7 @@ fn shipped_samples_hold_one_collision_each_and_are_localized() {
     let expected = ["R2", "R7", "R3", "R4", "R4", "R3", "R7", "R8"];
     for (file, want) in files.into_iter().zip(expected) {
         let rec = read_csv(&file, &CsvColumns::default()).unwrap();
-        let segs = segment(&rec, &DetectorParams::default(), 30);
+        let segs = segment(&rec, &DetectorParams::default(), 30).unwrap();
         assert_eq!(segs.len(), 1, "{}", file.display());
         let window = segs[0].window.clone().unwrap();
         let answer = localizer.localize(vec![window]).unwrap().remove(0).unwrap();

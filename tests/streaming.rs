@@ -15,7 +15,7 @@ use rlcnn::segment::{segment, DetectorParams, Segment, Segmenter};
 use common::{csv_of, synthetic_recording as synthetic, synthetic_recording_at, RATE};
 
 fn segment_in_chunks(rec: &Recording, params: DetectorParams, chunk: usize) -> Vec<Segment> {
-    let mut segmenter = Segmenter::new(params, 30);
+    let mut segmenter = Segmenter::new(params, 30).unwrap();
     let mut out = Vec::new();
     for c in rec.samples.chunks(chunk) {
         out.extend(segmenter.push(c));
@@ -34,7 +34,7 @@ fn chunking_does_not_change_the_segments_across_noise_blocks() {
     };
     let onsets = [1_000, 4_295, 8_302, 9_000, 12_298, 20_000, 27_900];
     let rec = synthetic(28_200, &onsets, 11);
-    let whole = segment(&rec, &params, 30);
+    let whole = segment(&rec, &params, 30).unwrap();
     let found: Vec<usize> = whole.iter().map(|s| s.onset_sample).collect();
     assert_eq!(found.len(), onsets.len(), "found {found:?}");
     for (f, o) in found.iter().zip(onsets) {
@@ -212,7 +212,7 @@ fn resampled_recordings_keep_their_onsets() {
     // at 2 000, 4 500, 7 500 at the model's 1 500 Hz.
     let rec = synthetic_recording_at(20_000, &[4_000, 9_000, 15_000], 2, 3_000.0);
     let out = resample(rec, RATE);
-    let segs = segment(&out, &DetectorParams::default(), 30);
+    let segs = segment(&out, &DetectorParams::default(), 30).unwrap();
     let found: Vec<usize> = segs.iter().map(|s| s.onset_sample).collect();
     assert_eq!(found.len(), 3, "{found:?}");
     for (f, o) in found.iter().zip([2_000, 4_500, 7_500]) {

@@ -107,8 +107,8 @@ fn a_written_recording_segments_to_the_same_window() {
         "{}",
         read.sample_rate_hz
     );
-    let from_file = segment(&read, &DetectorParams::default(), 30);
-    let example = synth::cut(&params, &trial).unwrap();
+    let from_file = segment(&read, &DetectorParams::default(), 30).unwrap();
+    let example = synth::cut(&params, &trial).unwrap().unwrap();
     assert_eq!(from_file.len(), 1);
     assert_eq!(from_file[0].onset_sample, example.onset_sample);
     let w = from_file[0].window.as_ref().unwrap();

@@ -56,6 +56,32 @@ pub enum BackendChoice {
     Gpu,
 }
 
+/// How to build a backend beyond which one: the GPU's adapter, batch
+/// capacity, weight storage and kernels, and the CPU's threads.
+#[derive(Clone, Debug)]
+pub struct BuildOptions {
+    pub adapter: gpu::AdapterRequest,
+    /// Windows per GPU submission (lowered to what the adapter allows).
+    pub max_batch: u32,
+    pub precision: gpu::params::Precision,
+    /// The GPU kernel variant; `None`: the one the adapter prefers.
+    pub kernels: Option<gpu::params::KernelVariant>,
+    /// Threads of the CPU backend; `None`: every core.
+    pub cpu_threads: Option<usize>,
+}
+
+impl Default for BuildOptions {
+    fn default() -> Self {
+        BuildOptions {
+            adapter: gpu::AdapterRequest::default(),
+            max_batch: gpu::DEFAULT_MAX_BATCH,
+            precision: gpu::params::Precision::F32,
+            kernels: None,
+            cpu_threads: None,
+        }
+    }
+}
+
 /// Builds the chosen backend for `weights`. With [`BackendChoice::Auto`], a
 /// missing or software-only adapter means the CPU; any other GPU failure is
 /// returned.
@@ -66,23 +92,48 @@ pub fn build(
     max_batch: u32,
     precision: gpu::params::Precision,
 ) -> Result<Box<dyn Backend>> {
-    let cpu =
-        || -> Result<Box<dyn Backend>> { Ok(Box::new(cpu::CpuBackend::new(weights.clone()))) };
+    let options = BuildOptions {
+        adapter: adapter.clone(),
+        max_batch,
+        precision,
+        ..BuildOptions::default()
+    };
+    build_with(choice, weights, &options)
+}
+
+/// [`build`] with every option.
+pub fn build_with(
+    choice: BackendChoice,
+    weights: std::sync::Arc<crate::weights::ModelWeights>,
+    options: &BuildOptions,
+) -> Result<Box<dyn Backend>> {
+    let cpu = || -> Result<Box<dyn Backend>> {
+        Ok(Box::new(match options.cpu_threads {
+            Some(threads) => cpu::CpuBackend::with_threads(weights.clone(), threads),
+            None => cpu::CpuBackend::new(weights.clone()),
+        }))
+    };
+    let gpu = |ctx: std::sync::Arc<gpu::GpuContext>| -> Result<Box<dyn Backend>> {
+        let kernels = options
+            .kernels
+            .unwrap_or_else(|| gpu::params::KernelVariant::preferred(ctx.subgroup_size));
+        Ok(Box::new(gpu::GpuBackend::with_kernel_variant(
+            ctx,
+            &weights,
+            options.max_batch,
+            options.precision,
+            kernels,
+        )?))
+    };
+    let adapter = &options.adapter;
     match choice {
         BackendChoice::Cpu => cpu(),
-        BackendChoice::Gpu => {
-            let ctx = gpu::GpuContext::new(adapter)?;
-            Ok(Box::new(gpu::GpuBackend::with_precision(
-                ctx, &weights, max_batch, precision,
-            )?))
-        }
+        BackendChoice::Gpu => gpu(gpu::GpuContext::new(adapter)?),
         BackendChoice::Auto => match gpu::GpuContext::new(adapter) {
             Err(crate::Error::NoAdapter(_)) => cpu(),
             Err(e) => Err(e),
             Ok(ctx) if ctx.adapter.software && !adapter.names_an_adapter() => cpu(),
-            Ok(ctx) => Ok(Box::new(gpu::GpuBackend::with_precision(
-                ctx, &weights, max_batch, precision,
-            )?)),
+            Ok(ctx) => gpu(ctx),
         },
     }
 }

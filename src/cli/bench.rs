@@ -9,16 +9,11 @@ use rlcnn::backend::{cpu::CpuBackend, Backend};
 use rlcnn::bench::{latency, throughput};
 use rlcnn::model::Architecture;
 use rlcnn::weights::InitOptions;
-use rlcnn::{Error, ModelWeights};
+use rlcnn::ModelWeights;
 
-use super::BackendArg;
+use rlcnn::files::{PathGuard, PendingFile};
 
-#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
-enum KernelVariantArg {
-    Auto,
-    Tiled,
-    Subgroup8,
-}
+use super::{ranges, BackendArg, KernelVariantArg};
 
 #[derive(clap::Args, Debug)]
 pub struct Args {
@@ -31,16 +26,16 @@ pub struct Args {
     #[arg(long)]
     adapter: Option<String>,
     /// Timed batch-1 runs.
-    #[arg(long, default_value_t = 100)]
-    runs: usize,
+    #[arg(long, default_value_t = 100, value_parser = clap::value_parser!(u32).range(1..=1_000_000))]
+    runs: u32,
     /// Untimed batch-1 runs first.
-    #[arg(long, default_value_t = 10)]
-    warmup: usize,
-    /// Batch sizes for throughput.
-    #[arg(long, value_delimiter = ',', default_value = "1,8,64,256,1024,4096")]
+    #[arg(long, default_value_t = 10, value_parser = clap::value_parser!(u32).range(0..=1_000_000))]
+    warmup: u32,
+    /// Batch sizes for throughput (each 1 to 65 536).
+    #[arg(long, value_delimiter = ',', default_value = "1,8,64,256,1024,4096", value_parser = ranges::batch_size_list(65_536))]
     batches: Vec<usize>,
     /// Seconds per batch size.
-    #[arg(long, default_value_t = 5.0)]
+    #[arg(long, default_value_t = 5.0, value_parser = ranges::budget_s)]
     budget_s: f64,
     /// Storage of the dense weights on the GPU.
     #[arg(long, value_enum, default_value_t = super::PrecisionArg::F32)]
@@ -50,22 +45,31 @@ pub struct Args {
     #[arg(long, value_enum, default_value_t = KernelVariantArg::Auto)]
     kernels: KernelVariantArg,
     /// Buffers allocated for this many windows (larger batches go in chunks).
-    #[arg(long, default_value_t = 4096)]
+    #[arg(long, default_value_t = 4096, value_parser = clap::value_parser!(u32).range(1..=65_535))]
     max_batch: u32,
     /// Batch sizes for the per-kernel device-time breakdown (GPU only).
-    #[arg(long, value_delimiter = ',', default_value = "1,256")]
+    #[arg(long, value_delimiter = ',', default_value = "1,256", value_parser = ranges::batch_size_list(65_536))]
     profile_batches: Vec<usize>,
+    /// Seconds to wait for the GPU to finish one submission before stopping with an error.
+    #[arg(long, default_value_t = rlcnn::backend::gpu::DEFAULT_WAIT_TIMEOUT.as_secs_f64(), value_parser = ranges::timeout_s)]
+    gpu_timeout_s: f64,
     /// Write every figure as JSON.
     #[arg(long)]
     json: Option<PathBuf>,
 }
 
 pub fn run(args: Args) -> rlcnn::Result<ExitCode> {
-    if !args.budget_s.is_finite() || args.budget_s <= 0.0 || args.batches.contains(&0) {
-        return Err(Error::InvalidArgument(
-            "--budget-s must be positive and --batches must be ≥ 1".into(),
-        ));
+    let mut guard = PathGuard::default();
+    if let Some(w) = &args.weights {
+        guard.input("--weights", w)?;
     }
+    let pending_json = match &args.json {
+        Some(path) => {
+            guard.output("--json", path)?;
+            Some(PendingFile::create(path)?)
+        }
+        None => None,
+    };
     let weights = Arc::new(match &args.weights {
         Some(p) => ModelWeights::load(p)?,
         None => ModelWeights::random(
@@ -87,12 +91,12 @@ pub fn run(args: Args) -> rlcnn::Result<ExitCode> {
         BackendArg::Gpu | BackendArg::Auto => {
             let ctx = GpuContext::new(&rlcnn::backend::gpu::AdapterRequest {
                 name: args.adapter.clone(),
+                wait_timeout: Some(Duration::from_secs_f64(args.gpu_timeout_s)),
             })?;
-            let kernels = match args.kernels {
-                KernelVariantArg::Auto => KernelVariant::preferred(ctx.subgroup_size),
-                KernelVariantArg::Tiled => KernelVariant::Tiled,
-                KernelVariantArg::Subgroup8 => KernelVariant::Subgroup8,
-            };
+            let kernels = args
+                .kernels
+                .variant()
+                .unwrap_or_else(|| KernelVariant::preferred(ctx.subgroup_size));
             let gpu = GpuBackend::with_kernel_variant(
                 ctx,
                 &weights,
@@ -128,7 +132,7 @@ pub fn run(args: Args) -> rlcnn::Result<ExitCode> {
         }
     };
     println!("backend: {}", backend.describe());
-    let lat = latency(backend.as_ref(), args.warmup, args.runs)?;
+    let lat = latency(backend.as_ref(), args.warmup as usize, args.runs as usize)?;
     println!(
         "batch-1 latency, end to end ({} runs after {} warm-up): p50 {:.3} ms  p99 {:.3} ms  max {:.3} ms",
         lat.runs, lat.warmup, lat.p50_ms, lat.p99_ms, lat.max_ms
@@ -178,12 +182,9 @@ pub fn run(args: Args) -> rlcnn::Result<ExitCode> {
     report["backend"] = serde_json::json!(backend.describe());
     report["latency_batch1"] = serde_json::to_value(&lat).expect("serializable");
     report["throughput"] = serde_json::to_value(&tput).expect("serializable");
-    if let Some(path) = &args.json {
+    if let Some(pending) = pending_json {
         let text = serde_json::to_string_pretty(&report).expect("serializable");
-        std::fs::write(path, text + "\n").map_err(|e| Error::Io {
-            path: path.clone(),
-            source: e,
-        })?;
+        pending.write_all_and_commit((text + "\n").as_bytes())?;
     }
     Ok(ExitCode::SUCCESS)
 }

@@ -2,6 +2,7 @@ use std::path::PathBuf;
 use std::process::ExitCode;
 use std::sync::Arc;
 
+use rlcnn::files::{PathGuard, PendingFile};
 use rlcnn::metrics::Evaluation;
 use rlcnn::{Error, Localizer, ModelWeights};
 
@@ -23,8 +24,8 @@ pub struct Args {
     #[arg(long)]
     data: PathBuf,
     /// Zero-shot case (1–5); default: the case recorded in the weights.
-    #[arg(long)]
-    case: Option<usize>,
+    #[arg(long, value_parser = clap::value_parser!(u8).range(1..=5))]
+    case: Option<u8>,
     #[arg(long, value_enum, default_value_t = SplitArg::Test)]
     split: SplitArg,
     /// Write the figures as JSON.
@@ -45,9 +46,21 @@ pub fn run(args: Args) -> rlcnn::Result<ExitCode> {
             "--png-prefix needs an rlcnn built with `--features train`".into(),
         ));
     }
+    let mut guard = PathGuard::default();
+    guard.input("--weights", &args.weights)?;
+    for name in ["dataset.json", "windows.npy", "labels.csv"] {
+        let file = args.data.join(name);
+        if file.exists() {
+            guard.input("--data", &file)?;
+        }
+    }
+    if let Some(json) = &args.json {
+        guard.output("--json", json)?;
+    }
     let weights = Arc::new(ModelWeights::load(&args.weights)?);
     let case = args
         .case
+        .map(usize::from)
         .or(weights.metadata.provenance.case.map(|c| c as usize))
         .ok_or_else(|| {
             Error::InvalidArgument(format!(
@@ -103,10 +116,7 @@ pub fn run(args: Args) -> rlcnn::Result<ExitCode> {
             "backend": localizer.backend().describe(),
             "evaluation": evaluation,
         });
-        std::fs::write(path, format!("{json:#}\n")).map_err(|e| Error::Io {
-            path: path.clone(),
-            source: e,
-        })?;
+        PendingFile::create(path)?.write_all_and_commit(format!("{json:#}\n").as_bytes())?;
     }
     if let Some(prefix) = &args.png_prefix {
         draw(prefix, &evaluation)?;

@@ -4,6 +4,9 @@ mod bench;
 mod eval;
 mod info;
 mod init_weights;
+mod inputs;
+mod ranges;
+mod recording_args;
 mod report;
 mod score;
 mod segment;
@@ -15,12 +18,21 @@ use std::process::ExitCode;
 
 use clap::{Parser, Subcommand, ValueEnum};
 
-/// A fatal error: nothing (or not everything) could be done.
+// Exit codes, one meaning each (the README's table):
+/// An error: nothing was written (bad weights, arguments or output path,
+/// every input unreadable, or a failure that stopped the run: the GPU lost,
+/// the output unwritable).
 pub const EXIT_FAILURE: u8 = 1;
-/// The run completed, but some windows were rejected (each has a row with its reason).
+// 2 is clap's: a command-line usage error, before any work.
+/// The run completed and every input was read, but some windows were
+/// rejected or some collisions got no window (each has a row with its reason).
 pub const EXIT_REJECTED: u8 = 3;
+/// The run completed, but some inputs could not be read (or failed part-way);
+/// they are listed on standard error and in the summary, and the other
+/// inputs' rows are written.
+pub const EXIT_INPUTS_FAILED: u8 = 4;
 /// `verify` found differences beyond tolerance.
-pub const EXIT_MISMATCH: u8 = 4;
+pub const EXIT_MISMATCH: u8 = 5;
 
 #[derive(Parser, Debug)]
 #[command(
@@ -83,6 +95,37 @@ pub struct BackendOptions {
     /// Storage of the dense weights on the GPU (f32 accumulation in every case).
     #[arg(long, value_enum, default_value_t = PrecisionArg::F32)]
     pub precision: PrecisionArg,
+    /// Seconds to wait for the GPU to finish one batch before the run stops
+    /// with an error (a hung or lost device never blocks forever).
+    #[arg(long, default_value_t = rlcnn::backend::gpu::DEFAULT_WAIT_TIMEOUT.as_secs_f64(), value_parser = ranges::timeout_s)]
+    pub gpu_timeout_s: f64,
+    /// Threads of the CPU backend (default: every core).
+    #[arg(long, value_parser = clap::value_parser!(u32).range(1..=1024))]
+    pub threads: Option<u32>,
+    /// GPU kernels for the dense and convolution layers: `auto` takes the
+    /// adapter's preferred ones (`subgroup8` where subgroups are 8 lanes, as
+    /// on lavapipe; else `tiled`, whose results do not depend on the batch size).
+    #[arg(long, value_enum, default_value_t = KernelVariantArg::Auto)]
+    pub kernels: KernelVariantArg,
+}
+
+/// Which GPU kernel variant runs the dense and convolution layers.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
+pub enum KernelVariantArg {
+    Auto,
+    Tiled,
+    Subgroup8,
+}
+
+impl KernelVariantArg {
+    pub fn variant(self) -> Option<rlcnn::backend::gpu::params::KernelVariant> {
+        use rlcnn::backend::gpu::params::KernelVariant;
+        match self {
+            KernelVariantArg::Auto => None,
+            KernelVariantArg::Tiled => Some(KernelVariant::Tiled),
+            KernelVariantArg::Subgroup8 => Some(KernelVariant::Subgroup8),
+        }
+    }
 }
 
 /// How the GPU stores dense weights.
@@ -111,6 +154,7 @@ impl BackendOptions {
     pub fn request(&self) -> rlcnn::backend::gpu::AdapterRequest {
         rlcnn::backend::gpu::AdapterRequest {
             name: self.adapter.clone(),
+            wait_timeout: Some(std::time::Duration::from_secs_f64(self.gpu_timeout_s)),
         }
     }
 
@@ -124,13 +168,14 @@ impl BackendOptions {
             BackendArg::Gpu => BackendChoice::Gpu,
             BackendArg::Cpu => BackendChoice::Cpu,
         };
-        rlcnn::backend::build(
-            choice,
-            weights,
-            &self.request(),
-            self.max_batch,
-            self.precision.into(),
-        )
+        let options = rlcnn::backend::BuildOptions {
+            adapter: self.request(),
+            max_batch: self.max_batch,
+            precision: self.precision.into(),
+            kernels: self.kernels.variant(),
+            cpu_threads: self.threads.map(|t| t as usize),
+        };
+        rlcnn::backend::build_with(choice, weights, &options)
     }
 }
 

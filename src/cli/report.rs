@@ -1,8 +1,8 @@
 use std::path::PathBuf;
 use std::process::ExitCode;
 
+use rlcnn::files::{PathGuard, PendingFile};
 use rlcnn::report::Report;
-use rlcnn::Error;
 
 #[derive(clap::Args, Debug)]
 pub struct Args {
@@ -15,12 +15,16 @@ pub struct Args {
 }
 
 pub fn run(args: Args) -> rlcnn::Result<ExitCode> {
+    let mut guard = PathGuard::default();
+    for e in &args.evaluations {
+        guard.input("evaluation", e)?;
+    }
+    if let Some(out) = &args.out {
+        guard.output("--out", out)?;
+    }
     let markdown = Report::read(&args.evaluations)?.to_markdown();
     match &args.out {
-        Some(path) => std::fs::write(path, markdown).map_err(|e| Error::Io {
-            path: path.clone(),
-            source: e,
-        })?,
+        Some(path) => PendingFile::create(path)?.write_all_and_commit(markdown.as_bytes())?,
         None => print!("{markdown}"),
     }
     Ok(ExitCode::SUCCESS)

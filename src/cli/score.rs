@@ -1,20 +1,23 @@
-use std::fs::File;
-use std::io::{BufWriter, Write};
+use std::io::BufWriter;
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 use std::sync::mpsc::{sync_channel, SyncSender};
 use std::sync::Arc;
 use std::time::Instant;
 
+use rlcnn::collisions::{Collision, CollisionScanner, ScanReport};
+use rlcnn::files::{PathGuard, PendingFile};
 use rlcnn::input::NpyWindows;
-use rlcnn::output::{OutputFormat, Provenance, RowWriter};
-use rlcnn::recording::CsvColumns;
-use rlcnn::resample::AtModelRate;
-use rlcnn::segment::{DetectorParams, Segment, Segmenter};
+use rlcnn::output::{self, OutputFormat, Provenance, RowSink};
+use rlcnn::recording::has_extension;
+use rlcnn::resample::{AtModelRate, RecordingOptions};
+use rlcnn::segment::DetectorParams;
 use rlcnn::{Error, Localizer, ModelWeights};
 use rlcnn::{Scored, Window};
 
-use super::{BackendOptions, FormatArg, EXIT_REJECTED};
+use super::inputs::{self, Inputs};
+use super::recording_args::{DetectorArgs, RecordingArgs};
+use super::{ranges, BackendOptions, FormatArg, EXIT_INPUTS_FAILED, EXIT_REJECTED};
 
 #[derive(clap::Args, Debug)]
 pub struct Args {
@@ -23,38 +26,30 @@ pub struct Args {
     weights: PathBuf,
     /// Inputs, one or more (files or folders): pre-segmented windows (NPY
     /// [N, 400, 6], f32/f64) or continuous recordings (CSV, or NPY [T, 6]),
-    /// which are segmented first. A folder means its .csv and .npy files.
+    /// which are segmented first. A folder means its .csv and .npy files
+    /// (any case), hidden files and the run's own outputs left out.
     #[arg(long, num_args = 1.., required = true)]
     input: Vec<PathBuf>,
     /// Accelerometer full scale (recorded units, e.g. 156.9 for ±16 g in m/s²):
     /// windows reaching it are rejected as clipped.
-    #[arg(long)]
+    #[arg(long, value_parser = ranges::full_scale)]
     accel_full_scale: Option<f32>,
     /// Gyroscope full scale (recorded units): windows reaching it are rejected as clipped.
-    #[arg(long)]
+    #[arg(long, value_parser = ranges::full_scale)]
     gyro_full_scale: Option<f32>,
     /// Axis order of pre-segmented NPY windows.
     #[arg(long, value_enum, default_value_t = LayoutArg::SamplesFirst)]
     layout: LayoutArg,
-    /// Sample rate of NPY recordings (default: the weights' rate).
-    #[arg(long)]
-    rate_hz: Option<f64>,
-    /// Resample recordings at another rate to the model's (Kaiser-windowed
-    /// sinc, anti-aliased; see the README). Without it such a recording fails.
-    #[arg(long)]
-    resample: bool,
-    /// CSV column names, NAME=COLUMN pairs, e.g. t=time,ax=acc_x.
-    #[arg(long, default_value = "")]
-    columns: String,
+    #[command(flatten)]
+    recording: RecordingArgs,
+    #[command(flatten)]
+    detector: DetectorArgs,
     /// Score only shard K of N of the input files (K/N, 1-based), for N machines
     /// sharing a data set; see the README for running and merging.
     #[arg(long)]
     shard: Option<String>,
-    /// Collision threshold of the segmenter, in robust noise scales.
-    #[arg(long, default_value_t = DetectorParams::default().threshold_k)]
-    threshold_k: f64,
-    /// Output file; standard output when absent. Written to a temporary file
-    /// and renamed when complete.
+    /// Output file; standard output when absent. Written to a hidden
+    /// temporary file beside it and renamed when complete.
     #[arg(long)]
     output: Option<PathBuf>,
     #[arg(long, value_enum, default_value_t = FormatArg::Csv)]
@@ -62,9 +57,10 @@ pub struct Args {
     #[command(flatten)]
     backend: BackendOptions,
     /// Windows read and passed to the backend at a time.
-    #[arg(long, default_value_t = 256, value_parser = clap::value_parser!(u32).range(1..=1_000_000))]
+    #[arg(long, default_value_t = 256, value_parser = clap::value_parser!(u32).range(1..=100_000))]
     batch_size: u32,
-    /// No progress bar and no summary on standard error (failed inputs are still reported).
+    /// No progress bar and no summary on standard error (failed inputs and
+    /// notes on inputs are still reported).
     #[arg(short, long)]
     quiet: bool,
     /// Write the run's summary as JSON.
@@ -78,18 +74,6 @@ pub enum LayoutArg {
     SamplesFirst,
     /// [N, 6, 400]
     ChannelsFirst,
-}
-
-/// The output file under construction: rows go to `<name>.partial`, renamed on success.
-struct PendingOutput {
-    partial: PathBuf,
-    target: PathBuf,
-}
-
-fn partial_path(target: &Path) -> PathBuf {
-    let mut name = target.file_name().unwrap_or_default().to_os_string();
-    name.push(".partial");
-    target.with_file_name(name)
 }
 
 /// Why scoring a file stopped: its input (the run goes on with the next
@@ -124,7 +108,9 @@ enum Batch {
     /// Pre-segmented windows, in file order.
     Windows(Vec<Window>),
     /// Detected collisions, in onset order.
-    Segments(Vec<Segment>),
+    Collisions(Vec<Collision>),
+    /// A recording has been read to its end.
+    Done(ScanReport),
 }
 
 /// Samples read from a recording at a time. With `--batch-size` windows in
@@ -133,23 +119,23 @@ enum Batch {
 const RECORDING_CHUNK_SAMPLES: usize = 1 << 16;
 const QUEUED_BATCHES: usize = 2;
 
-/// Reads `file` into batches on its own thread while the caller scores the
-/// previous batch. Stops early if the receiver hangs up.
-fn read_batches(
-    file: &Path,
-    args: &Args,
-    meta: &rlcnn::weights::Metadata,
-    tx: SyncSender<rlcnn::Result<Batch>>,
+/// What `read_batches` needs besides the file.
+struct ReadPlan<'a> {
+    batch_size: usize,
+    layout: rlcnn::input::Layout,
+    detector: DetectorParams,
+    pre_trigger_samples: usize,
     recording: Option<AtModelRate>,
-) {
-    let batch_size = args.batch_size as usize;
+    file: &'a Path,
+}
+
+/// Reads the file into batches on its own thread while the caller scores the
+/// previous batch. Stops early if the receiver hangs up.
+fn read_batches(plan: ReadPlan<'_>, tx: SyncSender<rlcnn::Result<Batch>>) {
+    let batch_size = plan.batch_size;
     let result = (|| -> rlcnn::Result<()> {
-        let Some(mut recording) = recording else {
-            let layout = match args.layout {
-                LayoutArg::SamplesFirst => rlcnn::input::Layout::SamplesFirst,
-                LayoutArg::ChannelsFirst => rlcnn::input::Layout::ChannelsFirst,
-            };
-            let mut input = NpyWindows::open_with_layout(file, layout)?;
+        let Some(recording) = plan.recording else {
+            let mut input = NpyWindows::open_with_layout(plan.file, plan.layout)?;
             loop {
                 let chunk = input.next_chunk(batch_size)?;
                 if chunk.is_empty() || tx.send(Ok(Batch::Windows(chunk))).is_err() {
@@ -157,43 +143,34 @@ fn read_batches(
                 }
             }
         };
-        let params = DetectorParams {
-            threshold_k: args.threshold_k,
-            ..DetectorParams::default()
-        };
-        let mut segmenter = Some(Segmenter::new(params, meta.pre_trigger_samples));
-        let mut samples = Vec::with_capacity(RECORDING_CHUNK_SAMPLES);
-        let mut ready: Vec<Segment> = Vec::new();
-        while let Some(mut active) = segmenter.take() {
-            samples.clear();
-            let read = recording
-                .source
-                .read_chunk(RECORDING_CHUNK_SAMPLES, &mut samples);
-            let read = match read {
-                Ok(n) => n,
+        let mut scanner =
+            CollisionScanner::new(recording, plan.detector, plan.pre_trigger_samples)?;
+        let mut ready: Vec<Collision> = Vec::new();
+        loop {
+            let more = match scanner.next_collisions(RECORDING_CHUNK_SAMPLES) {
+                Ok(more) => more,
                 Err(e) => {
                     // The collisions decided before the failure still get their rows.
-                    if !ready.is_empty() && tx.send(Ok(Batch::Segments(ready))).is_err() {
+                    if !ready.is_empty() && tx.send(Ok(Batch::Collisions(ready))).is_err() {
                         return Ok(());
                     }
                     return Err(e);
                 }
             };
-            if read == 0 {
-                ready.extend(active.finish());
-            } else {
-                ready.extend(active.push(&samples));
-                segmenter = Some(active);
-            }
-            while ready.len() >= batch_size || (segmenter.is_none() && !ready.is_empty()) {
+            let at_end = more.is_none();
+            ready.extend(more.unwrap_or_default());
+            while ready.len() >= batch_size || (at_end && !ready.is_empty()) {
                 let rest = ready.split_off(batch_size.min(ready.len()));
                 let batch = std::mem::replace(&mut ready, rest);
-                if tx.send(Ok(Batch::Segments(batch))).is_err() {
+                if tx.send(Ok(Batch::Collisions(batch))).is_err() {
                     return Ok(());
                 }
             }
+            if at_end {
+                let _ = tx.send(Ok(Batch::Done(scanner.report().clone())));
+                return Ok(());
+            }
         }
-        Ok(())
     })();
     if let Err(e) = result {
         let _ = tx.send(Err(e));
@@ -202,40 +179,48 @@ fn read_batches(
 
 /// Scores one input file, writing its rows and counting them in `tally`.
 /// A file that fails part-way keeps the rows of the collisions before the
-/// failure, and is reported as failed.
+/// failure, and is reported as failed. Returns the scan report of a recording.
 fn score_file(
     file: &Path,
     args: &Args,
-    columns: &CsvColumns,
+    options: &RecordingOptions,
+    detector: DetectorParams,
     localizer: &Localizer,
     writer: &mut dyn FnMut(&Provenance, &Scored) -> rlcnn::Result<()>,
     tally: &mut Tally,
-) -> Result<(), FileError> {
+) -> Result<Option<ScanReport>, FileError> {
     use FileError::{Fatal, Input};
     let source = file.display().to_string();
     let meta = &localizer.weights().metadata;
-    let is_windows = file.extension().and_then(|e| e.to_str()) == Some("npy")
-        && rlcnn::input::npy_shape(file).map_err(Input)?.len() == 3;
-    // Opened here so the rate and start time are known before reading starts.
+    let is_windows =
+        has_extension(file, "npy") && rlcnn::input::npy_shape(file).map_err(Input)?.len() == 3;
+    // Opened here so a bad rate is refused before reading starts.
     let recording = if is_windows {
         None
     } else {
-        let npy_rate = args.rate_hz.unwrap_or(meta.sample_rate_hz);
-        Some(
-            AtModelRate::open(file, columns, npy_rate, meta.sample_rate_hz, args.resample)
-                .map_err(Input)?,
-        )
+        Some(AtModelRate::open(file, options, meta.sample_rate_hz).map_err(Input)?)
     };
-    let clock = recording.as_ref().map(|r| r.clock);
+    let plan = ReadPlan {
+        batch_size: args.batch_size as usize,
+        layout: match args.layout {
+            LayoutArg::SamplesFirst => rlcnn::input::Layout::SamplesFirst,
+            LayoutArg::ChannelsFirst => rlcnn::input::Layout::ChannelsFirst,
+        },
+        detector,
+        pre_trigger_samples: meta.pre_trigger_samples,
+        recording,
+        file,
+    };
     let (tx, rx) = sync_channel(QUEUED_BATCHES);
     std::thread::scope(|scope| {
-        scope.spawn(|| read_batches(file, args, meta, tx, recording));
+        scope.spawn(|| read_batches(plan, tx));
         let mut window = 0usize;
-        let mut emit = |onset: Option<usize>, scored: Scored| -> rlcnn::Result<()> {
+        let mut report = None;
+        let mut emit = |onset: Option<(usize, f64)>, scored: Scored| -> rlcnn::Result<()> {
             let from = Provenance {
                 source: source.clone(),
                 window,
-                onset: onset.zip(clock).map(|(o, clock)| clock.locate(o)),
+                onset,
             };
             window += 1;
             tally.count(&scored);
@@ -249,17 +234,20 @@ fn score_file(
                         emit(None, scored).map_err(Fatal)?;
                     }
                 }
-                Batch::Segments(segments) => {
+                Batch::Collisions(collisions) => {
                     // The windows move to the backend; each reason stays in place.
-                    let mut cut: Vec<Window> = Vec::with_capacity(segments.len());
-                    let outcomes: Vec<(usize, Option<rlcnn::Rejection>)> = segments
+                    let mut cut: Vec<Window> = Vec::with_capacity(collisions.len());
+                    let outcomes: Vec<((usize, f64), Option<rlcnn::Rejection>)> = collisions
                         .into_iter()
-                        .map(|seg| match seg.window {
-                            Ok(w) => {
-                                cut.push(w);
-                                (seg.onset_sample, None)
+                        .map(|c| {
+                            let onset = (c.onset_sample, c.onset_time_s);
+                            match c.window {
+                                Ok(w) => {
+                                    cut.push(w);
+                                    (onset, None)
+                                }
+                                Err(reason) => (onset, Some(reason)),
                             }
-                            Err(reason) => (seg.onset_sample, Some(reason)),
                         })
                         .collect();
                     let mut scored = localizer.localize(cut).map_err(Fatal)?.into_iter();
@@ -271,29 +259,48 @@ fn score_file(
                         emit(Some(onset), answer).map_err(Fatal)?;
                     }
                 }
+                Batch::Done(r) => report = Some(r),
             }
         }
-        Ok(())
+        Ok(report)
+    })
+}
+
+/// What to tell the user about a recording in which nothing could be found.
+pub fn short_run_note(file: &Path, report: &ScanReport) -> Option<String> {
+    let first = report.short_runs.first()?;
+    Some(if report.runs == 1 {
+        format!(
+            "{}: {} samples, fewer than the {} a collision needs for a whole window (the detector's baseline, then a window): no collision can be found in it",
+            file.display(),
+            first.samples,
+            report.min_useful_samples
+        )
+    } else {
+        format!(
+            "{}: {} of its {} runs (split at gaps in time) are shorter than the {} samples a collision needs for a whole window, the first from sample {} ({} samples): no collision can be found in them",
+            file.display(),
+            report.short_runs.len(),
+            report.runs,
+            report.min_useful_samples,
+            first.start.first_sample,
+            first.samples
+        )
     })
 }
 
 pub fn run(args: Args) -> rlcnn::Result<ExitCode> {
-    let weights = Arc::new(ModelWeights::load(&args.weights)?);
-    let backend = args.backend.build(weights.clone())?;
-    let mut localizer = Localizer::new(weights, backend);
-    if args.accel_full_scale.is_some() || args.gyro_full_scale.is_some() {
-        let (a, g) = (
-            args.accel_full_scale.unwrap_or(f32::INFINITY),
-            args.gyro_full_scale.unwrap_or(f32::INFINITY),
-        );
-        if !(a > 0.0 && g > 0.0) {
-            return Err(Error::InvalidArgument(
-                "full scales must be positive".into(),
-            ));
-        }
-        localizer = localizer.with_full_scale([a, a, a, g, g, g]);
+    // Every path is checked before any work: no output may name an input,
+    // the weights or another output.
+    let mut guard = PathGuard::default();
+    guard.input("--weights", &args.weights)?;
+    if let Some(out) = &args.output {
+        guard.output("--output", out)?;
     }
-    let mut files = super::segment::expand_inputs(&args.input)?;
+    if let Some(summary) = &args.summary_json {
+        guard.output("--summary-json", summary)?;
+    }
+    let Inputs { mut files, notes } = inputs::expand(&args.input, &mut guard)?;
     if files.is_empty() {
         return Err(Error::InvalidArgument(
             "no input files (a folder holds no .csv or .npy)".into(),
@@ -304,26 +311,31 @@ pub fn run(args: Args) -> rlcnn::Result<ExitCode> {
         let shard = rlcnn::recording::Shard::parse(shard)?;
         files.retain(|f| shard.contains(f));
     }
+    let detector = args.detector.params()?;
+    // Created now, so an unwritable folder fails before the model loads.
+    let pending_output = args
+        .output
+        .as_deref()
+        .map(PendingFile::create)
+        .transpose()?;
+    let pending_summary = args
+        .summary_json
+        .as_deref()
+        .map(PendingFile::create)
+        .transpose()?;
 
-    let columns = CsvColumns::with_mapping(&args.columns)?;
+    let weights = Arc::new(ModelWeights::load(&args.weights)?);
+    let options = args.recording.options(weights.metadata.sample_rate_hz)?;
+    let backend = args.backend.build(weights.clone())?;
+    let mut localizer = Localizer::new(weights, backend);
+    if args.accel_full_scale.is_some() || args.gyro_full_scale.is_some() {
+        let (a, g) = (
+            args.accel_full_scale.unwrap_or(f32::INFINITY),
+            args.gyro_full_scale.unwrap_or(f32::INFINITY),
+        );
+        localizer = localizer.with_full_scale([a, a, a, g, g, g]);
+    }
 
-    let (sink, pending): (Box<dyn Write>, Option<PendingOutput>) = match &args.output {
-        Some(target) => {
-            let partial = partial_path(target);
-            let file = File::create(&partial).map_err(|e| Error::Io {
-                path: partial.clone(),
-                source: e,
-            })?;
-            (
-                Box::new(BufWriter::new(file)),
-                Some(PendingOutput {
-                    partial,
-                    target: target.clone(),
-                }),
-            )
-        }
-        None => (Box::new(BufWriter::new(std::io::stdout().lock())), None),
-    };
     let out_name = args.output.clone().unwrap_or_else(|| "<stdout>".into());
     let io_err = |e| Error::Io {
         path: out_name.clone(),
@@ -334,13 +346,19 @@ pub fn run(args: Args) -> rlcnn::Result<ExitCode> {
         FormatArg::Jsonl => OutputFormat::Jsonl,
         FormatArg::Npy => OutputFormat::Npy,
     };
-    let mut writer = RowWriter::new(format, sink);
-    writer.write_header().map_err(io_err)?;
+    let mut sink: Box<dyn RowSink> = match &pending_output {
+        Some(pending) => output::file_rows(format, pending.writer()?).map_err(io_err)?,
+        None => output::stream_rows(format, BufWriter::new(std::io::stdout().lock())),
+    };
+    for note in &notes {
+        eprintln!("note: {note}");
+    }
 
     let started = Instant::now();
     let mut index = 0usize;
     let mut tally = Tally::default();
     let mut failures: Vec<Error> = Vec::new();
+    let mut short_notes: Vec<String> = Vec::new();
     let file_bytes: Vec<u64> = files
         .iter()
         .map(|f| std::fs::metadata(f).map(|m| m.len()).unwrap_or(0))
@@ -368,47 +386,49 @@ pub fn run(args: Args) -> rlcnn::Result<ExitCode> {
                 ))
             };
             let mut write = |from: &Provenance, scored: &Scored| -> rlcnn::Result<()> {
-                writer.write_row(index, from, scored).map_err(io_err)?;
+                sink.write_row(index, from, scored).map_err(io_err)?;
                 index += 1;
                 if index % 64 == 0 {
                     show(index);
                 }
                 Ok(())
             };
-            let outcome = score_file(file, &args, &columns, &localizer, &mut write, &mut tally);
+            let outcome = score_file(
+                file, &args, &options, detector, &localizer, &mut write, &mut tally,
+            );
             progress.inc(*bytes);
             show(tally.windows);
             match outcome {
-                Ok(()) => {}
+                Ok(report) => {
+                    if let Some(note) = report.and_then(|r| short_run_note(file, &r)) {
+                        progress.suspend(|| eprintln!("note: {note}"));
+                        short_notes.push(note);
+                    }
+                }
                 Err(FileError::Fatal(e)) => return Err(e),
                 Err(FileError::Input(e)) => failures.push(e),
             }
         }
         if !files.is_empty() && failures.len() == files.len() {
             // Nothing could be read: an error, not an empty result.
+            for e in &failures[1..] {
+                eprintln!("input failed: {e}");
+            }
             return Err(failures.remove(0));
         }
         // Some inputs failed, the others were scored: say which, always.
         for e in &failures {
             eprintln!("input failed: {e}");
         }
-        writer
-            .finish()
-            .and_then(|mut out| out.flush())
-            .map_err(io_err)
+        Ok(())
     })();
     progress.finish_and_clear();
-    if let Err(e) = result {
-        if let Some(p) = &pending {
-            let _ = std::fs::remove_file(&p.partial);
-        }
-        return Err(e);
-    }
-    if let Some(p) = pending {
-        std::fs::rename(&p.partial, &p.target).map_err(|e| Error::Io {
-            path: p.target.clone(),
-            source: e,
-        })?;
+    // On an error the temporary files are dropped, so removed: no output
+    // file appears, and an earlier one under that name stays as it was.
+    result?;
+    sink.finish().map_err(io_err)?;
+    if let Some(pending) = pending_output {
+        pending.commit()?;
     }
     let secs = started.elapsed().as_secs_f64();
     let rejected = tally.rejected();
@@ -420,15 +440,26 @@ pub fn run(args: Args) -> rlcnn::Result<ExitCode> {
         "inputs": files.len(),
         "inputs_failed": failures.len(),
         "failed": failures.iter().map(|e| e.to_string()).collect::<Vec<_>>(),
+        "inputs_too_short": short_notes.len(),
+        "notes": notes.iter().chain(&short_notes).collect::<Vec<_>>(),
         "seconds": secs,
         "windows_per_s": tally.windows as f64 / secs.max(1e-9),
         "backend": localizer.backend().describe(),
     });
-    if let Some(path) = &args.summary_json {
-        std::fs::write(path, format!("{summary:#}\n")).map_err(|e| Error::Io {
-            path: path.clone(),
-            source: e,
-        })?;
+    if let Some(pending) = pending_summary {
+        let target = pending.target().to_path_buf();
+        let rows_at = args
+            .output
+            .as_ref()
+            .map_or("standard output".to_string(), |o| o.display().to_string());
+        pending
+            .write_all_and_commit(format!("{summary:#}\n").as_bytes())
+            .map_err(|e| Error::Io {
+                path: target,
+                source: std::io::Error::other(format!(
+                    "the summary could not be written ({e}); the rows are complete in {rows_at}"
+                )),
+            })?;
     }
     if !args.quiet {
         let reasons: Vec<String> = tally
@@ -437,17 +468,24 @@ pub fn run(args: Args) -> rlcnn::Result<ExitCode> {
             .map(|(k, v)| format!("{v} {k}"))
             .collect();
         eprintln!(
-            "scored {} of {} windows ({rejected} rejected{}) from {} of {} input(s) in {secs:.2} s, {:.1} windows/s, backend: {}",
+            "scored {} of {} windows ({rejected} rejected{}) from {} of {} input(s){} in {secs:.2} s, {:.1} windows/s, backend: {}",
             tally.windows - rejected,
             tally.windows,
             if reasons.is_empty() { String::new() } else { format!(": {}", reasons.join(", ")) },
             files.len() - failures.len(),
             files.len(),
+            if short_notes.is_empty() {
+                String::new()
+            } else {
+                format!(" ({} too short to hold a collision)", short_notes.len())
+            },
             tally.windows as f64 / secs.max(1e-9),
             localizer.backend().describe()
         );
     }
-    Ok(if rejected > 0 || !failures.is_empty() {
+    Ok(if !failures.is_empty() {
+        ExitCode::from(EXIT_INPUTS_FAILED)
+    } else if rejected > 0 {
         ExitCode::from(EXIT_REJECTED)
     } else {
         ExitCode::SUCCESS

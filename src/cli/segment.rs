@@ -2,18 +2,23 @@ use std::io::Write;
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 
-use rlcnn::input::write_npy_windows;
-use rlcnn::recording::CsvColumns;
-use rlcnn::resample::AtModelRate;
-use rlcnn::segment::{DetectorParams, Segmenter};
+use rlcnn::collisions::{Collision, CollisionScanner, ScanReport};
+use rlcnn::files::{PathGuard, PendingFile};
+use rlcnn::model::{AXES, WINDOW_SAMPLES};
+use rlcnn::npy::NpyStreamWriter;
+use rlcnn::resample::{AtModelRate, RecordingOptions};
+use rlcnn::segment::DetectorParams;
 use rlcnn::{Error, ModelWeights};
 
-use super::EXIT_REJECTED;
+use super::inputs::{self, Inputs};
+use super::recording_args::{DetectorArgs, RecordingArgs};
+use super::{EXIT_INPUTS_FAILED, EXIT_REJECTED};
 
 #[derive(clap::Args, Debug)]
 pub struct Args {
     /// Recordings: CSV (header with t, ax, ay, az, gx, gy, gz) or NPY [T, 6];
-    /// a folder means every .csv and .npy in it, in name order.
+    /// a folder means every .csv and .npy in it (any case), in name order,
+    /// hidden files and the run's own outputs left out.
     #[arg(required = true)]
     inputs: Vec<PathBuf>,
     /// Windows out: NPY [N, 400, 6], raw (unnormalized) values.
@@ -25,170 +30,214 @@ pub struct Args {
     /// Take the sample rate and pre-trigger length from these weights.
     #[arg(long)]
     weights: Option<PathBuf>,
-    /// Sample rate of NPY recordings and the rate every recording must have
-    /// (default: the weights', else 1500).
-    #[arg(long)]
-    rate_hz: Option<f64>,
     /// Samples before the onset in each window (default: the weights', else 30).
-    #[arg(long)]
-    pre_trigger_samples: Option<usize>,
-    /// Resample recordings at another rate to the model's (see the README).
-    #[arg(long)]
-    resample: bool,
-    /// CSV column names, NAME=COLUMN pairs, e.g. t=time,ax=acc_x.
-    #[arg(long, default_value = "")]
-    columns: String,
-    /// Onset threshold in robust noise scales.
-    #[arg(long, default_value_t = DetectorParams::default().threshold_k)]
-    threshold_k: f64,
-    /// Samples in the running mean the deviation is measured from.
-    #[arg(long, default_value_t = DetectorParams::default().baseline_samples)]
-    baseline_samples: usize,
-    /// Samples after an onset during which no other onset is taken.
-    #[arg(long, default_value_t = DetectorParams::default().refractory_samples)]
-    refractory_samples: usize,
-    /// Samples per block over which the noise scale is estimated.
-    #[arg(long, default_value_t = DetectorParams::default().noise_block_samples)]
-    noise_block_samples: usize,
+    #[arg(long, value_parser = clap::value_parser!(u64).range(0..WINDOW_SAMPLES as u64))]
+    pre_trigger_samples: Option<u64>,
+    #[command(flatten)]
+    recording: RecordingArgs,
+    #[command(flatten)]
+    detector: DetectorArgs,
 }
 
-/// Expands folders into their .csv and .npy files, sorted by name.
-pub fn expand_inputs(inputs: &[PathBuf]) -> rlcnn::Result<Vec<PathBuf>> {
-    let mut files = Vec::new();
-    for input in inputs {
-        if input.is_dir() {
-            let mut found: Vec<PathBuf> = std::fs::read_dir(input)
-                .map_err(|e| Error::Io {
-                    path: input.clone(),
-                    source: e,
-                })?
-                .filter_map(|e| e.ok().map(|e| e.path()))
-                .filter(|p| matches!(p.extension().and_then(|e| e.to_str()), Some("csv" | "npy")))
-                .collect();
-            found.sort();
-            files.extend(found);
-        } else {
-            files.push(input.clone());
-        }
+/// The index's header.
+pub const INDEX_COLUMNS: [&str; 5] = ["window", "source", "onset_sample", "onset_time_s", "status"];
+
+/// The two outputs, written as collisions are found: windows to a streamed
+/// NPY whose count is patched in at the end, rows to the index.
+struct Outputs {
+    windows: NpyStreamWriter<std::io::BufWriter<std::fs::File>>,
+    index: csv::Writer<std::io::BufWriter<std::fs::File>>,
+    index_path: PathBuf,
+}
+
+impl Outputs {
+    fn row(&mut self, fields: [String; 5]) -> rlcnn::Result<()> {
+        self.index
+            .write_record(fields)
+            .map_err(|e| csv_error(&self.index_path, e))
     }
-    Ok(files)
 }
 
-type Cut = (usize, f64, Result<rlcnn::Window, rlcnn::Rejection>);
+fn csv_error(path: &Path, e: csv::Error) -> Error {
+    Error::Io {
+        path: path.to_path_buf(),
+        source: std::io::Error::other(e.to_string()),
+    }
+}
 
-/// Streams one recording through the segmenter: (onset in the file's own
-/// samples, onset time, window or reason) per collision.
+/// Streams one recording's collisions into the outputs; returns how many got
+/// no window, and the scan report. A file failing part-way keeps the rows
+/// of the collisions before the failure.
 fn segment_file(
     file: &Path,
-    columns: &CsvColumns,
-    rate_hz: f64,
-    resample: bool,
+    options: &RecordingOptions,
+    model_rate_hz: f64,
     params: DetectorParams,
     pre_trigger_samples: usize,
-) -> rlcnn::Result<Vec<Cut>> {
-    let mut recording = AtModelRate::open(file, columns, rate_hz, rate_hz, resample)?;
-    let mut segmenter = Segmenter::new(params, pre_trigger_samples);
-    let mut segments = Vec::new();
-    let mut chunk = Vec::new();
+    out: &mut Outputs,
+    output_path: &Path,
+) -> Result<(usize, ScanReport), (usize, Error)> {
+    let recording = AtModelRate::open(file, options, model_rate_hz).map_err(|e| (0, e))?;
+    let mut scanner =
+        CollisionScanner::new(recording, params, pre_trigger_samples).map_err(|e| (0, e))?;
+    let source = file.display().to_string();
+    let mut rejected = 0;
     loop {
-        chunk.clear();
-        if recording.source.read_chunk(1 << 16, &mut chunk)? == 0 {
-            break;
+        let collisions = match scanner.next_collisions(1 << 16) {
+            Ok(Some(c)) => c,
+            Ok(None) => break,
+            Err(e) => return Err((rejected, e)),
+        };
+        for Collision {
+            onset_sample,
+            onset_time_s,
+            window,
+        } in collisions
+        {
+            let (number, status) = match window {
+                Ok(w) => {
+                    let number = out.windows.rows().to_string();
+                    out.windows.write_row(w.values()).map_err(|e| {
+                        (
+                            rejected,
+                            Error::Io {
+                                path: output_path.to_path_buf(),
+                                source: e,
+                            },
+                        )
+                    })?;
+                    (number, "ok".to_string())
+                }
+                Err(reason) => {
+                    rejected += 1;
+                    (String::new(), reason.to_string())
+                }
+            };
+            out.row([
+                number,
+                source.clone(),
+                onset_sample.to_string(),
+                format!("{onset_time_s:.6}"),
+                status,
+            ])
+            .map_err(|e| (rejected, e))?;
         }
-        segments.extend(segmenter.push(&chunk));
     }
-    segments.extend(segmenter.finish());
-    Ok(segments
-        .into_iter()
-        .map(|s| {
-            let (onset_sample, onset_time_s) = recording.clock.locate(s.onset_sample);
-            (onset_sample, onset_time_s, s.window)
-        })
-        .collect())
+    Ok((rejected, scanner.report().clone()))
 }
 
 pub fn run(args: Args) -> rlcnn::Result<ExitCode> {
+    // Every path is checked before any work.
+    let mut guard = PathGuard::default();
+    if let Some(w) = &args.weights {
+        guard.input("--weights", w)?;
+    }
+    guard.output("--output", &args.output)?;
+    guard.output("--index", &args.index)?;
+    let Inputs { files, notes } = inputs::expand(&args.inputs, &mut guard)?;
+    if files.is_empty() {
+        return Err(Error::InvalidArgument(
+            "no input files (a folder holds no .csv or .npy)".into(),
+        ));
+    }
+    let params = args.detector.params()?;
     let meta = args
         .weights
         .as_ref()
         .map(ModelWeights::load)
         .transpose()?
         .map(|w| w.metadata);
-    let rate_hz = args
-        .rate_hz
-        .or(meta.as_ref().map(|m| m.sample_rate_hz))
-        .unwrap_or(1500.0);
+    let model_rate_hz = meta.as_ref().map_or(1500.0, |m| m.sample_rate_hz);
+    let options = args.recording.options(model_rate_hz)?;
+    // Recordings must be at the model's rate (or be resampled to it); NPY
+    // recordings are taken to be at --rate-hz.
     let pre = args
         .pre_trigger_samples
+        .map(|p| p as usize)
         .or(meta.as_ref().map(|m| m.pre_trigger_samples))
         .unwrap_or(30);
-    if pre >= rlcnn::model::WINDOW_SAMPLES || !rate_hz.is_finite() || rate_hz <= 0.0 {
-        return Err(Error::InvalidArgument(
-            "--pre-trigger-samples must be < 400 and --rate-hz > 0".into(),
-        ));
+    for note in &notes {
+        eprintln!("note: {note}");
     }
-    let columns = CsvColumns::with_mapping(&args.columns)?;
-    let params = DetectorParams {
-        threshold_k: args.threshold_k,
-        baseline_samples: args.baseline_samples,
-        refractory_samples: args.refractory_samples,
-        noise_block_samples: args.noise_block_samples,
-        ..DetectorParams::default()
+
+    let windows_file = PendingFile::create(&args.output)?;
+    let index_file = PendingFile::create(&args.index)?;
+    let io = |path: &Path| {
+        let path = path.to_path_buf();
+        move |e| Error::Io { path, source: e }
     };
-    let files = expand_inputs(&args.inputs)?;
-    let mut windows = Vec::new();
-    let mut index = csv::Writer::from_writer(Vec::new());
-    let csv_err = |e: csv::Error| Error::InvalidArgument(format!("writing the index: {e}"));
-    index
-        .write_record(["window", "source", "onset_sample", "onset_time_s", "status"])
-        .map_err(csv_err)?;
-    let (mut rejected, mut failed) = (0usize, 0usize);
+    let mut out = Outputs {
+        windows: NpyStreamWriter::new(
+            windows_file.writer()?,
+            &[WINDOW_SAMPLES as u64, AXES as u64],
+        )
+        .map_err(io(&args.output))?,
+        index: csv::Writer::from_writer(index_file.writer()?),
+        index_path: args.index.clone(),
+    };
+    out.row(INDEX_COLUMNS.map(String::from))?;
+    let (mut rejected, mut failed) = (0usize, Vec::new());
+    let mut short = 0usize;
     for file in &files {
-        let segments = match segment_file(file, &columns, rate_hz, args.resample, params, pre) {
-            Ok(s) => s,
-            Err(e) => {
-                eprintln!("skipped: {e}");
-                failed += 1;
-                continue;
+        match segment_file(
+            file,
+            &options,
+            model_rate_hz,
+            params,
+            pre,
+            &mut out,
+            &args.output,
+        ) {
+            Ok((r, report)) => {
+                rejected += r;
+                if let Some(note) = super::score::short_run_note(file, &report) {
+                    eprintln!("note: {note}");
+                    short += 1;
+                }
             }
-        };
-        for (onset_sample, time_s, window) in segments {
-            let source = file.display().to_string();
-            let time = format!("{time_s:.6}");
-            let onset = onset_sample.to_string();
-            match window {
-                Ok(w) => {
-                    index
-                        .write_record([windows.len().to_string(), source, onset, time, "ok".into()])
-                        .map_err(csv_err)?;
-                    windows.push(w);
+            Err((r, e)) => {
+                rejected += r;
+                // An output that cannot be written stops the run.
+                if matches!(&e, Error::Io { path, .. } if path == &args.output || path == &args.index)
+                {
+                    return Err(e);
                 }
-                Err(reason) => {
-                    rejected += 1;
-                    index
-                        .write_record([String::new(), source, onset, time, reason.to_string()])
-                        .map_err(csv_err)?;
-                }
+                eprintln!("input failed: {e}");
+                failed.push(e);
             }
         }
     }
-    let index_bytes = index
-        .into_inner()
-        .map_err(|e| Error::InvalidArgument(format!("writing the index: {e}")))?;
-    write_npy_windows(&args.output, &windows)?;
-    std::fs::File::create(&args.index)
-        .and_then(|mut f| f.write_all(&index_bytes))
-        .map_err(|e| Error::Io {
-            path: args.index.clone(),
-            source: e,
-        })?;
+    if failed.len() == files.len() {
+        // Nothing was read: nothing is written, and earlier outputs stay.
+        return Err(Error::InvalidArgument(format!(
+            "no input could be read ({} failed); nothing was written",
+            failed.len()
+        )));
+    }
+    let windows = out.windows.rows();
+    let Outputs {
+        windows: npy,
+        index: mut index_csv,
+        ..
+    } = out;
+    npy.finish()
+        .and_then(|mut w| w.flush())
+        .map_err(io(&args.output))?;
+    index_csv.flush().map_err(io(&args.index))?;
+    drop(index_csv);
+    // The index last: an index never points into windows that are not there.
+    windows_file.commit()?;
+    index_file.commit()?;
     eprintln!(
-        "{} file(s): {} window(s) written to {}, {rejected} collision(s) without a whole window, {failed} file(s) failed",
+        "{} file(s): {windows} window(s) written to {}, {rejected} collision(s) without a whole window, {} file(s) failed{}",
         files.len(),
-        windows.len(),
-        args.output.display()
+        args.output.display(),
+        failed.len(),
+        if short > 0 { format!(", {short} too short to hold a collision") } else { String::new() }
     );
-    Ok(if rejected + failed > 0 {
+    Ok(if !failed.is_empty() {
+        ExitCode::from(EXIT_INPUTS_FAILED)
+    } else if rejected > 0 {
         ExitCode::from(EXIT_REJECTED)
     } else {
         ExitCode::SUCCESS

@@ -11,9 +11,10 @@ pub struct Args {
     out: PathBuf,
     #[arg(long, default_value_t = SynthParams::default().seed)]
     seed: u64,
-    /// Trials per collision point (48 points); 118 gives the paper's size.
-    #[arg(long, default_value_t = SynthParams::default().trials_per_point)]
-    trials_per_point: usize,
+    /// Trials per collision point (48 points); 118 gives the paper's size (1 to 100 000).
+    #[arg(long, default_value_t = SynthParams::default().trials_per_point as u32,
+          value_parser = clap::value_parser!(u32).range(1..=100_000))]
+    trials_per_point: u32,
     /// Every generator parameter from a JSON file (as in dataset.json's
     /// "params"); --seed and --trials-per-point still apply on top.
     #[arg(long)]
@@ -67,11 +68,15 @@ pub fn run(args: Args) -> rlcnn::Result<ExitCode> {
         None => SynthParams::default(),
     };
     params.seed = args.seed;
-    params.trials_per_point = args.trials_per_point;
-    if params.trials_per_point == 0 {
-        return Err(Error::InvalidArgument(
-            "--trials-per-point must be at least 1".into(),
-        ));
+    params.trials_per_point = args.trials_per_point as usize;
+    if params.pre_trigger_samples >= rlcnn::model::WINDOW_SAMPLES {
+        return Err(Error::InvalidArgument(format!(
+            "{}: pre_trigger_samples must be below {}",
+            args.params
+                .as_ref()
+                .map_or("--params".into(), |p| p.display().to_string()),
+            rlcnn::model::WINDOW_SAMPLES
+        )));
     }
     let recordings = args.out.join("recordings");
     if !args.no_recordings {

@@ -26,20 +26,20 @@ pub struct Args {
     #[arg(long)]
     data: PathBuf,
     /// Zero-shot case (1–5): its collision points train, its zero-shot points are never seen.
-    #[arg(long, default_value_t = 1)]
-    case: usize,
+    #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u8).range(1..=5))]
+    case: u8,
     #[arg(long, value_enum, default_value_t = ArchitectureArg::RlCnn)]
     architecture: ArchitectureArg,
     #[arg(long, value_enum, default_value_t = PresetArg::Default)]
     preset: PresetArg,
-    /// Overrides the preset's epoch count.
-    #[arg(long)]
-    epochs: Option<usize>,
+    /// Overrides the preset's epoch count (1 to 10 000).
+    #[arg(long, value_parser = clap::value_parser!(u32).range(1..=10_000))]
+    epochs: Option<u32>,
     /// Overrides the preset's learning rate.
-    #[arg(long)]
+    #[arg(long, value_parser = super::ranges::learning_rate)]
     learning_rate: Option<f64>,
-    #[arg(long)]
-    batch_size: Option<usize>,
+    #[arg(long, value_parser = clap::value_parser!(u32).range(1..=65_536))]
+    batch_size: Option<u32>,
     /// Overrides how the training windows are scaled (fitted on them and
     /// recorded in the weights).
     #[arg(long, value_enum)]
@@ -48,11 +48,11 @@ pub struct Args {
     seed: u64,
     /// LSTM and BiLSTM only: start the forget gates at this bias (Keras uses
     /// 1) instead of PyTorch's uniform draw.
-    #[arg(long)]
+    #[arg(long, value_parser = super::ranges::forget_bias)]
     lstm_forget_bias: Option<f32>,
     /// Use at most this many training windows (a quick run; evenly spaced).
-    #[arg(long)]
-    max_train_windows: Option<usize>,
+    #[arg(long, value_parser = clap::value_parser!(u64).range(1..))]
+    max_train_windows: Option<u64>,
     /// Weights file out (safetensors).
     #[arg(long)]
     out: PathBuf,
@@ -79,14 +79,25 @@ pub fn run(args: Args) -> rlcnn::Result<ExitCode> {
     use rlcnn::weights::{Provenance, StorageDtype};
     use std::sync::Arc;
 
+    let mut guard = rlcnn::files::PathGuard::default();
+    for name in ["dataset.json", "windows.npy", "labels.csv"] {
+        let file = args.data.join(name);
+        if file.exists() {
+            guard.input("--data", &file)?;
+        }
+    }
+    guard.output("--out", &args.out)?;
+    if let Some(copy) = &args.f16_copy {
+        guard.output("--f16-copy", copy)?;
+    }
     let set = rlcnn::dataset::read(&args.data)?;
-    let split = set.split(args.case)?;
+    let split = set.split(args.case as usize)?;
     let pick = |indices: &[usize]| -> Vec<&rlcnn::synth::Example> {
         indices.iter().map(|&i| &set.examples[i]).collect()
     };
     let mut train_set = pick(&split.train);
     if let Some(max) = args.max_train_windows {
-        let step = train_set.len().div_ceil(max.max(1)).max(1);
+        let step = train_set.len().div_ceil(max as usize).max(1);
         train_set = train_set.into_iter().step_by(step).collect();
     }
     let validation = pick(&split.validation);
@@ -109,13 +120,13 @@ pub fn run(args: Args) -> rlcnn::Result<ExitCode> {
         config.lstm_forget_bias = Some(bias);
     }
     if let Some(e) = args.epochs {
-        config.epochs = e;
+        config.epochs = e as usize;
     }
     if let Some(lr) = args.learning_rate {
         config.learning_rate = lr;
     }
     if let Some(b) = args.batch_size {
-        config.batch_size = b;
+        config.batch_size = b as usize;
     }
     if let Some(scaling) = args.input_scaling {
         config.input_scaling = match scaling {

@@ -18,23 +18,35 @@ pub struct Args {
     input: PathBuf,
     #[arg(long)]
     adapter: Option<String>,
-    #[arg(long, default_value_t = rlcnn::backend::gpu::DEFAULT_MAX_BATCH)]
+    #[arg(long, default_value_t = rlcnn::backend::gpu::DEFAULT_MAX_BATCH, value_parser = clap::value_parser!(u32).range(1..=65_535))]
     max_batch: u32,
     /// Storage of the GPU's dense weights: f16 and int8 show their accuracy cost here.
     #[arg(long, value_enum, default_value_t = super::PrecisionArg::F32)]
     precision: super::PrecisionArg,
-    /// Absolute tolerance on probabilities.
-    #[arg(long, default_value_t = Tolerance::default().abs)]
+    /// Absolute tolerance on probabilities (0 to 1).
+    #[arg(long, default_value_t = Tolerance::default().abs, value_parser = super::ranges::tolerance)]
     abs_tol: f32,
-    /// Relative tolerance on probabilities.
-    #[arg(long, default_value_t = Tolerance::default().rel)]
+    /// Relative tolerance on probabilities (0 to 1).
+    #[arg(long, default_value_t = Tolerance::default().rel, value_parser = super::ranges::tolerance)]
     rel_tol: f32,
+    /// Seconds to wait for the GPU to finish one batch before stopping with an error.
+    #[arg(long, default_value_t = rlcnn::backend::gpu::DEFAULT_WAIT_TIMEOUT.as_secs_f64(), value_parser = super::ranges::timeout_s)]
+    gpu_timeout_s: f64,
 }
 
 pub fn run(args: Args) -> rlcnn::Result<ExitCode> {
+    // Opened first: a file with no windows verifies nothing, which is no PASS.
+    let mut input = NpyWindows::open(&args.input)?;
+    if input.is_empty() {
+        return Err(rlcnn::Error::InvalidInput {
+            path: args.input.clone(),
+            reason: "holds no windows: nothing to verify".into(),
+        });
+    }
     let weights = Arc::new(ModelWeights::load(&args.weights)?);
     let request = rlcnn::backend::gpu::AdapterRequest {
         name: args.adapter.clone(),
+        wait_timeout: Some(std::time::Duration::from_secs_f64(args.gpu_timeout_s)),
     };
     let gpu = Localizer::new(
         weights.clone(),
@@ -47,7 +59,6 @@ pub fn run(args: Args) -> rlcnn::Result<ExitCode> {
         )?,
     );
     let cpu = Localizer::new(weights.clone(), Box::new(CpuBackend::new(weights.clone())));
-    let mut input = NpyWindows::open(&args.input)?;
     let (mut reference, mut other) = (Vec::new(), Vec::new());
     loop {
         let chunk = input.next_chunk(args.max_batch as usize)?;

@@ -5,6 +5,7 @@ mod init;
 mod metadata;
 
 use std::collections::BTreeMap;
+use std::io::Read;
 use std::path::Path;
 
 use half::f16;
@@ -60,10 +61,44 @@ pub struct ModelWeights {
 }
 
 impl ModelWeights {
-    /// Reads and validates a weights file.
+    /// Reads and validates a weights file. Only a regular file is read, and
+    /// only after its header has been checked to promise exactly the file's
+    /// size: a device such as `/dev/zero`, a huge file that is not
+    /// safetensors, or a truncated one is refused before its bulk is read.
     pub fn load(path: impl AsRef<Path>) -> Result<Self> {
         let path = path.as_ref();
-        let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
+        let corrupt = |reason: String| Error::CorruptWeights {
+            path: path.to_path_buf(),
+            reason,
+        };
+        let file_len = crate::files::require_regular_file(path).map_err(|e| match e {
+            Error::InvalidInput { reason, .. } => corrupt(reason),
+            other => other,
+        })?;
+        let mut file = std::fs::File::open(path).map_err(|e| Error::io(path, e))?;
+        let header_len = read_header_len(&mut file, file_len).map_err(corrupt)?;
+        let mut header = vec![0u8; header_len as usize];
+        file.read_exact(&mut header)
+            .map_err(|e| Error::io(path, e))?;
+        let data_len = promised_data_len(&header).map_err(corrupt)?;
+        let expected = 8 + header_len + data_len;
+        if expected != file_len {
+            return Err(corrupt(format!(
+                "the header promises {expected} bytes ({header_len} of header, {data_len} of tensor data) but the file has {file_len}{}",
+                if expected > file_len { " (truncated?)" } else { "" }
+            )));
+        }
+        let mut bytes = Vec::with_capacity(file_len as usize);
+        bytes.extend_from_slice(&header_len.to_le_bytes());
+        bytes.extend_from_slice(&header);
+        file.read_to_end(&mut bytes)
+            .map_err(|e| Error::io(path, e))?;
+        if bytes.len() as u64 != file_len {
+            return Err(corrupt(format!(
+                "the file changed while being read ({} bytes, {file_len} expected)",
+                bytes.len()
+            )));
+        }
         Self::from_bytes(&bytes, path)
     }
 
@@ -213,16 +248,59 @@ impl ModelWeights {
             })
             .collect();
         let meta = self.metadata.to_map().into_iter().collect();
-        let tmp = path.with_extension("safetensors.partial");
-        safetensors::serialize_to_file(views, Some(meta), &tmp).map_err(|e| match e {
-            safetensors::SafeTensorError::IoError(io) => Error::io(&tmp, io),
-            other => Error::InvalidArgument(format!(
-                "{}: cannot serialize weights: {other}",
-                tmp.display()
-            )),
+        let bytes = safetensors::serialize(views, Some(meta)).map_err(|e| {
+            Error::InvalidArgument(format!("{}: cannot serialize weights: {e}", path.display()))
         })?;
-        std::fs::rename(&tmp, path).map_err(|e| Error::io(path, e))
+        crate::files::PendingFile::create(path)?.write_all_and_commit(&bytes)
     }
+}
+
+/// The largest safetensors header accepted (the safetensors crate's own limit).
+const MAX_HEADER_BYTES: u64 = 100_000_000;
+
+/// The header length a safetensors file declares in its first 8 bytes,
+/// checked against the file's size.
+fn read_header_len(file: &mut impl Read, file_len: u64) -> std::result::Result<u64, String> {
+    if file_len < 8 {
+        return Err(format!(
+            "{file_len} bytes: too short for a safetensors header length"
+        ));
+    }
+    let mut len = [0u8; 8];
+    file.read_exact(&mut len).map_err(|e| e.to_string())?;
+    let header_len = u64::from_le_bytes(len);
+    if header_len > MAX_HEADER_BYTES || header_len > file_len - 8 {
+        return Err(format!(
+            "the header length reads {header_len} bytes, but the file has {file_len} bytes in all{}",
+            if header_len > MAX_HEADER_BYTES { " (and at most 100 MB of header is accepted)" } else { "" }
+        ));
+    }
+    Ok(header_len)
+}
+
+/// The tensor data a safetensors header promises: the largest end offset.
+fn promised_data_len(header: &[u8]) -> std::result::Result<u64, String> {
+    let json: serde_json::Value =
+        serde_json::from_slice(header).map_err(|e| format!("the header is not JSON: {e}"))?;
+    let entries = json
+        .as_object()
+        .ok_or("the header is not a JSON object of tensors")?;
+    let mut end = 0u64;
+    for (name, entry) in entries {
+        if name == "__metadata__" {
+            continue;
+        }
+        let offsets = entry
+            .get("data_offsets")
+            .and_then(|o| o.as_array())
+            .filter(|o| o.len() == 2)
+            .ok_or_else(|| format!("tensor `{name}` has no [start, end] data_offsets"))?;
+        let tensor_end = offsets[1]
+            .as_u64()
+            .ok_or_else(|| format!("tensor `{name}`: its end offset is not a byte count"))?;
+        end = end.max(tensor_end);
+    }
+    Ok(end)
 }
 
 /// Checks values that no shape check catches: NaN/Inf anywhere, negative

@@ -72,6 +72,7 @@ pub fn gpu_with_subgroups_of_8() -> Arc<GpuContext> {
                    install it (Debian: apt-get install mesa-vulkan-drivers)";
         let ctx = GpuContext::new(&AdapterRequest {
             name: Some("llvmpipe".into()),
+            ..Default::default()
         })
         .unwrap_or_else(|e| panic!("{how} — {e}"));
         assert_eq!(

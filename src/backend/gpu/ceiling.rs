@@ -26,9 +26,9 @@ pub struct Ceilings {
 
 #[repr(C)]
 #[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
-struct CeilingParams {
-    n: u32,
-    _pad: [u32; 3],
+pub(crate) struct CeilingParams {
+    pub(crate) n: u32,
+    pub(crate) _pad: [u32; 3],
 }
 
 /// Times one dispatch of `step` for `invocations` values: device time where

@@ -1,7 +1,9 @@
 //! Adapter discovery and selection, device creation, and turning wgpu's
 //! asynchronous errors into typed ones.
 
+use std::mem::ManuallyDrop;
 use std::sync::{Arc, Mutex};
+use std::time::Duration;
 
 use crate::error::{Error, Result};
 
@@ -56,7 +58,16 @@ impl std::fmt::Display for AdapterSummary {
 pub struct AdapterRequest {
     /// Case-insensitive substring of the adapter name (`--adapter`).
     pub name: Option<String>,
+    /// How long to wait for the GPU to finish one submission before giving
+    /// up with [`Error::GpuTimeout`] (`--gpu-timeout-s`); `None`:
+    /// [`DEFAULT_WAIT_TIMEOUT`].
+    pub wait_timeout: Option<Duration>,
 }
+
+/// The default GPU wait timeout: far above any batch's time on a real GPU
+/// (milliseconds) and above a 4 096-window batch on lavapipe (about 45 s on
+/// two cores), yet a hung device ends a run in minutes, not never.
+pub const DEFAULT_WAIT_TIMEOUT: Duration = Duration::from_secs(300);
 
 impl AdapterRequest {
     /// Whether the user named an adapter, here or in `WGPU_ADAPTER_NAME`.
@@ -153,8 +164,9 @@ fn choose_adapter(instance: &wgpu::Instance, request: &AdapterRequest) -> Result
 /// A device and queue on the chosen adapter, with errors captured instead of
 /// wgpu's default panic.
 pub struct GpuContext {
-    pub device: wgpu::Device,
-    pub queue: wgpu::Queue,
+    /// Dropped by hand (see `Drop`): a device that timed out is abandoned.
+    pub device: ManuallyDrop<wgpu::Device>,
+    pub queue: ManuallyDrop<wgpu::Queue>,
     pub adapter: AdapterSummary,
     pub limits: wgpu::Limits,
     /// Whether timestamp queries were enabled (for per-kernel device times).
@@ -162,8 +174,19 @@ pub struct GpuContext {
     /// The subgroup width, when wgpu's `SUBGROUP` feature was enabled and the
     /// adapter has one fixed width (it selects the dense kernel).
     pub subgroup_size: Option<u32>,
-    /// Errors no scope caught, and device loss, as reported by wgpu's callbacks.
+    /// Errors no scope caught, as reported by wgpu's callback.
     async_errors: Arc<Mutex<Vec<String>>>,
+    /// Set when the device was lost or a wait timed out: every later call
+    /// fails with this, since buffers may still be in use by the device.
+    broken: Arc<Mutex<Option<Broken>>>,
+    wait_timeout: Duration,
+}
+
+/// Why a context can no longer be used.
+#[derive(Clone, Debug)]
+enum Broken {
+    Lost(String),
+    TimedOut { what: String, seconds: f64 },
 }
 
 impl GpuContext {
@@ -198,20 +221,22 @@ impl GpuContext {
                 .unwrap_or_else(|p| p.into_inner())
                 .push(e.to_string());
         }));
-        let sink = async_errors.clone();
+        let broken = Arc::new(Mutex::new(None));
+        let sink = broken.clone();
         device.set_device_lost_callback(move |reason, message| {
-            sink.lock()
-                .unwrap_or_else(|p| p.into_inner())
-                .push(format!("device lost ({reason:?}): {message}"));
+            let mut broken = sink.lock().unwrap_or_else(|p| p.into_inner());
+            broken.get_or_insert(Broken::Lost(format!("{reason:?}: {message}")));
         });
         Ok(Arc::new(GpuContext {
-            device,
-            queue,
+            device: ManuallyDrop::new(device),
+            queue: ManuallyDrop::new(queue),
             adapter: summary,
             limits,
             timestamps: features.contains(wgpu::Features::TIMESTAMP_QUERY),
             subgroup_size,
             async_errors,
+            broken,
+            wait_timeout: request.wait_timeout.unwrap_or(DEFAULT_WAIT_TIMEOUT),
         }))
     }
 
@@ -234,11 +259,19 @@ impl GpuContext {
     /// Runs `f` inside out-of-memory and validation error scopes and turns
     /// anything they caught, or any asynchronous error, into [`Error::Gpu`].
     pub fn checked<T>(&self, what: &str, f: impl FnOnce() -> Result<T>) -> Result<T> {
+        self.usable(what)?;
         let oom = self.device.push_error_scope(wgpu::ErrorFilter::OutOfMemory);
         let validation = self.device.push_error_scope(wgpu::ErrorFilter::Validation);
         let value = f();
         let validation = pollster::block_on(validation.pop());
         let oom = pollster::block_on(oom.pop());
+        // A timeout or a loss inside `f` is the error to report as it is.
+        let value = match value {
+            Err(e @ (Error::GpuTimeout { .. } | Error::DeviceLost { .. })) => return Err(e),
+            other => other,
+        };
+        // A lost device makes every call fail validation; say what happened.
+        self.usable(what)?;
         if let Some(e) = oom {
             return Err(Error::Gpu(format!("{what}: out of device memory: {e}")));
         }
@@ -259,11 +292,55 @@ impl GpuContext {
         }
     }
 
-    /// Blocks until the queue is idle.
+    /// Fails if the device was lost or a wait timed out (see [`Error::DeviceLost`]).
+    pub fn usable(&self, what: &str) -> Result<()> {
+        let broken = self.broken.lock().unwrap_or_else(|p| p.into_inner());
+        match broken.as_ref() {
+            None => Ok(()),
+            Some(Broken::Lost(reason)) => Err(Error::DeviceLost {
+                what: what.to_string(),
+                reason: reason.clone(),
+            }),
+            Some(Broken::TimedOut {
+                what: then,
+                seconds,
+            }) => Err(Error::DeviceLost {
+                what: what.to_string(),
+                reason: format!("an earlier wait ({then}) timed out after {seconds} s"),
+            }),
+        }
+    }
+
+    /// The GPU wait timeout this context was opened with.
+    pub fn wait_timeout(&self) -> Duration {
+        self.wait_timeout
+    }
+
+    /// Blocks until the queue is idle, or fails with [`Error::GpuTimeout`]
+    /// after the wait timeout (and the context refuses every later call).
     pub fn wait(&self, what: &str) -> Result<()> {
-        self.device
-            .poll(wgpu::PollType::wait_indefinitely())
-            .map_err(|e| Error::Gpu(format!("{what}: {e}")))?;
+        self.usable(what)?;
+        let poll = self.device.poll(wgpu::PollType::Wait {
+            submission_index: None,
+            timeout: Some(self.wait_timeout),
+        });
+        match poll {
+            Ok(_) => {}
+            Err(wgpu::PollError::Timeout) => {
+                let seconds = self.wait_timeout.as_secs_f64();
+                let mut broken = self.broken.lock().unwrap_or_else(|p| p.into_inner());
+                broken.get_or_insert(Broken::TimedOut {
+                    what: what.to_string(),
+                    seconds,
+                });
+                return Err(Error::GpuTimeout {
+                    what: what.to_string(),
+                    seconds,
+                });
+            }
+            Err(e) => return Err(Error::Gpu(format!("{what}: {e}"))),
+        }
+        self.usable(what)?;
         self.take_async_error(what)
     }
 
@@ -289,8 +366,13 @@ impl GpuContext {
             let _ = tx.send(r);
         });
         self.wait("reading results back")?;
-        rx.recv()
-            .map_err(|_| Error::Gpu("result mapping was never answered".into()))?
+        // The wait returned, so the callback has run (or never will: a lost device).
+        rx.try_recv()
+            .map_err(|_| {
+                self.usable("reading results back")
+                    .err()
+                    .unwrap_or_else(|| Error::Gpu("result mapping was never answered".into()))
+            })?
             .map_err(|e| Error::Gpu(format!("cannot map the results: {e}")))?;
         let data = slice
             .get_mapped_range()
@@ -299,5 +381,26 @@ impl GpuContext {
             .to_vec();
         staging.unmap();
         Ok(data)
+    }
+}
+
+impl Drop for GpuContext {
+    fn drop(&mut self) {
+        let timed_out = matches!(
+            *self.broken.lock().unwrap_or_else(|p| p.into_inner()),
+            Some(Broken::TimedOut { .. })
+        );
+        if timed_out {
+            // wgpu's queue waits for the device to go idle when dropped:
+            // forever, if it hung. The device is abandoned instead (its
+            // memory comes back when the process ends), so dropping a backend
+            // that timed out never blocks.
+            return;
+        }
+        // SAFETY: each is dropped once, here, and never used after.
+        unsafe {
+            ManuallyDrop::drop(&mut self.queue);
+            ManuallyDrop::drop(&mut self.device);
+        }
     }
 }

@@ -11,5 +11,7 @@ pub use pipelines::Cost;
 pub mod shaders;
 mod timing;
 
-pub use context::{list_adapters, AdapterRequest, AdapterSummary, GpuContext};
+pub use context::{
+    list_adapters, AdapterRequest, AdapterSummary, GpuContext, DEFAULT_WAIT_TIMEOUT,
+};
 pub use engine::{fold_batch_norm, GpuBackend, KernelTime, MemoryUse, DEFAULT_MAX_BATCH};

@@ -69,8 +69,18 @@ impl GpuOps {
                 let mut pass = encoder.begin_compute_pass(&Default::default());
                 step.dispatch(&self.pipelines, &mut pass, windows);
             }
+            // One submission, as the engine's: the wait (and its timeout)
+            // then covers the kernel (a second submission can block on lavapipe
+            // until the first has run).
+            let staging = device.create_buffer(&wgpu::BufferDescriptor {
+                label: Some("read-back"),
+                size: read.size(),
+                usage: wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST,
+                mapped_at_creation: false,
+            });
+            encoder.copy_buffer_to_buffer(read, 0, &staging, 0, read.size());
             self.ctx.queue.submit([encoder.finish()]);
-            let bytes = self.ctx.read_back(read, read.size())?;
+            let bytes = self.ctx.map_and_read(&staging, read.size())?;
             Ok(bytemuck::cast_slice(&bytes).to_vec())
         })
     }
@@ -446,5 +456,23 @@ impl GpuOps {
                 .map(|c| [c[0], c[1], c[2]])
                 .collect(),
         })
+    }
+
+    /// The ceiling FMA loop, `iterations` per invocation over `invocations`
+    /// invocations: a kernel whose running time is chosen by the caller (the
+    /// wait-timeout tests give it more time than the timeout allows).
+    pub fn fma_loop(&self, invocations: u32, iterations: u32) -> Result<Vec<f32>> {
+        let out = self.output(invocations as usize * 4);
+        self.run(
+            Kernel::FmaLoop,
+            &super::ceiling::CeilingParams {
+                n: iterations,
+                _pad: [0; 3],
+            },
+            &[&out],
+            DispatchSize::Elementwise { per_window: 1 },
+            invocations,
+            &out,
+        )
     }
 }

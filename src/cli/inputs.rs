@@ -1,0 +1,129 @@
+//! Input files of `score` and `segment`: folders expanded, each file once,
+//! and never one of the run's own outputs.
+
+use std::path::{Path, PathBuf};
+
+use rlcnn::files::PathGuard;
+use rlcnn::recording::has_extension;
+use rlcnn::Error;
+
+/// The files to read, in order, and notes for the user (inputs named twice).
+pub struct Inputs {
+    pub files: Vec<PathBuf>,
+    pub notes: Vec<String>,
+}
+
+/// Expands folders into their `.csv` and `.npy` files (any case: `B.CSV`),
+/// sorted by name, leaving out hidden files (a run's temporary files start
+/// with a dot) and the run's own outputs, which `guard` already holds. Each
+/// file is recorded in `guard` as an input (refused if it is an output); a
+/// file named twice, by the same or another path, is read once.
+pub fn expand(inputs: &[PathBuf], guard: &mut PathGuard) -> rlcnn::Result<Inputs> {
+    let mut files = Vec::new();
+    let mut notes = Vec::new();
+    for input in inputs {
+        if input.is_dir() {
+            let mut found: Vec<PathBuf> = std::fs::read_dir(input)
+                .map_err(|e| Error::Io {
+                    path: input.clone(),
+                    source: e,
+                })?
+                .filter_map(|e| e.ok().map(|e| e.path()))
+                .filter(|p| p.is_file() && !is_hidden(p))
+                .filter(|p| has_extension(p, "csv") || has_extension(p, "npy"))
+                .collect();
+            found.sort();
+            // A file the run writes is not read back; but one that is not an
+            // earlier rlcnn output would be lost, so that is refused.
+            let mut kept = Vec::with_capacity(found.len());
+            for p in found {
+                if !guard.is_output(&p) {
+                    kept.push(p);
+                } else if looks_like_own_output(&p) {
+                    notes.push(format!(
+                        "{} is written by this run: not read as an input",
+                        p.display()
+                    ));
+                } else {
+                    return Err(Error::InvalidArgument(format!(
+                        "{} is in the input folder {} and would be overwritten by this run's output, but it is not an rlcnn output: name another output file",
+                        p.display(),
+                        input.display()
+                    )));
+                }
+            }
+            files.extend(kept);
+        } else {
+            files.push(input.clone());
+        }
+    }
+    let mut unique: Vec<PathBuf> = Vec::with_capacity(files.len());
+    for file in files {
+        // Reading the same file twice would score its windows twice.
+        if let Some(first) = unique.iter().find(|u| rlcnn::files::same_file(u, &file)) {
+            notes.push(format!(
+                "{} is named twice (also as {}): read once",
+                file.display(),
+                first.display()
+            ));
+            continue;
+        }
+        guard.input("--input", &file)?;
+        unique.push(file);
+    }
+    Ok(Inputs {
+        files: unique,
+        notes,
+    })
+}
+
+fn is_hidden(path: &Path) -> bool {
+    path.file_name()
+        .and_then(|n| n.to_str())
+        .is_some_and(|n| n.starts_with('.'))
+}
+
+/// Whether `path` is what an rlcnn run writes: a `score` CSV or a `segment`
+/// index (by their header line), or an NPY of `segment` windows
+/// (`[N, 400, 6]` float32) or of `score --format npy` rows (`[N, 6]` float32
+/// whose first rows hold probabilities and a region number 1–8, which no
+/// recording does).
+fn looks_like_own_output(path: &Path) -> bool {
+    if has_extension(path, "csv") {
+        let Ok(file) = std::fs::File::open(path) else {
+            return false;
+        };
+        let mut first = String::new();
+        let mut head = std::io::BufReader::new(std::io::Read::take(file, 4096));
+        let _ = std::io::BufRead::read_line(&mut head, &mut first);
+        let first = first.trim_end();
+        return first == rlcnn::output::CSV_COLUMNS.join(",")
+            || first == super::segment::INDEX_COLUMNS.join(",");
+    }
+    let Ok(header) = rlcnn::npy::read_npy_header(path) else {
+        return false;
+    };
+    if header.descr != "<f4" || header.fortran_order {
+        return false;
+    }
+    match header.shape.as_slice() {
+        [_, 400, 6] => true,
+        [n, 6] => {
+            let Ok(mut npy) = rlcnn::npy::NpyArray::open(path, "rows", |_| Ok(())) else {
+                return false;
+            };
+            let rows = (*n).min(1024) as usize;
+            let mut values = Vec::new();
+            if npy.read_values(rows * 6, &mut values).is_err() {
+                return false;
+            }
+            values.chunks_exact(6).all(|r| {
+                r.iter().all(|v| v.is_nan())
+                    || (r[..5].iter().all(|p| (0.0..=1.0).contains(p))
+                        && (1.0..=8.0).contains(&r[5])
+                        && r[5].fract() == 0.0)
+            })
+        }
+        _ => false,
+    }
+}

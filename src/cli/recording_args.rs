@@ -1,0 +1,98 @@
+//! Options of `score` and `segment` for continuous recordings: how to read
+//! them, and the collision detector.
+
+use rlcnn::recording::{CsvColumns, CsvFormat, TimeUnit, DEFAULT_MAX_GAP_PERIODS};
+use rlcnn::resample::RecordingOptions;
+use rlcnn::segment::DetectorParams;
+
+use super::ranges;
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+pub enum TimeUnitArg {
+    S,
+    Ms,
+    Us,
+    Ns,
+}
+
+impl From<TimeUnitArg> for TimeUnit {
+    fn from(u: TimeUnitArg) -> Self {
+        match u {
+            TimeUnitArg::S => TimeUnit::Seconds,
+            TimeUnitArg::Ms => TimeUnit::Milliseconds,
+            TimeUnitArg::Us => TimeUnit::Microseconds,
+            TimeUnitArg::Ns => TimeUnit::Nanoseconds,
+        }
+    }
+}
+
+/// How recordings are read.
+#[derive(clap::Args, Debug, Clone)]
+pub struct RecordingArgs {
+    /// Sample rate of NPY recordings, Hz (default: the weights' rate, else 1500).
+    #[arg(long, value_parser = ranges::rate_hz)]
+    pub rate_hz: Option<f64>,
+    /// Resample recordings at another rate (1/16 to 16 times the model's) to
+    /// the model's (Kaiser-windowed sinc, anti-aliased; see the README).
+    /// Without it such a recording fails.
+    #[arg(long)]
+    pub resample: bool,
+    /// CSV column names, NAME=COLUMN pairs, e.g. t=time,ax=acc_x.
+    #[arg(long, default_value = "")]
+    pub columns: String,
+    /// Unit of the CSV time column.
+    #[arg(long, value_enum, default_value_t = TimeUnitArg::S)]
+    pub time_unit: TimeUnitArg,
+    /// A time step longer than this many sample periods is a gap: the
+    /// recording is split there and each part segmented on its own.
+    #[arg(long, default_value_t = DEFAULT_MAX_GAP_PERIODS, value_parser = ranges::gap_periods)]
+    pub max_gap_periods: f64,
+}
+
+impl RecordingArgs {
+    pub fn options(&self, default_rate_hz: f64) -> rlcnn::Result<RecordingOptions> {
+        Ok(RecordingOptions {
+            csv: CsvFormat {
+                columns: CsvColumns::with_mapping(&self.columns)?,
+                time_unit: self.time_unit.into(),
+                max_gap_periods: self.max_gap_periods,
+            },
+            npy_rate_hz: self.rate_hz.unwrap_or(default_rate_hz),
+            resample: self.resample,
+        })
+    }
+}
+
+/// The collision detector's parameters (see the README's "Detector").
+#[derive(clap::Args, Debug, Clone)]
+pub struct DetectorArgs {
+    /// Onset threshold in robust noise scales (3 to 10000).
+    #[arg(long, default_value_t = DetectorParams::default().threshold_k, value_parser = ranges::threshold_k)]
+    pub threshold_k: f64,
+    /// Samples in the running mean the deviation is measured from.
+    #[arg(long, default_value_t = DetectorParams::default().baseline_samples as u64,
+          value_parser = clap::value_parser!(u64).range(1..=DetectorParams::MAX_SAMPLES as u64))]
+    pub baseline_samples: u64,
+    /// Samples after an onset during which no other onset is taken.
+    #[arg(long, default_value_t = DetectorParams::default().refractory_samples as u64,
+          value_parser = clap::value_parser!(u64).range(1..=DetectorParams::MAX_SAMPLES as u64))]
+    pub refractory_samples: u64,
+    /// Samples per block over which the noise scale is estimated.
+    #[arg(long, default_value_t = DetectorParams::default().noise_block_samples as u64,
+          value_parser = clap::value_parser!(u64).range(rlcnn::model::WINDOW_SAMPLES as u64..=DetectorParams::MAX_SAMPLES as u64))]
+    pub noise_block_samples: u64,
+}
+
+impl DetectorArgs {
+    pub fn params(&self) -> rlcnn::Result<DetectorParams> {
+        let params = DetectorParams {
+            threshold_k: self.threshold_k,
+            baseline_samples: self.baseline_samples as usize,
+            refractory_samples: self.refractory_samples as usize,
+            noise_block_samples: self.noise_block_samples as usize,
+            ..DetectorParams::default()
+        };
+        params.validate()?;
+        Ok(params)
+    }
+}

@@ -1,0 +1,294 @@
+//! Property tests of every parser a user's file or argument reaches:
+//! arbitrary bytes and mutated valid files never panic, never allocate more
+//! than a small multiple of the file's size (measured by a counting
+//! allocator), and give either a value or an error naming the file.
+
+mod common;
+
+use std::alloc::{GlobalAlloc, Layout, System};
+use std::cell::Cell;
+use std::collections::BTreeMap;
+use std::path::Path;
+
+use proptest::prelude::*;
+
+use rlcnn::input::NpyWindows;
+use rlcnn::model::Architecture;
+use rlcnn::recording::{CsvColumns, CsvFormat, CsvSource, NpySource, SampleSource, Shard};
+use rlcnn::weights::{Metadata, ModelWeights, Provenance, StorageDtype};
+
+/// Counts the bytes this thread holds, and the most it held.
+struct Counting;
+
+thread_local! {
+    static HELD: Cell<isize> = const { Cell::new(0) };
+    static PEAK: Cell<isize> = const { Cell::new(0) };
+}
+
+fn track(delta: isize) {
+    let _ = HELD.try_with(|held| {
+        let now = held.get() + delta;
+        held.set(now);
+        let _ = PEAK.try_with(|peak| peak.set(peak.get().max(now)));
+    });
+}
+
+unsafe impl GlobalAlloc for Counting {
+    unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
+        let p = unsafe { System.alloc(layout) };
+        if !p.is_null() {
+            track(layout.size() as isize);
+        }
+        p
+    }
+    unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
+        unsafe { System.dealloc(ptr, layout) };
+        track(-(layout.size() as isize));
+    }
+    unsafe fn realloc(&self, ptr: *mut u8, layout: Layout, new_size: usize) -> *mut u8 {
+        let p = unsafe { System.realloc(ptr, layout, new_size) };
+        if !p.is_null() {
+            track(new_size as isize - layout.size() as isize);
+        }
+        p
+    }
+}
+
+#[global_allocator]
+static ALLOCATOR: Counting = Counting;
+
+/// Runs `f` and returns its value and the most bytes it held at once beyond
+/// what was held before.
+fn peak_bytes<T>(f: impl FnOnce() -> T) -> (T, usize) {
+    let start = HELD.with(Cell::get);
+    PEAK.with(|p| p.set(start));
+    let value = f();
+    let peak = PEAK.with(Cell::get);
+    (value, (peak - start).max(0) as usize)
+}
+
+/// The allocation budget for parsing a file of `len` bytes: a small multiple
+/// of it (an f16 weights file becomes f32 tensors, 2×, beside its bytes),
+/// plus buffers whose size does not depend on the file.
+fn budget(len: usize) -> usize {
+    8 * len + (2 << 20)
+}
+
+fn file_with(dir: &Path, name: &str, bytes: &[u8]) -> std::path::PathBuf {
+    let path = dir.join(name);
+    std::fs::write(&path, bytes).unwrap();
+    path
+}
+
+/// Edits to a valid file: overwrite bytes, then truncate or extend.
+fn mutations() -> impl Strategy<Value = (Vec<(usize, u8)>, Option<usize>)> {
+    (
+        proptest::collection::vec((any::<usize>(), any::<u8>()), 0..8),
+        proptest::option::of(any::<usize>()),
+    )
+}
+
+fn mutate(valid: &[u8], edits: &[(usize, u8)], cut: Option<usize>) -> Vec<u8> {
+    let mut bytes = valid.to_vec();
+    for &(at, value) in edits {
+        if !bytes.is_empty() {
+            let i = at % bytes.len();
+            bytes[i] = value;
+        }
+    }
+    if let Some(cut) = cut {
+        // Half the time a truncation, else a few bytes more.
+        if cut % 2 == 0 {
+            bytes.truncate(cut % (bytes.len() + 1));
+        } else {
+            bytes.extend(std::iter::repeat_n(0x20, cut % 17));
+        }
+    }
+    bytes
+}
+
+/// An error must say which file it is about.
+fn names_the_file(e: &rlcnn::Error, path: &Path) -> bool {
+    e.to_string()
+        .contains(path.file_name().unwrap().to_str().unwrap())
+}
+
+fn valid_windows_npy() -> Vec<u8> {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("w.npy");
+    rlcnn::input::write_npy_windows(&path, &common::random_windows(2, 1)).unwrap();
+    std::fs::read(path).unwrap()
+}
+
+fn valid_recording_npy() -> Vec<u8> {
+    use npyz::WriterBuilder;
+    let mut bytes = Vec::new();
+    let mut w = npyz::WriteOptions::new()
+        .default_dtype()
+        .shape(&[50, 6])
+        .writer(&mut bytes)
+        .begin_nd()
+        .unwrap();
+    w.extend((0..300).map(|i| i as f64 * 0.1)).unwrap();
+    w.finish().unwrap();
+    bytes
+}
+
+fn valid_csv() -> Vec<u8> {
+    let rec = common::synthetic_recording(120, &[60], 2);
+    common::csv_of(&rec, "t,ax,ay,az,gx,gy,gz").into_bytes()
+}
+
+fn valid_weights() -> Vec<u8> {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("gru.safetensors");
+    common::random_weights(Architecture::Gru, 4)
+        .save(&path, StorageDtype::F16)
+        .unwrap();
+    std::fs::read(path).unwrap()
+}
+
+fn read_windows(path: &Path) -> Result<usize, rlcnn::Error> {
+    let mut npy = NpyWindows::open(path)?;
+    let mut n = 0;
+    loop {
+        let chunk = npy.next_chunk(7)?;
+        if chunk.is_empty() {
+            return Ok(n);
+        }
+        n += chunk.len();
+    }
+}
+
+fn read_source(mut source: impl SampleSource) -> Result<usize, rlcnn::Error> {
+    let mut samples = Vec::new();
+    let mut n = 0;
+    loop {
+        samples.clear();
+        let read = source.read_chunk(33, &mut samples)?;
+        n += read;
+        if read == 0 && source.next_run()?.is_none() {
+            return Ok(n);
+        }
+    }
+}
+
+proptest! {
+    #![proptest_config(ProptestConfig { cases: 512, .. ProptestConfig::default() })]
+
+    #[test]
+    fn npy_windows_from_any_bytes((edits, cut) in mutations(), noise in proptest::collection::vec(any::<u8>(), 0..256), raw in any::<bool>()) {
+        let dir = tempfile::tempdir().unwrap();
+        let bytes = if raw { noise } else { mutate(&valid_windows_npy(), &edits, cut) };
+        let path = file_with(dir.path(), "w.npy", &bytes);
+        let (result, peak) = peak_bytes(|| read_windows(&path));
+        prop_assert!(peak <= budget(bytes.len()), "{peak} bytes held for a {}-byte file", bytes.len());
+        if let Err(e) = &result {
+            prop_assert!(names_the_file(e, &path), "{e}");
+        }
+    }
+
+    #[test]
+    fn npy_recordings_from_any_bytes((edits, cut) in mutations()) {
+        let dir = tempfile::tempdir().unwrap();
+        let bytes = mutate(&valid_recording_npy(), &edits, cut);
+        let path = file_with(dir.path(), "r.npy", &bytes);
+        let (result, peak) = peak_bytes(|| NpySource::open(&path, 1_500.0).and_then(read_source));
+        prop_assert!(peak <= budget(bytes.len()), "{peak} bytes for {} bytes", bytes.len());
+        if let Err(e) = &result {
+            prop_assert!(names_the_file(e, &path), "{e}");
+        }
+    }
+
+    #[test]
+    fn npy_header_text_from_any_string(text in ".{0,200}", shape in proptest::collection::vec(any::<u64>(), 0..4)) {
+        let _ = rlcnn::npy::parse_header(&text);
+        let dims: Vec<String> = shape.iter().map(u64::to_string).collect();
+        let tuple = match dims.len() {
+            1 => format!("({},)", dims[0]),
+            _ => format!("({})", dims.join(", ")),
+        };
+        let dict = format!("{{'descr': '<f4', 'fortran_order': False, 'shape': {tuple}, }}");
+        let header = rlcnn::npy::parse_header(&dict).unwrap();
+        prop_assert_eq!(header.shape, shape);
+    }
+
+    #[test]
+    fn csv_recordings_from_any_bytes((edits, cut) in mutations(), noise in proptest::collection::vec(any::<u8>(), 0..512), raw in any::<bool>()) {
+        let dir = tempfile::tempdir().unwrap();
+        let bytes = if raw { noise } else { mutate(&valid_csv(), &edits, cut) };
+        let path = file_with(dir.path(), "r.csv", &bytes);
+        let (result, peak) = peak_bytes(|| {
+            CsvSource::open_with(&path, &CsvFormat::default()).and_then(read_source)
+        });
+        prop_assert!(peak <= budget(bytes.len()), "{peak} bytes for {} bytes", bytes.len());
+        if let Err(e) = &result {
+            prop_assert!(names_the_file(e, &path), "{e}");
+        }
+    }
+
+    #[test]
+    fn safetensors_weights_from_any_bytes((edits, cut) in mutations(), noise in proptest::collection::vec(any::<u8>(), 0..512), raw in any::<bool>()) {
+        let dir = tempfile::tempdir().unwrap();
+        let bytes = if raw { noise } else { mutate(&valid_weights(), &edits, cut) };
+        let path = file_with(dir.path(), "w.safetensors", &bytes);
+        let (result, peak) = peak_bytes(|| ModelWeights::load(&path));
+        prop_assert!(peak <= budget(bytes.len()), "{peak} bytes for {} bytes", bytes.len());
+        if let Err(e) = &result {
+            prop_assert!(names_the_file(e, &path), "{e}");
+        }
+    }
+
+    #[test]
+    fn metadata_from_any_strings(values in proptest::collection::vec(".{0,40}", 24), extra in proptest::collection::btree_map("[a-z_]{1,12}", ".{0,20}", 0..4)) {
+        // Every key the format knows, each with an arbitrary value, and a few
+        // unknown ones.
+        let valid = Metadata::paper_defaults(Architecture::RlCnn, Provenance::untrained(1)).to_map();
+        let mut map: BTreeMap<String, String> = valid.clone();
+        for ((key, _), value) in valid.iter().zip(&values) {
+            if value.len() % 3 != 0 {
+                map.insert(key.clone(), value.clone());
+            }
+        }
+        map.extend(extra);
+        let mut problems = Vec::new();
+        let parsed = Metadata::from_map(&map, &mut problems);
+        prop_assert!(parsed.is_some() || !problems.is_empty());
+    }
+
+    #[test]
+    fn column_mappings_from_any_string(text in ".{0,80}") {
+        if let Ok(columns) = CsvColumns::with_mapping(&text) {
+            prop_assert!(!columns.time.is_empty() || text.contains("t="));
+        }
+    }
+
+    #[test]
+    fn shards_from_any_string(text in "[0-9/ ]{0,12}|.{0,12}") {
+        if let Ok(shard) = Shard::parse(&text) {
+            prop_assert!(shard.index() >= 1 && shard.index() <= shard.count());
+        }
+    }
+}
+
+#[test]
+fn the_allocation_counter_sees_allocations() {
+    // So that the budgets above cannot pass by measuring nothing.
+    let (v, peak) = peak_bytes(|| vec![0u8; 1 << 20]);
+    assert_eq!(v.len(), 1 << 20);
+    assert!(peak >= 1 << 20, "{peak}");
+}
+
+#[test]
+fn a_header_claiming_four_gigabytes_allocates_almost_nothing() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = file_with(dir.path(), "tiny.npy", b"\x93NUMPY\x02\x00\xff\xff\xff\xff");
+    let (result, peak) = peak_bytes(|| read_windows(&path));
+    assert!(result.is_err());
+    assert!(peak < 64 << 10, "{peak} bytes held for a 12-byte file");
+    // And a safetensors header length of 2^64 - 1.
+    let path = file_with(dir.path(), "w.safetensors", &u64::MAX.to_le_bytes());
+    let (result, peak) = peak_bytes(|| ModelWeights::load(&path));
+    assert!(result.is_err());
+    assert!(peak < 64 << 10, "{peak} bytes held for an 8-byte file");
+}
