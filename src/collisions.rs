@@ -44,6 +44,32 @@ pub struct ScanReport {
     pub min_useful_samples: usize,
 }
 
+impl ScanReport {
+    /// What to tell the user about a recording in which some run could hold
+    /// no collision (`None` when every run could), naming `file`.
+    pub fn too_short_note(&self, file: &std::path::Path) -> Option<String> {
+        let first = self.short_runs.first()?;
+        Some(if self.runs == 1 {
+            format!(
+                "{}: {} samples, fewer than the {} a collision needs for a whole window (the detector's baseline, then a window): no collision can be found in it",
+                file.display(),
+                first.samples,
+                self.min_useful_samples
+            )
+        } else {
+            format!(
+                "{}: {} of its {} runs (split at gaps in time) are shorter than the {} samples a collision needs for a whole window, the first from sample {} ({} samples): no collision can be found in them",
+                file.display(),
+                self.short_runs.len(),
+                self.runs,
+                self.min_useful_samples,
+                first.start.first_sample,
+                first.samples
+            )
+        })
+    }
+}
+
 /// Streams a recording's collisions a chunk at a time.
 ///
 /// ```no_run

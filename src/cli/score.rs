@@ -266,29 +266,6 @@ fn score_file(
     })
 }
 
-/// What to tell the user about a recording in which nothing could be found.
-pub fn short_run_note(file: &Path, report: &ScanReport) -> Option<String> {
-    let first = report.short_runs.first()?;
-    Some(if report.runs == 1 {
-        format!(
-            "{}: {} samples, fewer than the {} a collision needs for a whole window (the detector's baseline, then a window): no collision can be found in it",
-            file.display(),
-            first.samples,
-            report.min_useful_samples
-        )
-    } else {
-        format!(
-            "{}: {} of its {} runs (split at gaps in time) are shorter than the {} samples a collision needs for a whole window, the first from sample {} ({} samples): no collision can be found in them",
-            file.display(),
-            report.short_runs.len(),
-            report.runs,
-            report.min_useful_samples,
-            first.start.first_sample,
-            first.samples
-        )
-    })
-}
-
 pub fn run(args: Args) -> rlcnn::Result<ExitCode> {
     // Every path is checked before any work: no output may name an input,
     // the weights or another output.
@@ -400,7 +377,7 @@ pub fn run(args: Args) -> rlcnn::Result<ExitCode> {
             show(tally.windows);
             match outcome {
                 Ok(report) => {
-                    if let Some(note) = report.and_then(|r| short_run_note(file, &r)) {
+                    if let Some(note) = report.and_then(|r| r.too_short_note(file)) {
                         progress.suspend(|| eprintln!("note: {note}"));
                         short_notes.push(note);
                     }

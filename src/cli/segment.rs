@@ -47,6 +47,7 @@ pub const INDEX_COLUMNS: [&str; 5] = ["window", "source", "onset_sample", "onset
 struct Outputs {
     windows: NpyStreamWriter<std::io::BufWriter<std::fs::File>>,
     index: csv::Writer<std::io::BufWriter<std::fs::File>>,
+    windows_path: PathBuf,
     index_path: PathBuf,
 }
 
@@ -65,9 +66,16 @@ fn csv_error(path: &Path, e: csv::Error) -> Error {
     }
 }
 
-/// Streams one recording's collisions into the outputs; returns how many got
-/// no window, and the scan report. A file failing part-way keeps the rows
-/// of the collisions before the failure.
+/// Why segmenting a file stopped: its input (the run goes on with the next
+/// file), or an output (the run stops).
+enum FileError {
+    Input(Error),
+    Fatal(Error),
+}
+
+/// Streams one recording's collisions into the outputs, counting those that
+/// got no window in `rejected`. A file failing part-way keeps the rows of the
+/// collisions before the failure.
 fn segment_file(
     file: &Path,
     options: &RecordingOptions,
@@ -75,19 +83,14 @@ fn segment_file(
     params: DetectorParams,
     pre_trigger_samples: usize,
     out: &mut Outputs,
-    output_path: &Path,
-) -> Result<(usize, ScanReport), (usize, Error)> {
-    let recording = AtModelRate::open(file, options, model_rate_hz).map_err(|e| (0, e))?;
+    rejected: &mut usize,
+) -> Result<ScanReport, FileError> {
+    use FileError::{Fatal, Input};
+    let recording = AtModelRate::open(file, options, model_rate_hz).map_err(Input)?;
     let mut scanner =
-        CollisionScanner::new(recording, params, pre_trigger_samples).map_err(|e| (0, e))?;
+        CollisionScanner::new(recording, params, pre_trigger_samples).map_err(Input)?;
     let source = file.display().to_string();
-    let mut rejected = 0;
-    loop {
-        let collisions = match scanner.next_collisions(1 << 16) {
-            Ok(Some(c)) => c,
-            Ok(None) => break,
-            Err(e) => return Err((rejected, e)),
-        };
+    while let Some(collisions) = scanner.next_collisions(1 << 16).map_err(Input)? {
         for Collision {
             onset_sample,
             onset_time_s,
@@ -98,18 +101,15 @@ fn segment_file(
                 Ok(w) => {
                     let number = out.windows.rows().to_string();
                     out.windows.write_row(w.values()).map_err(|e| {
-                        (
-                            rejected,
-                            Error::Io {
-                                path: output_path.to_path_buf(),
-                                source: e,
-                            },
-                        )
+                        Fatal(Error::Io {
+                            path: out.windows_path.clone(),
+                            source: e,
+                        })
                     })?;
                     (number, "ok".to_string())
                 }
                 Err(reason) => {
-                    rejected += 1;
+                    *rejected += 1;
                     (String::new(), reason.to_string())
                 }
             };
@@ -120,10 +120,10 @@ fn segment_file(
                 format!("{onset_time_s:.6}"),
                 status,
             ])
-            .map_err(|e| (rejected, e))?;
+            .map_err(Fatal)?;
         }
     }
-    Ok((rejected, scanner.report().clone()))
+    Ok(scanner.report().clone())
 }
 
 pub fn run(args: Args) -> rlcnn::Result<ExitCode> {
@@ -173,6 +173,7 @@ pub fn run(args: Args) -> rlcnn::Result<ExitCode> {
         )
         .map_err(io(&args.output))?,
         index: csv::Writer::from_writer(index_file.writer()?),
+        windows_path: args.output.clone(),
         index_path: args.index.clone(),
     };
     out.row(INDEX_COLUMNS.map(String::from))?;
@@ -186,22 +187,16 @@ pub fn run(args: Args) -> rlcnn::Result<ExitCode> {
             params,
             pre,
             &mut out,
-            &args.output,
+            &mut rejected,
         ) {
-            Ok((r, report)) => {
-                rejected += r;
-                if let Some(note) = super::score::short_run_note(file, &report) {
+            Ok(report) => {
+                if let Some(note) = report.too_short_note(file) {
                     eprintln!("note: {note}");
                     short += 1;
                 }
             }
-            Err((r, e)) => {
-                rejected += r;
-                // An output that cannot be written stops the run.
-                if matches!(&e, Error::Io { path, .. } if path == &args.output || path == &args.index)
-                {
-                    return Err(e);
-                }
+            Err(FileError::Fatal(e)) => return Err(e),
+            Err(FileError::Input(e)) => {
                 eprintln!("input failed: {e}");
                 failed.push(e);
             }
