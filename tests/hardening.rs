@@ -846,6 +846,15 @@ fn case13_outputs_go_through_unique_temporary_files_and_a_folder_is_refused_firs
             .starts_with(".scores.csv."));
     }
     a.write_all_and_commit(b"first\n").unwrap();
+    {
+        // The permissions of any new file (0666 less the umask), not a
+        // temporary file's owner-only 0600.
+        use std::os::unix::fs::PermissionsExt;
+        let mode = std::fs::metadata(&target).unwrap().permissions().mode() & 0o777;
+        let umask = Command::new("sh").args(["-c", "umask"]).output().unwrap();
+        let umask = u32::from_str_radix(String::from_utf8_lossy(&umask.stdout).trim(), 8).unwrap();
+        assert_eq!(mode, 0o666 & !umask, "mode {mode:o}, umask {umask:o}");
+    }
     drop(b); // an interrupted run: its temporary file goes, the output stays
     assert_eq!(std::fs::read_to_string(&target).unwrap(), "first\n");
     assert!(hidden_files(dir.path()).is_empty());
