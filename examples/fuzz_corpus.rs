@@ -17,29 +17,27 @@ fn write(target: &str, name: &str, bytes: &[u8]) -> Result<(), Box<dyn std::erro
 }
 
 fn npy_bytes(shape: &[u64], values: &[f32], f64: bool) -> Vec<u8> {
-    use npyz::WriterBuilder;
-    let mut bytes = Vec::new();
-    if f64 {
+    fn write<T: npyz::Serialize + npyz::AutoSerialize>(
+        shape: &[u64],
+        values: impl Iterator<Item = T>,
+    ) -> Vec<u8> {
+        use npyz::WriterBuilder;
+        let mut bytes = Vec::new();
         let mut w = npyz::WriteOptions::new()
             .default_dtype()
             .shape(shape)
             .writer(&mut bytes)
             .begin_nd()
             .expect("in memory");
-        w.extend(values.iter().map(|v| *v as f64))
-            .expect("in memory");
+        w.extend(values).expect("in memory");
         w.finish().expect("in memory");
-    } else {
-        let mut w = npyz::WriteOptions::new()
-            .default_dtype()
-            .shape(shape)
-            .writer(&mut bytes)
-            .begin_nd()
-            .expect("in memory");
-        w.extend(values.iter().copied()).expect("in memory");
-        w.finish().expect("in memory");
+        bytes
     }
-    bytes
+    if f64 {
+        write(shape, values.iter().map(|v| *v as f64))
+    } else {
+        write(shape, values.iter().copied())
+    }
 }
 
 fn recording(samples: usize) -> Recording {

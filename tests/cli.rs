@@ -3,25 +3,12 @@
 mod common;
 
 use std::path::{Path, PathBuf};
-use std::process::{Command, Output};
+use std::process::Command;
 
 use npyz::WriterBuilder;
 use rlcnn::input::write_npy_windows;
 
-fn rlcnn(args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_rlcnn"))
-        .args(args)
-        .output()
-        .expect("run rlcnn")
-}
-
-fn s(p: &Path) -> &str {
-    p.to_str().unwrap()
-}
-
-fn stderr(o: &Output) -> String {
-    String::from_utf8_lossy(&o.stderr).into_owned()
-}
+use common::cli::{rlcnn, s, stderr};
 
 fn init_weights(dir: &Path) -> PathBuf {
     let w = dir.join("w.safetensors");

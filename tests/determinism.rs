@@ -5,18 +5,8 @@
 mod common;
 
 use std::path::{Path, PathBuf};
-use std::process::Command;
 
-fn rlcnn(args: &[&str]) -> std::process::Output {
-    Command::new(env!("CARGO_BIN_EXE_rlcnn"))
-        .args(args)
-        .output()
-        .expect("run rlcnn")
-}
-
-fn s(p: &Path) -> &str {
-    p.to_str().unwrap()
-}
+use common::cli::{rlcnn, s};
 
 fn weights(dir: &Path, architecture: &str) -> PathBuf {
     let w = dir.join(format!("{architecture}.safetensors"));

@@ -10,24 +10,7 @@ use std::process::{Command, Output};
 
 use rlcnn::recording::Recording;
 
-fn rlcnn(args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_rlcnn"))
-        .args(args)
-        .output()
-        .expect("run rlcnn")
-}
-
-fn s(p: &Path) -> &str {
-    p.to_str().unwrap()
-}
-
-fn stderr(o: &Output) -> String {
-    String::from_utf8_lossy(&o.stderr).into_owned()
-}
-
-fn stdout(o: &Output) -> String {
-    String::from_utf8_lossy(&o.stdout).into_owned()
-}
+use common::cli::{rlcnn, s, stderr, stdout};
 
 /// A small model (a GRU baseline: 30 KB, scored on the CPU in milliseconds).
 fn gru_weights(dir: &Path) -> PathBuf {
@@ -47,17 +30,22 @@ fn gru_weights(dir: &Path) -> PathBuf {
 
 const HEADER: &str = "t,ax,ay,az,gx,gy,gz";
 
-/// A recording's CSV with its time column scaled by `time_scale` (1e3: ms).
-fn csv_scaled(rec: &Recording, time_scale: f64) -> String {
+/// A recording's CSV with sample `i` at time `time_of(i)` seconds.
+fn csv_timed(rec: &Recording, time_of: impl Fn(usize) -> f64) -> String {
     let mut out = format!("{HEADER}\n");
     for (i, v) in rec.samples.iter().enumerate() {
-        let t = i as f64 / rec.sample_rate_hz * time_scale;
+        let t = time_of(i);
         out += &format!(
             "{t},{},{},{},{},{},{}\n",
             v[0], v[1], v[2], v[3], v[4], v[5]
         );
     }
     out
+}
+
+/// A recording's CSV with its time column scaled by `time_scale` (1e3: ms).
+fn csv_scaled(rec: &Recording, time_scale: f64) -> String {
+    csv_timed(rec, |i| i as f64 / rec.sample_rate_hz * time_scale)
 }
 
 fn write_recording(path: &Path, samples: usize, onsets: &[usize], seed: u64) -> Recording {
@@ -316,14 +304,9 @@ fn case04_gaps_split_the_recording_and_a_non_finite_time_is_an_error() {
     let clean = dir.path().join("clean.csv");
     std::fs::write(&clean, csv_scaled(&rec, 1.0)).unwrap();
     // 10 s missing after row 2 400.
-    let mut gap = format!("{HEADER}\n");
-    for (i, v) in rec.samples.iter().enumerate() {
-        let t = i as f64 / 1_500.0 + if i >= 2_400 { 10.0 } else { 0.0 };
-        gap += &format!(
-            "{t},{},{},{},{},{},{}\n",
-            v[0], v[1], v[2], v[3], v[4], v[5]
-        );
-    }
+    let gap = csv_timed(&rec, |i| {
+        i as f64 / 1_500.0 + if i >= 2_400 { 10.0 } else { 0.0 }
+    });
     let gapped = dir.path().join("gap.csv");
     std::fs::write(&gapped, &gap).unwrap();
     let o = score_cpu(&weights, &["--input", s(&clean)]);
@@ -348,14 +331,9 @@ fn case04_gaps_split_the_recording_and_a_non_finite_time_is_an_error() {
     }
     // A collision just before the gap has no whole window: a row says so.
     let before = common::synthetic_recording(5_000, &[2_250, 4_000], 6);
-    let mut text = format!("{HEADER}\n");
-    for (i, v) in before.samples.iter().enumerate() {
-        let t = i as f64 / 1_500.0 + if i >= 2_400 { 3.0 } else { 0.0 };
-        text += &format!(
-            "{t},{},{},{},{},{},{}\n",
-            v[0], v[1], v[2], v[3], v[4], v[5]
-        );
-    }
+    let text = csv_timed(&before, |i| {
+        i as f64 / 1_500.0 + if i >= 2_400 { 3.0 } else { 0.0 }
+    });
     let edge = dir.path().join("edge.csv");
     std::fs::write(&edge, text).unwrap();
     let o = score_cpu(&weights, &["--input", s(&edge)]);
@@ -367,14 +345,9 @@ fn case04_gaps_split_the_recording_and_a_non_finite_time_is_an_error() {
 
     // One late sample (a 1.4-period step): continuous by default, a gap
     // with --max-gap-periods 1.2, which moves the later onsets by 0.4 periods.
-    let mut late = format!("{HEADER}\n");
-    for (i, v) in rec.samples.iter().enumerate() {
-        let t = (i as f64 + if i >= 3_000 { 0.4 } else { 0.0 }) / 1_500.0;
-        late += &format!(
-            "{t},{},{},{},{},{},{}\n",
-            v[0], v[1], v[2], v[3], v[4], v[5]
-        );
-    }
+    let late = csv_timed(&rec, |i| {
+        (i as f64 + if i >= 3_000 { 0.4 } else { 0.0 }) / 1_500.0
+    });
     let late_path = dir.path().join("late.csv");
     std::fs::write(&late_path, late).unwrap();
     let onset_time = |extra: &[&str]| -> f64 {
@@ -407,14 +380,9 @@ fn case04_gaps_in_a_resampled_recording_keep_the_onsets() {
     let dir = tempfile::tempdir().unwrap();
     let weights = gru_weights(dir.path());
     let rec = common::synthetic_recording_at(20_000, &[3_000, 9_000, 15_000], 7, 3_000.0);
-    let mut text = format!("{HEADER}\n");
-    for (i, v) in rec.samples.iter().enumerate() {
-        let t = i as f64 / 3_000.0 + if i >= 6_000 { 5.0 } else { 0.0 };
-        text += &format!(
-            "{t},{},{},{},{},{},{}\n",
-            v[0], v[1], v[2], v[3], v[4], v[5]
-        );
-    }
+    let text = csv_timed(&rec, |i| {
+        i as f64 / 3_000.0 + if i >= 6_000 { 5.0 } else { 0.0 }
+    });
     let path = dir.path().join("fast-gap.csv");
     std::fs::write(&path, text).unwrap();
     let o = score_cpu(&weights, &["--input", s(&path), "--resample"]);

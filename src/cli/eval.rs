@@ -57,6 +57,11 @@ pub fn run(args: Args) -> rlcnn::Result<ExitCode> {
     if let Some(json) = &args.json {
         guard.output("--json", json)?;
     }
+    if let Some(prefix) = &args.png_prefix {
+        for suffix in PNG_SUFFIXES {
+            guard.output("--png-prefix", &with_suffix(prefix, suffix))?;
+        }
+    }
     let weights = Arc::new(ModelWeights::load(&args.weights)?);
     let case = args
         .case
@@ -128,17 +133,25 @@ pub fn run(args: Args) -> rlcnn::Result<ExitCode> {
     })
 }
 
+/// The files `--png-prefix P` writes: P-regions.png and P-halves.png.
+const PNG_SUFFIXES: [&str; 2] = ["-regions.png", "-halves.png"];
+
+fn with_suffix(prefix: &std::path::Path, suffix: &str) -> PathBuf {
+    let mut name = prefix.as_os_str().to_os_string();
+    name.push(suffix);
+    PathBuf::from(name)
+}
+
 #[cfg(feature = "train")]
 fn draw(prefix: &std::path::Path, evaluation: &Evaluation) -> rlcnn::Result<()> {
-    let with = |suffix: &str| {
-        let mut name = prefix.as_os_str().to_os_string();
-        name.push(suffix);
-        PathBuf::from(name)
-    };
     let regions: Vec<String> = (1..=8).map(|i| format!("R{i}")).collect();
-    rlcnn::plot::confusion_png(&with("-regions.png"), &evaluation.regions, &regions)?;
     rlcnn::plot::confusion_png(
-        &with("-halves.png"),
+        &with_suffix(prefix, PNG_SUFFIXES[0]),
+        &evaluation.regions,
+        &regions,
+    )?;
+    rlcnn::plot::confusion_png(
+        &with_suffix(prefix, PNG_SUFFIXES[1]),
         &evaluation.halves,
         &["U".into(), "L".into()],
     )

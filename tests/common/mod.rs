@@ -1,6 +1,8 @@
 //! Helpers shared by the integration tests.
 #![allow(dead_code)]
 
+pub mod cli;
+
 use rlcnn::model::Architecture;
 use rlcnn::rng::SplitMix64;
 use rlcnn::weights::{InitOptions, ModelWeights};
