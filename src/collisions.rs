@@ -166,7 +166,7 @@ impl CollisionScanner {
                 samples: run_samples,
             });
         }
-        let mut collisions = locate(finished.finish());
+        let collisions = locate(finished.finish());
         if let Some(run) = self.recording.source.next_run()? {
             self.report.runs += 1;
             self.run_start = run;
@@ -176,7 +176,6 @@ impl CollisionScanner {
         if collisions.is_empty() && self.segmenter.is_none() {
             return Ok(None);
         }
-        collisions.shrink_to_fit();
         Ok(Some(collisions))
     }
 

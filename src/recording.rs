@@ -224,8 +224,8 @@ pub struct CsvSource {
     /// The last line read (1-based, the header is line 1).
     line: usize,
     previous_time_s: Option<f64>,
-    /// Rows read but not handed out: (line, time, sample).
-    read_ahead: std::collections::VecDeque<(usize, f64, Sample)>,
+    /// Rows read but not handed out: (time, sample).
+    read_ahead: std::collections::VecDeque<(f64, Sample)>,
     sample_rate_hz: f64,
     start_time_s: f64,
     /// Steps longer than this, seconds, are gaps.
@@ -319,7 +319,7 @@ impl CsvSource {
                 ),
             ));
         }
-        let times: Vec<f64> = source.read_ahead.iter().map(|r| r.1).collect();
+        let times: Vec<f64> = source.read_ahead.iter().map(|r| r.0).collect();
         let mut steps: Vec<f64> = times.windows(2).map(|w| w[1] - w[0]).collect();
         steps.sort_by(f64::total_cmp);
         let period = steps[steps.len() / 2];
@@ -329,12 +329,7 @@ impl CsvSource {
         Ok(source)
     }
 
-    /// The median time step, seconds.
-    pub fn period_s(&self) -> f64 {
-        1.0 / self.sample_rate_hz
-    }
-
-    fn next_row(&mut self) -> Result<Option<(usize, f64, Sample)>> {
+    fn next_row(&mut self) -> Result<Option<(f64, Sample)>> {
         let more = self
             .reader
             .read_record(&mut self.record)
@@ -386,7 +381,6 @@ impl CsvSource {
         }
         self.previous_time_s = Some(time_s);
         Ok(Some((
-            line,
             time_s,
             std::array::from_fn(|a| values[a + 1] as f32),
         )))
@@ -412,7 +406,7 @@ impl SampleSource for CsvSource {
                     None => break,
                 }
             }
-            let &(_, time_s, sample) = self.read_ahead.front().expect("filled above");
+            let &(time_s, sample) = self.read_ahead.front().expect("filled above");
             if let Some(last) = self.last_handed_time_s {
                 if time_s - last > self.max_step_s {
                     self.run_ended = Some(RunStart {
