@@ -34,8 +34,6 @@ pub struct ShortRun {
 /// What was read, for the per-file notes of a run's summary.
 #[derive(Clone, Debug, Default, PartialEq)]
 pub struct ScanReport {
-    /// Samples read, at the model's rate.
-    pub samples: usize,
     /// Continuous runs (1 + the gaps in the time column).
     pub runs: usize,
     /// Runs in which no collision could get a whole window.
@@ -137,7 +135,6 @@ impl CollisionScanner {
             .recording
             .source
             .read_chunk(max_samples.max(1), &mut self.chunk)?;
-        self.report.samples += read;
         let clock = self.clock;
         let locate = |segments: Vec<crate::segment::Segment>| -> Vec<Collision> {
             segments

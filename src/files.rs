@@ -205,17 +205,14 @@ impl PendingFile {
         self.temp.path()
     }
 
-    /// The temporary file, for writing (a second handle to the same file).
-    pub fn file(&self) -> Result<File> {
-        self.temp
+    /// A buffered writer to the temporary file (a second handle to it).
+    pub fn writer(&self) -> Result<BufWriter<File>> {
+        let file = self
+            .temp
             .as_file()
             .try_clone()
-            .map_err(|e| Error::io(self.temp.path(), e))
-    }
-
-    /// A buffered writer to the temporary file.
-    pub fn writer(&self) -> Result<BufWriter<File>> {
-        Ok(BufWriter::new(self.file()?))
+            .map_err(|e| Error::io(self.temp.path(), e))?;
+        Ok(BufWriter::new(file))
     }
 
     /// Flushes to disk and renames the temporary file over the target.

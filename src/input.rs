@@ -94,21 +94,18 @@ impl NpyWindows {
     }
 }
 
-/// Writes windows as an NPY `[N, 400, 6]` f32 file (test data, segment output).
+/// Writes windows as an NPY `[N, 400, 6]` f32 file (test data, the synthetic data set).
 pub fn write_npy_windows(path: impl AsRef<Path>, windows: &[Window]) -> Result<()> {
-    use npyz::WriterBuilder;
+    use std::io::Write;
     let path = path.as_ref();
     let file = File::create(path).map_err(|e| Error::io(path, e))?;
-    let mut writer = npyz::WriteOptions::new()
-        .default_dtype()
-        .shape(&[windows.len() as u64, WINDOW_SAMPLES as u64, AXES as u64])
-        .writer(std::io::BufWriter::new(file))
-        .begin_nd()
-        .map_err(|e| Error::io(path, e))?;
-    for w in windows {
-        writer
-            .extend(w.values().iter().copied())
-            .map_err(|e| Error::io(path, e))?;
-    }
-    writer.finish().map_err(|e| Error::io(path, e))
+    let mut out = std::io::BufWriter::new(file);
+    crate::npy::write_f32_array(
+        &mut out,
+        &[WINDOW_SAMPLES as u64, AXES as u64],
+        windows.len() as u64,
+        windows.iter().map(Window::values),
+    )
+    .and_then(|()| out.flush())
+    .map_err(|e| Error::io(path, e))
 }

@@ -290,11 +290,12 @@ impl NpyArray {
         what: &str,
         accept_shape: impl FnOnce(&[u64]) -> std::result::Result<(), String>,
     ) -> Result<Self> {
-        let file_len = crate::files::require_regular_file(path)?;
-        let mut file = File::open(path).map_err(|e| Error::io(path, e))?;
-        let span = header_span(path, &mut file, file_len)?;
-        let header = read_header(path, &mut file, span)?;
-        let offset = span.data_offset;
+        let Opened {
+            file,
+            file_len,
+            data_offset: offset,
+            header,
+        } = open_header(path)?;
         let shape = header.shape.clone();
         accept_shape(&shape)
             .map_err(|want| Error::input(path, format!("array has shape {shape:?}, {want}")))?;
@@ -418,12 +419,32 @@ fn read_header(path: &Path, file: &mut File, span: HeaderSpan) -> Result<NpyHead
     parse_header(text).map_err(|e| Error::input(path, format!("unreadable NPY header: {e}")))
 }
 
-/// The header of an NPY file (after checking it is NPY and its header fits the file).
-pub fn read_npy_header(path: &Path) -> Result<NpyHeader> {
+/// A file whose NPY header has been read and parsed, positioned at its data.
+struct Opened {
+    file: File,
+    file_len: u64,
+    data_offset: u64,
+    header: NpyHeader,
+}
+
+/// Opens `path` and reads its header: a regular file, the magic, the header
+/// length against the file size, then the header text.
+fn open_header(path: &Path) -> Result<Opened> {
     let file_len = crate::files::require_regular_file(path)?;
     let mut file = File::open(path).map_err(|e| Error::io(path, e))?;
     let span = header_span(path, &mut file, file_len)?;
-    read_header(path, &mut file, span)
+    let header = read_header(path, &mut file, span)?;
+    Ok(Opened {
+        file,
+        file_len,
+        data_offset: span.data_offset,
+        header,
+    })
+}
+
+/// The header of an NPY file (after checking it is NPY and its header fits the file).
+pub fn read_npy_header(path: &Path) -> Result<NpyHeader> {
+    Ok(open_header(path)?.header)
 }
 
 /// The number of bytes `shape` of `item_bytes`-byte items takes, or `None`
@@ -484,11 +505,7 @@ impl<W: Write + Seek> NpyStreamWriter<W> {
                 ),
             ));
         }
-        let mut bytes = Vec::with_capacity(values.len() * 4);
-        for v in values {
-            bytes.extend_from_slice(&v.to_le_bytes());
-        }
-        self.out.write_all(&bytes)?;
+        write_f32(&mut self.out, values)?;
         self.rows += 1;
         Ok(())
     }
@@ -508,6 +525,31 @@ impl<W: Write + Seek> NpyStreamWriter<W> {
         self.out.flush()?;
         Ok(self.out)
     }
+}
+
+/// Writes a whole float32 array `[rows, tail...]` whose row count is known,
+/// row by row (each `rows` item holds the tail's product values), to a sink
+/// that need not seek.
+pub fn write_f32_array<'a>(
+    out: &mut impl Write,
+    tail: &[u64],
+    count: u64,
+    rows: impl IntoIterator<Item = &'a [f32]>,
+) -> io::Result<()> {
+    out.write_all(&header(count, tail, None))?;
+    for row in rows {
+        write_f32(out, row)?;
+    }
+    Ok(())
+}
+
+/// Little-endian float32 values.
+fn write_f32(out: &mut impl Write, values: &[f32]) -> io::Result<()> {
+    let mut bytes = Vec::with_capacity(values.len() * 4);
+    for v in values {
+        bytes.extend_from_slice(&v.to_le_bytes());
+    }
+    out.write_all(&bytes)
 }
 
 /// An NPY v1 header for float32 `[rows, tail...]`, padded with spaces to

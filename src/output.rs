@@ -205,15 +205,13 @@ impl<W: Write> RowSink for BufferedNpyRows<W> {
     }
 
     fn finish(mut self: Box<Self>) -> io::Result<()> {
-        use npyz::WriterBuilder;
-        let rows = (self.values.len() / NPY_COLUMNS.len()) as u64;
-        let mut w = npyz::WriteOptions::new()
-            .default_dtype()
-            .shape(&[rows, NPY_COLUMNS.len() as u64])
-            .writer(&mut self.out)
-            .begin_nd()?;
-        w.extend(self.values.iter().copied())?;
-        w.finish()?;
+        let columns = NPY_COLUMNS.len();
+        crate::npy::write_f32_array(
+            &mut self.out,
+            &[columns as u64],
+            (self.values.len() / columns) as u64,
+            self.values.chunks_exact(columns),
+        )?;
         self.out.flush()
     }
 }

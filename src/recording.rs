@@ -546,14 +546,17 @@ pub fn read_npy(path: &Path, sample_rate_hz: f64) -> Result<Recording> {
     read_all(NpySource::open(path, sample_rate_hz)?)
 }
 
-/// Checks a recording's rate against the model's (no resampling).
+/// Refuses a recording whose rate is more than [`RATE_TOLERANCE`] away from
+/// the model's (no resampling).
 pub fn check_rate(recording: &Recording, model_rate_hz: f64) -> Result<()> {
-    check_source_rate(&recording.source, recording.sample_rate_hz, model_rate_hz)
-}
-
-/// Refuses a rate more than [`RATE_TOLERANCE`] away from the model's.
-pub fn check_source_rate(source: &Path, rate_hz: f64, model_rate_hz: f64) -> Result<()> {
-    plan_rate(source, rate_hz, model_rate_hz, false, None).map(|_| ())
+    plan_rate(
+        &recording.source,
+        recording.sample_rate_hz,
+        model_rate_hz,
+        false,
+        None,
+    )
+    .map(|_| ())
 }
 
 /// Whether a recording at `rate_hz` can be used by a model at

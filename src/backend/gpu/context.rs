@@ -311,11 +311,6 @@ impl GpuContext {
         }
     }
 
-    /// The GPU wait timeout this context was opened with.
-    pub fn wait_timeout(&self) -> Duration {
-        self.wait_timeout
-    }
-
     /// Blocks until the queue is idle, or fails with [`Error::GpuTimeout`]
     /// after the wait timeout (and the context refuses every later call).
     pub fn wait(&self, what: &str) -> Result<()> {
