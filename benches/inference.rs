@@ -13,9 +13,9 @@ use std::sync::Arc;
 use std::time::Duration;
 
 use criterion::{criterion_group, criterion_main, BenchmarkId, Criterion, Throughput};
-use rlcnn::backend::cpu::CpuBackend;
 use rlcnn::backend::gpu::params::{KernelVariant, Precision};
 use rlcnn::backend::gpu::{AdapterRequest, GpuBackend, GpuContext};
+use rlcnn::backend::reference::ReferenceBackend;
 use rlcnn::backend::Backend;
 use rlcnn::bench::random_windows;
 use rlcnn::model::Architecture;
@@ -88,7 +88,7 @@ fn gpu(c: &mut Criterion) {
 }
 
 fn cpu(c: &mut Criterion) {
-    let backend = CpuBackend::new(weights());
+    let backend = ReferenceBackend::new(weights());
     run_group(c, "cpu", &backend);
 }
 

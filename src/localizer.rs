@@ -2,7 +2,7 @@
 
 use std::sync::Arc;
 
-use crate::backend::cpu::CpuBackend;
+use crate::backend::reference::ReferenceBackend;
 use crate::backend::Backend;
 use crate::error::Result;
 use crate::localization::Localization;
@@ -19,7 +19,7 @@ pub type Scored = std::result::Result<Localization, Rejection>;
 /// use rlcnn::{Localizer, Window, model::Architecture};
 /// use rlcnn::weights::{InitOptions, ModelWeights};
 /// let weights = Arc::new(ModelWeights::random(Architecture::RlCnn, InitOptions { seed: 3, randomize_statistics: false }));
-/// let localizer = Localizer::cpu(weights);
+/// let localizer = Localizer::reference(weights);
 /// let window = Window::from_values(vec![0.5; 2400]).unwrap();
 /// let answers = localizer.localize(vec![window]).unwrap();
 /// assert!(answers[0].is_ok());
@@ -41,10 +41,16 @@ impl Localizer {
         }
     }
 
-    /// A localizer on the CPU reference backend.
-    pub fn cpu(weights: Arc<ModelWeights>) -> Self {
-        let backend = Box::new(CpuBackend::new(weights.clone()));
+    /// A localizer on the f64 CPU reference backend (the oracle: slow).
+    pub fn reference(weights: Arc<ModelWeights>) -> Self {
+        let backend = Box::new(ReferenceBackend::new(weights.clone()));
         Localizer::new(weights, backend)
+    }
+
+    /// A localizer on the native CPU backend (every core, f32, the best SIMD).
+    pub fn cpu(weights: Arc<ModelWeights>) -> Result<Self> {
+        let backend = Box::new(crate::backend::cpu::CpuBackend::new(weights.clone())?);
+        Ok(Localizer::new(weights, backend))
     }
 
     /// Rejects windows whose values reach the sensor's full scale (per axis,

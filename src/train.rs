@@ -190,7 +190,7 @@ enum Op {
 /// A recurrent layer's variables, one entry per direction, and its cell.
 /// Written out rather than taken from `candle_nn::rnn`, whose GRU cannot
 /// name a reverse direction's tensors (`*_reverse`) as PyTorch and the
-/// engine do; the equations are the engine's (`cpu::ops::recurrent`).
+/// engine do; the equations are the engine's (`reference::ops::recurrent`).
 struct Recurrent {
     cell: RecurrentCell,
     /// (w_ihᵀ, w_hhᵀ, b_ih, b_hh, reverse) per direction.

@@ -4,7 +4,7 @@
 mod common;
 
 use approx::assert_relative_eq;
-use rlcnn::backend::cpu::ops;
+use rlcnn::backend::reference::ops;
 use rlcnn::model::{same_pool_padding, MapShape};
 
 fn shape(channels: usize, height: usize, width: usize) -> MapShape {

@@ -6,9 +6,9 @@ mod common;
 
 use std::sync::Arc;
 
-use rlcnn::backend::cpu::CpuBackend;
 use rlcnn::backend::gpu::params::{KernelVariant, Precision};
 use rlcnn::backend::gpu::{AdapterRequest, GpuBackend, GpuContext};
+use rlcnn::backend::reference::ReferenceBackend;
 use rlcnn::backend::Backend;
 use rlcnn::model::Architecture;
 use rlcnn::weights::StorageDtype;
@@ -17,7 +17,7 @@ use rlcnn::{Error, ModelWeights, Window};
 /// Shifts the root's last bias so the median window of `windows` sits at
 /// P(upper) = 0.5: about half the batch routes each way.
 fn balance_root(weights: &mut ModelWeights, windows: &[Window]) {
-    let cpu = CpuBackend::new(Arc::new(weights.clone()));
+    let cpu = ReferenceBackend::new(Arc::new(weights.clone()));
     let mut logits: Vec<f32> = cpu
         .infer(windows)
         .unwrap()
@@ -42,7 +42,7 @@ fn compare(
 ) -> (Vec<rlcnn::backend::StageOutputs>, common::Agreement) {
     let gpu = GpuBackend::new(common::gpu(), weights, max_batch).unwrap();
     let got = gpu.infer(windows).unwrap();
-    let want = CpuBackend::new(Arc::new(weights.clone()))
+    let want = ReferenceBackend::new(Arc::new(weights.clone()))
         .infer(windows)
         .unwrap();
     let agreement = common::assert_agree(weights.model.architecture, &got, &want);
@@ -112,7 +112,9 @@ fn both_dense_kernels_match_the_cpu_with_routing_across_tiles() {
     // gets its own GPU-side count.
     let base = common::random_weights(Architecture::RlCnn, 26);
     let cpu_of = |w: &ModelWeights, windows: &[Window]| {
-        CpuBackend::new(Arc::new(w.clone())).infer(windows).unwrap()
+        ReferenceBackend::new(Arc::new(w.clone()))
+            .infer(windows)
+            .unwrap()
     };
     for (n, seed) in [(3usize, 31u64), (37, 32)] {
         let windows = common::random_windows(n, seed);
@@ -266,7 +268,7 @@ fn reduced_precision_costs_little_accuracy() {
     let windows = common::random_windows(12, 14);
     let mut w = common::random_weights(Architecture::RlCnn, 28);
     balance_root(&mut w, &windows);
-    let want = CpuBackend::new(Arc::new(w.clone()))
+    let want = ReferenceBackend::new(Arc::new(w.clone()))
         .infer(&windows)
         .unwrap();
     // Bounds a few times what was measured on lavapipe (f16 1.3e-4, int8 2.8e-3).
@@ -324,7 +326,7 @@ fn recurrent_baselines_run_on_the_gpu_at_two_batch_sizes_and_every_precision() {
             // The windows differ, and so must their answers.
             assert_ne!(got[0].root, got[1].root, "{arch}");
         }
-        let cpu = CpuBackend::new(Arc::new(w.clone()))
+        let cpu = ReferenceBackend::new(Arc::new(w.clone()))
             .infer(&windows)
             .unwrap();
         for precision in [Precision::F16, Precision::Int8] {

@@ -8,9 +8,9 @@ mod common;
 use std::sync::Arc;
 use std::time::Duration;
 
-use rlcnn::backend::cpu::CpuBackend;
 use rlcnn::backend::gpu::ops::GpuOps;
 use rlcnn::backend::gpu::{AdapterRequest, GpuBackend, GpuContext};
+use rlcnn::backend::reference::ReferenceBackend;
 use rlcnn::backend::Backend;
 use rlcnn::model::Architecture;
 use rlcnn::{Error, Localizer};
@@ -62,7 +62,9 @@ fn a_destroyed_device_fails_the_next_batch_and_a_new_backend_goes_on() {
     for w in &mut normalized {
         weights.metadata.normalization.apply(w);
     }
-    let cpu = CpuBackend::new(weights.clone()).infer(&normalized).unwrap();
+    let cpu = ReferenceBackend::new(weights.clone())
+        .infer(&normalized)
+        .unwrap();
     common::assert_agree(Architecture::RlCnn, &gpu.infer(&normalized).unwrap(), &cpu);
 }
 

@@ -3,12 +3,12 @@
 
 mod common;
 
-use rlcnn::backend::cpu::ops;
 use rlcnn::backend::gpu::fold_batch_norm;
 use rlcnn::backend::gpu::ops::GpuOps;
 use rlcnn::backend::gpu::params::{
     dequantize_int8_rows, quantize_int8_rows, DispatchSize, Precision,
 };
+use rlcnn::backend::reference::ops;
 use rlcnn::model::MapShape;
 
 fn gpu_ops() -> GpuOps {

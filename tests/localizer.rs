@@ -4,7 +4,7 @@ mod common;
 
 use std::sync::Arc;
 
-use rlcnn::backend::cpu::CpuBackend;
+use rlcnn::backend::reference::ReferenceBackend;
 use rlcnn::backend::Backend;
 use rlcnn::model::Architecture;
 use rlcnn::weights::Normalization;
@@ -21,7 +21,7 @@ fn routing_runs_the_leaf_of_the_half_the_root_chose() {
         let mut w = common::random_weights(Architecture::RlCnn, 8);
         force_root(&mut w, bias);
         let w = Arc::new(w);
-        let cpu = CpuBackend::new(w.clone());
+        let cpu = ReferenceBackend::new(w.clone());
         let outputs = cpu.infer(&windows).unwrap();
         let leaf = cpu.run_stage(
             &w.model.leaves[half.leaf_index()],
@@ -44,17 +44,19 @@ fn routing_runs_the_leaf_of_the_half_the_root_chose() {
 fn thread_count_does_not_change_results() {
     let w = Arc::new(common::random_weights(Architecture::RlCnn, 9));
     let windows = common::random_windows(7, 3);
-    let one = CpuBackend::with_threads(w.clone(), 1)
+    let one = ReferenceBackend::with_threads(w.clone(), 1)
         .infer(&windows)
         .unwrap();
-    let three = CpuBackend::with_threads(w, 3).infer(&windows).unwrap();
+    let three = ReferenceBackend::with_threads(w, 3)
+        .infer(&windows)
+        .unwrap();
     assert_eq!(one, three);
 }
 
 #[test]
 fn non_finite_windows_are_rejected_and_the_rest_scored_in_order() {
     let w = Arc::new(common::random_weights(Architecture::RlCnn, 10));
-    let localizer = Localizer::cpu(w.clone());
+    let localizer = Localizer::reference(w.clone());
     let mut windows = common::random_windows(4, 4);
     windows[1].values_mut()[0] = f32::INFINITY;
     windows[2].values_mut()[399 * 6 + 5] = f32::NAN;
@@ -92,9 +94,13 @@ fn recorded_normalization_is_applied_before_the_model() {
             Window::from_values(v).unwrap()
         })
         .collect();
-    let plain = Localizer::cpu(Arc::new(w.clone())).localize(raw).unwrap();
+    let plain = Localizer::reference(Arc::new(w.clone()))
+        .localize(raw)
+        .unwrap();
     w.metadata.normalization = Normalization::MinMax { min, max };
-    let normalized = Localizer::cpu(Arc::new(w)).localize(recorded).unwrap();
+    let normalized = Localizer::reference(Arc::new(w))
+        .localize(recorded)
+        .unwrap();
     for (a, b) in plain.iter().zip(&normalized) {
         let (a, b) = (a.as_ref().unwrap(), b.as_ref().unwrap());
         assert!(
@@ -110,7 +116,7 @@ fn recorded_normalization_is_applied_before_the_model() {
 #[test]
 fn single_stage_baselines_localize_eight_regions() {
     let w = Arc::new(common::random_weights(Architecture::BnDcnn, 12));
-    let outputs = CpuBackend::new(w)
+    let outputs = ReferenceBackend::new(w)
         .infer(&common::random_windows(3, 6))
         .unwrap();
     for out in outputs {
@@ -128,7 +134,7 @@ fn single_stage_baselines_localize_eight_regions() {
 #[test]
 fn windows_reaching_full_scale_are_rejected_as_clipped() {
     let w = Arc::new(common::random_weights(Architecture::RlCnn, 13));
-    let localizer = Localizer::cpu(w).with_full_scale([0.99, 0.99, 0.99, 2.0, 2.0, 2.0]);
+    let localizer = Localizer::reference(w).with_full_scale([0.99, 0.99, 0.99, 2.0, 2.0, 2.0]);
     let mut windows = common::random_windows(3, 7);
     for v in windows.iter_mut().flat_map(|w| w.values_mut().iter_mut()) {
         *v = v.min(0.98); // below full scale everywhere...

@@ -36,7 +36,7 @@ fn shipped_weights_reach_the_stated_zero_shot_accuracy() {
     let set = synth::generate(&params, |_| Ok(())).unwrap();
     let split = synth::split_case(&params, &set.examples, 0);
     assert_eq!(split.test.len(), 944);
-    let localizer = Localizer::cpu(weights);
+    let localizer = Localizer::reference(weights);
     let windows = split
         .test
         .iter()
@@ -104,7 +104,7 @@ fn recurrent_baseline_results_reach_their_stated_accuracy() {
             .iter()
             .map(|&i| set.examples[i].window.clone())
             .collect();
-        let answers = Localizer::cpu(weights).localize(windows).unwrap();
+        let answers = Localizer::reference(weights).localize(windows).unwrap();
         let correct = answers
             .iter()
             .zip(&split.test)
@@ -117,7 +117,7 @@ fn recurrent_baseline_results_reach_their_stated_accuracy() {
 #[test]
 fn shipped_samples_hold_one_collision_each_and_are_localized() {
     let weights = Arc::new(ModelWeights::load(SHIPPED).unwrap());
-    let localizer = Localizer::cpu(weights);
+    let localizer = Localizer::reference(weights);
     let mut files: Vec<_> = std::fs::read_dir("weights/samples")
         .unwrap()
         .map(|e| e.unwrap().path())

@@ -72,7 +72,7 @@ fn a_tiny_rl_cnn_run_writes_weights_the_engine_scores() {
         .take(10)
         .map(|e| e.window.clone())
         .collect();
-    let answers = Localizer::cpu(loaded).localize(windows).unwrap();
+    let answers = Localizer::reference(loaded).localize(windows).unwrap();
     assert_eq!(answers.len(), 10);
     assert!(answers.iter().all(|a| a.is_ok()));
 }
@@ -84,7 +84,7 @@ fn assert_engine_agrees(
     examples: &[&rlcnn::synth::Example],
     candle_accuracy: f64,
 ) {
-    let answers = Localizer::cpu(Arc::new(weights))
+    let answers = Localizer::reference(Arc::new(weights))
         .localize(examples.iter().map(|e| e.window.clone()).collect())
         .unwrap();
     let correct = answers
@@ -135,7 +135,7 @@ fn engine_recurrent_cells_match_candle_nn() {
     use candle_core::{DType, Device, Tensor};
     use candle_nn::rnn::{GRUConfig, LSTMConfig, RNN};
     use candle_nn::{VarBuilder, VarMap};
-    use rlcnn::backend::cpu::ops;
+    use rlcnn::backend::reference::ops;
     use rlcnn::model::RecurrentCell;
     use rlcnn::rng::SplitMix64;
 

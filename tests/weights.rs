@@ -6,7 +6,7 @@ use std::collections::{BTreeMap, HashMap};
 use std::path::Path;
 use std::sync::Arc;
 
-use rlcnn::backend::cpu::CpuBackend;
+use rlcnn::backend::reference::ReferenceBackend;
 use rlcnn::backend::Backend;
 use rlcnn::model::Architecture;
 use rlcnn::weights::{keys, ModelWeights, Normalization, StorageDtype};
@@ -168,8 +168,10 @@ fn keras_flatten_order_is_permuted_at_load() {
         w.tensor("upper.fc1.weight")
     );
     let windows = common::random_windows(2, 9);
-    let a = CpuBackend::new(Arc::new(w)).infer(&windows).unwrap();
-    let b = CpuBackend::new(Arc::new(back)).infer(&windows).unwrap();
+    let a = ReferenceBackend::new(Arc::new(w)).infer(&windows).unwrap();
+    let b = ReferenceBackend::new(Arc::new(back))
+        .infer(&windows)
+        .unwrap();
     assert_eq!(a, b);
 }
 

@@ -1,10 +1,17 @@
 //! Backends run a [`crate::model::Model`] on normalized windows.
 //!
-//! [`cpu`] is the plain reference (the oracle for every GPU test);
-//! the GPU backend runs the same description through WGSL.
+//! [`reference`] is the plain f64 oracle every other backend is tested
+//! against; [`cpu`] is the fast native backend (SIMD kernels, f32, f16 or
+//! int8 dense weights); [`gpu`] runs the same description through WGSL.
+//! [`lowering`] holds what the two optimized backends share when they
+//! prepare weights (precisions, quantization, batch-norm folding).
 
 pub mod cpu;
 pub mod gpu;
+pub mod lowering;
+pub mod reference;
+
+pub use lowering::Precision;
 
 use crate::error::Result;
 use crate::localization::Localization;
@@ -48,11 +55,15 @@ pub trait Backend: Send + Sync {
 /// Which backend to run on.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum BackendChoice {
-    /// The GPU when a hardware adapter exists (or one is named), else the CPU
-    /// reference: a software adapter such as lavapipe runs the WGSL about five
-    /// times slower than the CPU backend, so it is used only when asked for.
+    /// The GPU when a hardware adapter exists (or one is named), else the
+    /// native CPU backend: never the reference, and never a software adapter
+    /// such as lavapipe (which runs the WGSL far slower than the CPU backend)
+    /// unless it is named.
     Auto,
+    /// The native CPU backend ([`cpu::CpuBackend`]).
     Cpu,
+    /// The f64 reference ([`reference::ReferenceBackend`]).
+    Reference,
     Gpu,
 }
 
@@ -63,11 +74,15 @@ pub struct BuildOptions {
     pub adapter: gpu::AdapterRequest,
     /// Windows per GPU submission (lowered to what the adapter allows).
     pub max_batch: u32,
-    pub precision: gpu::params::Precision,
+    /// Storage of the dense weights, on the GPU and the CPU backend alike.
+    pub precision: Precision,
     /// The GPU kernel variant; `None`: the one the adapter prefers.
     pub kernels: Option<gpu::params::KernelVariant>,
-    /// Threads of the CPU backend; `None`: every core.
+    /// Threads of the CPU backends; `None`: every core.
     pub cpu_threads: Option<usize>,
+    /// The CPU backend's instruction set; `None`: the best this machine has
+    /// (or what `RLCNN_CPU_ISA` names).
+    pub cpu_isa: Option<cpu::kernels::Isa>,
 }
 
 impl Default for BuildOptions {
@@ -75,22 +90,23 @@ impl Default for BuildOptions {
         BuildOptions {
             adapter: gpu::AdapterRequest::default(),
             max_batch: gpu::DEFAULT_MAX_BATCH,
-            precision: gpu::params::Precision::F32,
+            precision: Precision::F32,
             kernels: None,
             cpu_threads: None,
+            cpu_isa: None,
         }
     }
 }
 
 /// Builds the chosen backend for `weights`. With [`BackendChoice::Auto`], a
-/// missing or software-only adapter means the CPU; any other GPU failure is
-/// returned.
+/// missing or software-only adapter means the native CPU backend; any other
+/// GPU failure is returned.
 pub fn build(
     choice: BackendChoice,
     weights: std::sync::Arc<crate::weights::ModelWeights>,
     adapter: &gpu::AdapterRequest,
     max_batch: u32,
-    precision: gpu::params::Precision,
+    precision: Precision,
 ) -> Result<Box<dyn Backend>> {
     let options = BuildOptions {
         adapter: adapter.clone(),
@@ -108,10 +124,21 @@ pub fn build_with(
     options: &BuildOptions,
 ) -> Result<Box<dyn Backend>> {
     let cpu = || -> Result<Box<dyn Backend>> {
-        Ok(Box::new(match options.cpu_threads {
-            Some(threads) => cpu::CpuBackend::with_threads(weights.clone(), threads),
-            None => cpu::CpuBackend::new(weights.clone()),
-        }))
+        let cpu_options = cpu::CpuOptions {
+            threads: options.cpu_threads,
+            precision: options.precision,
+            isa: options.cpu_isa,
+        };
+        Ok(Box::new(cpu::CpuBackend::with_options(
+            &weights,
+            cpu_options,
+        )?))
+    };
+    let reference = || -> Box<dyn Backend> {
+        Box::new(match options.cpu_threads {
+            Some(threads) => reference::ReferenceBackend::with_threads(weights.clone(), threads),
+            None => reference::ReferenceBackend::new(weights.clone()),
+        })
     };
     let gpu = |ctx: std::sync::Arc<gpu::GpuContext>| -> Result<Box<dyn Backend>> {
         let kernels = options
@@ -128,6 +155,7 @@ pub fn build_with(
     let adapter = &options.adapter;
     match choice {
         BackendChoice::Cpu => cpu(),
+        BackendChoice::Reference => Ok(reference()),
         BackendChoice::Gpu => gpu(gpu::GpuContext::new(adapter)?),
         BackendChoice::Auto => match gpu::GpuContext::new(adapter) {
             Err(crate::Error::NoAdapter(_)) => cpu(),

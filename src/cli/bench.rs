@@ -3,9 +3,10 @@ use std::process::ExitCode;
 use std::sync::Arc;
 use std::time::Duration;
 
+use rlcnn::backend::cpu::{CpuBackend, CpuOptions};
 use rlcnn::backend::gpu::params::KernelVariant;
 use rlcnn::backend::gpu::{GpuBackend, GpuContext};
-use rlcnn::backend::{cpu::CpuBackend, Backend};
+use rlcnn::backend::{reference::ReferenceBackend, Backend};
 use rlcnn::bench::{latency, throughput};
 use rlcnn::model::Architecture;
 use rlcnn::weights::InitOptions;
@@ -13,7 +14,7 @@ use rlcnn::ModelWeights;
 
 use rlcnn::files::{PathGuard, PendingFile};
 
-use super::{ranges, BackendArg, KernelVariantArg};
+use super::{ranges, BackendArg, CpuIsaArg, KernelVariantArg};
 
 #[derive(clap::Args, Debug)]
 pub struct Args {
@@ -37,9 +38,15 @@ pub struct Args {
     /// Seconds per batch size.
     #[arg(long, default_value_t = 5.0, value_parser = ranges::budget_s)]
     budget_s: f64,
-    /// Storage of the dense weights on the GPU.
+    /// Storage of the dense weights on the GPU or the CPU backend.
     #[arg(long, value_enum, default_value_t = super::PrecisionArg::F32)]
     precision: super::PrecisionArg,
+    /// Threads of the CPU backends (default: every core).
+    #[arg(long, value_parser = clap::value_parser!(u32).range(1..=1024))]
+    threads: Option<u32>,
+    /// Instruction set of the CPU backend's kernels.
+    #[arg(long, value_enum, default_value_t = CpuIsaArg::Auto)]
+    cpu_isa: CpuIsaArg,
     /// Kernel for the dense layers: `auto` takes the adapter's preferred one
     /// (`subgroup8` where subgroups are 8 lanes, as on lavapipe; else `tiled`).
     #[arg(long, value_enum, default_value_t = KernelVariantArg::Auto)]
@@ -87,7 +94,31 @@ pub fn run(args: Args) -> rlcnn::Result<ExitCode> {
     });
     let mut gpu_backend: Option<Arc<GpuBackend>> = None;
     let backend: Arc<dyn Backend> = match args.backend {
-        BackendArg::Cpu => Arc::new(CpuBackend::new(weights.clone())),
+        BackendArg::Cpu => {
+            let cpu = CpuBackend::with_options(
+                &weights,
+                CpuOptions {
+                    threads: args.threads.map(|t| t as usize),
+                    precision: args.precision.into(),
+                    isa: args.cpu_isa.isa(),
+                },
+            )?;
+            println!(
+                "cpu: {} kernels, {} threads, packed weights {:.1} MB",
+                cpu.isa(),
+                cpu.threads(),
+                cpu.weight_bytes() as f64 / 1e6
+            );
+            report["cpu"] = serde_json::json!({
+                "isa": cpu.isa().as_str(), "threads": cpu.threads(),
+                "precision": cpu.precision().as_str(), "weight_bytes": cpu.weight_bytes(),
+            });
+            Arc::new(cpu)
+        }
+        BackendArg::Reference => Arc::new(match args.threads {
+            Some(t) => ReferenceBackend::with_threads(weights.clone(), t as usize),
+            None => ReferenceBackend::new(weights.clone()),
+        }),
         BackendArg::Gpu | BackendArg::Auto => {
             let ctx = GpuContext::new(&rlcnn::backend::gpu::AdapterRequest {
                 name: args.adapter.clone(),

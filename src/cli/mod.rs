@@ -72,12 +72,51 @@ enum Command {
 /// Which backend runs the model.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
 pub enum BackendArg {
-    /// A hardware GPU when one exists (or `--adapter` names one), else the CPU reference.
+    /// A hardware GPU when one exists (or `--adapter` names one), else the native CPU backend.
     Auto,
     /// wgpu on the chosen adapter (honours WGPU_BACKEND, WGPU_ADAPTER_NAME, WGPU_POWER_PREF).
     Gpu,
-    /// The CPU reference (f64 accumulation, all cores).
+    /// The native CPU backend (SIMD kernels, f32 arithmetic, all cores).
     Cpu,
+    /// The f64 reference (the oracle: plain loops, slow).
+    Reference,
+}
+
+impl BackendArg {
+    pub fn choice(self) -> rlcnn::backend::BackendChoice {
+        use rlcnn::backend::BackendChoice;
+        match self {
+            BackendArg::Auto => BackendChoice::Auto,
+            BackendArg::Gpu => BackendChoice::Gpu,
+            BackendArg::Cpu => BackendChoice::Cpu,
+            BackendArg::Reference => BackendChoice::Reference,
+        }
+    }
+}
+
+/// The CPU backend's instruction set.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
+pub enum CpuIsaArg {
+    /// The best this CPU has (or what RLCNN_CPU_ISA names).
+    Auto,
+    Avx512,
+    Avx2,
+    Neon,
+    /// Plain Rust, no SIMD target features: the scalar path.
+    Portable,
+}
+
+impl CpuIsaArg {
+    pub fn isa(self) -> Option<rlcnn::backend::cpu::kernels::Isa> {
+        use rlcnn::backend::cpu::kernels::Isa;
+        match self {
+            CpuIsaArg::Auto => None,
+            CpuIsaArg::Avx512 => Some(Isa::Avx512),
+            CpuIsaArg::Avx2 => Some(Isa::Avx2),
+            CpuIsaArg::Neon => Some(Isa::Neon),
+            CpuIsaArg::Portable => Some(Isa::Portable),
+        }
+    }
 }
 
 /// Options choosing and sizing the compute backend.
@@ -92,16 +131,19 @@ pub struct BackendOptions {
     /// to what the adapter's limits allow).
     #[arg(long, default_value_t = rlcnn::backend::gpu::DEFAULT_MAX_BATCH, value_parser = clap::value_parser!(u32).range(1..=65_535))]
     pub max_batch: u32,
-    /// Storage of the dense weights on the GPU (f32 accumulation in every case).
+    /// Storage of the dense weights on the GPU or the CPU backend (f32 accumulation in every case).
     #[arg(long, value_enum, default_value_t = PrecisionArg::F32)]
     pub precision: PrecisionArg,
     /// Seconds to wait for the GPU to finish one batch before the run stops
     /// with an error (a hung or lost device never blocks forever).
     #[arg(long, default_value_t = rlcnn::backend::gpu::DEFAULT_WAIT_TIMEOUT.as_secs_f64(), value_parser = ranges::timeout_s)]
     pub gpu_timeout_s: f64,
-    /// Threads of the CPU backend (default: every core).
+    /// Threads of the CPU backends (default: every core).
     #[arg(long, value_parser = clap::value_parser!(u32).range(1..=1024))]
     pub threads: Option<u32>,
+    /// Instruction set of the CPU backend's kernels.
+    #[arg(long, value_enum, default_value_t = CpuIsaArg::Auto)]
+    pub cpu_isa: CpuIsaArg,
     /// GPU kernels for the dense and convolution layers: `auto` takes the
     /// adapter's preferred ones (`subgroup8` where subgroups are 8 lanes, as
     /// on lavapipe; else `tiled`, whose results do not depend on the batch size).
@@ -139,9 +181,9 @@ pub enum PrecisionArg {
     Int8,
 }
 
-impl From<PrecisionArg> for rlcnn::backend::gpu::params::Precision {
+impl From<PrecisionArg> for rlcnn::backend::Precision {
     fn from(p: PrecisionArg) -> Self {
-        use rlcnn::backend::gpu::params::Precision;
+        use rlcnn::backend::Precision;
         match p {
             PrecisionArg::F32 => Precision::F32,
             PrecisionArg::F16 => Precision::F16,
@@ -162,18 +204,14 @@ impl BackendOptions {
         &self,
         weights: std::sync::Arc<rlcnn::ModelWeights>,
     ) -> rlcnn::Result<Box<dyn rlcnn::backend::Backend>> {
-        use rlcnn::backend::BackendChoice;
-        let choice = match self.backend {
-            BackendArg::Auto => BackendChoice::Auto,
-            BackendArg::Gpu => BackendChoice::Gpu,
-            BackendArg::Cpu => BackendChoice::Cpu,
-        };
+        let choice = self.backend.choice();
         let options = rlcnn::backend::BuildOptions {
             adapter: self.request(),
             max_batch: self.max_batch,
             precision: self.precision.into(),
             kernels: self.kernels.variant(),
             cpu_threads: self.threads.map(|t| t as usize),
+            cpu_isa: self.cpu_isa.isa(),
         };
         rlcnn::backend::build_with(choice, weights, &options)
     }

@@ -365,7 +365,7 @@ pub fn run(args: Args) -> rlcnn::Result<ExitCode> {
             let mut write = |from: &Provenance, scored: &Scored| -> rlcnn::Result<()> {
                 sink.write_row(index, from, scored).map_err(io_err)?;
                 index += 1;
-                if index % 64 == 0 {
+                if index.is_multiple_of(64) {
                     show(index);
                 }
                 Ok(())

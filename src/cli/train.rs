@@ -183,7 +183,7 @@ pub fn run(args: Args) -> rlcnn::Result<ExitCode> {
     let seconds = started.elapsed().as_secs_f64();
     // The whole model's validation accuracy, through the engine that ships.
     let mut weights = trained.weights;
-    let localizer = rlcnn::Localizer::cpu(Arc::new(weights.clone()));
+    let localizer = rlcnn::Localizer::reference(Arc::new(weights.clone()));
     let windows: Vec<rlcnn::Window> = validation.iter().map(|e| e.window.clone()).collect();
     let answers = localizer.localize(windows)?;
     let correct = answers

@@ -2,7 +2,7 @@ use std::path::PathBuf;
 use std::process::ExitCode;
 use std::sync::Arc;
 
-use rlcnn::backend::{cpu::CpuBackend, BackendChoice};
+use rlcnn::backend::reference::ReferenceBackend;
 use rlcnn::input::NpyWindows;
 use rlcnn::verify::{compare, Tolerance, COLUMNS};
 use rlcnn::{Localizer, ModelWeights};
@@ -16,11 +16,20 @@ pub struct Args {
     /// Pre-segmented windows: NPY [N, 400, 6].
     #[arg(long)]
     input: PathBuf,
+    /// The backend compared with the f64 reference.
+    #[arg(long, value_enum, default_value_t = super::BackendArg::Gpu)]
+    backend: super::BackendArg,
     #[arg(long)]
     adapter: Option<String>,
+    /// Threads of the CPU backends (default: every core).
+    #[arg(long, value_parser = clap::value_parser!(u32).range(1..=1024))]
+    threads: Option<u32>,
+    /// Instruction set of the CPU backend's kernels.
+    #[arg(long, value_enum, default_value_t = super::CpuIsaArg::Auto)]
+    cpu_isa: super::CpuIsaArg,
     #[arg(long, default_value_t = rlcnn::backend::gpu::DEFAULT_MAX_BATCH, value_parser = clap::value_parser!(u32).range(1..=65_535))]
     max_batch: u32,
-    /// Storage of the GPU's dense weights: f16 and int8 show their accuracy cost here.
+    /// Storage of the dense weights (GPU or CPU backend): f16 and int8 show their accuracy cost here.
     #[arg(long, value_enum, default_value_t = super::PrecisionArg::F32)]
     precision: super::PrecisionArg,
     /// Absolute tolerance on probabilities (0 to 1).
@@ -48,17 +57,22 @@ pub fn run(args: Args) -> rlcnn::Result<ExitCode> {
         name: args.adapter.clone(),
         wait_timeout: Some(std::time::Duration::from_secs_f64(args.gpu_timeout_s)),
     };
+    let options = rlcnn::backend::BuildOptions {
+        adapter: request,
+        max_batch: args.max_batch,
+        precision: args.precision.into(),
+        kernels: None,
+        cpu_threads: args.threads.map(|t| t as usize),
+        cpu_isa: args.cpu_isa.isa(),
+    };
     let gpu = Localizer::new(
         weights.clone(),
-        rlcnn::backend::build(
-            BackendChoice::Gpu,
-            weights.clone(),
-            &request,
-            args.max_batch,
-            args.precision.into(),
-        )?,
+        rlcnn::backend::build_with(args.backend.choice(), weights.clone(), &options)?,
     );
-    let cpu = Localizer::new(weights.clone(), Box::new(CpuBackend::new(weights.clone())));
+    let cpu = Localizer::new(
+        weights.clone(),
+        Box::new(ReferenceBackend::new(weights.clone())),
+    );
     let (mut reference, mut other) = (Vec::new(), Vec::new());
     loop {
         let chunk = input.next_chunk(args.max_batch as usize)?;
@@ -77,7 +91,7 @@ pub fn run(args: Args) -> rlcnn::Result<ExitCode> {
     println!("compared:  {}", gpu.backend().describe());
     println!("windows: {} ({} scored by both)", c.windows, c.compared);
     println!(
-        "max abs difference per column (tolerance {} + {} × |cpu|):",
+        "max abs difference per column (tolerance {} + {} × |reference|):",
         tolerance.abs, tolerance.rel
     );
     for (name, v) in COLUMNS.iter().zip(c.max_abs) {
@@ -91,7 +105,7 @@ pub fn run(args: Args) -> rlcnn::Result<ExitCode> {
     );
     for d in &c.region_disagreements {
         println!(
-            "  window {}: cpu {} gpu {}{}",
+            "  window {}: reference {} compared {}{}",
             d.index,
             d.reference,
             d.other,

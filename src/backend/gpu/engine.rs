@@ -25,28 +25,7 @@ use super::timing::PassTimer;
 /// are scored in chunks of this many windows.
 pub const DEFAULT_MAX_BATCH: u32 = 256;
 
-/// Batch norm in eval mode as a per-channel affine map `x · scale + shift`,
-/// computed once in f64 at load time.
-pub fn fold_batch_norm(
-    gamma: &[f32],
-    beta: &[f32],
-    mean: &[f32],
-    var: &[f32],
-    eps: f64,
-) -> (Vec<f32>, Vec<f32>) {
-    let scale: Vec<f64> = gamma
-        .iter()
-        .zip(var)
-        .map(|(g, v)| *g as f64 / (*v as f64 + eps).sqrt())
-        .collect();
-    let shift = beta
-        .iter()
-        .zip(mean)
-        .zip(&scale)
-        .map(|((b, m), s)| (*b as f64 - *m as f64 * s) as f32)
-        .collect();
-    (scale.into_iter().map(|s| s as f32).collect(), shift)
-}
+pub use crate::backend::lowering::fold_batch_norm;
 
 /// Where a stage's last activation goes.
 #[derive(Clone, Copy)]
@@ -419,7 +398,7 @@ impl Builder<'_> {
                     // A recurrent layer writes rows padded to whole vec4s
                     // (zeros); the weights get matching zero columns.
                     let in_stride = padded_stride.take().unwrap_or(*in_features);
-                    if in_stride % 4 != 0 {
+                    if !in_stride.is_multiple_of(4) {
                         return Err(Error::InvalidArgument(format!(
                             "{}.{name}: the GPU dense kernel needs in_features divisible by 4, got {in_features}",
                             stage.name

@@ -1,5 +1,5 @@
 //! Each kernel on its own, on host data: the per-operation tests check these
-//! against the CPU reference ([`crate::backend::cpu::ops`]). They use the same
+//! against the CPU reference ([`crate::backend::reference::ops`]). They use the same
 //! pipelines and parameter blocks as the engine.
 
 use std::sync::Arc;
@@ -195,7 +195,7 @@ impl GpuOps {
     }
 
     /// One recurrent layer over `batch` sequences of `steps` × `input_size`
-    /// values, one [`cpu::ops::RecurrentWeights`](crate::backend::cpu::ops::RecurrentWeights)
+    /// values, one [`reference::ops::RecurrentWeights`](crate::backend::reference::ops::RecurrentWeights)
     /// per direction (forward, then reverse). Returns `[batch][stride]` with
     /// `stride` = [`recurrent_out_stride`]`(hidden · directions)`; the padding
     /// starts as 7.0 so a test sees that the kernel zeroes it.
@@ -208,7 +208,7 @@ impl GpuOps {
         input_size: usize,
         cell: crate::model::RecurrentCell,
         hidden: usize,
-        directions: &[crate::backend::cpu::ops::RecurrentWeights<'_>],
+        directions: &[crate::backend::reference::ops::RecurrentWeights<'_>],
     ) -> Result<Vec<f32>> {
         let d = &self.ctx.device;
         let stride = recurrent_out_stride(hidden * directions.len());

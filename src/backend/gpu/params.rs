@@ -3,28 +3,7 @@
 
 use bytemuck::{Pod, Zeroable};
 
-/// How the engine stores dense weights on the device.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Default)]
-pub enum Precision {
-    /// f32 everywhere.
-    #[default]
-    F32,
-    /// Every dense layer's weights as f16, unpacked to f32 in the shader.
-    F16,
-    /// fc1 (the 12 800-wide layer, 99 % of the weight bytes) as int8 with one
-    /// scale per output row; the other dense layers in f32.
-    Int8,
-}
-
-impl Precision {
-    pub fn as_str(&self) -> &'static str {
-        match self {
-            Precision::F32 => "f32",
-            Precision::F16 => "f16",
-            Precision::Int8 => "int8",
-        }
-    }
-}
+pub use crate::backend::lowering::Precision;
 
 /// Which variant of the dense and convolution kernels the engine runs.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Default)]
@@ -76,21 +55,20 @@ pub fn pack_f16(weights: &[f32]) -> Vec<u32> {
         .collect()
 }
 
-/// Quantizes `[rows][cols]` weights to int8 per row: q = round(w / max|row| · 127),
-/// four per u32, lowest byte first (WGSL `unpack4x8snorm`). Returns the packed
-/// values and each row's max |w| (the dequantization scale).
+/// Quantizes `[rows][cols]` weights to int8 per row (see
+/// [`crate::backend::lowering::quantize_row_int8`]), four per u32, lowest byte
+/// first (WGSL `unpack4x8snorm`). Returns the packed values and each row's
+/// max |w| (the dequantization scale).
 pub fn quantize_int8_rows(weights: &[f32], cols: usize) -> (Vec<u32>, Vec<f32>) {
     let mut packed = Vec::with_capacity(weights.len() / 4 + 1);
     let mut row_max = Vec::with_capacity(weights.len() / cols.max(1));
+    let mut bytes = vec![0i8; cols];
     for row in weights.chunks_exact(cols) {
-        let max = row.iter().fold(0.0f32, |m, v| m.max(v.abs()));
-        row_max.push(max);
-        let scale = if max > 0.0 { 127.0 / max } else { 0.0 };
-        for quad in row.chunks(4) {
+        row_max.push(crate::backend::lowering::quantize_row_int8(row, &mut bytes));
+        for quad in bytes.chunks(4) {
             let mut word = 0u32;
-            for (k, v) in quad.iter().enumerate() {
-                let q = (v * scale).round().clamp(-127.0, 127.0) as i8;
-                word |= (q as u8 as u32) << (8 * k);
+            for (k, q) in quad.iter().enumerate() {
+                word |= (*q as u8 as u32) << (8 * k);
             }
             packed.push(word);
         }

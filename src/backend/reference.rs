@@ -264,12 +264,12 @@ pub mod ops {
 const SUB_BATCH: usize = 32;
 
 /// The reference backend.
-pub struct CpuBackend {
+pub struct ReferenceBackend {
     weights: Arc<ModelWeights>,
     threads: usize,
 }
 
-impl CpuBackend {
+impl ReferenceBackend {
     /// Uses every available core.
     pub fn new(weights: Arc<ModelWeights>) -> Self {
         let threads = std::thread::available_parallelism().map_or(1, |n| n.get());
@@ -277,7 +277,7 @@ impl CpuBackend {
     }
 
     pub fn with_threads(weights: Arc<ModelWeights>, threads: usize) -> Self {
-        CpuBackend {
+        ReferenceBackend {
             weights,
             threads: threads.max(1),
         }
@@ -446,7 +446,7 @@ impl CpuBackend {
     }
 }
 
-impl Backend for CpuBackend {
+impl Backend for ReferenceBackend {
     fn describe(&self) -> String {
         format!("cpu reference ({} threads, f64 accumulation)", self.threads)
     }

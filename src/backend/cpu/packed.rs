@@ -1,0 +1,406 @@
+//! Lowering: a [`Stage`] and its tensors become the layouts the kernels
+//! read, once, at load time. Batch norm is folded into the convolutions,
+//! conv weights are reordered to `[tap][out channel]`, and every dense
+//! layer is cut into 64-column panels (`[panel][in][64]`), stored in the
+//! chosen precision, with fc1's columns permuted from the model's
+//! channel-major flatten to the (h, w, c) order conv2 writes.
+
+use crate::backend::lowering::{fold_batch_norm, quantize_row_int8, Precision};
+use crate::error::{Error, Result};
+use crate::model::{
+    recurrent_directions, recurrent_tensor_names, Activation, Layer, RecurrentCell, Stage,
+};
+use crate::weights::ModelWeights;
+
+use super::kernels::geometry::*;
+use super::kernels::PANEL;
+
+/// A convolution with its batch norm folded in: `[taps][64]` and `[64]`.
+pub struct PackedConv {
+    pub weights: Vec<f32>,
+    pub bias: Vec<f32>,
+}
+
+/// A dense layer's weights, panel by panel: value `(n, k)` sits at
+/// `(n / 64 · in + k) · 64 + n % 64`; columns past `out` are zero.
+pub enum PanelStore {
+    F32(Vec<f32>),
+    /// f16 bits, widened to f32 block by block.
+    F16(Vec<u16>),
+    /// Symmetric int8 per output row; the sum is multiplied by `scale[n]`.
+    Int8 {
+        values: Vec<i8>,
+        scale: Vec<f32>,
+    },
+}
+
+impl PanelStore {
+    pub fn bytes(&self) -> usize {
+        match self {
+            PanelStore::F32(v) => v.len() * 4,
+            PanelStore::F16(v) => v.len() * 2,
+            PanelStore::Int8 { values, scale } => values.len() + scale.len() * 4,
+        }
+    }
+}
+
+pub struct PackedDense {
+    pub in_features: usize,
+    pub out_features: usize,
+    pub panels: usize,
+    pub store: PanelStore,
+    pub bias: Vec<f32>,
+    pub activation: Activation,
+}
+
+/// One direction of a recurrent layer: the input and hidden gate matrices
+/// as f32 panels (gate rows padded to whole panels), biases padded alike.
+pub struct PackedDirection {
+    pub reverse: bool,
+    pub w_ih: Vec<f32>,
+    pub w_hh: Vec<f32>,
+    pub b_ih: Vec<f32>,
+    pub b_hh: Vec<f32>,
+}
+
+pub struct PackedRecurrent {
+    pub cell: RecurrentCell,
+    pub input_size: usize,
+    pub hidden: usize,
+    /// Panels covering `gates · hidden` rows.
+    pub panels: usize,
+    pub directions: Vec<PackedDirection>,
+}
+
+/// What feeds the dense layers of a stage.
+pub enum Features {
+    /// conv1 → conv2 (each with ReLU and pool), then flatten.
+    Cnn {
+        conv1: PackedConv,
+        conv2: PackedConv,
+    },
+    /// One recurrent layer's last hidden state(s).
+    Recurrent(PackedRecurrent),
+}
+
+pub struct PackedStage {
+    pub name: String,
+    pub features: Features,
+    pub dense: Vec<PackedDense>,
+}
+
+impl PackedStage {
+    pub fn feature_len(&self) -> usize {
+        match &self.features {
+            Features::Cnn { .. } => FEATURES,
+            Features::Recurrent(r) => r.hidden * r.directions.len(),
+        }
+    }
+
+    pub fn output_len(&self) -> usize {
+        self.dense.last().map_or(0, |d| d.out_features)
+    }
+
+    /// Bytes of packed weights.
+    pub fn weight_bytes(&self) -> usize {
+        let conv = match &self.features {
+            Features::Cnn { conv1, conv2 } => {
+                4 * (conv1.weights.len()
+                    + conv1.bias.len()
+                    + conv2.weights.len()
+                    + conv2.bias.len())
+            }
+            Features::Recurrent(r) => r
+                .directions
+                .iter()
+                .map(|d| 4 * (d.w_ih.len() + d.w_hh.len() + d.b_ih.len() + d.b_hh.len()))
+                .sum(),
+        };
+        conv + self
+            .dense
+            .iter()
+            .map(|d| d.store.bytes() + 4 * d.bias.len())
+            .sum::<usize>()
+    }
+}
+
+fn unsupported(stage: &Stage, what: &str) -> Error {
+    Error::InvalidArgument(format!(
+        "the cpu backend cannot run stage {}: {what} (it runs the seven architectures of the paper)",
+        stage.name
+    ))
+}
+
+/// Lowers one stage of `weights` for the kernels, dense layers in `precision`.
+pub fn pack_stage(
+    weights: &ModelWeights,
+    stage: &Stage,
+    precision: Precision,
+) -> Result<PackedStage> {
+    let tensor = |layer: &str, t: &str| {
+        weights
+            .tensor(&format!("{}.{layer}.{t}", stage.name))
+            .data
+            .as_slice()
+    };
+    let eps = weights.metadata.bn_eps;
+    let layers: Vec<&Layer> = stage
+        .layers
+        .iter()
+        .filter(|l| !matches!(l, Layer::Dropout { .. }))
+        .collect();
+    let mut at = 0;
+    let features = match layers.first() {
+        Some(Layer::Recurrent {
+            name,
+            cell,
+            input_size,
+            hidden,
+            bidirectional,
+        }) => {
+            if stage.input.channels != 1 || stage.input.width != *input_size {
+                return Err(unsupported(
+                    stage,
+                    "the recurrent input is not the window's steps × axes",
+                ));
+            }
+            at = 1;
+            let rows = cell.gates() * hidden;
+            let panels = rows.div_ceil(PANEL);
+            let directions = recurrent_directions(*bidirectional)
+                .iter()
+                .map(|&reverse| {
+                    let [w_ih, w_hh, b_ih, b_hh] =
+                        recurrent_tensor_names(reverse).map(|t| tensor(name, &t));
+                    PackedDirection {
+                        reverse,
+                        w_ih: pack_panels_f32(w_ih, rows, *input_size, |k| k),
+                        w_hh: pack_panels_f32(w_hh, rows, *hidden, |k| k),
+                        b_ih: padded(b_ih, panels * PANEL),
+                        b_hh: padded(b_hh, panels * PANEL),
+                    }
+                })
+                .collect();
+            Features::Recurrent(PackedRecurrent {
+                cell: *cell,
+                input_size: *input_size,
+                hidden: *hidden,
+                panels,
+                directions,
+            })
+        }
+        _ => {
+            if (stage.input.channels, stage.input.height, stage.input.width) != (1, IN_H, IN_W) {
+                return Err(unsupported(stage, "the input is not one 400 × 6 window"));
+            }
+            let mut conv = |in_channels: usize| -> Result<PackedConv> {
+                let Some(Layer::Conv2d {
+                    name,
+                    in_channels: ci,
+                    out_channels: CHANNELS,
+                    kernel: 3,
+                    padding: 1,
+                }) = layers.get(at)
+                else {
+                    return Err(unsupported(
+                        stage,
+                        "expected a 3 × 3 convolution to 64 channels",
+                    ));
+                };
+                if *ci != in_channels {
+                    return Err(unsupported(stage, "unexpected convolution input channels"));
+                }
+                at += 1;
+                let (w, b) = (tensor(name, "weight"), tensor(name, "bias"));
+                let (scale, shift) = match layers.get(at) {
+                    Some(Layer::BatchNorm { name, .. }) => {
+                        at += 1;
+                        fold_batch_norm(
+                            tensor(name, "weight"),
+                            tensor(name, "bias"),
+                            tensor(name, "running_mean"),
+                            tensor(name, "running_var"),
+                            eps,
+                        )
+                    }
+                    _ => (vec![1.0; CHANNELS], vec![0.0; CHANNELS]),
+                };
+                if !matches!(layers.get(at), Some(Layer::Relu)) {
+                    return Err(unsupported(stage, "expected ReLU after the convolution"));
+                }
+                if !matches!(
+                    layers.get(at + 1),
+                    Some(Layer::MaxPool { size: 2, stride: 2 })
+                ) {
+                    return Err(unsupported(stage, "expected a 2 × 2 pool after the ReLU"));
+                }
+                at += 2;
+                // PyTorch [out][in][ky][kx] → [(ky, kx, in)][out], scaled.
+                let taps = 9 * in_channels;
+                let mut weights = vec![0.0f32; taps * CHANNELS];
+                for co in 0..CHANNELS {
+                    for c in 0..in_channels {
+                        for t in 0..9 {
+                            weights[(t * in_channels + c) * CHANNELS + co] =
+                                w[(co * in_channels + c) * 9 + t] * scale[co];
+                        }
+                    }
+                }
+                let bias = (0..CHANNELS).map(|c| b[c] * scale[c] + shift[c]).collect();
+                Ok(PackedConv { weights, bias })
+            };
+            let conv1 = conv(1)?;
+            let conv2 = conv(CHANNELS)?;
+            if !matches!(layers.get(at), Some(Layer::Flatten)) {
+                return Err(unsupported(
+                    stage,
+                    "expected a flatten after the second pool",
+                ));
+            }
+            at += 1;
+            Features::Cnn { conv1, conv2 }
+        }
+    };
+    let mut dense = Vec::new();
+    for (i, layer) in layers[at..].iter().enumerate() {
+        let Layer::Dense {
+            name,
+            in_features,
+            out_features,
+            activation,
+        } = layer
+        else {
+            return Err(unsupported(
+                stage,
+                "expected only dense layers after the features",
+            ));
+        };
+        // int8 applies to the first dense layer (fc1, 99 % of the bytes), f16
+        // to all: as on the GPU.
+        let layer_precision = match precision {
+            Precision::Int8 if i > 0 => Precision::F32,
+            p => p,
+        };
+        let w = tensor(name, "weight");
+        // fc1 after the CNN reads conv2's (h, w, c) output; the model
+        // stores it for PyTorch's (c, h, w).
+        let cnn_input = i == 0 && matches!(features, Features::Cnn { .. });
+        let column = |k: usize| {
+            if cnn_input {
+                let (hw, c) = (k / CHANNELS, k % CHANNELS);
+                c * POOL2_H * POOL2_W + hw
+            } else {
+                k
+            }
+        };
+        dense.push(pack_dense(
+            w,
+            tensor(name, "bias"),
+            *in_features,
+            *out_features,
+            column,
+            *activation,
+            layer_precision,
+        ));
+    }
+    let packed = PackedStage {
+        name: stage.name.clone(),
+        features,
+        dense,
+    };
+    if packed.dense.is_empty() || packed.dense[0].in_features != packed.feature_len() {
+        return Err(unsupported(
+            stage,
+            "the first dense layer does not take the features",
+        ));
+    }
+    Ok(packed)
+}
+
+fn padded(v: &[f32], len: usize) -> Vec<f32> {
+    let mut out = v.to_vec();
+    out.resize(len, 0.0);
+    out
+}
+
+/// `[rows][cols]` (row n = output n) as `[panel][k][64]`, reading column
+/// `column(k)` of each row.
+fn pack_panels_f32(
+    w: &[f32],
+    rows: usize,
+    cols: usize,
+    column: impl Fn(usize) -> usize,
+) -> Vec<f32> {
+    pack_panels(rows, cols, |n, k| w[n * cols + column(k)], 0.0)
+}
+
+fn pack_panels<T: Copy>(
+    rows: usize,
+    cols: usize,
+    value: impl Fn(usize, usize) -> T,
+    zero: T,
+) -> Vec<T> {
+    let panels = rows.div_ceil(PANEL);
+    let mut out = vec![zero; panels * cols * PANEL];
+    for p in 0..panels {
+        for k in 0..cols {
+            let dst = &mut out[(p * cols + k) * PANEL..][..PANEL];
+            for (j, d) in dst.iter_mut().enumerate() {
+                let n = p * PANEL + j;
+                if n < rows {
+                    *d = value(n, k);
+                }
+            }
+        }
+    }
+    out
+}
+
+fn pack_dense(
+    w: &[f32],
+    bias: &[f32],
+    in_features: usize,
+    out_features: usize,
+    column: impl Fn(usize) -> usize,
+    activation: Activation,
+    precision: Precision,
+) -> PackedDense {
+    let panels = out_features.div_ceil(PANEL);
+    let store = match precision {
+        Precision::F32 => PanelStore::F32(pack_panels_f32(w, out_features, in_features, column)),
+        Precision::F16 => PanelStore::F16(pack_panels(
+            out_features,
+            in_features,
+            |n, k| half::f16::from_f32(w[n * in_features + column(k)]).to_bits(),
+            0,
+        )),
+        Precision::Int8 => {
+            // Each row is quantized in the model's own column order (the
+            // scale is per row, so the order does not matter), then placed.
+            let mut q = vec![0i8; out_features * in_features];
+            let mut scale = vec![0.0f32; panels * PANEL];
+            for (n, (row, qrow)) in w
+                .chunks_exact(in_features)
+                .zip(q.chunks_exact_mut(in_features))
+                .enumerate()
+            {
+                scale[n] = quantize_row_int8(row, qrow) / 127.0;
+            }
+            let values = pack_panels(
+                out_features,
+                in_features,
+                |n, k| q[n * in_features + column(k)],
+                0i8,
+            );
+            PanelStore::Int8 { values, scale }
+        }
+    };
+    PackedDense {
+        in_features,
+        out_features,
+        panels,
+        store,
+        bias: padded(bias, panels * PANEL),
+        activation,
+    }
+}
