@@ -35,10 +35,11 @@ use packed::{Features, PackedDense, PackedRecurrent, PackedStage, PanelStore};
 /// Windows per pass through the stages: bounds the feature buffers
 /// (51 KB per window) while each dense panel still serves 256 windows.
 const MAX_PASS: usize = 256;
-/// Inputs per dense block: a 256 × 64 f32 block (64 KB) stays in L2 while
+/// Inputs per dense block: a 128 × 64 f32 block (32 KB) stays in L1 while
 /// every row of the batch passes over it, and is what f16 and int8 panels
-/// are widened into.
-const DENSE_KC: usize = 256;
+/// are widened into (measured: 256, a 64 KB block in L2, made int8 at batch
+/// 1 take 3.4–3.6 ms instead of 2.0–2.1, at the same throughput).
+const DENSE_KC: usize = 128;
 /// Ways one window's conv work may be split (pooled rows per piece = 100 / parts).
 const CONV_PARTS: [usize; 5] = [4, 5, 10, 20, 25];
 /// Largest slab: 2 · 25 conv2 rows + 2 halo rows, 5 columns, 64 channels.
@@ -178,6 +179,18 @@ impl CpuBackend {
             .chain(&self.leaves)
             .map(PackedStage::weight_bytes)
             .sum()
+    }
+
+    /// One dense layer on `batch` rows of `x` (`[batch][in]`), through the
+    /// same pool and kernels as inference: `[batch][out]`, activated. For
+    /// per-layer tests at shapes the model does not have.
+    pub fn dense_layer(&self, layer: &PackedDense, x: &[f32], batch: usize) -> Vec<f32> {
+        assert_eq!(x.len(), batch * layer.in_features, "x is [batch][in]");
+        let mut acc = Vec::new();
+        let mut y = vec![0.0; batch * layer.out_features];
+        self.pool
+            .install(|| self.dense(layer, x, batch, &mut acc, &mut y));
+        y
     }
 
     fn thread_scratch(&self) -> MutexGuard<'_, ThreadScratch> {

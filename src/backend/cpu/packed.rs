@@ -235,19 +235,7 @@ pub fn pack_stage(
                     return Err(unsupported(stage, "expected a 2 × 2 pool after the ReLU"));
                 }
                 at += 2;
-                // PyTorch [out][in][ky][kx] → [(ky, kx, in)][out], scaled.
-                let taps = 9 * in_channels;
-                let mut weights = vec![0.0f32; taps * CHANNELS];
-                for co in 0..CHANNELS {
-                    for c in 0..in_channels {
-                        for t in 0..9 {
-                            weights[(t * in_channels + c) * CHANNELS + co] =
-                                w[(co * in_channels + c) * 9 + t] * scale[co];
-                        }
-                    }
-                }
-                let bias = (0..CHANNELS).map(|c| b[c] * scale[c] + shift[c]).collect();
-                Ok(PackedConv { weights, bias })
+                Ok(pack_conv(w, b, in_channels, &scale, &shift))
             };
             let conv1 = conv(1)?;
             let conv2 = conv(CHANNELS)?;
@@ -317,6 +305,30 @@ pub fn pack_stage(
     Ok(packed)
 }
 
+/// A 3 × 3 convolution to 64 channels with the per-channel affine map
+/// `scale`, `shift` (a folded batch norm) applied to its output: PyTorch
+/// `[out][in][ky][kx]` weights become `[(ky, kx, in)][out]`, scaled.
+pub fn pack_conv(
+    w: &[f32],
+    b: &[f32],
+    in_channels: usize,
+    scale: &[f32],
+    shift: &[f32],
+) -> PackedConv {
+    let taps = 9 * in_channels;
+    let mut weights = vec![0.0f32; taps * CHANNELS];
+    for co in 0..CHANNELS {
+        for c in 0..in_channels {
+            for t in 0..9 {
+                weights[(t * in_channels + c) * CHANNELS + co] =
+                    w[(co * in_channels + c) * 9 + t] * scale[co];
+            }
+        }
+    }
+    let bias = (0..CHANNELS).map(|c| b[c] * scale[c] + shift[c]).collect();
+    PackedConv { weights, bias }
+}
+
 fn padded(v: &[f32], len: usize) -> Vec<f32> {
     let mut out = v.to_vec();
     out.resize(len, 0.0);
@@ -356,7 +368,9 @@ fn pack_panels<T: Copy>(
     out
 }
 
-fn pack_dense(
+/// Packs a dense layer: `w` is `[out][in]` (PyTorch), `column(k)` the
+/// model column the kernels' input `k` reads.
+pub fn pack_dense(
     w: &[f32],
     bias: &[f32],
     in_features: usize,
