@@ -8,7 +8,7 @@ use std::process::Command;
 use npyz::WriterBuilder;
 use rlcnn::input::write_npy_windows;
 
-use common::cli::{rlcnn, s, stderr};
+use common::cli::{rlcnn, s, stderr, stdout};
 
 fn init_weights(dir: &Path) -> PathBuf {
     let w = dir.join("w.safetensors");
@@ -264,10 +264,13 @@ fn gpu_scoring_agrees_with_cpu_and_verify_passes() {
         (String::from_utf8(o.stdout.clone()).unwrap(), stderr(&o))
     };
     let (gpu, gpu_err) = run("gpu");
-    let (cpu, _) = run("cpu");
+    let (cpu, cpu_err) = run("cpu");
+    let (reference, reference_err) = run("reference");
     assert!(gpu_err.contains("backend: gpu"), "{gpu_err}");
+    assert!(cpu_err.contains("backend: cpu ("), "{cpu_err}");
+    assert!(reference_err.contains("backend: reference"), "{reference_err}");
     // Auto takes a hardware GPU; with only a software adapter (lavapipe, as in
-    // CI) it takes the faster CPU reference unless an adapter is named.
+    // CI) it takes the native CPU backend unless an adapter is named.
     let (_, auto_err) = run("auto");
     let software_only = rlcnn::backend::gpu::list_adapters()
         .iter()
@@ -300,15 +303,34 @@ fn gpu_scoring_agrees_with_cpu_and_verify_passes() {
             .map(|l| l.split(',').nth(11).unwrap().to_string())
             .collect::<Vec<_>>()
     };
-    assert_eq!(regions(&gpu), regions(&cpu));
+    assert_eq!(regions(&gpu), regions(&reference));
+    assert_eq!(regions(&cpu), regions(&reference));
 
     let o = rlcnn(&["verify", "--weights", s(&weights), "--input", s(&input)]);
     let out = String::from_utf8(o.stdout.clone()).unwrap();
     assert!(o.status.success(), "{out}{}", stderr(&o));
     assert!(
-        out.contains("verify: PASS") && out.contains("p_leaf_4"),
+        out.contains("verify: PASS") && out.contains("p_leaf_4") && out.contains("compared:  gpu"),
         "{out}"
     );
+    // The native CPU backend against the reference, in each precision and
+    // on the portable path too.
+    for args in [
+        vec!["--backend", "cpu"],
+        vec!["--backend", "cpu", "--precision", "int8", "--abs-tol", "1e-2"],
+        vec!["--backend", "cpu", "--cpu-isa", "portable", "--threads", "3"],
+    ] {
+        let mut all = vec!["verify", "--weights", s(&weights), "--input", s(&input)];
+        all.extend(&args);
+        let o = rlcnn(&all);
+        let out = String::from_utf8(o.stdout.clone()).unwrap();
+        assert!(o.status.success(), "{args:?}: {out}{}", stderr(&o));
+        assert!(out.contains("verify: PASS") && out.contains("compared:  cpu ("), "{out}");
+    }
+    let portable = rlcnn(&[
+        "verify", "--weights", s(&weights), "--input", s(&input), "--backend", "cpu", "--cpu-isa", "portable",
+    ]);
+    assert!(stdout(&portable).contains("cpu (portable, "), "{}", stdout(&portable));
     // A tolerance nothing can meet makes verify fail with its own exit code.
     let o = rlcnn(&[
         "verify",

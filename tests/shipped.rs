@@ -146,3 +146,79 @@ fn shipped_samples_hold_one_collision_each_and_are_localized() {
         );
     }
 }
+
+/// The native CPU backend on the shipped model over the case-1 zero-shot
+/// set, against the f64 reference: every probability within the issue's
+/// bound for its precision (f32 1e-5, f16 1e-3, int8 1e-2), regions equal
+/// except at near-ties (counted), and in f32 the same 666 of 944 correct.
+#[test]
+fn cpu_backend_on_the_shipped_model_matches_the_reference_on_case_1() {
+    use rlcnn::backend::cpu::{CpuBackend, CpuOptions};
+    use rlcnn::backend::reference::ReferenceBackend;
+    use rlcnn::backend::Precision;
+
+    let weights = Arc::new(ModelWeights::load(SHIPPED).unwrap());
+    let params = SynthParams::default();
+    let set = synth::generate(&params, |_| Ok(())).unwrap();
+    let split = synth::split_case(&params, &set.examples, 0);
+    let windows: Vec<_> = split
+        .test
+        .iter()
+        .map(|&i| set.examples[i].window.clone())
+        .collect();
+    let reference = Localizer::new(
+        weights.clone(),
+        Box::new(ReferenceBackend::new(weights.clone())),
+    )
+    .localize(windows.clone())
+    .unwrap();
+    for (precision, bound) in [
+        (Precision::F32, 1e-5f32),
+        (Precision::F16, 1e-3),
+        (Precision::Int8, 1e-2),
+    ] {
+        let backend = CpuBackend::with_options(
+            &weights,
+            CpuOptions {
+                precision,
+                ..CpuOptions::default()
+            },
+        )
+        .unwrap();
+        let answers = Localizer::new(weights.clone(), Box::new(backend))
+            .localize(windows.clone())
+            .unwrap();
+        let (mut max_diff, mut near_ties, mut correct) = (0.0f32, 0, 0);
+        for ((got, want), &i) in answers.iter().zip(&reference).zip(&split.test) {
+            let (got, want) = (got.as_ref().unwrap(), want.as_ref().unwrap());
+            let same_leaf = (got.p_upper >= 0.5) == (want.p_upper >= 0.5);
+            max_diff = max_diff.max((got.p_upper - want.p_upper).abs());
+            if same_leaf {
+                for (a, b) in got.p_leaf.iter().zip(&want.p_leaf) {
+                    max_diff = max_diff.max((a - b).abs());
+                }
+            }
+            if got.region != want.region {
+                let mut p = want.p_leaf;
+                p.sort_by(|x, y| y.partial_cmp(x).unwrap());
+                assert!(
+                    (want.p_upper - 0.5).abs() <= bound || p[0] - p[1] <= 2.0 * bound,
+                    "{}: window {i}: region {} vs reference {} away from a tie",
+                    precision.as_str(),
+                    got.region,
+                    want.region
+                );
+                near_ties += 1;
+            }
+            correct += (got.region == set.examples[i].region) as usize;
+        }
+        eprintln!(
+            "{}: max |Δp| {max_diff:.3e}, {near_ties} region changes at near-ties, {correct} of 944 correct",
+            precision.as_str()
+        );
+        assert!(max_diff <= bound, "{}: max |Δp| {max_diff}", precision.as_str());
+        if precision == Precision::F32 {
+            assert_eq!(correct, STATED_CORRECT);
+        }
+    }
+}

@@ -1,6 +1,7 @@
-//! The CPU reference backend: plain loops that follow the layer definitions
-//! literally, accumulating in f64. It is the oracle the GPU backend is tested
-//! against, and the fallback where no adapter exists.
+//! The reference backend: plain loops that follow the layer definitions
+//! literally, accumulating in f64. It is the oracle the GPU and native CPU
+//! backends are tested against; nothing picks it unless asked
+//! (`--backend reference`).
 
 use std::sync::Arc;
 
@@ -448,7 +449,7 @@ impl ReferenceBackend {
 
 impl Backend for ReferenceBackend {
     fn describe(&self) -> String {
-        format!("cpu reference ({} threads, f64 accumulation)", self.threads)
+        format!("reference (f64 accumulation, {} threads)", self.threads)
     }
 
     fn infer(&self, windows: &[Window]) -> Result<Vec<StageOutputs>> {
