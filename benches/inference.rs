@@ -1,6 +1,7 @@
 //! Criterion benches of the measurements `rlcnn bench` reports: batch-1
 //! latency and throughput at a few batch sizes, on the GPU (every precision)
-//! and on the CPU reference, plus the two ceiling micro-kernels. Random
+//! on the native CPU backend (every precision, and its portable path) and on
+//! the f64 reference, plus the two ceiling micro-kernels. Random
 //! (untrained) weights; timings are end to end through `Backend::infer`.
 //!
 //! `cargo bench` (all) or `cargo bench -- gpu/f32` (a filter). On an adapter
@@ -13,6 +14,8 @@ use std::sync::Arc;
 use std::time::Duration;
 
 use criterion::{criterion_group, criterion_main, BenchmarkId, Criterion, Throughput};
+use rlcnn::backend::cpu::kernels::Isa;
+use rlcnn::backend::cpu::{CpuBackend, CpuOptions};
 use rlcnn::backend::gpu::params::{KernelVariant, Precision};
 use rlcnn::backend::gpu::{AdapterRequest, GpuBackend, GpuContext};
 use rlcnn::backend::reference::ReferenceBackend;
@@ -88,9 +91,27 @@ fn gpu(c: &mut Criterion) {
 }
 
 fn cpu(c: &mut Criterion) {
-    let backend = ReferenceBackend::new(weights());
-    run_group(c, "cpu", &backend);
+    let weights = weights();
+    for (name, precision, isa) in [
+        ("cpu/f32", Precision::F32, None),
+        ("cpu/f16", Precision::F16, None),
+        ("cpu/int8", Precision::Int8, None),
+        ("cpu/f32-portable", Precision::F32, Some(Isa::Portable)),
+    ] {
+        let options = CpuOptions {
+            threads: None,
+            precision,
+            isa,
+        };
+        let backend = CpuBackend::with_options(&weights, options).expect("cpu backend");
+        run_group(c, name, &backend);
+    }
 }
 
-criterion_group!(benches, gpu, cpu);
+fn reference(c: &mut Criterion) {
+    let backend = ReferenceBackend::new(weights());
+    run_group(c, "reference", &backend);
+}
+
+criterion_group!(benches, gpu, cpu, reference);
 criterion_main!(benches);

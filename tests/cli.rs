@@ -268,7 +268,10 @@ fn gpu_scoring_agrees_with_cpu_and_verify_passes() {
     let (reference, reference_err) = run("reference");
     assert!(gpu_err.contains("backend: gpu"), "{gpu_err}");
     assert!(cpu_err.contains("backend: cpu ("), "{cpu_err}");
-    assert!(reference_err.contains("backend: reference"), "{reference_err}");
+    assert!(
+        reference_err.contains("backend: reference"),
+        "{reference_err}"
+    );
     // Auto takes a hardware GPU; with only a software adapter (lavapipe, as in
     // CI) it takes the native CPU backend unless an adapter is named.
     let (_, auto_err) = run("auto");
@@ -317,20 +320,49 @@ fn gpu_scoring_agrees_with_cpu_and_verify_passes() {
     // on the portable path too.
     for args in [
         vec!["--backend", "cpu"],
-        vec!["--backend", "cpu", "--precision", "int8", "--abs-tol", "1e-2"],
-        vec!["--backend", "cpu", "--cpu-isa", "portable", "--threads", "3"],
+        vec![
+            "--backend",
+            "cpu",
+            "--precision",
+            "int8",
+            "--abs-tol",
+            "1e-2",
+        ],
+        vec![
+            "--backend",
+            "cpu",
+            "--cpu-isa",
+            "portable",
+            "--threads",
+            "3",
+        ],
     ] {
         let mut all = vec!["verify", "--weights", s(&weights), "--input", s(&input)];
         all.extend(&args);
         let o = rlcnn(&all);
         let out = String::from_utf8(o.stdout.clone()).unwrap();
         assert!(o.status.success(), "{args:?}: {out}{}", stderr(&o));
-        assert!(out.contains("verify: PASS") && out.contains("compared:  cpu ("), "{out}");
+        assert!(
+            out.contains("verify: PASS") && out.contains("compared:  cpu ("),
+            "{out}"
+        );
     }
     let portable = rlcnn(&[
-        "verify", "--weights", s(&weights), "--input", s(&input), "--backend", "cpu", "--cpu-isa", "portable",
+        "verify",
+        "--weights",
+        s(&weights),
+        "--input",
+        s(&input),
+        "--backend",
+        "cpu",
+        "--cpu-isa",
+        "portable",
     ]);
-    assert!(stdout(&portable).contains("cpu (portable, "), "{}", stdout(&portable));
+    assert!(
+        stdout(&portable).contains("cpu (portable, "),
+        "{}",
+        stdout(&portable)
+    );
     // A tolerance nothing can meet makes verify fail with its own exit code.
     let o = rlcnn(&[
         "verify",

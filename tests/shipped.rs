@@ -216,7 +216,11 @@ fn cpu_backend_on_the_shipped_model_matches_the_reference_on_case_1() {
             "{}: max |Δp| {max_diff:.3e}, {near_ties} region changes at near-ties, {correct} of 944 correct",
             precision.as_str()
         );
-        assert!(max_diff <= bound, "{}: max |Δp| {max_diff}", precision.as_str());
+        assert!(
+            max_diff <= bound,
+            "{}: max |Δp| {max_diff}",
+            precision.as_str()
+        );
         if precision == Precision::F32 {
             assert_eq!(correct, STATED_CORRECT);
         }
