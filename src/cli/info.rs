@@ -55,6 +55,11 @@ pub fn run(args: Args) -> rlcnn::Result<ExitCode> {
         }
         None => print_model(&Model::new(Architecture::RlCnn)),
     }
+    println!(
+        "cpu backend: {} kernels, {} threads by default",
+        rlcnn::backend::cpu::kernels::Isa::detect(),
+        std::thread::available_parallelism().map_or(1, |n| n.get())
+    );
     let adapters = rlcnn::backend::gpu::list_adapters();
     println!("compute adapters ({}):", adapters.len());
     if adapters.is_empty() {

@@ -124,7 +124,11 @@ impl MulAdd for Unfused {
 /// `kc` values. The sum runs in k order for every row, whatever `R` is, so a
 /// window's result does not depend on how many windows share the tile.
 #[inline(always)]
-fn tile_generic<const R: usize, M: MulAdd>(a: [&[f32]; R], b: &[f32], acc: &mut [[f32; PANEL]; R]) {
+fn tile_generic<const R: usize, const STREAM: bool, M: MulAdd>(
+    a: [&[f32]; R],
+    b: &[f32],
+    acc: &mut [[f32; PANEL]; R],
+) {
     let kc = b.len() / PANEL;
     for row in &a {
         assert!(row.len() >= kc, "tile row shorter than the panel block");
@@ -132,6 +136,14 @@ fn tile_generic<const R: usize, M: MulAdd>(a: [&[f32]; R], b: &[f32], acc: &mut 
     let mut t = *acc;
     for (k, bk) in b.chunks_exact(PANEL).enumerate() {
         let bk: &[f32; PANEL] = bk.try_into().expect("chunks_exact gives PANEL values");
+        if STREAM && R == 1 {
+            // One row streams the block from memory (the batch-1 GEMV):
+            // keep lines ahead in flight. More rows reuse it from L1, and a
+            // block widened into scratch is in L1 already.
+            for line in 0..PANEL / 16 {
+                prefetch_hint(bk[line * 16..].as_ptr(), PREFETCH_BYTES);
+            }
+        }
         for r in 0..R {
             // SAFETY: k < kc ≤ a[r].len(), asserted above. The checked index
             // costs half the tile's speed: its branch sits between the FMAs.
@@ -253,7 +265,7 @@ fn conv2_pool_generic<M: MulAdd>(
                 &slab[((2 * i + dy + ky) * SLAB_W + w) * CHANNELS..][..CONV2_KY_SPAN]
             });
             let block = &weights[ky * CONV2_KY_SPAN * PANEL..][..CONV2_KY_SPAN * PANEL];
-            tile_generic::<6, M>(patches, block, &mut acc);
+            tile_generic::<6, false, M>(patches, block, &mut acc);
         }
         // 'same' pooling of 3 columns: (0, 1) and (2, padding).
         let o = &mut out[i * POOL2_W * CHANNELS..][..POOL2_W * CHANNELS];
@@ -284,12 +296,12 @@ macro_rules! entry_points {
             use super::*;
 
             $(#[target_feature(enable = $features)])?
-            pub unsafe fn tile<const R: usize>(
+            pub unsafe fn tile<const R: usize, const STREAM: bool>(
                 a: [&[f32]; R],
                 b: &[f32],
                 acc: &mut [[f32; PANEL]; R],
             ) {
-                tile_generic::<R, $madd>(a, b, acc)
+                tile_generic::<R, STREAM, $madd>(a, b, acc)
             }
 
             $(#[target_feature(enable = $features)])?
@@ -316,6 +328,7 @@ macro_rules! entry_points {
                 conv2_pool_generic::<$madd>(slab, weights, bias, rows, out)
             }
 
+            #[allow(dead_code)] // x86-64 has its own, with prefetches
             $(#[target_feature(enable = $features)])?
             pub unsafe fn widen_i8(src: &[i8], dst: &mut [f32]) {
                 widen_i8_generic(src, dst)
@@ -332,38 +345,110 @@ entry_points!(avx512, Fused, "avx512f,avx512vl,fma");
 #[cfg(target_arch = "x86_64")]
 entry_points!(avx2, Fused, "avx2,fma,f16c");
 
-/// f16 bits to f32 with the hardware conversion where there is one.
+/// Bytes ahead of the read position that the widening loops prefetch. Their
+/// loads are few per cache line next to the conversions and stores, so the
+/// out-of-order window alone keeps too few lines in flight to stream from
+/// memory at the rate the f32 GEMV does; a prefetch per line restores it.
+const PREFETCH_BYTES: usize = 4096;
+
+/// A prefetch of the line `bytes_ahead` past `p`: a hint only, it reads
+/// nothing architecturally and never faults (`wrapping_add` keeps the
+/// address arithmetic defined past the slice's end). SSE, so every x86-64
+/// has it; a no-op elsewhere.
+#[inline(always)]
+fn prefetch_hint<T>(p: *const T, bytes_ahead: usize) {
+    #[cfg(target_arch = "x86_64")]
+    // SAFETY: see above; `_mm_prefetch` has no memory effect.
+    unsafe {
+        use std::arch::x86_64::{_mm_prefetch, _MM_HINT_T0};
+        _mm_prefetch::<_MM_HINT_T0>((p as *const i8).wrapping_add(bytes_ahead))
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    let _ = (p, bytes_ahead);
+}
+
+/// f16 bits and int8 to f32 with the hardware conversions, one 64-byte
+/// source line per iteration, prefetching ahead.
 #[cfg(target_arch = "x86_64")]
-mod widen_f16_x86 {
+mod widen_x86 {
+    use super::{prefetch_hint as prefetch, PREFETCH_BYTES};
     use std::arch::x86_64::*;
 
     #[target_feature(enable = "avx512f")]
-    pub unsafe fn avx512(src: &[u16], dst: &mut [f32]) {
+    pub unsafe fn f16_avx512(src: &[u16], dst: &mut [f32]) {
         let n = src.len().min(dst.len());
-        let whole = n / 16;
+        let whole = n / 32;
         for i in 0..whole {
-            // SAFETY: i * 16 + 16 ≤ n, within both slices; unaligned loads
-            // and stores.
+            let (s, d) = (src[i * 32..].as_ptr(), dst[i * 32..].as_mut_ptr());
+            prefetch(s, PREFETCH_BYTES);
+            // SAFETY: i · 32 + 32 ≤ n, within both slices; unaligned
+            // loads and stores.
             unsafe {
-                let v = _mm256_loadu_si256(src.as_ptr().add(i * 16) as *const __m256i);
-                _mm512_storeu_ps(dst.as_mut_ptr().add(i * 16), _mm512_cvtph_ps(v));
+                let lo = _mm256_loadu_si256(s as *const __m256i);
+                let hi = _mm256_loadu_si256(s.add(16) as *const __m256i);
+                _mm512_storeu_ps(d, _mm512_cvtph_ps(lo));
+                _mm512_storeu_ps(d.add(16), _mm512_cvtph_ps(hi));
             }
         }
-        super::widen_f16_portable(&src[whole * 16..n], &mut dst[whole * 16..n]);
+        super::widen_f16_portable(&src[whole * 32..n], &mut dst[whole * 32..n]);
     }
 
     #[target_feature(enable = "avx2,f16c")]
-    pub unsafe fn avx2(src: &[u16], dst: &mut [f32]) {
+    pub unsafe fn f16_avx2(src: &[u16], dst: &mut [f32]) {
         let n = src.len().min(dst.len());
-        let whole = n / 8;
+        let whole = n / 32;
         for i in 0..whole {
-            // SAFETY: as above, 8 at a time.
-            unsafe {
-                let v = _mm_loadu_si128(src.as_ptr().add(i * 8) as *const __m128i);
-                _mm256_storeu_ps(dst.as_mut_ptr().add(i * 8), _mm256_cvtph_ps(v));
+            let (s, d) = (src[i * 32..].as_ptr(), dst[i * 32..].as_mut_ptr());
+            prefetch(s, PREFETCH_BYTES);
+            for q in 0..4 {
+                // SAFETY: as above, four runs of 8.
+                unsafe {
+                    let v = _mm_loadu_si128(s.add(q * 8) as *const __m128i);
+                    _mm256_storeu_ps(d.add(q * 8), _mm256_cvtph_ps(v));
+                }
             }
         }
-        super::widen_f16_portable(&src[whole * 8..n], &mut dst[whole * 8..n]);
+        super::widen_f16_portable(&src[whole * 32..n], &mut dst[whole * 32..n]);
+    }
+
+    #[target_feature(enable = "avx512f")]
+    pub unsafe fn i8_avx512(src: &[i8], dst: &mut [f32]) {
+        let n = src.len().min(dst.len());
+        let whole = n / 64;
+        for i in 0..whole {
+            let (s, d) = (src[i * 64..].as_ptr(), dst[i * 64..].as_mut_ptr());
+            prefetch(s, PREFETCH_BYTES);
+            for q in 0..4 {
+                // SAFETY: i · 64 + 64 ≤ n, within both slices.
+                unsafe {
+                    let v = _mm_loadu_si128(s.add(q * 16) as *const __m128i);
+                    _mm512_storeu_ps(d.add(q * 16), _mm512_cvtepi32_ps(_mm512_cvtepi8_epi32(v)));
+                }
+            }
+        }
+        for (d, s) in dst[whole * 64..n].iter_mut().zip(&src[whole * 64..n]) {
+            *d = *s as f32;
+        }
+    }
+
+    #[target_feature(enable = "avx2")]
+    pub unsafe fn i8_avx2(src: &[i8], dst: &mut [f32]) {
+        let n = src.len().min(dst.len());
+        let whole = n / 64;
+        for i in 0..whole {
+            let (s, d) = (src[i * 64..].as_ptr(), dst[i * 64..].as_mut_ptr());
+            prefetch(s, PREFETCH_BYTES);
+            for q in 0..8 {
+                // SAFETY: as above, eight runs of 8.
+                unsafe {
+                    let v = _mm_loadl_epi64(s.add(q * 8) as *const __m128i);
+                    _mm256_storeu_ps(d.add(q * 8), _mm256_cvtepi32_ps(_mm256_cvtepi8_epi32(v)));
+                }
+            }
+        }
+        for (d, s) in dst[whole * 64..n].iter_mut().zip(&src[whole * 64..n]) {
+            *d = *s as f32;
+        }
     }
 }
 
@@ -398,23 +483,48 @@ impl Kernels {
     /// `acc[r] += a[r] · b` for the `[kc][PANEL]` block `b` (see
     /// [`tile_generic`]): one tile of at most [`MAX_TILE_ROWS`] rows.
     pub fn tile<const R: usize>(&self, a: [&[f32]; R], b: &[f32], acc: &mut [[f32; PANEL]; R]) {
+        self.tile_with::<R, false>(a, b, acc)
+    }
+
+    /// `STREAM`: `b` comes from memory, not cache; a one-row tile then
+    /// prefetches ahead (the batch-1 GEMV).
+    fn tile_with<const R: usize, const STREAM: bool>(
+        &self,
+        a: [&[f32]; R],
+        b: &[f32],
+        acc: &mut [[f32; PANEL]; R],
+    ) {
         // SAFETY (every arm): `self.isa` passed `is_supported` in `new`/`best`.
         match self.isa {
             #[cfg(target_arch = "x86_64")]
-            Isa::Avx512 => unsafe { avx512::tile::<R>(a, b, acc) },
+            Isa::Avx512 => unsafe { avx512::tile::<R, STREAM>(a, b, acc) },
             #[cfg(target_arch = "x86_64")]
-            Isa::Avx2 => unsafe { avx2::tile::<R>(a, b, acc) },
+            Isa::Avx2 => unsafe { avx2::tile::<R, STREAM>(a, b, acc) },
             #[cfg(target_arch = "aarch64")]
-            Isa::Neon => unsafe { neon::tile::<R>(a, b, acc) },
-            _ => unsafe { portable::tile::<R>(a, b, acc) },
+            Isa::Neon => unsafe { neon::tile::<R, STREAM>(a, b, acc) },
+            _ => unsafe { portable::tile::<R, STREAM>(a, b, acc) },
         }
     }
 
     /// Any number of rows up to [`MAX_TILE_ROWS`]: `a.len()` picks the tile.
     pub fn tile_rows(&self, a: &[&[f32]], b: &[f32], acc: &mut [[f32; PANEL]]) {
+        self.tile_rows_with::<false>(a, b, acc)
+    }
+
+    /// [`Kernels::tile_rows`] for a block read straight from memory.
+    pub fn tile_rows_streaming(&self, a: &[&[f32]], b: &[f32], acc: &mut [[f32; PANEL]]) {
+        self.tile_rows_with::<true>(a, b, acc)
+    }
+
+    fn tile_rows_with<const STREAM: bool>(
+        &self,
+        a: &[&[f32]],
+        b: &[f32],
+        acc: &mut [[f32; PANEL]],
+    ) {
         macro_rules! rows {
             ($r:literal) => {
-                self.tile::<$r>(
+                self.tile_with::<$r, STREAM>(
                     a.try_into().expect("row count"),
                     b,
                     acc.try_into().expect("row count"),
@@ -492,9 +602,9 @@ impl Kernels {
         // SAFETY: as in `tile`; F16C comes with the AVX2 path's features.
         match self.isa {
             #[cfg(target_arch = "x86_64")]
-            Isa::Avx512 => unsafe { widen_f16_x86::avx512(src, dst) },
+            Isa::Avx512 => unsafe { widen_x86::f16_avx512(src, dst) },
             #[cfg(target_arch = "x86_64")]
-            Isa::Avx2 => unsafe { widen_f16_x86::avx2(src, dst) },
+            Isa::Avx2 => unsafe { widen_x86::f16_avx2(src, dst) },
             _ => widen_f16_portable(src, dst),
         }
     }
@@ -504,9 +614,9 @@ impl Kernels {
         // SAFETY: as in `tile`.
         match self.isa {
             #[cfg(target_arch = "x86_64")]
-            Isa::Avx512 => unsafe { avx512::widen_i8(src, dst) },
+            Isa::Avx512 => unsafe { widen_x86::i8_avx512(src, dst) },
             #[cfg(target_arch = "x86_64")]
-            Isa::Avx2 => unsafe { avx2::widen_i8(src, dst) },
+            Isa::Avx2 => unsafe { widen_x86::i8_avx2(src, dst) },
             #[cfg(target_arch = "aarch64")]
             Isa::Neon => unsafe { neon::widen_i8(src, dst) },
             _ => unsafe { portable::widen_i8(src, dst) },

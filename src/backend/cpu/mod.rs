@@ -307,6 +307,7 @@ impl CpuBackend {
                         let r0 = c * rows_per_piece;
                         let rows = piece.len() / PANEL;
                         let tiles: &mut [[f32; PANEL]] = bytemuck::cast_slice_mut(piece);
+                        let streaming = matches!(layer.store, PanelStore::F32(_));
                         let mut scratch = self.thread_scratch();
                         for kb in (0..k_len).step_by(DENSE_KC) {
                             let kc = DENSE_KC.min(k_len - kb);
@@ -331,7 +332,15 @@ impl CpuBackend {
                                 for (i, row) in a.iter_mut().take(n).enumerate() {
                                     *row = &x[(r0 + t + i) * k_len + kb..][..kc];
                                 }
-                                self.kernels.tile_rows(&a[..n], block, &mut tiles[t..t + n]);
+                                if streaming {
+                                    self.kernels.tile_rows_streaming(
+                                        &a[..n],
+                                        block,
+                                        &mut tiles[t..t + n],
+                                    );
+                                } else {
+                                    self.kernels.tile_rows(&a[..n], block, &mut tiles[t..t + n]);
+                                }
                             }
                         }
                     });
