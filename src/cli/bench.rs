@@ -109,9 +109,18 @@ pub fn run(args: Args) -> rlcnn::Result<ExitCode> {
                 cpu.threads(),
                 cpu.weight_bytes() as f64 / 1e6
             );
+            let ceilings = cpu.ceilings(512 << 20);
+            println!(
+                "ceilings ({} threads): FMA loop {:.1} GFLOP/s, read {:.1} GB/s (summing {} MB)",
+                ceilings.threads,
+                ceilings.fma_gflop_s,
+                ceilings.read_gb_s,
+                ceilings.read_bytes >> 20
+            );
             report["cpu"] = serde_json::json!({
                 "isa": cpu.isa().as_str(), "threads": cpu.threads(),
                 "precision": cpu.precision().as_str(), "weight_bytes": cpu.weight_bytes(),
+                "ceilings": ceilings,
             });
             Arc::new(cpu)
         }

@@ -278,6 +278,35 @@ fn conv2_pool_generic<M: MulAdd>(
     }
 }
 
+/// The FMA ceiling's loop on the portable path: 16 independent chains.
+fn fma_loop_portable(iterations: usize) -> f32 {
+    let a: f32 = std::hint::black_box(0.999);
+    let b: f32 = std::hint::black_box(1e-3);
+    let mut t = [std::hint::black_box(1.0f32); 16];
+    for _ in 0..iterations {
+        for v in t.iter_mut() {
+            *v = *v * a + b;
+        }
+    }
+    t.iter().sum()
+}
+
+/// The read ceiling's loop: sums `data` into 8 × 16 independent lanes.
+#[inline(always)]
+fn read_sum_generic(data: &[f32]) -> f32 {
+    let mut acc = [[0.0f32; 16]; 8];
+    let chunks = data.chunks_exact(128);
+    let tail: f32 = chunks.remainder().iter().sum();
+    for chunk in chunks {
+        for (r, row) in acc.iter_mut().enumerate() {
+            for (j, v) in row.iter_mut().enumerate() {
+                *v += chunk[r * 16 + j];
+            }
+        }
+    }
+    acc.iter().flatten().sum::<f32>() + tail
+}
+
 /// int8 weights to f32 (unscaled: the row scale is applied to the sum).
 #[inline(always)]
 fn widen_i8_generic(src: &[i8], dst: &mut [f32]) {
@@ -328,6 +357,12 @@ macro_rules! entry_points {
                 conv2_pool_generic::<$madd>(slab, weights, bias, rows, out)
             }
 
+            #[allow(dead_code)] // AVX-512 has its own
+            $(#[target_feature(enable = $features)])?
+            pub unsafe fn read_sum(data: &[f32]) -> f32 {
+                read_sum_generic(data)
+            }
+
             #[allow(dead_code)] // x86-64 has its own, with prefetches
             $(#[target_feature(enable = $features)])?
             pub unsafe fn widen_i8(src: &[i8], dst: &mut [f32]) {
@@ -369,6 +404,71 @@ fn prefetch_hint<T>(p: *const T, bytes_ahead: usize) {
 
 /// f16 bits and int8 to f32 with the hardware conversions, one 64-byte
 /// source line per iteration, prefetching ahead.
+/// The ceilings' loops on x86-64: 12 independent FMA chains (FMA latency 4
+/// cycles × 2 ports needs 8), and an AVX-512 read, written with intrinsics:
+/// LLVM turned the portable forms of these two into gathers and scatters
+/// under `avx512f` (measured 5–9 GFLOP/s).
+#[cfg(target_arch = "x86_64")]
+mod fma_x86 {
+    use std::arch::x86_64::*;
+
+    #[target_feature(enable = "avx512f")]
+    pub unsafe fn avx512(iterations: usize) -> f32 {
+        let a = _mm512_set1_ps(std::hint::black_box(0.999));
+        let b = _mm512_set1_ps(std::hint::black_box(1e-3));
+        let mut t = [_mm512_set1_ps(std::hint::black_box(1.0)); 12];
+        for _ in 0..iterations {
+            for v in t.iter_mut() {
+                *v = _mm512_fmadd_ps(*v, a, b);
+            }
+        }
+        let mut sum = _mm512_setzero_ps();
+        for v in t {
+            sum = _mm512_add_ps(sum, v);
+        }
+        _mm512_reduce_add_ps(sum)
+    }
+
+    #[target_feature(enable = "avx2,fma")]
+    pub unsafe fn avx2(iterations: usize) -> f32 {
+        let a = _mm256_set1_ps(std::hint::black_box(0.999));
+        let b = _mm256_set1_ps(std::hint::black_box(1e-3));
+        let mut t = [_mm256_set1_ps(std::hint::black_box(1.0)); 12];
+        for _ in 0..iterations {
+            for v in t.iter_mut() {
+                *v = _mm256_fmadd_ps(*v, a, b);
+            }
+        }
+        let mut lanes = [0.0f32; 8];
+        let mut sum = _mm256_setzero_ps();
+        for v in t {
+            sum = _mm256_add_ps(sum, v);
+        }
+        // SAFETY: 8 floats into an 8-float array.
+        unsafe { _mm256_storeu_ps(lanes.as_mut_ptr(), sum) };
+        lanes.iter().sum()
+    }
+
+    /// The read ceiling on AVX-512: 8 independent sums of whole lines.
+    #[target_feature(enable = "avx512f")]
+    pub unsafe fn read_sum_avx512(data: &[f32]) -> f32 {
+        let mut t = [_mm512_setzero_ps(); 8];
+        let blocks = data.chunks_exact(128);
+        let tail: f32 = blocks.remainder().iter().sum();
+        for block in blocks {
+            for (i, v) in t.iter_mut().enumerate() {
+                // SAFETY: 16 floats at i · 16 of a 128-float block.
+                *v = _mm512_add_ps(*v, unsafe { _mm512_loadu_ps(block.as_ptr().add(i * 16)) });
+            }
+        }
+        let mut sum = _mm512_setzero_ps();
+        for v in t {
+            sum = _mm512_add_ps(sum, v);
+        }
+        _mm512_reduce_add_ps(sum) + tail
+    }
+}
+
 #[cfg(target_arch = "x86_64")]
 mod widen_x86 {
     use super::{prefetch_hint as prefetch, PREFETCH_BYTES};
@@ -594,6 +694,41 @@ impl Kernels {
             #[cfg(target_arch = "aarch64")]
             Isa::Neon => unsafe { neon::conv2_pool(slab, weights, bias, rows, out) },
             _ => unsafe { portable::conv2_pool(slab, weights, bias, rows, out) },
+        }
+    }
+
+    /// Floating-point operations one iteration of [`Kernels::fma_loop`] makes.
+    pub fn fma_loop_flops_per_iteration(&self) -> usize {
+        match self.isa {
+            Isa::Avx512 => 12 * 16 * 2,
+            Isa::Avx2 => 12 * 8 * 2,
+            _ => 16 * 2,
+        }
+    }
+
+    /// The FMA ceiling's loop (independent multiply-add chains).
+    pub fn fma_loop(&self, iterations: usize) -> f32 {
+        // SAFETY: as in `tile`.
+        match self.isa {
+            #[cfg(target_arch = "x86_64")]
+            Isa::Avx512 => unsafe { fma_x86::avx512(iterations) },
+            #[cfg(target_arch = "x86_64")]
+            Isa::Avx2 => unsafe { fma_x86::avx2(iterations) },
+            _ => fma_loop_portable(iterations),
+        }
+    }
+
+    /// The read ceiling's loop: the sum of `data`.
+    pub fn read_sum(&self, data: &[f32]) -> f32 {
+        // SAFETY: as in `tile`.
+        match self.isa {
+            #[cfg(target_arch = "x86_64")]
+            Isa::Avx512 => unsafe { fma_x86::read_sum_avx512(data) },
+            #[cfg(target_arch = "x86_64")]
+            Isa::Avx2 => unsafe { avx2::read_sum(data) },
+            #[cfg(target_arch = "aarch64")]
+            Isa::Neon => unsafe { neon::read_sum(data) },
+            _ => unsafe { portable::read_sum(data) },
         }
     }
 

@@ -45,6 +45,15 @@ const CONV_PARTS: [usize; 5] = [4, 5, 10, 20, 25];
 /// Largest slab: 2 · 25 conv2 rows + 2 halo rows, 5 columns, 64 channels.
 const SLAB_LEN: usize = (2 * (POOL2_H / CONV_PARTS[0]) + 2) * SLAB_W * CHANNELS;
 
+/// What [`CpuBackend::ceilings`] measured.
+#[derive(Clone, Copy, Debug, serde::Serialize)]
+pub struct CpuCeilings {
+    pub fma_gflop_s: f64,
+    pub read_gb_s: f64,
+    pub read_bytes: usize,
+    pub threads: usize,
+}
+
 /// How to build the backend.
 #[derive(Clone, Copy, Debug, Default)]
 pub struct CpuOptions {
@@ -179,6 +188,48 @@ impl CpuBackend {
             .chain(&self.leaves)
             .map(PackedStage::weight_bytes)
             .sum()
+    }
+
+    /// This machine's ceilings on the backend's threads and kernels: the
+    /// FMA rate of a register-resident loop and the rate of summing a
+    /// buffer far larger than any cache (`read_bytes`), each the best of
+    /// three. A benchmark's figures are read against these, measured in
+    /// the same run.
+    pub fn ceilings(&self, read_bytes: usize) -> CpuCeilings {
+        const ITERATIONS: usize = 2_000_000;
+        let best = |f: &dyn Fn()| {
+            (0..3)
+                .map(|_| {
+                    let t = std::time::Instant::now();
+                    f();
+                    t.elapsed().as_secs_f64()
+                })
+                .fold(f64::INFINITY, f64::min)
+        };
+        let threads = self.threads;
+        let fma_s = best(&|| {
+            self.pool.install(|| {
+                (0..threads).into_par_iter().for_each(|_| {
+                    std::hint::black_box(self.kernels.fma_loop(ITERATIONS));
+                })
+            })
+        });
+        let flops = (threads * ITERATIONS * self.kernels.fma_loop_flops_per_iteration()) as f64;
+        let data = vec![1.0f32; read_bytes / 4];
+        let read_s = best(&|| {
+            self.pool.install(|| {
+                data.par_chunks(data.len().div_ceil(threads))
+                    .for_each(|part| {
+                        std::hint::black_box(self.kernels.read_sum(part));
+                    })
+            })
+        });
+        CpuCeilings {
+            fma_gflop_s: flops / fma_s / 1e9,
+            read_gb_s: (data.len() * 4) as f64 / read_s / 1e9,
+            read_bytes: data.len() * 4,
+            threads,
+        }
     }
 
     /// One dense layer on `batch` rows of `x` (`[batch][in]`), through the
