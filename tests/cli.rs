@@ -8,7 +8,7 @@ use std::process::Command;
 use npyz::WriterBuilder;
 use rlcnn::input::write_npy_windows;
 
-use common::cli::{rlcnn, s, stderr, stdout};
+use common::cli::{rlcnn, s, stderr};
 
 fn init_weights(dir: &Path) -> PathBuf {
     let w = dir.join("w.safetensors");
@@ -346,23 +346,10 @@ fn gpu_scoring_agrees_with_cpu_and_verify_passes() {
             out.contains("verify: PASS") && out.contains("compared:  cpu ("),
             "{out}"
         );
+        if args.contains(&"portable") {
+            assert!(out.contains("cpu (portable, "), "{out}");
+        }
     }
-    let portable = rlcnn(&[
-        "verify",
-        "--weights",
-        s(&weights),
-        "--input",
-        s(&input),
-        "--backend",
-        "cpu",
-        "--cpu-isa",
-        "portable",
-    ]);
-    assert!(
-        stdout(&portable).contains("cpu (portable, "),
-        "{}",
-        stdout(&portable)
-    );
     // A tolerance nothing can meet makes verify fail with its own exit code.
     let o = rlcnn(&[
         "verify",

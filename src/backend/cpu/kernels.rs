@@ -558,6 +558,25 @@ fn widen_f16_portable(src: &[u16], dst: &mut [f32]) {
     }
 }
 
+/// Calls one entry point of [`entry_points!`] on the ISA `$isa`.
+///
+/// SAFETY (every arm): callers pass `self.isa` of a [`Kernels`], which
+/// passed [`Isa::is_supported`] when it was made, so the target features
+/// the called copy was compiled for are present.
+macro_rules! on_isa {
+    ($isa:expr, $f:ident $(::<$($g:ident),*>)? ($($arg:expr),*)) => {
+        match $isa {
+            #[cfg(target_arch = "x86_64")]
+            Isa::Avx512 => unsafe { avx512::$f $(::<$($g),*>)? ($($arg),*) },
+            #[cfg(target_arch = "x86_64")]
+            Isa::Avx2 => unsafe { avx2::$f $(::<$($g),*>)? ($($arg),*) },
+            #[cfg(target_arch = "aarch64")]
+            Isa::Neon => unsafe { neon::$f $(::<$($g),*>)? ($($arg),*) },
+            _ => unsafe { portable::$f $(::<$($g),*>)? ($($arg),*) },
+        }
+    };
+}
+
 /// The kernels for one ISA this machine supports: the only way to call
 /// them, so that no `#[target_feature]` code runs without its features.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -594,16 +613,7 @@ impl Kernels {
         b: &[f32],
         acc: &mut [[f32; PANEL]; R],
     ) {
-        // SAFETY (every arm): `self.isa` passed `is_supported` in `new`/`best`.
-        match self.isa {
-            #[cfg(target_arch = "x86_64")]
-            Isa::Avx512 => unsafe { avx512::tile::<R, STREAM>(a, b, acc) },
-            #[cfg(target_arch = "x86_64")]
-            Isa::Avx2 => unsafe { avx2::tile::<R, STREAM>(a, b, acc) },
-            #[cfg(target_arch = "aarch64")]
-            Isa::Neon => unsafe { neon::tile::<R, STREAM>(a, b, acc) },
-            _ => unsafe { portable::tile::<R, STREAM>(a, b, acc) },
-        }
+        on_isa!(self.isa, tile::<R, STREAM>(a, b, acc))
     }
 
     /// Any number of rows up to [`MAX_TILE_ROWS`]: `a.len()` picks the tile.
@@ -655,25 +665,10 @@ impl Kernels {
         slab: &mut [f32],
         slab_row0: usize,
     ) {
-        let args = (window, weights, bias, first, count, slab, slab_row0);
-        // SAFETY: as in `tile`.
-        match self.isa {
-            #[cfg(target_arch = "x86_64")]
-            Isa::Avx512 => unsafe {
-                avx512::conv1_pool(args.0, args.1, args.2, args.3, args.4, args.5, args.6)
-            },
-            #[cfg(target_arch = "x86_64")]
-            Isa::Avx2 => unsafe {
-                avx2::conv1_pool(args.0, args.1, args.2, args.3, args.4, args.5, args.6)
-            },
-            #[cfg(target_arch = "aarch64")]
-            Isa::Neon => unsafe {
-                neon::conv1_pool(args.0, args.1, args.2, args.3, args.4, args.5, args.6)
-            },
-            _ => unsafe {
-                portable::conv1_pool(args.0, args.1, args.2, args.3, args.4, args.5, args.6)
-            },
-        }
+        on_isa!(
+            self.isa,
+            conv1_pool(window, weights, bias, first, count, slab, slab_row0)
+        )
     }
 
     /// See [`conv2_pool_generic`].
@@ -685,16 +680,7 @@ impl Kernels {
         rows: usize,
         out: &mut [f32],
     ) {
-        // SAFETY: as in `tile`.
-        match self.isa {
-            #[cfg(target_arch = "x86_64")]
-            Isa::Avx512 => unsafe { avx512::conv2_pool(slab, weights, bias, rows, out) },
-            #[cfg(target_arch = "x86_64")]
-            Isa::Avx2 => unsafe { avx2::conv2_pool(slab, weights, bias, rows, out) },
-            #[cfg(target_arch = "aarch64")]
-            Isa::Neon => unsafe { neon::conv2_pool(slab, weights, bias, rows, out) },
-            _ => unsafe { portable::conv2_pool(slab, weights, bias, rows, out) },
-        }
+        on_isa!(self.isa, conv2_pool(slab, weights, bias, rows, out))
     }
 
     /// Floating-point operations one iteration of [`Kernels::fma_loop`] makes.
