@@ -973,3 +973,77 @@ fn a_recurrent_baseline_scores_and_verifies_through_the_cli() {
     // A header, then one row per window.
     assert_eq!(String::from_utf8(o.stdout).unwrap().lines().count(), 1 + 4);
 }
+
+/// `RLCNN_CPU_ISA` forces the CPU backend's kernels (`portable`: the scalar
+/// path); a name it does not know, or an ISA this CPU lacks, is an error
+/// (exit 1) that names what it expected, before anything is written.
+#[test]
+fn rlcnn_cpu_isa_forces_the_kernels_and_refuses_what_cannot_run() {
+    let dir = tempfile::tempdir().unwrap();
+    let weights = init_weights(dir.path());
+    let input = dir.path().join("in.npy");
+    write_npy_windows(&input, &common::random_windows(3, 5)).unwrap();
+    let score = |isa: &str, extra: &[&str]| {
+        let out = dir.path().join(format!("out-{isa}.csv"));
+        let mut args = vec![
+            "score",
+            "--weights",
+            s(&weights),
+            "--input",
+            s(&input),
+            "--backend",
+            "cpu",
+            "--output",
+        ];
+        args.push(s(&out));
+        args.extend(extra);
+        let o = Command::new(env!("CARGO_BIN_EXE_rlcnn"))
+            .args(&args)
+            .env("RLCNN_CPU_ISA", isa)
+            .output()
+            .unwrap();
+        (o, out)
+    };
+    let (o, out) = score("portable", &[]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert!(
+        stderr(&o).contains("backend: cpu (portable, "),
+        "{}",
+        stderr(&o)
+    );
+    let portable = std::fs::read_to_string(&out).unwrap();
+    // --cpu-isa wins over the variable.
+    let best = rlcnn::backend::cpu::kernels::Isa::detect();
+    let (o, out) = score("portable", &["--cpu-isa", best.as_str()]);
+    assert!(
+        stderr(&o).contains(&format!("backend: cpu ({best}, ")),
+        "{}",
+        stderr(&o)
+    );
+    let regions = |csv: &str| {
+        csv.lines()
+            .map(|l| l.split(',').nth(11).unwrap().to_string())
+            .collect::<Vec<_>>()
+    };
+    assert_eq!(
+        regions(&portable),
+        regions(&std::fs::read_to_string(&out).unwrap())
+    );
+    let (o, out) = score("sse9", &[]);
+    assert_eq!(o.status.code(), Some(1), "{}", stderr(&o));
+    assert!(stderr(&o).contains("RLCNN_CPU_ISA=sse9"), "{}", stderr(&o));
+    assert!(!out.exists());
+    let lacking = if cfg!(target_arch = "x86_64") {
+        "neon"
+    } else {
+        "avx512"
+    };
+    let (o, out) = score(lacking, &[]);
+    assert_eq!(o.status.code(), Some(1), "{}", stderr(&o));
+    assert!(
+        stderr(&o).contains(&format!("cannot run the {lacking} kernels")),
+        "{}",
+        stderr(&o)
+    );
+    assert!(!out.exists());
+}
