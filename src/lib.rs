@@ -4,7 +4,7 @@
 //!
 //! The layers of the crate follow the data: [`model`] (the architecture as
 //! data) → [`weights`] (safetensors in, validated tensors out) → [`backend`]
-//! (CPU reference, GPU) → [`localizer`] (validation, normalization, routing
+//! (f64 reference, native CPU, GPU) → [`localizer`] (validation, normalization, routing
 //! results into [`Localization`]s) → [`input`] / [`output`] (files, through
 //! [`files`], which never writes over an input and never leaves a half file).
 

@@ -53,7 +53,7 @@ enum Command {
     Score(score::Args),
     /// Write randomly initialized (He-normal) weights marked `untrained`.
     InitWeights(init_weights::Args),
-    /// Run the GPU and the CPU reference on the same windows and compare them.
+    /// Run a backend (the GPU by default, or the native CPU one) and the f64 reference on the same windows and compare them.
     Verify(verify::Args),
     /// Batch-1 latency, throughput per batch size and device memory.
     Bench(bench::Args),
