@@ -86,6 +86,24 @@ struct Buffers {
     leaf_out: Vec<f32>,
 }
 
+/// The native CPU backend: weights packed once, a thread pool built once,
+/// kernels for the best ISA this machine has (or the one asked for).
+///
+/// ```
+/// use rlcnn::backend::cpu::{CpuBackend, CpuOptions};
+/// use rlcnn::backend::{Backend, Precision};
+/// use rlcnn::model::Architecture;
+/// use rlcnn::weights::{InitOptions, ModelWeights};
+/// use rlcnn::Window;
+///
+/// let weights = ModelWeights::random(Architecture::Gru, InitOptions { seed: 1, randomize_statistics: false });
+/// let options = CpuOptions { threads: Some(2), precision: Precision::F32, isa: None };
+/// let backend = CpuBackend::with_options(&weights, options)?;
+/// let window = Window::from_values(vec![0.5; 2400]).unwrap();
+/// let outputs = backend.infer(&[window])?;
+/// assert_eq!(outputs[0].root.len(), 8); // a single-stage model: 8 region probabilities
+/// # Ok::<(), rlcnn::Error>(())
+/// ```
 pub struct CpuBackend {
     architecture: Architecture,
     root: PackedStage,
