@@ -301,11 +301,6 @@ fn gpu_scoring_agrees_with_cpu_and_verify_passes() {
         );
         assert_eq!(String::from_utf8(o.stdout).unwrap(), gpu);
     }
-    let regions = |csv: &str| {
-        csv.lines()
-            .map(|l| l.split(',').nth(11).unwrap().to_string())
-            .collect::<Vec<_>>()
-    };
     assert_eq!(regions(&gpu), regions(&reference));
     assert_eq!(regions(&cpu), regions(&reference));
 
@@ -974,6 +969,13 @@ fn a_recurrent_baseline_scores_and_verifies_through_the_cli() {
     assert_eq!(String::from_utf8(o.stdout).unwrap().lines().count(), 1 + 4);
 }
 
+/// The region column of each row of a `score` CSV.
+fn regions(csv: &str) -> Vec<String> {
+    csv.lines()
+        .map(|l| l.split(',').nth(11).unwrap().to_string())
+        .collect()
+}
+
 /// `RLCNN_CPU_ISA` forces the CPU backend's kernels (`portable`: the scalar
 /// path); a name it does not know, or an ISA this CPU lacks, is an error
 /// (exit 1) that names what it expected, before anything is written.
@@ -1020,11 +1022,6 @@ fn rlcnn_cpu_isa_forces_the_kernels_and_refuses_what_cannot_run() {
         "{}",
         stderr(&o)
     );
-    let regions = |csv: &str| {
-        csv.lines()
-            .map(|l| l.split(',').nth(11).unwrap().to_string())
-            .collect::<Vec<_>>()
-    };
     assert_eq!(
         regions(&portable),
         regions(&std::fs::read_to_string(&out).unwrap())

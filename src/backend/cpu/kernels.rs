@@ -526,9 +526,7 @@ mod widen_x86 {
                 }
             }
         }
-        for (d, s) in dst[whole * 64..n].iter_mut().zip(&src[whole * 64..n]) {
-            *d = *s as f32;
-        }
+        super::widen_i8_generic(&src[whole * 64..n], &mut dst[whole * 64..n]);
     }
 
     #[target_feature(enable = "avx2")]
@@ -546,9 +544,7 @@ mod widen_x86 {
                 }
             }
         }
-        for (d, s) in dst[whole * 64..n].iter_mut().zip(&src[whole * 64..n]) {
-            *d = *s as f32;
-        }
+        super::widen_i8_generic(&src[whole * 64..n], &mut dst[whole * 64..n]);
     }
 }
 

@@ -456,8 +456,14 @@ impl CpuBackend {
             c.fill(0.0);
             for s in 0..steps {
                 let t = if dir.reverse { steps - 1 - s } else { s };
-                gx.fill(0.0);
-                gh.fill(0.0);
+                // The tiles accumulate onto the biases, so no gate adds them.
+                for (x, hh) in gx
+                    .chunks_exact_mut(gate_len)
+                    .zip(gh.chunks_exact_mut(gate_len))
+                {
+                    x.copy_from_slice(&dir.b_ih);
+                    hh.copy_from_slice(&dir.b_hh);
+                }
                 for p in 0..panels {
                     let mut a: [&[f32]; kernels::MAX_TILE_ROWS] = [&[]; kernels::MAX_TILE_ROWS];
                     for (i, &id) in ids.iter().enumerate() {
@@ -476,10 +482,7 @@ impl CpuBackend {
                 for i in 0..count {
                     let x = &gx[i * gate_len..][..gate_len];
                     let hh = &gh[i * gate_len..][..gate_len];
-                    let gate = |k: usize, j: usize| {
-                        let g = k * hidden + j;
-                        x[g] + dir.b_ih[g] + hh[g] + dir.b_hh[g]
-                    };
+                    let gate = |k: usize, j: usize| x[k * hidden + j] + hh[k * hidden + j];
                     for j in 0..hidden {
                         let at = i * hidden + j;
                         match rnn.cell {
@@ -492,7 +495,7 @@ impl CpuBackend {
                             RecurrentCell::Gru => {
                                 let (rg, zg) = (sigmoid(gate(0, j)), sigmoid(gate(1, j)));
                                 let n = 2 * hidden + j;
-                                let ng = (x[n] + dir.b_ih[n] + rg * (hh[n] + dir.b_hh[n])).tanh();
+                                let ng = (x[n] + rg * hh[n]).tanh();
                                 h[at] = (1.0 - zg) * ng + zg * h[at];
                             }
                         }
