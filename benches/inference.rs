@@ -20,9 +20,9 @@ use rlcnn::backend::gpu::params::{KernelVariant, Precision};
 use rlcnn::backend::gpu::{AdapterRequest, GpuBackend, GpuContext};
 use rlcnn::backend::reference::ReferenceBackend;
 use rlcnn::backend::Backend;
-use rlcnn::bench::random_windows;
-use rlcnn::model::Architecture;
-use rlcnn::weights::{InitOptions, ModelWeights};
+use rlcnn::core::model::Architecture;
+use rlcnn::core::weights::{InitOptions, ModelWeights};
+use rlcnn::diagnostics::bench::random_windows;
 
 fn batches() -> Vec<usize> {
     std::env::var("RLCNN_BENCH_BATCHES")

@@ -20,10 +20,10 @@ use std::time::Instant;
 use rlcnn::backend::gpu::params::Precision;
 use rlcnn::backend::gpu::AdapterRequest;
 use rlcnn::backend::{build, BackendChoice};
-use rlcnn::model::WINDOW_SAMPLES;
-use rlcnn::recording::{read_csv, CsvColumns};
-use rlcnn::segment::{DetectorParams, Segment, Segmenter};
-use rlcnn::window::WINDOW_VALUES;
+use rlcnn::core::model::WINDOW_SAMPLES;
+use rlcnn::core::window::WINDOW_VALUES;
+use rlcnn::pipeline::recording::{read_csv, CsvColumns};
+use rlcnn::pipeline::segment::{DetectorParams, Segment, Segmenter};
 use rlcnn::{Localizer, ModelWeights, Window};
 
 const CONTROL_PERIOD_SAMPLES: usize = 15;

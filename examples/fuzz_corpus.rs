@@ -5,9 +5,9 @@
 
 use std::path::Path;
 
-use rlcnn::model::Architecture;
-use rlcnn::recording::Recording;
-use rlcnn::weights::{InitOptions, ModelWeights, StorageDtype};
+use rlcnn::core::model::Architecture;
+use rlcnn::core::weights::{InitOptions, ModelWeights, StorageDtype};
+use rlcnn::pipeline::recording::Recording;
 
 fn write(target: &str, name: &str, bytes: &[u8]) -> Result<(), Box<dyn std::error::Error>> {
     let dir = Path::new("fuzz/seeds").join(target);

@@ -3,9 +3,9 @@
 //!
 //! cargo run --release --example random_windows -- 1000 /tmp/windows.npy [seed]
 
-use rlcnn::input::write_npy_windows;
-use rlcnn::rng::SplitMix64;
-use rlcnn::window::{Window, WINDOW_VALUES};
+use rlcnn::core::rng::SplitMix64;
+use rlcnn::core::window::{Window, WINDOW_VALUES};
+use rlcnn::pipeline::input::write_npy_windows;
 
 fn main() -> Result<(), Box<dyn std::error::Error>> {
     let args: Vec<String> = std::env::args().collect();

@@ -9,7 +9,7 @@
 
 use std::io::Write;
 
-use rlcnn::rng::SplitMix64;
+use rlcnn::core::rng::SplitMix64;
 
 const RATE_HZ: f64 = 1_500.0;
 

@@ -2,9 +2,13 @@
 // turn logits into probabilities and write them into the results buffer,
 // scattered back to each window's position in the whole batch.
 //
-// Results are RESULT_STRIDE floats per window:
-//   two-stage model: [p_upper, p_leaf_1..4, leaf (0 upper, 1 lower), 0, 0]
-//   single-stage:    [p_R1..p_R8]
+// Results are RESULT_STRIDE (16) floats per window; each head writes its
+// probabilities from its result offset and its logits LOGIT_OFFSET further on:
+//   two-stage model: [p_upper, p_leaf_1..4, leaf (0 upper, 1 lower), 0, 0,
+//                     logit_upper, logit_leaf_1..4, 0, 0, 0]
+//   single-stage:    [p_R1..p_R8, logit_R1..logit_R8]
+
+const LOGIT_OFFSET: u32 = 8u;
 
 struct ActivationParams {
     // relu: values per window; heads: classes (1 for sigmoid).
@@ -55,7 +59,9 @@ fn sigmoid_head(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_work
     }
     let base = result_base(b);
     for (var k = 0u; k < p.per_window; k++) {
-        results[base + k] = 1.0 / (1.0 + exp(-data[b * p.per_window + k]));
+        let logit = data[b * p.per_window + k];
+        results[base + k] = 1.0 / (1.0 + exp(-logit));
+        results[base + LOGIT_OFFSET + k] = logit;
     }
 }
 
@@ -77,5 +83,6 @@ fn softmax_head(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_work
     let base = result_base(b);
     for (var k = 0u; k < p.per_window; k++) {
         results[base + k] = exp(data[row + k] - m) / sum;
+        results[base + LOGIT_OFFSET + k] = data[row + k];
     }
 }

@@ -4,10 +4,10 @@ use std::sync::Arc;
 
 use crate::backend::reference::ReferenceBackend;
 use crate::backend::Backend;
+use crate::core::localization::Localization;
+use crate::core::weights::ModelWeights;
+use crate::core::window::{Rejection, Window};
 use crate::error::Result;
-use crate::localization::Localization;
-use crate::weights::ModelWeights;
-use crate::window::{Rejection, Window};
 
 /// The answer for one window: a localization, or why there is none.
 pub type Scored = std::result::Result<Localization, Rejection>;
@@ -16,8 +16,8 @@ pub type Scored = std::result::Result<Localization, Rejection>;
 ///
 /// ```
 /// use std::sync::Arc;
-/// use rlcnn::{Localizer, Window, model::Architecture};
-/// use rlcnn::weights::{InitOptions, ModelWeights};
+/// use rlcnn::{Localizer, Window, core::model::Architecture};
+/// use rlcnn::core::weights::{InitOptions, ModelWeights};
 /// let weights = Arc::new(ModelWeights::random(Architecture::RlCnn, InitOptions { seed: 3, randomize_statistics: false }));
 /// let localizer = Localizer::reference(weights);
 /// let window = Window::from_values(vec![0.5; 2400]).unwrap();
@@ -29,7 +29,7 @@ pub struct Localizer {
     backend: Box<dyn Backend>,
     /// Per-axis full scale of the sensor, in recorded units; windows reaching
     /// it are rejected as clipped. `None`: no check.
-    full_scale: Option<[f32; crate::model::AXES]>,
+    full_scale: Option<[f32; crate::core::model::AXES]>,
 }
 
 impl Localizer {
@@ -55,7 +55,7 @@ impl Localizer {
 
     /// Rejects windows whose values reach the sensor's full scale (per axis,
     /// in the recording's units, before normalization).
-    pub fn with_full_scale(mut self, full_scale: [f32; crate::model::AXES]) -> Self {
+    pub fn with_full_scale(mut self, full_scale: [f32; crate::core::model::AXES]) -> Self {
         self.full_scale = Some(full_scale);
         self
     }

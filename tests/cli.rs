@@ -6,7 +6,7 @@ use std::path::{Path, PathBuf};
 use std::process::Command;
 
 use npyz::WriterBuilder;
-use rlcnn::input::write_npy_windows;
+use rlcnn::pipeline::input::write_npy_windows;
 
 use common::cli::{rlcnn, s, stderr};
 
@@ -345,7 +345,8 @@ fn gpu_scoring_agrees_with_cpu_and_verify_passes() {
             assert!(out.contains("cpu (portable, "), "{out}");
         }
     }
-    // A tolerance nothing can meet makes verify fail with its own exit code.
+    // A tolerance nothing can meet makes verify fail with its own exit code:
+    // f32 GPU sums are never all bit-equal to the f64 reference's rounding.
     let o = rlcnn(&[
         "verify",
         "--weights",
@@ -358,11 +359,9 @@ fn gpu_scoring_agrees_with_cpu_and_verify_passes() {
         "0",
     ]);
     let out = String::from_utf8(o.stdout.clone()).unwrap();
-    if out.contains("values beyond tolerance: 0\n") {
-        assert!(o.status.success());
-    } else {
-        assert_eq!(o.status.code(), Some(5), "{out}");
-    }
+    assert_eq!(o.status.code(), Some(5), "{out}{}", stderr(&o));
+    assert!(out.contains("verify: FAIL"), "{out}");
+    assert!(!out.contains("values beyond tolerance: 0\n"), "{out}");
 }
 
 #[test]

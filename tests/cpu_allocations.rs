@@ -9,7 +9,7 @@ use std::sync::atomic::{AtomicUsize, Ordering};
 
 use rlcnn::backend::cpu::{CpuBackend, CpuOptions};
 use rlcnn::backend::{Backend, Precision};
-use rlcnn::model::Architecture;
+use rlcnn::core::model::Architecture;
 
 /// Counts allocations on every thread (the pool's included).
 struct Counting;

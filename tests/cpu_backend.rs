@@ -11,7 +11,7 @@ use rlcnn::backend::cpu::kernels::Isa;
 use rlcnn::backend::cpu::{CpuBackend, CpuOptions};
 use rlcnn::backend::reference::ReferenceBackend;
 use rlcnn::backend::{Backend, Precision, StageOutputs};
-use rlcnn::model::Architecture;
+use rlcnn::core::model::Architecture;
 use rlcnn::{ModelWeights, Window};
 
 /// The ISAs this machine runs, best first; `portable` is always there.
@@ -61,7 +61,8 @@ struct Agreement {
     down: usize,
 }
 
-/// Probabilities within `tol` wherever both ran the same leaf; a different
+/// Probabilities within `tol`, and logits within `tol` relative to 1 + |logit|,
+/// wherever both ran the same leaf; a different
 /// leaf or region only where the reference is within `tol` of a tie.
 fn agree(
     architecture: Architecture,
@@ -80,8 +81,28 @@ fn agree(
                 "window {i}: root {x} vs reference {y}"
             );
         }
+        // Logits too: a saturated sigmoid or softmax hides them.
+        let logit_close = |x: f32, y: f32| (x - y).abs() <= tol * (1.0 + y.abs());
+        assert_eq!(g.root_logits.len(), w.root.len(), "window {i}: root logits");
+        for (x, y) in g.root_logits.iter().zip(&w.root_logits) {
+            assert!(
+                logit_close(*x, *y),
+                "window {i}: root logit {x} vs reference {y}"
+            );
+        }
         match (&g.leaf, &w.leaf) {
             (Some((gl, gp)), Some((wl, wp))) if gl == wl => {
+                let (gx, wx) = (
+                    g.leaf_logits.as_ref().unwrap(),
+                    w.leaf_logits.as_ref().unwrap(),
+                );
+                assert_eq!(gx.len(), wx.len(), "window {i}: leaf logits");
+                for (x, y) in gx.iter().zip(wx) {
+                    assert!(
+                        logit_close(*x, *y),
+                        "window {i}: leaf logit {x} vs reference {y}"
+                    );
+                }
                 if *wl == 0 {
                     a.up += 1
                 } else {
@@ -125,7 +146,7 @@ fn route(weights: &mut ModelWeights, windows: &[Window], how: &str) {
         .infer(windows)
         .unwrap()
         .iter()
-        .map(|o| (o.root[0] as f64 / (1.0 - o.root[0] as f64)).ln() as f32)
+        .map(|o| o.root_logits[0])
         .collect();
     let mut sorted = logits.clone();
     sorted.sort_by(|a, b| a.partial_cmp(b).unwrap());

@@ -12,7 +12,7 @@ use rlcnn::backend::cpu::packed::{pack_conv, pack_dense, PanelStore};
 use rlcnn::backend::cpu::{CpuBackend, CpuOptions};
 use rlcnn::backend::lowering::{fold_batch_norm, Precision};
 use rlcnn::backend::reference::ops;
-use rlcnn::model::{Activation, Architecture, MapShape};
+use rlcnn::core::model::{Activation, Architecture, MapShape};
 
 fn kernel_sets() -> Vec<Kernels> {
     let sets: Vec<Kernels> = [Isa::Avx512, Isa::Avx2, Isa::Neon, Isa::Portable]

@@ -5,7 +5,7 @@ mod common;
 
 use approx::assert_relative_eq;
 use rlcnn::backend::reference::ops;
-use rlcnn::model::{same_pool_padding, MapShape};
+use rlcnn::core::model::{same_pool_padding, MapShape};
 
 fn shape(channels: usize, height: usize, width: usize) -> MapShape {
     MapShape {
@@ -174,7 +174,7 @@ fn sig(v: f64) -> f64 {
 
 #[test]
 fn lstm_steps_follow_the_gate_equations() {
-    use rlcnn::model::RecurrentCell;
+    use rlcnn::core::model::RecurrentCell;
     // One hidden unit, one input; gate rows i, f, g, o.
     let w_ih = [0.5f32, -0.3, 0.8, 1.2];
     let w_hh = [0.2f32, 0.4, -0.6, 0.1];
@@ -205,7 +205,7 @@ fn lstm_steps_follow_the_gate_equations() {
 
 #[test]
 fn gru_candidate_gate_applies_r_to_the_recurrent_term_with_its_bias() {
-    use rlcnn::model::RecurrentCell;
+    use rlcnn::core::model::RecurrentCell;
     // Gate rows r, z, n. From h = 0, b_hn still enters the candidate as r · b_hn.
     let w_ih = [0.7f32, -0.4, 0.9];
     let w_hh = [0.3f32, 0.5, -0.8];

@@ -30,7 +30,7 @@ fn inputs(dir: &Path) -> Vec<PathBuf> {
     let mut windows = common::random_windows(10, 40);
     windows[4].values_mut()[100] = f32::INFINITY;
     let npy = dir.join("windows.npy");
-    rlcnn::input::write_npy_windows(&npy, &windows).unwrap();
+    rlcnn::pipeline::input::write_npy_windows(&npy, &windows).unwrap();
     let rec = common::synthetic_recording(9_000, &[1_000, 2_500, 4_000, 6_000, 8_800], 41);
     let csv = dir.join("rec.csv");
     std::fs::write(&csv, common::csv_of(&rec, "t,ax,ay,az,gx,gy,gz")).unwrap();

@@ -10,8 +10,8 @@ use rlcnn::backend::gpu::params::{KernelVariant, Precision};
 use rlcnn::backend::gpu::{AdapterRequest, GpuBackend, GpuContext};
 use rlcnn::backend::reference::ReferenceBackend;
 use rlcnn::backend::Backend;
-use rlcnn::model::Architecture;
-use rlcnn::weights::StorageDtype;
+use rlcnn::core::model::Architecture;
+use rlcnn::core::weights::StorageDtype;
 use rlcnn::{Error, ModelWeights, Window};
 
 /// Shifts the root's last bias so the median window of `windows` sits at
@@ -205,11 +205,20 @@ fn max_batch_respects_the_adapter_binding_limit() {
     let ctx = common::gpu();
     let w = common::random_weights(Architecture::RlCnn, 26);
     let gpu = GpuBackend::new(ctx.clone(), &w, 1_000_000).unwrap();
-    let per_window_bytes = 64 * 400 * 6 * 4u64;
-    assert!(
-        gpu.max_batch() as u64 * per_window_bytes <= ctx.limits.max_storage_buffer_binding_size
-    );
-    assert!(gpu.max_batch() >= 1);
+    // The largest activation is conv1's output, 64 channels × 400 × 6
+    // floats a window, and it must fit one storage binding (and stay below
+    // 2^31 values): that is the batch the adapter's limits imply.
+    let per_window_floats = 64 * 400 * 6u64;
+    let binding = ctx
+        .limits
+        .max_storage_buffer_binding_size
+        .min(ctx.limits.max_buffer_size);
+    let implied = (binding / (per_window_floats * 4)).min((1u64 << 31) / per_window_floats);
+    assert!(implied < 1_000_000, "the limit, not the request, decides");
+    assert_eq!(gpu.max_batch() as u64, implied);
+    // A request below the limit is kept as it is.
+    let small = GpuBackend::new(ctx.clone(), &w, 3).unwrap();
+    assert_eq!(small.max_batch(), 3);
     let labels = gpu.step_labels(4);
     assert!(labels.contains(&"root.conv1".to_string()) && labels.contains(&"routing".to_string()));
     assert!(

@@ -12,7 +12,7 @@ use rlcnn::backend::gpu::ops::GpuOps;
 use rlcnn::backend::gpu::{AdapterRequest, GpuBackend, GpuContext};
 use rlcnn::backend::reference::ReferenceBackend;
 use rlcnn::backend::Backend;
-use rlcnn::model::Architecture;
+use rlcnn::core::model::Architecture;
 use rlcnn::{Error, Localizer};
 
 /// A device of this test's own (the shared one must stay usable).

@@ -9,7 +9,7 @@ use rlcnn::backend::gpu::params::{
     dequantize_int8_rows, quantize_int8_rows, DispatchSize, Precision,
 };
 use rlcnn::backend::reference::ops;
-use rlcnn::model::MapShape;
+use rlcnn::core::model::MapShape;
 
 fn gpu_ops() -> GpuOps {
     GpuOps::new(common::gpu()).unwrap()
@@ -320,7 +320,7 @@ fn reduced_precision_dense_matches_cpu_on_the_weights_it_stores() {
 #[test]
 fn recurrent_matches_cpu_for_both_cells_and_directions() {
     use rlcnn::backend::gpu::params::recurrent_out_stride;
-    use rlcnn::model::RecurrentCell;
+    use rlcnn::core::model::RecurrentCell;
     let gpu = gpu_ops();
     // (cell, steps, input, hidden, bidirectional, batch): hidden 30 is the
     // baselines'; 3 and 5 leave padding; 64 × 4 gates = 256 rows, the most

@@ -8,7 +8,7 @@ mod common;
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 
-use rlcnn::recording::Recording;
+use rlcnn::pipeline::recording::Recording;
 
 use common::cli::{rlcnn, s, stderr, stdout};
 
@@ -624,7 +624,7 @@ fn case08_every_numeric_option_has_a_range() {
     }
     // A file with no windows verifies nothing: an error, not a PASS.
     let empty = dir.path().join("empty.npy");
-    rlcnn::input::write_npy_windows(&empty, &[]).unwrap();
+    rlcnn::pipeline::input::write_npy_windows(&empty, &[]).unwrap();
     let o = rlcnn(&["verify", "--weights", w, "--input", s(&empty)]);
     assert_eq!(o.status.code(), Some(1), "{}", stdout(&o));
     assert!(stderr(&o).contains("nothing to verify"), "{}", stderr(&o));
@@ -670,7 +670,7 @@ fn case10_a_gpu_that_does_not_finish_in_time_ends_the_run_and_leaves_the_old_out
     let dir = tempfile::tempdir().unwrap();
     let weights = gru_weights(dir.path());
     let input = dir.path().join("w.npy");
-    rlcnn::input::write_npy_windows(&input, &common::random_windows(8, 10)).unwrap();
+    rlcnn::pipeline::input::write_npy_windows(&input, &common::random_windows(8, 10)).unwrap();
     let out = dir.path().join("scores.csv");
     std::fs::write(&out, "an earlier run's scores\n").unwrap();
     let o = rlcnn(&[
@@ -704,11 +704,11 @@ fn case11_exit_codes_have_one_meaning_each() {
     let dir = tempfile::tempdir().unwrap();
     let weights = gru_weights(dir.path());
     let good = dir.path().join("good.npy");
-    rlcnn::input::write_npy_windows(&good, &common::random_windows(3, 11)).unwrap();
+    rlcnn::pipeline::input::write_npy_windows(&good, &common::random_windows(3, 11)).unwrap();
     let mut windows = common::random_windows(3, 12);
     windows[1].values_mut()[5] = f32::NAN;
     let rejected = dir.path().join("rejected.npy");
-    rlcnn::input::write_npy_windows(&rejected, &windows).unwrap();
+    rlcnn::pipeline::input::write_npy_windows(&rejected, &windows).unwrap();
     let broken = dir.path().join("broken.csv");
     std::fs::write(&broken, "t,ax\n0,1\n").unwrap();
     let code = |inputs: &[&Path]| {
@@ -787,7 +787,8 @@ fn case12_segment_writes_its_outputs_whole_or_not_at_all() {
     let numbered: Vec<&str> = index_rows.iter().map(|r| r[0].as_str()).collect();
     assert_eq!(numbered, ["0", "1", "", "2"]);
     // The windows are the recordings' own samples, as `score` reads them.
-    let rec = rlcnn::recording::read_csv(&recs.join("b.csv"), &Default::default()).unwrap();
+    let rec =
+        rlcnn::pipeline::recording::read_csv(&recs.join("b.csv"), &Default::default()).unwrap();
     let onset: usize = index_rows[3][2].parse().unwrap();
     assert_eq!(values[2 * 2_400], rec.samples[onset - 30][0]);
     assert!(hidden_files(d).is_empty(), "{:?}", hidden_files(d));
@@ -797,8 +798,8 @@ fn case12_segment_writes_its_outputs_whole_or_not_at_all() {
 fn case13_outputs_go_through_unique_temporary_files_and_a_folder_is_refused_first() {
     let dir = tempfile::tempdir().unwrap();
     let target = dir.path().join("scores.csv");
-    let a = rlcnn::files::PendingFile::create(&target).unwrap();
-    let b = rlcnn::files::PendingFile::create(&target).unwrap();
+    let a = rlcnn::core::files::PendingFile::create(&target).unwrap();
+    let b = rlcnn::core::files::PendingFile::create(&target).unwrap();
     assert_ne!(
         a.temp_path(),
         b.temp_path(),
@@ -864,7 +865,8 @@ fn case14_folder_inputs_any_case_each_once_and_never_the_runs_own_output() {
     std::fs::create_dir(&data).unwrap();
     write_recording(&data.join("A.CSV"), 3_000, &[1_000], 14);
     write_recording(&data.join("b.csv"), 3_000, &[1_500], 15);
-    rlcnn::input::write_npy_windows(data.join("c.Npy"), &common::random_windows(2, 16)).unwrap();
+    rlcnn::pipeline::input::write_npy_windows(data.join("c.Npy"), &common::random_windows(2, 16))
+        .unwrap();
     write_recording(&data.join(".hidden.csv"), 3_000, &[1_000], 17);
     std::fs::write(data.join("notes.txt"), "not data").unwrap();
     let out = data.join("scores.csv");
@@ -944,7 +946,7 @@ fn case15_a_recording_too_short_for_a_collision_is_said_so() {
 
 #[test]
 fn case16_only_valid_shards_can_be_made() {
-    use rlcnn::recording::Shard;
+    use rlcnn::pipeline::recording::Shard;
     assert!(Shard::new(0, 0).is_err());
     assert!(Shard::new(1, 0).is_err());
     assert!(Shard::new(0, 3).is_err());

@@ -6,8 +6,8 @@ use std::sync::Arc;
 
 use rlcnn::backend::reference::ReferenceBackend;
 use rlcnn::backend::Backend;
-use rlcnn::model::Architecture;
-use rlcnn::weights::Normalization;
+use rlcnn::core::model::Architecture;
+use rlcnn::core::weights::Normalization;
 use rlcnn::{Half, Localizer, Rejection, Window};
 
 fn force_root(weights: &mut rlcnn::ModelWeights, bias: f32) {

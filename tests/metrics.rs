@@ -2,7 +2,7 @@
 //! out by hand.
 
 use approx::assert_relative_eq;
-use rlcnn::metrics::{Confusion, Evaluation};
+use rlcnn::research::metrics::{Confusion, Evaluation};
 use rlcnn::Region;
 
 #[test]

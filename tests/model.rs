@@ -1,8 +1,8 @@
 //! The model description: parameter counts and shapes as in the paper.
 
-use rlcnn::model::{Architecture, Head, Layer, MapShape, Model, Shape};
+use rlcnn::core::model::{Architecture, Head, Layer, MapShape, Model, Shape};
 
-fn counts(stage: &rlcnn::model::Stage) -> Vec<usize> {
+fn counts(stage: &rlcnn::core::model::Stage) -> Vec<usize> {
     stage
         .layers
         .iter()
@@ -82,7 +82,11 @@ fn recurrent_baselines_have_30_units_and_pytorch_tensor_names() {
         assert_eq!(counts(&model.root), vec![recurrent, head], "{arch}");
         let shapes = model.root.shapes().unwrap();
         let features = if arch.recurrent().unwrap().1 { 60 } else { 30 };
-        assert_eq!(shapes[0], rlcnn::model::Shape::Vector(features), "{arch}");
+        assert_eq!(
+            shapes[0],
+            rlcnn::core::model::Shape::Vector(features),
+            "{arch}"
+        );
         let names: Vec<String> = model.root.tensors().into_iter().map(|t| t.name).collect();
         assert!(names.contains(&"root.rnn.weight_hh_l0".to_string()));
         assert_eq!(

@@ -10,8 +10,8 @@
 
 mod common;
 
-use rlcnn::recording::{Recording, Sample};
-use rlcnn::segment::{segment, DetectorParams, Segment, Segmenter};
+use rlcnn::pipeline::recording::{Recording, Sample};
+use rlcnn::pipeline::segment::{segment, DetectorParams, Segment, Segmenter};
 use rlcnn::Rejection;
 
 use common::synthetic_recording as synthetic;

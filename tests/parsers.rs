@@ -12,10 +12,12 @@ use std::path::Path;
 
 use proptest::prelude::*;
 
-use rlcnn::input::NpyWindows;
-use rlcnn::model::Architecture;
-use rlcnn::recording::{CsvColumns, CsvFormat, CsvSource, NpySource, SampleSource, Shard};
-use rlcnn::weights::{Metadata, ModelWeights, Provenance, StorageDtype};
+use rlcnn::core::model::Architecture;
+use rlcnn::core::weights::{Metadata, ModelWeights, Provenance, StorageDtype};
+use rlcnn::pipeline::input::NpyWindows;
+use rlcnn::pipeline::recording::{
+    CsvColumns, CsvFormat, CsvSource, NpySource, SampleSource, Shard,
+};
 
 /// Counts the bytes this thread holds, and the most it held.
 struct Counting;
@@ -116,7 +118,7 @@ fn names_the_file(e: &rlcnn::Error, path: &Path) -> bool {
 fn valid_windows_npy() -> Vec<u8> {
     let dir = tempfile::tempdir().unwrap();
     let path = dir.path().join("w.npy");
-    rlcnn::input::write_npy_windows(&path, &common::random_windows(2, 1)).unwrap();
+    rlcnn::pipeline::input::write_npy_windows(&path, &common::random_windows(2, 1)).unwrap();
     std::fs::read(path).unwrap()
 }
 
@@ -202,14 +204,14 @@ proptest! {
 
     #[test]
     fn npy_header_text_from_any_string(text in ".{0,200}", shape in proptest::collection::vec(any::<u64>(), 0..4)) {
-        let _ = rlcnn::npy::parse_header(&text);
+        let _ = rlcnn::pipeline::npy::parse_header(&text);
         let dims: Vec<String> = shape.iter().map(u64::to_string).collect();
         let tuple = match dims.len() {
             1 => format!("({},)", dims[0]),
             _ => format!("({})", dims.join(", ")),
         };
         let dict = format!("{{'descr': '<f4', 'fortran_order': False, 'shape': {tuple}, }}");
-        let header = rlcnn::npy::parse_header(&dict).unwrap();
+        let header = rlcnn::pipeline::npy::parse_header(&dict).unwrap();
         prop_assert_eq!(header.shape, shape);
     }
 

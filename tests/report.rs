@@ -4,9 +4,9 @@
 use std::path::{Path, PathBuf};
 use std::process::Command;
 
-use rlcnn::metrics::{Confusion, Evaluation};
-use rlcnn::model::Architecture;
-use rlcnn::report::{CaseEvaluation, Report};
+use rlcnn::core::model::Architecture;
+use rlcnn::research::metrics::{Confusion, Evaluation};
+use rlcnn::research::report::{CaseEvaluation, Report};
 
 /// An `eval --json` document whose region matrix gets `right` of `per_region`
 /// windows of every region right and sends the rest to the mirror region

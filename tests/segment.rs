@@ -5,9 +5,9 @@ mod common;
 use std::io::Write;
 use std::path::Path;
 
-use rlcnn::model::WINDOW_SAMPLES;
-use rlcnn::recording::{check_rate, read_csv, read_npy, CsvColumns};
-use rlcnn::segment::{detect_onsets, segment, DetectorParams};
+use rlcnn::core::model::WINDOW_SAMPLES;
+use rlcnn::pipeline::recording::{check_rate, read_csv, read_npy, CsvColumns};
+use rlcnn::pipeline::segment::{detect_onsets, segment, DetectorParams};
 use rlcnn::{Error, Rejection};
 
 use common::{csv_of, synthetic_recording as synthetic, RATE};
@@ -168,7 +168,7 @@ fn bad_recordings_name_the_file_line_and_problem() {
     );
     // NPY of the wrong shape.
     let bad = dir.path().join("bad.npy");
-    rlcnn::input::write_npy_windows(&bad, &[]).unwrap();
+    rlcnn::pipeline::input::write_npy_windows(&bad, &[]).unwrap();
     assert!(read_npy(&bad, RATE)
         .unwrap_err()
         .to_string()
@@ -194,7 +194,7 @@ fn a_short_noise_block_hands_windows_over_while_streaming() {
     assert_eq!(files.len(), 8);
     for path in files {
         let recording = read_csv(&path, &CsvColumns::default()).unwrap();
-        let mut segmenter = rlcnn::segment::Segmenter::new(params, 30).unwrap();
+        let mut segmenter = rlcnn::pipeline::segment::Segmenter::new(params, 30).unwrap();
         let mut pushed = 0;
         let mut streamed = Vec::new();
         for chunk in recording.samples.chunks(15) {

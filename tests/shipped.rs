@@ -6,10 +6,10 @@
 use std::path::Path;
 use std::sync::Arc;
 
-use rlcnn::recording::{read_csv, CsvColumns};
-use rlcnn::segment::{segment, DetectorParams};
-use rlcnn::synth::{self, SynthParams};
-use rlcnn::weights::{Normalization, StorageDtype};
+use rlcnn::core::weights::{Normalization, StorageDtype};
+use rlcnn::pipeline::recording::{read_csv, CsvColumns};
+use rlcnn::pipeline::segment::{segment, DetectorParams};
+use rlcnn::research::synth::{self, SynthParams};
 use rlcnn::{Localizer, ModelWeights};
 
 const SHIPPED: &str = "weights/rlcnn-case1.f16.safetensors";

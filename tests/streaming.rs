@@ -6,11 +6,11 @@ mod common;
 
 use std::path::PathBuf;
 
-use rlcnn::recording::{
+use rlcnn::pipeline::recording::{
     read_all, read_csv, CsvColumns, CsvSource, NpySource, Recording, Sample, SampleSource,
 };
-use rlcnn::resample::Resampler;
-use rlcnn::segment::{segment, DetectorParams, Segment, Segmenter};
+use rlcnn::pipeline::resample::Resampler;
+use rlcnn::pipeline::segment::{segment, DetectorParams, Segment, Segmenter};
 
 use common::{csv_of, synthetic_recording as synthetic, synthetic_recording_at, RATE};
 

@@ -2,10 +2,10 @@
 //! geometry, zero-shot cases that never leak, segmentation end to end, and
 //! the physical property the root stage exists for.
 
-use rlcnn::localization::Half;
-use rlcnn::recording::{read_csv, CsvColumns};
-use rlcnn::segment::{segment, DetectorParams};
-use rlcnn::synth::{self, SynthParams, CASES, POINTS, POINTS_PER_REGION, REGIONS};
+use rlcnn::core::localization::Half;
+use rlcnn::pipeline::recording::{read_csv, CsvColumns};
+use rlcnn::pipeline::segment::{segment, DetectorParams};
+use rlcnn::research::synth::{self, SynthParams, CASES, POINTS, POINTS_PER_REGION, REGIONS};
 
 fn small(seed: u64) -> SynthParams {
     SynthParams {
@@ -154,9 +154,9 @@ fn the_data_set_reads_back_as_written() {
     let params = small(6);
     let set = synth::generate(&params, |_| Ok(())).unwrap();
     let dir = tempfile::tempdir().unwrap();
-    let manifest = rlcnn::dataset::write(dir.path(), &params, &set).unwrap();
+    let manifest = rlcnn::research::dataset::write(dir.path(), &params, &set).unwrap();
     assert_eq!(manifest.cases.len(), CASES);
-    let back = rlcnn::dataset::read(dir.path()).unwrap();
+    let back = rlcnn::research::dataset::read(dir.path()).unwrap();
     assert_eq!(back.examples, set.examples);
     assert_eq!(back.manifest.params, params);
     assert_eq!(
@@ -169,6 +169,9 @@ fn the_data_set_reads_back_as_written() {
     let text = std::fs::read_to_string(&labels).unwrap();
     let cut: Vec<&str> = text.lines().collect();
     std::fs::write(&labels, cut[..cut.len() - 1].join("\n") + "\n").unwrap();
-    let err = rlcnn::dataset::read(dir.path()).err().unwrap().to_string();
+    let err = rlcnn::research::dataset::read(dir.path())
+        .err()
+        .unwrap()
+        .to_string();
     assert!(err.contains("disagree"), "{err}");
 }

@@ -4,10 +4,10 @@
 
 use std::sync::Arc;
 
-use rlcnn::model::Architecture;
-use rlcnn::synth::{self, SynthParams};
-use rlcnn::train::{train, TrainConfig};
-use rlcnn::weights::{Normalization, Provenance, StorageDtype};
+use rlcnn::core::model::Architecture;
+use rlcnn::core::weights::{Normalization, Provenance, StorageDtype};
+use rlcnn::research::synth::{self, SynthParams};
+use rlcnn::research::train::{train, TrainConfig};
 use rlcnn::{Localizer, ModelWeights};
 
 fn provenance() -> Provenance {
@@ -81,7 +81,7 @@ fn a_tiny_rl_cnn_run_writes_weights_the_engine_scores() {
 /// on the same windows, within 2 windows (float differences near ties).
 fn assert_engine_agrees(
     weights: ModelWeights,
-    examples: &[&rlcnn::synth::Example],
+    examples: &[&rlcnn::research::synth::Example],
     candle_accuracy: f64,
 ) {
     let answers = Localizer::reference(Arc::new(weights))
@@ -136,8 +136,8 @@ fn engine_recurrent_cells_match_candle_nn() {
     use candle_nn::rnn::{GRUConfig, LSTMConfig, RNN};
     use candle_nn::{VarBuilder, VarMap};
     use rlcnn::backend::reference::ops;
-    use rlcnn::model::RecurrentCell;
-    use rlcnn::rng::SplitMix64;
+    use rlcnn::core::model::RecurrentCell;
+    use rlcnn::core::rng::SplitMix64;
 
     let (steps, input, hidden, batch) = (50, 6, 30, 3);
     let mut rng = SplitMix64::new(77);
@@ -267,7 +267,7 @@ fn a_gru_learns_and_the_engine_agrees_with_candle() {
 fn plain_start(architecture: Architecture) -> ModelWeights {
     ModelWeights::random(
         architecture,
-        rlcnn::weights::InitOptions {
+        rlcnn::core::weights::InitOptions {
             seed: 4,
             randomize_statistics: false,
         },
@@ -276,8 +276,8 @@ fn plain_start(architecture: Architecture) -> ModelWeights {
 
 #[test]
 fn lstm_forget_bias_sets_only_the_forget_gates() {
-    use rlcnn::train::initial_weights;
-    let hidden = rlcnn::model::RECURRENT_HIDDEN;
+    use rlcnn::research::train::initial_weights;
+    let hidden = rlcnn::core::model::RECURRENT_HIDDEN;
     for architecture in [Architecture::Lstm, Architecture::BiLstm] {
         let config = TrainConfig {
             lstm_forget_bias: Some(1.0),

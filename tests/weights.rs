@@ -8,8 +8,8 @@ use std::sync::Arc;
 
 use rlcnn::backend::reference::ReferenceBackend;
 use rlcnn::backend::Backend;
-use rlcnn::model::Architecture;
-use rlcnn::weights::{keys, ModelWeights, Normalization, StorageDtype};
+use rlcnn::core::model::Architecture;
+use rlcnn::core::weights::{keys, ModelWeights, Normalization, StorageDtype};
 use rlcnn::Error;
 use safetensors::tensor::{Dtype, TensorView};
 
@@ -281,7 +281,7 @@ fn truncated_corrupt_and_missing_files_are_errors_not_panics() {
 
 #[test]
 fn random_init_is_he_normal_and_deterministic() {
-    let opts = |seed| rlcnn::weights::InitOptions {
+    let opts = |seed| rlcnn::core::weights::InitOptions {
         seed,
         randomize_statistics: false,
     };

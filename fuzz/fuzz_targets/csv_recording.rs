@@ -2,7 +2,7 @@
 //! CSV recordings, every run read to its end, resampled when the rate allows.
 
 use libfuzzer_sys::fuzz_target;
-use rlcnn::recording::{CsvFormat, CsvSource, SampleSource};
+use rlcnn::pipeline::recording::{CsvFormat, CsvSource, SampleSource};
 
 #[path = "common.rs"]
 mod common;
@@ -28,7 +28,7 @@ fuzz_target!(|data: &[u8]| {
             drain(source);
         }
         if let Ok(source) = CsvSource::open_with(path, &CsvFormat::default()) {
-            if let Ok(resampled) = rlcnn::resample::Resampler::new(source, 1500.0) {
+            if let Ok(resampled) = rlcnn::pipeline::resample::Resampler::new(source, 1500.0) {
                 drain(resampled);
             }
         }

@@ -16,5 +16,5 @@ fuzz_target!(|data: &[u8]| {
         .map(|(k, v)| (k.to_string(), v.to_string()))
         .collect();
     let mut problems = Vec::new();
-    let _ = rlcnn::weights::Metadata::from_map(&map, &mut problems);
+    let _ = rlcnn::core::weights::Metadata::from_map(&map, &mut problems);
 });

@@ -5,6 +5,6 @@ use libfuzzer_sys::fuzz_target;
 
 fuzz_target!(|data: &[u8]| {
     if let Ok(text) = std::str::from_utf8(data) {
-        let _ = rlcnn::npy::parse_header(text);
+        let _ = rlcnn::pipeline::npy::parse_header(text);
     }
 });

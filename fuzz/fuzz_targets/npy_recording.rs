@@ -2,8 +2,8 @@
 //! NPY recordings, streamed through the segmenter as `score` does.
 
 use libfuzzer_sys::fuzz_target;
-use rlcnn::recording::{NpySource, SampleSource};
-use rlcnn::segment::{DetectorParams, Segmenter};
+use rlcnn::pipeline::recording::{NpySource, SampleSource};
+use rlcnn::pipeline::segment::{DetectorParams, Segmenter};
 
 #[path = "common.rs"]
 mod common;

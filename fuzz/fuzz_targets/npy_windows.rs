@@ -9,10 +9,10 @@ mod common;
 fuzz_target!(|data: &[u8]| {
     common::with_file(data, ".npy", |path| {
         for layout in [
-            rlcnn::input::Layout::SamplesFirst,
-            rlcnn::input::Layout::ChannelsFirst,
+            rlcnn::pipeline::input::Layout::SamplesFirst,
+            rlcnn::pipeline::input::Layout::ChannelsFirst,
         ] {
-            if let Ok(mut npy) = rlcnn::input::NpyWindows::open_with_layout(path, layout) {
+            if let Ok(mut npy) = rlcnn::pipeline::input::NpyWindows::open_with_layout(path, layout) {
                 while let Ok(chunk) = npy.next_chunk(3) {
                     if chunk.is_empty() {
                         break;

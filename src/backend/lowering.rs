@@ -1,6 +1,6 @@
 //! Lowering helpers shared by the optimized backends: the weight storage
 //! precisions, int8 quantization and batch-norm folding. The GPU and the
-//! native CPU backend both lower a [`crate::model::Model`] with these, so the
+//! native CPU backend both lower a [`crate::core::model::Model`] with these, so the
 //! two quantize and fold identically.
 
 /// How an optimized backend stores dense weights (f32 accumulation in every case).

@@ -1,4 +1,4 @@
-//! Backends run a [`crate::model::Model`] on normalized windows.
+//! Backends run a [`crate::core::model::Model`] on normalized windows.
 //!
 //! [`reference`] is the plain f64 oracle every other backend is tested
 //! against; [`cpu`] is the fast native backend (SIMD kernels, f32, f16 or
@@ -13,18 +13,22 @@ pub mod reference;
 
 pub use lowering::Precision;
 
+use crate::core::localization::Localization;
+use crate::core::model::{Architecture, REGIONS, REGIONS_PER_HALF};
+use crate::core::window::Window;
 use crate::error::Result;
-use crate::localization::Localization;
-use crate::model::{Architecture, REGIONS, REGIONS_PER_HALF};
-use crate::window::Window;
 
 /// What the model's stages output for one window, before interpretation.
 #[derive(Clone, Debug, PartialEq)]
 pub struct StageOutputs {
     /// The root stage's output: 1 value (P(upper)) for RL-CNN, 8 for a single-stage model.
     pub root: Vec<f32>,
+    /// The root's logits (before its sigmoid or softmax), as many as `root`.
+    pub root_logits: Vec<f32>,
     /// For two-stage models: the leaf that ran (0 = upper, 1 = lower) and its 4 probabilities.
     pub leaf: Option<(usize, Vec<f32>)>,
+    /// For two-stage models: the leaf's 4 logits (before its softmax).
+    pub leaf_logits: Option<Vec<f32>>,
 }
 
 impl StageOutputs {
@@ -103,7 +107,7 @@ impl Default for BuildOptions {
 /// GPU failure is returned.
 pub fn build(
     choice: BackendChoice,
-    weights: std::sync::Arc<crate::weights::ModelWeights>,
+    weights: std::sync::Arc<crate::core::weights::ModelWeights>,
     adapter: &gpu::AdapterRequest,
     max_batch: u32,
     precision: Precision,
@@ -120,7 +124,7 @@ pub fn build(
 /// [`build`] with every option.
 pub fn build_with(
     choice: BackendChoice,
-    weights: std::sync::Arc<crate::weights::ModelWeights>,
+    weights: std::sync::Arc<crate::core::weights::ModelWeights>,
     options: &BuildOptions,
 ) -> Result<Box<dyn Backend>> {
     let cpu = || -> Result<Box<dyn Backend>> {

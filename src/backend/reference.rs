@@ -5,14 +5,14 @@
 
 use std::sync::Arc;
 
-use crate::error::Result;
-use crate::localization::Half;
-use crate::model::{
-    recurrent_directions, recurrent_tensor_names, same_pool_padding, Activation, Layer, MapShape,
-    RecurrentCell, Stage,
+use crate::core::localization::Half;
+use crate::core::model::{
+    recurrent_tensor_names, same_pool_padding, Activation, Layer, MapShape, RecurrentCell, Stage,
+    BATCH_NORM_TENSORS,
 };
-use crate::weights::ModelWeights;
-use crate::window::Window;
+use crate::core::weights::ModelWeights;
+use crate::core::window::Window;
+use crate::error::Result;
 
 use super::{Backend, StageOutputs};
 
@@ -286,6 +286,16 @@ impl ReferenceBackend {
 
     /// Runs one stage on a batch of windows; returns `[batch][stage outputs]` flat.
     pub fn run_stage(&self, stage: &Stage, windows: &[&Window]) -> Vec<f64> {
+        self.run_stage_with_logits(stage, windows).0
+    }
+
+    /// As [`ReferenceBackend::run_stage`], with the last layer's logits
+    /// (before its sigmoid or softmax), also `[batch][stage outputs]`.
+    pub fn run_stage_with_logits(
+        &self,
+        stage: &Stage,
+        windows: &[&Window],
+    ) -> (Vec<f64>, Vec<f64>) {
         let w = &self.weights;
         let tensor = |layer: &str, t: &str| &w.tensor(&format!("{}.{layer}.{t}", stage.name)).data;
         let eps = w.metadata.bn_eps;
@@ -296,75 +306,66 @@ impl ReferenceBackend {
             .collect();
         let mut shape = stage.input;
         let mut flat: Option<(Vec<f64>, usize)> = None;
+        let mut logits = Vec::new();
         for layer in &stage.layers {
             match layer {
-                Layer::Conv2d {
-                    name,
-                    out_channels,
-                    kernel,
-                    padding,
-                    ..
-                } => {
-                    let (weight, bias) = (tensor(name, "weight"), tensor(name, "bias"));
+                Layer::Conv2d(c) => {
+                    let (weight, bias) = (tensor(&c.name, "weight"), tensor(&c.name, "bias"));
                     let mut next_shape = shape;
                     for m in maps.iter_mut() {
-                        let (out, s) =
-                            ops::conv2d(m, shape, weight, bias, *out_channels, *kernel, *padding);
+                        let (out, s) = ops::conv2d(
+                            m,
+                            shape,
+                            weight,
+                            bias,
+                            c.out_channels,
+                            c.kernel,
+                            c.padding,
+                        );
                         *m = out;
                         next_shape = s;
                     }
                     shape = next_shape;
                 }
-                Layer::BatchNorm { name, .. } => {
+                Layer::BatchNorm(bn) => {
+                    let [gamma, beta, mean, var] = BATCH_NORM_TENSORS.map(|t| tensor(&bn.name, t));
                     for m in maps.iter_mut() {
-                        ops::batch_norm(
-                            m,
-                            shape,
-                            tensor(name, "weight"),
-                            tensor(name, "bias"),
-                            tensor(name, "running_mean"),
-                            tensor(name, "running_var"),
-                            eps,
-                        );
+                        ops::batch_norm(m, shape, gamma, beta, mean, var, eps);
                     }
                 }
                 Layer::Relu => match &mut flat {
                     Some((x, _)) => ops::relu(x),
                     None => maps.iter_mut().for_each(|m| ops::relu(m)),
                 },
-                Layer::MaxPool { size, stride } => {
+                Layer::MaxPool(pool) => {
                     let mut next_shape = shape;
                     for m in maps.iter_mut() {
-                        let (out, s) = ops::max_pool_same(m, shape, *size, *stride);
+                        let (out, s) = ops::max_pool_same(m, shape, pool.size, pool.stride);
                         *m = out;
                         next_shape = s;
                     }
                     shape = next_shape;
                 }
                 Layer::Dropout { .. } => {}
-                Layer::Recurrent {
-                    name,
-                    cell,
-                    input_size,
-                    hidden,
-                    bidirectional,
-                } => {
+                Layer::Recurrent(r) => {
+                    let (name, cell, input_size, hidden) =
+                        (&r.name, &r.cell, &r.input_size, &r.hidden);
                     // Looked up once per batch, not per window.
-                    let directions: Vec<(bool, ops::RecurrentWeights)> =
-                        recurrent_directions(*bidirectional)
-                            .iter()
-                            .map(|&reverse| {
-                                let [w_ih, w_hh, b_ih, b_hh] =
-                                    recurrent_tensor_names(reverse).map(|t| tensor(name, &t));
-                                let weights = ops::RecurrentWeights {
-                                    w_ih,
-                                    w_hh,
-                                    b_ih,
-                                    b_hh,
-                                };
-                                (reverse, weights)
-                            })
-                            .collect();
+                    let directions: Vec<(bool, ops::RecurrentWeights)> = r
+                        .directions()
+                        .iter()
+                        .map(|&reverse| {
+                            let [w_ih, w_hh, b_ih, b_hh] =
+                                recurrent_tensor_names(reverse).map(|t| tensor(name, &t));
+                            let weights = ops::RecurrentWeights {
+                                w_ih,
+                                w_hh,
+                                b_ih,
+                                b_hh,
+                            };
+                            (reverse, weights)
+                        })
+                        .collect();
                     let mut out = Vec::with_capacity(maps.len() * hidden * directions.len());
                     for m in &maps {
                         for &(reverse, weights) in &directions {
@@ -386,27 +387,26 @@ impl ReferenceBackend {
                     let features = shape.len();
                     flat = Some((std::mem::take(&mut maps).concat(), features));
                 }
-                Layer::Dense {
-                    name,
-                    in_features,
-                    out_features,
-                    activation,
-                } => {
+                Layer::Dense(d) => {
                     let (x, features) = flat.as_mut().expect("dense follows flatten (validated)");
-                    debug_assert_eq!(*features, *in_features);
+                    debug_assert_eq!(*features, d.in_features);
                     let mut y = ops::dense(
                         x,
-                        *in_features,
-                        tensor(name, "weight"),
-                        tensor(name, "bias"),
+                        d.in_features,
+                        tensor(&d.name, "weight"),
+                        tensor(&d.name, "bias"),
                     );
-                    ops::activate(&mut y, *activation, *out_features);
+                    if matches!(d.activation, Activation::Sigmoid | Activation::Softmax) {
+                        logits = y.clone();
+                    }
+                    ops::activate(&mut y, d.activation, d.out_features);
                     *x = y;
-                    *features = *out_features;
+                    *features = d.out_features;
                 }
             }
         }
-        flat.expect("stage ends in a dense layer (validated)").0
+        let probabilities = flat.expect("stage ends in a dense layer (validated)").0;
+        (probabilities, logits)
     }
 
     /// Both stages for one contiguous run of windows, in sub-batches.
@@ -416,12 +416,16 @@ impl ReferenceBackend {
         for chunk in windows.chunks(SUB_BATCH) {
             let refs: Vec<&Window> = chunk.iter().collect();
             let root_len = model.root.output_len();
-            let root = self.run_stage(&model.root, &refs);
+            let to_f32 = |v: &[f64]| v.iter().map(|v| *v as f32).collect::<Vec<f32>>();
+            let (root, root_logits) = self.run_stage_with_logits(&model.root, &refs);
             let mut outputs: Vec<StageOutputs> = root
                 .chunks_exact(root_len)
-                .map(|r| StageOutputs {
-                    root: r.iter().map(|v| *v as f32).collect(),
+                .zip(root_logits.chunks_exact(root_len))
+                .map(|(p, logits)| StageOutputs {
+                    root: to_f32(p),
+                    root_logits: to_f32(logits),
                     leaf: None,
+                    leaf_logits: None,
                 })
                 .collect();
             if !model.leaves.is_empty() {
@@ -434,10 +438,15 @@ impl ReferenceBackend {
                         continue;
                     }
                     let subset: Vec<&Window> = members.iter().map(|&i| &chunk[i]).collect();
-                    let probs = self.run_stage(leaf, &subset);
-                    for (&i, p) in members.iter().zip(probs.chunks_exact(leaf.output_len())) {
-                        outputs[i].leaf =
-                            Some((half.leaf_index(), p.iter().map(|v| *v as f32).collect()));
+                    let (probs, logits) = self.run_stage_with_logits(leaf, &subset);
+                    let len = leaf.output_len();
+                    for ((&i, p), logits) in members
+                        .iter()
+                        .zip(probs.chunks_exact(len))
+                        .zip(logits.chunks_exact(len))
+                    {
+                        outputs[i].leaf = Some((half.leaf_index(), to_f32(p)));
+                        outputs[i].leaf_logits = Some(to_f32(logits));
                     }
                 }
             }

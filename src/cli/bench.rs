@@ -7,12 +7,12 @@ use rlcnn::backend::cpu::{CpuBackend, CpuOptions};
 use rlcnn::backend::gpu::params::KernelVariant;
 use rlcnn::backend::gpu::{GpuBackend, GpuContext};
 use rlcnn::backend::{reference::ReferenceBackend, Backend};
-use rlcnn::bench::{latency, throughput};
-use rlcnn::model::Architecture;
-use rlcnn::weights::InitOptions;
+use rlcnn::core::model::Architecture;
+use rlcnn::core::weights::InitOptions;
+use rlcnn::diagnostics::bench::{latency, throughput};
 use rlcnn::ModelWeights;
 
-use rlcnn::files::{PathGuard, PendingFile};
+use rlcnn::core::files::{PathGuard, PendingFile};
 
 use super::{ranges, BackendArg, CpuIsaArg, KernelVariantArg};
 
@@ -233,8 +233,8 @@ pub fn run(args: Args) -> rlcnn::Result<ExitCode> {
 fn gpu_details(
     gpu: &GpuBackend,
     args: &Args,
-    tput: &[rlcnn::bench::Throughput],
-    lat: &rlcnn::bench::Latency,
+    tput: &[rlcnn::diagnostics::bench::Throughput],
+    lat: &rlcnn::diagnostics::bench::Latency,
     report: &mut serde_json::Value,
 ) -> rlcnn::Result<()> {
     let ceilings = gpu.ceilings()?;
@@ -246,7 +246,7 @@ fn gpu_details(
     let mut profiles = serde_json::Map::new();
     for &batch in &args.profile_batches {
         let batch = batch.min(gpu.max_batch() as usize).max(1);
-        let windows = rlcnn::bench::random_windows(batch, 3);
+        let windows = rlcnn::diagnostics::bench::random_windows(batch, 3);
         gpu.profile(&windows[..1])?; // warm-up
         match gpu.profile(&windows)? {
             None => {

@@ -2,8 +2,8 @@ use std::path::PathBuf;
 use std::process::ExitCode;
 use std::sync::Arc;
 
-use rlcnn::files::{PathGuard, PendingFile};
-use rlcnn::metrics::Evaluation;
+use rlcnn::core::files::{PathGuard, PendingFile};
+use rlcnn::research::metrics::Evaluation;
 use rlcnn::{Error, Localizer, ModelWeights};
 
 use super::BackendOptions;
@@ -73,7 +73,7 @@ pub fn run(args: Args) -> rlcnn::Result<ExitCode> {
                 args.weights.display()
             ))
         })?;
-    let set = rlcnn::dataset::read(&args.data)?;
+    let set = rlcnn::research::dataset::read(&args.data)?;
     let split = set.split(case)?;
     let indices = match args.split {
         SplitArg::Test => &split.test,
@@ -145,12 +145,12 @@ fn with_suffix(prefix: &std::path::Path, suffix: &str) -> PathBuf {
 #[cfg(feature = "train")]
 fn draw(prefix: &std::path::Path, evaluation: &Evaluation) -> rlcnn::Result<()> {
     let regions: Vec<String> = (1..=8).map(|i| format!("R{i}")).collect();
-    rlcnn::plot::confusion_png(
+    rlcnn::research::plot::confusion_png(
         &with_suffix(prefix, PNG_SUFFIXES[0]),
         &evaluation.regions,
         &regions,
     )?;
-    rlcnn::plot::confusion_png(
+    rlcnn::research::plot::confusion_png(
         &with_suffix(prefix, PNG_SUFFIXES[1]),
         &evaluation.halves,
         &["U".into(), "L".into()],

@@ -1,7 +1,7 @@
 use std::path::PathBuf;
 use std::process::ExitCode;
 
-use rlcnn::model::{Architecture, Model};
+use rlcnn::core::model::{Architecture, Model};
 use rlcnn::ModelWeights;
 
 #[derive(clap::Args, Debug)]

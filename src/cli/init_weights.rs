@@ -1,7 +1,7 @@
 use std::path::PathBuf;
 use std::process::ExitCode;
 
-use rlcnn::weights::{InitOptions, ModelWeights, StorageDtype};
+use rlcnn::core::weights::{InitOptions, ModelWeights, StorageDtype};
 
 use super::{ArchitectureArg, DtypeArg};
 

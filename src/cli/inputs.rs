@@ -3,8 +3,8 @@
 
 use std::path::{Path, PathBuf};
 
-use rlcnn::files::PathGuard;
-use rlcnn::recording::has_extension;
+use rlcnn::core::files::PathGuard;
+use rlcnn::pipeline::recording::has_extension;
 use rlcnn::Error;
 
 /// The files to read, in order, and notes for the user (inputs named twice).
@@ -60,7 +60,10 @@ pub fn expand(inputs: &[PathBuf], guard: &mut PathGuard) -> rlcnn::Result<Inputs
     let mut unique: Vec<PathBuf> = Vec::with_capacity(files.len());
     for file in files {
         // Reading the same file twice would score its windows twice.
-        if let Some(first) = unique.iter().find(|u| rlcnn::files::same_file(u, &file)) {
+        if let Some(first) = unique
+            .iter()
+            .find(|u| rlcnn::core::files::same_file(u, &file))
+        {
             notes.push(format!(
                 "{} is named twice (also as {}): read once",
                 file.display(),
@@ -97,10 +100,10 @@ fn looks_like_own_output(path: &Path) -> bool {
         let mut head = std::io::BufReader::new(std::io::Read::take(file, 4096));
         let _ = std::io::BufRead::read_line(&mut head, &mut first);
         let first = first.trim_end();
-        return first == rlcnn::output::CSV_COLUMNS.join(",")
+        return first == rlcnn::pipeline::output::CSV_COLUMNS.join(",")
             || first == super::segment::INDEX_COLUMNS.join(",");
     }
-    let Ok(header) = rlcnn::npy::read_npy_header(path) else {
+    let Ok(header) = rlcnn::pipeline::npy::read_npy_header(path) else {
         return false;
     };
     if header.descr != "<f4" || header.fortran_order {
@@ -109,7 +112,7 @@ fn looks_like_own_output(path: &Path) -> bool {
     match header.shape.as_slice() {
         [_, 400, 6] => true,
         [n, 6] => {
-            let Ok(mut npy) = rlcnn::npy::NpyArray::open(path, "rows", |_| Ok(())) else {
+            let Ok(mut npy) = rlcnn::pipeline::npy::NpyArray::open(path, "rows", |_| Ok(())) else {
                 return false;
             };
             let rows = (*n).min(1024) as usize;

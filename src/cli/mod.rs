@@ -242,16 +242,16 @@ pub enum ArchitectureArg {
     BiGru,
 }
 
-impl From<ArchitectureArg> for rlcnn::model::Architecture {
+impl From<ArchitectureArg> for rlcnn::core::model::Architecture {
     fn from(a: ArchitectureArg) -> Self {
         match a {
-            ArchitectureArg::RlCnn => rlcnn::model::Architecture::RlCnn,
-            ArchitectureArg::Dcnn => rlcnn::model::Architecture::Dcnn,
-            ArchitectureArg::BnDcnn => rlcnn::model::Architecture::BnDcnn,
-            ArchitectureArg::Lstm => rlcnn::model::Architecture::Lstm,
-            ArchitectureArg::BiLstm => rlcnn::model::Architecture::BiLstm,
-            ArchitectureArg::Gru => rlcnn::model::Architecture::Gru,
-            ArchitectureArg::BiGru => rlcnn::model::Architecture::BiGru,
+            ArchitectureArg::RlCnn => rlcnn::core::model::Architecture::RlCnn,
+            ArchitectureArg::Dcnn => rlcnn::core::model::Architecture::Dcnn,
+            ArchitectureArg::BnDcnn => rlcnn::core::model::Architecture::BnDcnn,
+            ArchitectureArg::Lstm => rlcnn::core::model::Architecture::Lstm,
+            ArchitectureArg::BiLstm => rlcnn::core::model::Architecture::BiLstm,
+            ArchitectureArg::Gru => rlcnn::core::model::Architecture::Gru,
+            ArchitectureArg::BiGru => rlcnn::core::model::Architecture::BiGru,
         }
     }
 }

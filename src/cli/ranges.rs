@@ -25,7 +25,7 @@ pub fn rate_hz(s: &str) -> Result<f64, String> {
 pub fn threshold_k(s: &str) -> Result<f64, String> {
     f64_within(
         s,
-        rlcnn::segment::DetectorParams::default().backtrack_k,
+        rlcnn::pipeline::segment::DetectorParams::default().backtrack_k,
         false,
         1e4,
         "the threshold in noise scales (below the backtracking level 3, noise alone starts collisions)",

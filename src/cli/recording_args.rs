@@ -1,9 +1,9 @@
 //! Options of `score` and `segment` for continuous recordings: how to read
 //! them, and the collision detector.
 
-use rlcnn::recording::{CsvColumns, CsvFormat, TimeUnit, DEFAULT_MAX_GAP_PERIODS};
-use rlcnn::resample::RecordingOptions;
-use rlcnn::segment::DetectorParams;
+use rlcnn::pipeline::recording::{CsvColumns, CsvFormat, TimeUnit, DEFAULT_MAX_GAP_PERIODS};
+use rlcnn::pipeline::resample::RecordingOptions;
+use rlcnn::pipeline::segment::DetectorParams;
 
 use super::ranges;
 
@@ -79,7 +79,7 @@ pub struct DetectorArgs {
     pub refractory_samples: u64,
     /// Samples per block over which the noise scale is estimated.
     #[arg(long, default_value_t = DetectorParams::default().noise_block_samples as u64,
-          value_parser = clap::value_parser!(u64).range(rlcnn::model::WINDOW_SAMPLES as u64..=DetectorParams::MAX_SAMPLES as u64))]
+          value_parser = clap::value_parser!(u64).range(rlcnn::core::model::WINDOW_SAMPLES as u64..=DetectorParams::MAX_SAMPLES as u64))]
     pub noise_block_samples: u64,
 }
 

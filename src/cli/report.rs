@@ -1,8 +1,8 @@
 use std::path::PathBuf;
 use std::process::ExitCode;
 
-use rlcnn::files::{PathGuard, PendingFile};
-use rlcnn::report::Report;
+use rlcnn::core::files::{PathGuard, PendingFile};
+use rlcnn::research::report::Report;
 
 #[derive(clap::Args, Debug)]
 pub struct Args {

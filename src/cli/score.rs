@@ -5,13 +5,13 @@ use std::sync::mpsc::{sync_channel, SyncSender};
 use std::sync::Arc;
 use std::time::Instant;
 
-use rlcnn::collisions::{Collision, CollisionScanner, ScanReport};
-use rlcnn::files::{PathGuard, PendingFile};
-use rlcnn::input::NpyWindows;
-use rlcnn::output::{self, OutputFormat, Provenance, RowSink};
-use rlcnn::recording::has_extension;
-use rlcnn::resample::{AtModelRate, RecordingOptions};
-use rlcnn::segment::DetectorParams;
+use rlcnn::core::files::{PathGuard, PendingFile};
+use rlcnn::pipeline::collisions::{Collision, CollisionScanner, ScanReport};
+use rlcnn::pipeline::input::NpyWindows;
+use rlcnn::pipeline::output::{self, OutputFormat, Provenance, RowSink};
+use rlcnn::pipeline::recording::has_extension;
+use rlcnn::pipeline::resample::{AtModelRate, RecordingOptions};
+use rlcnn::pipeline::segment::DetectorParams;
 use rlcnn::{Error, Localizer, ModelWeights};
 use rlcnn::{Scored, Window};
 
@@ -122,7 +122,7 @@ const QUEUED_BATCHES: usize = 2;
 /// What `read_batches` needs besides the file.
 struct ReadPlan<'a> {
     batch_size: usize,
-    layout: rlcnn::input::Layout,
+    layout: rlcnn::pipeline::input::Layout,
     detector: DetectorParams,
     pre_trigger_samples: usize,
     recording: Option<AtModelRate>,
@@ -192,8 +192,11 @@ fn score_file(
     use FileError::{Fatal, Input};
     let source = file.display().to_string();
     let meta = &localizer.weights().metadata;
-    let is_windows =
-        has_extension(file, "npy") && rlcnn::input::npy_shape(file).map_err(Input)?.len() == 3;
+    let is_windows = has_extension(file, "npy")
+        && rlcnn::pipeline::input::npy_shape(file)
+            .map_err(Input)?
+            .len()
+            == 3;
     // Opened here so a bad rate is refused before reading starts.
     let recording = if is_windows {
         None
@@ -203,8 +206,8 @@ fn score_file(
     let plan = ReadPlan {
         batch_size: args.batch_size as usize,
         layout: match args.layout {
-            LayoutArg::SamplesFirst => rlcnn::input::Layout::SamplesFirst,
-            LayoutArg::ChannelsFirst => rlcnn::input::Layout::ChannelsFirst,
+            LayoutArg::SamplesFirst => rlcnn::pipeline::input::Layout::SamplesFirst,
+            LayoutArg::ChannelsFirst => rlcnn::pipeline::input::Layout::ChannelsFirst,
         },
         detector,
         pre_trigger_samples: meta.pre_trigger_samples,
@@ -285,7 +288,7 @@ pub fn run(args: Args) -> rlcnn::Result<ExitCode> {
     }
     if let Some(shard) = &args.shard {
         // A shard may get no file: it then writes an empty (header-only) result.
-        let shard = rlcnn::recording::Shard::parse(shard)?;
+        let shard = rlcnn::pipeline::recording::Shard::parse(shard)?;
         files.retain(|f| shard.contains(f));
     }
     let detector = args.detector.params()?;

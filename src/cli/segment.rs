@@ -2,12 +2,12 @@ use std::io::Write;
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 
-use rlcnn::collisions::{Collision, CollisionScanner, ScanReport};
-use rlcnn::files::{PathGuard, PendingFile};
-use rlcnn::model::{AXES, WINDOW_SAMPLES};
-use rlcnn::npy::NpyStreamWriter;
-use rlcnn::resample::{AtModelRate, RecordingOptions};
-use rlcnn::segment::DetectorParams;
+use rlcnn::core::files::{PathGuard, PendingFile};
+use rlcnn::core::model::{AXES, WINDOW_SAMPLES};
+use rlcnn::pipeline::collisions::{Collision, CollisionScanner, ScanReport};
+use rlcnn::pipeline::npy::NpyStreamWriter;
+use rlcnn::pipeline::resample::{AtModelRate, RecordingOptions};
+use rlcnn::pipeline::segment::DetectorParams;
 use rlcnn::{Error, ModelWeights};
 
 use super::inputs::{self, Inputs};
@@ -147,7 +147,9 @@ pub fn run(args: Args) -> rlcnn::Result<ExitCode> {
         .map(ModelWeights::load)
         .transpose()?
         .map(|w| w.metadata);
-    let model_rate_hz = meta.as_ref().map_or(1500.0, |m| m.sample_rate_hz);
+    let model_rate_hz = meta
+        .as_ref()
+        .map_or(rlcnn::core::model::SAMPLE_RATE_HZ, |m| m.sample_rate_hz);
     let options = args.recording.options(model_rate_hz)?;
     // Recordings must be at the model's rate (or be resampled to it); NPY
     // recordings are taken to be at --rate-hz.

@@ -1,7 +1,7 @@
 use std::path::PathBuf;
 use std::process::ExitCode;
 
-use rlcnn::synth::{self, SynthParams};
+use rlcnn::research::synth::{self, SynthParams};
 use rlcnn::Error;
 
 #[derive(clap::Args, Debug)]
@@ -39,7 +39,7 @@ fn draw(path: &std::path::Path, set: &synth::DataSet) -> rlcnn::Result<()> {
                 .map(|e| (format!("{} p{point}", e.region), &e.window))
         })
         .collect();
-    rlcnn::plot::windows_png(path, &panels, 4)
+    rlcnn::research::plot::windows_png(path, &panels, 4)
 }
 
 #[cfg(not(feature = "train"))]
@@ -69,13 +69,13 @@ pub fn run(args: Args) -> rlcnn::Result<ExitCode> {
     };
     params.seed = args.seed;
     params.trials_per_point = args.trials_per_point as usize;
-    if params.pre_trigger_samples >= rlcnn::model::WINDOW_SAMPLES {
+    if params.pre_trigger_samples >= rlcnn::core::model::WINDOW_SAMPLES {
         return Err(Error::InvalidArgument(format!(
             "{}: pre_trigger_samples must be below {}",
             args.params
                 .as_ref()
                 .map_or("--params".into(), |p| p.display().to_string()),
-            rlcnn::model::WINDOW_SAMPLES
+            rlcnn::core::model::WINDOW_SAMPLES
         )));
     }
     let recordings = args.out.join("recordings");
@@ -97,7 +97,7 @@ pub fn run(args: Args) -> rlcnn::Result<ExitCode> {
         )
     })?;
     progress.finish_and_clear();
-    let manifest = rlcnn::dataset::write(&args.out, &params, &set)?;
+    let manifest = rlcnn::research::dataset::write(&args.out, &params, &set)?;
     if let Some(picture) = &args.picture {
         draw(picture, &set)?;
     }

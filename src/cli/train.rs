@@ -75,11 +75,11 @@ pub fn run(_args: Args) -> rlcnn::Result<ExitCode> {
 
 #[cfg(feature = "train")]
 pub fn run(args: Args) -> rlcnn::Result<ExitCode> {
-    use rlcnn::train::{train, TrainConfig};
-    use rlcnn::weights::{Provenance, StorageDtype};
+    use rlcnn::core::weights::{Provenance, StorageDtype};
+    use rlcnn::research::train::{train, TrainConfig};
     use std::sync::Arc;
 
-    let mut guard = rlcnn::files::PathGuard::default();
+    let mut guard = rlcnn::core::files::PathGuard::default();
     for name in ["dataset.json", "windows.npy", "labels.csv"] {
         let file = args.data.join(name);
         if file.exists() {
@@ -90,9 +90,9 @@ pub fn run(args: Args) -> rlcnn::Result<ExitCode> {
     if let Some(copy) = &args.f16_copy {
         guard.output("--f16-copy", copy)?;
     }
-    let set = rlcnn::dataset::read(&args.data)?;
+    let set = rlcnn::research::dataset::read(&args.data)?;
     let split = set.split(args.case as usize)?;
-    let pick = |indices: &[usize]| -> Vec<&rlcnn::synth::Example> {
+    let pick = |indices: &[usize]| -> Vec<&rlcnn::research::synth::Example> {
         indices.iter().map(|&i| &set.examples[i]).collect()
     };
     let mut train_set = pick(&split.train);
@@ -110,7 +110,7 @@ pub fn run(args: Args) -> rlcnn::Result<ExitCode> {
     if let Some(bias) = args.lstm_forget_bias {
         if !matches!(
             architecture.recurrent(),
-            Some((rlcnn::model::RecurrentCell::Lstm, _))
+            Some((rlcnn::core::model::RecurrentCell::Lstm, _))
         ) {
             return Err(rlcnn::Error::InvalidArgument(format!(
                 "--lstm-forget-bias applies to lstm and bi-lstm, not {}",
@@ -130,11 +130,13 @@ pub fn run(args: Args) -> rlcnn::Result<ExitCode> {
     }
     if let Some(scaling) = args.input_scaling {
         config.input_scaling = match scaling {
-            InputScalingArg::Minmax => rlcnn::train::InputScaling::MinMax,
-            InputScalingArg::Standard => rlcnn::train::InputScaling::Standard,
+            InputScalingArg::Minmax => rlcnn::research::train::InputScaling::MinMax,
+            InputScalingArg::Standard => rlcnn::research::train::InputScaling::Standard,
         };
     }
-    let stages = rlcnn::model::Model::new(architecture).stages().count();
+    let stages = rlcnn::core::model::Model::new(architecture)
+        .stages()
+        .count();
     let progress = if args.quiet {
         indicatif::ProgressBar::hidden()
     } else {

@@ -3,8 +3,8 @@ use std::process::ExitCode;
 use std::sync::Arc;
 
 use rlcnn::backend::reference::ReferenceBackend;
-use rlcnn::input::NpyWindows;
-use rlcnn::verify::{compare, Tolerance, COLUMNS};
+use rlcnn::diagnostics::verify::{compare, Tolerance, COLUMNS};
+use rlcnn::pipeline::input::NpyWindows;
 use rlcnn::{Localizer, ModelWeights};
 
 use super::EXIT_MISMATCH;

@@ -3,10 +3,10 @@
 
 pub mod cli;
 
-use rlcnn::model::Architecture;
-use rlcnn::rng::SplitMix64;
-use rlcnn::weights::{InitOptions, ModelWeights};
-use rlcnn::window::{Window, WINDOW_VALUES};
+use rlcnn::core::model::Architecture;
+use rlcnn::core::rng::SplitMix64;
+use rlcnn::core::weights::{InitOptions, ModelWeights};
+use rlcnn::core::window::{Window, WINDOW_VALUES};
 
 /// Random weights with random biases and batch-norm statistics, so every term matters.
 pub fn random_weights(architecture: Architecture, seed: u64) -> ModelWeights {
@@ -133,15 +133,28 @@ pub fn assert_all_close(what: &str, got: &[f32], want: &[f64]) {
 pub struct Agreement {
     pub max_abs_p_upper: f32,
     pub max_abs_p_leaf: f32,
+    /// Over the root's and the leaves' logits, which a saturated sigmoid or
+    /// softmax would hide in the probabilities.
+    pub max_abs_logit: f32,
     pub near_ties: usize,
     pub windows: usize,
 }
 
-/// Checks GPU against CPU outputs: probabilities within tolerance wherever
-/// both ran the same leaf, and identical regions except at near-ties
-/// (P(upper) within 1e-5 of 0.5, or the top two leaf probabilities within 1e-5).
+/// Logits accumulate over up to 12 800 products: a looser relative bound
+/// than the probabilities', still far below any value that changes a result.
+pub const LOGIT_ABS_TOL: f32 = 1e-4;
+pub const LOGIT_REL_TOL: f32 = 1e-4;
+
+fn logits_close(a: f32, b: f32) -> bool {
+    (a - b).abs() <= LOGIT_ABS_TOL + LOGIT_REL_TOL * b.abs()
+}
+
+/// Checks GPU against CPU outputs: logits and probabilities within
+/// tolerance wherever both ran the same leaf, and identical regions except
+/// at near-ties (P(upper) within 1e-5 of 0.5, or the top two leaf
+/// probabilities within 1e-5).
 pub fn assert_agree(
-    architecture: rlcnn::model::Architecture,
+    architecture: rlcnn::core::model::Architecture,
     gpu: &[rlcnn::backend::StageOutputs],
     cpu: &[rlcnn::backend::StageOutputs],
 ) -> Agreement {
@@ -160,11 +173,30 @@ pub fn assert_agree(
             a.max_abs_p_upper = a.max_abs_p_upper.max((x - y).abs());
             assert!(close(*x, *y), "window {i}: root gpu {x} vs cpu {y}");
         }
+        assert_eq!(g.root_logits.len(), c.root.len(), "window {i}: root logits");
+        assert_eq!(c.root_logits.len(), c.root.len(), "window {i}: root logits");
+        for (x, y) in g.root_logits.iter().zip(&c.root_logits) {
+            a.max_abs_logit = a.max_abs_logit.max((x - y).abs());
+            assert!(
+                logits_close(*x, *y),
+                "window {i}: root logit gpu {x} vs cpu {y}"
+            );
+        }
         match (&g.leaf, &c.leaf) {
             (Some((gl, gp)), Some((cl, cp))) if gl == cl => {
                 for (x, y) in gp.iter().zip(cp) {
                     a.max_abs_p_leaf = a.max_abs_p_leaf.max((x - y).abs());
                     assert!(close(*x, *y), "window {i}: leaf gpu {x} vs cpu {y}");
+                }
+                let (gx, cx) = (g.leaf_logits.as_ref(), c.leaf_logits.as_ref());
+                let (gx, cx) = (gx.expect("gpu leaf logits"), cx.expect("cpu leaf logits"));
+                assert_eq!((gx.len(), cx.len()), (gp.len(), gp.len()), "window {i}");
+                for (x, y) in gx.iter().zip(cx) {
+                    a.max_abs_logit = a.max_abs_logit.max((x - y).abs());
+                    assert!(
+                        logits_close(*x, *y),
+                        "window {i}: leaf logit gpu {x} vs cpu {y}"
+                    );
                 }
             }
             (None, None) => {}
@@ -197,7 +229,7 @@ pub fn synthetic_recording(
     samples: usize,
     onsets: &[usize],
     seed: u64,
-) -> rlcnn::recording::Recording {
+) -> rlcnn::pipeline::recording::Recording {
     synthetic_recording_at(samples, onsets, seed, RATE)
 }
 
@@ -207,7 +239,7 @@ pub fn synthetic_recording_at(
     onsets: &[usize],
     seed: u64,
     rate_hz: f64,
-) -> rlcnn::recording::Recording {
+) -> rlcnn::pipeline::recording::Recording {
     let mut rng = SplitMix64::new(seed);
     let noise = 0.02;
     let data = (0..samples)
@@ -230,7 +262,7 @@ pub fn synthetic_recording_at(
             s
         })
         .collect();
-    rlcnn::recording::Recording {
+    rlcnn::pipeline::recording::Recording {
         source: "synthetic".into(),
         sample_rate_hz: rate_hz,
         start_time_s: 0.0,
@@ -238,7 +270,7 @@ pub fn synthetic_recording_at(
     }
 }
 
-pub fn csv_of(rec: &rlcnn::recording::Recording, header: &str) -> String {
+pub fn csv_of(rec: &rlcnn::pipeline::recording::Recording, header: &str) -> String {
     let mut out = format!("{header}\n");
     for (i, s) in rec.samples.iter().enumerate() {
         let t = i as f64 / rec.sample_rate_hz;

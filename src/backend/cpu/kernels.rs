@@ -160,8 +160,8 @@ fn tile_generic<const R: usize, const STREAM: bool, M: MulAdd>(
 /// 400 × 6 window, 3 × 3 kernels with padding 1, 64 channels, 2 × 2 'same'
 /// pools (400 × 6 → 200 × 3 → 100 × 2).
 pub mod geometry {
-    pub const IN_H: usize = crate::model::WINDOW_SAMPLES;
-    pub const IN_W: usize = crate::model::AXES;
+    pub const IN_H: usize = crate::core::model::WINDOW_SAMPLES;
+    pub const IN_W: usize = crate::core::model::AXES;
     pub const CHANNELS: usize = 64;
     /// After the first pool.
     pub const POOL1_H: usize = IN_H / 2;

@@ -21,11 +21,11 @@ use std::sync::{Arc, Mutex, MutexGuard};
 use rayon::prelude::*;
 
 use crate::backend::lowering::Precision;
+use crate::core::localization::Half;
+use crate::core::model::{Activation, Architecture, RecurrentCell};
+use crate::core::weights::ModelWeights;
+use crate::core::window::Window;
 use crate::error::{Error, Result};
-use crate::localization::Half;
-use crate::model::{Activation, Architecture, RecurrentCell};
-use crate::weights::ModelWeights;
-use crate::window::Window;
 
 use super::{Backend, StageOutputs};
 use kernels::geometry::*;
@@ -92,8 +92,8 @@ struct Buffers {
 /// ```
 /// use rlcnn::backend::cpu::{CpuBackend, CpuOptions};
 /// use rlcnn::backend::{Backend, Precision};
-/// use rlcnn::model::Architecture;
-/// use rlcnn::weights::{InitOptions, ModelWeights};
+/// use rlcnn::core::model::Architecture;
+/// use rlcnn::core::weights::{InitOptions, ModelWeights};
 /// use rlcnn::Window;
 ///
 /// let weights = ModelWeights::random(Architecture::Gru, InitOptions { seed: 1, randomize_statistics: false });
@@ -258,7 +258,7 @@ impl CpuBackend {
         let mut acc = Vec::new();
         let mut y = vec![0.0; batch * layer.out_features];
         self.pool
-            .install(|| self.dense(layer, x, batch, &mut acc, &mut y));
+            .install(|| self.dense(layer, layer.activation, x, batch, &mut acc, &mut y));
         y
     }
 
@@ -345,14 +345,28 @@ impl CpuBackend {
             };
             grow(target, len);
             let in_len = batch * layer.in_features;
-            self.dense(layer, &input[..in_len], batch, acc, &mut target[..len]);
+            // The head's sigmoid or softmax is left to `infer_pass`, which
+            // keeps the logits too.
+            let activation = match layer.activation {
+                Activation::Sigmoid | Activation::Softmax => Activation::Identity,
+                a => a,
+            };
+            self.dense(
+                layer,
+                activation,
+                &input[..in_len],
+                batch,
+                acc,
+                &mut target[..len],
+            );
         }
     }
 
-    /// `y = act(x · Wᵀ · scale + b)` for `batch` rows of `x`.
+    /// `y = activation(x · Wᵀ · scale + b)` for `batch` rows of `x`.
     fn dense(
         &self,
         layer: &PackedDense,
+        activation: Activation,
         x: &[f32],
         batch: usize,
         acc: &mut Vec<f32>,
@@ -428,7 +442,7 @@ impl CpuBackend {
                     None => a + layer.bias[n],
                 };
             }
-            activate(row, layer.activation);
+            activate(row, activation);
         });
     }
 
@@ -522,9 +536,11 @@ impl CpuBackend {
         results.extend(
             root_out[..n * root_len]
                 .chunks_exact(root_len)
-                .map(|r| StageOutputs {
-                    root: r.to_vec(),
+                .map(|logits| StageOutputs {
+                    root: head_probabilities(&self.root, logits),
+                    root_logits: logits.to_vec(),
                     leaf: None,
+                    leaf_logits: None,
                 }),
         );
         if self.architecture.is_two_stage() {
@@ -541,8 +557,10 @@ impl CpuBackend {
                 let mut leaf_out = std::mem::take(&mut bufs.leaf_out);
                 let ids_now = std::mem::take(ids);
                 self.run_stage(leaf, windows, &ids_now, bufs, &mut leaf_out);
-                for (&i, p) in ids_now.iter().zip(leaf_out.chunks_exact(leaf.output_len())) {
-                    results[first + i].leaf = Some((half.leaf_index(), p.to_vec()));
+                for (&i, logits) in ids_now.iter().zip(leaf_out.chunks_exact(leaf.output_len())) {
+                    results[first + i].leaf =
+                        Some((half.leaf_index(), head_probabilities(leaf, logits)));
+                    results[first + i].leaf_logits = Some(logits.to_vec());
                 }
                 bufs.leaf_out = leaf_out;
                 members[1 + half.leaf_index()] = ids_now;
@@ -585,6 +603,15 @@ fn grow(v: &mut Vec<f32>, len: usize) {
 
 fn sigmoid(v: f32) -> f32 {
     1.0 / (1.0 + (-v).exp())
+}
+
+/// The stage head's sigmoid or softmax over one window's logits.
+fn head_probabilities(stage: &PackedStage, logits: &[f32]) -> Vec<f32> {
+    let mut p = logits.to_vec();
+    if let Some(last) = stage.dense.last() {
+        activate(&mut p, last.activation);
+    }
+    p
 }
 
 fn activate(row: &mut [f32], activation: Activation) {

@@ -6,11 +6,12 @@
 //! channel-major flatten to the (h, w, c) order conv2 writes.
 
 use crate::backend::lowering::{fold_batch_norm, quantize_row_int8, Precision};
-use crate::error::{Error, Result};
-use crate::model::{
-    recurrent_directions, recurrent_tensor_names, Activation, Layer, RecurrentCell, Stage,
+use crate::core::model::{
+    recurrent_directions, recurrent_tensor_names, Activation, Conv2d, Dense, Layer, MaxPool,
+    Recurrent, RecurrentCell, Stage, BATCH_NORM_TENSORS,
 };
-use crate::weights::ModelWeights;
+use crate::core::weights::ModelWeights;
+use crate::error::{Error, Result};
 
 use super::kernels::geometry::*;
 use super::kernels::PANEL;
@@ -151,13 +152,13 @@ pub fn pack_stage(
         .collect();
     let mut at = 0;
     let features = match layers.first() {
-        Some(Layer::Recurrent {
+        Some(Layer::Recurrent(Recurrent {
             name,
             cell,
             input_size,
             hidden,
             bidirectional,
-        }) => {
+        })) => {
             if stage.input.channels != 1 || stage.input.width != *input_size {
                 return Err(unsupported(
                     stage,
@@ -194,13 +195,13 @@ pub fn pack_stage(
                 return Err(unsupported(stage, "the input is not one 400 × 6 window"));
             }
             let mut conv = |in_channels: usize| -> Result<PackedConv> {
-                let Some(Layer::Conv2d {
+                let Some(Layer::Conv2d(Conv2d {
                     name,
                     in_channels: ci,
                     out_channels: CHANNELS,
                     kernel: 3,
                     padding: 1,
-                }) = layers.get(at)
+                })) = layers.get(at)
                 else {
                     return Err(unsupported(
                         stage,
@@ -213,15 +214,11 @@ pub fn pack_stage(
                 at += 1;
                 let (w, b) = (tensor(name, "weight"), tensor(name, "bias"));
                 let (scale, shift) = match layers.get(at) {
-                    Some(Layer::BatchNorm { name, .. }) => {
+                    Some(Layer::BatchNorm(bn)) => {
                         at += 1;
-                        fold_batch_norm(
-                            tensor(name, "weight"),
-                            tensor(name, "bias"),
-                            tensor(name, "running_mean"),
-                            tensor(name, "running_var"),
-                            eps,
-                        )
+                        let [gamma, beta, mean, var] =
+                            BATCH_NORM_TENSORS.map(|t| tensor(&bn.name, t));
+                        fold_batch_norm(gamma, beta, mean, var, eps)
                     }
                     _ => (vec![1.0; CHANNELS], vec![0.0; CHANNELS]),
                 };
@@ -230,7 +227,7 @@ pub fn pack_stage(
                 }
                 if !matches!(
                     layers.get(at + 1),
-                    Some(Layer::MaxPool { size: 2, stride: 2 })
+                    Some(Layer::MaxPool(MaxPool { size: 2, stride: 2 }))
                 ) {
                     return Err(unsupported(stage, "expected a 2 × 2 pool after the ReLU"));
                 }
@@ -251,12 +248,12 @@ pub fn pack_stage(
     };
     let mut dense = Vec::new();
     for (i, layer) in layers[at..].iter().enumerate() {
-        let Layer::Dense {
+        let Layer::Dense(Dense {
             name,
             in_features,
             out_features,
             activation,
-        } = layer
+        }) = layer
         else {
             return Err(unsupported(
                 stage,

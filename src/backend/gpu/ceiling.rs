@@ -6,9 +6,11 @@ use serde::Serialize;
 
 use crate::error::Result;
 
+use super::build::Step;
 use super::context::GpuContext;
 use super::params::DispatchSize;
-use super::pipelines::{scratch_buffer, uniform_buffer, Pipelines, Step, ALL_BATCHES};
+use super::pipelines::{scratch_buffer, uniform_buffer, Pipelines};
+use super::plan::ALL_BATCHES;
 use super::shaders::Kernel;
 use super::timing::PassTimer;
 
@@ -26,9 +28,9 @@ pub struct Ceilings {
 
 #[repr(C)]
 #[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
-pub(crate) struct CeilingParams {
-    pub(crate) n: u32,
-    pub(crate) _pad: [u32; 3],
+pub struct CeilingParams {
+    pub n: u32,
+    pub _pad: [u32; 3],
 }
 
 /// Times one dispatch of `step` for `invocations` values: device time where

@@ -1,16 +1,24 @@
-//! Each kernel on its own, on host data: the per-operation tests check these
-//! against the CPU reference ([`crate::backend::reference::ops`]). They use the same
-//! pipelines and parameter blocks as the engine.
+//! Each kernel on its own, on host data, for the per-operation tests: every
+//! method lowers one layer with the engine's own [`StageLowering`] (the same
+//! weight preparation and parameter blocks), binds the planned step with the
+//! engine's `bind_step`, runs it and reads its output back. The tests
+//! compare the results with the CPU reference
+//! ([`crate::backend::reference::ops`]).
 
 use std::sync::Arc;
 
+use crate::backend::reference::ops::RecurrentWeights;
+use crate::core::model::{
+    Activation, BatchNorm, Conv2d, Dense, MapShape, MaxPool, Recurrent, RecurrentCell,
+};
 use crate::error::Result;
-use crate::model::{same_pool_padding, MapShape};
 
+use super::build::{bind_step, Step};
 use super::context::GpuContext;
 use super::params::*;
-use super::pipelines::{
-    dense_weight_buffers, scratch_buffer, storage_buffer, uniform_buffer, Pipelines, Step,
+use super::pipelines::{scratch_buffer, storage_buffer, uniform_buffer, Pipelines};
+use super::plan::{
+    route_step, Binding, HeadTarget, Loc, LowerOptions, PlannedStep, PreparedTensor, StageLowering,
     ALL_BATCHES,
 };
 use super::shaders::Kernel;
@@ -30,6 +38,42 @@ pub struct Routed {
     pub dispatch_args: Vec<[u32; 3]>,
 }
 
+/// The host data of one run: what the batch buffers start as.
+struct HostBuffers<'a> {
+    windows: u32,
+    input: &'a [f32],
+    /// The activation buffer a step writes (`Loc::Ping`), as it starts.
+    output: Vec<f32>,
+    indices: Vec<u32>,
+    results: Vec<f32>,
+    dispatch_arg_bytes: u64,
+}
+
+impl<'a> HostBuffers<'a> {
+    fn new(windows: u32, input: &'a [f32], output_floats: usize) -> Self {
+        HostBuffers {
+            windows,
+            input,
+            output: vec![0.0; output_floats.max(1)],
+            indices: vec![0],
+            results: vec![0.0],
+            dispatch_arg_bytes: 16,
+        }
+    }
+}
+
+/// What a run read back: the last step's output, and the window counts and
+/// lists (which only the routing kernel writes).
+struct ReadBack {
+    output: Vec<u32>,
+    batch_info: Vec<u32>,
+    indices: Vec<u32>,
+}
+
+fn floats(words: Vec<u32>) -> Vec<f32> {
+    words.into_iter().map(f32::from_bits).collect()
+}
+
 impl GpuOps {
     pub fn new(ctx: Arc<GpuContext>) -> Result<Self> {
         let pipelines = ctx.checked("compiling the shaders", || {
@@ -42,37 +86,70 @@ impl GpuOps {
         Ok(GpuOps { ctx, pipelines })
     }
 
-    fn run<P: bytemuck::Pod>(
+    /// A lowering of one stage named `op`, reading windows in batch order.
+    fn lowering<'t>(
+        tensors: &'t mut Vec<PreparedTensor>,
+        precision: Precision,
+        variant: KernelVariant,
+    ) -> StageLowering<'t> {
+        let options = LowerOptions {
+            max_batch: 1,
+            precision,
+            variant,
+        };
+        StageLowering::new("op", 0, NONE, tensors, options)
+    }
+
+    /// Runs planned `steps` in order on `host` data, in one submission as
+    /// the engine does (the wait, and its timeout, then covers the kernels).
+    fn run(
         &self,
-        kernel: Kernel,
-        params: &P,
-        buffers: &[&wgpu::Buffer],
-        size: DispatchSize,
-        windows: u32,
-        read: &wgpu::Buffer,
-    ) -> Result<Vec<f32>> {
-        self.ctx.checked(kernel.entry_point(), || {
-            let device = &self.ctx.device;
-            let params = uniform_buffer(device, "params", params);
-            let mut all = vec![&params];
-            all.extend_from_slice(buffers);
-            let step = Step {
-                kernel,
-                bind_group: self.pipelines.bind(device, kernel, &all),
-                size,
-                label: kernel.entry_point().into(),
-                cost: Default::default(),
-                batches: ALL_BATCHES,
+        steps: &[PlannedStep],
+        tensors: &[PreparedTensor],
+        host: HostBuffers<'_>,
+        read_lists: bool,
+    ) -> Result<ReadBack> {
+        let label = steps.first().map_or("op", |s| s.label.as_str()).to_owned();
+        self.ctx.checked(&label, || {
+            let d = &self.ctx.device;
+            let input = storage_buffer(d, "input", host.input);
+            let output = storage_buffer(d, "output", &host.output);
+            let batch_info = storage_buffer(d, "batch info", &[host.windows, 0, 0, 0]);
+            let indices = storage_buffer(d, "indices", &host.indices);
+            let results = storage_buffer(d, "results", &host.results);
+            let args = scratch_buffer(
+                d,
+                "dispatch args",
+                host.dispatch_arg_bytes,
+                wgpu::BufferUsages::INDIRECT,
+            );
+            let tensors: Vec<wgpu::Buffer> = tensors
+                .iter()
+                .map(|t| storage_buffer(d, &t.label, &t.words))
+                .collect();
+            let resolve = |b: Binding| match b {
+                Binding::Activation(Loc::Input) => &input,
+                Binding::Activation(_) => &output,
+                Binding::BatchInfo => &batch_info,
+                Binding::Indices => &indices,
+                Binding::Results => &results,
+                Binding::DispatchArgs => &args,
+                Binding::Tensor(i) => &tensors[i],
+                Binding::Params => unreachable!("bound by bind_step"),
             };
-            let mut encoder = device.create_command_encoder(&Default::default());
+            let bound: Vec<(Step, wgpu::Buffer)> = steps
+                .iter()
+                .map(|s| bind_step(d, &self.pipelines, s, &resolve))
+                .collect();
+            let mut encoder = d.create_command_encoder(&Default::default());
             {
                 let mut pass = encoder.begin_compute_pass(&Default::default());
-                step.dispatch(&self.pipelines, &mut pass, windows);
+                for (step, _) in &bound {
+                    step.dispatch(&self.pipelines, &mut pass, host.windows);
+                }
             }
-            // One submission, as the engine's: the wait (and its timeout)
-            // then covers the kernel (a second submission can block on lavapipe
-            // until the first has run).
-            let staging = device.create_buffer(&wgpu::BufferDescriptor {
+            let read = resolve(steps.last().expect("at least one step").output);
+            let staging = d.create_buffer(&wgpu::BufferDescriptor {
                 label: Some("read-back"),
                 size: read.size(),
                 usage: wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST,
@@ -80,22 +157,22 @@ impl GpuOps {
             });
             encoder.copy_buffer_to_buffer(read, 0, &staging, 0, read.size());
             self.ctx.queue.submit([encoder.finish()]);
-            let bytes = self.ctx.map_and_read(&staging, read.size())?;
-            Ok(bytemuck::cast_slice(&bytes).to_vec())
+            let words = |bytes: Vec<u8>| bytemuck::cast_slice::<u8, u32>(&bytes).to_vec();
+            let output = words(self.ctx.map_and_read(&staging, read.size())?);
+            let (batch_info, indices) = if read_lists {
+                (
+                    words(self.ctx.read_back(&batch_info, 16)?),
+                    words(self.ctx.read_back(&indices, indices.size())?),
+                )
+            } else {
+                (Vec::new(), Vec::new())
+            };
+            Ok(ReadBack {
+                output,
+                batch_info,
+                indices,
+            })
         })
-    }
-
-    fn batch_info(&self, batch: u32) -> wgpu::Buffer {
-        storage_buffer(&self.ctx.device, "batch info", &[batch, 0, 0, 0])
-    }
-
-    fn output(&self, floats: usize) -> wgpu::Buffer {
-        scratch_buffer(
-            &self.ctx.device,
-            "output",
-            floats as u64 * 4,
-            wgpu::BufferUsages::empty(),
-        )
     }
 
     /// Convolution of `batch` maps of `shape` (channel-major, concatenated),
@@ -114,48 +191,29 @@ impl GpuOps {
         variant: KernelVariant,
     ) -> Result<Vec<f32>> {
         self.ctx.check_variant(variant)?;
-        let (oh, ow) = (
-            shape.height + 2 * padding + 1 - kernel,
-            shape.width + 2 * padding + 1 - kernel,
-        );
-        let params = Conv2dParams {
-            in_channels: shape.channels as u32,
-            height: shape.height as u32,
-            width: shape.width as u32,
-            out_channels: out_channels as u32,
-            kernel: kernel as u32,
-            padding: padding as u32,
-            out_height: oh as u32,
-            out_width: ow as u32,
-            batch_slot: 0,
-            gather_offset: NONE,
-            relu: 0,
-            _pad: 0,
+        let conv = Conv2d {
+            name: "conv".into(),
+            in_channels: shape.channels,
+            out_channels,
+            kernel,
+            padding,
         };
-        let d = &self.ctx.device;
-        let per_window = out_channels * oh * ow;
-        let out = self.output(batch as usize * per_window);
-        let buffers = [
-            &self.batch_info(batch),
-            &storage_buffer(d, "indices", &[0u32]),
-            &storage_buffer(d, "input", input),
-            &storage_buffer(
-                d,
-                "weight",
-                &conv_weight_out_last(weight, out_channels, shape.channels, kernel),
-            ),
-            &storage_buffer(d, "bias", bias),
-            &out,
-        ];
-        let per_window = conv_invocations_per_window(out_channels, oh, ow, variant);
-        self.run(
-            variant.conv_kernel(),
-            &params,
-            &buffers,
-            DispatchSize::Elementwise { per_window },
-            batch,
-            &out,
-        )
+        let out = conv
+            .output_shape(shape)
+            .map_err(crate::Error::InvalidArgument)?;
+        let mut tensors = Vec::new();
+        let step = Self::lowering(&mut tensors, Precision::F32, variant).conv2d(
+            &conv,
+            shape,
+            weight,
+            bias,
+            None,
+            false,
+            variant,
+            (Loc::Input, Loc::Ping),
+        );
+        let host = HostBuffers::new(batch, input, batch as usize * out.len());
+        Ok(floats(self.run(&[step], &tensors, host, false)?.output))
     }
 
     /// Batch norm as the affine map the engine folds it into, optionally with ReLU.
@@ -168,37 +226,28 @@ impl GpuOps {
         shift: &[f32],
         relu: bool,
     ) -> Result<Vec<f32>> {
-        let params = BatchNormParams {
-            channels: shape.channels as u32,
-            plane: (shape.height * shape.width) as u32,
-            batch_slot: 0,
-            relu: relu as u32,
+        let bn = BatchNorm {
+            name: "bn".into(),
+            channels: shape.channels,
         };
-        let d = &self.ctx.device;
-        let buf = storage_buffer(d, "data", data);
-        let buffers = [
-            &self.batch_info(batch),
-            &storage_buffer(d, "scale", scale),
-            &storage_buffer(d, "shift", shift),
-            &buf,
-        ];
-        self.run(
-            Kernel::BatchNorm,
-            &params,
-            &buffers,
-            DispatchSize::Elementwise {
-                per_window: shape.len() as u32,
-            },
-            batch,
-            &buf,
-        )
+        let mut tensors = Vec::new();
+        let step = Self::lowering(&mut tensors, Precision::F32, KernelVariant::Tiled).batch_norm(
+            &bn,
+            shape,
+            scale,
+            shift,
+            relu,
+            Loc::Input,
+        );
+        let host = HostBuffers::new(batch, data, 0);
+        Ok(floats(self.run(&[step], &tensors, host, false)?.output))
     }
 
     /// One recurrent layer over `batch` sequences of `steps` × `input_size`
-    /// values, one [`reference::ops::RecurrentWeights`](crate::backend::reference::ops::RecurrentWeights)
-    /// per direction (forward, then reverse). Returns `[batch][stride]` with
-    /// `stride` = [`recurrent_out_stride`]`(hidden · directions)`; the padding
-    /// starts as 7.0 so a test sees that the kernel zeroes it.
+    /// values, one [`RecurrentWeights`] per direction (forward, then
+    /// reverse). Returns `[batch][stride]` with `stride` =
+    /// [`recurrent_out_stride`]`(hidden · directions)`; the padding starts as
+    /// 7.0 so a test sees that the kernel zeroes it.
     #[allow(clippy::too_many_arguments)]
     pub fn recurrent(
         &self,
@@ -206,50 +255,28 @@ impl GpuOps {
         batch: u32,
         steps: usize,
         input_size: usize,
-        cell: crate::model::RecurrentCell,
+        cell: RecurrentCell,
         hidden: usize,
-        directions: &[crate::backend::reference::ops::RecurrentWeights<'_>],
+        directions: &[RecurrentWeights<'_>],
     ) -> Result<Vec<f32>> {
-        let d = &self.ctx.device;
+        let layer = Recurrent {
+            name: "rnn".into(),
+            cell,
+            input_size,
+            hidden,
+            bidirectional: directions.len() == 2,
+        };
+        let weights: Vec<[&[f32]; 4]> = directions
+            .iter()
+            .map(|w| [w.w_ih, w.w_hh, w.b_ih, w.b_hh])
+            .collect();
+        let mut tensors = Vec::new();
+        let planned = Self::lowering(&mut tensors, Precision::F32, KernelVariant::Tiled)
+            .recurrent(&layer, steps, &weights, (Loc::Input, Loc::Ping))?;
         let stride = recurrent_out_stride(hidden * directions.len());
-        let out = storage_buffer(d, "output", &vec![7.0f32; batch as usize * stride]);
-        let (batch_info, indices, input) = (
-            self.batch_info(batch),
-            storage_buffer(d, "indices", &[0u32]),
-            storage_buffer(d, "input", input),
-        );
-        let mut result = Vec::new();
-        for (reverse, w) in directions.iter().enumerate() {
-            let params = RecurrentParams::direction(
-                steps,
-                input_size,
-                cell,
-                hidden,
-                directions.len(),
-                reverse == 1,
-                0,
-                NONE,
-            );
-            let buffers = [
-                &batch_info,
-                &indices,
-                &input,
-                &storage_buffer(d, "w_ih", w.w_ih),
-                &storage_buffer(d, "w_hh", w.w_hh),
-                &storage_buffer(d, "b_ih", w.b_ih),
-                &storage_buffer(d, "b_hh", w.b_hh),
-                &out,
-            ];
-            result = self.run(
-                Kernel::Recurrent,
-                &params,
-                &buffers,
-                DispatchSize::WorkgroupPerWindow,
-                batch,
-                &out,
-            )?;
-        }
-        Ok(result)
+        let mut host = HostBuffers::new(batch, input, 0);
+        host.output = vec![7.0; batch as usize * stride];
+        Ok(floats(self.run(&planned, &tensors, host, false)?.output))
     }
 
     pub fn max_pool(
@@ -260,37 +287,17 @@ impl GpuOps {
         size: usize,
         stride: usize,
     ) -> Result<Vec<f32>> {
-        let (oh, ow) = (shape.height.div_ceil(stride), shape.width.div_ceil(stride));
-        let params = MaxPoolParams {
-            channels: shape.channels as u32,
-            height: shape.height as u32,
-            width: shape.width as u32,
-            out_height: oh as u32,
-            out_width: ow as u32,
-            size: size as u32,
-            stride: stride as u32,
-            pad_top: same_pool_padding(shape.height, size, stride).0 as u32,
-            pad_left: same_pool_padding(shape.width, size, stride).0 as u32,
-            batch_slot: 0,
-            _pad: [0; 2],
-        };
-        let per_window = shape.channels * oh * ow;
-        let out = self.output(batch as usize * per_window);
-        let buffers = [
-            &self.batch_info(batch),
-            &storage_buffer(&self.ctx.device, "input", input),
-            &out,
-        ];
-        self.run(
-            Kernel::MaxPool,
-            &params,
-            &buffers,
-            DispatchSize::Elementwise {
-                per_window: per_window as u32,
-            },
-            batch,
-            &out,
-        )
+        let pool = MaxPool { size, stride };
+        let mut tensors = Vec::new();
+        let step = Self::lowering(&mut tensors, Precision::F32, KernelVariant::Tiled).max_pool(
+            "pool",
+            &pool,
+            shape,
+            (Loc::Input, Loc::Ping),
+        );
+        let out = pool.output_shape(shape).len();
+        let host = HostBuffers::new(batch, input, batch as usize * out);
+        Ok(floats(self.run(&[step], &tensors, host, false)?.output))
     }
 
     /// `input` is `[batch][in_features]`, `weight` `[out][in]`, run by
@@ -309,52 +316,45 @@ impl GpuOps {
         kernel: KernelVariant,
     ) -> Result<Vec<f32>> {
         self.ctx.check_variant(kernel)?;
-        let out_features = bias.len();
-        let params = DenseParams {
-            in_features: in_features as u32,
-            out_features: out_features as u32,
-            batch_slot: 0,
-            relu: relu as u32,
+        let dense = Dense {
+            name: "dense".into(),
+            in_features,
+            out_features: bias.len(),
+            activation: if relu {
+                Activation::Relu
+            } else {
+                Activation::Identity
+            },
         };
-        let d = &self.ctx.device;
-        let out = self.output(batch as usize * out_features);
-        let weights = dense_weight_buffers(d, "weight", weight, in_features, precision);
-        let (info, input, bias) = (
-            self.batch_info(batch),
-            storage_buffer(d, "input", input),
-            storage_buffer(d, "bias", bias),
-        );
-        let mut buffers = vec![&info, &input, &weights[0], &bias, &out];
-        buffers.extend(weights.get(1));
-        let rows = out_features as u32;
-        let (kernel, size) = match kernel {
-            KernelVariant::Tiled => (Kernel::Dense(precision), DispatchSize::Dense { rows }),
-            KernelVariant::Subgroup8 => (
-                Kernel::DenseSubgroup(precision),
-                DispatchSize::DenseSubgroup { rows },
-            ),
-        };
-        self.run(kernel, &params, &buffers, size, batch, &out)
+        let mut tensors = Vec::new();
+        let step = Self::lowering(&mut tensors, precision, kernel).dense(
+            &dense,
+            in_features,
+            weight,
+            bias,
+            precision,
+            kernel,
+            (Loc::Input, Loc::Ping),
+        )?;
+        let host = HostBuffers::new(batch, input, batch as usize * bias.len());
+        Ok(floats(self.run(&[step], &tensors, host, false)?.output))
     }
 
     pub fn relu(&self, data: &[f32]) -> Result<Vec<f32>> {
-        let params = ActivationParams::relu(data.len() as u32, 0);
-        let buf = storage_buffer(&self.ctx.device, "data", data);
-        self.run(
-            Kernel::Relu,
-            &params,
-            &[&self.batch_info(1), &buf],
-            DispatchSize::Elementwise {
-                per_window: data.len() as u32,
-            },
-            1,
-            &buf,
-        )
+        let mut tensors = Vec::new();
+        let step = Self::lowering(&mut tensors, Precision::F32, KernelVariant::Tiled).relu(
+            "relu",
+            data.len() as u32,
+            Loc::Input,
+        );
+        let host = HostBuffers::new(1, data, 0);
+        Ok(floats(self.run(&[step], &tensors, host, false)?.output))
     }
 
     /// A stage head over `[batch][classes]` logits; returns the results buffer
-    /// (RESULT_STRIDE floats per window, probabilities from `result_offset`),
-    /// scattered through `scatter` when given.
+    /// ([`RESULT_STRIDE`] floats per window, probabilities from
+    /// `result_offset`, logits [`LOGIT_OFFSET`] further on), scattered
+    /// through `scatter` when given (recording leaf 1 as the one that ran).
     pub fn head(
         &self,
         softmax: bool,
@@ -364,95 +364,67 @@ impl GpuOps {
         result_offset: u32,
         scatter: Option<&[u32]>,
     ) -> Result<Vec<f32>> {
-        let d = &self.ctx.device;
         let windows = scatter.map_or(batch as usize, |s| {
             s.iter()
                 .max()
                 .map_or(0, |m| *m as usize + 1)
                 .max(batch as usize)
         });
-        let results = self.output(windows * RESULT_STRIDE as usize);
-        let params = ActivationParams {
-            per_window: classes as u32,
-            batch_slot: 0,
+        let dense = Dense {
+            name: "fc".into(),
+            in_features: classes,
+            out_features: classes,
+            activation: if softmax {
+                Activation::Softmax
+            } else {
+                Activation::Sigmoid
+            },
+        };
+        let target = HeadTarget {
             scatter_offset: if scatter.is_some() { 0 } else { NONE },
             result_offset,
             leaf_slot: if scatter.is_some() { LEAF_SLOT } else { NONE },
             leaf_id: 1,
-            result_stride: RESULT_STRIDE,
-            _pad: 0,
         };
-        let indices = storage_buffer(d, "indices", scatter.unwrap_or(&[0]));
-        let buffers = [
-            &self.batch_info(batch),
-            &indices,
-            &storage_buffer(d, "logits", logits),
-            &results,
-        ];
-        let kernel = if softmax {
-            Kernel::SoftmaxHead
-        } else {
-            Kernel::SigmoidHead
-        };
-        self.run(
-            kernel,
-            &params,
-            &buffers,
-            DispatchSize::Elementwise { per_window: 1 },
-            batch,
-            &results,
-        )
+        let mut tensors = Vec::new();
+        let step = Self::lowering(&mut tensors, Precision::F32, KernelVariant::Tiled)
+            .head(&dense, target, Loc::Input)
+            .expect("a sigmoid or softmax layer has a head");
+        let mut host = HostBuffers::new(batch, logits, 0);
+        host.results = vec![0.0; windows * RESULT_STRIDE as usize];
+        host.indices = scatter.unwrap_or(&[0]).to_vec();
+        Ok(floats(self.run(&[step], &tensors, host, false)?.output))
     }
 
     /// Routes windows by P(upper) (`p_upper[b]`), with a dispatch plan.
     pub fn route(&self, p_upper: &[f32], plan: &[DispatchSize]) -> Result<Routed> {
-        let d = &self.ctx.device;
         let n = p_upper.len();
         let mut results = vec![0.0f32; n.max(1) * RESULT_STRIDE as usize];
         for (b, p) in p_upper.iter().enumerate() {
             results[b * RESULT_STRIDE as usize] = *p;
         }
-        let entries: Vec<PlanEntry> = plan.iter().map(DispatchSize::plan_entry).collect();
-        let batch_info = storage_buffer(d, "batch info", &[n as u32, 0, 0, 0]);
-        let indices = storage_buffer(d, "indices", &vec![u32::MAX; 2 * n.max(1)]);
-        let args = scratch_buffer(
-            d,
-            "args",
-            (entries.len() * 24).max(16) as u64,
-            wgpu::BufferUsages::INDIRECT,
-        );
-        let params = RoutingParams {
-            result_stride: RESULT_STRIDE,
-            lower_offset: n as u32,
-            plan_len: entries.len() as u32,
-            threshold: crate::model::UPPER_THRESHOLD,
-        };
-        let buffers = [
-            &batch_info,
-            &indices,
-            &storage_buffer(d, "results", &results),
-            &storage_buffer(d, "plan", &entries),
-            &args,
-        ];
-        self.run(
-            Kernel::Route,
-            &params,
-            &buffers,
-            DispatchSize::Single,
-            n as u32,
-            &args,
-        )?;
-        let info: Vec<u32> = bytemuck::cast_slice(&self.ctx.read_back(&batch_info, 16)?).to_vec();
-        let idx: Vec<u32> =
-            bytemuck::cast_slice(&self.ctx.read_back(&indices, indices.size())?).to_vec();
-        let raw: Vec<u32> = bytemuck::cast_slice(&self.ctx.read_back(&args, args.size())?).to_vec();
-        let (up, down) = (info[1] as usize, info[2] as usize);
+        let entries: Vec<u32> = plan
+            .iter()
+            .flat_map(|s| bytemuck::cast::<PlanEntry, [u32; 4]>(s.plan_entry()))
+            .collect();
+        let tensors = vec![PreparedTensor {
+            label: "plan".into(),
+            words: if entries.is_empty() { vec![0] } else { entries },
+        }];
+        let step = route_step(n as u32, plan.len() as u32, Binding::Tensor(0));
+        let mut host = HostBuffers::new(n as u32, &[0.0], 0);
+        host.results = results;
+        host.indices = vec![u32::MAX; 2 * n.max(1)];
+        host.dispatch_arg_bytes = (plan.len() * 24).max(16) as u64;
+        let read = self.run(&[step], &tensors, host, true)?;
+        let (up, down) = (read.batch_info[1] as usize, read.batch_info[2] as usize);
         Ok(Routed {
-            upper: idx[..up].to_vec(),
-            lower: idx[n..n + down].to_vec(),
-            dispatch_args: raw
+            upper: read.indices[..up].to_vec(),
+            lower: read.indices[n..n + down].to_vec(),
+            dispatch_args: read
+                .output
                 .chunks_exact(3)
-                .take(2 * entries.len())
+                .take(2 * plan.len())
                 .map(|c| [c[0], c[1], c[2]])
                 .collect(),
         })
@@ -460,19 +432,48 @@ impl GpuOps {
 
     /// The ceiling FMA loop, `iterations` per invocation over `invocations`
     /// invocations: a kernel whose running time is chosen by the caller (the
-    /// wait-timeout tests give it more time than the timeout allows).
+    /// wait-timeout tests give it more time than the timeout allows). Not a
+    /// model layer, so bound by hand.
     pub fn fma_loop(&self, invocations: u32, iterations: u32) -> Result<Vec<f32>> {
-        let out = self.output(invocations as usize * 4);
-        self.run(
-            Kernel::FmaLoop,
-            &super::ceiling::CeilingParams {
-                n: iterations,
-                _pad: [0; 3],
-            },
-            &[&out],
-            DispatchSize::Elementwise { per_window: 1 },
-            invocations,
-            &out,
-        )
+        self.ctx.checked("fma_loop", || {
+            let d = &self.ctx.device;
+            let out = scratch_buffer(
+                d,
+                "output",
+                invocations as u64 * 16,
+                wgpu::BufferUsages::empty(),
+            );
+            let params = uniform_buffer(
+                d,
+                "fma",
+                &super::ceiling::CeilingParams {
+                    n: iterations,
+                    _pad: [0; 3],
+                },
+            );
+            let step = Step {
+                kernel: Kernel::FmaLoop,
+                bind_group: self.pipelines.bind(d, Kernel::FmaLoop, &[&params, &out]),
+                size: DispatchSize::Elementwise { per_window: 1 },
+                label: "fma_loop".into(),
+                cost: Default::default(),
+                batches: ALL_BATCHES,
+            };
+            let mut encoder = d.create_command_encoder(&Default::default());
+            {
+                let mut pass = encoder.begin_compute_pass(&Default::default());
+                step.dispatch(&self.pipelines, &mut pass, invocations);
+            }
+            let staging = d.create_buffer(&wgpu::BufferDescriptor {
+                label: Some("read-back"),
+                size: out.size(),
+                usage: wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST,
+                mapped_at_creation: false,
+            });
+            encoder.copy_buffer_to_buffer(&out, 0, &staging, 0, out.size());
+            self.ctx.queue.submit([encoder.finish()]);
+            let bytes = self.ctx.map_and_read(&staging, out.size())?;
+            Ok(bytemuck::cast_slice(&bytes).to_vec())
+        })
     }
 }

@@ -3,6 +3,8 @@
 
 use bytemuck::{Pod, Zeroable};
 
+use super::shaders::ShaderFile;
+
 pub use crate::backend::lowering::Precision;
 
 /// Which variant of the dense and convolution kernels the engine runs.
@@ -92,8 +94,12 @@ pub fn dequantize_int8_rows(packed: &[u32], row_max: &[f32], cols: usize) -> Vec
 /// Marks "no index list" / "no leaf slot" (WGSL `NONE`).
 pub const NONE: u32 = u32::MAX;
 
-/// Floats per window in the results buffer (WGSL `result_stride`).
-pub const RESULT_STRIDE: u32 = 8;
+/// Floats per window in the results buffer (WGSL `result_stride`):
+/// probabilities from slot 0, logits from [`LOGIT_OFFSET`].
+pub const RESULT_STRIDE: u32 = 16;
+/// How far after its probabilities a head writes its logits (WGSL
+/// `LOGIT_OFFSET` in activation.wgsl).
+pub const LOGIT_OFFSET: u32 = 8;
 /// Where a two-stage result records which leaf ran.
 pub const LEAF_SLOT: u32 = 5;
 
@@ -165,7 +171,7 @@ impl RecurrentParams {
     pub fn direction(
         steps: usize,
         input_size: usize,
-        cell: crate::model::RecurrentCell,
+        cell: crate::core::model::RecurrentCell,
         hidden: usize,
         directions: usize,
         reverse: bool,
@@ -178,8 +184,8 @@ impl RecurrentParams {
             input_size: input_size as u32,
             hidden: hidden as u32,
             cell: match cell {
-                crate::model::RecurrentCell::Lstm => 0,
-                crate::model::RecurrentCell::Gru => 1,
+                crate::core::model::RecurrentCell::Lstm => 0,
+                crate::core::model::RecurrentCell::Gru => 1,
             },
             reverse: reverse as u32,
             out_stride: recurrent_out_stride(hidden * directions) as u32,
@@ -311,8 +317,13 @@ pub const WORKGROUP: u32 = 64;
 pub const DENSE_TILE: u32 = 8;
 /// Output rows per dense workgroup (WGSL `ROWS` in dense.wgsl).
 pub const DENSE_ROWS: u32 = 4;
-/// Output rows per workgroup of dense_subgroup.wgsl (8 subgroups × `BLOCK_ROWS`).
-pub const DENSE_SUBGROUP_ROWS: u32 = 128;
+/// Lanes per subgroup the `Subgroup8` kernels are written for (WGSL
+/// `SUBGROUP_LANES`).
+pub const SUBGROUP_LANES: u32 = 8;
+/// Output rows per subgroup of dense_subgroup.wgsl (WGSL `BLOCK_ROWS`).
+pub const DENSE_SUBGROUP_BLOCK_ROWS: u32 = 16;
+/// Output rows per workgroup of dense_subgroup.wgsl: one block per subgroup.
+pub const DENSE_SUBGROUP_ROWS: u32 = WORKGROUP / SUBGROUP_LANES * DENSE_SUBGROUP_BLOCK_ROWS;
 /// Windows per workgroup of dense_subgroup.wgsl (WGSL `BLOCK_WINDOWS`).
 pub const DENSE_SUBGROUP_TILE: u32 = 16;
 /// Host-side batch size from which the engine runs `KernelVariant::Subgroup8`;
@@ -398,4 +409,100 @@ impl DispatchSize {
             },
         }
     }
+}
+
+/// A constant both sides use, with the shader file that declares it.
+pub struct SharedConstant {
+    /// Its name in the WGSL.
+    pub wgsl: &'static str,
+    pub file: ShaderFile,
+    pub value: u32,
+}
+
+const fn shared(wgsl: &'static str, file: ShaderFile, value: u32) -> SharedConstant {
+    SharedConstant { wgsl, file, value }
+}
+
+/// Every constant the host and the kernels must agree on; `tests/shaders.rs`
+/// reads each file through naga and compares the values.
+pub const SHARED_CONSTANTS: [SharedConstant; 13] = [
+    // common.wgsl is prepended to every file.
+    shared("WORKGROUP", ShaderFile::BatchNorm, WORKGROUP),
+    shared("NONE", ShaderFile::BatchNorm, NONE),
+    shared("CO_BLOCK", ShaderFile::Conv2d, CONV_CO_BLOCK),
+    shared("POS_BLOCK", ShaderFile::Conv2d, CONV_POS_BLOCK),
+    shared("CO_BLOCK", ShaderFile::Conv2dSubgroup, CONV_CO_BLOCK),
+    shared("SUBGROUP_LANES", ShaderFile::Conv2dSubgroup, SUBGROUP_LANES),
+    shared("TILE", ShaderFile::Dense(Precision::F32), DENSE_TILE),
+    shared("ROWS", ShaderFile::Dense(Precision::F32), DENSE_ROWS),
+    shared(
+        "SUBGROUP_LANES",
+        ShaderFile::DenseSubgroup(Precision::F32),
+        SUBGROUP_LANES,
+    ),
+    shared(
+        "BLOCK_ROWS",
+        ShaderFile::DenseSubgroup(Precision::F32),
+        DENSE_SUBGROUP_BLOCK_ROWS,
+    ),
+    shared(
+        "BLOCK_WINDOWS",
+        ShaderFile::DenseSubgroup(Precision::F32),
+        DENSE_SUBGROUP_TILE,
+    ),
+    shared(
+        "MAX_HIDDEN",
+        ShaderFile::Recurrent,
+        RECURRENT_MAX_HIDDEN as u32,
+    ),
+    shared("LOGIT_OFFSET", ShaderFile::Activation, LOGIT_OFFSET),
+];
+
+/// A `#[repr(C)]` parameter block and its WGSL twin: the struct's name,
+/// size and each named member's offset, as Rust lays them out.
+pub struct UniformLayout {
+    pub name: &'static str,
+    pub file: ShaderFile,
+    pub size: usize,
+    pub members: Vec<(&'static str, usize)>,
+}
+
+macro_rules! uniform_layout {
+    ($ty:ty, $name:literal in $file:expr; $($field:ident),+ $(,)?) => {
+        UniformLayout {
+            name: $name,
+            file: $file,
+            size: std::mem::size_of::<$ty>(),
+            members: vec![$((stringify!($field), std::mem::offset_of!($ty, $field))),+],
+        }
+    };
+}
+
+/// Every parameter block the host uploads, for comparison with the WGSL
+/// structs (`tests/shaders.rs`; padding members are compared by size only).
+pub fn uniform_layouts() -> Vec<UniformLayout> {
+    let dense = ShaderFile::Dense(Precision::F32);
+    vec![
+        uniform_layout!(Conv2dParams, "Conv2dParams" in ShaderFile::Conv2d;
+            in_channels, height, width, out_channels, kernel, padding, out_height,
+            out_width, batch_slot, gather_offset, relu),
+        uniform_layout!(BatchNormParams, "BatchNormParams" in ShaderFile::BatchNorm;
+            channels, plane, batch_slot, relu),
+        uniform_layout!(MaxPoolParams, "MaxPoolParams" in ShaderFile::MaxPool;
+            channels, height, width, out_height, out_width, size, stride, pad_top,
+            pad_left, batch_slot),
+        uniform_layout!(RecurrentParams, "RecurrentParams" in ShaderFile::Recurrent;
+            steps, input_size, hidden, cell, reverse, out_stride, out_offset, zero_tail,
+            batch_slot, gather_offset),
+        uniform_layout!(DenseParams, "DenseParams" in dense;
+            in_features, out_features, batch_slot, relu),
+        uniform_layout!(ActivationParams, "ActivationParams" in ShaderFile::Activation;
+            per_window, batch_slot, scatter_offset, result_offset, leaf_slot, leaf_id,
+            result_stride),
+        uniform_layout!(RoutingParams, "RoutingParams" in ShaderFile::Routing;
+            result_stride, lower_offset, plan_len, threshold),
+        uniform_layout!(PlanEntry, "PlanEntry" in ShaderFile::Routing;
+            mode, per_window, divisor, fixed_x),
+        uniform_layout!(super::ceiling::CeilingParams, "CeilingParams" in ShaderFile::Ceiling; n),
+    ]
 }

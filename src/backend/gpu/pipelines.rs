@@ -1,11 +1,11 @@
-//! Compute pipelines for every kernel, and the two things done with them:
-//! binding buffers and recording a dispatch.
+//! Compute pipelines for every kernel, binding buffers to them, and the
+//! buffer kinds the engine allocates.
 
 use std::collections::HashMap;
 
 use wgpu::util::DeviceExt;
 
-use super::params::{DispatchSize, PlanEntry, Precision};
+use super::params::Precision;
 use super::shaders::{Kernel, ShaderFile};
 
 pub struct Pipelines {
@@ -23,7 +23,7 @@ impl Pipelines {
             ShaderFile::Conv2dSubgroup => subgroups,
             _ => true,
         };
-        let modules: HashMap<ShaderFile, wgpu::ShaderModule> = ShaderFile::ALL
+        let modules: HashMap<ShaderFile, wgpu::ShaderModule> = ShaderFile::all()
             .iter()
             .filter(|f| wanted(f))
             .map(|f| {
@@ -86,59 +86,6 @@ impl Pipelines {
     }
 }
 
-/// What one window costs a kernel, for stating its speed.
-#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
-pub struct Cost {
-    /// Floating-point operations per window (an FMA counts 2).
-    pub flops_per_window: u64,
-    /// Weight bytes the kernel reads, once per dispatch at best.
-    pub weight_bytes: u64,
-}
-
-/// One recorded kernel launch.
-pub struct Step {
-    pub kernel: Kernel,
-    pub bind_group: wgpu::BindGroup,
-    pub size: DispatchSize,
-    /// What it computes, e.g. `root.conv1`, for timings and errors.
-    pub label: String,
-    pub cost: Cost,
-    /// The host-side batch sizes it runs for: a layer can have one step for
-    /// small batches and another for large ones.
-    pub batches: std::ops::RangeInclusive<u32>,
-}
-
-/// Every batch size.
-pub const ALL_BATCHES: std::ops::RangeInclusive<u32> = 0..=u32::MAX;
-
-impl Step {
-    /// Records the step with a workgroup count computed on the host.
-    pub fn dispatch(&self, pipelines: &Pipelines, pass: &mut wgpu::ComputePass<'_>, windows: u32) {
-        let (x, y, z) = self.size.workgroups(windows);
-        pass.set_pipeline(pipelines.pipeline(self.kernel));
-        pass.set_bind_group(0, &self.bind_group, &[]);
-        pass.dispatch_workgroups(x, y, z);
-    }
-
-    /// Records the step with its workgroup count read from `args` at `offset`
-    /// (written on the GPU by the routing kernel).
-    pub fn dispatch_indirect(
-        &self,
-        pipelines: &Pipelines,
-        pass: &mut wgpu::ComputePass<'_>,
-        args: &wgpu::Buffer,
-        offset: u64,
-    ) {
-        pass.set_pipeline(pipelines.pipeline(self.kernel));
-        pass.set_bind_group(0, &self.bind_group, &[]);
-        pass.dispatch_workgroups_indirect(args, offset);
-    }
-
-    pub fn plan_entry(&self) -> PlanEntry {
-        self.size.plan_entry()
-    }
-}
-
 /// A read-only storage buffer holding `data`.
 pub fn storage_buffer<T: bytemuck::Pod>(
     device: &wgpu::Device,
@@ -160,9 +107,14 @@ pub fn uniform_buffer<T: bytemuck::Pod>(
     label: &str,
     params: &T,
 ) -> wgpu::Buffer {
+    uniform_bytes(device, label, bytemuck::bytes_of(params))
+}
+
+/// A uniform buffer holding one parameter block's bytes.
+pub fn uniform_bytes(device: &wgpu::Device, label: &str, bytes: &[u8]) -> wgpu::Buffer {
     device.create_buffer_init(&wgpu::util::BufferInitDescriptor {
         label: Some(label),
-        contents: bytemuck::bytes_of(params),
+        contents: bytes,
         usage: wgpu::BufferUsages::UNIFORM,
     })
 }
@@ -183,27 +135,4 @@ pub fn scratch_buffer(
             | extra,
         mapped_at_creation: false,
     })
-}
-
-/// A dense layer's weight buffers in `precision`: the weights (binding 3)
-/// and, for int8, the per-row scales (binding 6).
-pub fn dense_weight_buffers(
-    device: &wgpu::Device,
-    label: &str,
-    weight: &[f32],
-    in_features: usize,
-    precision: super::params::Precision,
-) -> Vec<wgpu::Buffer> {
-    use super::params::{pack_f16, quantize_int8_rows, Precision};
-    match precision {
-        Precision::F32 => vec![storage_buffer(device, label, weight)],
-        Precision::F16 => vec![storage_buffer(device, label, &pack_f16(weight))],
-        Precision::Int8 => {
-            let (packed, row_max) = quantize_int8_rows(weight, in_features);
-            vec![
-                storage_buffer(device, label, &packed),
-                storage_buffer(device, label, &row_max),
-            ]
-        }
-    }
 }

@@ -25,22 +25,17 @@ pub enum ShaderFile {
 }
 
 impl ShaderFile {
-    pub const ALL: [ShaderFile; 14] = [
-        ShaderFile::Conv2d,
-        ShaderFile::Conv2dSubgroup,
-        ShaderFile::BatchNorm,
-        ShaderFile::MaxPool,
-        ShaderFile::Dense(Precision::F32),
-        ShaderFile::Dense(Precision::F16),
-        ShaderFile::Dense(Precision::Int8),
-        ShaderFile::DenseSubgroup(Precision::F32),
-        ShaderFile::DenseSubgroup(Precision::F16),
-        ShaderFile::DenseSubgroup(Precision::Int8),
-        ShaderFile::Activation,
-        ShaderFile::Routing,
-        ShaderFile::Ceiling,
-        ShaderFile::Recurrent,
-    ];
+    /// Every file, in the order of the kernels ([`Kernel::ALL`], the one
+    /// list): a file exists to hold kernels.
+    pub fn all() -> Vec<ShaderFile> {
+        let mut files = Vec::new();
+        for kernel in Kernel::ALL {
+            if !files.contains(&kernel.file()) {
+                files.push(kernel.file());
+            }
+        }
+        files
+    }
 
     pub fn file_name(&self) -> &'static str {
         match self {
@@ -135,6 +130,7 @@ pub enum Kernel {
 }
 
 impl Kernel {
+    /// Every kernel; the shader files are derived from it ([`ShaderFile::all`]).
     pub const ALL: [Kernel; 17] = [
         Kernel::Conv2d,
         Kernel::Conv2dSubgroup,
@@ -222,25 +218,30 @@ impl super::params::KernelVariant {
 /// Parses and validates one shader file with naga, as wgpu would before
 /// creating a pipeline. Returns the message naga gives, naming the file.
 pub fn validate(file: ShaderFile) -> Result<naga::Module, String> {
-    let source = file.source();
-    let module = naga::front::wgsl::parse_str(&source)
-        .map_err(|e| format!("{}: {}", file.file_name(), e.emit_to_string(&source)))?;
+    validate_source(file.file_name(), &file.source(), file.needs_subgroups())
+}
+
+/// [`validate`] for any WGSL `source`, reported as `name`, with the
+/// capabilities wgpu grants the kernels (and subgroups where `subgroups`).
+pub fn validate_source(name: &str, source: &str, subgroups: bool) -> Result<naga::Module, String> {
+    let module = naga::front::wgsl::parse_str(source)
+        .map_err(|e| format!("{name}: {}", e.emit_to_string(source)))?;
     // unpack2x16float (f16 dense weights) needs this capability, which
     // wgpu grants on Vulkan, Metal and DX12; no `shader-f16` feature.
     let mut capabilities = naga::valid::Capabilities::SHADER_FLOAT16_IN_FLOAT32;
-    if file.needs_subgroups() {
+    if subgroups {
         // What wgpu's SUBGROUP feature grants compute shaders.
         capabilities |= naga::valid::Capabilities::SUBGROUP;
     }
     let mut validator =
         naga::valid::Validator::new(naga::valid::ValidationFlags::all(), capabilities);
-    if file.needs_subgroups() {
+    if subgroups {
         validator
             .subgroup_stages(naga::valid::ShaderStages::COMPUTE)
             .subgroup_operations(naga::valid::SubgroupOperationSet::all());
     }
     validator
         .validate(&module)
-        .map_err(|e| format!("{}: {}", file.file_name(), e.emit_to_string(&source)))?;
+        .map_err(|e| format!("{name}: {}", e.emit_to_string(source)))?;
     Ok(module)
 }

@@ -1,6 +1,6 @@
 //! Finding collisions in a recording and cutting one window per collision
-//! (paper Section 3.2: 20 ms before the onset, 267 ms after, 400 samples at
-//! 1 500 Hz).
+//! (400 samples, 30 before the onset and 370 from it: see
+//! [`crate::core::model::WINDOW_SAMPLES`]).
 //!
 //! The detector: the deviation of the 3-axis acceleration from its running
 //! mean over the previous `baseline_samples` samples,
@@ -21,14 +21,14 @@
 //! collision's window that holds a non-finite value in any axis is
 //! [`Rejection::NonFinite`], naming the sample and axis.
 //!
-//! [`Rejection::NonFinite`]: crate::window::Rejection::NonFinite
+//! [`Rejection::NonFinite`]: crate::core::window::Rejection::NonFinite
 
 use std::collections::VecDeque;
 
+use crate::core::model::WINDOW_SAMPLES;
+use crate::core::window::Window;
 use crate::error::{Error, Result};
-use crate::model::WINDOW_SAMPLES;
-use crate::recording::{Recording, Sample};
-use crate::window::Window;
+use crate::pipeline::recording::{Recording, Sample};
 
 /// Detector parameters; the defaults are the ones `rlcnn segment` records.
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -147,7 +147,7 @@ const MIN_NOISE_SAMPLES: usize = 64;
 pub struct Segment {
     pub onset_sample: usize,
     /// The window, or why none could be cut.
-    pub window: Result<Window, crate::window::Rejection>,
+    pub window: Result<Window, crate::core::window::Rejection>,
 }
 
 /// The detector and window cutter over a stream of samples: push chunks of
@@ -156,7 +156,7 @@ pub struct Segment {
 /// and memory stays at about one noise block whatever the recording's length.
 ///
 /// ```
-/// use rlcnn::segment::{DetectorParams, Segmenter};
+/// use rlcnn::pipeline::segment::{DetectorParams, Segmenter};
 /// let mut segmenter = Segmenter::new(DetectorParams::default(), 30).unwrap();
 /// let quiet = vec![[0.0, 0.0, 9.81, 0.0, 0.0, 0.0]; 5000];
 /// assert!(segmenter.push(&quiet).is_empty());
@@ -302,7 +302,7 @@ impl Segmenter {
     /// Ends the stream: decides the last block and returns every remaining
     /// segment (those without a whole window as [`Rejection::TooCloseToEdge`]).
     ///
-    /// [`Rejection::TooCloseToEdge`]: crate::window::Rejection::TooCloseToEdge
+    /// [`Rejection::TooCloseToEdge`]: crate::core::window::Rejection::TooCloseToEdge
     pub fn finish(mut self) -> Vec<Segment> {
         let first = self.block_start.max(self.baseline);
         if self.pushed > first {
@@ -385,13 +385,13 @@ impl Segmenter {
                     let window = Window::from_values(values).expect("400 × 6 values");
                     match window.first_non_finite() {
                         Some((sample, axis)) => {
-                            Err(crate::window::Rejection::NonFinite { sample, axis })
+                            Err(crate::core::window::Rejection::NonFinite { sample, axis })
                         }
                         None => Ok(window),
                     }
                 }
                 Some(_) if !at_end => break,
-                _ => Err(crate::window::Rejection::TooCloseToEdge {
+                _ => Err(crate::core::window::Rejection::TooCloseToEdge {
                     onset_sample: onset,
                     recording_samples: self.pushed,
                 }),

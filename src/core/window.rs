@@ -1,12 +1,12 @@
 //! One input window: 400 samples × 6 axes, time-major, as the model sees it.
 
-use crate::model::{AXES, AXIS_NAMES, WINDOW_SAMPLES};
+use crate::core::model::{AXES, AXIS_NAMES, WINDOW_SAMPLES};
 
 /// Values in one window.
 pub const WINDOW_VALUES: usize = WINDOW_SAMPLES * AXES;
 
 /// 400 × 6 values, sample-major (`values[sample * 6 + axis]`), axis order
-/// ax, ay, az, gx, gy, gz. Before [`crate::weights::Normalization::apply`] these
+/// ax, ay, az, gx, gy, gz. Before [`crate::core::weights::Normalization::apply`] these
 /// are recorded values; after it, the model input.
 #[derive(Clone, Debug, PartialEq)]
 pub struct Window {

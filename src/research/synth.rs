@@ -31,18 +31,18 @@
 //! 22.5° and R5–R8 in the lower half at −22.5°, −67.5°, −112.5°, −157.5°;
 //! 6 points per region, `point_spacing_mm` apart along the radius from
 //! `inner_radius_mm`. Each trial is a recording of `recording_samples` with
-//! one collision, segmented by the shipped [`Segmenter`](crate::segment::Segmenter); a trial the
+//! one collision, segmented by the shipped [`Segmenter`](crate::pipeline::segment::Segmenter); a trial the
 //! detector does not cut exactly one whole window from is dropped (the
 //! paper's "data cleaning") and counted.
 
 use serde::{Deserialize, Serialize};
 
-use crate::localization::Region;
-use crate::model::AXES;
-use crate::recording::{Recording, Sample};
-use crate::rng::SplitMix64;
-use crate::segment::{segment, DetectorParams};
-use crate::window::Window;
+use crate::core::localization::Region;
+use crate::core::model::AXES;
+use crate::core::rng::SplitMix64;
+use crate::core::window::Window;
+use crate::pipeline::recording::{Recording, Sample};
+use crate::pipeline::segment::{segment, DetectorParams};
 
 pub const REGIONS: usize = 8;
 pub const POINTS_PER_REGION: usize = 6;
@@ -117,11 +117,11 @@ impl Default for SynthParams {
         SynthParams {
             seed: 1,
             trials_per_point: 118,
-            sample_rate_hz: 1_500.0,
+            sample_rate_hz: crate::core::model::SAMPLE_RATE_HZ,
             recording_samples: 1_200,
             onset_sample: 600,
             onset_jitter_samples: 60,
-            pre_trigger_samples: 30,
+            pre_trigger_samples: crate::core::model::PRE_TRIGGER_SAMPLES,
             inner_radius_mm: 4.0,
             point_spacing_mm: 1.0,
             axis_offset_mm: 30.0,

@@ -6,11 +6,11 @@
 //! noise estimate or window reaches across a gap, and onsets are located in
 //! the file's own sample numbers and time.
 
+use crate::core::window::{Rejection, Window};
 use crate::error::Result;
-use crate::recording::{RunStart, Sample};
-use crate::resample::{AtModelRate, OnsetClock};
-use crate::segment::{DetectorParams, Segmenter};
-use crate::window::{Rejection, Window};
+use crate::pipeline::recording::{RunStart, Sample};
+use crate::pipeline::resample::{AtModelRate, OnsetClock};
+use crate::pipeline::segment::{DetectorParams, Segmenter};
 
 /// One detected collision, located in its file.
 #[derive(Clone, Debug, PartialEq)]
@@ -71,9 +71,9 @@ impl ScanReport {
 /// Streams a recording's collisions a chunk at a time.
 ///
 /// ```no_run
-/// use rlcnn::collisions::CollisionScanner;
-/// use rlcnn::resample::{AtModelRate, RecordingOptions};
-/// use rlcnn::segment::DetectorParams;
+/// use rlcnn::pipeline::collisions::CollisionScanner;
+/// use rlcnn::pipeline::resample::{AtModelRate, RecordingOptions};
+/// use rlcnn::pipeline::segment::DetectorParams;
 /// let options = RecordingOptions { csv: Default::default(), npy_rate_hz: 1500.0, resample: false };
 /// let recording = AtModelRate::open("rec.csv".as_ref(), &options, 1500.0)?;
 /// let mut scanner = CollisionScanner::new(recording, DetectorParams::default(), 30)?;
@@ -136,7 +136,7 @@ impl CollisionScanner {
             .source
             .read_chunk(max_samples.max(1), &mut self.chunk)?;
         let clock = self.clock;
-        let locate = |segments: Vec<crate::segment::Segment>| -> Vec<Collision> {
+        let locate = |segments: Vec<crate::pipeline::segment::Segment>| -> Vec<Collision> {
             segments
                 .into_iter()
                 .map(|s| {

@@ -2,8 +2,8 @@
 
 use std::collections::BTreeMap;
 
-use crate::model::{Architecture, AXES, AXIS_NAMES, REGIONS, WINDOW_SAMPLES};
-use crate::window::Window;
+use crate::core::model::{Architecture, AXES, AXIS_NAMES, REGIONS, WINDOW_SAMPLES};
+use crate::core::window::Window;
 
 /// Metadata keys, documented in README.md ("Weights format").
 pub mod keys {
@@ -170,9 +170,9 @@ impl Metadata {
         Metadata {
             architecture,
             bn_eps: 1e-5,
-            sample_rate_hz: 1500.0,
+            sample_rate_hz: crate::core::model::SAMPLE_RATE_HZ,
             window_samples: WINDOW_SAMPLES,
-            pre_trigger_samples: 30,
+            pre_trigger_samples: crate::core::model::PRE_TRIGGER_SAMPLES,
             axes: AXIS_NAMES.iter().map(|s| s.to_string()).collect(),
             normalization: Normalization::None,
             classes: region_class_names(),

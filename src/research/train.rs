@@ -23,15 +23,17 @@ use std::collections::BTreeMap;
 use candle_core::{DType, Device, Tensor as CTensor, D};
 use candle_nn::{Module, ModuleT, Optimizer, VarBuilder, VarMap};
 
-use crate::error::{Error, Result};
-use crate::localization::Half;
-use crate::model::{
+use crate::core::localization::Half;
+use crate::core::model::{
     recurrent_directions, recurrent_tensor_names, same_pool_padding, Activation, Architecture,
     Layer, Model, RecurrentCell, Stage, AXES, WINDOW_SAMPLES,
 };
-use crate::rng::SplitMix64;
-use crate::synth::Example;
-use crate::weights::{InitOptions, Metadata, ModelWeights, Normalization, Provenance, Tensor};
+use crate::core::rng::SplitMix64;
+use crate::core::weights::{
+    InitOptions, Metadata, ModelWeights, Normalization, Provenance, Tensor,
+};
+use crate::error::{Error, Result};
+use crate::research::synth::Example;
 
 /// How training windows are scaled before the network; the fitted
 /// parameters go into the weights' metadata, so scoring does the same.
@@ -280,60 +282,43 @@ impl Net {
             .iter()
             .map(|layer| {
                 Ok(match layer {
-                    Layer::Conv2d {
-                        name,
-                        in_channels,
-                        out_channels,
-                        kernel,
-                        padding,
-                    } => Op::Conv(candle_nn::conv2d(
-                        *in_channels,
-                        *out_channels,
-                        *kernel,
+                    Layer::Conv2d(c) => Op::Conv(candle_nn::conv2d(
+                        c.in_channels,
+                        c.out_channels,
+                        c.kernel,
                         candle_nn::Conv2dConfig {
-                            padding: *padding,
+                            padding: c.padding,
                             ..Default::default()
                         },
-                        vb.pp(name),
+                        vb.pp(&c.name),
                     )?),
-                    Layer::BatchNorm { name, channels } => Op::BatchNorm(candle_nn::batch_norm(
-                        *channels,
+                    Layer::BatchNorm(bn) => Op::BatchNorm(candle_nn::batch_norm(
+                        bn.channels,
                         candle_nn::BatchNormConfig {
                             eps: bn_eps,
                             remove_mean: true,
                             affine: true,
                             momentum: 0.1,
                         },
-                        vb.pp(name),
+                        vb.pp(&bn.name),
                     )?),
                     Layer::Relu => Op::Relu,
-                    Layer::MaxPool { size, stride } => Op::Pool {
-                        size: *size,
-                        stride: *stride,
+                    Layer::MaxPool(pool) => Op::Pool {
+                        size: pool.size,
+                        stride: pool.stride,
                     },
                     Layer::Dropout { rate } => Op::Dropout(*rate),
                     Layer::Flatten => Op::Flatten,
-                    Layer::Dense {
-                        name,
-                        in_features,
-                        out_features,
-                        activation,
-                    } => Op::Dense(
-                        candle_nn::linear(*in_features, *out_features, vb.pp(name))?,
-                        *activation,
+                    Layer::Dense(d) => Op::Dense(
+                        candle_nn::linear(d.in_features, d.out_features, vb.pp(&d.name))?,
+                        d.activation,
                     ),
-                    Layer::Recurrent {
-                        name,
-                        cell,
-                        input_size,
-                        hidden,
-                        bidirectional,
-                    } => Op::Recurrent(Recurrent::new(
-                        *cell,
-                        *input_size,
-                        *hidden,
-                        *bidirectional,
-                        vb.pp(name),
+                    Layer::Recurrent(r) => Op::Recurrent(Recurrent::new(
+                        r.cell,
+                        r.input_size,
+                        r.hidden,
+                        r.bidirectional,
+                        vb.pp(&r.name),
                     )?),
                 })
             })
@@ -436,13 +421,7 @@ fn stage_data(
 }
 
 fn binary(stage: &Stage) -> bool {
-    matches!(
-        stage.layers.last(),
-        Some(Layer::Dense {
-            out_features: 1,
-            ..
-        })
-    )
+    matches!(stage.layers.last(), Some(Layer::Dense(d)) if d.out_features == 1)
 }
 
 /// The loss of a batch of logits (binary cross-entropy for the root's one

@@ -3,8 +3,8 @@
 use std::collections::BTreeMap;
 
 use super::{Metadata, ModelWeights, Provenance, StorageDtype, Tensor};
-use crate::model::{Architecture, Model};
-use crate::rng::SplitMix64;
+use crate::core::model::{Architecture, Model};
+use crate::core::rng::SplitMix64;
 
 /// How to initialize.
 #[derive(Clone, Copy, Debug)]
@@ -23,8 +23,8 @@ impl ModelWeights {
     /// saturate the gates from the first step.
     ///
     /// ```
-    /// use rlcnn::model::Architecture;
-    /// use rlcnn::weights::{InitOptions, ModelWeights};
+    /// use rlcnn::core::model::Architecture;
+    /// use rlcnn::core::weights::{InitOptions, ModelWeights};
     /// let w = ModelWeights::random(Architecture::RlCnn, InitOptions { seed: 1, randomize_statistics: false });
     /// assert!(w.metadata.provenance.untrained);
     /// ```

@@ -77,7 +77,7 @@ struct Named {
 /// The files one run reads and writes; refuses any overlap.
 ///
 /// ```
-/// use rlcnn::files::PathGuard;
+/// use rlcnn::core::files::PathGuard;
 /// let dir = tempfile::tempdir().unwrap();
 /// let recording = dir.path().join("rec.csv");
 /// std::fs::write(&recording, "t,ax\n").unwrap();

@@ -2,7 +2,7 @@
 
 use std::fmt;
 
-use crate::model::{REGIONS_PER_HALF, UPPER_THRESHOLD};
+use crate::core::model::{REGIONS_PER_HALF, UPPER_THRESHOLD};
 
 /// Upper (R1–R4) or lower (R5–R8) half of the port face: the root stage's decision.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]

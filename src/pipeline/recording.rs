@@ -7,8 +7,8 @@ use std::fs::File;
 use std::io::BufReader;
 use std::path::{Path, PathBuf};
 
+use crate::core::model::{AXES, AXIS_NAMES};
 use crate::error::{Error, Result};
-use crate::model::{AXES, AXIS_NAMES};
 
 /// One recording: samples at a fixed rate, axis order ax, ay, az, gx, gy, gz.
 #[derive(Clone, Debug, PartialEq)]
@@ -245,7 +245,7 @@ impl CsvSource {
     }
 
     pub fn open_with(path: &Path, format: &CsvFormat) -> Result<Self> {
-        crate::files::require_regular_file(path)?;
+        crate::core::files::require_regular_file(path)?;
         if !(format.max_gap_periods.is_finite() && format.max_gap_periods > 1.0) {
             return Err(Error::InvalidArgument(format!(
                 "the gap tolerance must be a finite number of sample periods above 1, not {}",
@@ -444,7 +444,7 @@ impl SampleSource for CsvSource {
 /// An NPY `[T, 6]` recording (f32 or f64, C order) taken at a known rate,
 /// streamed a chunk at a time. Its size is checked against the header at open.
 pub struct NpySource {
-    npy: crate::npy::NpyArray,
+    npy: crate::pipeline::npy::NpyArray,
     sample_rate_hz: f64,
     values: Vec<f32>,
 }
@@ -457,7 +457,7 @@ impl NpySource {
                 path.display()
             )));
         }
-        let npy = crate::npy::NpyArray::open(path, "samples", |shape| {
+        let npy = crate::pipeline::npy::NpyArray::open(path, "samples", |shape| {
             (shape.len() == 2 && shape[1] == AXES as u64)
                 .then_some(())
                 .ok_or_else(|| format!("expected [T, {AXES}] (samples × axes)"))
@@ -562,7 +562,7 @@ pub fn check_rate(recording: &Recording, model_rate_hz: f64) -> Result<()> {
 /// Whether a recording at `rate_hz` can be used by a model at
 /// `model_rate_hz`: as it is (within [`RATE_TOLERANCE`]: `Ok(false)`), or
 /// resampled when `resample` allows it and the ratio is within
-/// [`crate::resample::MAX_RATIO`] either way (`Ok(true)`). Otherwise the
+/// [`crate::pipeline::resample::MAX_RATIO`] either way (`Ok(true)`). Otherwise the
 /// error says what would work, and only that: a time unit under which the
 /// time column gives a usable rate (when `time_unit` says which one the
 /// column was read in), `--resample`, or nothing.
@@ -577,7 +577,7 @@ pub fn plan_rate(
         let ratio = rate / model_rate_hz;
         if (ratio - 1.0).abs() <= RATE_TOLERANCE {
             Some(false)
-        } else if crate::resample::ratio_in_range(ratio) {
+        } else if crate::pipeline::resample::ratio_in_range(ratio) {
             Some(true)
         } else {
             None
@@ -621,7 +621,7 @@ pub fn plan_rate(
     } else if as_is == Some(true) {
         msg += "; pass --resample to resample it to the model's rate";
     } else {
-        let (lo, hi) = crate::resample::rate_range(model_rate_hz);
+        let (lo, hi) = crate::pipeline::resample::rate_range(model_rate_hz);
         msg += &format!(
             "; --resample handles {} to {} Hz (1/{max} to {max} times the model's rate), so this recording cannot be used{}",
             fmt_rate(lo),
@@ -631,7 +631,7 @@ pub fn plan_rate(
             } else {
                 " (check --rate-hz)"
             },
-            max = crate::resample::MAX_RATIO
+            max = crate::pipeline::resample::MAX_RATIO
         );
     }
     Err(Error::input(source, msg))
@@ -662,7 +662,7 @@ fn fmt_rate(hz: f64) -> String {
 /// machine mounts or lists the data. Only valid shards (1 ≤ K ≤ N) can be made.
 ///
 /// ```
-/// use rlcnn::recording::Shard;
+/// use rlcnn::pipeline::recording::Shard;
 /// let shard = Shard::new(3, 8).unwrap();
 /// assert_eq!((shard.index(), shard.count()), (3, 8));
 /// assert!(Shard::new(0, 0).is_err());

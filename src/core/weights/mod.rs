@@ -15,8 +15,8 @@ use safetensors::SafeTensors;
 pub use init::InitOptions;
 pub use metadata::{keys, region_class_names, FlattenOrder, Metadata, Normalization, Provenance};
 
+use crate::core::model::{Architecture, Dense, Layer, Model, Shape};
 use crate::error::{Error, Result};
-use crate::model::{Architecture, Layer, Model, Shape};
 
 /// The element type tensors are stored with in the file.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -71,7 +71,7 @@ impl ModelWeights {
             path: path.to_path_buf(),
             reason,
         };
-        let file_len = crate::files::require_regular_file(path).map_err(|e| match e {
+        let file_len = crate::core::files::require_regular_file(path).map_err(|e| match e {
             Error::InvalidInput { reason, .. } => corrupt(reason),
             other => other,
         })?;
@@ -251,7 +251,7 @@ impl ModelWeights {
         let bytes = safetensors::serialize(views, Some(meta)).map_err(|e| {
             Error::InvalidArgument(format!("{}: cannot serialize weights: {e}", path.display()))
         })?;
-        crate::files::PendingFile::create(path)?.write_all_and_commit(&bytes)
+        crate::core::files::PendingFile::create(path)?.write_all_and_commit(&bytes)
     }
 }
 
@@ -442,9 +442,9 @@ fn permute_flatten_hwc_to_chw(model: &Model, tensors: &mut BTreeMap<String, Tens
         }) else {
             continue;
         };
-        let Some(Layer::Dense { name, .. }) = stage.layers[flatten_at + 1..]
+        let Some(Layer::Dense(Dense { name, .. })) = stage.layers[flatten_at + 1..]
             .iter()
-            .find(|l| matches!(l, Layer::Dense { .. }))
+            .find(|l| matches!(l, Layer::Dense(_)))
         else {
             continue;
         };

@@ -1,6 +1,6 @@
 //! Comparing two backends window by window (`rlcnn verify`).
 
-use crate::localization::Localization;
+use crate::core::localization::Localization;
 use crate::localizer::Scored;
 
 /// Columns compared, in output order.

@@ -3,10 +3,10 @@
 use std::fs::File;
 use std::path::Path;
 
+use crate::core::model::{AXES, WINDOW_SAMPLES};
+use crate::core::window::{Window, WINDOW_VALUES};
 use crate::error::{Error, Result};
-use crate::model::{AXES, WINDOW_SAMPLES};
-use crate::npy::NpyArray;
-use crate::window::{Window, WINDOW_VALUES};
+use crate::pipeline::npy::NpyArray;
 
 /// Axis order of a pre-segmented NPY file.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Default)]
@@ -30,7 +30,7 @@ pub struct NpyWindows {
 /// The shape in an NPY file's header (after checking it is NPY at all and
 /// that its header fits in the file).
 pub fn npy_shape(path: impl AsRef<Path>) -> Result<Vec<u64>> {
-    Ok(crate::npy::read_npy_header(path.as_ref())?.shape)
+    Ok(crate::pipeline::npy::read_npy_header(path.as_ref())?.shape)
 }
 
 impl NpyWindows {
@@ -100,7 +100,7 @@ pub fn write_npy_windows(path: impl AsRef<Path>, windows: &[Window]) -> Result<(
     let path = path.as_ref();
     let file = File::create(path).map_err(|e| Error::io(path, e))?;
     let mut out = std::io::BufWriter::new(file);
-    crate::npy::write_f32_array(
+    crate::pipeline::npy::write_f32_array(
         &mut out,
         &[WINDOW_SAMPLES as u64, AXES as u64],
         windows.len() as u64,

@@ -14,7 +14,7 @@ use std::collections::VecDeque;
 use std::path::Path;
 
 use crate::error::{Error, Result};
-use crate::recording::{RunStart, Sample, SampleSource};
+use crate::pipeline::recording::{RunStart, Sample, SampleSource};
 
 /// The largest resampling ratio either way. Beyond it a recording is not a
 /// resampling job but a mistake (a time column in ms or ns, a wrong
@@ -253,7 +253,7 @@ impl OnsetClock {
 /// whether a recording at another rate may be resampled.
 #[derive(Clone, Debug, PartialEq)]
 pub struct RecordingOptions {
-    pub csv: crate::recording::CsvFormat,
+    pub csv: crate::pipeline::recording::CsvFormat,
     /// The rate of NPY recordings, which have no time column.
     pub npy_rate_hz: f64,
     pub resample: bool,
@@ -268,16 +268,23 @@ pub struct AtModelRate {
 }
 
 impl AtModelRate {
-    /// Opens `path` (see [`crate::recording::open_recording`]). A rate more
-    /// than [`crate::recording::RATE_TOLERANCE`] off the model's is refused
+    /// Opens `path` (see [`crate::pipeline::recording::open_recording`]). A rate more
+    /// than [`crate::pipeline::recording::RATE_TOLERANCE`] off the model's is refused
     /// unless `options.resample` and within [`MAX_RATIO`]; the error names
-    /// what would work (see [`crate::recording::plan_rate`]).
+    /// what would work (see [`crate::pipeline::recording::plan_rate`]).
     pub fn open(path: &Path, options: &RecordingOptions, model_rate_hz: f64) -> Result<Self> {
-        let source = crate::recording::open_recording(path, &options.csv, options.npy_rate_hz)?;
+        let source =
+            crate::pipeline::recording::open_recording(path, &options.csv, options.npy_rate_hz)?;
         let rate = source.sample_rate_hz();
-        let time_unit =
-            (!crate::recording::has_extension(path, "npy")).then_some(options.csv.time_unit);
-        crate::recording::plan_rate(path, rate, model_rate_hz, options.resample, time_unit)?;
+        let time_unit = (!crate::pipeline::recording::has_extension(path, "npy"))
+            .then_some(options.csv.time_unit);
+        crate::pipeline::recording::plan_rate(
+            path,
+            rate,
+            model_rate_hz,
+            options.resample,
+            time_unit,
+        )?;
         // With --resample, any rate other than the model's is resampled, even
         // one within the tolerance.
         let resample = options.resample && (rate / model_rate_hz - 1.0).abs() > 1e-9;

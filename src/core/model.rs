@@ -7,8 +7,16 @@
 
 use std::fmt;
 
-/// Samples per window: 20 ms before the collision onset + 267 ms after, at 1 500 Hz.
+/// Samples per window at [`SAMPLE_RATE_HZ`]: 400 samples are 267 ms, the
+/// paper's "effective period" (Section 3: "the effective period is set to
+/// 267 ms ... we set the pre-collision period to 20 ms"), of which
+/// [`PRE_TRIGGER_SAMPLES`] (20 ms) come before the collision onset and 370
+/// (247 ms) from it.
 pub const WINDOW_SAMPLES: usize = 400;
+/// The IMU's sampling rate.
+pub const SAMPLE_RATE_HZ: f64 = 1500.0;
+/// Samples of a window before the collision onset (20 ms at 1 500 Hz).
+pub const PRE_TRIGGER_SAMPLES: usize = 30;
 /// IMU axes per sample, in the order of [`AXIS_NAMES`].
 pub const AXES: usize = 6;
 /// Axis order of every window: accelerometer x, y, z then gyroscope x, y, z.
@@ -111,53 +119,146 @@ impl fmt::Display for RecurrentCell {
     }
 }
 
+/// A square-kernel convolution, stride 1, symmetric zero padding, with bias.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Conv2d {
+    pub name: String,
+    pub in_channels: usize,
+    pub out_channels: usize,
+    pub kernel: usize,
+    pub padding: usize,
+}
+
+impl Conv2d {
+    /// The output shape for an input map, or why it cannot take it.
+    pub fn output_shape(&self, m: MapShape) -> Result<MapShape, String> {
+        if m.channels != self.in_channels {
+            return Err(format!(
+                "expects {} input channels, got {}",
+                self.in_channels, m.channels
+            ));
+        }
+        let out = |n: usize| {
+            (n + 2 * self.padding + 1)
+                .checked_sub(self.kernel)
+                .filter(|v| *v > 0)
+        };
+        match (out(m.height), out(m.width)) {
+            (Some(height), Some(width)) => Ok(MapShape {
+                channels: self.out_channels,
+                height,
+                width,
+            }),
+            _ => Err(format!(
+                "kernel {} larger than padded input {}×{}",
+                self.kernel, m.height, m.width
+            )),
+        }
+    }
+
+    /// Multiply-adds × 2 for one window whose output map is `out`.
+    pub fn flops(&self, out: MapShape) -> u64 {
+        2 * (self.in_channels * self.kernel * self.kernel * out.len()) as u64
+    }
+}
+
+/// Batch normalization in eval mode, per channel; eps comes from the weights metadata.
+#[derive(Clone, Debug, PartialEq)]
+pub struct BatchNorm {
+    pub name: String,
+    pub channels: usize,
+}
+
+/// The four tensors of a batch-norm layer, in PyTorch's names.
+pub const BATCH_NORM_TENSORS: [&str; 4] = ["weight", "bias", "running_mean", "running_var"];
+
+/// Max pooling with TensorFlow 'same' padding: output `ceil(n / stride)`,
+/// padding split with the larger half at the end, padded cells never win.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct MaxPool {
+    pub size: usize,
+    pub stride: usize,
+}
+
+impl MaxPool {
+    pub fn output_shape(&self, m: MapShape) -> MapShape {
+        MapShape {
+            channels: m.channels,
+            height: m.height.div_ceil(self.stride),
+            width: m.width.div_ceil(self.stride),
+        }
+    }
+
+    /// The padding before the first row and column, for an input map.
+    pub fn padding_before(&self, m: MapShape) -> (usize, usize) {
+        (
+            same_pool_padding(m.height, self.size, self.stride).0,
+            same_pool_padding(m.width, self.size, self.stride).0,
+        )
+    }
+}
+
+/// A fully connected layer, `[out_features][in_features]` weights, with its activation.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Dense {
+    pub name: String,
+    pub in_features: usize,
+    pub out_features: usize,
+    pub activation: Activation,
+}
+
+impl Dense {
+    pub fn flops(&self) -> u64 {
+        2 * (self.in_features * self.out_features) as u64
+    }
+}
+
+/// One recurrent layer over the window's time steps (a map with one
+/// channel: `height` steps of `width` features), zero initial state. Its
+/// output is the last hidden state; bidirectional layers concatenate the
+/// forward direction's last state (after step T−1) with the backward
+/// direction's (after step 0), as Keras' `Bidirectional(LSTM(n))` does.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Recurrent {
+    pub name: String,
+    pub cell: RecurrentCell,
+    pub input_size: usize,
+    pub hidden: usize,
+    pub bidirectional: bool,
+}
+
+impl Recurrent {
+    /// Forward first: `false` is forward, `true` reverse.
+    pub fn directions(&self) -> &'static [bool] {
+        recurrent_directions(self.bidirectional)
+    }
+
+    /// Gate rows of the stacked weight matrices.
+    pub fn gate_rows(&self) -> usize {
+        self.cell.gates() * self.hidden
+    }
+
+    /// Output features: the last hidden state of every direction.
+    pub fn output_features(&self) -> usize {
+        self.hidden * self.directions().len()
+    }
+}
+
 /// One layer of a stage. Named layers own tensors `{stage}.{name}.*` in the weights file.
 #[derive(Clone, Debug, PartialEq)]
 pub enum Layer {
-    /// Square kernel, stride 1, symmetric zero padding, with bias.
-    Conv2d {
-        name: String,
-        in_channels: usize,
-        out_channels: usize,
-        kernel: usize,
-        padding: usize,
-    },
-    /// Batch normalization in eval mode, per channel; eps comes from the weights metadata.
-    BatchNorm {
-        name: String,
-        channels: usize,
-    },
+    Conv2d(Conv2d),
+    BatchNorm(BatchNorm),
     Relu,
-    /// Max pooling with TensorFlow 'same' padding: output `ceil(n / stride)`,
-    /// padding split with the larger half at the end, padded cells never win.
-    MaxPool {
-        size: usize,
-        stride: usize,
-    },
+    MaxPool(MaxPool),
     /// Identity at inference; kept so the description matches the trained network.
     Dropout {
         rate: f32,
     },
     /// Channel-major flatten: feature = c·H·W + h·W + w (PyTorch order).
     Flatten,
-    Dense {
-        name: String,
-        in_features: usize,
-        out_features: usize,
-        activation: Activation,
-    },
-    /// One recurrent layer over the window's time steps (a map with one
-    /// channel: `height` steps of `width` features), zero initial state. Its
-    /// output is the last hidden state; bidirectional layers concatenate the
-    /// forward direction's last state (after step T−1) with the backward
-    /// direction's (after step 0), as Keras' `Bidirectional(LSTM(n))` does.
-    Recurrent {
-        name: String,
-        cell: RecurrentCell,
-        input_size: usize,
-        hidden: usize,
-        bidirectional: bool,
-    },
+    Dense(Dense),
+    Recurrent(Recurrent),
 }
 
 /// A recurrent layer's directions, forward first: `false` is forward,
@@ -187,19 +288,19 @@ pub struct TensorSpec {
 
 impl Layer {
     pub fn conv(name: &str, in_channels: usize, out_channels: usize) -> Self {
-        Layer::Conv2d {
+        Layer::Conv2d(Conv2d {
             name: name.into(),
             in_channels,
             out_channels,
             kernel: 3,
             padding: 1,
-        }
+        })
     }
     pub fn batch_norm(name: &str, channels: usize) -> Self {
-        Layer::BatchNorm {
+        Layer::BatchNorm(BatchNorm {
             name: name.into(),
             channels,
-        }
+        })
     }
     pub fn dense(
         name: &str,
@@ -207,49 +308,59 @@ impl Layer {
         out_features: usize,
         activation: Activation,
     ) -> Self {
-        Layer::Dense {
+        Layer::Dense(Dense {
             name: name.into(),
             in_features,
             out_features,
             activation,
-        }
+        })
     }
     /// TensorFlow-'same' 2×2/2 max pool.
     pub fn pool() -> Self {
-        Layer::MaxPool { size: 2, stride: 2 }
+        Layer::MaxPool(MaxPool { size: 2, stride: 2 })
+    }
+
+    /// The layer's name in the weights file, for layers that own tensors.
+    pub fn name(&self) -> Option<&str> {
+        match self {
+            Layer::Conv2d(c) => Some(&c.name),
+            Layer::BatchNorm(b) => Some(&b.name),
+            Layer::Dense(d) => Some(&d.name),
+            Layer::Recurrent(r) => Some(&r.name),
+            _ => None,
+        }
     }
 
     /// Short human-readable kind, for summaries.
     pub fn kind(&self) -> String {
         match self {
-            Layer::Conv2d {
-                name,
-                kernel,
-                out_channels,
-                ..
-            } => {
-                format!("{name}: conv {kernel}×{kernel}, {out_channels} ch")
+            Layer::Conv2d(c) => {
+                format!(
+                    "{}: conv {k}×{k}, {} ch",
+                    c.name,
+                    c.out_channels,
+                    k = c.kernel
+                )
             }
-            Layer::BatchNorm { name, .. } => format!("{name}: batch norm"),
+            Layer::BatchNorm(b) => format!("{}: batch norm", b.name),
             Layer::Relu => "relu".into(),
-            Layer::MaxPool { size, stride } => format!("max pool {size}×{size}/{stride} same"),
+            Layer::MaxPool(p) => format!("max pool {s}×{s}/{} same", p.stride, s = p.size),
             Layer::Dropout { rate } => format!("dropout {rate} (identity)"),
             Layer::Flatten => "flatten (chw)".into(),
-            Layer::Dense {
-                name,
-                in_features,
-                out_features,
-                activation,
-            } => format!("{name}: dense {in_features}→{out_features} {activation}"),
-            Layer::Recurrent {
-                name,
-                cell,
-                hidden,
-                bidirectional,
-                ..
-            } => format!(
-                "{name}: {}{cell} {hidden} units, last state",
-                if *bidirectional { "bidirectional " } else { "" }
+            Layer::Dense(d) => format!(
+                "{}: dense {}→{} {}",
+                d.name, d.in_features, d.out_features, d.activation
+            ),
+            Layer::Recurrent(r) => format!(
+                "{}: {}{} {} units, last state",
+                r.name,
+                if r.bidirectional {
+                    "bidirectional "
+                } else {
+                    ""
+                },
+                r.cell,
+                r.hidden
             ),
         }
     }
@@ -261,54 +372,35 @@ impl Layer {
             shape,
         };
         match self {
-            Layer::Conv2d {
-                name,
-                in_channels,
-                out_channels,
-                kernel,
-                ..
-            } => vec![
+            Layer::Conv2d(c) => vec![
                 spec(
-                    name,
+                    &c.name,
                     "weight",
-                    vec![*out_channels, *in_channels, *kernel, *kernel],
+                    vec![c.out_channels, c.in_channels, c.kernel, c.kernel],
                 ),
-                spec(name, "bias", vec![*out_channels]),
+                spec(&c.name, "bias", vec![c.out_channels]),
             ],
-            Layer::BatchNorm { name, channels } => {
-                ["weight", "bias", "running_mean", "running_var"]
-                    .iter()
-                    .map(|t| spec(name, t, vec![*channels]))
-                    .collect()
-            }
-            Layer::Dense {
-                name,
-                in_features,
-                out_features,
-                ..
-            } => vec![
-                spec(name, "weight", vec![*out_features, *in_features]),
-                spec(name, "bias", vec![*out_features]),
+            Layer::BatchNorm(b) => BATCH_NORM_TENSORS
+                .iter()
+                .map(|t| spec(&b.name, t, vec![b.channels]))
+                .collect(),
+            Layer::Dense(d) => vec![
+                spec(&d.name, "weight", vec![d.out_features, d.in_features]),
+                spec(&d.name, "bias", vec![d.out_features]),
             ],
-            Layer::Recurrent {
-                name,
-                cell,
-                input_size,
-                hidden,
-                bidirectional,
-            } => {
-                let rows = cell.gates() * hidden;
+            Layer::Recurrent(r) => {
+                let rows = r.gate_rows();
                 let shapes = [
-                    vec![rows, *input_size],
-                    vec![rows, *hidden],
+                    vec![rows, r.input_size],
+                    vec![rows, r.hidden],
                     vec![rows],
                     vec![rows],
                 ];
-                recurrent_directions(*bidirectional)
+                r.directions()
                     .iter()
                     .flat_map(|&reverse| recurrent_tensor_names(reverse).into_iter())
                     .zip(shapes.iter().cycle())
-                    .map(|(tensor, shape)| spec(name, &tensor, shape.clone()))
+                    .map(|(tensor, shape)| spec(&r.name, &tensor, shape.clone()))
                     .collect()
             }
             _ => Vec::new(),
@@ -326,82 +418,34 @@ impl Layer {
     /// Output shape for a given input shape, or why the layer cannot take it.
     pub fn output_shape(&self, input: Shape) -> Result<Shape, String> {
         match (self, input) {
-            (
-                Layer::Conv2d {
-                    in_channels,
-                    out_channels,
-                    kernel,
-                    padding,
-                    ..
-                },
-                Shape::Map(m),
-            ) => {
-                if m.channels != *in_channels {
-                    return Err(format!(
-                        "expects {in_channels} input channels, got {}",
-                        m.channels
-                    ));
-                }
-                let out = |n: usize| {
-                    (n + 2 * padding + 1)
-                        .checked_sub(*kernel)
-                        .filter(|v| *v > 0)
-                };
-                match (out(m.height), out(m.width)) {
-                    (Some(height), Some(width)) => Ok(Shape::Map(MapShape {
-                        channels: *out_channels,
-                        height,
-                        width,
-                    })),
-                    _ => Err(format!(
-                        "kernel {kernel} larger than padded input {}×{}",
-                        m.height, m.width
-                    )),
-                }
-            }
-            (Layer::BatchNorm { channels, .. }, Shape::Map(m)) => {
-                if m.channels == *channels {
+            (Layer::Conv2d(c), Shape::Map(m)) => c.output_shape(m).map(Shape::Map),
+            (Layer::BatchNorm(b), Shape::Map(m)) => {
+                if m.channels == b.channels {
                     Ok(input)
                 } else {
-                    Err(format!("expects {channels} channels, got {}", m.channels))
+                    Err(format!(
+                        "expects {} channels, got {}",
+                        b.channels, m.channels
+                    ))
                 }
             }
             (Layer::Relu | Layer::Dropout { .. }, s) => Ok(s),
-            (Layer::MaxPool { stride, .. }, Shape::Map(m)) => Ok(Shape::Map(MapShape {
-                channels: m.channels,
-                height: m.height.div_ceil(*stride),
-                width: m.width.div_ceil(*stride),
-            })),
+            (Layer::MaxPool(p), Shape::Map(m)) => Ok(Shape::Map(p.output_shape(m))),
             (Layer::Flatten, s) => Ok(Shape::Vector(s.len())),
-            (
-                Layer::Dense {
-                    in_features,
-                    out_features,
-                    ..
-                },
-                Shape::Vector(n),
-            ) => {
-                if n == *in_features {
-                    Ok(Shape::Vector(*out_features))
+            (Layer::Dense(d), Shape::Vector(n)) => {
+                if n == d.in_features {
+                    Ok(Shape::Vector(d.out_features))
                 } else {
-                    Err(format!("expects {in_features} input features, got {n}"))
+                    Err(format!("expects {} input features, got {n}", d.in_features))
                 }
             }
-            (
-                Layer::Recurrent {
-                    input_size,
-                    hidden,
-                    bidirectional,
-                    ..
-                },
-                Shape::Map(m),
-            ) => {
-                if m.channels == 1 && m.width == *input_size && m.height > 0 {
-                    Ok(Shape::Vector(hidden * (1 + *bidirectional as usize)))
+            (Layer::Recurrent(r), Shape::Map(m)) => {
+                if m.channels == 1 && m.width == r.input_size && m.height > 0 {
+                    Ok(Shape::Vector(r.output_features()))
                 } else {
                     Err(format!(
-                        "expects a sequence map of 1 channel × steps × {input_size} features, got {}×{}×{}",
-                        m.channels, m.height, m.width
+                        "expects a sequence map of 1 channel × steps × {} features, got {}×{}×{}",
+                        r.input_size, m.channels, m.height, m.width
                     ))
                 }
             }
@@ -460,16 +504,11 @@ impl Stage {
     /// sigmoid-1 or softmax dense layer.
     pub fn head(&self) -> Option<Head> {
         match self.layers.last()? {
-            Layer::Dense {
-                out_features: 1,
-                activation: Activation::Sigmoid,
-                ..
-            } => Some(Head::Binary),
-            Layer::Dense {
-                out_features,
-                activation: Activation::Softmax,
-                ..
-            } => Some(Head::Classes(*out_features)),
+            Layer::Dense(d) => match d.activation {
+                Activation::Sigmoid if d.out_features == 1 => Some(Head::Binary),
+                Activation::Softmax => Some(Head::Classes(d.out_features)),
+                _ => None,
+            },
             _ => None,
         }
     }
@@ -497,9 +536,7 @@ impl Stage {
 
     /// Whether any layer needs batch-norm eps.
     pub fn has_batch_norm(&self) -> bool {
-        self.layers
-            .iter()
-            .any(|l| matches!(l, Layer::BatchNorm { .. }))
+        self.layers.iter().any(|l| matches!(l, Layer::BatchNorm(_)))
     }
 }
 
@@ -592,7 +629,7 @@ impl fmt::Display for Architecture {
 /// A root stage and, for two-stage models, one leaf per root outcome.
 ///
 /// ```
-/// use rlcnn::model::{Architecture, Model};
+/// use rlcnn::core::model::{Architecture, Model};
 /// let model = Model::new(Architecture::RlCnn);
 /// assert_eq!(model.leaves.len(), 2);
 /// assert_eq!(model.root.parameter_count(), 13_277_633);
@@ -689,13 +726,13 @@ impl Model {
                         name: "root".into(),
                         input: WINDOW_SHAPE,
                         layers: vec![
-                            Layer::Recurrent {
+                            Layer::Recurrent(Recurrent {
                                 name: "rnn".into(),
                                 cell,
                                 input_size: AXES,
                                 hidden: RECURRENT_HIDDEN,
                                 bidirectional,
-                            },
+                            }),
                             Layer::dense("fc", features, REGIONS, Activation::Softmax),
                         ],
                     },
@@ -720,12 +757,9 @@ impl Model {
         self.stages()
             .flat_map(|s| {
                 s.layers.iter().filter_map(move |l| match l {
-                    Layer::Recurrent {
-                        name,
-                        hidden,
-                        bidirectional,
-                        ..
-                    } => Some((format!("{}.{name}", s.name), *hidden, *bidirectional)),
+                    Layer::Recurrent(r) => {
+                        Some((format!("{}.{}", s.name, r.name), r.hidden, r.bidirectional))
+                    }
                     _ => None,
                 })
             })

@@ -12,11 +12,11 @@ use std::path::{Path, PathBuf};
 
 use serde::{Deserialize, Serialize};
 
+use crate::core::localization::Region;
+use crate::core::window::Window;
 use crate::error::{Error, Result};
-use crate::input::{write_npy_windows, NpyWindows};
-use crate::localization::Region;
-use crate::synth::{self, CaseSplit, Example, SynthParams, CASES};
-use crate::window::Window;
+use crate::pipeline::input::{write_npy_windows, NpyWindows};
+use crate::research::synth::{self, CaseSplit, Example, SynthParams, CASES};
 
 /// `dataset.json`.
 #[derive(Clone, Debug, Serialize, Deserialize)]

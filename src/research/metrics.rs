@@ -4,12 +4,12 @@
 
 use serde::{Deserialize, Serialize};
 
-use crate::localization::{Half, Region};
+use crate::core::localization::{Half, Region};
 
 /// Counts of (truth, prediction) pairs over `classes` classes.
 ///
 /// ```
-/// use rlcnn::metrics::Confusion;
+/// use rlcnn::research::metrics::Confusion;
 /// let mut c = Confusion::new(2);
 /// c.add(0, 0);
 /// c.add(0, 1);

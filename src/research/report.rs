@@ -10,8 +10,8 @@ use std::path::{Path, PathBuf};
 
 use serde::Deserialize;
 
-use crate::metrics::{Confusion, Evaluation};
-use crate::model::Architecture;
+use crate::core::model::Architecture;
+use crate::research::metrics::{Confusion, Evaluation};
 use crate::{Error, Result};
 
 /// The paper's zero-shot cases (Table 1), numbered 1..=CASES.
@@ -103,9 +103,9 @@ impl CaseEvaluation {
 /// (model, case), rendered as the paper's Tables 5–7.
 ///
 /// ```
-/// use rlcnn::metrics::{Confusion, Evaluation};
-/// use rlcnn::model::Architecture;
-/// use rlcnn::report::{CaseEvaluation, Report};
+/// use rlcnn::research::metrics::{Confusion, Evaluation};
+/// use rlcnn::core::model::Architecture;
+/// use rlcnn::research::report::{CaseEvaluation, Report};
 ///
 /// let mut regions = Confusion::new(8);
 /// for r in 0..8 {

@@ -116,9 +116,9 @@ pub struct NpyHeader {
 /// `{'descr': '<f4', 'fortran_order': False, 'shape': (3, 400, 6), }`.
 ///
 /// ```
-/// let h = rlcnn::npy::parse_header("{'descr': '<f8', 'fortran_order': False, 'shape': (7,), }").unwrap();
+/// let h = rlcnn::pipeline::npy::parse_header("{'descr': '<f8', 'fortran_order': False, 'shape': (7,), }").unwrap();
 /// assert_eq!(h.shape, vec![7]);
-/// assert!(rlcnn::npy::parse_header("{'descr': '<f8'}").is_err());
+/// assert!(rlcnn::pipeline::npy::parse_header("{'descr': '<f8'}").is_err());
 /// ```
 pub fn parse_header(text: &str) -> std::result::Result<NpyHeader, String> {
     let mut p = Literal {
@@ -430,7 +430,7 @@ struct Opened {
 /// Opens `path` and reads its header: a regular file, the magic, the header
 /// length against the file size, then the header text.
 fn open_header(path: &Path) -> Result<Opened> {
-    let file_len = crate::files::require_regular_file(path)?;
+    let file_len = crate::core::files::require_regular_file(path)?;
     let mut file = File::open(path).map_err(|e| Error::io(path, e))?;
     let span = header_span(path, &mut file, file_len)?;
     let header = read_header(path, &mut file, span)?;
@@ -461,7 +461,7 @@ pub fn data_bytes(shape: &[u64], item_bytes: u64) -> Option<u64> {
 ///
 /// ```
 /// use std::io::Cursor;
-/// use rlcnn::npy::NpyStreamWriter;
+/// use rlcnn::pipeline::npy::NpyStreamWriter;
 /// let mut w = NpyStreamWriter::new(Cursor::new(Vec::new()), &[3]).unwrap();
 /// w.write_row(&[1.0, 2.0, 3.0]).unwrap();
 /// let bytes = w.finish().unwrap().into_inner();

@@ -4,10 +4,10 @@
 
 use std::path::Path;
 
+use crate::core::model::AXES;
+use crate::core::window::Window;
 use crate::error::{Error, Result};
-use crate::metrics::Confusion;
-use crate::model::AXES;
-use crate::window::Window;
+use crate::research::metrics::Confusion;
 
 type Rgb = [u8; 3];
 

@@ -6,9 +6,9 @@ use std::time::{Duration, Instant};
 use serde::Serialize;
 
 use crate::backend::Backend;
+use crate::core::rng::SplitMix64;
+use crate::core::window::{Window, WINDOW_VALUES};
 use crate::error::Result;
-use crate::rng::SplitMix64;
-use crate::window::{Window, WINDOW_VALUES};
 
 /// Batch-1 latency over repeated runs.
 #[derive(Clone, Debug, Serialize)]

@@ -3,7 +3,7 @@
 use std::io::{self, Seek, Write};
 
 use crate::localizer::Scored;
-use crate::npy::NpyStreamWriter;
+use crate::pipeline::npy::NpyStreamWriter;
 
 /// Output formats of `rlcnn score`.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -206,7 +206,7 @@ impl<W: Write> RowSink for BufferedNpyRows<W> {
 
     fn finish(mut self: Box<Self>) -> io::Result<()> {
         let columns = NPY_COLUMNS.len();
-        crate::npy::write_f32_array(
+        crate::pipeline::npy::write_f32_array(
             &mut self.out,
             &[columns as u64],
             (self.values.len() / columns) as u64,

@@ -1,0 +1,848 @@
+//! Lowering: a [`Model`] and its weights become a [`Plan`], the list of
+//! kernel steps of one batch with the tensors they read, prepared on the host
+//! (batch norm folded into the convs, conv weights permuted, dense weights
+//! padded and stored as f32, f16 or int8). Pure data: no device is touched,
+//! so the plan is tested without a GPU; `build` turns it into buffers and
+//! bind groups.
+//!
+//! [`lower`] is the fusion policy (which layers share a kernel, which kernel
+//! variant runs for which batch sizes); the [`StageLowering`] methods lower
+//! one layer each and are what the single-kernel tests run too.
+
+use std::ops::RangeInclusive;
+
+use crate::backend::lowering::fold_batch_norm;
+use crate::core::model::{
+    recurrent_tensor_names, Activation, BatchNorm, Conv2d, Dense, Layer, MapShape, MaxPool, Model,
+    Recurrent, Shape, Stage, BATCH_NORM_TENSORS, UPPER_THRESHOLD,
+};
+use crate::core::weights::ModelWeights;
+use crate::core::window::WINDOW_VALUES;
+use crate::error::{Error, Result};
+
+use super::params::*;
+use super::shaders::Kernel;
+
+/// Which activation buffer a step reads or writes.
+#[derive(Clone, Copy, PartialEq, Eq, Debug)]
+pub enum Loc {
+    /// The batch's input windows.
+    Input,
+    Ping,
+    Pong,
+}
+
+impl Loc {
+    /// The buffer a layer writes when it reads `self`.
+    pub fn next(self) -> Loc {
+        match self {
+            Loc::Ping => Loc::Pong,
+            _ => Loc::Ping,
+        }
+    }
+}
+
+/// What one binding of a step is.
+#[derive(Clone, Copy, PartialEq, Eq, Debug)]
+pub enum Binding {
+    /// The step's own uniform parameter block ([`PlannedStep::params`]).
+    Params,
+    /// Window counts: the batch's, then each leaf's.
+    BatchInfo,
+    /// Each leaf's list of the batch windows routed to it.
+    Indices,
+    Activation(Loc),
+    /// [`RESULT_STRIDE`] floats per window.
+    Results,
+    /// A prepared tensor, by its index in the plan's (or lowering's) list.
+    Tensor(usize),
+    /// The leaves' indirect dispatch arguments, written by the routing kernel.
+    DispatchArgs,
+}
+
+/// A weight or table prepared on the host, uploaded once.
+#[derive(Clone, Debug, PartialEq)]
+pub struct PreparedTensor {
+    /// Where it comes from, e.g. `root.conv1.weight (bn1 folded, [in][k][k][out])`.
+    pub label: String,
+    /// Little-endian f32 or u32 words, as the kernel reads them.
+    pub words: Vec<u32>,
+}
+
+impl PreparedTensor {
+    fn f32(label: String, values: &[f32]) -> Self {
+        PreparedTensor {
+            label,
+            words: values.iter().map(|v| v.to_bits()).collect(),
+        }
+    }
+
+    fn u32(label: String, words: Vec<u32>) -> Self {
+        PreparedTensor { label, words }
+    }
+
+    /// The words read as f32 (for f32 tensors).
+    pub fn as_f32(&self) -> Vec<f32> {
+        self.words.iter().map(|w| f32::from_bits(*w)).collect()
+    }
+
+    pub fn bytes(&self) -> u64 {
+        self.words.len() as u64 * 4
+    }
+}
+
+/// One kernel launch of a batch.
+#[derive(Clone, Debug, PartialEq)]
+pub struct PlannedStep {
+    pub kernel: Kernel,
+    /// What it computes, e.g. `root.conv1`, for timings and errors.
+    pub label: String,
+    /// The uniform parameter block, as the WGSL struct lays it out.
+    pub params: Vec<u8>,
+    /// One per binding of the kernel ([`Kernel::bindings`]), in order.
+    pub bindings: Vec<Binding>,
+    pub size: DispatchSize,
+    pub cost: Cost,
+    /// The host-side batch sizes it runs for: a layer can have one step for
+    /// small batches and another for large ones.
+    pub batches: RangeInclusive<u32>,
+    /// Where its result lands (what a single-kernel test reads back).
+    pub output: Binding,
+}
+
+/// What one window costs a kernel, for stating its speed.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct Cost {
+    /// Floating-point operations per window (an FMA counts 2).
+    pub flops_per_window: u64,
+    /// Weight bytes the kernel reads, once per dispatch at best.
+    pub weight_bytes: u64,
+}
+
+/// Every batch size.
+pub const ALL_BATCHES: RangeInclusive<u32> = 0..=u32::MAX;
+
+/// Where a stage's head writes its probabilities (and logits, from
+/// [`LOGIT_OFFSET`] further on) in each window's results.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct HeadTarget {
+    /// `NONE`, or the offset in `indices` mapping the stage's compact rows
+    /// back to batch windows.
+    pub scatter_offset: u32,
+    pub result_offset: u32,
+    /// `NONE`, or where to record which leaf ran.
+    pub leaf_slot: u32,
+    pub leaf_id: u32,
+}
+
+impl HeadTarget {
+    /// The root of a model: rows are batch windows, results from slot 0.
+    pub const ROOT: HeadTarget = HeadTarget {
+        scatter_offset: NONE,
+        result_offset: 0,
+        leaf_slot: NONE,
+        leaf_id: 0,
+    };
+}
+
+/// Every kernel launch of a batch, and the tensors they read.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Plan {
+    pub root: Vec<PlannedStep>,
+    /// Present for two-stage models.
+    pub route: Option<PlannedStep>,
+    /// Upper then lower leaf; their workgroup counts come from the routing
+    /// kernel's indirect arguments, one slot per step.
+    pub leaves: Vec<Vec<PlannedStep>>,
+    pub tensors: Vec<PreparedTensor>,
+    /// Windows the batch buffers hold.
+    pub max_batch: u32,
+    /// Floats per window of the ping and pong buffers (the largest activation).
+    pub activation_floats: u64,
+    /// Indirect argument slots (3 u32 each) the routing kernel writes.
+    pub dispatch_slots: u64,
+}
+
+impl Plan {
+    /// Bytes of the prepared tensors and parameter blocks, uploaded once.
+    pub fn model_bytes(&self) -> u64 {
+        let params: u64 = self.steps().map(|s| s.params.len().max(16) as u64).sum();
+        self.tensors.iter().map(PreparedTensor::bytes).sum::<u64>() + params
+    }
+
+    /// Every step: root, routing, then each leaf's.
+    pub fn steps(&self) -> impl Iterator<Item = &PlannedStep> {
+        self.root
+            .iter()
+            .chain(self.route.iter())
+            .chain(self.leaves.iter().flatten())
+    }
+
+    /// Bytes per window of the batch buffers: input, ping and pong, two
+    /// leaf-list entries, results and their read-back copy.
+    pub fn bytes_per_window(&self) -> u64 {
+        (WINDOW_VALUES as u64 + 2 * self.activation_floats + 2 + 2 * RESULT_STRIDE as u64) * 4
+    }
+}
+
+/// How to lower a model.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct LowerOptions {
+    pub max_batch: u32,
+    /// Storage of the dense weights: int8 applies to each stage's first dense
+    /// layer (fc1, 99 % of the bytes), f16 to all.
+    pub precision: Precision,
+    pub variant: KernelVariant,
+}
+
+/// The largest activation of any stage, in floats per window (recurrent
+/// rows padded to whole vec4s).
+pub fn activation_floats(model: &Model) -> u64 {
+    model
+        .stages()
+        .flat_map(|s| s.shapes().unwrap_or_default())
+        .map(|s| recurrent_out_stride(s.len()) as u64)
+        .max()
+        .unwrap_or(1)
+}
+
+/// The batch the buffers can hold for `model` when one storage binding may
+/// be `binding_limit` bytes: `wanted`, lowered so every activation buffer
+/// fits one binding and stays below 2^31 values (kernel indices are u32);
+/// 0 when not even one window fits.
+pub fn max_batch_for(model: &Model, wanted: u32, binding_limit: u64) -> u32 {
+    let per_window = activation_floats(model);
+    let fit = (binding_limit / (per_window * 4)).min((1u64 << 31) / per_window);
+    (wanted as u64).min(fit) as u32
+}
+
+/// Lowers the model: the fusion policy over [`StageLowering`]'s layers.
+pub fn lower(weights: &ModelWeights, options: LowerOptions) -> Result<Plan> {
+    let model = &weights.model;
+    model.validate().map_err(Error::InvalidArgument)?;
+    let mut tensors = Vec::new();
+    let tensor = |name: &str| weights.tensor(name).data.as_slice();
+    let eps = weights.metadata.bn_eps;
+    let root = StageLowering::new(&model.root.name, 0, NONE, &mut tensors, options).stage(
+        &model.root,
+        &tensor,
+        eps,
+        HeadTarget::ROOT,
+    )?;
+    let mut leaves = Vec::new();
+    for (leaf_id, leaf) in model.leaves.iter().enumerate() {
+        let list_offset = leaf_id as u32 * options.max_batch;
+        let head = HeadTarget {
+            scatter_offset: list_offset,
+            result_offset: 1,
+            leaf_slot: LEAF_SLOT,
+            leaf_id: leaf_id as u32,
+        };
+        leaves.push(
+            StageLowering::new(
+                &leaf.name,
+                1 + leaf_id as u32,
+                list_offset,
+                &mut tensors,
+                options,
+            )
+            .stage(leaf, &tensor, eps, head)?,
+        );
+    }
+    let route = leaves.first().map(|steps| {
+        // Every leaf has the same kernel sequence; the plan lists it once.
+        let entries: Vec<u32> = steps
+            .iter()
+            .flat_map(|s| bytemuck::cast::<PlanEntry, [u32; 4]>(s.size.plan_entry()))
+            .collect();
+        tensors.push(PreparedTensor::u32("leaf dispatch plan".into(), entries));
+        route_step(
+            options.max_batch,
+            steps.len() as u32,
+            Binding::Tensor(tensors.len() - 1),
+        )
+    });
+    let dispatch_slots = 2 * leaves.first().map_or(0, |l| l.len()) as u64;
+    Ok(Plan {
+        root,
+        route,
+        leaves,
+        tensors,
+        max_batch: options.max_batch,
+        activation_floats: activation_floats(model),
+        dispatch_slots,
+    })
+}
+
+/// The routing kernel: splits the batch by P(upper) into the leaves' window
+/// lists (the lower one from `lower_offset`) and writes each leaf step's
+/// indirect arguments from the `plan` table of `plan_len` entries.
+pub fn route_step(lower_offset: u32, plan_len: u32, plan: Binding) -> PlannedStep {
+    let params = RoutingParams {
+        result_stride: RESULT_STRIDE,
+        lower_offset,
+        plan_len,
+        threshold: UPPER_THRESHOLD,
+    };
+    PlannedStep {
+        kernel: Kernel::Route,
+        label: "routing".into(),
+        params: bytemuck::bytes_of(&params).to_vec(),
+        bindings: vec![
+            Binding::Params,
+            Binding::BatchInfo,
+            Binding::Indices,
+            Binding::Results,
+            plan,
+            Binding::DispatchArgs,
+        ],
+        size: DispatchSize::Single,
+        cost: Cost::default(),
+        batches: ALL_BATCHES,
+        output: Binding::DispatchArgs,
+    }
+}
+
+/// Lowers the layers of one stage, adding the tensors it prepares to a list.
+pub struct StageLowering<'a> {
+    stage: String,
+    batch_slot: u32,
+    /// `NONE`, or where in `indices` the stage's windows are listed (a leaf
+    /// reads its windows from the batch through that list).
+    gather_offset: u32,
+    tensors: &'a mut Vec<PreparedTensor>,
+    options: LowerOptions,
+}
+
+impl<'a> StageLowering<'a> {
+    pub fn new(
+        stage: &str,
+        batch_slot: u32,
+        gather_offset: u32,
+        tensors: &'a mut Vec<PreparedTensor>,
+        options: LowerOptions,
+    ) -> Self {
+        StageLowering {
+            stage: stage.into(),
+            batch_slot,
+            gather_offset,
+            tensors,
+            options,
+        }
+    }
+
+    fn label(&self, what: &str) -> String {
+        format!("{}.{what}", self.stage)
+    }
+
+    fn add(&mut self, tensor: PreparedTensor) -> Binding {
+        self.tensors.push(tensor);
+        Binding::Tensor(self.tensors.len() - 1)
+    }
+
+    fn gather(&self, from: Loc) -> u32 {
+        if from == Loc::Input {
+            self.gather_offset
+        } else {
+            NONE
+        }
+    }
+
+    fn step<P: bytemuck::Pod>(
+        &self,
+        kernel: Kernel,
+        label: String,
+        params: &P,
+        rest: &[Binding],
+        size: DispatchSize,
+        output: Binding,
+    ) -> PlannedStep {
+        let mut bindings = vec![Binding::Params];
+        bindings.extend_from_slice(rest);
+        PlannedStep {
+            kernel,
+            label,
+            params: bytemuck::bytes_of(params).to_vec(),
+            bindings,
+            size,
+            cost: Cost::default(),
+            batches: ALL_BATCHES,
+            output,
+        }
+    }
+
+    /// The fusion policy for one stage: batch norm right after a conv is
+    /// folded into its weights, a ReLU after either runs in its store, a
+    /// sigmoid or softmax dense layer is followed by its head.
+    fn stage<'t>(
+        mut self,
+        stage: &Stage,
+        tensor: &dyn Fn(&str) -> &'t [f32],
+        eps: f64,
+        head: HeadTarget,
+    ) -> Result<Vec<PlannedStep>> {
+        let shapes = stage.shapes().map_err(Error::InvalidArgument)?;
+        let t = |layer: &str, name: &str| tensor(&format!("{}.{layer}.{name}", stage.name));
+        let mut steps = Vec::new();
+        let mut loc = Loc::Input;
+        let mut shape = Shape::Map(stage.input);
+        // Layers already done by the kernel of an earlier layer.
+        let mut skip = 0usize;
+        let mut first_dense = true;
+        // Row stride of the activation when a recurrent layer wrote padded rows.
+        let mut padded_stride: Option<usize> = None;
+        for (i, layer) in stage.layers.iter().enumerate() {
+            let out_shape = shapes[i];
+            let next = |k: usize| stage.layers.get(i + k);
+            if skip > 0 {
+                skip -= 1;
+                shape = out_shape;
+                continue;
+            }
+            if padded_stride.is_some() && !matches!(layer, Layer::Dense(_) | Layer::Dropout { .. })
+            {
+                return Err(Error::InvalidArgument(format!(
+                    "{}: the GPU engine runs a recurrent layer's output only into a dense layer, not {}",
+                    stage.name,
+                    layer.kind()
+                )));
+            }
+            let map = |s: Shape| match s {
+                Shape::Map(m) => m,
+                Shape::Vector(_) => unreachable!("validated: the layer takes a map"),
+            };
+            match layer {
+                Layer::Conv2d(conv) => {
+                    let folded = match next(1) {
+                        Some(Layer::BatchNorm(bn)) => {
+                            let [g, b, m, v] = BATCH_NORM_TENSORS.map(|n| t(&bn.name, n));
+                            Some((fold_batch_norm(g, b, m, v, eps), bn.name.as_str()))
+                        }
+                        _ => None,
+                    };
+                    let relu = matches!(next(1 + folded.is_some() as usize), Some(Layer::Relu));
+                    skip = folded.is_some() as usize + relu as usize;
+                    let out = loc.next();
+                    steps.push(
+                        self.conv2d(
+                            conv,
+                            map(shape),
+                            t(&conv.name, "weight"),
+                            t(&conv.name, "bias"),
+                            folded
+                                .as_ref()
+                                .map(|((s, h), n)| (s.as_slice(), h.as_slice(), *n)),
+                            relu,
+                            self.options.variant,
+                            (loc, out),
+                        ),
+                    );
+                    loc = out;
+                }
+                Layer::BatchNorm(bn) => {
+                    let [g, b, m, v] = BATCH_NORM_TENSORS.map(|n| t(&bn.name, n));
+                    let (scale, shift) = fold_batch_norm(g, b, m, v, eps);
+                    let relu = matches!(next(1), Some(Layer::Relu));
+                    skip = relu as usize;
+                    steps.push(self.batch_norm(bn, map(shape), &scale, &shift, relu, loc));
+                }
+                Layer::Relu => {
+                    steps.push(self.relu(&format!("relu#{i}"), shape.len() as u32, loc));
+                }
+                Layer::MaxPool(pool) => {
+                    let out = loc.next();
+                    steps.push(self.max_pool(&format!("pool#{i}"), pool, map(shape), (loc, out)));
+                    loc = out;
+                }
+                Layer::Dropout { .. } | Layer::Flatten => {}
+                Layer::Recurrent(r) => {
+                    let directions: Vec<[&[f32]; 4]> = r
+                        .directions()
+                        .iter()
+                        .map(|&reverse| recurrent_tensor_names(reverse).map(|n| t(&r.name, &n)))
+                        .collect();
+                    let out = loc.next();
+                    steps.extend(self.recurrent(r, map(shape).height, &directions, (loc, out))?);
+                    padded_stride = Some(recurrent_out_stride(r.output_features()));
+                    loc = out;
+                }
+                Layer::Dense(dense) => {
+                    let in_stride = padded_stride.take().unwrap_or(dense.in_features);
+                    let precision = match self.options.precision {
+                        Precision::Int8 if !first_dense => Precision::F32,
+                        p => p,
+                    };
+                    first_dense = false;
+                    let (w, b) = (t(&dense.name, "weight"), t(&dense.name, "bias"));
+                    let out = loc.next();
+                    let tiled = self.dense(
+                        dense,
+                        in_stride,
+                        w,
+                        b,
+                        precision,
+                        KernelVariant::Tiled,
+                        (loc, out),
+                    )?;
+                    // A 16-row block would mostly idle on the small heads,
+                    // and a 16-window tile on small batches.
+                    let rows = dense.out_features as u32;
+                    if self.options.variant == KernelVariant::Subgroup8 && rows >= 16 {
+                        let mut subgroup = tiled.clone();
+                        subgroup.kernel = Kernel::DenseSubgroup(precision);
+                        subgroup.size = DispatchSize::DenseSubgroup { rows };
+                        subgroup.batches = DENSE_SUBGROUP_MIN_BATCH..=u32::MAX;
+                        let mut tiled = tiled;
+                        tiled.batches = 0..=DENSE_SUBGROUP_MIN_BATCH - 1;
+                        steps.extend([tiled, subgroup]);
+                    } else {
+                        steps.push(tiled);
+                    }
+                    loc = out;
+                    steps.extend(self.head(dense, head, loc));
+                }
+            }
+            shape = out_shape;
+        }
+        Ok(steps)
+    }
+
+    /// A convolution, with the batch norm `(scale, shift, name)` folded into
+    /// its weights and bias and an optional ReLU in its store.
+    #[allow(clippy::too_many_arguments)]
+    pub fn conv2d(
+        &mut self,
+        conv: &Conv2d,
+        input: MapShape,
+        weight: &[f32],
+        bias: &[f32],
+        folded_batch_norm: Option<(&[f32], &[f32], &str)>,
+        relu: bool,
+        variant: KernelVariant,
+        (from, to): (Loc, Loc),
+    ) -> PlannedStep {
+        let o = conv.output_shape(input).expect("validated");
+        let params = Conv2dParams {
+            in_channels: conv.in_channels as u32,
+            height: input.height as u32,
+            width: input.width as u32,
+            out_channels: conv.out_channels as u32,
+            kernel: conv.kernel as u32,
+            padding: conv.padding as u32,
+            out_height: o.height as u32,
+            out_width: o.width as u32,
+            batch_slot: self.batch_slot,
+            gather_offset: self.gather(from),
+            relu: relu as u32,
+            _pad: 0,
+        };
+        let mut weight = weight.to_vec();
+        let mut bias = bias.to_vec();
+        let mut what = String::new();
+        if let Some((scale, shift, name)) = folded_batch_norm {
+            let per_filter = weight.len() / conv.out_channels;
+            for (co, filter) in weight.chunks_exact_mut(per_filter).enumerate() {
+                filter.iter_mut().for_each(|v| *v *= scale[co]);
+                bias[co] = bias[co] * scale[co] + shift[co];
+            }
+            what = format!(", {name} folded");
+        }
+        let reordered =
+            conv_weight_out_last(&weight, conv.out_channels, conv.in_channels, conv.kernel);
+        let base = self.label(&conv.name);
+        let w = PreparedTensor::f32(format!("{base}.weight ([in][k][k][out]{what})"), &reordered);
+        let weight_bytes = w.bytes();
+        let w = self.add(w);
+        let b = self.add(PreparedTensor::f32(format!("{base}.bias{what}"), &bias));
+        let per_window = conv_invocations_per_window(o.channels, o.height, o.width, variant);
+        let mut step = self.step(
+            variant.conv_kernel(),
+            base,
+            &params,
+            &[
+                Binding::BatchInfo,
+                Binding::Indices,
+                Binding::Activation(from),
+                w,
+                b,
+                Binding::Activation(to),
+            ],
+            DispatchSize::Elementwise { per_window },
+            Binding::Activation(to),
+        );
+        step.cost = Cost {
+            flops_per_window: conv.flops(o),
+            weight_bytes,
+        };
+        step
+    }
+
+    /// Batch norm as the affine map `x · scale + shift` per channel, in
+    /// place, optionally with ReLU.
+    pub fn batch_norm(
+        &mut self,
+        bn: &BatchNorm,
+        shape: MapShape,
+        scale: &[f32],
+        shift: &[f32],
+        relu: bool,
+        at: Loc,
+    ) -> PlannedStep {
+        let params = BatchNormParams {
+            channels: bn.channels as u32,
+            plane: (shape.height * shape.width) as u32,
+            batch_slot: self.batch_slot,
+            relu: relu as u32,
+        };
+        let base = self.label(&bn.name);
+        let scale = self.add(PreparedTensor::f32(format!("{base} scale"), scale));
+        let shift = self.add(PreparedTensor::f32(format!("{base} shift"), shift));
+        self.step(
+            Kernel::BatchNorm,
+            base,
+            &params,
+            &[Binding::BatchInfo, scale, shift, Binding::Activation(at)],
+            DispatchSize::Elementwise {
+                per_window: shape.len() as u32,
+            },
+            Binding::Activation(at),
+        )
+    }
+
+    /// ReLU in place over `per_window` values per window.
+    pub fn relu(&mut self, name: &str, per_window: u32, at: Loc) -> PlannedStep {
+        let params = ActivationParams::relu(per_window, self.batch_slot);
+        self.step(
+            Kernel::Relu,
+            self.label(name),
+            &params,
+            &[Binding::BatchInfo, Binding::Activation(at)],
+            DispatchSize::Elementwise { per_window },
+            Binding::Activation(at),
+        )
+    }
+
+    pub fn max_pool(
+        &mut self,
+        name: &str,
+        pool: &MaxPool,
+        input: MapShape,
+        (from, to): (Loc, Loc),
+    ) -> PlannedStep {
+        let o = pool.output_shape(input);
+        let (pad_top, pad_left) = pool.padding_before(input);
+        let params = MaxPoolParams {
+            channels: input.channels as u32,
+            height: input.height as u32,
+            width: input.width as u32,
+            out_height: o.height as u32,
+            out_width: o.width as u32,
+            size: pool.size as u32,
+            stride: pool.stride as u32,
+            pad_top: pad_top as u32,
+            pad_left: pad_left as u32,
+            batch_slot: self.batch_slot,
+            _pad: [0; 2],
+        };
+        self.step(
+            Kernel::MaxPool,
+            self.label(name),
+            &params,
+            &[
+                Binding::BatchInfo,
+                Binding::Activation(from),
+                Binding::Activation(to),
+            ],
+            DispatchSize::Elementwise {
+                per_window: o.len() as u32,
+            },
+            Binding::Activation(to),
+        )
+    }
+
+    /// One step per direction over `steps` time steps; `directions` holds
+    /// each direction's `[w_ih, w_hh, b_ih, b_hh]`, forward first. The rows
+    /// written are padded to whole vec4s with zeros.
+    pub fn recurrent(
+        &mut self,
+        r: &Recurrent,
+        steps: usize,
+        directions: &[[&[f32]; 4]],
+        (from, to): (Loc, Loc),
+    ) -> Result<Vec<PlannedStep>> {
+        if r.hidden > RECURRENT_MAX_HIDDEN {
+            return Err(Error::InvalidArgument(format!(
+                "{}: the GPU recurrent kernel holds at most {RECURRENT_MAX_HIDDEN} hidden units, got {}",
+                self.label(&r.name),
+                r.hidden
+            )));
+        }
+        let mut out = Vec::new();
+        for (&reverse, tensors) in r.directions().iter().zip(directions) {
+            let params = RecurrentParams::direction(
+                steps,
+                r.input_size,
+                r.cell,
+                r.hidden,
+                directions.len(),
+                reverse,
+                self.batch_slot,
+                self.gather(from),
+            );
+            let label = self.label(&format!(
+                "{}{}",
+                r.name,
+                if reverse { ".reverse" } else { "" }
+            ));
+            let names = recurrent_tensor_names(reverse);
+            let mut weight_bytes = 0;
+            let bound: Vec<Binding> = tensors
+                .iter()
+                .zip(&names)
+                .map(|(t, n)| {
+                    weight_bytes += t.len() as u64 * 4;
+                    self.add(PreparedTensor::f32(
+                        format!("{}.{n}", self.label(&r.name)),
+                        t,
+                    ))
+                })
+                .collect();
+            let mut step = self.step(
+                Kernel::Recurrent,
+                label,
+                &params,
+                &[
+                    Binding::BatchInfo,
+                    Binding::Indices,
+                    Binding::Activation(from),
+                    bound[0],
+                    bound[1],
+                    bound[2],
+                    bound[3],
+                    Binding::Activation(to),
+                ],
+                DispatchSize::WorkgroupPerWindow,
+                Binding::Activation(to),
+            );
+            step.cost = Cost {
+                flops_per_window: 2 * (steps * r.gate_rows() * (r.input_size + r.hidden)) as u64,
+                weight_bytes,
+            };
+            out.push(step);
+        }
+        Ok(out)
+    }
+
+    /// A dense layer reading rows of `in_stride` values (a recurrent layer
+    /// pads its rows to whole vec4s; the weights get matching zero columns),
+    /// its weights stored in `precision`, run by the `variant` kernel.
+    #[allow(clippy::too_many_arguments)]
+    pub fn dense(
+        &mut self,
+        dense: &Dense,
+        in_stride: usize,
+        weight: &[f32],
+        bias: &[f32],
+        precision: Precision,
+        variant: KernelVariant,
+        (from, to): (Loc, Loc),
+    ) -> Result<PlannedStep> {
+        let base = self.label(&dense.name);
+        if !in_stride.is_multiple_of(4) {
+            return Err(Error::InvalidArgument(format!(
+                "{base}: the GPU dense kernel needs in_features divisible by 4, got {}",
+                dense.in_features
+            )));
+        }
+        let params = DenseParams {
+            in_features: in_stride as u32,
+            out_features: dense.out_features as u32,
+            batch_slot: self.batch_slot,
+            relu: (dense.activation == Activation::Relu) as u32,
+        };
+        let padded: Vec<f32>;
+        let weight = if in_stride == dense.in_features {
+            weight
+        } else {
+            padded = weight
+                .chunks_exact(dense.in_features)
+                .flat_map(|row| {
+                    row.iter()
+                        .copied()
+                        .chain(std::iter::repeat_n(0.0, in_stride - dense.in_features))
+                })
+                .collect();
+            &padded
+        };
+        let label = format!("{base}.weight ({})", precision.as_str());
+        let prepared = match precision {
+            Precision::F32 => vec![PreparedTensor::f32(label, weight)],
+            Precision::F16 => vec![PreparedTensor::u32(label, pack_f16(weight))],
+            Precision::Int8 => {
+                let (packed, row_max) = quantize_int8_rows(weight, in_stride);
+                vec![
+                    PreparedTensor::u32(label, packed),
+                    PreparedTensor::f32(format!("{base}.weight row scales"), &row_max),
+                ]
+            }
+        };
+        let weight_bytes = prepared.iter().map(PreparedTensor::bytes).sum();
+        let ids: Vec<Binding> = prepared.into_iter().map(|t| self.add(t)).collect();
+        let b = self.add(PreparedTensor::f32(format!("{base}.bias"), bias));
+        let mut bound = vec![
+            Binding::BatchInfo,
+            Binding::Activation(from),
+            ids[0],
+            b,
+            Binding::Activation(to),
+        ];
+        bound.extend(ids.get(1));
+        let rows = dense.out_features as u32;
+        let (kernel, size) = match variant {
+            KernelVariant::Tiled => (Kernel::Dense(precision), DispatchSize::Dense { rows }),
+            KernelVariant::Subgroup8 => (
+                Kernel::DenseSubgroup(precision),
+                DispatchSize::DenseSubgroup { rows },
+            ),
+        };
+        let mut step = self.step(kernel, base, &params, &bound, size, Binding::Activation(to));
+        step.cost = Cost {
+            flops_per_window: dense.flops(),
+            weight_bytes,
+        };
+        Ok(step)
+    }
+
+    /// The head after a sigmoid or softmax dense layer: probabilities and
+    /// logits into the results, at `target`; `None` for other activations.
+    pub fn head(&mut self, dense: &Dense, target: HeadTarget, at: Loc) -> Option<PlannedStep> {
+        let kernel = match dense.activation {
+            Activation::Sigmoid => Kernel::SigmoidHead,
+            Activation::Softmax => Kernel::SoftmaxHead,
+            _ => return None,
+        };
+        let params = ActivationParams {
+            per_window: dense.out_features as u32,
+            batch_slot: self.batch_slot,
+            scatter_offset: target.scatter_offset,
+            result_offset: target.result_offset,
+            leaf_slot: target.leaf_slot,
+            leaf_id: target.leaf_id,
+            result_stride: RESULT_STRIDE,
+            _pad: 0,
+        };
+        Some(self.step(
+            kernel,
+            self.label(&format!("{}.{}", dense.name, dense.activation)),
+            &params,
+            &[
+                Binding::BatchInfo,
+                Binding::Indices,
+                Binding::Activation(at),
+                Binding::Results,
+            ],
+            DispatchSize::Elementwise { per_window: 1 },
+            Binding::Results,
+        ))
+    }
+}

@@ -1,0 +1,269 @@
+//! Running a built engine: uploading a batch, encoding its launches
+//! (host-sized root and routing, then the leaves from the routing kernel's
+//! indirect arguments), submitting, reading the results back; and the same
+//! with one timestamp pair per launch for profiling.
+
+use crate::backend::{Backend, StageOutputs};
+use crate::core::window::Window;
+use crate::error::{Error, Result};
+
+use super::build::Step;
+use super::engine::GpuBackend;
+use super::params::{LEAF_SLOT, LOGIT_OFFSET, RESULT_STRIDE};
+use super::plan::Cost;
+use super::timing::PassTimer;
+
+/// One kernel's device time in a profiled batch.
+#[derive(Clone, Debug, serde::Serialize)]
+pub struct KernelTime {
+    pub label: String,
+    /// Windows it ran on (a leaf's share of the batch).
+    pub windows: u32,
+    pub ms: f64,
+    pub gflop_s: f64,
+    /// Weight bytes read / time, counting each weight once.
+    pub weight_gb_s: f64,
+}
+
+/// One kernel launch of a batch.
+struct Launch<'a> {
+    step: &'a Step,
+    /// Offset of its indirect dispatch arguments; `None`: sized on the host.
+    indirect: Option<u64>,
+    /// The leaf it belongs to, if any.
+    leaf: Option<usize>,
+}
+
+impl GpuBackend {
+    /// Every kernel launch of a batch of `windows`, in order, with its label.
+    pub fn step_labels(&self, windows: u32) -> Vec<String> {
+        self.launches(windows)
+            .iter()
+            .map(|l| l.step.label.clone())
+            .collect()
+    }
+
+    fn upload(&self, windows: &[Window]) {
+        let n = windows.len() as u32;
+        let values: Vec<f32> = windows
+            .iter()
+            .flat_map(|w| w.values().iter().copied())
+            .collect();
+        let queue = &self.ctx.queue;
+        queue.write_buffer(&self.buffers.input, 0, bytemuck::cast_slice(&values));
+        queue.write_buffer(
+            &self.buffers.batch_info,
+            0,
+            bytemuck::cast_slice(&[n, 0, 0, 0]),
+        );
+    }
+
+    /// Every launch of a batch of `n` windows in order, with where its
+    /// workgroup count comes from: `None` for the host (root, routing),
+    /// `Some(offset)` for the indirect arguments the routing kernel wrote
+    /// (leaves; every leaf step has a slot, used or not).
+    fn launches(&self, n: u32) -> Vec<Launch<'_>> {
+        let mut out: Vec<Launch<'_>> = self
+            .root
+            .iter()
+            .chain(self.route.iter())
+            .map(|step| Launch {
+                step,
+                indirect: None,
+                leaf: None,
+            })
+            .collect();
+        let mut slot = 0u64;
+        for (leaf, steps) in self.leaves.iter().enumerate() {
+            for step in steps {
+                out.push(Launch {
+                    step,
+                    indirect: Some(slot * 12),
+                    leaf: Some(leaf),
+                });
+                slot += 1;
+            }
+        }
+        out.retain(|l| l.step.batches.contains(&n));
+        out
+    }
+
+    /// Records one batch of `n` windows: two passes (host-sized, then
+    /// indirect), or with a timer one timed pass per launch.
+    fn encode(&self, encoder: &mut wgpu::CommandEncoder, n: u32, timer: Option<&PassTimer>) {
+        let record = |pass: &mut wgpu::ComputePass<'_>, launch: &Launch<'_>| match launch.indirect {
+            None => launch.step.dispatch(&self.pipelines, pass, n),
+            Some(offset) => launch.step.dispatch_indirect(
+                &self.pipelines,
+                pass,
+                &self.buffers.dispatch_args,
+                offset,
+            ),
+        };
+        let launches = self.launches(n);
+        match timer {
+            Some(t) => {
+                for (i, launch) in launches.iter().enumerate() {
+                    let mut pass = encoder.begin_compute_pass(&wgpu::ComputePassDescriptor {
+                        label: Some(&launch.step.label),
+                        timestamp_writes: Some(t.writes(i as u32)),
+                    });
+                    record(&mut pass, launch);
+                }
+            }
+            None => {
+                for (label, indirect_pass) in [("root", false), ("leaves", true)] {
+                    let mut pass = encoder.begin_compute_pass(&wgpu::ComputePassDescriptor {
+                        label: Some(label),
+                        timestamp_writes: None,
+                    });
+                    for launch in launches
+                        .iter()
+                        .filter(|l| l.indirect.is_some() == indirect_pass)
+                    {
+                        record(&mut pass, launch);
+                    }
+                }
+            }
+        }
+    }
+
+    /// Device time of every kernel for one batch (at most `max_batch`
+    /// windows), from timestamp queries; `None` when the adapter has none.
+    pub fn profile(&self, windows: &[Window]) -> Result<Option<Vec<KernelTime>>> {
+        if windows.is_empty() || windows.len() > self.max_batch as usize {
+            return Err(Error::InvalidArgument(format!(
+                "profiling takes 1 to {} windows, got {}",
+                self.max_batch,
+                windows.len()
+            )));
+        }
+        let n = windows.len() as u32;
+        let launches = self.launches(n);
+        let Some(timer) = PassTimer::new(&self.ctx, launches.len() as u32) else {
+            return Ok(None);
+        };
+        let _guard = self.busy.lock().unwrap_or_else(|p| p.into_inner());
+        self.ctx.checked("profiling a batch", || {
+            self.upload(windows);
+            let mut encoder = self.ctx.device.create_command_encoder(&Default::default());
+            self.encode(&mut encoder, n, Some(&timer));
+            timer.resolve(&mut encoder);
+            self.ctx.queue.submit([encoder.finish()]);
+            self.ctx.wait("profiling a batch")?;
+            let ms = timer.read_ms(&self.ctx)?;
+            let info: Vec<u32> =
+                bytemuck::cast_slice(&self.ctx.read_back(&self.buffers.batch_info, 16)?).to_vec();
+            Ok(Some(
+                launches
+                    .iter()
+                    .zip(ms)
+                    .map(|(launch, ms)| {
+                        let step = launch.step;
+                        let windows = match launch.leaf {
+                            None => n,
+                            Some(leaf) => info[1 + leaf],
+                        };
+                        let s = ms / 1e3;
+                        KernelTime {
+                            label: step.label.clone(),
+                            windows,
+                            ms,
+                            gflop_s: (step.cost.flops_per_window * windows as u64) as f64 / s / 1e9,
+                            weight_gb_s: if windows > 0 {
+                                step.cost.weight_bytes as f64 / s / 1e9
+                            } else {
+                                0.0
+                            },
+                        }
+                    })
+                    .collect(),
+            ))
+        })
+    }
+
+    /// FLOPs and weight bytes of one inference: the root plus one leaf.
+    pub fn inference_cost(&self) -> Cost {
+        // A layer with a small- and a large-batch step counts once.
+        let sum = |steps: &[Step]| {
+            steps
+                .iter()
+                .filter(|s| s.batches.contains(&1))
+                .fold(Cost::default(), |a, s| Cost {
+                    flops_per_window: a.flops_per_window + s.cost.flops_per_window,
+                    weight_bytes: a.weight_bytes + s.cost.weight_bytes,
+                })
+        };
+        let (root, leaf) = (
+            sum(&self.root),
+            self.leaves.first().map(|l| sum(l)).unwrap_or_default(),
+        );
+        Cost {
+            flops_per_window: root.flops_per_window + leaf.flops_per_window,
+            weight_bytes: root.weight_bytes + leaf.weight_bytes,
+        }
+    }
+
+    /// The adapter's streaming-copy bandwidth and FMA rate, measured now.
+    pub fn ceilings(&self) -> Result<super::ceiling::Ceilings> {
+        let _guard = self.busy.lock().unwrap_or_else(|p| p.into_inner());
+        super::ceiling::measure(&self.ctx, &self.pipelines)
+    }
+
+    fn infer_chunk(&self, windows: &[Window]) -> Result<Vec<StageOutputs>> {
+        let n = windows.len() as u32;
+        self.upload(windows);
+        let mut encoder = self.ctx.device.create_command_encoder(&Default::default());
+        self.encode(&mut encoder, n, None);
+        let bytes = n as u64 * RESULT_STRIDE as u64 * 4;
+        encoder.copy_buffer_to_buffer(&self.buffers.results, 0, &self.buffers.staging, 0, bytes);
+        self.ctx.queue.submit([encoder.finish()]);
+        let raw = self.ctx.map_and_read(&self.buffers.staging, bytes)?;
+        let results: &[f32] = bytemuck::cast_slice(&raw);
+        Ok(results
+            .chunks_exact(RESULT_STRIDE as usize)
+            .map(|r| {
+                let logits = LOGIT_OFFSET as usize;
+                if self.architecture.is_two_stage() {
+                    StageOutputs {
+                        root: vec![r[0]],
+                        root_logits: vec![r[logits]],
+                        leaf: Some((r[LEAF_SLOT as usize] as usize, r[1..5].to_vec())),
+                        leaf_logits: Some(r[logits + 1..logits + 5].to_vec()),
+                    }
+                } else {
+                    StageOutputs {
+                        root: r[..logits].to_vec(),
+                        root_logits: r[logits..].to_vec(),
+                        leaf: None,
+                        leaf_logits: None,
+                    }
+                }
+            })
+            .collect())
+    }
+}
+
+impl Backend for GpuBackend {
+    fn describe(&self) -> String {
+        format!(
+            "gpu: {} (max batch {}, {} dense weights, {} kernels)",
+            self.ctx.adapter,
+            self.max_batch,
+            self.precision.as_str(),
+            self.kernels.as_str()
+        )
+    }
+
+    fn infer(&self, windows: &[Window]) -> Result<Vec<StageOutputs>> {
+        let _guard = self.busy.lock().unwrap_or_else(|p| p.into_inner());
+        let mut out = Vec::with_capacity(windows.len());
+        for chunk in windows.chunks(self.max_batch as usize) {
+            out.extend(
+                self.ctx
+                    .checked("scoring a batch", || self.infer_chunk(chunk))?,
+            );
+        }
+        Ok(out)
+    }
+}

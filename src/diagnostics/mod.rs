@@ -1,0 +1,6 @@
+//! Measuring and cross-checking backends: latency and throughput
+//! ([`bench`]), window-by-window agreement of two backends ([`verify`]).
+//! Depends on [`crate::core`] and the public [`crate::Localizer`] API.
+
+pub mod bench;
+pub mod verify;

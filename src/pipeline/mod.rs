@@ -1,0 +1,13 @@
+//! Recorded data in and scored rows out (the `formats` feature): continuous
+//! recordings ([`recording`], [`resample`]), collision detection and
+//! windowing ([`segment`], [`collisions`]), NPY windows ([`input`], [`npy`])
+//! and result files ([`output`]). Depends on [`crate::core`] and the public
+//! [`crate::Localizer`] API, never on a backend's internals.
+
+pub mod collisions;
+pub mod input;
+pub mod npy;
+pub mod output;
+pub mod recording;
+pub mod resample;
+pub mod segment;
