@@ -27,6 +27,13 @@ fn isas() -> Vec<Isa> {
 
 /// Largest allowed |difference| of any probability, by precision: the
 /// issue's accuracy targets.
+/// Logits sum up to 12 800 products of which int8 and f16 round every
+/// weight, before a sigmoid or softmax compresses the error: their bound,
+/// relative to 1 + |logit|, is looser than the probabilities'.
+fn logit_tolerance(probability_tolerance: f32) -> f32 {
+    100.0 * probability_tolerance
+}
+
 fn tolerance(precision: Precision) -> f32 {
     match precision {
         Precision::F32 => 1e-5,
@@ -56,6 +63,8 @@ fn cpu(weights: &ModelWeights, precision: Precision, isa: Isa, threads: usize) -
 #[derive(Debug, Default)]
 struct Agreement {
     max_abs: f32,
+    /// max |logit − reference| / (1 + |reference|)
+    max_logit: f32,
     near_ties: usize,
     up: usize,
     down: usize,
@@ -82,7 +91,12 @@ fn agree(
             );
         }
         // Logits too: a saturated sigmoid or softmax hides them.
-        let logit_close = |x: f32, y: f32| (x - y).abs() <= tol * (1.0 + y.abs());
+        let logit_tol = logit_tolerance(tol);
+        let mut logit_close = |x: f32, y: f32| {
+            let scaled = (x - y).abs() / (1.0 + y.abs());
+            a.max_logit = a.max_logit.max(scaled);
+            scaled <= logit_tol
+        };
         assert_eq!(g.root_logits.len(), w.root.len(), "window {i}: root logits");
         for (x, y) in g.root_logits.iter().zip(&w.root_logits) {
             assert!(

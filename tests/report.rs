@@ -193,6 +193,46 @@ fn the_cli_writes_the_tables_and_fails_on_a_bad_file() {
     assert!(stderr.contains("missing.eval.json"), "{stderr}");
 }
 
+/// `--png-dir` draws both confusion matrices of every evaluation, named
+/// after its file (dots as dashes), as `eval --png-prefix` would.
+#[cfg(feature = "train")]
+#[test]
+fn the_cli_redraws_the_confusion_matrices_from_the_json() {
+    let dir = tempfile::tempdir().unwrap();
+    let a = dir.path().join("gru-case1.eval.json");
+    let b = dir.path().join("dcnn-case2.f16.eval.json");
+    std::fs::write(&a, eval_json("gru", 1, 6, 10)).unwrap();
+    std::fs::write(&b, eval_json("dcnn", 2, 9, 10)).unwrap();
+    let figures = dir.path().join("figures");
+    std::fs::create_dir(&figures).unwrap();
+    let o = Command::new(env!("CARGO_BIN_EXE_rlcnn"))
+        .arg("report")
+        .args([&a, &b])
+        .arg("--png-dir")
+        .arg(&figures)
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let mut names: Vec<String> = std::fs::read_dir(&figures)
+        .unwrap()
+        .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+        .collect();
+    names.sort();
+    assert_eq!(
+        names,
+        [
+            "dcnn-case2-f16-halves.png",
+            "dcnn-case2-f16-regions.png",
+            "gru-case1-halves.png",
+            "gru-case1-regions.png"
+        ]
+    );
+    for name in names {
+        let bytes = std::fs::read(figures.join(&name)).unwrap();
+        assert_eq!(&bytes[..8], b"\x89PNG\r\n\x1a\n", "{name}");
+    }
+}
+
 const BEGIN: &str = "<!-- rlcnn report: begin -->\n";
 const END: &str = "<!-- rlcnn report: end -->";
 

@@ -124,7 +124,12 @@ pub fn run(args: Args) -> rlcnn::Result<ExitCode> {
         PendingFile::create(path)?.write_all_and_commit(format!("{json:#}\n").as_bytes())?;
     }
     if let Some(prefix) = &args.png_prefix {
-        draw(prefix, &evaluation)?;
+        let model = format!(
+            "{} on case {case}, {} split",
+            weights.model.architecture.paper_name(),
+            format!("{:?}", args.split).to_lowercase()
+        );
+        draw(prefix, &evaluation, &model)?;
     }
     Ok(if rejected > 0 {
         ExitCode::from(super::EXIT_REJECTED)
@@ -134,30 +139,47 @@ pub fn run(args: Args) -> rlcnn::Result<ExitCode> {
 }
 
 /// The files `--png-prefix P` writes: P-regions.png and P-halves.png.
-const PNG_SUFFIXES: [&str; 2] = ["-regions.png", "-halves.png"];
+pub(super) const PNG_SUFFIXES: [&str; 2] = ["-regions.png", "-halves.png"];
 
-fn with_suffix(prefix: &std::path::Path, suffix: &str) -> PathBuf {
+pub(super) fn with_suffix(prefix: &std::path::Path, suffix: &str) -> PathBuf {
     let mut name = prefix.as_os_str().to_os_string();
     name.push(suffix);
     PathBuf::from(name)
 }
 
 #[cfg(feature = "train")]
-fn draw(prefix: &std::path::Path, evaluation: &Evaluation) -> rlcnn::Result<()> {
+pub(super) fn draw(
+    prefix: &std::path::Path,
+    evaluation: &Evaluation,
+    model: &str,
+) -> rlcnn::Result<()> {
     let regions: Vec<String> = (1..=8).map(|i| format!("R{i}")).collect();
+    let halves = &evaluation.halves;
     rlcnn::research::plot::confusion_png(
         &with_suffix(prefix, PNG_SUFFIXES[0]),
         &evaluation.regions,
         &regions,
+        &format!(
+            "{model}: regions, accuracy {:.2} %",
+            100.0 * evaluation.accuracy
+        ),
     )?;
     rlcnn::research::plot::confusion_png(
         &with_suffix(prefix, PNG_SUFFIXES[1]),
-        &evaluation.halves,
+        halves,
         &["U".into(), "L".into()],
+        &format!(
+            "{model}: halves, accuracy {:.2} %",
+            100.0 * halves.accuracy()
+        ),
     )
 }
 
 #[cfg(not(feature = "train"))]
-fn draw(_prefix: &std::path::Path, _evaluation: &Evaluation) -> rlcnn::Result<()> {
+pub(super) fn draw(
+    _prefix: &std::path::Path,
+    _evaluation: &Evaluation,
+    _model: &str,
+) -> rlcnn::Result<()> {
     unreachable!("run() refuses --png-prefix without the train feature")
 }

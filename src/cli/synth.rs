@@ -39,7 +39,12 @@ fn draw(path: &std::path::Path, set: &synth::DataSet) -> rlcnn::Result<()> {
                 .map(|e| (format!("{} p{point}", e.region), &e.window))
         })
         .collect();
-    rlcnn::research::plot::windows_png(path, &panels, 4)
+    rlcnn::research::plot::windows_png(
+        path,
+        &panels,
+        4,
+        rlcnn::research::plot::SignalAxes::SYNTHETIC,
+    )
 }
 
 #[cfg(not(feature = "train"))]

@@ -1,6 +1,8 @@
 //! Running the `rlcnn` binary from the integration tests.
 
-use std::path::Path;
+use std::path::{Path, PathBuf};
+
+use npyz::WriterBuilder;
 use std::process::{Command, Output};
 
 pub fn rlcnn(args: &[&str]) -> Output {
@@ -20,4 +22,41 @@ pub fn stderr(o: &Output) -> String {
 
 pub fn stdout(o: &Output) -> String {
     String::from_utf8_lossy(&o.stdout).into_owned()
+}
+
+/// Seeded RL-CNN weights (f16) in `dir`, made by `rlcnn init-weights`.
+pub fn init_weights(dir: &Path) -> PathBuf {
+    let w = dir.join("w.safetensors");
+    let o = rlcnn(&[
+        "init-weights",
+        "--seed",
+        "5",
+        "--out",
+        s(&w),
+        "--dtype",
+        "f16",
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    w
+}
+
+/// An f64 NPY file of `shape` holding `values`.
+pub fn write_f64_npy(path: &Path, shape: &[u64], values: &[f64]) {
+    let mut w = npyz::WriteOptions::new()
+        .default_dtype()
+        .shape(shape)
+        .writer(std::io::BufWriter::new(
+            std::fs::File::create(path).unwrap(),
+        ))
+        .begin_nd()
+        .unwrap();
+    w.extend(values.iter().copied()).unwrap();
+    w.finish().unwrap();
+}
+
+/// The region column of each row of a `score` CSV.
+pub fn regions(csv: &str) -> Vec<String> {
+    csv.lines()
+        .map(|l| l.split(',').nth(11).unwrap().to_string())
+        .collect()
 }

@@ -2,6 +2,7 @@
 #![allow(dead_code)]
 
 pub mod cli;
+pub mod hardening;
 
 use rlcnn::core::model::Architecture;
 use rlcnn::core::rng::SplitMix64;

@@ -402,151 +402,17 @@ fn prefetch_hint<T>(p: *const T, bytes_ahead: usize) {
     let _ = (p, bytes_ahead);
 }
 
-/// f16 bits and int8 to f32 with the hardware conversions, one 64-byte
-/// source line per iteration, prefetching ahead.
 /// The ceilings' loops on x86-64: 12 independent FMA chains (FMA latency 4
 /// cycles × 2 ports needs 8), and an AVX-512 read, written with intrinsics:
 /// LLVM turned the portable forms of these two into gathers and scatters
 /// under `avx512f` (measured 5–9 GFLOP/s).
 #[cfg(target_arch = "x86_64")]
-mod fma_x86 {
-    use std::arch::x86_64::*;
+mod fma_x86;
 
-    #[target_feature(enable = "avx512f")]
-    pub unsafe fn avx512(iterations: usize) -> f32 {
-        let a = _mm512_set1_ps(std::hint::black_box(0.999));
-        let b = _mm512_set1_ps(std::hint::black_box(1e-3));
-        let mut t = [_mm512_set1_ps(std::hint::black_box(1.0)); 12];
-        for _ in 0..iterations {
-            for v in t.iter_mut() {
-                *v = _mm512_fmadd_ps(*v, a, b);
-            }
-        }
-        let mut sum = _mm512_setzero_ps();
-        for v in t {
-            sum = _mm512_add_ps(sum, v);
-        }
-        _mm512_reduce_add_ps(sum)
-    }
-
-    #[target_feature(enable = "avx2,fma")]
-    pub unsafe fn avx2(iterations: usize) -> f32 {
-        let a = _mm256_set1_ps(std::hint::black_box(0.999));
-        let b = _mm256_set1_ps(std::hint::black_box(1e-3));
-        let mut t = [_mm256_set1_ps(std::hint::black_box(1.0)); 12];
-        for _ in 0..iterations {
-            for v in t.iter_mut() {
-                *v = _mm256_fmadd_ps(*v, a, b);
-            }
-        }
-        let mut lanes = [0.0f32; 8];
-        let mut sum = _mm256_setzero_ps();
-        for v in t {
-            sum = _mm256_add_ps(sum, v);
-        }
-        // SAFETY: 8 floats into an 8-float array.
-        unsafe { _mm256_storeu_ps(lanes.as_mut_ptr(), sum) };
-        lanes.iter().sum()
-    }
-
-    /// The read ceiling on AVX-512: 8 independent sums of whole lines.
-    #[target_feature(enable = "avx512f")]
-    pub unsafe fn read_sum_avx512(data: &[f32]) -> f32 {
-        let mut t = [_mm512_setzero_ps(); 8];
-        let blocks = data.chunks_exact(128);
-        let tail: f32 = blocks.remainder().iter().sum();
-        for block in blocks {
-            for (i, v) in t.iter_mut().enumerate() {
-                // SAFETY: 16 floats at i · 16 of a 128-float block.
-                *v = _mm512_add_ps(*v, unsafe { _mm512_loadu_ps(block.as_ptr().add(i * 16)) });
-            }
-        }
-        let mut sum = _mm512_setzero_ps();
-        for v in t {
-            sum = _mm512_add_ps(sum, v);
-        }
-        _mm512_reduce_add_ps(sum) + tail
-    }
-}
-
+/// f16 bits and int8 to f32 with the hardware conversions, one 64-byte
+/// source line per iteration, prefetching ahead.
 #[cfg(target_arch = "x86_64")]
-mod widen_x86 {
-    use super::{prefetch_hint as prefetch, PREFETCH_BYTES};
-    use std::arch::x86_64::*;
-
-    #[target_feature(enable = "avx512f")]
-    pub unsafe fn f16_avx512(src: &[u16], dst: &mut [f32]) {
-        let n = src.len().min(dst.len());
-        let whole = n / 32;
-        for i in 0..whole {
-            let (s, d) = (src[i * 32..].as_ptr(), dst[i * 32..].as_mut_ptr());
-            prefetch(s, PREFETCH_BYTES);
-            // SAFETY: i · 32 + 32 ≤ n, within both slices; unaligned
-            // loads and stores.
-            unsafe {
-                let lo = _mm256_loadu_si256(s as *const __m256i);
-                let hi = _mm256_loadu_si256(s.add(16) as *const __m256i);
-                _mm512_storeu_ps(d, _mm512_cvtph_ps(lo));
-                _mm512_storeu_ps(d.add(16), _mm512_cvtph_ps(hi));
-            }
-        }
-        super::widen_f16_portable(&src[whole * 32..n], &mut dst[whole * 32..n]);
-    }
-
-    #[target_feature(enable = "avx2,f16c")]
-    pub unsafe fn f16_avx2(src: &[u16], dst: &mut [f32]) {
-        let n = src.len().min(dst.len());
-        let whole = n / 32;
-        for i in 0..whole {
-            let (s, d) = (src[i * 32..].as_ptr(), dst[i * 32..].as_mut_ptr());
-            prefetch(s, PREFETCH_BYTES);
-            for q in 0..4 {
-                // SAFETY: as above, four runs of 8.
-                unsafe {
-                    let v = _mm_loadu_si128(s.add(q * 8) as *const __m128i);
-                    _mm256_storeu_ps(d.add(q * 8), _mm256_cvtph_ps(v));
-                }
-            }
-        }
-        super::widen_f16_portable(&src[whole * 32..n], &mut dst[whole * 32..n]);
-    }
-
-    #[target_feature(enable = "avx512f")]
-    pub unsafe fn i8_avx512(src: &[i8], dst: &mut [f32]) {
-        let n = src.len().min(dst.len());
-        let whole = n / 64;
-        for i in 0..whole {
-            let (s, d) = (src[i * 64..].as_ptr(), dst[i * 64..].as_mut_ptr());
-            prefetch(s, PREFETCH_BYTES);
-            for q in 0..4 {
-                // SAFETY: i · 64 + 64 ≤ n, within both slices.
-                unsafe {
-                    let v = _mm_loadu_si128(s.add(q * 16) as *const __m128i);
-                    _mm512_storeu_ps(d.add(q * 16), _mm512_cvtepi32_ps(_mm512_cvtepi8_epi32(v)));
-                }
-            }
-        }
-        super::widen_i8_generic(&src[whole * 64..n], &mut dst[whole * 64..n]);
-    }
-
-    #[target_feature(enable = "avx2")]
-    pub unsafe fn i8_avx2(src: &[i8], dst: &mut [f32]) {
-        let n = src.len().min(dst.len());
-        let whole = n / 64;
-        for i in 0..whole {
-            let (s, d) = (src[i * 64..].as_ptr(), dst[i * 64..].as_mut_ptr());
-            prefetch(s, PREFETCH_BYTES);
-            for q in 0..8 {
-                // SAFETY: as above, eight runs of 8.
-                unsafe {
-                    let v = _mm_loadl_epi64(s.add(q * 8) as *const __m128i);
-                    _mm256_storeu_ps(d.add(q * 8), _mm256_cvtepi32_ps(_mm256_cvtepi8_epi32(v)));
-                }
-            }
-        }
-        super::widen_i8_generic(&src[whole * 64..n], &mut dst[whole * 64..n]);
-    }
-}
+mod widen_x86;
 
 fn widen_f16_portable(src: &[u16], dst: &mut [f32]) {
     for (d, s) in dst.iter_mut().zip(src) {
