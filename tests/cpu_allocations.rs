@@ -57,9 +57,9 @@ fn inference_after_warm_up_allocates_only_its_answers() {
             let before = ALLOCATIONS.load(Ordering::Relaxed);
             let outputs = backend.infer(&windows[..batch]).unwrap();
             let made = ALLOCATIONS.load(Ordering::Relaxed) - before;
-            // The result Vec, each window's root vector and, for two-stage
-            // models, its leaf vector.
-            let answers = 1 + batch * (1 + architecture.is_two_stage() as usize);
+            // The result Vec, each window's root probabilities and logits
+            // and, for two-stage models, its leaf's.
+            let answers = 1 + batch * 2 * (1 + architecture.is_two_stage() as usize);
             assert_eq!(outputs.len(), batch);
             eprintln!(
                 "{architecture} {} batch {batch}: {made} allocations",

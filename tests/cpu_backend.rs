@@ -27,19 +27,32 @@ fn isas() -> Vec<Isa> {
 
 /// Largest allowed |difference| of any probability, by precision: the
 /// issue's accuracy targets.
-/// Logits sum up to 12 800 products of which int8 and f16 round every
-/// weight, before a sigmoid or softmax compresses the error: their bound,
-/// relative to 1 + |logit|, is looser than the probabilities'.
-fn logit_tolerance(probability_tolerance: f32) -> f32 {
-    100.0 * probability_tolerance
+/// Tolerances on probabilities (absolute) and on logits (relative to
+/// 1 + |logit|). Logits sum up to 12 800 products, of which f16 and int8
+/// round every weight, before the sigmoid or softmax compresses the error:
+/// measured on random weights, the worst logit is off by 6.7e-6 (f32),
+/// 8.1e-4 (f16) and 3.2e-2 (int8) of 1 + |logit|.
+fn tolerances(precision: Precision) -> Tolerance {
+    match precision {
+        Precision::F32 => Tolerance {
+            probability: 1e-5,
+            logit: 5e-5,
+        },
+        Precision::F16 => Tolerance {
+            probability: 1e-3,
+            logit: 5e-3,
+        },
+        Precision::Int8 => Tolerance {
+            probability: 1e-2,
+            logit: 1e-1,
+        },
+    }
 }
 
-fn tolerance(precision: Precision) -> f32 {
-    match precision {
-        Precision::F32 => 1e-5,
-        Precision::F16 => 1e-3,
-        Precision::Int8 => 1e-2,
-    }
+#[derive(Clone, Copy, Debug)]
+struct Tolerance {
+    probability: f32,
+    logit: f32,
 }
 
 fn cpu(weights: &ModelWeights, precision: Precision, isa: Isa, threads: usize) -> CpuBackend {
@@ -70,15 +83,16 @@ struct Agreement {
     down: usize,
 }
 
-/// Probabilities within `tol`, and logits within `tol` relative to 1 + |logit|,
-/// wherever both ran the same leaf; a different
+/// Probabilities and logits within tolerance wherever both ran the same
+/// leaf; a different
 /// leaf or region only where the reference is within `tol` of a tie.
 fn agree(
     architecture: Architecture,
     got: &[StageOutputs],
     want: &[StageOutputs],
-    tol: f32,
+    tolerance: Tolerance,
 ) -> Agreement {
+    let tol = tolerance.probability;
     assert_eq!(got.len(), want.len());
     let mut a = Agreement::default();
     for (i, (g, w)) in got.iter().zip(want).enumerate() {
@@ -91,7 +105,7 @@ fn agree(
             );
         }
         // Logits too: a saturated sigmoid or softmax hides them.
-        let logit_tol = logit_tolerance(tol);
+        let logit_tol = tolerance.logit;
         let mut logit_close = |x: f32, y: f32| {
             let scaled = (x - y).abs() / (1.0 + y.abs());
             a.max_logit = a.max_logit.max(scaled);
@@ -190,7 +204,12 @@ fn check(
     isa: Isa,
 ) -> Agreement {
     let got = cpu(weights, precision, isa, 2).infer(windows).unwrap();
-    let a = agree(weights.model.architecture, &got, want, tolerance(precision));
+    let a = agree(
+        weights.model.architecture,
+        &got,
+        want,
+        tolerances(precision),
+    );
     eprintln!(
         "{} {} {isa} batch {}: {a:?}",
         weights.model.architecture,

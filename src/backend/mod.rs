@@ -1,4 +1,6 @@
 //! Backends run a [`crate::core::model::Model`] on normalized windows.
+//! They depend on [`crate::core`] only; nothing in here reads files or
+//! knows about recordings.
 //!
 //! [`reference`] is the plain f64 oracle every other backend is tested
 //! against; [`cpu`] is the fast native backend (SIMD kernels, f32, f16 or

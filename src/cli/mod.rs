@@ -1,4 +1,5 @@
-//! Subcommands of `rlcnn`.
+//! Subcommands of `rlcnn`, one file each, thin over the library: they parse
+//! arguments, call it, print and map errors to the documented exit codes.
 
 mod bench;
 mod eval;

@@ -1,6 +1,7 @@
 //! Measuring and cross-checking backends: latency and throughput
 //! ([`bench`]), window-by-window agreement of two backends ([`verify`]).
-//! Depends on [`crate::core`] and the public [`crate::Localizer`] API.
+//! Depends on [`crate::core`], the [`crate::backend::Backend`] trait and the
+//! public [`crate::Localizer`] API.
 
 pub mod bench;
 pub mod verify;

@@ -1,6 +1,7 @@
 //! The native CPU backend: f32 arithmetic, SIMD kernels chosen at run time
 //! ([`kernels`]), weights lowered once at load ([`packed`]), a thread pool
-//! built once, and buffers kept between calls.
+//! built once, and buffers kept between calls; the dense GEMMs in
+//! `dense.rs`. Depends on [`crate::core`] and [`crate::backend::lowering`].
 //!
 //! Each CNN stage runs as: conv1 + ReLU + pool and conv2 + ReLU + pool
 //! fused per slab of rows (the slab stays in the core's L2), then the dense

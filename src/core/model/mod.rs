@@ -1,4 +1,5 @@
-//! The RL-CNN architecture as data.
+//! The RL-CNN architecture as data: layer kinds (`layers.rs`), stages,
+//! architectures and the models built from them. Depends on nothing.
 //!
 //! A [`Stage`] is a list of [`Layer`]s applied to one input window; a [`Model`]
 //! is a root stage plus one leaf stage per root outcome. Backends interpret this

@@ -1,5 +1,6 @@
 //! Model weights: one safetensors file with PyTorch `state_dict` names and
-//! layouts, plus string metadata (see [`Metadata`]).
+//! layouts, plus string metadata (see [`Metadata`]); seeded initialization
+//! (`init.rs`). Depends on [`crate::core::model`] and [`crate::core::files`].
 
 mod init;
 mod metadata;

@@ -1,5 +1,6 @@
 //! Continuous IMU recordings: CSV with a header (`csv_source.rs`), or NPY `[T, 6]`,
-//! read as [`SampleSource`]s a chunk at a time.
+//! read as [`SampleSource`]s a chunk at a time. Depends on [`crate::core`]
+//! and [`crate::pipeline::npy`].
 //!
 //! Units are whatever the model was trained on; rlcnn's own generator and
 //! defaults use acceleration in m/s² and angular rate in rad/s, time in seconds.

@@ -1,5 +1,6 @@
 //! Training RL-CNN and its six baselines (DCNN, BN-DCNN, LSTM, BiLSTM, GRU,
-//! BiGRU) with candle (`--features train`).
+//! BiGRU) with candle (`--features train`); the network as candle modules is
+//! `net.rs`. Depends on [`crate::core`] and [`crate::research::synth`].
 //!
 //! The network is built from the same [`Model`] description the engine runs,
 //! layer by layer, with the engine's tensor names, so a trained VarMap is a
