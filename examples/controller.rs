@@ -1,8 +1,8 @@
 //! How a robot controller embeds rlcnn: IMU samples arrive in small chunks
 //! (here 15 samples, one 10 ms control period at 1 500 Hz, replayed from the
 //! shipped sample recordings), a streaming `Segmenter` cuts a window when a
-//! collision's whole 400-sample window (267 ms) has arrived, and the `Localizer` answers with the
-//! region. The GPU is used when it is a real one, else the native CPU backend.
+//! collision's whole 400-sample window (267 ms) has arrived, and the
+//! `Localizer` answers with the region. The GPU is used when it is a real one, else the native CPU backend.
 //! Prints, per collision, the region, how long after its window was complete
 //! the segmenter handed it over, and how long the localizer took.
 //!

@@ -7,8 +7,8 @@
 
 use crate::backend::lowering::{fold_batch_norm, quantize_row_int8, Precision};
 use crate::core::model::{
-    recurrent_directions, recurrent_tensor_names, Activation, Conv2d, Dense, Layer, MaxPool,
-    Recurrent, RecurrentCell, Stage, BATCH_NORM_TENSORS,
+    recurrent_tensor_names, Activation, Conv2d, Layer, MaxPool, RecurrentCell, Stage,
+    BATCH_NORM_TENSORS,
 };
 use crate::core::weights::ModelWeights;
 use crate::error::{Error, Result};
@@ -152,40 +152,35 @@ pub fn pack_stage(
         .collect();
     let mut at = 0;
     let features = match layers.first() {
-        Some(Layer::Recurrent(Recurrent {
-            name,
-            cell,
-            input_size,
-            hidden,
-            bidirectional,
-        })) => {
-            if stage.input.channels != 1 || stage.input.width != *input_size {
+        Some(Layer::Recurrent(r)) => {
+            if stage.input.channels != 1 || stage.input.width != r.input_size {
                 return Err(unsupported(
                     stage,
                     "the recurrent input is not the window's steps × axes",
                 ));
             }
             at = 1;
-            let rows = cell.gates() * hidden;
+            let rows = r.gate_rows();
             let panels = rows.div_ceil(PANEL);
-            let directions = recurrent_directions(*bidirectional)
+            let directions = r
+                .directions()
                 .iter()
                 .map(|&reverse| {
                     let [w_ih, w_hh, b_ih, b_hh] =
-                        recurrent_tensor_names(reverse).map(|t| tensor(name, &t));
+                        recurrent_tensor_names(reverse).map(|t| tensor(&r.name, &t));
                     PackedDirection {
                         reverse,
-                        w_ih: pack_panels_f32(w_ih, rows, *input_size, |k| k),
-                        w_hh: pack_panels_f32(w_hh, rows, *hidden, |k| k),
+                        w_ih: pack_panels_f32(w_ih, rows, r.input_size, |k| k),
+                        w_hh: pack_panels_f32(w_hh, rows, r.hidden, |k| k),
                         b_ih: padded(b_ih, panels * PANEL),
                         b_hh: padded(b_hh, panels * PANEL),
                     }
                 })
                 .collect();
             Features::Recurrent(PackedRecurrent {
-                cell: *cell,
-                input_size: *input_size,
-                hidden: *hidden,
+                cell: r.cell,
+                input_size: r.input_size,
+                hidden: r.hidden,
                 panels,
                 directions,
             })
@@ -248,13 +243,7 @@ pub fn pack_stage(
     };
     let mut dense = Vec::new();
     for (i, layer) in layers[at..].iter().enumerate() {
-        let Layer::Dense(Dense {
-            name,
-            in_features,
-            out_features,
-            activation,
-        }) = layer
-        else {
+        let Layer::Dense(d) = layer else {
             return Err(unsupported(
                 stage,
                 "expected only dense layers after the features",
@@ -266,7 +255,7 @@ pub fn pack_stage(
             Precision::Int8 if i > 0 => Precision::F32,
             p => p,
         };
-        let w = tensor(name, "weight");
+        let w = tensor(&d.name, "weight");
         // fc1 after the CNN reads conv2's (h, w, c) output; the model
         // stores it for PyTorch's (c, h, w).
         let cnn_input = i == 0 && matches!(features, Features::Cnn { .. });
@@ -280,11 +269,11 @@ pub fn pack_stage(
         };
         dense.push(pack_dense(
             w,
-            tensor(name, "bias"),
-            *in_features,
-            *out_features,
+            tensor(&d.name, "bias"),
+            d.in_features,
+            d.out_features,
             column,
-            *activation,
+            d.activation,
             layer_precision,
         ));
     }

@@ -425,7 +425,7 @@ const fn shared(wgsl: &'static str, file: ShaderFile, value: u32) -> SharedConst
 
 /// Every constant the host and the kernels must agree on; `tests/shaders.rs`
 /// reads each file through naga and compares the values.
-pub const SHARED_CONSTANTS: [SharedConstant; 13] = [
+pub const SHARED_CONSTANTS: [SharedConstant; 14] = [
     // common.wgsl is prepended to every file.
     shared("WORKGROUP", ShaderFile::BatchNorm, WORKGROUP),
     shared("NONE", ShaderFile::BatchNorm, NONE),
@@ -456,6 +456,7 @@ pub const SHARED_CONSTANTS: [SharedConstant; 13] = [
         RECURRENT_MAX_HIDDEN as u32,
     ),
     shared("LOGIT_OFFSET", ShaderFile::Activation, LOGIT_OFFSET),
+    shared("MAX_X", ShaderFile::Routing, MAX_WORKGROUPS),
 ];
 
 /// A `#[repr(C)]` parameter block and its WGSL twin: the struct's name,
