@@ -5,9 +5,9 @@
 //! The modules follow the data (ARCHITECTURE.md draws it):
 //! [`core`] (the architecture as data, windows, localizations, weights) →
 //! [`backend`] (f64 reference, native CPU, GPU) → [`localizer`] (validation,
-//! normalization, routing results into [`Localization`]s) → [`pipeline`]
+//! normalization, routing results into [`Localization`]s) → `pipeline`
 //! (recordings and NPY windows in, result files out; feature `formats`).
-//! [`diagnostics`] measures and cross-checks backends; [`research`] (feature
+//! [`diagnostics`] measures and cross-checks backends; `research` (feature
 //! `research`) makes the synthetic data set, trains and reports.
 //!
 //! `--no-default-features` builds the lean core an embedder needs: `core`,

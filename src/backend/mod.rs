@@ -2,7 +2,7 @@
 //! They depend on [`crate::core`] only; nothing in here reads files or
 //! knows about recordings.
 //!
-//! [`reference`] is the plain f64 oracle every other backend is tested
+//! [`reference`](mod@reference) is the plain f64 oracle every other backend is tested
 //! against; [`cpu`] is the fast native backend (SIMD kernels, f32, f16 or
 //! int8 dense weights); [`gpu`] runs the same description through WGSL.
 //! [`lowering`] holds what the two optimized backends share when they

@@ -1,5 +1,6 @@
 //! Measuring and cross-checking backends: latency and throughput
-//! ([`bench`]), window-by-window agreement of two backends ([`verify`]).
+//! ([`bench`](mod@bench)), window-by-window agreement of two backends
+//! ([`verify`]).
 //! Depends on [`crate::core`], the [`crate::backend::Backend`] trait and the
 //! public [`crate::Localizer`] API.
 

@@ -4,7 +4,7 @@
 //!
 //! The detector: the deviation of the 3-axis acceleration from its running
 //! mean over the previous `baseline_samples` samples,
-//! d[t] = ‖a[t] − mean(a[t−W..t])‖, compared with `threshold_k` times a robust
+//! d\[t\] = ‖a\[t\] − mean(a\[t−W..t\])‖, compared with `threshold_k` times a robust
 //! noise scale, σ = median(d) / 1.538 (the median of a 3-axis Gaussian
 //! deviation's norm is 1.538 σ; collisions are rare, so the median sees noise).
 //! The onset is the first sample above threshold, moved back over at most

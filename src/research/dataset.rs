@@ -128,7 +128,7 @@ pub fn write(dir: &Path, params: &SynthParams, set: &synth::DataSet) -> Result<M
     Ok(manifest)
 }
 
-/// Reads a data set written by [`write`], checking windows against labels.
+/// Reads a data set written by [`write()`], checking windows against labels.
 pub fn read(dir: &Path) -> Result<LabeledSet> {
     let manifest_path = dir.join("dataset.json");
     let text = std::fs::read_to_string(&manifest_path).map_err(|e| Error::io(&manifest_path, e))?;

@@ -462,7 +462,7 @@ impl Kernels {
     }
 
     /// `acc[r] += a[r] · b` for the `[kc][PANEL]` block `b` (see
-    /// [`tile_generic`]): one tile of at most [`MAX_TILE_ROWS`] rows.
+    /// `tile_generic`): one tile of at most [`MAX_TILE_ROWS`] rows.
     pub fn tile<const R: usize>(&self, a: [&[f32]; R], b: &[f32], acc: &mut [[f32; PANEL]; R]) {
         self.tile_with::<R, false>(a, b, acc)
     }
@@ -515,7 +515,7 @@ impl Kernels {
         }
     }
 
-    /// See [`conv1_pool_generic`].
+    /// conv1 with ReLU and the 2 × 2 pool fused (see `conv1_pool_generic`).
     #[allow(clippy::too_many_arguments)]
     pub fn conv1_pool(
         &self,
@@ -533,7 +533,8 @@ impl Kernels {
         )
     }
 
-    /// See [`conv2_pool_generic`].
+    /// conv2 with ReLU and the 2 × 2 pool fused, as an implicit GEMM over
+    /// the slab (see `conv2_pool_generic`).
     pub fn conv2_pool(
         &self,
         slab: &[f32],

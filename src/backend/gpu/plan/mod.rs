@@ -7,7 +7,9 @@
 //!
 //! [`lower`] is the fusion policy (which layers share a kernel, which kernel
 //! variant runs for which batch sizes); the [`StageLowering`] methods lower
-//! one layer each and are what the single-kernel tests run too.
+//! one layer each and are what the single-kernel tests run too. Depends on
+//! [`crate::core`], [`crate::backend::lowering`] and the kernel tables
+//! (`params`, `shaders`); never on wgpu.
 
 use std::ops::RangeInclusive;
 
