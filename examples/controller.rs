@@ -17,9 +17,7 @@ use std::path::PathBuf;
 use std::sync::Arc;
 use std::time::Instant;
 
-use rlcnn::backend::gpu::params::Precision;
-use rlcnn::backend::gpu::AdapterRequest;
-use rlcnn::backend::{build, BackendChoice};
+use rlcnn::backend::BackendChoice;
 use rlcnn::core::model::WINDOW_SAMPLES;
 use rlcnn::core::window::WINDOW_VALUES;
 use rlcnn::pipeline::recording::{read_csv, CsvColumns};
@@ -49,14 +47,10 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     // Once, at start-up: load and upload the weights. One window at a time
     // is the controller's case, so buffers for a batch of 1 suffice.
     let weights = Arc::new(ModelWeights::load(&weights_path)?);
-    let backend = build(
-        BackendChoice::Auto,
-        weights.clone(),
-        &AdapterRequest::default(),
-        1,
-        Precision::F32,
-    )?;
-    let localizer = Localizer::new(weights.clone(), backend);
+    let localizer = Localizer::builder(weights.clone())
+        .backend(BackendChoice::Auto)
+        .max_batch(1)
+        .build()?;
     println!("backend: {}", localizer.backend().describe());
     // A first inference pays for lazy shader compilation and allocation on
     // some drivers; pay it before the robot moves.

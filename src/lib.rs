@@ -27,4 +27,4 @@ pub use crate::core::localization::{Half, Localization, Region};
 pub use crate::core::weights::ModelWeights;
 pub use crate::core::window::{Rejection, Window};
 pub use error::{Error, Result};
-pub use localizer::{Localizer, Scored};
+pub use localizer::{Localizer, LocalizerBuilder, Scored};

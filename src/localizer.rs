@@ -3,7 +3,7 @@
 use std::sync::Arc;
 
 use crate::backend::reference::ReferenceBackend;
-use crate::backend::Backend;
+use crate::backend::{Backend, BackendChoice, BuildOptions, Precision};
 use crate::core::localization::Localization;
 use crate::core::weights::ModelWeights;
 use crate::core::window::{Rejection, Window};
@@ -31,6 +31,13 @@ pub struct Localizer {
     /// it are rejected as clipped. `None`: no check.
     full_scale: Option<[f32; crate::core::model::AXES]>,
 }
+
+// A controller shares one localizer between its threads: this fails to
+// compile if a field ever stops being Send + Sync.
+const _: () = {
+    const fn shared_between_threads<T: Send + Sync>() {}
+    shared_between_threads::<Localizer>();
+};
 
 impl Localizer {
     pub fn new(weights: Arc<ModelWeights>, backend: Box<dyn Backend>) -> Self {
@@ -103,5 +110,114 @@ impl Localizer {
             .into_iter()
             .map(|a| a.expect("every window answered"))
             .collect())
+    }
+}
+
+/// Builds a [`Localizer`] together with its backend, so the backend always
+/// runs the weights whose normalization the localizer applies.
+///
+/// ```
+/// use std::sync::Arc;
+/// use rlcnn::backend::{BackendChoice, Precision};
+/// use rlcnn::core::model::Architecture;
+/// use rlcnn::core::weights::{InitOptions, ModelWeights};
+/// use rlcnn::{Localizer, Window};
+/// let weights = Arc::new(ModelWeights::random(Architecture::Gru, InitOptions { seed: 1, randomize_statistics: false }));
+/// let localizer = Localizer::builder(weights)
+///     .backend(BackendChoice::Cpu)
+///     .threads(1)
+///     .precision(Precision::F16)
+///     .build()?;
+/// assert!(localizer.backend().describe().contains("1 threads, f16"));
+/// let answers = localizer.localize(vec![Window::from_values(vec![0.5; 2400]).unwrap()])?;
+/// assert!(answers[0].is_ok());
+/// # Ok::<(), rlcnn::Error>(())
+/// ```
+#[derive(Clone, Debug)]
+pub struct LocalizerBuilder {
+    weights: Arc<ModelWeights>,
+    choice: BackendChoice,
+    options: BuildOptions,
+    full_scale: Option<[f32; crate::core::model::AXES]>,
+}
+
+impl Localizer {
+    /// A builder on `weights`: [`BackendChoice::Auto`] (a hardware GPU, else
+    /// the native CPU backend), f32, every core, unless told otherwise.
+    pub fn builder(weights: Arc<ModelWeights>) -> LocalizerBuilder {
+        LocalizerBuilder {
+            weights,
+            choice: BackendChoice::Auto,
+            options: BuildOptions::default(),
+            full_scale: None,
+        }
+    }
+}
+
+impl LocalizerBuilder {
+    /// Which backend runs the model.
+    pub fn backend(mut self, choice: BackendChoice) -> Self {
+        self.choice = choice;
+        self
+    }
+
+    /// The GPU adapter whose name contains `name` (case-insensitive).
+    pub fn adapter_name(mut self, name: &str) -> Self {
+        self.options.adapter.name = Some(name.into());
+        self
+    }
+
+    /// The GPU adapter at `index` in [`crate::backend::gpu::list_adapters`]'s
+    /// order (as `rlcnn info` numbers them).
+    pub fn adapter_index(mut self, index: usize) -> Self {
+        self.options.adapter.index = Some(index);
+        self
+    }
+
+    /// How long one GPU submission may take before the typed timeout error.
+    pub fn gpu_timeout(mut self, timeout: std::time::Duration) -> Self {
+        self.options.adapter.wait_timeout = Some(timeout);
+        self
+    }
+
+    /// Storage of the dense weights (GPU and CPU backends).
+    pub fn precision(mut self, precision: Precision) -> Self {
+        self.options.precision = precision;
+        self
+    }
+
+    /// Windows per GPU submission (lowered to what the adapter allows).
+    pub fn max_batch(mut self, max_batch: u32) -> Self {
+        self.options.max_batch = max_batch;
+        self
+    }
+
+    /// Threads of the CPU backends.
+    pub fn threads(mut self, threads: usize) -> Self {
+        self.options.cpu_threads = Some(threads);
+        self
+    }
+
+    /// The CPU backend's instruction set (one the CPU lacks is refused at build).
+    pub fn cpu_isa(mut self, isa: crate::backend::cpu::kernels::Isa) -> Self {
+        self.options.cpu_isa = Some(isa);
+        self
+    }
+
+    /// Rejects windows reaching the sensor's full scale (see
+    /// [`Localizer::with_full_scale`]).
+    pub fn full_scale(mut self, full_scale: [f32; crate::core::model::AXES]) -> Self {
+        self.full_scale = Some(full_scale);
+        self
+    }
+
+    /// Builds the backend on the weights, then the localizer.
+    pub fn build(self) -> Result<Localizer> {
+        let backend = crate::backend::build_with(self.choice, self.weights.clone(), &self.options)?;
+        let localizer = Localizer::new(self.weights, backend);
+        Ok(match self.full_scale {
+            Some(fs) => localizer.with_full_scale(fs),
+            None => localizer,
+        })
     }
 }

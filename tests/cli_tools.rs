@@ -171,6 +171,24 @@ fn adapter_selection_errors_are_clear() {
         "{err}"
     );
     assert!(!err.contains("panicked"), "{err}");
+    // An index past the adapters found: exit 1, the numbered list.
+    let o = rlcnn(&[
+        "score",
+        "--weights",
+        s(&weights),
+        "--input",
+        s(&input),
+        "--backend",
+        "gpu",
+        "--adapter-index",
+        "999",
+    ]);
+    assert_eq!(o.status.code(), Some(1));
+    let err = stderr(&o);
+    assert!(
+        err.contains("no adapter at index 999") && err.contains("[0] "),
+        "{err}"
+    );
     // No adapter at all (a backend this machine lacks): say how to get one.
     let o = Command::new(env!("CARGO_BIN_EXE_rlcnn"))
         .args([

@@ -200,6 +200,58 @@ fn an_adapter_name_matching_nothing_is_an_error_listing_the_adapters() {
     );
 }
 
+/// `--adapter-index` / `adapter_index`: the adapter at that place in
+/// `list_adapters`, checked against a name when one is given too.
+#[test]
+fn an_adapter_chosen_by_index_is_that_adapter() {
+    let adapters = rlcnn::backend::gpu::list_adapters();
+    let index = adapters
+        .iter()
+        .position(|a| a.name.contains("llvmpipe") && a.backend == "Vulkan")
+        .expect("lavapipe is installed for the tests");
+    let weights = Arc::new(common::random_weights(Architecture::Gru, 28));
+    let localizer = rlcnn::Localizer::builder(weights.clone())
+        .backend(rlcnn::backend::BackendChoice::Gpu)
+        .adapter_index(index)
+        .max_batch(4)
+        .build()
+        .unwrap();
+    let describe = localizer.backend().describe();
+    assert!(
+        describe.contains(&adapters[index].name) && describe.contains("max batch 4"),
+        "{describe}"
+    );
+    let windows = common::random_windows(3, 29);
+    let want = rlcnn::Localizer::reference(weights.clone())
+        .localize(windows.clone())
+        .unwrap();
+    let got = localizer.localize(windows).unwrap();
+    for (g, w) in got.iter().zip(&want) {
+        let (g, w) = (g.as_ref().unwrap(), w.as_ref().unwrap());
+        assert_eq!(g.region, w.region);
+    }
+    // Past the end, or a name the indexed adapter lacks: errors with the list.
+    for request in [
+        AdapterRequest {
+            index: Some(adapters.len()),
+            ..Default::default()
+        },
+        AdapterRequest {
+            index: Some(index),
+            name: Some("no-such-adapter-xyz".into()),
+            ..Default::default()
+        },
+    ] {
+        let err = match GpuContext::new(&request) {
+            Err(e) => e,
+            Ok(_) => panic!("{request:?} must fail"),
+        };
+        let text = err.to_string();
+        assert!(matches!(err, Error::NoAdapter(_)), "{text}");
+        assert!(text.contains("[0] "), "{text}");
+    }
+}
+
 #[test]
 fn max_batch_respects_the_adapter_binding_limit() {
     let ctx = common::gpu();

@@ -8,7 +8,7 @@ use rlcnn::backend::reference::ReferenceBackend;
 use rlcnn::backend::Backend;
 use rlcnn::core::model::Architecture;
 use rlcnn::core::weights::Normalization;
-use rlcnn::{Half, Localizer, Rejection, Window};
+use rlcnn::{Half, Localizer, Rejection, Scored, Window};
 
 fn force_root(weights: &mut rlcnn::ModelWeights, bias: f32) {
     weights.tensor_mut("root.fc3.bias").unwrap().data[0] = bias;
@@ -149,4 +149,107 @@ fn windows_reaching_full_scale_are_rejected_as_clipped() {
             axis: 2
         })
     );
+}
+
+/// One localizer driven from 4 threads at once gives every thread the same
+/// answers as one thread alone, on the CPU backend and on the reference.
+#[test]
+fn four_threads_sharing_one_localizer_get_the_single_thread_answers() {
+    let weights = Arc::new(common::random_weights(Architecture::RlCnn, 41));
+    let windows = common::random_windows(8, 42);
+    for localizer in [
+        Localizer::cpu(weights.clone()).unwrap(),
+        Localizer::reference(weights.clone()),
+    ] {
+        let alone = localizer.localize(windows.clone()).unwrap();
+        let localizer = Arc::new(localizer);
+        let per_thread: Vec<Vec<Scored>> = std::thread::scope(|scope| {
+            let handles: Vec<_> = (0..4)
+                .map(|t| {
+                    let (localizer, windows) = (localizer.clone(), &windows);
+                    scope.spawn(move || {
+                        // Each thread scores in its own order and batch size,
+                        // several times, so the calls interleave.
+                        let mut answers = vec![None; windows.len()];
+                        for _ in 0..2 {
+                            for chunk in (0..windows.len()).collect::<Vec<_>>().chunks(t + 1) {
+                                let batch: Vec<Window> =
+                                    chunk.iter().map(|&i| windows[i].clone()).collect();
+                                for (&i, a) in chunk.iter().zip(localizer.localize(batch).unwrap())
+                                {
+                                    answers[i] = Some(a);
+                                }
+                            }
+                        }
+                        answers.into_iter().map(Option::unwrap).collect()
+                    })
+                })
+                .collect();
+            handles.into_iter().map(|h| h.join().unwrap()).collect()
+        });
+        for (t, answers) in per_thread.iter().enumerate() {
+            assert_eq!(
+                answers,
+                &alone,
+                "thread {t} of {}",
+                localizer.backend().describe()
+            );
+        }
+    }
+}
+
+/// The builder makes the backend on the localizer's own weights, with the
+/// options it was given, and answers as a hand-assembled localizer does.
+#[test]
+fn the_builder_makes_the_backend_it_was_asked_for() {
+    use rlcnn::backend::cpu::{CpuBackend, CpuOptions};
+    use rlcnn::backend::{BackendChoice, Precision};
+    let weights = Arc::new(common::random_weights(Architecture::RlCnn, 43));
+    let windows = common::random_windows(5, 44);
+    let built = Localizer::builder(weights.clone())
+        .backend(BackendChoice::Cpu)
+        .threads(1)
+        .precision(Precision::F16)
+        .build()
+        .unwrap();
+    assert!(
+        built.backend().describe().contains("1 threads, f16"),
+        "{}",
+        built.backend().describe()
+    );
+    let by_hand = Localizer::new(
+        weights.clone(),
+        Box::new(
+            CpuBackend::with_options(
+                &weights,
+                CpuOptions {
+                    threads: Some(1),
+                    precision: Precision::F16,
+                    isa: None,
+                },
+            )
+            .unwrap(),
+        ),
+    );
+    assert_eq!(
+        built.localize(windows.clone()).unwrap(),
+        by_hand.localize(windows.clone()).unwrap()
+    );
+    let reference = Localizer::builder(weights.clone())
+        .backend(BackendChoice::Reference)
+        .build()
+        .unwrap();
+    assert!(reference.backend().describe().starts_with("reference"));
+    // Full scale reaches the localizer: a window at it is rejected.
+    let clipping = Localizer::builder(weights)
+        .backend(BackendChoice::Cpu)
+        .full_scale([0.99; 6])
+        .build()
+        .unwrap();
+    let mut loud = windows[0].clone();
+    loud.values_mut()[7] = 0.995;
+    assert!(matches!(
+        clipping.localize(vec![loud]).unwrap()[0],
+        Err(Rejection::Clipped { .. })
+    ));
 }

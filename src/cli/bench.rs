@@ -26,6 +26,10 @@ pub struct Args {
     backend: BackendArg,
     #[arg(long)]
     adapter: Option<String>,
+    /// Use the adapter at this position in `rlcnn info`'s list (for machines
+    /// with several GPUs of one name); with --adapter, both must agree.
+    #[arg(long, value_name = "N")]
+    adapter_index: Option<usize>,
     /// Timed batch-1 runs.
     #[arg(long, default_value_t = 100, value_parser = clap::value_parser!(u32).range(1..=1_000_000))]
     runs: u32,
@@ -131,6 +135,7 @@ pub fn run(args: Args) -> rlcnn::Result<ExitCode> {
         BackendArg::Gpu | BackendArg::Auto => {
             let ctx = GpuContext::new(&rlcnn::backend::gpu::AdapterRequest {
                 name: args.adapter.clone(),
+                index: args.adapter_index,
                 wait_timeout: Some(Duration::from_secs_f64(args.gpu_timeout_s)),
             })?;
             let kernels = args

@@ -65,7 +65,7 @@ pub fn run(args: Args) -> rlcnn::Result<ExitCode> {
     if adapters.is_empty() {
         println!("  none: `--backend cpu` only. For a software Vulkan adapter install mesa-vulkan-drivers (lavapipe).");
     }
-    for a in adapters {
+    for (index, a) in adapters.into_iter().enumerate() {
         let subgroups = match a.subgroup_lanes {
             Some((8, 8)) => ", subgroups of 8 lanes (subgroup8 kernels)".to_string(),
             Some((lo, hi)) if lo == hi => format!(", subgroups of {lo} lanes"),
@@ -73,7 +73,7 @@ pub fn run(args: Args) -> rlcnn::Result<ExitCode> {
             None => String::new(),
         };
         println!(
-            "  {}  backend {}, type {}, driver {} {}{subgroups}",
+            "  [{index}] {}  backend {}, type {}, driver {} {}{subgroups}",
             a.name, a.backend, a.device_type, a.driver, a.driver_info
         );
     }

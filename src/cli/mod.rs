@@ -128,6 +128,10 @@ pub struct BackendOptions {
     /// Use the adapter whose name contains this (case-insensitive); overrides WGPU_ADAPTER_NAME.
     #[arg(long)]
     pub adapter: Option<String>,
+    /// Use the adapter at this position in `rlcnn info`'s list (for machines
+    /// with several GPUs of one name); with --adapter, both must agree.
+    #[arg(long, value_name = "N")]
+    pub adapter_index: Option<usize>,
     /// Windows per GPU submission; buffers are allocated for this many (lowered
     /// to what the adapter's limits allow).
     #[arg(long, default_value_t = rlcnn::backend::gpu::DEFAULT_MAX_BATCH, value_parser = clap::value_parser!(u32).range(1..=65_535))]
@@ -197,6 +201,7 @@ impl BackendOptions {
     pub fn request(&self) -> rlcnn::backend::gpu::AdapterRequest {
         rlcnn::backend::gpu::AdapterRequest {
             name: self.adapter.clone(),
+            index: self.adapter_index,
             wait_timeout: Some(std::time::Duration::from_secs_f64(self.gpu_timeout_s)),
         }
     }

@@ -21,6 +21,10 @@ pub struct Args {
     backend: super::BackendArg,
     #[arg(long)]
     adapter: Option<String>,
+    /// Use the adapter at this position in `rlcnn info`'s list (for machines
+    /// with several GPUs of one name); with --adapter, both must agree.
+    #[arg(long, value_name = "N")]
+    adapter_index: Option<usize>,
     /// Threads of the CPU backends (default: every core).
     #[arg(long, value_parser = clap::value_parser!(u32).range(1..=1024))]
     threads: Option<u32>,
@@ -55,6 +59,7 @@ pub fn run(args: Args) -> rlcnn::Result<ExitCode> {
     let weights = Arc::new(ModelWeights::load(&args.weights)?);
     let request = rlcnn::backend::gpu::AdapterRequest {
         name: args.adapter.clone(),
+        index: args.adapter_index,
         wait_timeout: Some(std::time::Duration::from_secs_f64(args.gpu_timeout_s)),
     };
     let options = rlcnn::backend::BuildOptions {

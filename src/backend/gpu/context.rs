@@ -58,6 +58,10 @@ impl std::fmt::Display for AdapterSummary {
 pub struct AdapterRequest {
     /// Case-insensitive substring of the adapter name (`--adapter`).
     pub name: Option<String>,
+    /// The adapter at this position in [`list_adapters`]'s order, as
+    /// `rlcnn info` numbers them (`--adapter-index`), for machines with
+    /// several GPUs of one name. Chosen before `name`; both set must agree.
+    pub index: Option<usize>,
     /// How long to wait for the GPU to finish one submission before giving
     /// up with [`Error::GpuTimeout`] (`--gpu-timeout-s`); `None`:
     /// [`DEFAULT_WAIT_TIMEOUT`].
@@ -72,7 +76,9 @@ pub const DEFAULT_WAIT_TIMEOUT: Duration = Duration::from_secs(300);
 impl AdapterRequest {
     /// Whether the user named an adapter, here or in `WGPU_ADAPTER_NAME`.
     pub fn names_an_adapter(&self) -> bool {
-        self.name.is_some() || std::env::var_os("WGPU_ADAPTER_NAME").is_some()
+        self.name.is_some()
+            || self.index.is_some()
+            || std::env::var_os("WGPU_ADAPTER_NAME").is_some()
     }
 }
 
@@ -120,6 +126,38 @@ fn choose_adapter(instance: &wgpu::Instance, request: &AdapterRequest) -> Result
         return Err(Error::NoAdapter(format!(
             "no GPU adapter found{limited}; {HOW_TO_GET_ONE}"
         )));
+    }
+    let listing = |adapters: &[wgpu::Adapter]| -> String {
+        adapters
+            .iter()
+            .enumerate()
+            .map(|(i, a)| format!("[{i}] {}", AdapterSummary::of(a)))
+            .collect::<Vec<_>>()
+            .join("; ")
+    };
+    if let Some(index) = request.index {
+        let Some(adapter) = adapters.get(index) else {
+            return Err(Error::NoAdapter(format!(
+                "no adapter at index {index}: {} found: {}",
+                adapters.len(),
+                listing(&adapters)
+            )));
+        };
+        if let Some(name) = &request.name {
+            if !adapter
+                .get_info()
+                .name
+                .to_lowercase()
+                .contains(&name.to_lowercase())
+            {
+                return Err(Error::NoAdapter(format!(
+                    "adapter {index} is {:?}, whose name does not contain {name:?}; found: {}",
+                    adapter.get_info().name,
+                    listing(&adapters)
+                )));
+            }
+        }
+        return Ok(adapter.clone());
     }
     // Filter by name ourselves: wgpu's own WGPU_ADAPTER_NAME handling panics
     // when nothing matches.
