@@ -153,42 +153,36 @@ fn adapter_selection_errors_are_clear() {
     let weights = init_weights(dir.path());
     let input = dir.path().join("in.npy");
     write_npy_windows(&input, &common::random_windows(1, 12)).unwrap();
-    let o = rlcnn(&[
-        "score",
-        "--weights",
-        s(&weights),
-        "--input",
-        s(&input),
-        "--backend",
-        "gpu",
-        "--adapter",
-        "no-such-gpu",
-    ]);
-    assert_eq!(o.status.code(), Some(1));
-    let err = stderr(&o);
-    assert!(
-        err.contains("no adapter name contains \"no-such-gpu\"") && err.contains("found:"),
-        "{err}"
-    );
-    assert!(!err.contains("panicked"), "{err}");
-    // An index past the adapters found: exit 1, the numbered list.
-    let o = rlcnn(&[
-        "score",
-        "--weights",
-        s(&weights),
-        "--input",
-        s(&input),
-        "--backend",
-        "gpu",
-        "--adapter-index",
-        "999",
-    ]);
-    assert_eq!(o.status.code(), Some(1));
-    let err = stderr(&o);
-    assert!(
-        err.contains("no adapter at index 999") && err.contains("[0] "),
-        "{err}"
-    );
+    // A name matching nothing, or an index past the adapters found: exit 1,
+    // the adapters listed (numbered, for the index).
+    for (flag, value, says) in [
+        (
+            "--adapter",
+            "no-such-gpu",
+            ["no adapter name contains \"no-such-gpu\"", "found:"],
+        ),
+        (
+            "--adapter-index",
+            "999",
+            ["no adapter at index 999", "[0] "],
+        ),
+    ] {
+        let o = rlcnn(&[
+            "score",
+            "--weights",
+            s(&weights),
+            "--input",
+            s(&input),
+            "--backend",
+            "gpu",
+            flag,
+            value,
+        ]);
+        assert_eq!(o.status.code(), Some(1), "{flag}");
+        let err = stderr(&o);
+        assert!(says.iter().all(|w| err.contains(w)), "{flag}: {err}");
+        assert!(!err.contains("panicked"), "{err}");
+    }
     // No adapter at all (a backend this machine lacks): say how to get one.
     let o = Command::new(env!("CARGO_BIN_EXE_rlcnn"))
         .args([

@@ -124,12 +124,14 @@ pub fn run(args: Args) -> rlcnn::Result<ExitCode> {
         PendingFile::create(path)?.write_all_and_commit(format!("{json:#}\n").as_bytes())?;
     }
     if let Some(prefix) = &args.png_prefix {
-        let model = format!(
-            "{} on case {case}, {} split",
-            weights.model.architecture.paper_name(),
-            format!("{:?}", args.split).to_lowercase()
-        );
-        draw(prefix, &evaluation, &model)?;
+        let split = format!("{:?}", args.split).to_lowercase();
+        draw(
+            prefix,
+            &evaluation,
+            weights.model.architecture,
+            case,
+            &split,
+        )?;
     }
     Ok(if rejected > 0 {
         ExitCode::from(super::EXIT_REJECTED)
@@ -147,12 +149,20 @@ pub(super) fn with_suffix(prefix: &std::path::Path, suffix: &str) -> PathBuf {
     PathBuf::from(name)
 }
 
+/// Both confusion matrices of an evaluation, titled with the model, case
+/// and split (`eval --png-prefix`, `report --png-dir`).
 #[cfg(feature = "train")]
 pub(super) fn draw(
     prefix: &std::path::Path,
     evaluation: &Evaluation,
-    model: &str,
+    architecture: rlcnn::core::model::Architecture,
+    case: usize,
+    split: &str,
 ) -> rlcnn::Result<()> {
+    let model = format!(
+        "{} on case {case}, {split} split",
+        architecture.paper_name()
+    );
     let regions: Vec<String> = (1..=8).map(|i| format!("R{i}")).collect();
     let halves = &evaluation.halves;
     rlcnn::research::plot::confusion_png(
@@ -179,7 +189,9 @@ pub(super) fn draw(
 pub(super) fn draw(
     _prefix: &std::path::Path,
     _evaluation: &Evaluation,
-    _model: &str,
+    _architecture: rlcnn::core::model::Architecture,
+    _case: usize,
+    _split: &str,
 ) -> rlcnn::Result<()> {
     unreachable!("run() refuses --png-prefix without the train feature")
 }

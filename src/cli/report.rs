@@ -58,22 +58,24 @@ pub fn run(args: Args) -> rlcnn::Result<ExitCode> {
             }
         }
     }
-    let markdown = Report::read(&args.evaluations)?.to_markdown();
+    // Each file is read once; the tables are checked (one file per model
+    // and case) before any figure is drawn.
+    let cells = args
+        .evaluations
+        .iter()
+        .map(|path| CaseEvaluation::read(path))
+        .collect::<rlcnn::Result<Vec<_>>>()?;
+    let markdown = Report::new(cells.clone())?.to_markdown();
     if let Some(dir) = &args.png_dir {
-        for path in &args.evaluations {
-            let cell = CaseEvaluation::read(path)?;
-            let split = serde_json::from_str::<serde_json::Value>(
-                &std::fs::read_to_string(path).unwrap_or_default(),
-            )
-            .ok()
-            .and_then(|v| v["split"].as_str().map(String::from))
-            .unwrap_or_else(|| "test".into());
-            let model = format!(
-                "{} on case {}, {split} split",
-                cell.architecture.paper_name(),
-                cell.case
-            );
-            super::eval::draw(&png_prefix(dir, path), &cell.evaluation, &model)?;
+        for cell in &cells {
+            // `CaseEvaluation` accepts only the zero-shot (test) split.
+            super::eval::draw(
+                &png_prefix(dir, &cell.source),
+                &cell.evaluation,
+                cell.architecture,
+                cell.case,
+                "test",
+            )?;
         }
     }
     match &args.out {

@@ -18,8 +18,8 @@ use super::context::GpuContext;
 use super::params::*;
 use super::pipelines::{scratch_buffer, storage_buffer, uniform_buffer, Pipelines};
 use super::plan::{
-    route_step, Binding, HeadTarget, Loc, LowerOptions, PlannedStep, PreparedTensor, StageLowering,
-    ALL_BATCHES,
+    dispatch_plan_table, route_step, Binding, HeadTarget, Loc, LowerOptions, PlannedStep,
+    PreparedTensor, StageLowering, ALL_BATCHES,
 };
 use super::shaders::Kernel;
 
@@ -100,6 +100,26 @@ impl GpuOps {
         StageLowering::new("op", 0, NONE, tensors, options)
     }
 
+    /// Copies `read` out in the same submission as the recorded kernels (one
+    /// submission, as the engine's: the wait, and its timeout, then covers
+    /// the kernels), submits, and returns its words.
+    fn submit_and_read(
+        &self,
+        mut encoder: wgpu::CommandEncoder,
+        read: &wgpu::Buffer,
+    ) -> Result<Vec<u32>> {
+        let staging = self.ctx.device.create_buffer(&wgpu::BufferDescriptor {
+            label: Some("read-back"),
+            size: read.size(),
+            usage: wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST,
+            mapped_at_creation: false,
+        });
+        encoder.copy_buffer_to_buffer(read, 0, &staging, 0, read.size());
+        self.ctx.queue.submit([encoder.finish()]);
+        let bytes = self.ctx.map_and_read(&staging, read.size())?;
+        Ok(bytemuck::cast_slice(&bytes).to_vec())
+    }
+
     /// Runs planned `steps` in order on `host` data, in one submission as
     /// the engine does (the wait, and its timeout, then covers the kernels).
     fn run(
@@ -149,16 +169,8 @@ impl GpuOps {
                 }
             }
             let read = resolve(steps.last().expect("at least one step").output);
-            let staging = d.create_buffer(&wgpu::BufferDescriptor {
-                label: Some("read-back"),
-                size: read.size(),
-                usage: wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST,
-                mapped_at_creation: false,
-            });
-            encoder.copy_buffer_to_buffer(read, 0, &staging, 0, read.size());
-            self.ctx.queue.submit([encoder.finish()]);
+            let output = self.submit_and_read(encoder, read)?;
             let words = |bytes: Vec<u8>| bytemuck::cast_slice::<u8, u32>(&bytes).to_vec();
-            let output = words(self.ctx.map_and_read(&staging, read.size())?);
             let (batch_info, indices) = if read_lists {
                 (
                     words(self.ctx.read_back(&batch_info, 16)?),
@@ -403,14 +415,7 @@ impl GpuOps {
         for (b, p) in p_upper.iter().enumerate() {
             results[b * RESULT_STRIDE as usize] = *p;
         }
-        let entries: Vec<u32> = plan
-            .iter()
-            .flat_map(|s| bytemuck::cast::<PlanEntry, [u32; 4]>(s.plan_entry()))
-            .collect();
-        let tensors = vec![PreparedTensor {
-            label: "plan".into(),
-            words: if entries.is_empty() { vec![0] } else { entries },
-        }];
+        let tensors = vec![dispatch_plan_table(plan)];
         let step = route_step(n as u32, plan.len() as u32, Binding::Tensor(0));
         let mut host = HostBuffers::new(n as u32, &[0.0], 0);
         host.results = results;
@@ -464,16 +469,7 @@ impl GpuOps {
                 let mut pass = encoder.begin_compute_pass(&Default::default());
                 step.dispatch(&self.pipelines, &mut pass, invocations);
             }
-            let staging = d.create_buffer(&wgpu::BufferDescriptor {
-                label: Some("read-back"),
-                size: out.size(),
-                usage: wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST,
-                mapped_at_creation: false,
-            });
-            encoder.copy_buffer_to_buffer(&out, 0, &staging, 0, out.size());
-            self.ctx.queue.submit([encoder.finish()]);
-            let bytes = self.ctx.map_and_read(&staging, out.size())?;
-            Ok(bytemuck::cast_slice(&bytes).to_vec())
+            Ok(floats(self.submit_and_read(encoder, &out)?))
         })
     }
 }

@@ -73,14 +73,14 @@ pub struct PreparedTensor {
 }
 
 impl PreparedTensor {
-    pub(crate) fn f32(label: String, values: &[f32]) -> Self {
+    fn f32(label: String, values: &[f32]) -> Self {
         PreparedTensor {
             label,
             words: values.iter().map(|v| v.to_bits()).collect(),
         }
     }
 
-    pub(crate) fn u32(label: String, words: Vec<u32>) -> Self {
+    fn u32(label: String, words: Vec<u32>) -> Self {
         PreparedTensor { label, words }
     }
 
@@ -254,11 +254,8 @@ pub fn lower(weights: &ModelWeights, options: LowerOptions) -> Result<Plan> {
     }
     let route = leaves.first().map(|steps| {
         // Every leaf has the same kernel sequence; the plan lists it once.
-        let entries: Vec<u32> = steps
-            .iter()
-            .flat_map(|s| bytemuck::cast::<PlanEntry, [u32; 4]>(s.size.plan_entry()))
-            .collect();
-        tensors.push(PreparedTensor::u32("leaf dispatch plan".into(), entries));
+        let sizes: Vec<DispatchSize> = steps.iter().map(|s| s.size).collect();
+        tensors.push(dispatch_plan_table(&sizes));
         route_step(
             options.max_batch,
             steps.len() as u32,
@@ -275,6 +272,20 @@ pub fn lower(weights: &ModelWeights, options: LowerOptions) -> Result<Plan> {
         activation_floats: activation_floats(model),
         dispatch_slots,
     })
+}
+
+/// The routing kernel's table (WGSL `PlanEntry`s): how each leaf step's
+/// workgroup count follows from the leaf's window count. Never empty (a
+/// storage binding cannot be).
+pub fn dispatch_plan_table(sizes: &[DispatchSize]) -> PreparedTensor {
+    let mut words: Vec<u32> = sizes
+        .iter()
+        .flat_map(|s| bytemuck::cast::<PlanEntry, [u32; 4]>(s.plan_entry()))
+        .collect();
+    if words.is_empty() {
+        words.push(0);
+    }
+    PreparedTensor::u32("leaf dispatch plan".into(), words)
 }
 
 /// The routing kernel: splits the batch by P(upper) into the leaves' window
@@ -334,16 +345,16 @@ impl<'a> StageLowering<'a> {
         }
     }
 
-    pub(crate) fn label(&self, what: &str) -> String {
+    fn label(&self, what: &str) -> String {
         format!("{}.{what}", self.stage)
     }
 
-    pub(crate) fn add(&mut self, tensor: PreparedTensor) -> Binding {
+    fn add(&mut self, tensor: PreparedTensor) -> Binding {
         self.tensors.push(tensor);
         Binding::Tensor(self.tensors.len() - 1)
     }
 
-    pub(crate) fn gather(&self, from: Loc) -> u32 {
+    fn gather(&self, from: Loc) -> u32 {
         if from == Loc::Input {
             self.gather_offset
         } else {
@@ -351,7 +362,7 @@ impl<'a> StageLowering<'a> {
         }
     }
 
-    pub(crate) fn step<P: bytemuck::Pod>(
+    fn step<P: bytemuck::Pod>(
         &self,
         kernel: Kernel,
         label: String,
