@@ -1,13 +1,14 @@
 //! The public entry point: raw windows in, one answer per window out.
 
-use std::sync::Arc;
+use std::sync::{Arc, Mutex};
 
 use crate::backend::reference::ReferenceBackend;
 use crate::backend::{Backend, BackendChoice, BuildOptions, Precision};
 use crate::core::localization::Localization;
+use crate::core::model::AXES;
 use crate::core::weights::ModelWeights;
-use crate::core::window::{Rejection, Window};
-use crate::error::Result;
+use crate::core::window::{check_values, Rejection, Window, WINDOW_VALUES};
+use crate::error::{Error, Result};
 
 /// The answer for one window: a localization, or why there is none.
 pub type Scored = std::result::Result<Localization, Rejection>;
@@ -29,7 +30,20 @@ pub struct Localizer {
     backend: Box<dyn Backend>,
     /// Per-axis full scale of the sensor, in recorded units; windows reaching
     /// it are rejected as clipped. `None`: no check.
-    full_scale: Option<[f32; crate::core::model::AXES]>,
+    full_scale: Option<[f32; AXES]>,
+    /// The hot path's buffers, kept and grown between calls.
+    hot: Mutex<HotPath>,
+}
+
+/// What [`Localizer::localize_into`] keeps between calls so that it
+/// allocates nothing once it has seen a batch size.
+#[derive(Default)]
+struct HotPath {
+    /// The valid windows, normalized, back to back.
+    normalized: Vec<f32>,
+    /// Where each valid window sits in the caller's batch.
+    valid_at: Vec<usize>,
+    localizations: Vec<Localization>,
 }
 
 // A controller shares one localizer between its threads: this fails to
@@ -45,6 +59,7 @@ impl Localizer {
             weights,
             backend,
             full_scale: None,
+            hot: Mutex::new(HotPath::default()),
         }
     }
 
@@ -62,7 +77,7 @@ impl Localizer {
 
     /// Rejects windows whose values reach the sensor's full scale (per axis,
     /// in the recording's units, before normalization).
-    pub fn with_full_scale(mut self, full_scale: [f32; crate::core::model::AXES]) -> Self {
+    pub fn with_full_scale(mut self, full_scale: [f32; AXES]) -> Self {
         self.full_scale = Some(full_scale);
         self
     }
@@ -75,6 +90,91 @@ impl Localizer {
         self.backend.as_ref()
     }
 
+    /// The sensor's full scale windows are checked against, if set.
+    pub fn full_scale(&self) -> Option<&[f32; AXES]> {
+        self.full_scale.as_ref()
+    }
+
+    /// One window's answer, from its 400 × 6 recorded values (sample-major,
+    /// as [`Window`] holds them). Allocates nothing after the first call on
+    /// the native CPU backend with one thread (see [`Localizer::localize_into`]).
+    ///
+    /// ```
+    /// use std::sync::Arc;
+    /// use rlcnn::{Localizer, core::model::Architecture};
+    /// use rlcnn::backend::BackendChoice;
+    /// use rlcnn::core::weights::{InitOptions, ModelWeights};
+    /// let weights = Arc::new(ModelWeights::random(Architecture::RlCnn, InitOptions { seed: 3, randomize_statistics: false }));
+    /// let localizer = Localizer::builder(weights).backend(BackendChoice::Cpu).threads(1).build()?;
+    /// let answer = localizer.localize_one(&[0.5; 2400])?;
+    /// assert!(answer.is_ok());
+    /// # Ok::<(), rlcnn::Error>(())
+    /// ```
+    pub fn localize_one(&self, window: &[f32; WINDOW_VALUES]) -> Result<Scored> {
+        let mut out = [Err(Rejection::NonFinite { sample: 0, axis: 0 })];
+        self.localize_into(window, &mut out)?;
+        let [answer] = out;
+        Ok(answer)
+    }
+
+    /// The answers for `out.len()` windows whose recorded values lie back to
+    /// back in `windows` (`out.len()` × 2 400 values), into `out`, in order:
+    /// the batch call of a real-time loop. Windows are checked and
+    /// normalized into buffers the localizer keeps, so once a batch size has
+    /// been seen this allocates nothing on the native CPU backend with one
+    /// thread (with several, its pool allocates a queue block about every 63
+    /// calls; the GPU and reference backends allocate per call).
+    pub fn localize_into(&self, windows: &[f32], out: &mut [Scored]) -> Result<()> {
+        if windows.len() != out.len() * WINDOW_VALUES {
+            return Err(Error::InvalidArgument(format!(
+                "localize_into: {} values for {} windows; expected {} ({} per window)",
+                windows.len(),
+                out.len(),
+                out.len() * WINDOW_VALUES,
+                WINDOW_VALUES
+            )));
+        }
+        let mut hot = self.hot.lock().unwrap_or_else(|e| e.into_inner());
+        let HotPath {
+            normalized,
+            valid_at,
+            localizations,
+        } = &mut *hot;
+        normalized.clear();
+        valid_at.clear();
+        let normalization = &self.weights.metadata.normalization;
+        for (i, (values, answer)) in windows
+            .chunks_exact(WINDOW_VALUES)
+            .zip(out.iter_mut())
+            .enumerate()
+        {
+            match check_values(values, self.full_scale.as_ref()) {
+                Some(rejection) => *answer = Err(rejection),
+                None => {
+                    let at = normalized.len();
+                    normalized.extend_from_slice(values);
+                    normalization.apply_to_values(&mut normalized[at..]);
+                    valid_at.push(i);
+                }
+            }
+        }
+        if valid_at.is_empty() {
+            return Ok(());
+        }
+        // Any value does: the backend overwrites every entry.
+        let placeholder = Localization::from_two_stage(0.5, [0.25; 4]);
+        localizations.resize(valid_at.len(), placeholder);
+        self.backend.localize_into(
+            self.weights.model.architecture,
+            normalized,
+            &mut localizations[..valid_at.len()],
+        )?;
+        for (&i, localization) in valid_at.iter().zip(localizations.iter()) {
+            out[i] = Ok(*localization);
+        }
+        Ok(())
+    }
+
     /// One answer per input window, in input order. Windows with non-finite
     /// values are rejected; the others are normalized and scored.
     pub fn localize(&self, windows: Vec<Window>) -> Result<Vec<Scored>> {
@@ -82,18 +182,9 @@ impl Localizer {
         let mut valid = Vec::with_capacity(windows.len());
         let mut valid_at = Vec::with_capacity(windows.len());
         for (i, mut window) in windows.into_iter().enumerate() {
-            let clipped = self
-                .full_scale
-                .as_ref()
-                .and_then(|fs| window.first_clipped(fs));
-            match (window.first_non_finite(), clipped) {
-                (Some((sample, axis)), _) => {
-                    answers.push(Some(Err(Rejection::NonFinite { sample, axis })))
-                }
-                (None, Some((sample, axis))) => {
-                    answers.push(Some(Err(Rejection::Clipped { sample, axis })))
-                }
-                (None, None) => {
+            match window.check(self.full_scale.as_ref()) {
+                Some(rejection) => answers.push(Some(Err(rejection))),
+                None => {
                     self.weights.metadata.normalization.apply(&mut window);
                     valid.push(window);
                     valid_at.push(i);
@@ -138,7 +229,7 @@ pub struct LocalizerBuilder {
     weights: Arc<ModelWeights>,
     choice: BackendChoice,
     options: BuildOptions,
-    full_scale: Option<[f32; crate::core::model::AXES]>,
+    full_scale: Option<[f32; AXES]>,
 }
 
 impl Localizer {
@@ -206,7 +297,7 @@ impl LocalizerBuilder {
 
     /// Rejects windows reaching the sensor's full scale (see
     /// [`Localizer::with_full_scale`]).
-    pub fn full_scale(mut self, full_scale: [f32; crate::core::model::AXES]) -> Self {
+    pub fn full_scale(mut self, full_scale: [f32; AXES]) -> Self {
         self.full_scale = Some(full_scale);
         self
     }

@@ -253,3 +253,18 @@ fn the_builder_makes_the_backend_it_was_asked_for() {
         Err(Rejection::Clipped { .. })
     ));
 }
+
+#[test]
+fn localize_into_refuses_a_length_that_is_not_whole_windows() {
+    let weights = Arc::new(common::random_weights(Architecture::RlCnn, 1));
+    let localizer = Localizer::reference(weights);
+    let mut out = vec![Err(Rejection::NonFinite { sample: 0, axis: 0 }); 2];
+    let err = localizer
+        .localize_into(&vec![0.5; rlcnn::core::window::WINDOW_VALUES + 6], &mut out)
+        .unwrap_err();
+    let message = err.to_string();
+    assert!(
+        message.contains("2406 values for 2 windows") && message.contains("4800"),
+        "{message}"
+    );
+}

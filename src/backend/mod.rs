@@ -17,7 +17,7 @@ pub use lowering::Precision;
 
 use crate::core::localization::Localization;
 use crate::core::model::{Architecture, REGIONS, REGIONS_PER_HALF};
-use crate::core::window::Window;
+use crate::core::window::{Window, WINDOW_VALUES};
 use crate::error::Result;
 
 /// What the model's stages output for one window, before interpretation.
@@ -56,6 +56,27 @@ pub trait Backend: Send + Sync {
 
     /// One [`StageOutputs`] per window, in order.
     fn infer(&self, windows: &[Window]) -> Result<Vec<StageOutputs>>;
+
+    /// The localizations of normalized windows laid out back to back in
+    /// `windows` (`out.len()` × [`WINDOW_VALUES`] values), into `out`: the
+    /// hot path of [`crate::Localizer::localize_into`]. The native CPU
+    /// backend does this without allocating; this default goes through
+    /// [`Backend::infer`], which allocates.
+    fn localize_into(
+        &self,
+        architecture: Architecture,
+        windows: &[f32],
+        out: &mut [Localization],
+    ) -> Result<()> {
+        let windows: Vec<Window> = windows
+            .chunks_exact(WINDOW_VALUES)
+            .map(|values| Window::from_values(values.to_vec()).expect("whole windows"))
+            .collect();
+        for (o, outputs) in out.iter_mut().zip(self.infer(&windows)?) {
+            *o = outputs.localization(architecture);
+        }
+        Ok(())
+    }
 }
 
 /// Which backend to run on.

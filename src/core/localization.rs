@@ -91,7 +91,7 @@ impl fmt::Display for Region {
 }
 
 /// The localizer's answer for one window.
-#[derive(Clone, Debug, PartialEq)]
+#[derive(Clone, Copy, Debug, PartialEq)]
 pub struct Localization {
     /// Root output: probability that the hit was on the upper half.
     pub p_upper: f32,

@@ -37,20 +37,46 @@ impl Window {
 
     /// The first (sample, axis) whose magnitude reaches `full_scale[axis]`.
     pub fn first_clipped(&self, full_scale: &[f32; AXES]) -> Option<(usize, usize)> {
-        self.values
-            .iter()
-            .enumerate()
-            .position(|(i, v)| v.abs() >= full_scale[i % AXES])
-            .map(|i| (i / AXES, i % AXES))
+        first_clipped(&self.values, full_scale)
     }
 
     /// The first (sample, axis) holding NaN or ±Inf.
     pub fn first_non_finite(&self) -> Option<(usize, usize)> {
-        self.values
-            .iter()
-            .position(|v| !v.is_finite())
-            .map(|i| (i / AXES, i % AXES))
+        first_non_finite(&self.values)
     }
+
+    /// Why the window cannot be localized as it stands: a non-finite value
+    /// first, else a clipped one (with `full_scale`), else `None`.
+    pub fn check(&self, full_scale: Option<&[f32; AXES]>) -> Option<Rejection> {
+        check_values(&self.values, full_scale)
+    }
+}
+
+/// The first (sample, axis) of sample-major `values` whose magnitude reaches
+/// `full_scale[axis]`.
+pub fn first_clipped(values: &[f32], full_scale: &[f32; AXES]) -> Option<(usize, usize)> {
+    values
+        .iter()
+        .enumerate()
+        .position(|(i, v)| v.abs() >= full_scale[i % AXES])
+        .map(|i| (i / AXES, i % AXES))
+}
+
+/// The first (sample, axis) of sample-major `values` holding NaN or ±Inf.
+pub fn first_non_finite(values: &[f32]) -> Option<(usize, usize)> {
+    values
+        .iter()
+        .position(|v| !v.is_finite())
+        .map(|i| (i / AXES, i % AXES))
+}
+
+/// [`Window::check`] on one window's sample-major values.
+pub fn check_values(values: &[f32], full_scale: Option<&[f32; AXES]>) -> Option<Rejection> {
+    if let Some((sample, axis)) = first_non_finite(values) {
+        return Some(Rejection::NonFinite { sample, axis });
+    }
+    let (sample, axis) = first_clipped(values, full_scale?)?;
+    Some(Rejection::Clipped { sample, axis })
 }
 
 /// Why a window got no localization. Each rejected window still gets an output row.

@@ -3,8 +3,6 @@
 //! register-blocked tile, split into pieces for every thread; and the
 //! activations that follow.
 
-use rayon::prelude::*;
-
 use crate::core::model::Activation;
 
 use super::kernels::{self, Kernels, PANEL};
@@ -41,62 +39,53 @@ impl CpuBackend {
         let tile_rows = self.kernels.isa().tile_rows();
         let splits = (2 * self.threads).div_ceil(layer.panels).max(1);
         let rows_per_piece = batch.div_ceil(splits).div_ceil(tile_rows) * tile_rows;
-        acc.par_chunks_mut(batch * PANEL)
-            .enumerate()
-            .for_each(|(p, panel_acc)| {
-                panel_acc
-                    .par_chunks_mut(rows_per_piece * PANEL)
-                    .enumerate()
-                    .for_each(|(c, piece)| {
-                        piece.fill(0.0);
-                        let r0 = c * rows_per_piece;
-                        let rows = piece.len() / PANEL;
-                        let tiles: &mut [[f32; PANEL]] = bytemuck::cast_slice_mut(piece);
-                        let streaming = matches!(layer.store, PanelStore::F32(_));
-                        let mut scratch = self.thread_scratch();
-                        for kb in (0..k_len).step_by(DENSE_KC) {
-                            let kc = DENSE_KC.min(k_len - kb);
-                            let at = (p * k_len + kb) * PANEL;
-                            let block: &[f32] = match &layer.store {
-                                PanelStore::F32(w) => &w[at..at + kc * PANEL],
-                                PanelStore::F16(w) => {
-                                    self.kernels
-                                        .widen_f16(&w[at..at + kc * PANEL], &mut scratch.block);
-                                    &scratch.block[..kc * PANEL]
-                                }
-                                PanelStore::Int8 { values, .. } => {
-                                    self.kernels
-                                        .widen_i8(&values[at..at + kc * PANEL], &mut scratch.block);
-                                    &scratch.block[..kc * PANEL]
-                                }
-                            };
-                            for t in (0..rows).step_by(tile_rows) {
-                                let n = tile_rows.min(rows - t);
-                                let mut a: [&[f32]; kernels::MAX_TILE_ROWS] =
-                                    [&[]; kernels::MAX_TILE_ROWS];
-                                for (i, row) in a.iter_mut().take(n).enumerate() {
-                                    *row = &x[(r0 + t + i) * k_len + kb..][..kc];
-                                }
-                                if streaming {
-                                    self.kernels.tile_rows_streaming(
-                                        &a[..n],
-                                        block,
-                                        &mut tiles[t..t + n],
-                                    );
-                                } else {
-                                    self.kernels.tile_rows(&a[..n], block, &mut tiles[t..t + n]);
-                                }
-                            }
+        self.for_each_piece(acc, batch * PANEL, |p, panel_acc| {
+            self.for_each_piece(panel_acc, rows_per_piece * PANEL, |c, piece| {
+                piece.fill(0.0);
+                let r0 = c * rows_per_piece;
+                let rows = piece.len() / PANEL;
+                let tiles: &mut [[f32; PANEL]] = bytemuck::cast_slice_mut(piece);
+                let streaming = matches!(layer.store, PanelStore::F32(_));
+                let mut scratch = self.thread_scratch();
+                for kb in (0..k_len).step_by(DENSE_KC) {
+                    let kc = DENSE_KC.min(k_len - kb);
+                    let at = (p * k_len + kb) * PANEL;
+                    let block: &[f32] = match &layer.store {
+                        PanelStore::F32(w) => &w[at..at + kc * PANEL],
+                        PanelStore::F16(w) => {
+                            self.kernels
+                                .widen_f16(&w[at..at + kc * PANEL], &mut scratch.block);
+                            &scratch.block[..kc * PANEL]
                         }
-                    });
+                        PanelStore::Int8 { values, .. } => {
+                            self.kernels
+                                .widen_i8(&values[at..at + kc * PANEL], &mut scratch.block);
+                            &scratch.block[..kc * PANEL]
+                        }
+                    };
+                    for t in (0..rows).step_by(tile_rows) {
+                        let n = tile_rows.min(rows - t);
+                        let mut a: [&[f32]; kernels::MAX_TILE_ROWS] = [&[]; kernels::MAX_TILE_ROWS];
+                        for (i, row) in a.iter_mut().take(n).enumerate() {
+                            *row = &x[(r0 + t + i) * k_len + kb..][..kc];
+                        }
+                        if streaming {
+                            self.kernels
+                                .tile_rows_streaming(&a[..n], block, &mut tiles[t..t + n]);
+                        } else {
+                            self.kernels.tile_rows(&a[..n], block, &mut tiles[t..t + n]);
+                        }
+                    }
+                }
             });
+        });
         let n_out = layer.out_features;
         let scale = match &layer.store {
             PanelStore::Int8 { scale, .. } => Some(scale.as_slice()),
             _ => None,
         };
         let acc = &*acc;
-        y.par_chunks_mut(n_out).enumerate().for_each(|(b, row)| {
+        self.for_each_piece(y, n_out, |b, row| {
             for (n, v) in row.iter_mut().enumerate() {
                 let a = acc[((n / PANEL) * batch + b) * PANEL + n % PANEL];
                 *v = match scale {
@@ -139,11 +128,17 @@ pub(super) fn sigmoid(v: f32) -> f32 {
 
 /// The stage head's sigmoid or softmax over one window's logits.
 pub(super) fn head_probabilities(stage: &PackedStage, logits: &[f32]) -> Vec<f32> {
-    let mut p = logits.to_vec();
-    if let Some(last) = stage.dense.last() {
-        activate(&mut p, last.activation);
-    }
+    let mut p = vec![0.0; logits.len()];
+    head_probabilities_into(stage, logits, &mut p);
     p
+}
+
+/// [`head_probabilities`] into `p` (as long as `logits`), without allocating.
+pub(super) fn head_probabilities_into(stage: &PackedStage, logits: &[f32], p: &mut [f32]) {
+    p.copy_from_slice(logits);
+    if let Some(last) = stage.dense.last() {
+        activate(p, last.activation);
+    }
 }
 
 pub(super) fn activate(row: &mut [f32], activation: Activation) {

@@ -23,14 +23,14 @@ use std::sync::{Arc, Mutex, MutexGuard};
 use rayon::prelude::*;
 
 use crate::backend::lowering::Precision;
-use crate::core::localization::Half;
-use crate::core::model::{Activation, Architecture, RecurrentCell};
+use crate::core::localization::{Half, Localization};
+use crate::core::model::{Activation, Architecture, RecurrentCell, REGIONS, REGIONS_PER_HALF};
 use crate::core::weights::ModelWeights;
-use crate::core::window::Window;
+use crate::core::window::{Window, WINDOW_VALUES};
 use crate::error::{Error, Result};
 
 use super::{Backend, StageOutputs};
-use dense::{head_probabilities, sigmoid, tile_panel};
+use dense::{head_probabilities, head_probabilities_into, sigmoid, tile_panel};
 use kernels::geometry::*;
 use kernels::{Isa, Kernels, PANEL};
 use packed::{Features, PackedRecurrent, PackedStage};
@@ -78,15 +78,44 @@ struct ThreadScratch {
     recurrent: Vec<f32>,
 }
 
-/// Per-call buffers, kept and grown, never shrunk.
+/// Per-call buffers, kept and grown, never shrunk: after the first call at
+/// a batch size, a call allocates nothing.
 #[derive(Default)]
 struct Buffers {
     members: [Vec<usize>; 3],
     features: Vec<f32>,
     acc: Vec<f32>,
     act: [Vec<f32>; 2],
+    /// The pass's root logits, `[window][root outputs]`.
     root_out: Vec<f32>,
     leaf_out: Vec<f32>,
+    /// The pass's leaf logits, `[window][4]`, and which leaf ran on each
+    /// window (two-stage models).
+    pass_leaf: Vec<f32>,
+    pass_half: Vec<Half>,
+}
+
+/// The windows a pass reads: `Window`s, or one contiguous run of values.
+trait WindowBatch: Sync {
+    fn window(&self, i: usize) -> &[f32];
+}
+
+/// Separate [`Window`]s.
+struct Windows<'a>(&'a [Window]);
+
+impl WindowBatch for Windows<'_> {
+    fn window(&self, i: usize) -> &[f32] {
+        self.0[i].values()
+    }
+}
+
+/// Windows of [`WINDOW_VALUES`] values, back to back.
+struct Contiguous<'a>(&'a [f32]);
+
+impl WindowBatch for Contiguous<'_> {
+    fn window(&self, i: usize) -> &[f32] {
+        &self.0[i * WINDOW_VALUES..(i + 1) * WINDOW_VALUES]
+    }
 }
 
 /// The native CPU backend: weights packed once, a thread pool built once,
@@ -258,12 +287,43 @@ impl CpuBackend {
         lock(&self.scratch[i])
     }
 
+    /// `f(index, piece)` on each `chunk`-long piece of `data`: in the pool
+    /// with several threads, inline on the caller's thread with one. The
+    /// inline path never enters the pool, so it allocates nothing (rayon
+    /// allocates a queue block every 63 entries into a pool from outside).
+    fn for_each_piece<T: Send>(
+        &self,
+        data: &mut [T],
+        chunk: usize,
+        f: impl Fn(usize, &mut [T]) + Sync + Send,
+    ) {
+        if self.threads == 1 {
+            data.chunks_mut(chunk)
+                .enumerate()
+                .for_each(|(i, c)| f(i, c));
+        } else {
+            data.par_chunks_mut(chunk)
+                .enumerate()
+                .for_each(|(i, c)| f(i, c));
+        }
+    }
+
+    /// Runs `f` in the pool, or inline with one thread (see
+    /// [`CpuBackend::for_each_piece`]).
+    fn in_pool(&self, f: impl FnOnce() + Send) {
+        if self.threads == 1 {
+            f()
+        } else {
+            self.pool.install(f)
+        }
+    }
+
     /// One stage on `windows[members[..]]`; its outputs, `[members][out]`,
     /// are left in `out`.
     fn run_stage(
         &self,
         stage: &PackedStage,
-        windows: &[Window],
+        windows: &dyn WindowBatch,
         members: &[usize],
         bufs: &mut Buffers,
         out: &mut Vec<f32>,
@@ -280,42 +340,36 @@ impl CpuBackend {
                     .find(|p| batch * p >= 2 * self.threads)
                     .unwrap_or(CONV_PARTS[CONV_PARTS.len() - 1]);
                 let rows = POOL2_H / parts;
-                features
-                    .par_chunks_mut(FEATURES / parts)
-                    .enumerate()
-                    .for_each(|(piece, out)| {
-                        let window = windows[members[piece / parts]].values();
-                        let ph0 = (piece % parts) * rows;
-                        let mut scratch = self.thread_scratch();
-                        let slab = &mut scratch.slab[..(2 * rows + 2) * SLAB_W * CHANNELS];
-                        slab.fill(0.0);
-                        // Slab row s holds pool1 row 2·ph0 − 1 + s.
-                        let first = (2 * ph0).saturating_sub(1);
-                        let end = (2 * ph0 + 2 * rows + 1).min(POOL1_H);
-                        let slab_row0 = first + 1 - 2 * ph0;
-                        self.kernels.conv1_pool(
-                            window,
-                            &conv1.weights,
-                            &conv1.bias,
-                            first,
-                            end - first,
-                            slab,
-                            slab_row0,
-                        );
-                        self.kernels
-                            .conv2_pool(slab, &conv2.weights, &conv2.bias, rows, out);
-                    });
+                self.for_each_piece(features, FEATURES / parts, |piece, out| {
+                    let window = windows.window(members[piece / parts]);
+                    let ph0 = (piece % parts) * rows;
+                    let mut scratch = self.thread_scratch();
+                    let slab = &mut scratch.slab[..(2 * rows + 2) * SLAB_W * CHANNELS];
+                    slab.fill(0.0);
+                    // Slab row s holds pool1 row 2·ph0 − 1 + s.
+                    let first = (2 * ph0).saturating_sub(1);
+                    let end = (2 * ph0 + 2 * rows + 1).min(POOL1_H);
+                    let slab_row0 = first + 1 - 2 * ph0;
+                    self.kernels.conv1_pool(
+                        window,
+                        &conv1.weights,
+                        &conv1.bias,
+                        first,
+                        end - first,
+                        slab,
+                        slab_row0,
+                    );
+                    self.kernels
+                        .conv2_pool(slab, &conv2.weights, &conv2.bias, rows, out);
+                });
             }
             Features::Recurrent(rnn) => {
                 let group = self.kernels.isa().tile_rows();
-                features
-                    .par_chunks_mut(group * feature_len)
-                    .enumerate()
-                    .for_each(|(g, out)| {
-                        let ids = &members[g * group..(g * group + group).min(batch)];
-                        let mut scratch = self.thread_scratch();
-                        self.recurrent_group(rnn, windows, ids, out, &mut scratch.recurrent);
-                    });
+                self.for_each_piece(features, group * feature_len, |g, out| {
+                    let ids = &members[g * group..(g * group + group).min(batch)];
+                    let mut scratch = self.thread_scratch();
+                    self.recurrent_group(rnn, windows, ids, out, &mut scratch.recurrent);
+                });
             }
         }
         let Buffers {
@@ -358,7 +412,7 @@ impl CpuBackend {
     fn recurrent_group(
         &self,
         rnn: &PackedRecurrent,
-        windows: &[Window],
+        windows: &dyn WindowBatch,
         ids: &[usize],
         out: &mut [f32],
         scratch: &mut Vec<f32>,
@@ -370,7 +424,7 @@ impl CpuBackend {
         let (state, gates) = scratch.split_at_mut(2 * count * hidden);
         let (h, c) = state.split_at_mut(count * hidden);
         let (gx, gh) = gates[..2 * count * gate_len].split_at_mut(count * gate_len);
-        let steps = windows[ids[0]].values().len() / input;
+        let steps = windows.window(ids[0]).len() / input;
         let out_width = hidden * rnn.directions.len();
         for (d, dir) in rnn.directions.iter().enumerate() {
             h.fill(0.0);
@@ -388,7 +442,7 @@ impl CpuBackend {
                 for p in 0..panels {
                     let mut a: [&[f32]; kernels::MAX_TILE_ROWS] = [&[]; kernels::MAX_TILE_ROWS];
                     for (i, &id) in ids.iter().enumerate() {
-                        a[i] = &windows[id].values()[t * input..(t + 1) * input];
+                        a[i] = &windows.window(id)[t * input..(t + 1) * input];
                     }
                     let wx = &dir.w_ih[p * input * PANEL..(p + 1) * input * PANEL];
                     let tiles: &mut [[f32; PANEL]] = bytemuck::cast_slice_mut(gx);
@@ -430,51 +484,115 @@ impl CpuBackend {
         }
     }
 
-    /// Both stages (and the routing) for one pass of windows.
-    fn infer_pass(&self, windows: &[Window], bufs: &mut Buffers, results: &mut Vec<StageOutputs>) {
-        let n = windows.len();
+    /// Both stages (and the routing) for the `n` windows of one pass: the
+    /// root logits are left in `bufs.root_out`, and for two-stage models the
+    /// leaf that ran on each window in `bufs.pass_half` and its logits in
+    /// `bufs.pass_leaf`.
+    fn infer_pass(&self, windows: &dyn WindowBatch, n: usize, bufs: &mut Buffers) {
         let mut members = std::mem::take(&mut bufs.members);
         let mut root_out = std::mem::take(&mut bufs.root_out);
         members[0].clear();
         members[0].extend(0..n);
         self.run_stage(&self.root, windows, &members[0], bufs, &mut root_out);
-        let root_len = self.root.output_len();
-        let first = results.len();
-        results.extend(
-            root_out[..n * root_len]
-                .chunks_exact(root_len)
-                .map(|logits| StageOutputs {
-                    root: head_probabilities(&self.root, logits),
-                    root_logits: logits.to_vec(),
-                    leaf: None,
-                    leaf_logits: None,
-                }),
-        );
         if self.architecture.is_two_stage() {
+            bufs.pass_half.clear();
+            bufs.pass_half.extend(
+                root_out[..n]
+                    .iter()
+                    .map(|&logit| Half::from_p_upper(sigmoid(logit))),
+            );
+            grow(&mut bufs.pass_leaf, n * REGIONS_PER_HALF);
             for half in [Half::Upper, Half::Lower] {
-                let ids = &mut members[1 + half.leaf_index()];
+                let mut ids = std::mem::take(&mut members[1 + half.leaf_index()]);
                 ids.clear();
-                ids.extend(
-                    (0..n).filter(|&i| Half::from_p_upper(results[first + i].root[0]) == half),
-                );
-                if ids.is_empty() {
-                    continue;
+                ids.extend((0..n).filter(|&i| bufs.pass_half[i] == half));
+                if !ids.is_empty() {
+                    let leaf = &self.leaves[half.leaf_index()];
+                    let mut leaf_out = std::mem::take(&mut bufs.leaf_out);
+                    self.run_stage(leaf, windows, &ids, bufs, &mut leaf_out);
+                    for (&i, logits) in ids.iter().zip(leaf_out.chunks_exact(REGIONS_PER_HALF)) {
+                        bufs.pass_leaf[i * REGIONS_PER_HALF..][..REGIONS_PER_HALF]
+                            .copy_from_slice(logits);
+                    }
+                    bufs.leaf_out = leaf_out;
                 }
-                let leaf = &self.leaves[half.leaf_index()];
-                let mut leaf_out = std::mem::take(&mut bufs.leaf_out);
-                let ids_now = std::mem::take(ids);
-                self.run_stage(leaf, windows, &ids_now, bufs, &mut leaf_out);
-                for (&i, logits) in ids_now.iter().zip(leaf_out.chunks_exact(leaf.output_len())) {
-                    results[first + i].leaf =
-                        Some((half.leaf_index(), head_probabilities(leaf, logits)));
-                    results[first + i].leaf_logits = Some(logits.to_vec());
-                }
-                bufs.leaf_out = leaf_out;
-                members[1 + half.leaf_index()] = ids_now;
+                members[1 + half.leaf_index()] = ids;
             }
         }
         bufs.members = members;
         bufs.root_out = root_out;
+    }
+
+    /// What [`CpuBackend::infer_pass`] left in `bufs` for window `i`, as
+    /// [`StageOutputs`].
+    fn stage_outputs(&self, bufs: &Buffers, i: usize) -> StageOutputs {
+        let root_len = self.root.output_len();
+        let logits = &bufs.root_out[i * root_len..][..root_len];
+        let mut out = StageOutputs {
+            root: head_probabilities(&self.root, logits),
+            root_logits: logits.to_vec(),
+            leaf: None,
+            leaf_logits: None,
+        };
+        if self.architecture.is_two_stage() {
+            let leaf = bufs.pass_half[i].leaf_index();
+            let logits = &bufs.pass_leaf[i * REGIONS_PER_HALF..][..REGIONS_PER_HALF];
+            out.leaf = Some((leaf, head_probabilities(&self.leaves[leaf], logits)));
+            out.leaf_logits = Some(logits.to_vec());
+        }
+        out
+    }
+
+    /// What [`CpuBackend::infer_pass`] left in `bufs` for window `i`, as a
+    /// [`Localization`], without allocating.
+    fn localization(&self, bufs: &Buffers, i: usize) -> Localization {
+        let root_len = self.root.output_len();
+        let mut root = [0.0f32; REGIONS];
+        let root = &mut root[..root_len];
+        head_probabilities_into(&self.root, &bufs.root_out[i * root_len..][..root_len], root);
+        if self.architecture.is_two_stage() {
+            let leaf = bufs.pass_half[i].leaf_index();
+            let mut p_leaf = [0.0f32; REGIONS_PER_HALF];
+            head_probabilities_into(
+                &self.leaves[leaf],
+                &bufs.pass_leaf[i * REGIONS_PER_HALF..][..REGIONS_PER_HALF],
+                &mut p_leaf,
+            );
+            Localization::from_two_stage(root[0], p_leaf)
+        } else {
+            let mut p = [0.0f32; REGIONS];
+            p.copy_from_slice(root);
+            Localization::from_eight_regions(&p)
+        }
+    }
+
+    /// Localizations of normalized windows laid out back to back in
+    /// `windows` (`out.len()` × [`WINDOW_VALUES`] values), written into
+    /// `out`. After the first call at a batch size this allocates nothing
+    /// with one thread (tested with a counting allocator); with several, the
+    /// pool's queue allocates a block about every 63 calls.
+    pub fn localize_into(&self, windows: &[f32], out: &mut [Localization]) {
+        assert_eq!(
+            windows.len(),
+            out.len() * WINDOW_VALUES,
+            "one window per output"
+        );
+        if out.is_empty() {
+            return;
+        }
+        let mut guard = lock(&self.buffers);
+        let bufs: &mut Buffers = &mut guard;
+        self.in_pool(|| {
+            for (pass, out) in windows
+                .chunks(MAX_PASS * WINDOW_VALUES)
+                .zip(out.chunks_mut(MAX_PASS))
+            {
+                self.infer_pass(&Contiguous(pass), out.len(), bufs);
+                for (i, o) in out.iter_mut().enumerate() {
+                    *o = self.localization(bufs, i);
+                }
+            }
+        });
     }
 }
 
@@ -501,11 +619,22 @@ impl Backend for CpuBackend {
         }
         let mut guard = lock(&self.buffers);
         let bufs: &mut Buffers = &mut guard;
-        self.pool.install(|| {
+        self.in_pool(|| {
             for pass in windows.chunks(MAX_PASS) {
-                self.infer_pass(pass, bufs, &mut results);
+                self.infer_pass(&Windows(pass), pass.len(), bufs);
+                results.extend((0..pass.len()).map(|i| self.stage_outputs(bufs, i)));
             }
         });
         Ok(results)
+    }
+
+    fn localize_into(
+        &self,
+        _architecture: Architecture,
+        windows: &[f32],
+        out: &mut [Localization],
+    ) -> Result<()> {
+        CpuBackend::localize_into(self, windows, out);
+        Ok(())
     }
 }

@@ -65,17 +65,23 @@ impl Normalization {
 
     /// Normalizes a window in place. The window must hold finite values.
     pub fn apply(&self, window: &mut Window) {
+        self.apply_to_values(window.values_mut())
+    }
+
+    /// Normalizes one window's values (sample-major, 6 per sample) in place,
+    /// without allocating: the hot path's form of [`Normalization::apply`].
+    pub fn apply_to_values(&self, values: &mut [f32]) {
         match self {
             Normalization::None => {}
             Normalization::MinMax { min, max } => {
-                for row in window.values_mut().chunks_exact_mut(AXES) {
+                for row in values.chunks_exact_mut(AXES) {
                     for (axis, v) in row.iter_mut().enumerate() {
                         *v = ((*v as f64 - min[axis]) / (max[axis] - min[axis])) as f32;
                     }
                 }
             }
             Normalization::Standard { mean, std } => {
-                for row in window.values_mut().chunks_exact_mut(AXES) {
+                for row in values.chunks_exact_mut(AXES) {
                     for (axis, v) in row.iter_mut().enumerate() {
                         *v = ((*v as f64 - mean[axis]) / std[axis]) as f32;
                     }
@@ -84,13 +90,13 @@ impl Normalization {
             Normalization::WindowMinMax => {
                 let mut lo = [f32::INFINITY; AXES];
                 let mut hi = [f32::NEG_INFINITY; AXES];
-                for row in window.values().chunks_exact(AXES) {
+                for row in values.chunks_exact(AXES) {
                     for (axis, v) in row.iter().enumerate() {
                         lo[axis] = lo[axis].min(*v);
                         hi[axis] = hi[axis].max(*v);
                     }
                 }
-                for row in window.values_mut().chunks_exact_mut(AXES) {
+                for row in values.chunks_exact_mut(AXES) {
                     for (axis, v) in row.iter_mut().enumerate() {
                         let span = (hi[axis] - lo[axis]) as f64;
                         *v = if span > 0.0 {
