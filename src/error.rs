@@ -50,6 +50,17 @@ pub enum Error {
     /// new one to go on.
     #[error("GPU did not finish {what} within {seconds} s (the GPU wait timeout; a hung or overloaded device)")]
     GpuTimeout { what: String, seconds: f64 },
+
+    /// A wait on a submission ([`crate::worker::Pending::wait`]) or on the
+    /// monitor's localizations ended before they were done. Nothing is lost:
+    /// the work goes on, and a later wait or poll gets its result.
+    #[error("{what} not done after waiting {seconds} s (still running; wait again or poll)")]
+    NotReady { what: String, seconds: f64 },
+
+    /// The thread a localizer runs on is gone (it could not start, or it
+    /// panicked), or a submission's result was already taken.
+    #[error("localizer thread: {0}")]
+    Worker(String),
 }
 
 impl Error {

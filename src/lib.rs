@@ -10,21 +10,28 @@
 //! [`diagnostics`] measures and cross-checks backends; `research` (feature
 //! `research`) makes the synthetic data set, trains and reports.
 //!
+//! [`monitor`] turns a live stream of IMU samples into collision events
+//! (a causal detector, then the localizer), and [`worker`] runs a localizer
+//! on its own thread for callers that must not block.
+//!
 //! `--no-default-features` builds the lean core an embedder needs: `core`,
-//! `backend`, `localizer` and `diagnostics`.
+//! `backend`, `localizer`, `monitor`, `worker` and `diagnostics`.
 
 pub mod backend;
 pub mod core;
 pub mod diagnostics;
 pub mod error;
 pub mod localizer;
+pub mod monitor;
 #[cfg(feature = "formats")]
 pub mod pipeline;
 #[cfg(feature = "research")]
 pub mod research;
+pub mod worker;
 
 pub use crate::core::localization::{Half, Localization, Region};
 pub use crate::core::weights::ModelWeights;
 pub use crate::core::window::{Rejection, Window};
 pub use error::{Error, Result};
 pub use localizer::{Localizer, LocalizerBuilder, Scored};
+pub use monitor::{CollisionEvent, CollisionMonitor, MonitorEvent, MonitorOptions};

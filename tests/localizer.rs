@@ -268,3 +268,37 @@ fn localize_into_refuses_a_length_that_is_not_whole_windows() {
         "{message}"
     );
 }
+
+#[test]
+fn a_localizer_thread_answers_submissions_without_blocking_the_caller() {
+    use rlcnn::worker::LocalizerThread;
+    use std::time::Duration;
+    let weights = Arc::new(common::random_weights(Architecture::RlCnn, 4));
+    let localizer = Arc::new(Localizer::reference(weights));
+    let windows = common::random_windows(8, 21);
+    let want = localizer.localize(windows.clone()).unwrap();
+    let thread = LocalizerThread::spawn(localizer.clone()).unwrap();
+    let flat: Vec<f32> = windows.iter().flat_map(|w| w.values().to_vec()).collect();
+    let mut pending = thread.submit(flat.clone()).unwrap();
+    assert_eq!(pending.windows(), 8);
+    // The f64 reference takes far longer than this for 8 windows: the wait
+    // ends with the typed error, and the work goes on.
+    let err = pending.wait(Duration::ZERO).unwrap_err();
+    assert!(matches!(err, rlcnn::Error::NotReady { .. }), "{err}");
+    assert!(err.to_string().contains("8 window(s)"), "{err}");
+    let done = pending.wait(Duration::from_secs(120)).unwrap();
+    assert_eq!(done.answers.unwrap(), want);
+    assert_eq!(done.windows, flat, "the buffer comes back");
+    assert!(matches!(pending.poll(), Some(Err(rlcnn::Error::Worker(_)))));
+    // poll() until done gives the same answers.
+    let mut second = thread.submit(flat[..2400].to_vec()).unwrap();
+    let done = loop {
+        if let Some(done) = second.poll() {
+            break done.unwrap();
+        }
+        std::thread::sleep(Duration::from_millis(5));
+    };
+    assert_eq!(done.answers.unwrap()[0], want[0]);
+    let err = thread.submit(vec![0.0; 100]).unwrap_err();
+    assert!(err.to_string().contains("100 values"), "{err}");
+}

@@ -57,6 +57,13 @@ pub trait Backend: Send + Sync {
     /// One [`StageOutputs`] per window, in order.
     fn infer(&self, windows: &[Window]) -> Result<Vec<StageOutputs>>;
 
+    /// Whether a call waits on a device (a GPU) rather than computing on the
+    /// caller's thread: real-time callers then run it off their own thread
+    /// ([`crate::monitor::Execution::Auto`]).
+    fn waits_on_device(&self) -> bool {
+        false
+    }
+
     /// The localizations of normalized windows laid out back to back in
     /// `windows` (`out.len()` × [`WINDOW_VALUES`] values), into `out`: the
     /// hot path of [`crate::Localizer::localize_into`]. The native CPU

@@ -5,6 +5,9 @@ use crate::core::model::{AXES, AXIS_NAMES, WINDOW_SAMPLES};
 /// Values in one window.
 pub const WINDOW_VALUES: usize = WINDOW_SAMPLES * AXES;
 
+/// One IMU sample: ax, ay, az (m/s²), gx, gy, gz (rad/s), as recorded.
+pub type Sample = [f32; AXES];
+
 /// 400 × 6 values, sample-major (`values[sample * 6 + axis]`), axis order
 /// ax, ay, az, gx, gy, gz. Before [`crate::core::weights::Normalization::apply`] these
 /// are recorded values; after it, the model input.

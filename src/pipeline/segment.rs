@@ -30,117 +30,8 @@ use crate::core::window::Window;
 use crate::error::{Error, Result};
 use crate::pipeline::recording::{Recording, Sample};
 
-/// Detector parameters; the defaults are the ones `rlcnn segment` records.
-#[derive(Clone, Copy, Debug, PartialEq)]
-pub struct DetectorParams {
-    pub threshold_k: f64,
-    pub backtrack_k: f64,
-    pub baseline_samples: usize,
-    pub refractory_samples: usize,
-    /// The noise scale σ is re-estimated for each block of this many samples,
-    /// so a recording streams and slow changes in the noise are followed.
-    /// A recording shorter than one block gets one σ from all of it; a last
-    /// block shorter than half a block keeps the previous block's σ.
-    pub noise_block_samples: usize,
-}
-
-impl Default for DetectorParams {
-    fn default() -> Self {
-        DetectorParams {
-            threshold_k: 8.0,
-            backtrack_k: 3.0,
-            baseline_samples: 300,
-            refractory_samples: WINDOW_SAMPLES,
-            noise_block_samples: 1 << 16,
-        }
-    }
-}
-
-impl DetectorParams {
-    /// The largest `baseline_samples`, `refractory_samples` and
-    /// `noise_block_samples` accepted: 2²² samples, 47 minutes at 1 500 Hz.
-    /// The segmenter holds about a block of deviations (8 bytes each) and a
-    /// baseline of accelerations (32 bytes each), so this bounds its memory
-    /// to about 270 MB.
-    pub const MAX_SAMPLES: usize = 1 << 22;
-
-    /// Refuses parameters that make no sense or cannot run: a threshold that
-    /// is not finite, below the backtracking level or above 10⁴ σ; zero or
-    /// more than [`DetectorParams::MAX_SAMPLES`] samples anywhere; a noise
-    /// block shorter than one window.
-    pub fn validate(&self) -> Result<()> {
-        let mut problems = Vec::new();
-        if !(self.backtrack_k.is_finite() && self.backtrack_k > 0.0) {
-            problems.push(format!(
-                "the backtracking level must be a positive number of noise scales, not {}",
-                self.backtrack_k
-            ));
-        }
-        if !(self.threshold_k.is_finite()
-            && self.threshold_k >= self.backtrack_k
-            && self.threshold_k <= 1e4)
-        {
-            problems.push(format!(
-                "--threshold-k must be a number of noise scales from {} (the backtracking level: below it noise alone starts collisions) to 10000, not {}",
-                self.backtrack_k, self.threshold_k
-            ));
-        }
-        for (name, value, min) in [
-            ("--baseline-samples", self.baseline_samples, 1),
-            ("--refractory-samples", self.refractory_samples, 1),
-            (
-                "--noise-block-samples",
-                self.noise_block_samples,
-                WINDOW_SAMPLES,
-            ),
-        ] {
-            if !(min..=Self::MAX_SAMPLES).contains(&value) {
-                problems.push(format!(
-                    "{name} must be from {min} to {} samples, not {value}",
-                    Self::MAX_SAMPLES
-                ));
-            }
-        }
-        if problems.is_empty() {
-            Ok(())
-        } else {
-            Err(Error::InvalidArgument(problems.join("; ")))
-        }
-    }
-}
-
-/// Neumaier's compensated sum: what rounding drops from the running sum is
-/// kept in `compensation`, so adding and then removing a value much larger
-/// than the others gives back their sum.
-#[derive(Clone, Copy, Debug, Default)]
-struct CompensatedSum {
-    sum: f64,
-    compensation: f64,
-}
-
-impl CompensatedSum {
-    fn add(&mut self, v: f64) {
-        let t = self.sum + v;
-        if self.sum.abs() >= v.abs() {
-            self.compensation += (self.sum - t) + v;
-        } else {
-            self.compensation += (v - t) + self.sum;
-        }
-        self.sum = t;
-    }
-
-    fn value(&self) -> f64 {
-        self.sum + self.compensation
-    }
-}
-
-/// Median of the norm of a 3-D standard normal vector.
-const CHI3_MEDIAN: f64 = 1.538;
-const MAX_BACKTRACK: usize = 10;
-/// A block with fewer finite deviations than this keeps the previous σ
-/// (or, with none, detects nothing): a median of a handful of samples is no
-/// noise estimate.
-const MIN_NOISE_SAMPLES: usize = 64;
+pub use crate::monitor::detector::DetectorParams;
+use crate::monitor::detector::{RunningBaseline, CHI3_MEDIAN, MAX_BACKTRACK, MIN_NOISE_SAMPLES};
 
 /// One detected collision.
 #[derive(Clone, Debug, PartialEq)]
@@ -168,13 +59,8 @@ pub struct Segmenter {
     baseline: usize,
     /// Samples pushed so far.
     pushed: usize,
-    /// The last `baseline` accelerations (`None`: not finite), the running
-    /// sum of the finite ones (compensated) and their count.
-    recent_accel: VecDeque<Option<[f64; 3]>>,
-    accel_sum: [CompensatedSum; 3],
-    finite_in_baseline: usize,
-    /// Pushes since the running sum was last recomputed from scratch.
-    since_resum: usize,
+    /// The running mean the deviations are measured from.
+    running: RunningBaseline,
     /// Samples from absolute index `history_start` on, for cutting windows.
     history: VecDeque<Sample>,
     history_start: usize,
@@ -207,10 +93,7 @@ impl Segmenter {
             pre_trigger_samples,
             baseline,
             pushed: 0,
-            recent_accel: VecDeque::with_capacity(baseline + 1),
-            accel_sum: Default::default(),
-            finite_in_baseline: 0,
-            since_resum: 0,
+            running: RunningBaseline::new(baseline),
             history: VecDeque::new(),
             history_start: 0,
             deviation: Vec::new(),
@@ -239,53 +122,8 @@ impl Segmenter {
         let mut done = Vec::new();
         let block = self.params.noise_block_samples;
         for s in samples {
-            let finite = s[..3].iter().all(|v| v.is_finite());
-            let a: [f64; 3] = std::array::from_fn(|k| s[k] as f64);
-            let t = self.pushed;
-            // NaN marks a deviation that does not exist: it is skipped by the
-            // noise estimate, never exceeds a threshold and stops backtracking.
-            let d = if t >= self.baseline && finite && self.finite_in_baseline > 0 {
-                let n = self.finite_in_baseline as f64;
-                a.iter()
-                    .zip(&self.accel_sum)
-                    .map(|(v, sum)| (v - sum.value() / n).powi(2))
-                    .sum::<f64>()
-                    .sqrt()
-            } else if t >= self.baseline {
-                f64::NAN
-            } else {
-                0.0
-            };
+            let d = self.running.push(s);
             self.deviation.push(d);
-            self.recent_accel.push_back(finite.then_some(a));
-            if finite {
-                for (sum, v) in self.accel_sum.iter_mut().zip(a) {
-                    sum.add(v);
-                }
-                self.finite_in_baseline += 1;
-            }
-            if self.recent_accel.len() > self.baseline {
-                if let Some(old) = self.recent_accel.pop_front().expect("non-empty") {
-                    for (sum, v) in self.accel_sum.iter_mut().zip(old) {
-                        sum.add(-v);
-                    }
-                    self.finite_in_baseline -= 1;
-                }
-            }
-            // A plain running sum that adds a huge value (1e30 is finite) and
-            // later subtracts it has lost every smaller term; the compensated
-            // sum keeps them, and recomputing once per baseline keeps any
-            // remaining drift from outliving one baseline.
-            self.since_resum += 1;
-            if self.since_resum >= self.baseline {
-                self.since_resum = 0;
-                self.accel_sum = Default::default();
-                for a in self.recent_accel.iter().flatten() {
-                    for (sum, v) in self.accel_sum.iter_mut().zip(a) {
-                        sum.add(*v);
-                    }
-                }
-            }
             self.history.push_back(*s);
             self.pushed += 1;
             if self.pushed >= self.baseline

@@ -255,6 +255,10 @@ impl Backend for GpuBackend {
         )
     }
 
+    fn waits_on_device(&self) -> bool {
+        true
+    }
+
     fn infer(&self, windows: &[Window]) -> Result<Vec<StageOutputs>> {
         let _guard = self.busy.lock().unwrap_or_else(|p| p.into_inner());
         let mut out = Vec::with_capacity(windows.len());

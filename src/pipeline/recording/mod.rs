@@ -41,7 +41,7 @@ impl Recording {
 /// Relative tolerance between the rate a time column shows and the expected one.
 pub const RATE_TOLERANCE: f64 = 0.01;
 
-pub type Sample = [f32; AXES];
+pub use crate::core::window::Sample;
 
 /// Where a continuous run of samples starts in its recording: the first run
 /// at sample 0, a later one after each gap in the time column.

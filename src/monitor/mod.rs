@@ -1,0 +1,411 @@
+//! Samples in, events out: the real-time collision monitor a controller
+//! embeds. Depends on [`crate::core`], the [`Localizer`] and
+//! [`crate::worker`]; no file formats.
+//!
+//! [`CollisionMonitor::push`] takes IMU samples as they arrive, one at a
+//! time or in chunks of any size. The [`detector::CausalDetector`] decides
+//! each sample as it comes (the batch segmenter's detector, made causal);
+//! once a collision's window is complete (370 samples after its onset) it is
+//! localized and reported as a [`CollisionEvent`], with the time from the
+//! push that brought the window's last sample to the answer. Bad samples
+//! (NaN/Inf, or at the sensor's full scale) are reported as they start and
+//! end, and a collision whose window holds them still gets its event, with
+//! the reason instead of a localization.
+
+pub mod detector;
+
+use std::collections::VecDeque;
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use crate::core::model::{AXES, WINDOW_SAMPLES};
+use crate::core::window::{check_values, Rejection, Sample, WINDOW_VALUES};
+use crate::error::{Error, Result};
+use crate::localizer::{Localizer, Scored};
+use crate::worker::{LocalizerThread, Pending};
+use detector::{CausalDetector, DetectorParams};
+
+/// Where the monitor runs localization.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub enum Execution {
+    /// Off the caller's thread when the backend waits on a device (a GPU),
+    /// else on it.
+    #[default]
+    Auto,
+    /// In [`CollisionMonitor::push`], on the caller's thread: the event comes
+    /// out of the push that completed its window.
+    Inline,
+    /// On a thread of the monitor's own ([`LocalizerThread`]): `push` never
+    /// waits on localization; events come out of later pushes or of
+    /// [`CollisionMonitor::wait`].
+    Thread,
+}
+
+/// How the monitor detects and localizes.
+#[derive(Clone, Copy, Debug)]
+pub struct MonitorOptions {
+    /// The detector's thresholds, baseline and refractory period (the batch
+    /// segmenter's; its `noise_block_samples` is not used: the monitor's
+    /// noise estimate is [`MonitorOptions::noise_window_samples`] long).
+    pub detector: DetectorParams,
+    /// The noise scale is the median over this many of the latest
+    /// deviations (8 192: 5.5 s at 1 500 Hz).
+    pub noise_window_samples: usize,
+    /// Samples before the onset in each window; `None`: the weights'.
+    pub pre_trigger_samples: Option<usize>,
+    pub execution: Execution,
+}
+
+impl Default for MonitorOptions {
+    fn default() -> Self {
+        MonitorOptions {
+            detector: DetectorParams::default(),
+            noise_window_samples: 8192,
+            pre_trigger_samples: None,
+            execution: Execution::Auto,
+        }
+    }
+}
+
+/// One collision, localized (or with the reason it could not be).
+#[derive(Clone, Debug, PartialEq)]
+pub struct CollisionEvent {
+    /// The onset, counted in samples pushed since the monitor started.
+    pub onset_sample: usize,
+    /// The onset in seconds since the first sample (at the weights' rate).
+    pub onset_time_s: f64,
+    /// The localization, or why the window got none (a NaN or clipped
+    /// value in it, or a stream that ended before the window did).
+    pub answer: Scored,
+    /// From the start of the `push` that brought the window's last sample
+    /// to the answer being ready; `None` for a window the stream's end cut short.
+    pub decision_latency: Option<Duration>,
+}
+
+/// What the monitor reports.
+#[derive(Debug)]
+pub enum MonitorEvent {
+    Collision(CollisionEvent),
+    /// The backend failed on a collision's window (a GPU timeout or lost
+    /// device): the collision is reported, without a localization.
+    LocalizationFailed {
+        onset_sample: usize,
+        error: Error,
+    },
+    /// A run of bad samples began: `reason` names the first one's sample
+    /// (counted since the start) and axis, NaN/Inf or at full scale.
+    BadSamplesBegan {
+        reason: Rejection,
+    },
+    /// The run of bad samples that began at `first_sample` ended after
+    /// `samples` samples (or the stream ended).
+    BadSamplesEnded {
+        first_sample: usize,
+        samples: usize,
+    },
+}
+
+impl MonitorEvent {
+    /// The collision event, if this is one.
+    pub fn collision(&self) -> Option<&CollisionEvent> {
+        match self {
+            MonitorEvent::Collision(c) => Some(c),
+            _ => None,
+        }
+    }
+}
+
+/// A localization running on the monitor's thread.
+struct InFlight {
+    onset_sample: usize,
+    pushed_at: Instant,
+    pending: Pending,
+}
+
+/// IMU samples in, [`MonitorEvent`]s out.
+///
+/// ```
+/// use std::sync::Arc;
+/// use rlcnn::core::model::Architecture;
+/// use rlcnn::core::weights::{InitOptions, ModelWeights};
+/// use rlcnn::monitor::{CollisionMonitor, MonitorOptions};
+/// use rlcnn::Localizer;
+/// let weights = Arc::new(ModelWeights::random(Architecture::RlCnn, InitOptions { seed: 3, randomize_statistics: false }));
+/// let localizer = Arc::new(Localizer::cpu(weights)?);
+/// let mut monitor = CollisionMonitor::new(localizer, MonitorOptions::default())?;
+/// let mut events = Vec::new();
+/// for t in 0..3000usize {
+///     let noise = ((t * 7919) % 13) as f32 * 0.01;
+///     let hit = if (1500..1600).contains(&t) { 3.0 } else { 0.0 };
+///     monitor.push(&[[noise + hit, 0.0, 9.81, 0.0, 0.0, 0.0]], &mut events);
+/// }
+/// let hit = events[0].collision().expect("a collision");
+/// assert_eq!(hit.onset_sample, 1500);
+/// assert!(hit.answer.is_ok());
+/// # Ok::<(), rlcnn::Error>(())
+/// ```
+pub struct CollisionMonitor {
+    localizer: Arc<Localizer>,
+    thread: Option<LocalizerThread>,
+    detector: CausalDetector,
+    pre_trigger_samples: usize,
+    sample_rate_hz: f64,
+    full_scale: Option<[f32; AXES]>,
+    /// The latest [`WINDOW_SAMPLES`] samples: sample t at `t % WINDOW_SAMPLES`.
+    ring: Vec<Sample>,
+    pushed: usize,
+    /// Onsets whose window is not complete yet, oldest first.
+    waiting: VecDeque<usize>,
+    in_flight: VecDeque<InFlight>,
+    /// The inline path's window, so that it allocates nothing.
+    window: Vec<f32>,
+    /// The current run of bad samples: its first sample and length.
+    bad_run: Option<(usize, usize)>,
+}
+
+impl CollisionMonitor {
+    /// A monitor localizing with `localizer`; refuses detector parameters
+    /// the batch segmenter refuses, a noise window outside 64 to 2²²
+    /// samples, and a pre-trigger of a whole window or more.
+    pub fn new(localizer: Arc<Localizer>, options: MonitorOptions) -> Result<Self> {
+        let detector = CausalDetector::new(options.detector, options.noise_window_samples)?;
+        let metadata = &localizer.weights().metadata;
+        let pre_trigger_samples = options
+            .pre_trigger_samples
+            .unwrap_or(metadata.pre_trigger_samples);
+        if pre_trigger_samples >= WINDOW_SAMPLES {
+            return Err(Error::InvalidArgument(format!(
+                "the pre-trigger length must be below the window's {WINDOW_SAMPLES} samples, not {pre_trigger_samples}"
+            )));
+        }
+        let threaded = match options.execution {
+            Execution::Auto => localizer.backend().waits_on_device(),
+            Execution::Inline => false,
+            Execution::Thread => true,
+        };
+        let thread = if threaded {
+            Some(LocalizerThread::spawn(localizer.clone())?)
+        } else {
+            None
+        };
+        Ok(CollisionMonitor {
+            sample_rate_hz: metadata.sample_rate_hz,
+            full_scale: localizer.full_scale().copied(),
+            localizer,
+            thread,
+            detector,
+            pre_trigger_samples,
+            ring: vec![[0.0; AXES]; WINDOW_SAMPLES],
+            pushed: 0,
+            waiting: VecDeque::with_capacity(8),
+            in_flight: VecDeque::with_capacity(8),
+            window: vec![0.0; WINDOW_VALUES],
+            bad_run: None,
+        })
+    }
+
+    /// Samples pushed so far.
+    pub fn samples_pushed(&self) -> usize {
+        self.pushed
+    }
+
+    /// Whether localization runs off the caller's thread.
+    pub fn localizes_off_thread(&self) -> bool {
+        self.thread.is_some()
+    }
+
+    /// Localizations still running on the monitor's thread.
+    pub fn in_flight(&self) -> usize {
+        self.in_flight.len()
+    }
+
+    /// The detector's current noise scale σ (m/s²), once it has one.
+    pub fn noise_scale(&self) -> Option<f64> {
+        self.detector.noise_scale()
+    }
+
+    /// Feeds the samples that arrived; appends the events they completed
+    /// (and those finished meanwhile on the monitor's thread) to `events`.
+    /// With inline execution a push that completes a window localizes it
+    /// before returning; otherwise a push never waits.
+    pub fn push(&mut self, samples: &[Sample], events: &mut Vec<MonitorEvent>) {
+        let pushed_at = Instant::now();
+        for sample in samples {
+            let t = self.pushed;
+            self.track_bad_samples(t, sample, events);
+            self.ring[t % WINDOW_SAMPLES] = *sample;
+            if let Some(onset) = self.detector.push(sample) {
+                self.waiting.push_back(onset);
+            }
+            self.pushed += 1;
+            while let Some(&onset) = self.waiting.front() {
+                let Some(start) = onset.checked_sub(self.pre_trigger_samples) else {
+                    self.waiting.pop_front();
+                    self.report_cut_short(onset, events);
+                    continue;
+                };
+                if start + WINDOW_SAMPLES > self.pushed {
+                    break;
+                }
+                self.waiting.pop_front();
+                self.localize(onset, start, pushed_at, events);
+            }
+        }
+        self.collect(events, None);
+    }
+
+    /// Waits up to `timeout` for the localizations still running on the
+    /// monitor's thread, appending their events; [`Error::NotReady`] if some
+    /// are still running then (they go on, and later calls report them).
+    pub fn wait(&mut self, timeout: Duration, events: &mut Vec<MonitorEvent>) -> Result<()> {
+        self.collect(events, Some(Instant::now() + timeout));
+        if self.in_flight.is_empty() {
+            Ok(())
+        } else {
+            Err(Error::NotReady {
+                what: format!("{} localization(s)", self.in_flight.len()),
+                seconds: timeout.as_secs_f64(),
+            })
+        }
+    }
+
+    /// Ends the stream: waits up to `timeout` for running localizations,
+    /// reports collisions whose window the end cut short
+    /// ([`Rejection::TooCloseToEdge`]) and closes an open run of bad samples.
+    pub fn finish(mut self, timeout: Duration) -> Result<Vec<MonitorEvent>> {
+        let mut events = Vec::new();
+        self.wait(timeout, &mut events)?;
+        while let Some(onset) = self.waiting.pop_front() {
+            self.report_cut_short(onset, &mut events);
+        }
+        if let Some((first_sample, samples)) = self.bad_run.take() {
+            events.push(MonitorEvent::BadSamplesEnded {
+                first_sample,
+                samples,
+            });
+        }
+        Ok(events)
+    }
+
+    fn track_bad_samples(&mut self, t: usize, sample: &Sample, events: &mut Vec<MonitorEvent>) {
+        match (
+            check_values(sample, self.full_scale.as_ref()),
+            &mut self.bad_run,
+        ) {
+            (Some(_), Some((_, samples))) => *samples += 1,
+            (Some(reason), None) => {
+                let reason = match reason {
+                    Rejection::NonFinite { axis, .. } => Rejection::NonFinite { sample: t, axis },
+                    Rejection::Clipped { axis, .. } => Rejection::Clipped { sample: t, axis },
+                    other => other,
+                };
+                self.bad_run = Some((t, 1));
+                events.push(MonitorEvent::BadSamplesBegan { reason });
+            }
+            (None, Some((first_sample, samples))) => {
+                let (first_sample, samples) = (*first_sample, *samples);
+                self.bad_run = None;
+                events.push(MonitorEvent::BadSamplesEnded {
+                    first_sample,
+                    samples,
+                });
+            }
+            (None, None) => {}
+        }
+    }
+
+    fn report_cut_short(&self, onset: usize, events: &mut Vec<MonitorEvent>) {
+        events.push(MonitorEvent::Collision(CollisionEvent {
+            onset_sample: onset,
+            onset_time_s: onset as f64 / self.sample_rate_hz,
+            answer: Err(Rejection::TooCloseToEdge {
+                onset_sample: onset,
+                recording_samples: self.pushed,
+            }),
+            decision_latency: None,
+        }));
+    }
+
+    /// Localizes the window `[start, start + 400)`, the latest 400 samples.
+    fn localize(
+        &mut self,
+        onset: usize,
+        start: usize,
+        pushed_at: Instant,
+        events: &mut Vec<MonitorEvent>,
+    ) {
+        if let Some(thread) = &self.thread {
+            let mut values = Vec::with_capacity(WINDOW_VALUES);
+            for t in start..start + WINDOW_SAMPLES {
+                values.extend_from_slice(&self.ring[t % WINDOW_SAMPLES]);
+            }
+            match thread.submit(values) {
+                Ok(pending) => self.in_flight.push_back(InFlight {
+                    onset_sample: onset,
+                    pushed_at,
+                    pending,
+                }),
+                Err(error) => events.push(MonitorEvent::LocalizationFailed {
+                    onset_sample: onset,
+                    error,
+                }),
+            }
+            return;
+        }
+        for (i, t) in (start..start + WINDOW_SAMPLES).enumerate() {
+            self.window[i * AXES..(i + 1) * AXES].copy_from_slice(&self.ring[t % WINDOW_SAMPLES]);
+        }
+        let window: &[f32; WINDOW_VALUES] = self.window[..].try_into().expect("one window");
+        let answer = self.localizer.localize_one(window);
+        let done_at = Instant::now();
+        events.push(self.event(onset, answer, done_at - pushed_at));
+    }
+
+    fn event(&self, onset: usize, answer: Result<Scored>, latency: Duration) -> MonitorEvent {
+        match answer {
+            Ok(answer) => MonitorEvent::Collision(CollisionEvent {
+                onset_sample: onset,
+                onset_time_s: onset as f64 / self.sample_rate_hz,
+                answer,
+                decision_latency: Some(latency),
+            }),
+            Err(error) => MonitorEvent::LocalizationFailed {
+                onset_sample: onset,
+                error,
+            },
+        }
+    }
+
+    /// Appends the events of finished localizations, oldest first; with a
+    /// deadline, waits for each until then.
+    fn collect(&mut self, events: &mut Vec<MonitorEvent>, deadline: Option<Instant>) {
+        while let Some(front) = self.in_flight.front_mut() {
+            let done = match deadline {
+                None => match front.pending.poll() {
+                    Some(done) => done,
+                    None => return,
+                },
+                Some(deadline) => {
+                    let left = deadline.saturating_duration_since(Instant::now());
+                    match front.pending.wait(left) {
+                        Err(Error::NotReady { .. }) => return,
+                        done => done,
+                    }
+                }
+            };
+            let front = self.in_flight.pop_front().expect("non-empty");
+            let event = match done {
+                Ok(done) => {
+                    let latency = done.finished_at - front.pushed_at;
+                    let answer = done.answers.map(|mut a| a.remove(0));
+                    self.event(front.onset_sample, answer, latency)
+                }
+                Err(error) => MonitorEvent::LocalizationFailed {
+                    onset_sample: front.onset_sample,
+                    error,
+                },
+            };
+            events.push(event);
+        }
+    }
+}
