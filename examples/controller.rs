@@ -1,34 +1,32 @@
-//! How a robot controller embeds rlcnn: IMU samples arrive in small chunks
-//! (here 15 samples, one 10 ms control period at 1 500 Hz, replayed from the
-//! shipped sample recordings), a streaming `Segmenter` cuts a window when a
-//! collision's whole 400-sample window (267 ms) has arrived, and the
-//! `Localizer` answers with the region. The GPU is used when it is a real one, else the native CPU backend.
-//! Prints, per collision, the region, how long after its window was complete
-//! the segmenter handed it over, and how long the localizer took.
+//! How a robot controller embeds rlcnn: IMU samples arrive in control
+//! periods of 15 samples (10 ms at 1 500 Hz), replayed here from recordings
+//! at their real speed (or with `--fast`, as fast as possible); a
+//! `CollisionMonitor` detects each collision as its samples arrive,
+//! localizes it once its 400-sample window is complete, and reports the
+//! region and the decision latency (from the push that brought the window's
+//! last sample to the answer). On a GPU backend the localization runs off
+//! the control thread, so `push` never waits on the device.
 //!
-//! The segmenter re-estimates the noise once per block of samples and decides
-//! a block only when it is whole. Its default block (65 536 samples, 44 s)
-//! suits recorded files; a controller wants a short one, here 800 samples
-//! (0.53 s), which bounds the detection delay by one block.
-//!
-//! cargo run --release --example controller [-- WEIGHTS RECORDING.csv ...]
+//! cargo run --release --example controller [-- [--fast] WEIGHTS RECORDING.csv ...]
 
 use std::path::PathBuf;
 use std::sync::Arc;
-use std::time::Instant;
+use std::time::{Duration, Instant};
 
 use rlcnn::backend::BackendChoice;
-use rlcnn::core::model::WINDOW_SAMPLES;
 use rlcnn::core::window::WINDOW_VALUES;
+use rlcnn::monitor::{CollisionMonitor, MonitorEvent, MonitorOptions};
 use rlcnn::pipeline::recording::{read_csv, CsvColumns};
-use rlcnn::pipeline::segment::{DetectorParams, Segment, Segmenter};
-use rlcnn::{Localizer, ModelWeights, Window};
+use rlcnn::{Localizer, ModelWeights};
 
 const CONTROL_PERIOD_SAMPLES: usize = 15;
-const NOISE_BLOCK_SAMPLES: usize = 800;
 
 fn main() -> Result<(), Box<dyn std::error::Error>> {
-    let args: Vec<String> = std::env::args().skip(1).collect();
+    let mut args: Vec<String> = std::env::args().skip(1).collect();
+    let fast = args.first().is_some_and(|a| a == "--fast");
+    if fast {
+        args.remove(0);
+    }
     let weights_path = args
         .first()
         .cloned()
@@ -44,72 +42,87 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         files
     };
 
-    // Once, at start-up: load and upload the weights. One window at a time
-    // is the controller's case, so buffers for a batch of 1 suffice.
+    // Once, at start-up: load and upload the weights, and pay for shader
+    // compilation and first allocations before the robot moves.
     let weights = Arc::new(ModelWeights::load(&weights_path)?);
-    let localizer = Localizer::builder(weights.clone())
-        .backend(BackendChoice::Auto)
-        .max_batch(1)
-        .build()?;
-    println!("backend: {}", localizer.backend().describe());
-    // A first inference pays for lazy shader compilation and allocation on
-    // some drivers; pay it before the robot moves.
-    let start = Instant::now();
-    let idle = Window::from_values(vec![0.5; WINDOW_VALUES]).expect("exact length");
-    localizer.localize(vec![idle])?;
-    println!(
-        "warm-up inference: {:.1} ms",
-        start.elapsed().as_secs_f64() * 1e3
+    let localizer = Arc::new(
+        Localizer::builder(weights)
+            .backend(BackendChoice::Auto)
+            .max_batch(1)
+            .build()?,
     );
-    let pre_trigger = weights.metadata.pre_trigger_samples;
+    let _ = localizer.localize_one(&[0.5; WINDOW_VALUES])?;
+    println!("backend: {}", localizer.backend().describe());
 
-    let params = DetectorParams {
-        noise_block_samples: NOISE_BLOCK_SAMPLES,
-        ..DetectorParams::default()
-    };
+    let period = Duration::from_secs_f64(CONTROL_PERIOD_SAMPLES as f64 / 1500.0);
+    let mut latencies = Vec::new();
     for path in &recordings {
         let recording = read_csv(path, &CsvColumns::default())?;
-        let rate_hz = recording.sample_rate_hz;
-        let mut segmenter = Segmenter::new(params, pre_trigger)?;
-        let mut pushed = 0;
-        let answer = |segment: Segment, pushed: usize| -> rlcnn::Result<()> {
-            let name = path.display();
-            let window = match segment.window {
-                Ok(w) => w,
-                Err(why) => {
-                    println!("{name}: onset {}: no window ({why})", segment.onset_sample);
-                    return Ok(());
-                }
-            };
-            let window_end = segment.onset_sample - pre_trigger + WINDOW_SAMPLES;
-            let delay_ms = (pushed - window_end) as f64 / rate_hz * 1e3;
-            let start = Instant::now();
-            let scored = localizer.localize(vec![window])?.remove(0);
-            let ms = start.elapsed().as_secs_f64() * 1e3;
-            match scored {
-                Ok(l) => println!(
-                    "{name}: onset at {:.3} s: {} (p {:.3}; {:?}, p_upper {:.3}); handed over {delay_ms:.0} ms after its window, answered in {ms:.2} ms",
-                    segment.onset_sample as f64 / rate_hz,
-                    l.region,
-                    l.p_region,
-                    l.half,
-                    l.p_upper,
-                ),
-                Err(why) => println!("{name}: rejected: {why}"),
-            }
-            Ok(())
-        };
+        let mut monitor = CollisionMonitor::new(localizer.clone(), MonitorOptions::default())?;
+        let mut events = Vec::with_capacity(8);
+        let start = Instant::now();
         // The control loop: each period hands the newest samples over.
-        for chunk in recording.samples.chunks(CONTROL_PERIOD_SAMPLES) {
-            pushed += chunk.len();
-            for segment in segmenter.push(chunk) {
-                answer(segment, pushed)?;
+        for (k, chunk) in recording.samples.chunks(CONTROL_PERIOD_SAMPLES).enumerate() {
+            if !fast {
+                let due = start + period * k as u32;
+                std::thread::sleep(due.saturating_duration_since(Instant::now()));
+            }
+            monitor.push(chunk, &mut events);
+            for event in events.drain(..) {
+                report(path, &event, &mut latencies);
             }
         }
-        // End of the stream: collisions still undecided, or too close to its end.
-        for segment in segmenter.finish() {
-            answer(segment, pushed)?;
+        for event in monitor.finish(Duration::from_secs(10))? {
+            report(path, &event, &mut latencies);
         }
     }
+    latencies.sort();
+    if let (Some(first), Some(last)) = (latencies.first(), latencies.last()) {
+        let median = latencies[latencies.len() / 2];
+        println!(
+            "decision latency over {} collisions: min {:.2} ms, median {:.2} ms, max {:.2} ms",
+            latencies.len(),
+            first.as_secs_f64() * 1e3,
+            median.as_secs_f64() * 1e3,
+            last.as_secs_f64() * 1e3
+        );
+    }
     Ok(())
+}
+
+fn report(path: &std::path::Path, event: &MonitorEvent, latencies: &mut Vec<Duration>) {
+    let name = path.display();
+    match event {
+        MonitorEvent::Collision(c) => match &c.answer {
+            Ok(l) => {
+                let latency = c.decision_latency.unwrap_or_default();
+                latencies.push(latency);
+                println!(
+                    "{name}: collision at {:.3} s: {} (p {:.3}, p_upper {:.3}), decided in {:.2} ms",
+                    c.onset_time_s,
+                    l.region,
+                    l.p_region,
+                    l.p_upper,
+                    latency.as_secs_f64() * 1e3
+                );
+            }
+            Err(why) => println!(
+                "{name}: collision at {:.3} s: no localization ({why})",
+                c.onset_time_s
+            ),
+        },
+        MonitorEvent::LocalizationFailed {
+            onset_sample,
+            error,
+        } => {
+            println!("{name}: collision at sample {onset_sample}: localization failed: {error}")
+        }
+        MonitorEvent::BadSamplesBegan { reason } => println!("{name}: bad samples: {reason}"),
+        MonitorEvent::BadSamplesEnded {
+            first_sample,
+            samples,
+        } => {
+            println!("{name}: bad samples from {first_sample} ended after {samples}")
+        }
+    }
 }

@@ -6,6 +6,7 @@ mod eval;
 mod info;
 mod init_weights;
 mod inputs;
+mod monitor;
 mod ranges;
 mod recording_args;
 mod report;
@@ -66,6 +67,8 @@ enum Command {
     Train(train::Args),
     /// Accuracy, F-scores and confusion matrices of weights on a case, through the engine.
     Eval(eval::Args),
+    /// Replay recordings into the real-time collision monitor (at real speed or as fast as possible): each event, decision-latency and push-cost percentiles.
+    Monitor(monitor::Args),
     /// The paper's Tables 5–7 (Markdown) from `eval --json` files of several models and cases.
     Report(report::Args),
 }
@@ -274,5 +277,6 @@ pub fn run(cli: Cli) -> rlcnn::Result<ExitCode> {
         Command::Train(a) => train::run(a),
         Command::Eval(a) => eval::run(a),
         Command::Report(a) => report::run(a),
+        Command::Monitor(a) => monitor::run(a),
     }
 }

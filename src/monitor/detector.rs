@@ -268,6 +268,12 @@ impl RunningMedian {
     pub fn push(&mut self, value: f64) {
         debug_assert!(value.is_finite());
         let bin = Self::bin(value);
+        if self.ring.is_empty() {
+            // Start at the first value's bin, not at bin 0: the walk there
+            // would cross some 10⁵ empty bins in one push.
+            self.at = bin;
+            self.below = 0;
+        }
         self.counts[bin] += 1;
         if bin < self.at {
             self.below += 1;

@@ -154,6 +154,8 @@ pub struct CollisionMonitor {
     /// The latest [`WINDOW_SAMPLES`] samples: sample t at `t % WINDOW_SAMPLES`.
     ring: Vec<Sample>,
     pushed: usize,
+    /// Windows completed so far (localized or submitted).
+    windows_cut: usize,
     /// Onsets whose window is not complete yet, oldest first.
     waiting: VecDeque<usize>,
     in_flight: VecDeque<InFlight>,
@@ -197,6 +199,7 @@ impl CollisionMonitor {
             pre_trigger_samples,
             ring: vec![[0.0; AXES]; WINDOW_SAMPLES],
             pushed: 0,
+            windows_cut: 0,
             waiting: VecDeque::with_capacity(8),
             in_flight: VecDeque::with_capacity(8),
             window: vec![0.0; WINDOW_VALUES],
@@ -207,6 +210,11 @@ impl CollisionMonitor {
     /// Samples pushed so far.
     pub fn samples_pushed(&self) -> usize {
         self.pushed
+    }
+
+    /// Windows completed so far (localized, or submitted to the monitor's thread).
+    pub fn windows_cut(&self) -> usize {
+        self.windows_cut
     }
 
     /// Whether localization runs off the caller's thread.
@@ -334,6 +342,7 @@ impl CollisionMonitor {
         pushed_at: Instant,
         events: &mut Vec<MonitorEvent>,
     ) {
+        self.windows_cut += 1;
         if let Some(thread) = &self.thread {
             let mut values = Vec::with_capacity(WINDOW_VALUES);
             for t in start..start + WINDOW_SAMPLES {

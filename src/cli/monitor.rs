@@ -1,0 +1,324 @@
+//! `rlcnn monitor`: replays recordings into the real-time collision monitor
+//! as a controller would feed it, prints each event, and the decision
+//! latency and push cost percentiles.
+
+use std::path::PathBuf;
+use std::process::ExitCode;
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use rlcnn::core::files::{PathGuard, PendingFile};
+use rlcnn::core::window::WINDOW_VALUES;
+use rlcnn::diagnostics::replay::{Pace, Percentiles, Replay, ReplayStats};
+use rlcnn::monitor::{CollisionMonitor, Execution, MonitorEvent, MonitorOptions};
+use rlcnn::pipeline::resample::{AtModelRate, OnsetClock};
+use rlcnn::{Localizer, ModelWeights, Rejection};
+
+use super::inputs;
+use super::recording_args::{DetectorArgs, RecordingArgs};
+use super::{BackendOptions, EXIT_INPUTS_FAILED, EXIT_REJECTED};
+
+#[derive(clap::Args, Debug)]
+pub struct Args {
+    /// Recordings: CSV (header with t, ax, ay, az, gx, gy, gz) or NPY [T, 6],
+    /// or folders of them; each continuous run is a stream of its own.
+    #[arg(required = true)]
+    inputs: Vec<PathBuf>,
+    #[arg(long)]
+    weights: PathBuf,
+    /// `real-time`: one chunk per control period (chunk ÷ rate: 10 ms for
+    /// 15 samples at 1 500 Hz); `fast`: as fast as possible.
+    #[arg(long, value_enum, default_value_t = PaceArg::RealTime)]
+    pace: PaceArg,
+    /// Samples per push (one control period).
+    #[arg(long, default_value_t = 15, value_parser = clap::value_parser!(u32).range(1..=1_000_000))]
+    chunk_samples: u32,
+    /// Where localization runs: `auto` (off the feeding thread on a GPU,
+    /// on it otherwise), `inline` or `thread`.
+    #[arg(long, value_enum, default_value_t = ExecutionArg::Auto)]
+    execution: ExecutionArg,
+    /// The noise scale is the median of this many of the latest deviations
+    /// (the monitor's; `--noise-block-samples` is the batch segmenter's and
+    /// is not used here).
+    #[arg(long, default_value_t = MonitorOptions::default().noise_window_samples as u64,
+          value_parser = clap::value_parser!(u64).range(64..=rlcnn::pipeline::segment::DetectorParams::MAX_SAMPLES as u64))]
+    noise_window_samples: u64,
+    /// Accelerometer full scale (recorded units): samples reaching it are bad.
+    #[arg(long, value_parser = super::ranges::full_scale)]
+    accel_full_scale: Option<f32>,
+    /// Gyroscope full scale (recorded units): samples reaching it are bad.
+    #[arg(long, value_parser = super::ranges::full_scale)]
+    gyro_full_scale: Option<f32>,
+    #[command(flatten)]
+    recording: RecordingArgs,
+    #[command(flatten)]
+    detector: DetectorArgs,
+    #[command(flatten)]
+    backend: BackendOptions,
+    /// Print only the summary, not each event.
+    #[arg(short, long)]
+    quiet: bool,
+    /// Write the measurements (per input and overall) as JSON.
+    #[arg(long)]
+    json: Option<PathBuf>,
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+pub enum PaceArg {
+    RealTime,
+    Fast,
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+pub enum ExecutionArg {
+    Auto,
+    Inline,
+    Thread,
+}
+
+/// What `--json` writes.
+#[derive(serde::Serialize)]
+struct Report {
+    backend: String,
+    pace: &'static str,
+    chunk_samples: usize,
+    localizes_off_thread: bool,
+    /// `localize_one` on the same localizer, after the replays.
+    batch1_latency: Percentiles,
+    streams: Vec<StreamReport>,
+}
+
+#[derive(serde::Serialize)]
+struct StreamReport {
+    source: String,
+    first_sample: usize,
+    stats: ReplayStats,
+}
+
+pub fn run(args: Args) -> rlcnn::Result<ExitCode> {
+    let mut guard = PathGuard::default();
+    guard.input("--weights", &args.weights)?;
+    if let Some(json) = &args.json {
+        guard.output("--json", json)?;
+    }
+    let inputs = inputs::expand(&args.inputs, &mut guard)?;
+    for note in &inputs.notes {
+        eprintln!("note: {note}");
+    }
+    let pending_json = args.json.as_deref().map(PendingFile::create).transpose()?;
+
+    let weights = Arc::new(ModelWeights::load(&args.weights)?);
+    let rate_hz = weights.metadata.sample_rate_hz;
+    let recording_options = args.recording.options(rate_hz)?;
+    let mut localizer = Localizer::new(weights.clone(), args.backend.build(weights.clone())?);
+    if args.accel_full_scale.is_some() || args.gyro_full_scale.is_some() {
+        let (a, g) = (
+            args.accel_full_scale.unwrap_or(f32::INFINITY),
+            args.gyro_full_scale.unwrap_or(f32::INFINITY),
+        );
+        localizer = localizer.with_full_scale([a, a, a, g, g, g]);
+    }
+    let localizer = Arc::new(localizer);
+    let options = MonitorOptions {
+        detector: args.detector.params()?,
+        noise_window_samples: args.noise_window_samples as usize,
+        pre_trigger_samples: None,
+        execution: match args.execution {
+            ExecutionArg::Auto => Execution::Auto,
+            ExecutionArg::Inline => Execution::Inline,
+            ExecutionArg::Thread => Execution::Thread,
+        },
+    };
+    let pace = match args.pace {
+        PaceArg::RealTime => Pace::RealTime,
+        PaceArg::Fast => Pace::AsFastAsPossible,
+    };
+    // Shader compilation and first allocations happen before the robot moves.
+    let _warm_up = localizer.localize_one(&[0.5; WINDOW_VALUES])?;
+    println!("backend: {}", localizer.backend().describe());
+
+    let chunk = args.chunk_samples as usize;
+    let timeout = Duration::from_secs_f64(args.backend.gpu_timeout_s) * 2;
+    let mut streams = Vec::new();
+    let (mut failed, mut unlocalized) = (0usize, 0usize);
+    let mut off_thread = false;
+    for path in &inputs.files {
+        let result = (|| -> rlcnn::Result<()> {
+            let AtModelRate { mut source, clock } =
+                AtModelRate::open(path, &recording_options, rate_hz)?;
+            let mut clock: OnsetClock = clock;
+            let mut samples = Vec::with_capacity(1 << 16);
+            loop {
+                let monitor = CollisionMonitor::new(localizer.clone(), options)?;
+                off_thread = monitor.localizes_off_thread();
+                let mut replay = Replay::new(monitor, chunk, rate_hz, pace);
+                let mut show = |event: &MonitorEvent| {
+                    if !matches!(event, MonitorEvent::Collision(c) if c.answer.is_ok()) {
+                        unlocalized += matches!(
+                            event,
+                            MonitorEvent::Collision(_) | MonitorEvent::LocalizationFailed { .. }
+                        ) as usize;
+                    }
+                    if !args.quiet {
+                        println!("{}: {}", path.display(), describe(event, &clock));
+                    }
+                };
+                loop {
+                    samples.clear();
+                    if source.read_chunk(1 << 16, &mut samples)? == 0 {
+                        break;
+                    }
+                    replay.feed(&samples, &mut show);
+                }
+                let stats = replay.finish(timeout, &mut show)?;
+                println!(
+                    "{}: {}",
+                    path.display(),
+                    summary(&stats, chunk, clock.locate(0).0)
+                );
+                streams.push(StreamReport {
+                    source: path.display().to_string(),
+                    first_sample: clock.locate(0).0,
+                    stats,
+                });
+                match source.next_run()? {
+                    Some(run) => clock = clock.for_run(run),
+                    None => return Ok(()),
+                }
+            }
+        })();
+        if let Err(e) = result {
+            eprintln!("error: {e}");
+            failed += 1;
+        }
+    }
+
+    let batch1 = batch1_latency(&localizer, 30)?;
+    println!(
+        "batch-1 localize_one on this backend: p50 {}, p99 {} ({} calls)",
+        ms(batch1.p50),
+        ms(batch1.p99),
+        batch1.count
+    );
+    let worst_p99 = streams
+        .iter()
+        .filter(|s| s.stats.decision_latency.count > 0)
+        .map(|s| s.stats.decision_latency.p99)
+        .max();
+    if let (Some(worst), true) = (worst_p99, batch1.p50 > Duration::ZERO) {
+        println!(
+            "worst stream's decision-latency p99 = {:.2} × the batch-1 p50",
+            worst.as_secs_f64() / batch1.p50.as_secs_f64()
+        );
+    }
+    if let Some(pending) = pending_json {
+        let report = Report {
+            backend: localizer.backend().describe(),
+            pace: match pace {
+                Pace::RealTime => "real-time",
+                Pace::AsFastAsPossible => "fast",
+            },
+            chunk_samples: chunk,
+            localizes_off_thread: off_thread,
+            batch1_latency: batch1,
+            streams,
+        };
+        let text = serde_json::to_string_pretty(&report).expect("serializable");
+        pending.write_all_and_commit(text.as_bytes())?;
+    }
+    Ok(if failed > 0 {
+        ExitCode::from(EXIT_INPUTS_FAILED)
+    } else if unlocalized > 0 {
+        ExitCode::from(EXIT_REJECTED)
+    } else {
+        ExitCode::SUCCESS
+    })
+}
+
+fn batch1_latency(localizer: &Localizer, calls: usize) -> rlcnn::Result<Percentiles> {
+    let window = [0.5f32; WINDOW_VALUES];
+    let mut times = Vec::with_capacity(calls);
+    for _ in 0..calls {
+        let t = Instant::now();
+        let _answer = localizer.localize_one(&window)?;
+        times.push(t.elapsed());
+    }
+    Ok(Percentiles::of(&mut times))
+}
+
+fn ms(d: Duration) -> String {
+    format!("{:.3} ms", d.as_secs_f64() * 1e3)
+}
+
+fn us(d: Duration) -> String {
+    format!("{:.1} µs", d.as_secs_f64() * 1e6)
+}
+
+fn summary(stats: &ReplayStats, chunk: usize, first_sample: usize) -> String {
+    let d = &stats.decision_latency;
+    let q = &stats.quiet_push;
+    let mut line = format!(
+        "stream from sample {first_sample}: {} samples, {} collision(s); decision latency p50 {} p90 {} p99 {} max {}; push of {chunk} samples without a window p50 {} p99 {} max {} ({} pushes)",
+        stats.samples,
+        stats.collisions,
+        ms(d.p50),
+        ms(d.p90),
+        ms(d.p99),
+        ms(d.max),
+        us(q.p50),
+        us(q.p99),
+        us(q.max),
+        q.count
+    );
+    if stats.late_periods > 0 {
+        line += &format!("; {} control period(s) started late", stats.late_periods);
+    }
+    line
+}
+
+fn describe(event: &MonitorEvent, clock: &OnsetClock) -> String {
+    match event {
+        MonitorEvent::Collision(c) => {
+            let (sample, time_s) = clock.locate(c.onset_sample);
+            let at = format!("collision at sample {sample} ({time_s:.4} s)");
+            match &c.answer {
+                Ok(l) => format!(
+                    "{at}: {} p={:.3} (P(upper)={:.3}), decided in {}",
+                    l.region,
+                    l.p_region,
+                    l.p_upper,
+                    c.decision_latency.map(ms).unwrap_or_default()
+                ),
+                Err(reason) => format!("{at}: not localized: {reason}"),
+            }
+        }
+        MonitorEvent::LocalizationFailed {
+            onset_sample,
+            error,
+        } => {
+            let (sample, time_s) = clock.locate(*onset_sample);
+            format!("collision at sample {sample} ({time_s:.4} s): localization failed: {error}")
+        }
+        MonitorEvent::BadSamplesBegan { reason } => {
+            let reason = match *reason {
+                Rejection::NonFinite { sample, axis } => Rejection::NonFinite {
+                    sample: clock.locate(sample).0,
+                    axis,
+                },
+                Rejection::Clipped { sample, axis } => Rejection::Clipped {
+                    sample: clock.locate(sample).0,
+                    axis,
+                },
+                ref other => other.clone(),
+            };
+            format!("bad samples begin: {reason}")
+        }
+        MonitorEvent::BadSamplesEnded {
+            first_sample,
+            samples,
+        } => format!(
+            "bad samples from sample {} end after {samples} sample(s)",
+            clock.locate(*first_sample).0
+        ),
+    }
+}
