@@ -6,27 +6,42 @@ use std::path::PathBuf;
 #[derive(Debug, thiserror::Error)]
 pub enum Error {
     #[error("{path}: {source}")]
+    /// A file could not be read or written.
     Io {
+        /// The file.
         path: PathBuf,
         #[source]
+        /// What the system said.
         source: std::io::Error,
     },
 
     /// The file is not readable as safetensors at all (truncated, corrupt header, …).
     #[error("{path}: not a readable safetensors weights file: {reason}")]
-    CorruptWeights { path: PathBuf, reason: String },
+    CorruptWeights {
+        /// The file.
+        path: PathBuf,
+        /// What is wrong with it.
+        reason: String,
+    },
 
     /// The file parses, but its tensors or metadata do not describe the model.
     /// Every problem found is listed, not just the first.
     #[error("{path}: {} problem(s) with the weights:\n  - {}", .problems.len(), .problems.join("\n  - "))]
     InvalidWeights {
+        /// The file.
         path: PathBuf,
+        /// Every problem found.
         problems: Vec<String>,
     },
 
     /// An input file that cannot be used (wrong shape, dtype, truncated, …).
     #[error("{path}: {reason}")]
-    InvalidInput { path: PathBuf, reason: String },
+    InvalidInput {
+        /// The file.
+        path: PathBuf,
+        /// What is wrong with it, naming the line, sample or field.
+        reason: String,
+    },
 
     /// A bad argument or combination of arguments.
     #[error("{0}")]
@@ -43,19 +58,34 @@ pub enum Error {
     /// The GPU device is gone (driver reset, device removed, `Device::destroy`).
     /// The backend that saw it refuses every later batch; build a new one to go on.
     #[error("GPU device lost while {what}: {reason} (build a new backend to go on)")]
-    DeviceLost { what: String, reason: String },
+    DeviceLost {
+        /// What the backend was doing.
+        what: String,
+        /// What the driver said.
+        reason: String,
+    },
 
     /// The GPU did not finish within the configured time. The backend that saw
     /// it refuses every later batch (its buffers may still be in use); build a
     /// new one to go on.
     #[error("GPU did not finish {what} within {seconds} s (the GPU wait timeout; a hung or overloaded device)")]
-    GpuTimeout { what: String, seconds: f64 },
+    GpuTimeout {
+        /// What the backend was waiting for.
+        what: String,
+        /// The timeout, seconds.
+        seconds: f64,
+    },
 
     /// A wait on a submission ([`crate::worker::Pending::wait`]) or on the
     /// monitor's localizations ended before they were done. Nothing is lost:
     /// the work goes on, and a later wait or poll gets its result.
     #[error("{what} not done after waiting {seconds} s (still running; wait again or poll)")]
-    NotReady { what: String, seconds: f64 },
+    NotReady {
+        /// What was waited for.
+        what: String,
+        /// How long, seconds.
+        seconds: f64,
+    },
 
     /// The thread a localizer runs on is gone (it could not start, or it
     /// panicked), or a submission's result was already taken.
@@ -79,4 +109,5 @@ impl Error {
     }
 }
 
+/// rlcnn's result type.
 pub type Result<T, E = Error> = std::result::Result<T, E>;

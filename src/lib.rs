@@ -1,3 +1,4 @@
+#![warn(missing_docs)]
 //! rlcnn: the RL-CNN collision localizer (root CNN: upper/lower half; leaf CNN:
 //! one of four radial regions in that half) on the CPU and on any GPU through
 //! wgpu.
@@ -35,3 +36,9 @@ pub use crate::core::window::{Rejection, Window};
 pub use error::{Error, Result};
 pub use localizer::{Localizer, LocalizerBuilder, Scored};
 pub use monitor::{CollisionEvent, CollisionMonitor, MonitorEvent, MonitorOptions};
+
+// The README's programs are doctests: "Embedding in a controller" compiles
+// and runs as printed.
+#[cfg(doctest)]
+#[doc = include_str!("../README.md")]
+pub struct ReadmeDoctests;

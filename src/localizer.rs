@@ -54,6 +54,7 @@ const _: () = {
 };
 
 impl Localizer {
+    /// A localizer running `backend`, which must have been built on `weights` (prefer [`Localizer::builder`], which guarantees it).
     pub fn new(weights: Arc<ModelWeights>, backend: Box<dyn Backend>) -> Self {
         Localizer {
             weights,
@@ -82,10 +83,12 @@ impl Localizer {
         self
     }
 
+    /// The weights (model, normalization, provenance).
     pub fn weights(&self) -> &ModelWeights {
         &self.weights
     }
 
+    /// The backend that runs the model.
     pub fn backend(&self) -> &dyn Backend {
         self.backend.as_ref()
     }

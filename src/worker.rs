@@ -24,7 +24,9 @@ pub struct Completed {
     pub answers: Result<Vec<Scored>>,
     /// The submitted values, handed back so that their buffer can be reused.
     pub windows: Vec<f32>,
-    /// When the localization finished, on the localizer's thread.
+    /// When the localizer's thread started and finished this submission.
+    pub started_at: Instant,
+    /// When the localizer's thread finished it.
     pub finished_at: Instant,
 }
 
@@ -62,6 +64,7 @@ impl LocalizerThread {
             .name("rlcnn-localizer".into())
             .spawn(move || {
                 for job in queue {
+                    let started_at = Instant::now();
                     let mut answers: Vec<Scored> = (0..job.windows.len() / WINDOW_VALUES)
                         .map(|_| Err(crate::Rejection::NonFinite { sample: 0, axis: 0 }))
                         .collect();
@@ -72,6 +75,7 @@ impl LocalizerThread {
                     let _ = job.reply.send(Completed {
                         answers: result,
                         windows: job.windows,
+                        started_at,
                         finished_at: Instant::now(),
                     });
                 }

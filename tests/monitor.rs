@@ -39,8 +39,14 @@ fn shipped_localizer() -> Arc<Localizer> {
 fn options(execution: Execution) -> MonitorOptions {
     MonitorOptions {
         execution,
+        // Off for one setting below, so that both are tested.
+        warm_up: !matches!(execution, Execution::Thread) || !NO_WARM_UP.with(|w| w.get()),
         ..MonitorOptions::default()
     }
+}
+
+thread_local! {
+    static NO_WARM_UP: std::cell::Cell<bool> = const { std::cell::Cell::new(false) };
 }
 
 /// Every event of the samples pushed `chunk` at a time, then finished.
@@ -301,12 +307,14 @@ fn chunking_and_execution_change_nothing() {
         (15, Execution::Thread),
         (1, Execution::Thread),
     ] {
+        NO_WARM_UP.with(|w| w.set(chunk == 1));
         let got = collisions(&monitor_events(
             &localizer,
             &recording.samples,
             chunk,
             execution,
         ));
+        NO_WARM_UP.with(|w| w.set(false));
         assert_eq!(got.len(), reference.len(), "chunk {chunk} {execution:?}");
         for (a, b) in got.iter().zip(&reference) {
             assert_eq!(
@@ -316,9 +324,9 @@ fn chunking_and_execution_change_nothing() {
             assert_eq!(a.answer, b.answer, "chunk {chunk} {execution:?}");
         }
     }
-    // With Auto on a CPU backend the monitor localizes inline.
+    // By default the monitor localizes on its own thread.
     let monitor = CollisionMonitor::new(localizer.clone(), MonitorOptions::default()).unwrap();
-    assert!(!monitor.localizes_off_thread());
+    assert!(monitor.localizes_off_thread());
 }
 
 #[test]
@@ -446,7 +454,10 @@ fn on_a_gpu_backend_the_monitor_localizes_off_thread_with_the_cpu_answers() {
     let backend = GpuBackend::new(common::gpu(), &weights, 4).unwrap();
     let gpu = Arc::new(Localizer::new(weights, Box::new(backend)));
     let monitor = CollisionMonitor::new(gpu.clone(), MonitorOptions::default()).unwrap();
-    assert!(monitor.localizes_off_thread(), "Auto on a GPU backend");
+    assert!(
+        monitor.localizes_off_thread(),
+        "the default: off the caller's thread"
+    );
     let want = collisions(&monitor_events(
         &cpu,
         &recording.samples,
@@ -457,7 +468,7 @@ fn on_a_gpu_backend_the_monitor_localizes_off_thread_with_the_cpu_answers() {
         &gpu,
         &recording.samples,
         15,
-        Execution::Auto,
+        Execution::Thread,
     ));
     assert_eq!(want.len(), 3);
     assert_eq!(got.len(), want.len());

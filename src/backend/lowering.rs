@@ -17,6 +17,7 @@ pub enum Precision {
 }
 
 impl Precision {
+    /// The precision's name on the command line.
     pub fn as_str(&self) -> &'static str {
         match self {
             Precision::F32 => "f32",

@@ -57,13 +57,6 @@ pub trait Backend: Send + Sync {
     /// One [`StageOutputs`] per window, in order.
     fn infer(&self, windows: &[Window]) -> Result<Vec<StageOutputs>>;
 
-    /// Whether a call waits on a device (a GPU) rather than computing on the
-    /// caller's thread: real-time callers then run it off their own thread
-    /// ([`crate::monitor::Execution::Auto`]).
-    fn waits_on_device(&self) -> bool {
-        false
-    }
-
     /// The localizations of normalized windows laid out back to back in
     /// `windows` (`out.len()` × [`WINDOW_VALUES`] values), into `out`: the
     /// hot path of [`crate::Localizer::localize_into`]. The native CPU
@@ -98,6 +91,7 @@ pub enum BackendChoice {
     Cpu,
     /// The f64 reference ([`reference::ReferenceBackend`]).
     Reference,
+    /// The GPU backend ([`gpu::GpuBackend`]) on the chosen adapter.
     Gpu,
 }
 
@@ -105,6 +99,7 @@ pub enum BackendChoice {
 /// capacity, weight storage and kernels, and the CPU's threads.
 #[derive(Clone, Debug)]
 pub struct BuildOptions {
+    /// Which GPU adapter, and the GPU wait timeout.
     pub adapter: gpu::AdapterRequest,
     /// Windows per GPU submission (lowered to what the adapter allows).
     pub max_batch: u32,

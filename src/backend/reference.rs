@@ -93,6 +93,7 @@ pub mod ops {
         }
     }
 
+    /// ReLU in place.
     pub fn relu(data: &mut [f64]) {
         for v in data {
             *v = v.max(0.0);
@@ -177,9 +178,13 @@ pub mod ops {
     /// gate blocks in the cell's order (LSTM i, f, g, o; GRU r, z, n).
     #[derive(Clone, Copy)]
     pub struct RecurrentWeights<'a> {
+        /// Input-to-gate weights, `[gates · hidden][input]`.
         pub w_ih: &'a [f32],
+        /// Hidden-to-gate weights, `[gates · hidden][hidden]`.
         pub w_hh: &'a [f32],
+        /// Input-side gate biases.
         pub b_ih: &'a [f32],
+        /// Hidden-side gate biases.
         pub b_hh: &'a [f32],
     }
 
@@ -228,6 +233,7 @@ pub mod ops {
         h
     }
 
+    /// The logistic sigmoid in place.
     pub fn sigmoid(data: &mut [f64]) {
         for v in data {
             *v = 1.0 / (1.0 + (-*v).exp());
@@ -249,6 +255,7 @@ pub mod ops {
         }
     }
 
+    /// `activation` in place over rows of `classes` values.
     pub fn activate(data: &mut [f64], activation: Activation, classes: usize) {
         match activation {
             Activation::Identity => {}
@@ -277,6 +284,7 @@ impl ReferenceBackend {
         Self::with_threads(weights, threads)
     }
 
+    /// The reference on `threads` threads.
     pub fn with_threads(weights: Arc<ModelWeights>, threads: usize) -> Self {
         ReferenceBackend {
             weights,

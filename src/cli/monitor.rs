@@ -8,9 +8,11 @@ use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use rlcnn::core::files::{PathGuard, PendingFile};
+use rlcnn::core::window::Sample;
 use rlcnn::core::window::WINDOW_VALUES;
 use rlcnn::diagnostics::replay::{Pace, Percentiles, Replay, ReplayStats};
 use rlcnn::monitor::{CollisionMonitor, Execution, MonitorEvent, MonitorOptions};
+use rlcnn::pipeline::recording::{RunStart, SampleSource};
 use rlcnn::pipeline::resample::{AtModelRate, OnsetClock};
 use rlcnn::{Localizer, ModelWeights, Rejection};
 
@@ -33,10 +35,17 @@ pub struct Args {
     /// Samples per push (one control period).
     #[arg(long, default_value_t = 15, value_parser = clap::value_parser!(u32).range(1..=1_000_000))]
     chunk_samples: u32,
-    /// Where localization runs: `auto` (off the feeding thread on a GPU,
-    /// on it otherwise), `inline` or `thread`.
+    /// Where localization runs: `thread` (the monitor's own, as a controller
+    /// runs it: pushes never wait), `inline` (in the push that completes the
+    /// window), or `auto`: `thread` at real-time pace, `inline` with `fast`
+    /// (which feeds faster than any backend localizes, so on a thread the
+    /// windows would queue and each latency would hold the queue).
     #[arg(long, value_enum, default_value_t = ExecutionArg::Auto)]
     execution: ExecutionArg,
+    /// Do not warm the backend up while a collision's window fills (with
+    /// `thread` execution; see the README).
+    #[arg(long)]
+    no_warm_up: bool,
     /// The noise scale is the median of this many of the latest deviations
     /// (the monitor's; `--noise-block-samples` is the batch segmenter's and
     /// is not used here).
@@ -123,8 +132,10 @@ pub fn run(args: Args) -> rlcnn::Result<ExitCode> {
         detector: args.detector.params()?,
         noise_window_samples: args.noise_window_samples as usize,
         pre_trigger_samples: None,
+        warm_up: !args.no_warm_up,
         execution: match args.execution {
-            ExecutionArg::Auto => Execution::Auto,
+            ExecutionArg::Auto if args.pace == PaceArg::Fast => Execution::Inline,
+            ExecutionArg::Auto => Execution::Thread,
             ExecutionArg::Inline => Execution::Inline,
             ExecutionArg::Thread => Execution::Thread,
         },
@@ -144,48 +155,58 @@ pub fn run(args: Args) -> rlcnn::Result<ExitCode> {
     let mut off_thread = false;
     for path in &inputs.files {
         let result = (|| -> rlcnn::Result<()> {
-            let AtModelRate { mut source, clock } =
+            let AtModelRate { source, clock } =
                 AtModelRate::open(path, &recording_options, rate_hz)?;
             let mut clock: OnsetClock = clock;
-            let mut samples = Vec::with_capacity(1 << 16);
-            loop {
-                let monitor = CollisionMonitor::new(localizer.clone(), options)?;
-                off_thread = monitor.localizes_off_thread();
-                let mut replay = Replay::new(monitor, chunk, rate_hz, pace);
-                let mut show = |event: &MonitorEvent| {
-                    if !matches!(event, MonitorEvent::Collision(c) if c.answer.is_ok()) {
-                        unlocalized += matches!(
-                            event,
-                            MonitorEvent::Collision(_) | MonitorEvent::LocalizationFailed { .. }
-                        ) as usize;
-                    }
-                    if !args.quiet {
-                        println!("{}: {}", path.display(), describe(event, &clock));
-                    }
-                };
+            // The file is parsed on a thread of its own, a few chunks ahead,
+            // so that parsing never delays a control period.
+            let (tx, rx) = std::sync::mpsc::sync_channel(4);
+            std::thread::scope(|scope| -> rlcnn::Result<()> {
+                scope.spawn(move || read_ahead(source, tx));
+                let mut chunks = rx.into_iter();
                 loop {
-                    samples.clear();
-                    if source.read_chunk(1 << 16, &mut samples)? == 0 {
-                        break;
+                    let monitor = CollisionMonitor::new(localizer.clone(), options)?;
+                    off_thread = monitor.localizes_off_thread();
+                    let mut replay = Replay::new(monitor, chunk, rate_hz, pace);
+                    let mut show = |event: &MonitorEvent| {
+                        if !matches!(event, MonitorEvent::Collision(c) if c.answer.is_ok()) {
+                            unlocalized += matches!(
+                                event,
+                                MonitorEvent::Collision(_)
+                                    | MonitorEvent::LocalizationFailed { .. }
+                            ) as usize;
+                        }
+                        if !args.quiet {
+                            println!("{}: {}", path.display(), describe(event, &clock));
+                        }
+                    };
+                    let next_run = loop {
+                        match chunks.next() {
+                            Some(Ok(ReadAhead::Samples(samples))) => {
+                                replay.feed(&samples, &mut show)
+                            }
+                            Some(Ok(ReadAhead::RunEnded(next))) => break next,
+                            Some(Err(e)) => return Err(e),
+                            None => break None,
+                        }
+                    };
+                    let stats = replay.finish(timeout, &mut show)?;
+                    println!(
+                        "{}: {}",
+                        path.display(),
+                        summary(&stats, chunk, clock.locate(0).0)
+                    );
+                    streams.push(StreamReport {
+                        source: path.display().to_string(),
+                        first_sample: clock.locate(0).0,
+                        stats,
+                    });
+                    match next_run {
+                        Some(run) => clock = clock.for_run(run),
+                        None => return Ok(()),
                     }
-                    replay.feed(&samples, &mut show);
                 }
-                let stats = replay.finish(timeout, &mut show)?;
-                println!(
-                    "{}: {}",
-                    path.display(),
-                    summary(&stats, chunk, clock.locate(0).0)
-                );
-                streams.push(StreamReport {
-                    source: path.display().to_string(),
-                    first_sample: clock.locate(0).0,
-                    stats,
-                });
-                match source.next_run()? {
-                    Some(run) => clock = clock.for_run(run),
-                    None => return Ok(()),
-                }
-            }
+            })
         })();
         if let Err(e) = result {
             eprintln!("error: {e}");
@@ -235,6 +256,38 @@ pub fn run(args: Args) -> rlcnn::Result<ExitCode> {
     })
 }
 
+/// What the reading thread hands over.
+enum ReadAhead {
+    Samples(Vec<Sample>),
+    /// The current run ended; where the next one starts, if any.
+    RunEnded(Option<RunStart>),
+}
+
+fn read_ahead(
+    mut source: Box<dyn SampleSource>,
+    tx: std::sync::mpsc::SyncSender<rlcnn::Result<ReadAhead>>,
+) {
+    let result = (|| -> rlcnn::Result<()> {
+        loop {
+            let mut samples = Vec::with_capacity(1 << 14);
+            if source.read_chunk(1 << 14, &mut samples)? > 0 {
+                if tx.send(Ok(ReadAhead::Samples(samples))).is_err() {
+                    return Ok(());
+                }
+                continue;
+            }
+            let next = source.next_run()?;
+            let last = next.is_none();
+            if tx.send(Ok(ReadAhead::RunEnded(next))).is_err() || last {
+                return Ok(());
+            }
+        }
+    })();
+    if let Err(e) = result {
+        let _ = tx.send(Err(e));
+    }
+}
+
 fn batch1_latency(localizer: &Localizer, calls: usize) -> rlcnn::Result<Percentiles> {
     let window = [0.5f32; WINDOW_VALUES];
     let mut times = Vec::with_capacity(calls);
@@ -256,15 +309,20 @@ fn us(d: Duration) -> String {
 
 fn summary(stats: &ReplayStats, chunk: usize, first_sample: usize) -> String {
     let d = &stats.decision_latency;
+    let (l, o) = (&stats.localization_time, &stats.monitor_overhead);
     let q = &stats.quiet_push;
     let mut line = format!(
-        "stream from sample {first_sample}: {} samples, {} collision(s); decision latency p50 {} p90 {} p99 {} max {}; push of {chunk} samples without a window p50 {} p99 {} max {} ({} pushes)",
+        "stream from sample {first_sample}: {} samples, {} collision(s); decision latency p50 {} p90 {} p99 {} max {} (localization p50 {} p99 {}; the monitor's part p50 {} p99 {}); push of {chunk} samples without a window p50 {} p99 {} max {} ({} pushes)",
         stats.samples,
         stats.collisions,
         ms(d.p50),
         ms(d.p90),
         ms(d.p99),
         ms(d.max),
+        ms(l.p50),
+        ms(l.p99),
+        ms(o.p50),
+        ms(o.p99),
         us(q.p50),
         us(q.p99),
         us(q.max),

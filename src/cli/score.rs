@@ -1,19 +1,14 @@
 use std::io::BufWriter;
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
-use std::sync::mpsc::{sync_channel, SyncSender};
 use std::sync::Arc;
 use std::time::Instant;
 
 use rlcnn::core::files::{PathGuard, PendingFile};
-use rlcnn::pipeline::collisions::{Collision, CollisionScanner, ScanReport};
-use rlcnn::pipeline::input::NpyWindows;
+use rlcnn::pipeline::input::Layout;
 use rlcnn::pipeline::output::{self, OutputFormat, Provenance, RowSink};
-use rlcnn::pipeline::recording::has_extension;
-use rlcnn::pipeline::resample::{AtModelRate, RecordingOptions};
-use rlcnn::pipeline::segment::DetectorParams;
-use rlcnn::{Error, Localizer, ModelWeights};
-use rlcnn::{Scored, Window};
+use rlcnn::pipeline::scorer::{BatchScorer, FileOutcome, ScoreOptions};
+use rlcnn::{Error, Localizer, ModelWeights, Scored};
 
 use super::inputs::{self, Inputs};
 use super::recording_args::{DetectorArgs, RecordingArgs};
@@ -74,199 +69,6 @@ pub enum LayoutArg {
     SamplesFirst,
     /// [N, 6, 400]
     ChannelsFirst,
-}
-
-/// Why scoring a file stopped: its input (the run goes on with the next
-/// file), or the backend or the output (the run stops).
-enum FileError {
-    Input(Error),
-    Fatal(Error),
-}
-
-/// What a run scored, for the summary.
-#[derive(Default)]
-struct Tally {
-    windows: usize,
-    rejected_by_reason: std::collections::BTreeMap<&'static str, usize>,
-}
-
-impl Tally {
-    fn count(&mut self, scored: &Scored) {
-        self.windows += 1;
-        if let Err(r) = scored {
-            *self.rejected_by_reason.entry(r.code()).or_default() += 1;
-        }
-    }
-
-    fn rejected(&self) -> usize {
-        self.rejected_by_reason.values().sum()
-    }
-}
-
-/// What the reading thread hands to the scoring thread.
-enum Batch {
-    /// Pre-segmented windows, in file order.
-    Windows(Vec<Window>),
-    /// Detected collisions, in onset order.
-    Collisions(Vec<Collision>),
-    /// A recording has been read to its end.
-    Done(ScanReport),
-}
-
-/// Samples read from a recording at a time. With `--batch-size` windows in
-/// flight (two batches queued), this bounds what a file of any size keeps in
-/// memory to a few MB beyond the model.
-const RECORDING_CHUNK_SAMPLES: usize = 1 << 16;
-const QUEUED_BATCHES: usize = 2;
-
-/// What `read_batches` needs besides the file.
-struct ReadPlan<'a> {
-    batch_size: usize,
-    layout: rlcnn::pipeline::input::Layout,
-    detector: DetectorParams,
-    pre_trigger_samples: usize,
-    recording: Option<AtModelRate>,
-    file: &'a Path,
-}
-
-/// Reads the file into batches on its own thread while the caller scores the
-/// previous batch. Stops early if the receiver hangs up.
-fn read_batches(plan: ReadPlan<'_>, tx: SyncSender<rlcnn::Result<Batch>>) {
-    let batch_size = plan.batch_size;
-    let result = (|| -> rlcnn::Result<()> {
-        let Some(recording) = plan.recording else {
-            let mut input = NpyWindows::open_with_layout(plan.file, plan.layout)?;
-            loop {
-                let chunk = input.next_chunk(batch_size)?;
-                if chunk.is_empty() || tx.send(Ok(Batch::Windows(chunk))).is_err() {
-                    return Ok(());
-                }
-            }
-        };
-        let mut scanner =
-            CollisionScanner::new(recording, plan.detector, plan.pre_trigger_samples)?;
-        let mut ready: Vec<Collision> = Vec::new();
-        loop {
-            let more = match scanner.next_collisions(RECORDING_CHUNK_SAMPLES) {
-                Ok(more) => more,
-                Err(e) => {
-                    // The collisions decided before the failure still get their rows.
-                    if !ready.is_empty() && tx.send(Ok(Batch::Collisions(ready))).is_err() {
-                        return Ok(());
-                    }
-                    return Err(e);
-                }
-            };
-            let at_end = more.is_none();
-            ready.extend(more.unwrap_or_default());
-            while ready.len() >= batch_size || (at_end && !ready.is_empty()) {
-                let rest = ready.split_off(batch_size.min(ready.len()));
-                let batch = std::mem::replace(&mut ready, rest);
-                if tx.send(Ok(Batch::Collisions(batch))).is_err() {
-                    return Ok(());
-                }
-            }
-            if at_end {
-                let _ = tx.send(Ok(Batch::Done(scanner.report().clone())));
-                return Ok(());
-            }
-        }
-    })();
-    if let Err(e) = result {
-        let _ = tx.send(Err(e));
-    }
-}
-
-/// Scores one input file, writing its rows and counting them in `tally`.
-/// A file that fails part-way keeps the rows of the collisions before the
-/// failure, and is reported as failed. Returns the scan report of a recording.
-fn score_file(
-    file: &Path,
-    args: &Args,
-    options: &RecordingOptions,
-    detector: DetectorParams,
-    localizer: &Localizer,
-    writer: &mut dyn FnMut(&Provenance, &Scored) -> rlcnn::Result<()>,
-    tally: &mut Tally,
-) -> Result<Option<ScanReport>, FileError> {
-    use FileError::{Fatal, Input};
-    let source = file.display().to_string();
-    let meta = &localizer.weights().metadata;
-    let is_windows = has_extension(file, "npy")
-        && rlcnn::pipeline::input::npy_shape(file)
-            .map_err(Input)?
-            .len()
-            == 3;
-    // Opened here so a bad rate is refused before reading starts.
-    let recording = if is_windows {
-        None
-    } else {
-        Some(AtModelRate::open(file, options, meta.sample_rate_hz).map_err(Input)?)
-    };
-    let plan = ReadPlan {
-        batch_size: args.batch_size as usize,
-        layout: match args.layout {
-            LayoutArg::SamplesFirst => rlcnn::pipeline::input::Layout::SamplesFirst,
-            LayoutArg::ChannelsFirst => rlcnn::pipeline::input::Layout::ChannelsFirst,
-        },
-        detector,
-        pre_trigger_samples: meta.pre_trigger_samples,
-        recording,
-        file,
-    };
-    let (tx, rx) = sync_channel(QUEUED_BATCHES);
-    std::thread::scope(|scope| {
-        scope.spawn(|| read_batches(plan, tx));
-        let mut window = 0usize;
-        let mut report = None;
-        let mut emit = |onset: Option<(usize, f64)>, scored: Scored| -> rlcnn::Result<()> {
-            let from = Provenance {
-                source: source.clone(),
-                window,
-                onset,
-            };
-            window += 1;
-            tally.count(&scored);
-            writer(&from, &scored)
-        };
-        // Leaving the loop early drops `rx`, which stops the reader.
-        for batch in rx {
-            match batch.map_err(Input)? {
-                Batch::Windows(windows) => {
-                    for scored in localizer.localize(windows).map_err(Fatal)? {
-                        emit(None, scored).map_err(Fatal)?;
-                    }
-                }
-                Batch::Collisions(collisions) => {
-                    // The windows move to the backend; each reason stays in place.
-                    let mut cut: Vec<Window> = Vec::with_capacity(collisions.len());
-                    let outcomes: Vec<((usize, f64), Option<rlcnn::Rejection>)> = collisions
-                        .into_iter()
-                        .map(|c| {
-                            let onset = (c.onset_sample, c.onset_time_s);
-                            match c.window {
-                                Ok(w) => {
-                                    cut.push(w);
-                                    (onset, None)
-                                }
-                                Err(reason) => (onset, Some(reason)),
-                            }
-                        })
-                        .collect();
-                    let mut scored = localizer.localize(cut).map_err(Fatal)?.into_iter();
-                    for (onset, reason) in outcomes {
-                        let answer = match reason {
-                            None => scored.next().expect("one answer per cut window"),
-                            Some(reason) => Err(reason),
-                        };
-                        emit(Some(onset), answer).map_err(Fatal)?;
-                    }
-                }
-                Batch::Done(r) => report = Some(r),
-            }
-        }
-        Ok(report)
-    })
 }
 
 pub fn run(args: Args) -> rlcnn::Result<ExitCode> {
@@ -336,9 +138,6 @@ pub fn run(args: Args) -> rlcnn::Result<ExitCode> {
 
     let started = Instant::now();
     let mut index = 0usize;
-    let mut tally = Tally::default();
-    let mut failures: Vec<Error> = Vec::new();
-    let mut short_notes: Vec<String> = Vec::new();
     let file_bytes: Vec<u64> = files
         .iter()
         .map(|f| std::fs::metadata(f).map(|m| m.len()).unwrap_or(0))
@@ -357,73 +156,84 @@ pub fn run(args: Args) -> rlcnn::Result<ExitCode> {
         );
         bar
     };
-    let result = (|| -> rlcnn::Result<()> {
-        for (file, bytes) in files.iter().zip(&file_bytes) {
-            let show = |windows: usize| {
-                progress.set_message(format!(
-                    "{windows} windows, {:.1} windows/s",
-                    windows as f64 / started.elapsed().as_secs_f64().max(1e-9)
-                ))
-            };
-            let mut write = |from: &Provenance, scored: &Scored| -> rlcnn::Result<()> {
-                sink.write_row(index, from, scored).map_err(io_err)?;
-                index += 1;
-                if index.is_multiple_of(64) {
-                    show(index);
-                }
-                Ok(())
-            };
-            let outcome = score_file(
-                file, &args, &options, detector, &localizer, &mut write, &mut tally,
-            );
-            progress.inc(*bytes);
-            show(tally.windows);
-            match outcome {
-                Ok(report) => {
-                    if let Some(note) = report.and_then(|r| r.too_short_note(file)) {
-                        progress.suspend(|| eprintln!("note: {note}"));
-                        short_notes.push(note);
-                    }
-                }
-                Err(FileError::Fatal(e)) => return Err(e),
-                Err(FileError::Input(e)) => failures.push(e),
-            }
-        }
-        if !files.is_empty() && failures.len() == files.len() {
-            // Nothing could be read: an error, not an empty result.
-            for e in &failures[1..] {
-                eprintln!("input failed: {e}");
-            }
-            return Err(failures.remove(0));
-        }
-        // Some inputs failed, the others were scored: say which, always.
-        for e in &failures {
-            eprintln!("input failed: {e}");
+    let show = |windows: usize| {
+        progress.set_message(format!(
+            "{windows} windows, {:.1} windows/s",
+            windows as f64 / started.elapsed().as_secs_f64().max(1e-9)
+        ))
+    };
+    let scorer = BatchScorer::new(
+        &localizer,
+        ScoreOptions {
+            batch_size: args.batch_size as usize,
+            layout: match args.layout {
+                LayoutArg::SamplesFirst => Layout::SamplesFirst,
+                LayoutArg::ChannelsFirst => Layout::ChannelsFirst,
+            },
+            detector,
+            recording: options,
+        },
+    );
+    let mut write = |from: &Provenance, scored: &Scored| -> rlcnn::Result<()> {
+        sink.write_row(index, from, scored).map_err(io_err)?;
+        index += 1;
+        if index.is_multiple_of(64) {
+            show(index);
         }
         Ok(())
-    })();
+    };
+    let mut done_files = 0usize;
+    let mut on_file = |_: &Path, outcome: FileOutcome<'_>| {
+        progress.inc(file_bytes[done_files]);
+        done_files += 1;
+        if let FileOutcome::Scored {
+            too_short_note: Some(note),
+        } = outcome
+        {
+            progress.suspend(|| eprintln!("note: {note}"));
+        }
+    };
+    let result = scorer
+        .score_files(&files, &mut write, &mut on_file)
+        .and_then(|mut summary| {
+            show(summary.windows);
+            if !files.is_empty() && summary.failed.len() == files.len() {
+                // Nothing could be read: an error, not an empty result.
+                for e in &summary.failed[1..] {
+                    eprintln!("input failed: {e}");
+                }
+                return Err(summary.failed.remove(0));
+            }
+            // Some inputs failed, the others were scored: say which, always.
+            for e in &summary.failed {
+                eprintln!("input failed: {e}");
+            }
+            Ok(summary)
+        });
     progress.finish_and_clear();
     // On an error the temporary files are dropped, so removed: no output
     // file appears, and an earlier one under that name stays as it was.
-    result?;
+    let summary = result?;
     sink.finish().map_err(io_err)?;
     if let Some(pending) = pending_output {
         pending.commit()?;
     }
     let secs = started.elapsed().as_secs_f64();
-    let rejected = tally.rejected();
-    let summary = serde_json::json!({
-        "windows": tally.windows,
-        "scored": tally.windows - rejected,
+    let rejected = summary.rejected();
+    let (windows, failures, short_notes) =
+        (summary.windows, &summary.failed, &summary.too_short_notes);
+    let json = serde_json::json!({
+        "windows": windows,
+        "scored": windows - rejected,
         "rejected": rejected,
-        "rejected_by_reason": tally.rejected_by_reason,
+        "rejected_by_reason": summary.rejected_by_reason,
         "inputs": files.len(),
         "inputs_failed": failures.len(),
         "failed": failures.iter().map(|e| e.to_string()).collect::<Vec<_>>(),
         "inputs_too_short": short_notes.len(),
-        "notes": notes.iter().chain(&short_notes).collect::<Vec<_>>(),
+        "notes": notes.iter().chain(short_notes).collect::<Vec<_>>(),
         "seconds": secs,
-        "windows_per_s": tally.windows as f64 / secs.max(1e-9),
+        "windows_per_s": windows as f64 / secs.max(1e-9),
         "backend": localizer.backend().describe(),
     });
     if let Some(pending) = pending_summary {
@@ -433,7 +243,7 @@ pub fn run(args: Args) -> rlcnn::Result<ExitCode> {
             .as_ref()
             .map_or("standard output".to_string(), |o| o.display().to_string());
         pending
-            .write_all_and_commit(format!("{summary:#}\n").as_bytes())
+            .write_all_and_commit(format!("{json:#}\n").as_bytes())
             .map_err(|e| Error::Io {
                 path: target,
                 source: std::io::Error::other(format!(
@@ -442,15 +252,15 @@ pub fn run(args: Args) -> rlcnn::Result<ExitCode> {
             })?;
     }
     if !args.quiet {
-        let reasons: Vec<String> = tally
+        let reasons: Vec<String> = summary
             .rejected_by_reason
             .iter()
             .map(|(k, v)| format!("{v} {k}"))
             .collect();
         eprintln!(
             "scored {} of {} windows ({rejected} rejected{}) from {} of {} input(s){} in {secs:.2} s, {:.1} windows/s, backend: {}",
-            tally.windows - rejected,
-            tally.windows,
+            windows - rejected,
+            windows,
             if reasons.is_empty() { String::new() } else { format!(": {}", reasons.join(", ")) },
             files.len() - failures.len(),
             files.len(),
@@ -459,7 +269,7 @@ pub fn run(args: Args) -> rlcnn::Result<ExitCode> {
             } else {
                 format!(" ({} too short to hold a collision)", short_notes.len())
             },
-            tally.windows as f64 / secs.max(1e-9),
+            windows as f64 / secs.max(1e-9),
             localizer.backend().describe()
         );
     }

@@ -7,7 +7,9 @@ use crate::core::model::{REGIONS_PER_HALF, UPPER_THRESHOLD};
 /// Upper (R1–R4) or lower (R5–R8) half of the port face: the root stage's decision.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
 pub enum Half {
+    /// The upper half: regions R1–R4.
     Upper,
+    /// The lower half: regions R5–R8.
     Lower,
 }
 
@@ -70,6 +72,7 @@ impl Region {
         self.index() + 1
     }
 
+    /// The half the region lies in.
     pub fn half(&self) -> Half {
         if self.index() < REGIONS_PER_HALF {
             Half::Upper
@@ -78,6 +81,7 @@ impl Region {
         }
     }
 
+    /// `R1` … `R8` (any case).
     pub fn parse(s: &str) -> Option<Self> {
         let n: usize = s.strip_prefix('R')?.parse().ok()?;
         n.checked_sub(1).and_then(Region::from_index)
@@ -95,9 +99,11 @@ impl fmt::Display for Region {
 pub struct Localization {
     /// Root output: probability that the hit was on the upper half.
     pub p_upper: f32,
+    /// The half the root chose.
     pub half: Half,
     /// Probabilities of the four regions of `half` (leaf output), in region order.
     pub p_leaf: [f32; REGIONS_PER_HALF],
+    /// The region: the leaf's most probable one in `half`.
     pub region: Region,
     /// Probability of `region` within its leaf.
     pub p_region: f32,

@@ -26,14 +26,17 @@ impl Window {
         }
     }
 
+    /// The values, sample-major.
     pub fn values(&self) -> &[f32] {
         &self.values
     }
 
+    /// The values, sample-major, to change in place.
     pub fn values_mut(&mut self) -> &mut [f32] {
         &mut self.values
     }
 
+    /// The value of `axis` at `sample`.
     pub fn value(&self, sample: usize, axis: usize) -> f32 {
         self.values[sample * AXES + axis]
     }
@@ -86,14 +89,26 @@ pub fn check_values(values: &[f32], full_scale: Option<&[f32; AXES]>) -> Option<
 #[derive(Clone, Debug, PartialEq, Eq)]
 pub enum Rejection {
     /// NaN or ±Inf in the recorded values.
-    NonFinite { sample: usize, axis: usize },
+    NonFinite {
+        /// The first such value's sample (within the window, or the stream).
+        sample: usize,
+        /// Its axis (0–5: ax, ay, az, gx, gy, gz).
+        axis: usize,
+    },
     /// A value at or beyond the sensor's full scale: the sensor clipped, and
     /// the waveform is not the one the model learnt.
-    Clipped { sample: usize, axis: usize },
+    Clipped {
+        /// The first such value's sample (within the window, or the stream).
+        sample: usize,
+        /// Its axis (0–5: ax, ay, az, gx, gy, gz).
+        axis: usize,
+    },
     /// The collision is too close to the start or end of its recording for
     /// a whole window.
     TooCloseToEdge {
+        /// The collision's onset.
         onset_sample: usize,
+        /// Samples in the recording (or pushed when the stream ended).
         recording_samples: usize,
     },
 }

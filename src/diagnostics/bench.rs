@@ -13,21 +13,30 @@ use crate::error::Result;
 /// Batch-1 latency over repeated runs.
 #[derive(Clone, Debug, Serialize)]
 pub struct Latency {
+    /// Timed calls.
     pub runs: usize,
+    /// Calls before timing.
     pub warmup: usize,
+    /// Median latency, ms.
     pub p50_ms: f64,
+    /// 99th-percentile latency, ms.
     pub p99_ms: f64,
+    /// Slowest call, ms.
     pub max_ms: f64,
+    /// Mean latency, ms.
     pub mean_ms: f64,
 }
 
 /// Windows per second at one batch size.
 #[derive(Clone, Debug, Serialize)]
 pub struct Throughput {
+    /// Windows per call.
     pub batch: usize,
     /// Batches run (0 when skipped).
     pub batches: usize,
+    /// Seconds measured.
     pub seconds: f64,
+    /// Throughput, windows per second (`None` when nothing ran).
     pub windows_per_s: Option<f64>,
     /// Why the batch size was not measured, if it was not.
     pub skipped: Option<String>,

@@ -23,10 +23,15 @@ pub enum Pace {
 /// Nearest-rank percentiles of a set of durations.
 #[derive(Clone, Copy, Debug, Default, PartialEq, serde::Serialize)]
 pub struct Percentiles {
+    /// Values measured.
     pub count: usize,
+    /// Median.
     pub p50: Duration,
+    /// 90th percentile.
     pub p90: Duration,
+    /// 99th percentile.
     pub p99: Duration,
+    /// Largest.
     pub max: Duration,
 }
 
@@ -55,11 +60,17 @@ impl Percentiles {
 /// What a replay measured.
 #[derive(Clone, Copy, Debug, Default, PartialEq, serde::Serialize)]
 pub struct ReplayStats {
+    /// Samples fed.
     pub samples: usize,
     /// Collisions reported (with a localization or a reason).
     pub collisions: usize,
     /// From the push that brought a window's last sample to its answer.
     pub decision_latency: Percentiles,
+    /// Of that, the localization itself.
+    pub localization_time: Percentiles,
+    /// The rest, per collision: what the monitor added (cutting the window,
+    /// the hand-over to its thread, any wait behind an earlier job).
+    pub monitor_overhead: Percentiles,
     /// The cost of each push that completed no window.
     pub quiet_push: Percentiles,
     /// The cost of each push that completed a window (with inline
@@ -75,6 +86,8 @@ pub struct ReplayStats {
 struct Tally {
     collisions: usize,
     latencies: Vec<Duration>,
+    localization: Vec<Duration>,
+    overhead: Vec<Duration>,
 }
 
 impl Tally {
@@ -83,7 +96,13 @@ impl Tally {
             match &event {
                 MonitorEvent::Collision(c) => {
                     self.collisions += 1;
-                    self.latencies.extend(c.decision_latency);
+                    if let (Some(latency), Some(localization)) =
+                        (c.decision_latency, c.localization_time)
+                    {
+                        self.latencies.push(latency);
+                        self.localization.push(localization);
+                        self.overhead.push(latency.saturating_sub(localization));
+                    }
                 }
                 MonitorEvent::LocalizationFailed { .. } => self.collisions += 1,
                 _ => {}
@@ -176,6 +195,8 @@ impl Replay {
             samples: self.samples,
             collisions: self.tally.collisions,
             decision_latency: Percentiles::of(&mut self.tally.latencies),
+            localization_time: Percentiles::of(&mut self.tally.localization),
+            monitor_overhead: Percentiles::of(&mut self.tally.overhead),
             quiet_push: Percentiles::of(&mut self.quiet),
             window_push: Percentiles::of(&mut self.with_window),
             late_periods: self.late_periods,

@@ -11,7 +11,9 @@ pub const COLUMNS: [&str; 6] = [
 /// Closeness threshold for two probabilities: `|a − b| ≤ abs + rel · |reference|`.
 #[derive(Clone, Copy, Debug)]
 pub struct Tolerance {
+    /// Absolute tolerance.
     pub abs: f32,
+    /// Relative tolerance (times the reference's magnitude).
     pub rel: f32,
 }
 
@@ -32,8 +34,11 @@ pub const NEAR_TIE: f32 = 1e-5;
 /// A window whose answers differ in region.
 #[derive(Clone, Debug, PartialEq)]
 pub struct RegionDisagreement {
+    /// The window's index.
     pub index: usize,
+    /// The reference's region.
     pub reference: String,
+    /// The other backend's region.
     pub other: String,
     /// Allowed: the reference sits on a decision boundary.
     pub near_tie: bool,
@@ -42,12 +47,15 @@ pub struct RegionDisagreement {
 /// The outcome of comparing `other` against `reference`.
 #[derive(Clone, Debug, Default, PartialEq)]
 pub struct Comparison {
+    /// Windows compared.
     pub windows: usize,
+    /// Windows both backends scored (not rejected).
     pub compared: usize,
     /// Largest absolute difference per column of [`COLUMNS`].
     pub max_abs: [f32; 6],
     /// Values beyond tolerance (columns where both ran the same leaf).
     pub beyond_tolerance: usize,
+    /// Windows whose region differs.
     pub region_disagreements: Vec<RegionDisagreement>,
     /// Windows one backend rejected and the other scored.
     pub rejection_mismatches: usize,
@@ -61,6 +69,7 @@ impl Comparison {
             && self.region_disagreements.iter().all(|d| d.near_tie)
     }
 
+    /// Disagreements where the reference's top two regions nearly tie.
     pub fn near_ties(&self) -> usize {
         self.region_disagreements
             .iter()

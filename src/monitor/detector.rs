@@ -1,10 +1,10 @@
 //! The collision detector, shared by the batch segmenter
-//! ([`crate::pipeline::segment::Segmenter`], feature `formats`) and the
+//! (`pipeline::segment::Segmenter`, feature `formats`) and the
 //! real-time [`crate::monitor::CollisionMonitor`].
 //!
 //! Both measure the deviation of the 3-axis acceleration from its running
 //! mean over the previous `baseline_samples` samples,
-//! d\[t\] = ‖a\[t\] − mean(a\[t−W..t\])‖ ([`RunningBaseline`], the same code
+//! d\[t\] = ‖a\[t\] − mean(a\[t−W..t\])‖ (`RunningBaseline`, the same code
 //! for both), and compare it with `threshold_k` times a robust noise scale
 //! σ = median(d) / 1.538 (the median of a 3-axis Gaussian deviation's norm is
 //! 1.538 σ). The onset is the first sample above threshold, moved back over
@@ -27,9 +27,13 @@ use crate::error::{Error, Result};
 /// Detector parameters; the defaults are the ones `rlcnn segment` records.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct DetectorParams {
+    /// Onset threshold, in noise scales σ.
     pub threshold_k: f64,
+    /// The level, in σ, back to which an onset is moved.
     pub backtrack_k: f64,
+    /// Samples in the running mean the deviation is measured from.
     pub baseline_samples: usize,
+    /// Samples after an onset during which no other onset is taken.
     pub refractory_samples: usize,
     /// The noise scale σ is re-estimated for each block of this many samples,
     /// so a recording streams and slow changes in the noise are followed.
@@ -345,7 +349,7 @@ pub struct CausalDetector {
 impl CausalDetector {
     /// A detector with σ taken over the last `noise_window_samples` finite
     /// deviations; refuses what [`DetectorParams::validate`] refuses and a
-    /// noise window shorter than [`MIN_NOISE_SAMPLES`] or longer than
+    /// noise window shorter than 64 samples or longer than
     /// [`DetectorParams::MAX_SAMPLES`].
     pub fn new(params: DetectorParams, noise_window_samples: usize) -> Result<Self> {
         params.validate()?;

@@ -28,17 +28,16 @@ use detector::{CausalDetector, DetectorParams};
 /// Where the monitor runs localization.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
 pub enum Execution {
-    /// Off the caller's thread when the backend waits on a device (a GPU),
-    /// else on it.
-    #[default]
-    Auto,
-    /// In [`CollisionMonitor::push`], on the caller's thread: the event comes
-    /// out of the push that completed its window.
-    Inline,
     /// On a thread of the monitor's own ([`LocalizerThread`]): `push` never
-    /// waits on localization; events come out of later pushes or of
-    /// [`CollisionMonitor::wait`].
+    /// waits on localization (nor on a GPU); events come out of later pushes
+    /// or of [`CollisionMonitor::wait`]. While a collision's window fills,
+    /// the thread warms the backend up (see [`MonitorOptions::warm_up`]).
+    #[default]
     Thread,
+    /// In [`CollisionMonitor::push`], on the caller's thread: the event comes
+    /// out of the push that completed its window, which takes as long as the
+    /// localization (for offline replays and tests).
+    Inline,
 }
 
 /// How the monitor detects and localizes.
@@ -53,7 +52,15 @@ pub struct MonitorOptions {
     pub noise_window_samples: usize,
     /// Samples before the onset in each window; `None`: the weights'.
     pub pre_trigger_samples: Option<usize>,
+    /// Where localization runs.
     pub execution: Execution,
+    /// With [`Execution::Thread`]: localize two throwaway windows (the
+    /// latest 400 samples) while a collision's window fills, at its onset
+    /// and half-way, so that the backend is warm when the window completes.
+    /// Measured here: after 1.5 s idle a CPU localization took about twice
+    /// its back-to-back time (caches, TLB and clocks gone cold); a warm-up
+    /// 230 ms before brought it back within 1.3× (BENCHMARKS.md).
+    pub warm_up: bool,
 }
 
 impl Default for MonitorOptions {
@@ -62,7 +69,8 @@ impl Default for MonitorOptions {
             detector: DetectorParams::default(),
             noise_window_samples: 8192,
             pre_trigger_samples: None,
-            execution: Execution::Auto,
+            execution: Execution::Thread,
+            warm_up: true,
         }
     }
 }
@@ -80,27 +88,37 @@ pub struct CollisionEvent {
     /// From the start of the `push` that brought the window's last sample
     /// to the answer being ready; `None` for a window the stream's end cut short.
     pub decision_latency: Option<Duration>,
+    /// The part of the decision latency the localization itself took (the
+    /// rest is the monitor: cutting the window, handing it over, and any
+    /// wait behind an earlier window or warm-up).
+    pub localization_time: Option<Duration>,
 }
 
 /// What the monitor reports.
 #[derive(Debug)]
 pub enum MonitorEvent {
+    /// A collision, localized or with the reason it is not.
     Collision(CollisionEvent),
     /// The backend failed on a collision's window (a GPU timeout or lost
     /// device): the collision is reported, without a localization.
     LocalizationFailed {
+        /// The collision's onset, counted in samples pushed.
         onset_sample: usize,
+        /// What the backend said.
         error: Error,
     },
     /// A run of bad samples began: `reason` names the first one's sample
     /// (counted since the start) and axis, NaN/Inf or at full scale.
     BadSamplesBegan {
+        /// The first bad sample and axis, and why it is bad.
         reason: Rejection,
     },
     /// The run of bad samples that began at `first_sample` ended after
     /// `samples` samples (or the stream ended).
     BadSamplesEnded {
+        /// The run's first sample, counted in samples pushed.
         first_sample: usize,
+        /// Bad samples in the run.
         samples: usize,
     },
 }
@@ -139,6 +157,8 @@ struct InFlight {
 ///     let hit = if (1500..1600).contains(&t) { 3.0 } else { 0.0 };
 ///     monitor.push(&[[noise + hit, 0.0, 9.81, 0.0, 0.0, 0.0]], &mut events);
 /// }
+/// // Localization runs on the monitor's thread: wait for what is still running.
+/// monitor.wait(std::time::Duration::from_secs(10), &mut events)?;
 /// let hit = events[0].collision().expect("a collision");
 /// assert_eq!(hit.onset_sample, 1500);
 /// assert!(hit.answer.is_ok());
@@ -158,6 +178,9 @@ pub struct CollisionMonitor {
     windows_cut: usize,
     /// Onsets whose window is not complete yet, oldest first.
     waiting: VecDeque<usize>,
+    /// Samples at which to warm the backend up, oldest first.
+    warm_ups: VecDeque<usize>,
+    warm_up: bool,
     in_flight: VecDeque<InFlight>,
     /// The inline path's window, so that it allocates nothing.
     window: Vec<f32>,
@@ -180,12 +203,7 @@ impl CollisionMonitor {
                 "the pre-trigger length must be below the window's {WINDOW_SAMPLES} samples, not {pre_trigger_samples}"
             )));
         }
-        let threaded = match options.execution {
-            Execution::Auto => localizer.backend().waits_on_device(),
-            Execution::Inline => false,
-            Execution::Thread => true,
-        };
-        let thread = if threaded {
+        let thread = if options.execution == Execution::Thread {
             Some(LocalizerThread::spawn(localizer.clone())?)
         } else {
             None
@@ -201,6 +219,8 @@ impl CollisionMonitor {
             pushed: 0,
             windows_cut: 0,
             waiting: VecDeque::with_capacity(8),
+            warm_ups: VecDeque::with_capacity(8),
+            warm_up: options.warm_up,
             in_flight: VecDeque::with_capacity(8),
             window: vec![0.0; WINDOW_VALUES],
             bad_run: None,
@@ -244,8 +264,17 @@ impl CollisionMonitor {
             self.ring[t % WINDOW_SAMPLES] = *sample;
             if let Some(onset) = self.detector.push(sample) {
                 self.waiting.push_back(onset);
+                if self.warm_up && self.thread.is_some() {
+                    let end = (onset + WINDOW_SAMPLES).saturating_sub(self.pre_trigger_samples);
+                    self.warm_ups.push_back(t + 1);
+                    self.warm_ups.push_back((t + 1 + end) / 2);
+                }
             }
             self.pushed += 1;
+            while self.warm_ups.front().is_some_and(|&at| at <= self.pushed) {
+                self.warm_ups.pop_front();
+                self.warm_up_backend();
+            }
             while let Some(&onset) = self.waiting.front() {
                 let Some(start) = onset.checked_sub(self.pre_trigger_samples) else {
                     self.waiting.pop_front();
@@ -322,6 +351,22 @@ impl CollisionMonitor {
         }
     }
 
+    /// Localizes the latest 400 samples and throws the answer away: the
+    /// thread's backend is then warm for the window being filled.
+    fn warm_up_backend(&self) {
+        let Some(thread) = &self.thread else { return };
+        if self.pushed < WINDOW_SAMPLES {
+            return;
+        }
+        let mut values = Vec::with_capacity(WINDOW_VALUES);
+        for t in self.pushed - WINDOW_SAMPLES..self.pushed {
+            values.extend_from_slice(&self.ring[t % WINDOW_SAMPLES]);
+        }
+        // Dropping the handle discards the answer; a failure shows on the
+        // real window's localization.
+        drop(thread.submit(values));
+    }
+
     fn report_cut_short(&self, onset: usize, events: &mut Vec<MonitorEvent>) {
         events.push(MonitorEvent::Collision(CollisionEvent {
             onset_sample: onset,
@@ -331,6 +376,7 @@ impl CollisionMonitor {
                 recording_samples: self.pushed,
             }),
             decision_latency: None,
+            localization_time: None,
         }));
     }
 
@@ -365,18 +411,26 @@ impl CollisionMonitor {
             self.window[i * AXES..(i + 1) * AXES].copy_from_slice(&self.ring[t % WINDOW_SAMPLES]);
         }
         let window: &[f32; WINDOW_VALUES] = self.window[..].try_into().expect("one window");
+        let started_at = Instant::now();
         let answer = self.localizer.localize_one(window);
         let done_at = Instant::now();
-        events.push(self.event(onset, answer, done_at - pushed_at));
+        events.push(self.event(onset, answer, done_at - pushed_at, done_at - started_at));
     }
 
-    fn event(&self, onset: usize, answer: Result<Scored>, latency: Duration) -> MonitorEvent {
+    fn event(
+        &self,
+        onset: usize,
+        answer: Result<Scored>,
+        latency: Duration,
+        localization_time: Duration,
+    ) -> MonitorEvent {
         match answer {
             Ok(answer) => MonitorEvent::Collision(CollisionEvent {
                 onset_sample: onset,
                 onset_time_s: onset as f64 / self.sample_rate_hz,
                 answer,
                 decision_latency: Some(latency),
+                localization_time: Some(localization_time),
             }),
             Err(error) => MonitorEvent::LocalizationFailed {
                 onset_sample: onset,
@@ -406,8 +460,9 @@ impl CollisionMonitor {
             let event = match done {
                 Ok(done) => {
                     let latency = done.finished_at - front.pushed_at;
+                    let localization_time = done.finished_at - done.started_at;
                     let answer = done.answers.map(|mut a| a.remove(0));
-                    self.event(front.onset_sample, answer, latency)
+                    self.event(front.onset_sample, answer, latency, localization_time)
                 }
                 Err(error) => MonitorEvent::LocalizationFailed {
                     onset_sample: front.onset_sample,

@@ -26,6 +26,7 @@ pub struct Collision {
 /// A run too short to hold a collision with a whole window.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct ShortRun {
+    /// Where the run starts in the file.
     pub start: RunStart,
     /// Samples in the run (at the model's rate).
     pub samples: usize,
@@ -96,6 +97,7 @@ pub struct CollisionScanner {
 }
 
 impl CollisionScanner {
+    /// A scanner over `recording`, cutting windows with `pre_trigger_samples` before each onset.
     pub fn new(
         recording: AtModelRate,
         params: DetectorParams,

@@ -71,6 +71,7 @@ impl NpyWindows {
         self.total
     }
 
+    /// Whether the file holds no window.
     pub fn is_empty(&self) -> bool {
         self.total == 0
     }

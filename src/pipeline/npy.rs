@@ -80,8 +80,16 @@ fn read_up_to(r: &mut impl Read, buf: &mut [u8]) -> io::Result<usize> {
 /// Element types rlcnn reads: float32 and float64, either byte order.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum FloatType {
-    F32 { big_endian: bool },
-    F64 { big_endian: bool },
+    /// float32.
+    F32 {
+        /// Whether the bytes are big-endian (`>f4`).
+        big_endian: bool,
+    },
+    /// float64.
+    F64 {
+        /// Whether the bytes are big-endian (`>f8`).
+        big_endian: bool,
+    },
 }
 
 impl FloatType {
@@ -95,6 +103,7 @@ impl FloatType {
         })
     }
 
+    /// Bytes per value.
     pub fn item_bytes(self) -> u64 {
         match self {
             FloatType::F32 { .. } => 4,
@@ -107,8 +116,11 @@ impl FloatType {
 /// computed from it before it has been checked.
 #[derive(Clone, Debug, PartialEq, Eq)]
 pub struct NpyHeader {
+    /// The dtype descriptor (`<f4`).
     pub descr: String,
+    /// Whether the data is column-major.
     pub fortran_order: bool,
+    /// The array's shape.
     pub shape: Vec<u64>,
 }
 
@@ -269,8 +281,11 @@ impl Literal<'_> {
 /// An open NPY file of floats whose header, dtype, order and size have been
 /// checked; its values are read in order, converted to f32.
 pub struct NpyArray {
+    /// The file.
     pub path: PathBuf,
+    /// Its shape.
     pub shape: Vec<u64>,
+    /// Its value type.
     pub dtype: FloatType,
     reader: BufReader<File>,
     /// Values not read yet.

@@ -8,7 +8,9 @@ use crate::pipeline::npy::NpyStreamWriter;
 /// Output formats of `rlcnn score`.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum OutputFormat {
+    /// CSV with a header.
     Csv,
+    /// One JSON object per line.
     Jsonl,
     /// NPY `[N, 6]` float32, one row per window: p_upper, p_leaf_1..4, region
     /// number (1–8); NaN throughout for a rejected window. Written at the end.
@@ -55,6 +57,7 @@ pub struct Provenance {
 /// still yields a well-formed file), so a run that fails before its first
 /// row writes nothing to a pipe.
 pub trait RowSink {
+    /// Writes the row of window `index` (counted over the whole run).
     fn write_row(&mut self, index: usize, from: &Provenance, scored: &Scored) -> io::Result<()>;
     /// Writes what is held back (an NPY header or array) and flushes.
     fn finish(self: Box<Self>) -> io::Result<()>;

@@ -69,6 +69,7 @@ pub struct Resampler<S> {
 }
 
 impl<S: SampleSource> Resampler<S> {
+    /// A resampler of `inner` to `output_rate_hz`.
     pub fn new(inner: S, output_rate_hz: f64) -> Result<Self> {
         let input_rate = inner.sample_rate_hz();
         if !(input_rate.is_finite()
@@ -253,14 +254,17 @@ impl OnsetClock {
 /// whether a recording at another rate may be resampled.
 #[derive(Clone, Debug, PartialEq)]
 pub struct RecordingOptions {
+    /// How CSV recordings are read.
     pub csv: crate::pipeline::recording::CsvFormat,
     /// The rate of NPY recordings, which have no time column.
     pub npy_rate_hz: f64,
+    /// Whether a recording at another rate is resampled (else refused).
     pub resample: bool,
 }
 
 /// A recording opened at the model's rate.
 pub struct AtModelRate {
+    /// The samples, at the model's rate.
     pub source: Box<dyn SampleSource>,
     /// To report onsets in the file's own sample numbers and time (first run;
     /// later runs: [`OnsetClock::for_run`]).

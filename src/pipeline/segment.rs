@@ -36,6 +36,7 @@ use crate::monitor::detector::{RunningBaseline, CHI3_MEDIAN, MAX_BACKTRACK, MIN_
 /// One detected collision.
 #[derive(Clone, Debug, PartialEq)]
 pub struct Segment {
+    /// The onset's sample in the recording.
     pub onset_sample: usize,
     /// The window, or why none could be cut.
     pub window: Result<Window, crate::core::window::Rejection>,

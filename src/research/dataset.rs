@@ -21,27 +21,38 @@ use crate::research::synth::{self, CaseSplit, Example, SynthParams, CASES};
 /// `dataset.json`.
 #[derive(Clone, Debug, Serialize, Deserialize)]
 pub struct Manifest {
+    /// The generator and its version.
     pub generator: String,
+    /// Its parameters.
     pub params: SynthParams,
+    /// Windows in the set.
     pub windows: usize,
     /// Trials the detector did not cut exactly one whole window from.
     pub dropped_trials: usize,
+    /// The five cases (zero-shot splits).
     pub cases: Vec<CaseManifest>,
 }
 
 #[derive(Clone, Debug, Serialize, Deserialize)]
+/// One case of the data set.
 pub struct CaseManifest {
     /// 1-based, as in the paper.
     pub case: usize,
+    /// The points held out of training, one per region.
     pub zero_shot_points: Vec<usize>,
+    /// Windows at those points.
     pub zero_shot_windows: usize,
+    /// Windows at the other points.
     pub collision_point_windows: usize,
 }
 
 /// A data set read back: windows and labels, in file order.
 pub struct LabeledSet {
+    /// The data set's folder.
     pub dir: PathBuf,
+    /// Its manifest.
     pub manifest: Manifest,
+    /// Every window, with its label.
     pub examples: Vec<Example>,
 }
 

@@ -25,20 +25,24 @@ pub struct Confusion {
 }
 
 impl Confusion {
+    /// An empty matrix of `classes` × `classes`.
     pub fn new(classes: usize) -> Self {
         Confusion {
             counts: vec![vec![0; classes]; classes],
         }
     }
 
+    /// Classes.
     pub fn classes(&self) -> usize {
         self.counts.len()
     }
 
+    /// Counts one window of class `truth` predicted as `prediction`.
     pub fn add(&mut self, truth: usize, prediction: usize) {
         self.counts[truth][prediction] += 1;
     }
 
+    /// Windows counted.
     pub fn total(&self) -> u64 {
         self.counts.iter().flatten().sum()
     }
@@ -101,6 +105,7 @@ fn ratio(a: u64, b: u64) -> f64 {
 /// The paper's figures for one model on one set of windows.
 #[derive(Clone, Debug, PartialEq, Serialize)]
 pub struct Evaluation {
+    /// Windows evaluated.
     pub windows: u64,
     /// Table 5: accuracy over the 8 regions.
     pub accuracy: f64,
@@ -108,7 +113,9 @@ pub struct Evaluation {
     pub region_f_score: Vec<f64>,
     /// Table 7: F-score of U and L.
     pub half_f_score: Vec<f64>,
+    /// The 8-region confusion matrix.
     pub regions: Confusion,
+    /// The upper/lower confusion matrix.
     pub halves: Confusion,
 }
 

@@ -31,6 +31,7 @@ const FONT: &str = "sans-serif";
 /// Where the samples of a window sit in time and what they measure.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct SignalAxes {
+    /// The recording's sample rate, Hz.
     pub sample_rate_hz: f64,
     /// Samples before the onset: time 0 is sample `pre_trigger_samples`.
     pub pre_trigger_samples: usize,

@@ -21,9 +21,11 @@ pub const CASES: usize = 5;
 /// `rlcnn eval --json` file.
 #[derive(Clone, Debug, PartialEq)]
 pub struct CaseEvaluation {
+    /// The architecture evaluated.
     pub architecture: Architecture,
     /// 1..=[`CASES`].
     pub case: usize,
+    /// What it reached.
     pub evaluation: Evaluation,
     /// The file it was read from, as given.
     pub source: PathBuf,

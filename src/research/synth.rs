@@ -44,8 +44,11 @@ use crate::core::window::Window;
 use crate::pipeline::recording::{Recording, Sample};
 use crate::pipeline::segment::{segment, DetectorParams};
 
+/// Regions of the port face.
 pub const REGIONS: usize = 8;
+/// Collision points per region.
 pub const POINTS_PER_REGION: usize = 6;
+/// Collision points in all.
 pub const POINTS: usize = REGIONS * POINTS_PER_REGION;
 /// Zero-shot cases (paper Table 1): each holds out one point per region.
 pub const CASES: usize = 5;
@@ -57,32 +60,48 @@ const GYRO_LSB: f64 = 2_000.0 * std::f64::consts::PI / 180.0 / 32_768.0;
 /// One of the compensator's modes.
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
 pub struct Mode {
+    /// Natural frequency, Hz.
     pub frequency_hz: f64,
+    /// Damping ratio.
     pub damping_ratio: f64,
 }
 
 /// Every parameter of the generator; the defaults make the shipped data set.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct SynthParams {
+    /// The generator's seed.
     pub seed: u64,
     /// Trials (recordings) per collision point; 118 × 48 ≈ the paper's 5 653.
     pub trials_per_point: usize,
+    /// Samples per second.
     pub sample_rate_hz: f64,
+    /// Samples per trial recording.
     pub recording_samples: usize,
     /// Nominal onset within a trial recording, and its uniform jitter (±).
     pub onset_sample: usize,
+    /// Largest shift of the true onset, samples.
     pub onset_jitter_samples: usize,
+    /// Samples before the onset in each window.
     pub pre_trigger_samples: usize,
+    /// Radius of the innermost points, mm.
     pub inner_radius_mm: f64,
+    /// Spacing of the points along a radius, mm.
     pub point_spacing_mm: f64,
     /// Compensator axis below the charger's centre line.
     pub axis_offset_mm: f64,
+    /// The IMU's offset from the port axis along y, mm.
     pub imu_y_mm: f64,
+    /// The IMU's offset along z, mm.
     pub imu_z_mm: f64,
+    /// The compensator's axial mode.
     pub axial: Mode,
+    /// Its pitch mode.
     pub pitch: Mode,
+    /// Its roll mode.
     pub roll: Mode,
+    /// Its lateral mode along x.
     pub lateral_x: Mode,
+    /// Its lateral mode along y.
     pub lateral_y: Mode,
     /// Peak axial acceleration of a nominal hit, m/s².
     pub axial_peak_m_s2: f64,
@@ -92,7 +111,9 @@ pub struct SynthParams {
     pub friction: f64,
     /// Relative spread (σ) of mode frequencies with the joint configuration.
     pub frequency_spread: f64,
+    /// Relative spread of the damping ratios between trials.
     pub damping_spread: f64,
+    /// Relative spread of the approach speed between trials.
     pub speed_spread: f64,
     /// σ of the contact point's miss, per axis, mm.
     pub contact_deviation_mm: f64,
@@ -100,11 +121,17 @@ pub struct SynthParams {
     pub hard_region_deviation_mm: f64,
     /// Arm vibration: amplitude (m/s², rad/s) and frequency range.
     pub arm_vibration_m_s2: f64,
+    /// The arm's vibration on the gyroscope, rad/s.
     pub arm_vibration_rad_s: f64,
+    /// Range of the arm's vibration frequency, Hz.
     pub arm_vibration_hz: (f64, f64),
+    /// Accelerometer noise, m/s² (standard deviation).
     pub accel_noise_m_s2: f64,
+    /// Gyroscope noise, rad/s (standard deviation).
     pub gyro_noise_rad_s: f64,
+    /// Accelerometer bias spread, m/s².
     pub accel_bias_m_s2: f64,
+    /// Gyroscope bias spread, rad/s.
     pub gyro_bias_rad_s: f64,
 }
 
@@ -156,10 +183,13 @@ impl Default for SynthParams {
 pub struct Point {
     /// 0..48: region-major, then radius.
     pub index: usize,
+    /// The region it lies in.
     pub region: Region,
     /// 0..6 along the radius.
     pub radial_index: usize,
+    /// Its x on the port face, mm.
     pub x_mm: f64,
+    /// Its y on the port face, mm.
     pub y_mm: f64,
 }
 
@@ -208,8 +238,11 @@ pub fn zero_shot_points(params: &SynthParams, case: usize) -> [usize; REGIONS] {
 
 /// One generated trial: its recording and where the collision was.
 pub struct Trial {
+    /// The point hit.
     pub point: Point,
+    /// The trial's number at that point.
     pub trial: usize,
+    /// The trial's recording.
     pub recording: Recording,
     /// The sample the contact happened in (the truth, before detection).
     pub true_onset_sample: usize,
@@ -336,11 +369,17 @@ pub fn trial_file_name(point: Point, trial: usize) -> String {
 /// One window of the data set with its labels.
 #[derive(Clone, Debug, PartialEq)]
 pub struct Example {
+    /// The window cut at the detected onset.
     pub window: Window,
+    /// The point hit.
     pub point: usize,
+    /// Its region (the label).
     pub region: Region,
+    /// The trial's number.
     pub trial: usize,
+    /// The detected onset, samples.
     pub onset_sample: usize,
+    /// The true onset, samples.
     pub true_onset_sample: usize,
 }
 
@@ -368,6 +407,7 @@ pub fn cut(params: &SynthParams, trial: &Trial) -> crate::Result<Option<Example>
 
 /// The data set: every point's trials, segmented, in point-then-trial order.
 pub struct DataSet {
+    /// Every window, with its label.
     pub examples: Vec<Example>,
     /// Trials without exactly one whole window.
     pub dropped: usize,
@@ -399,12 +439,17 @@ pub fn generate(
 /// points is deterministic for the seed.
 #[derive(Clone, Debug, PartialEq)]
 pub struct CaseSplit {
+    /// The points held out of training, one per region.
     pub zero_shot_points: [usize; REGIONS],
+    /// Indices of the training windows.
     pub train: Vec<usize>,
+    /// Indices of the validation windows.
     pub validation: Vec<usize>,
+    /// Indices of the test windows (the zero-shot points).
     pub test: Vec<usize>,
 }
 
+/// Splits `examples` for `case` (0-based): the zero-shot points' windows are the test set.
 pub fn split_case(params: &SynthParams, examples: &[Example], case: usize) -> CaseSplit {
     let zero_shot = zero_shot_points(params, case);
     let mut rng = SplitMix64::new(params.seed).fork(0xCA5E_0000 + case as u64);

@@ -76,6 +76,7 @@ impl Isa {
         }
     }
 
+    /// The ISA named `avx512`, `avx2`, `neon` or `portable`.
     pub fn parse(s: &str) -> Option<Isa> {
         [Isa::Avx512, Isa::Avx2, Isa::Neon, Isa::Portable]
             .into_iter()
@@ -160,14 +161,19 @@ fn tile_generic<const R: usize, const STREAM: bool, M: MulAdd>(
 /// 400 × 6 window, 3 × 3 kernels with padding 1, 64 channels, 2 × 2 'same'
 /// pools (400 × 6 → 200 × 3 → 100 × 2).
 pub mod geometry {
+    /// Window samples: the conv input's height.
     pub const IN_H: usize = crate::core::model::WINDOW_SAMPLES;
+    /// Axes: the conv input's width.
     pub const IN_W: usize = crate::core::model::AXES;
+    /// Channels of both convolutions.
     pub const CHANNELS: usize = 64;
     /// After the first pool.
     pub const POOL1_H: usize = IN_H / 2;
+    /// Columns after the first pool.
     pub const POOL1_W: usize = IN_W / 2;
     /// After the second pool ('same': 3 columns → 2, the last one alone).
     pub const POOL2_H: usize = POOL1_H / 2;
+    /// Columns after the second pool.
     pub const POOL2_W: usize = POOL1_W.div_ceil(2);
     /// Features into the first dense layer, ordered (h, w, c).
     pub const FEATURES: usize = POOL2_H * POOL2_W * CHANNELS;
@@ -457,6 +463,7 @@ impl Kernels {
         Kernels { isa: Isa::detect() }
     }
 
+    /// The instruction set these kernels run.
     pub fn isa(&self) -> Isa {
         self.isa
     }

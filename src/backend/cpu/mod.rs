@@ -51,9 +51,13 @@ const SLAB_LEN: usize = (2 * (POOL2_H / CONV_PARTS[0]) + 2) * SLAB_W * CHANNELS;
 /// What [`CpuBackend::ceilings`] measured.
 #[derive(Clone, Copy, Debug, serde::Serialize)]
 pub struct CpuCeilings {
+    /// Register-resident FMA rate, GFLOP/s (all threads).
     pub fma_gflop_s: f64,
+    /// Rate of summing a buffer far larger than any cache, GB/s.
     pub read_gb_s: f64,
+    /// Bytes of that buffer.
     pub read_bytes: usize,
+    /// Threads measured.
     pub threads: usize,
 }
 
@@ -62,6 +66,7 @@ pub struct CpuCeilings {
 pub struct CpuOptions {
     /// Threads of the pool; `None`: every core.
     pub threads: Option<usize>,
+    /// Storage of the dense weights.
     pub precision: Precision,
     /// `None`: the best ISA this machine has, unless `RLCNN_CPU_ISA` names one.
     pub isa: Option<Isa>,
@@ -159,6 +164,7 @@ impl CpuBackend {
         Self::with_options(&weights, CpuOptions::default())
     }
 
+    /// The backend with the given threads, precision and ISA.
     pub fn with_options(weights: &ModelWeights, options: CpuOptions) -> Result<Self> {
         let isa = match options.isa {
             Some(isa) => Some(isa),
@@ -220,16 +226,33 @@ impl CpuBackend {
         })
     }
 
+    /// The instruction set its kernels run.
     pub fn isa(&self) -> Isa {
         self.kernels.isa()
     }
 
+    /// Threads of its pool.
     pub fn threads(&self) -> usize {
         self.threads
     }
 
+    /// Storage of its dense weights.
     pub fn precision(&self) -> Precision {
         self.precision
+    }
+
+    /// Reads one byte of every cache line of the packed weights, so that a
+    /// call after a long idle spell finds them in the caches.
+    pub fn touch_weights(&self) {
+        let mut sum = 0u8;
+        for stage in std::iter::once(&self.root).chain(&self.leaves) {
+            for buffer in stage.weight_buffers() {
+                for line in buffer.iter().step_by(64) {
+                    sum = sum.wrapping_add(*line);
+                }
+            }
+        }
+        std::hint::black_box(sum);
     }
 
     /// Bytes of packed weights held (all stages).

@@ -18,24 +18,30 @@ use super::kernels::PANEL;
 
 /// A convolution with its batch norm folded in: `[taps][64]` and `[64]`.
 pub struct PackedConv {
+    /// `[out][in][kh][kw]` repacked for the kernels.
     pub weights: Vec<f32>,
+    /// One bias per output channel.
     pub bias: Vec<f32>,
 }
 
 /// A dense layer's weights, panel by panel: value `(n, k)` sits at
 /// `(n / 64 · in + k) · 64 + n % 64`; columns past `out` are zero.
 pub enum PanelStore {
+    /// Plain f32 panels.
     F32(Vec<f32>),
     /// f16 bits, widened to f32 block by block.
     F16(Vec<u16>),
     /// Symmetric int8 per output row; the sum is multiplied by `scale[n]`.
     Int8 {
+        /// int8 weights, panel by panel.
         values: Vec<i8>,
+        /// The scale of each output row.
         scale: Vec<f32>,
     },
 }
 
 impl PanelStore {
+    /// Bytes held.
     pub fn bytes(&self) -> usize {
         match self {
             PanelStore::F32(v) => v.len() * 4,
@@ -45,31 +51,48 @@ impl PanelStore {
     }
 }
 
+/// A dense layer lowered for the CPU kernels.
 pub struct PackedDense {
+    /// Inputs per row.
     pub in_features: usize,
+    /// Outputs per row.
     pub out_features: usize,
+    /// 64-column panels covering the outputs.
     pub panels: usize,
+    /// The weights, panel by panel.
     pub store: PanelStore,
+    /// One bias per output.
     pub bias: Vec<f32>,
+    /// What follows the layer.
     pub activation: Activation,
 }
 
 /// One direction of a recurrent layer: the input and hidden gate matrices
 /// as f32 panels (gate rows padded to whole panels), biases padded alike.
 pub struct PackedDirection {
+    /// Whether this direction runs backwards in time.
     pub reverse: bool,
+    /// Input-to-gate weights, panel by panel.
     pub w_ih: Vec<f32>,
+    /// Hidden-to-gate weights, panel by panel.
     pub w_hh: Vec<f32>,
+    /// Input-side gate biases.
     pub b_ih: Vec<f32>,
+    /// Hidden-side gate biases.
     pub b_hh: Vec<f32>,
 }
 
+/// A recurrent layer lowered for the CPU kernels.
 pub struct PackedRecurrent {
+    /// LSTM or GRU.
     pub cell: RecurrentCell,
+    /// Values per time step (the window's 6 axes).
     pub input_size: usize,
+    /// Hidden units per direction.
     pub hidden: usize,
     /// Panels covering `gates · hidden` rows.
     pub panels: usize,
+    /// One direction, or two for a bidirectional layer.
     pub directions: Vec<PackedDirection>,
 }
 
@@ -77,20 +100,27 @@ pub struct PackedRecurrent {
 pub enum Features {
     /// conv1 → conv2 (each with ReLU and pool), then flatten.
     Cnn {
+        /// The first convolution (with its folded batch norm).
         conv1: PackedConv,
+        /// The second convolution (with its folded batch norm).
         conv2: PackedConv,
     },
     /// One recurrent layer's last hidden state(s).
     Recurrent(PackedRecurrent),
 }
 
+/// One stage (root or leaf) lowered for the CPU kernels.
 pub struct PackedStage {
+    /// The stage's name (`root`, `leaf_upper`, `leaf_lower`).
     pub name: String,
+    /// The feature extractor.
     pub features: Features,
+    /// The dense layers, in order.
     pub dense: Vec<PackedDense>,
 }
 
 impl PackedStage {
+    /// Features per window entering the first dense layer.
     pub fn feature_len(&self) -> usize {
         match &self.features {
             Features::Cnn { .. } => FEATURES,
@@ -98,11 +128,45 @@ impl PackedStage {
         }
     }
 
+    /// Outputs per window of the last dense layer.
     pub fn output_len(&self) -> usize {
         self.dense.last().map_or(0, |d| d.out_features)
     }
 
     /// Bytes of packed weights.
+    /// Every weight buffer of the stage, as bytes.
+    pub fn weight_buffers(&self) -> Vec<&[u8]> {
+        let mut buffers: Vec<&[u8]> = Vec::new();
+        match &self.features {
+            Features::Cnn { conv1, conv2 } => {
+                for c in [conv1, conv2] {
+                    buffers.push(bytemuck::cast_slice(&c.weights));
+                    buffers.push(bytemuck::cast_slice(&c.bias));
+                }
+            }
+            Features::Recurrent(r) => {
+                for d in &r.directions {
+                    for w in [&d.w_ih, &d.w_hh, &d.b_ih, &d.b_hh] {
+                        buffers.push(bytemuck::cast_slice(w));
+                    }
+                }
+            }
+        }
+        for layer in &self.dense {
+            match &layer.store {
+                PanelStore::F32(w) => buffers.push(bytemuck::cast_slice(w)),
+                PanelStore::F16(w) => buffers.push(bytemuck::cast_slice(w)),
+                PanelStore::Int8 { values, scale } => {
+                    buffers.push(bytemuck::cast_slice(values));
+                    buffers.push(bytemuck::cast_slice(scale));
+                }
+            }
+            buffers.push(bytemuck::cast_slice(&layer.bias));
+        }
+        buffers
+    }
+
+    /// Bytes of weights held.
     pub fn weight_bytes(&self) -> usize {
         let conv = match &self.features {
             Features::Cnn { conv1, conv2 } => {

@@ -28,8 +28,11 @@ pub struct Ceilings {
 
 #[repr(C)]
 #[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
+/// The ceiling kernels' parameter block.
 pub struct CeilingParams {
+    /// Elements (vec4s) per invocation's loop.
     pub n: u32,
+    /// Padding to 16 bytes.
     pub _pad: [u32; 3],
 }
 

@@ -10,10 +10,15 @@ use crate::error::{Error, Result};
 /// What `rlcnn info` shows of an adapter.
 #[derive(Clone, Debug, PartialEq, Eq)]
 pub struct AdapterSummary {
+    /// The adapter's name.
     pub name: String,
+    /// The graphics API (Vulkan, Metal, DX12, GL).
     pub backend: String,
+    /// Discrete, integrated, virtual GPU, or CPU (software).
     pub device_type: String,
+    /// The driver's name.
     pub driver: String,
+    /// The driver's version string.
     pub driver_info: String,
     /// A software rasterizer (lavapipe, WARP, SwiftShader), not a GPU.
     pub software: bool,
@@ -204,8 +209,11 @@ fn choose_adapter(instance: &wgpu::Instance, request: &AdapterRequest) -> Result
 pub struct GpuContext {
     /// Dropped by hand (see `Drop`): a device that timed out is abandoned.
     pub device: ManuallyDrop<wgpu::Device>,
+    /// The device's queue (dropped with the device).
     pub queue: ManuallyDrop<wgpu::Queue>,
+    /// What the adapter is.
     pub adapter: AdapterSummary,
+    /// The device's limits, as granted.
     pub limits: wgpu::Limits,
     /// Whether timestamp queries were enabled (for per-kernel device times).
     pub timestamps: bool,

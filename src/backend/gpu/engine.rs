@@ -160,6 +160,7 @@ impl GpuBackend {
         self.max_batch
     }
 
+    /// The device it runs on.
     pub fn context(&self) -> &GpuContext {
         &self.ctx
     }

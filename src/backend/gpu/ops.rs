@@ -32,7 +32,9 @@ pub struct GpuOps {
 /// What the routing kernel produced.
 #[derive(Clone, Debug, PartialEq, Eq)]
 pub struct Routed {
+    /// Windows routed to the upper leaf.
     pub upper: Vec<u32>,
+    /// Windows routed to the lower leaf.
     pub lower: Vec<u32>,
     /// Indirect dispatch arguments (x, y, z) per plan entry: upper leaf's, then lower's.
     pub dispatch_args: Vec<[u32; 3]>,
@@ -75,6 +77,7 @@ fn floats(words: Vec<u32>) -> Vec<f32> {
 }
 
 impl GpuOps {
+    /// A harness on `ctx`.
     pub fn new(ctx: Arc<GpuContext>) -> Result<Self> {
         let pipelines = ctx.checked("compiling the shaders", || {
             Ok(Pipelines::new(
@@ -291,6 +294,7 @@ impl GpuOps {
         Ok(floats(self.run(&planned, &tensors, host, false)?.output))
     }
 
+    /// One max pool over `[batch][channels][h][w]`.
     pub fn max_pool(
         &self,
         input: &[f32],
@@ -352,6 +356,7 @@ impl GpuOps {
         Ok(floats(self.run(&[step], &tensors, host, false)?.output))
     }
 
+    /// ReLU over `data`.
     pub fn relu(&self, data: &[f32]) -> Result<Vec<f32>> {
         let mut tensors = Vec::new();
         let step = Self::lowering(&mut tensors, Precision::F32, KernelVariant::Tiled).relu(

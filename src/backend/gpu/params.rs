@@ -25,6 +25,7 @@ pub enum KernelVariant {
 }
 
 impl KernelVariant {
+    /// The variant's name on the command line.
     pub fn as_str(&self) -> &'static str {
         match self {
             KernelVariant::Tiled => "tiled",
@@ -105,61 +106,101 @@ pub const LEAF_SLOT: u32 = 5;
 
 #[repr(C)]
 #[derive(Clone, Copy, Debug, Pod, Zeroable)]
+/// The conv2d kernels' parameter block (`Conv2dParams` in conv2d.wgsl).
 pub struct Conv2dParams {
+    /// Input channels.
     pub in_channels: u32,
+    /// Input height (samples).
     pub height: u32,
+    /// Input width.
     pub width: u32,
+    /// Output channels.
     pub out_channels: u32,
+    /// Kernel size (square).
     pub kernel: u32,
+    /// Zero padding on each side.
     pub padding: u32,
+    /// Output height.
     pub out_height: u32,
+    /// Output width.
     pub out_width: u32,
+    /// Which slot of the batch-size uniform holds this stage's batch.
     pub batch_slot: u32,
+    /// Offset of the routed window list (leaf stages), in entries.
     pub gather_offset: u32,
     /// 1: ReLU on the output (after the folded batch norm).
     pub relu: u32,
+    /// Padding to 16 bytes.
     pub _pad: u32,
 }
 
 #[repr(C)]
 #[derive(Clone, Copy, Debug, Pod, Zeroable)]
+/// The batch-norm kernel's parameter block.
 pub struct BatchNormParams {
+    /// Channels.
     pub channels: u32,
+    /// Values per channel plane.
     pub plane: u32,
+    /// Which slot of the batch-size uniform holds this stage's batch.
     pub batch_slot: u32,
+    /// 1 when a ReLU follows (fused into the store).
     pub relu: u32,
 }
 
 #[repr(C)]
 #[derive(Clone, Copy, Debug, Pod, Zeroable)]
+/// The max-pool kernel's parameter block.
 pub struct MaxPoolParams {
+    /// Channels.
     pub channels: u32,
+    /// Input height.
     pub height: u32,
+    /// Input width.
     pub width: u32,
+    /// Output height.
     pub out_height: u32,
+    /// Output width.
     pub out_width: u32,
+    /// Pool size.
     pub size: u32,
+    /// Pool stride.
     pub stride: u32,
+    /// Padding above (SAME pooling).
     pub pad_top: u32,
+    /// Padding on the left.
     pub pad_left: u32,
+    /// Which slot of the batch-size uniform holds this stage's batch.
     pub batch_slot: u32,
+    /// Padding to 16 bytes.
     pub _pad: [u32; 2],
 }
 
 #[repr(C)]
 #[derive(Clone, Copy, Debug, Pod, Zeroable)]
+/// The recurrent kernel's parameter block.
 pub struct RecurrentParams {
+    /// Time steps (window samples).
     pub steps: u32,
+    /// Values per step.
     pub input_size: u32,
+    /// Hidden units.
     pub hidden: u32,
     /// 0: LSTM, 1: GRU.
     pub cell: u32,
+    /// 1 for the backward direction.
     pub reverse: u32,
+    /// Values per window in the output.
     pub out_stride: u32,
+    /// Where this direction's state goes in a window's output.
     pub out_offset: u32,
+    /// 1 to zero the output's tail (padding for the dense tiles).
     pub zero_tail: u32,
+    /// Which slot of the batch-size uniform holds this stage's batch.
     pub batch_slot: u32,
+    /// Offset of the routed window list (leaf stages), in entries.
     pub gather_offset: u32,
+    /// Padding to 16 bytes.
     pub _pad: [u32; 2],
 }
 
@@ -210,23 +251,37 @@ pub fn recurrent_out_stride(features: usize) -> usize {
 
 #[repr(C)]
 #[derive(Clone, Copy, Debug, Pod, Zeroable)]
+/// The dense kernels' parameter block.
 pub struct DenseParams {
+    /// Inputs per row.
     pub in_features: u32,
+    /// Outputs per row.
     pub out_features: u32,
+    /// Which slot of the batch-size uniform holds this stage's batch.
     pub batch_slot: u32,
+    /// 1 when a ReLU follows (fused into the store).
     pub relu: u32,
 }
 
 #[repr(C)]
 #[derive(Clone, Copy, Debug, Pod, Zeroable)]
+/// The activation and head kernels' parameter block.
 pub struct ActivationParams {
+    /// Values per window.
     pub per_window: u32,
+    /// Which slot of the batch-size uniform holds this stage's batch.
     pub batch_slot: u32,
+    /// Offset of the routed window list, for scattering into the results.
     pub scatter_offset: u32,
+    /// Where the head's values go in a window's result.
     pub result_offset: u32,
+    /// Which slot holds the leaf's window count (leaf heads).
     pub leaf_slot: u32,
+    /// The leaf's number, written into the result.
     pub leaf_id: u32,
+    /// Values per window in the result buffer.
     pub result_stride: u32,
+    /// Padding to 16 bytes.
     pub _pad: u32,
 }
 
@@ -248,10 +303,15 @@ impl ActivationParams {
 
 #[repr(C)]
 #[derive(Clone, Copy, Debug, Pod, Zeroable)]
+/// The routing kernel's parameter block.
 pub struct RoutingParams {
+    /// Values per window in the result buffer.
     pub result_stride: u32,
+    /// Where the lower leaf's list starts.
     pub lower_offset: u32,
+    /// Windows in the batch.
     pub plan_len: u32,
+    /// P(upper) at or above which a window goes to the upper leaf.
     pub threshold: f32,
 }
 
@@ -259,9 +319,13 @@ pub struct RoutingParams {
 #[repr(C)]
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Pod, Zeroable)]
 pub struct PlanEntry {
+    /// How the workgroup count is derived from the batch (see the kernel).
     pub mode: u32,
+    /// Values per window.
     pub per_window: u32,
+    /// What the count is divided by (the workgroup's size).
     pub divisor: u32,
+    /// A fixed count in x, when not derived.
     pub fixed_x: u32,
 }
 
@@ -337,11 +401,20 @@ pub const MAX_WORKGROUPS: u32 = 65_535;
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum DispatchSize {
     /// One invocation per value, `per_window` values per window.
-    Elementwise { per_window: u32 },
+    Elementwise {
+        /// Values per window.
+        per_window: u32,
+    },
     /// Dense layer: one workgroup per block of output rows and tile of windows.
-    Dense { rows: u32 },
+    Dense {
+        /// Output rows of the layer.
+        rows: u32,
+    },
     /// The same for dense_subgroup.wgsl's larger blocks.
-    DenseSubgroup { rows: u32 },
+    DenseSubgroup {
+        /// Output rows of the layer.
+        rows: u32,
+    },
     /// A single workgroup (routing).
     Single,
     /// One workgroup per window (the recurrent kernel).
@@ -415,7 +488,9 @@ impl DispatchSize {
 pub struct SharedConstant {
     /// Its name in the WGSL.
     pub wgsl: &'static str,
+    /// The WGSL file the constant appears in.
     pub file: ShaderFile,
+    /// Its value.
     pub value: u32,
 }
 
@@ -462,9 +537,13 @@ pub const SHARED_CONSTANTS: [SharedConstant; 14] = [
 /// A `#[repr(C)]` parameter block and its WGSL twin: the struct's name,
 /// size and each named member's offset, as Rust lays them out.
 pub struct UniformLayout {
+    /// The WGSL struct's name.
     pub name: &'static str,
+    /// The WGSL file that declares it.
     pub file: ShaderFile,
+    /// Its size in bytes, as the Rust mirror has it.
     pub size: usize,
+    /// Its members and their offsets, in bytes.
     pub members: Vec<(&'static str, usize)>,
 }
 

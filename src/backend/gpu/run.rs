@@ -16,10 +16,13 @@ use super::timing::PassTimer;
 /// One kernel's device time in a profiled batch.
 #[derive(Clone, Debug, serde::Serialize)]
 pub struct KernelTime {
+    /// The kernel step's label.
     pub label: String,
     /// Windows it ran on (a leaf's share of the batch).
     pub windows: u32,
+    /// Its time, milliseconds.
     pub ms: f64,
+    /// Its arithmetic rate, GFLOP/s.
     pub gflop_s: f64,
     /// Weight bytes read / time, counting each weight once.
     pub weight_gb_s: f64,
@@ -253,10 +256,6 @@ impl Backend for GpuBackend {
             self.precision.as_str(),
             self.kernels.as_str()
         )
-    }
-
-    fn waits_on_device(&self) -> bool {
-        true
     }
 
     fn infer(&self, windows: &[Window]) -> Result<Vec<StageOutputs>> {

@@ -12,15 +12,25 @@ use super::params::Precision;
 /// are also prepended with one weight-format file per [`Precision`].
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
 pub enum ShaderFile {
+    /// Conv2d.wgsl.
     Conv2d,
+    /// Conv2d_subgroup.wgsl.
     Conv2dSubgroup,
+    /// Batch_norm.wgsl.
     BatchNorm,
+    /// Max_pool.wgsl.
     MaxPool,
+    /// Dense.wgsl with the weight format of a precision.
     Dense(Precision),
+    /// Dense_subgroup.wgsl with the weight format of a precision.
     DenseSubgroup(Precision),
+    /// Activation.wgsl (ReLU and the heads).
     Activation,
+    /// Routing.wgsl.
     Routing,
+    /// Ceiling.wgsl (micro-kernels for the ceilings).
     Ceiling,
+    /// Recurrent.wgsl (LSTM and GRU).
     Recurrent,
 }
 
@@ -37,6 +47,7 @@ impl ShaderFile {
         files
     }
 
+    /// The file's name under `shaders/`.
     pub fn file_name(&self) -> &'static str {
         match self {
             ShaderFile::Conv2d => "conv2d.wgsl",
@@ -114,18 +125,31 @@ impl ShaderFile {
 /// One compute entry point.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
 pub enum Kernel {
+    /// The portable convolution.
     Conv2d,
+    /// The convolution for 8-lane subgroups.
     Conv2dSubgroup,
+    /// Batch normalization (inference).
     BatchNorm,
+    /// Max pooling.
     MaxPool,
+    /// The portable dense layer, weights in a precision.
     Dense(Precision),
+    /// The dense layer for 8-lane subgroups, weights in a precision.
     DenseSubgroup(Precision),
+    /// ReLU.
     Relu,
+    /// The sigmoid head (RL-CNN's root).
     SigmoidHead,
+    /// The softmax head.
     SoftmaxHead,
+    /// Routing windows to the leaves.
     Route,
+    /// The bandwidth micro-kernel.
     CopyVec4,
+    /// The FMA micro-kernel.
     FmaLoop,
+    /// An LSTM or GRU layer.
     Recurrent,
 }
 
@@ -151,6 +175,7 @@ impl Kernel {
         Kernel::Recurrent,
     ];
 
+    /// The WGSL file holding the kernel.
     pub fn file(&self) -> ShaderFile {
         match self {
             Kernel::Conv2d => ShaderFile::Conv2d,
@@ -166,6 +191,7 @@ impl Kernel {
         }
     }
 
+    /// Its entry point's name.
     pub fn entry_point(&self) -> &'static str {
         match self {
             Kernel::Conv2d => "conv2d",

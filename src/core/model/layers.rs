@@ -6,15 +6,20 @@ use std::fmt;
 /// Shape of a feature map: channels × height (time) × width (axis).
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub struct MapShape {
+    /// Channels.
     pub channels: usize,
+    /// Rows (window samples).
     pub height: usize,
+    /// Columns (axes).
     pub width: usize,
 }
 
 impl MapShape {
+    /// Values in the map.
     pub fn len(&self) -> usize {
         self.channels * self.height * self.width
     }
+    /// Whether the map holds no value.
     pub fn is_empty(&self) -> bool {
         self.len() == 0
     }
@@ -23,17 +28,21 @@ impl MapShape {
 /// The shape of the activation after a layer.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum Shape {
+    /// A feature map.
     Map(MapShape),
+    /// A vector of features.
     Vector(usize),
 }
 
 impl Shape {
+    /// Values held.
     pub fn len(&self) -> usize {
         match self {
             Shape::Map(m) => m.len(),
             Shape::Vector(n) => *n,
         }
     }
+    /// Whether no value is held.
     pub fn is_empty(&self) -> bool {
         self.len() == 0
     }
@@ -51,9 +60,13 @@ impl fmt::Display for Shape {
 /// What a dense layer applies to its output.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum Activation {
+    /// No activation.
     Identity,
+    /// max(0, x).
     Relu,
+    /// The logistic sigmoid (RL-CNN's root head).
     Sigmoid,
+    /// Softmax over the layer's outputs.
     Softmax,
 }
 
@@ -99,10 +112,15 @@ impl fmt::Display for RecurrentCell {
 /// A square-kernel convolution, stride 1, symmetric zero padding, with bias.
 #[derive(Clone, Debug, PartialEq)]
 pub struct Conv2d {
+    /// The tensor name prefix (`conv1`).
     pub name: String,
+    /// Input channels.
     pub in_channels: usize,
+    /// Output channels.
     pub out_channels: usize,
+    /// Kernel size (square).
     pub kernel: usize,
+    /// Zero padding on each side.
     pub padding: usize,
 }
 
@@ -142,7 +160,9 @@ impl Conv2d {
 /// Batch normalization in eval mode, per channel; eps comes from the weights metadata.
 #[derive(Clone, Debug, PartialEq)]
 pub struct BatchNorm {
+    /// The tensor name prefix (`bn1`).
     pub name: String,
+    /// Channels normalized.
     pub channels: usize,
 }
 
@@ -153,11 +173,14 @@ pub const BATCH_NORM_TENSORS: [&str; 4] = ["weight", "bias", "running_mean", "ru
 /// padding split with the larger half at the end, padded cells never win.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub struct MaxPool {
+    /// Pool size (square).
     pub size: usize,
+    /// Stride.
     pub stride: usize,
 }
 
 impl MaxPool {
+    /// The shape after pooling `m`.
     pub fn output_shape(&self, m: MapShape) -> MapShape {
         MapShape {
             channels: m.channels,
@@ -178,13 +201,18 @@ impl MaxPool {
 /// A fully connected layer, `[out_features][in_features]` weights, with its activation.
 #[derive(Clone, Debug, PartialEq)]
 pub struct Dense {
+    /// The tensor name prefix (`fc1`).
     pub name: String,
+    /// Inputs.
     pub in_features: usize,
+    /// Outputs.
     pub out_features: usize,
+    /// What follows it.
     pub activation: Activation,
 }
 
 impl Dense {
+    /// Multiply-adds times two, per window.
     pub fn flops(&self) -> u64 {
         2 * (self.in_features * self.out_features) as u64
     }
@@ -197,10 +225,15 @@ impl Dense {
 /// direction's (after step 0), as Keras' `Bidirectional(LSTM(n))` does.
 #[derive(Clone, Debug, PartialEq)]
 pub struct Recurrent {
+    /// The tensor name prefix (`lstm`).
     pub name: String,
+    /// LSTM or GRU.
     pub cell: RecurrentCell,
+    /// Values per time step.
     pub input_size: usize,
+    /// Hidden units per direction.
     pub hidden: usize,
+    /// Whether a backward direction runs too.
     pub bidirectional: bool,
 }
 
@@ -224,17 +257,24 @@ impl Recurrent {
 /// One layer of a stage. Named layers own tensors `{stage}.{name}.*` in the weights file.
 #[derive(Clone, Debug, PartialEq)]
 pub enum Layer {
+    /// A convolution.
     Conv2d(Conv2d),
+    /// Batch normalization.
     BatchNorm(BatchNorm),
+    /// ReLU.
     Relu,
+    /// Max pooling.
     MaxPool(MaxPool),
     /// Identity at inference; kept so the description matches the trained network.
     Dropout {
+        /// The fraction dropped in training.
         rate: f32,
     },
     /// Channel-major flatten: feature = c·H·W + h·W + w (PyTorch order).
     Flatten,
+    /// A dense layer.
     Dense(Dense),
+    /// A recurrent layer.
     Recurrent(Recurrent),
 }
 
@@ -259,11 +299,14 @@ pub fn recurrent_tensor_names(reverse: bool) -> [String; 4] {
 /// A tensor a layer expects in the weights file, relative to its stage prefix.
 #[derive(Clone, Debug, PartialEq, Eq)]
 pub struct TensorSpec {
+    /// The tensor's name in the weights file.
     pub name: String,
+    /// Its shape.
     pub shape: Vec<usize>,
 }
 
 impl Layer {
+    /// A convolution's weight tensor.
     pub fn conv(name: &str, in_channels: usize, out_channels: usize) -> Self {
         Layer::Conv2d(Conv2d {
             name: name.into(),
@@ -273,12 +316,14 @@ impl Layer {
             padding: 1,
         })
     }
+    /// A batch norm's weight tensor.
     pub fn batch_norm(name: &str, channels: usize) -> Self {
         Layer::BatchNorm(BatchNorm {
             name: name.into(),
             channels,
         })
     }
+    /// A dense layer's weight tensor.
     pub fn dense(
         name: &str,
         in_features: usize,

@@ -44,7 +44,9 @@ pub enum Head {
 pub struct Stage {
     /// Tensor-name prefix in the weights file: `root`, `upper`, `lower`.
     pub name: String,
+    /// The shape the stage reads.
     pub input: MapShape,
+    /// Its layers, in order.
     pub layers: Vec<Layer>,
 }
 
@@ -62,6 +64,7 @@ impl Stage {
         Ok(shapes)
     }
 
+    /// Parameters in the stage.
     pub fn parameter_count(&self) -> usize {
         self.layers.iter().map(Layer::parameter_count).sum()
     }
@@ -118,12 +121,16 @@ pub enum Architecture {
     /// Recurrent baselines (Table 4): one layer of 30 units over the 400
     /// steps, then a dense 8-way softmax.
     Lstm,
+    /// A bidirectional LSTM (baseline).
     BiLstm,
+    /// A GRU (baseline).
     Gru,
+    /// A bidirectional GRU (baseline).
     BiGru,
 }
 
 impl Architecture {
+    /// Every architecture, RL-CNN first.
     pub const ALL: [Architecture; 7] = [
         Architecture::RlCnn,
         Architecture::Dcnn,
@@ -181,6 +188,7 @@ impl Architecture {
         }
     }
 
+    /// The architecture named as on the command line (`rl-cnn`, `bi-lstm`, …).
     pub fn parse(s: &str) -> Option<Self> {
         Self::ALL.into_iter().find(|a| a.as_str() == s)
     }
@@ -202,7 +210,9 @@ impl fmt::Display for Architecture {
 /// ```
 #[derive(Clone, Debug, PartialEq)]
 pub struct Model {
+    /// Which architecture this is.
     pub architecture: Architecture,
+    /// The first stage (RL-CNN: upper or lower half; baselines: all 8 regions).
     pub root: Stage,
     /// Empty for single-stage models; otherwise `[upper, lower]`: the upper leaf
     /// (R1–R4) runs when the root's P(upper) ≥ 0.5.
@@ -236,6 +246,7 @@ const FLAT_FEATURES: usize = 64 * 100 * 2;
 pub const RECURRENT_HIDDEN: usize = 30;
 
 impl Model {
+    /// The model of `architecture`.
     pub fn new(architecture: Architecture) -> Self {
         match architecture {
             Architecture::RlCnn => {
@@ -313,6 +324,7 @@ impl Model {
         std::iter::once(&self.root).chain(self.leaves.iter())
     }
 
+    /// Parameters in every stage.
     pub fn parameter_count(&self) -> usize {
         self.stages().map(Stage::parameter_count).sum()
     }
@@ -332,6 +344,7 @@ impl Model {
             .collect()
     }
 
+    /// Whether some stage has a batch norm.
     pub fn has_batch_norm(&self) -> bool {
         self.stages().any(Stage::has_batch_norm)
     }

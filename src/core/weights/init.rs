@@ -9,6 +9,7 @@ use crate::core::rng::SplitMix64;
 /// How to initialize.
 #[derive(Clone, Copy, Debug)]
 pub struct InitOptions {
+    /// The generator's seed.
     pub seed: u64,
     /// Also randomize biases and batch-norm statistics (gamma, beta, mean, var),
     /// which He initialization leaves at 0/1; tests use this so every term of

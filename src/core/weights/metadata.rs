@@ -7,27 +7,49 @@ use crate::core::window::Window;
 
 /// Metadata keys, documented in README.md ("Weights format").
 pub mod keys {
+    /// Metadata key: the file format's name.
     pub const FORMAT: &str = "format";
+    /// Metadata key: the format's version.
     pub const FORMAT_VERSION: &str = "format_version";
+    /// Metadata key: the architecture.
     pub const ARCHITECTURE: &str = "architecture";
+    /// Metadata key: how feature maps are flattened.
     pub const FLATTEN: &str = "flatten";
+    /// Metadata key: the batch norms' epsilon.
     pub const BN_EPS: &str = "bn_eps";
+    /// Metadata key: the sample rate, Hz.
     pub const SAMPLE_RATE_HZ: &str = "sample_rate_hz";
+    /// Metadata key: samples per window.
     pub const WINDOW_SAMPLES: &str = "window_samples";
+    /// Metadata key: samples before the onset.
     pub const PRE_TRIGGER_SAMPLES: &str = "pre_trigger_samples";
+    /// Metadata key: the axis names.
     pub const AXES: &str = "axes";
+    /// Metadata key: the normalization's kind.
     pub const NORMALIZATION: &str = "normalization";
+    /// Metadata key: per-axis minima (min-max).
     pub const NORMALIZATION_MIN: &str = "normalization_min";
+    /// Metadata key: per-axis maxima (min-max).
     pub const NORMALIZATION_MAX: &str = "normalization_max";
+    /// Metadata key: per-axis means (standard).
     pub const NORMALIZATION_MEAN: &str = "normalization_mean";
+    /// Metadata key: per-axis standard deviations (standard).
     pub const NORMALIZATION_STD: &str = "normalization_std";
+    /// Metadata key: the class names.
     pub const CLASSES: &str = "classes";
+    /// Metadata key: the provenance: trained or untrained.
     pub const PROVENANCE: &str = "provenance";
+    /// Metadata key: the data set trained on.
     pub const DATASET: &str = "dataset";
+    /// Metadata key: the data set's case.
     pub const CASE: &str = "case";
+    /// Metadata key: epochs trained.
     pub const EPOCHS: &str = "epochs";
+    /// Metadata key: the validation accuracy reached.
     pub const VAL_ACCURACY: &str = "val_accuracy";
+    /// Metadata key: the seed.
     pub const SEED: &str = "seed";
+    /// Metadata key: the command that made the file.
     pub const COMMAND: &str = "command";
 }
 
@@ -44,16 +66,27 @@ pub enum Normalization {
     None,
     /// Per-axis min-max fitted on the training set: `(x - min) / (max - min)`;
     /// values outside the fitted range map outside [0, 1] and are kept.
-    MinMax { min: [f64; AXES], max: [f64; AXES] },
+    MinMax {
+        /// Per-axis minima of the training set.
+        min: [f64; AXES],
+        /// Per-axis maxima of the training set.
+        max: [f64; AXES],
+    },
     /// Per-window, per-axis min-max to [0, 1]; a constant axis maps to 0.
     WindowMinMax,
     /// Per-axis standardization fitted on the training set:
     /// `(x - mean) / std`. The recurrent baselines use it: with min-max
     /// inputs (spread ≈ 0.1 around 0.5) they did not learn (see RESULTS.md).
-    Standard { mean: [f64; AXES], std: [f64; AXES] },
+    Standard {
+        /// Per-axis means of the training set.
+        mean: [f64; AXES],
+        /// Per-axis standard deviations of the training set.
+        std: [f64; AXES],
+    },
 }
 
 impl Normalization {
+    /// The kind's name in the metadata.
     pub fn kind(&self) -> &'static str {
         match self {
             Normalization::None => "none",
@@ -116,16 +149,22 @@ impl Normalization {
 pub struct Provenance {
     /// `true` for weights written by `rlcnn init-weights`.
     pub untrained: bool,
+    /// The data set trained on.
     pub dataset: Option<String>,
+    /// Its case (zero-shot split).
     pub case: Option<u32>,
+    /// Epochs trained.
     pub epochs: Option<u32>,
+    /// The validation accuracy reached.
     pub val_accuracy: Option<f64>,
+    /// The seed of the training run or of the initialization.
     pub seed: Option<u64>,
     /// The command that produced the file, to reproduce it.
     pub command: Option<String>,
 }
 
 impl Provenance {
+    /// Provenance of weights initialized with `seed`, marked untrained.
     pub fn untrained(seed: u64) -> Self {
         Provenance {
             untrained: true,
@@ -142,14 +181,23 @@ impl Provenance {
 /// Everything a weights file says besides its tensors.
 #[derive(Clone, Debug, PartialEq)]
 pub struct Metadata {
+    /// Which architecture the tensors are for.
     pub architecture: Architecture,
+    /// The batch norms' epsilon.
     pub bn_eps: f64,
+    /// The sample rate the model was trained at, Hz.
     pub sample_rate_hz: f64,
+    /// Samples per window (400).
     pub window_samples: usize,
+    /// Samples before the onset in each window (30).
     pub pre_trigger_samples: usize,
+    /// The axis names, in order.
     pub axes: Vec<String>,
+    /// How windows are normalized before the model.
     pub normalization: Normalization,
+    /// The class names (regions), in output order.
     pub classes: Vec<String>,
+    /// Where the weights came from.
     pub provenance: Provenance,
     /// Keys this version does not know, kept so a load/save round trip loses nothing.
     pub extra: BTreeMap<String, String>,

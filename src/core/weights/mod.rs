@@ -22,11 +22,14 @@ use crate::error::{Error, Result};
 /// The element type tensors are stored with in the file.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum StorageDtype {
+    /// Stored as f32.
     F32,
+    /// Stored as f16 (widened to f32 on load).
     F16,
 }
 
 impl StorageDtype {
+    /// `f32` or `f16`.
     pub fn as_str(&self) -> &'static str {
         match self {
             StorageDtype::F32 => "f32",
@@ -38,7 +41,9 @@ impl StorageDtype {
 /// A dense f32 tensor in PyTorch layout (row-major over `shape`).
 #[derive(Clone, Debug, PartialEq)]
 pub struct Tensor {
+    /// Its shape.
     pub shape: Vec<usize>,
+    /// Its values, row-major.
     pub data: Vec<f32>,
 }
 
@@ -54,7 +59,9 @@ fn is_ignored_tensor(name: &str) -> bool {
 /// file said; a Keras-ordered `fc1` is permuted once at load time.
 #[derive(Clone, Debug)]
 pub struct ModelWeights {
+    /// The model the tensors fill.
     pub model: Model,
+    /// The file's metadata.
     pub metadata: Metadata,
     /// How the tensors were stored in the file they came from.
     pub stored_as: StorageDtype,
@@ -213,6 +220,7 @@ impl ModelWeights {
         self.tensors.get_mut(name)
     }
 
+    /// Every tensor, by name.
     pub fn tensors(&self) -> impl Iterator<Item = (&String, &Tensor)> {
         self.tensors.iter()
     }

@@ -14,7 +14,9 @@ use super::*;
 /// Which CSV columns hold time and the six axes.
 #[derive(Clone, Debug, PartialEq)]
 pub struct CsvColumns {
+    /// The time column's name.
     pub time: String,
+    /// The six axis columns' names, in ax, ay, az, gx, gy, gz order.
     pub axes: [String; AXES],
 }
 
@@ -61,13 +63,18 @@ pub const RATE_PROBE_ROWS: usize = 4096;
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Default)]
 pub enum TimeUnit {
     #[default]
+    /// Seconds.
     Seconds,
+    /// Milliseconds.
     Milliseconds,
+    /// Microseconds.
     Microseconds,
+    /// Nanoseconds.
     Nanoseconds,
 }
 
 impl TimeUnit {
+    /// Every unit.
     pub const ALL: [TimeUnit; 4] = [
         TimeUnit::Seconds,
         TimeUnit::Milliseconds,
@@ -103,7 +110,9 @@ pub const DEFAULT_MAX_GAP_PERIODS: f64 = 1.5;
 /// How to read a CSV recording.
 #[derive(Clone, Debug, PartialEq)]
 pub struct CsvFormat {
+    /// Which columns hold time and the axes.
     pub columns: CsvColumns,
+    /// The time column's unit.
     pub time_unit: TimeUnit,
     /// A time step longer than this many sample periods (the median step)
     /// is a gap: the samples after it form a new run (see [`SampleSource::next_run`]).
@@ -167,6 +176,7 @@ impl CsvSource {
         Self::open_with(path, &CsvFormat::from(columns.clone()))
     }
 
+    /// Opens `path` with `format`'s columns, unit and gap rule.
     pub fn open_with(path: &Path, format: &CsvFormat) -> Result<Self> {
         crate::core::files::require_regular_file(path)?;
         if !(format.max_gap_periods.is_finite() && format.max_gap_periods > 1.0) {

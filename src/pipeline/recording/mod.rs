@@ -16,18 +16,23 @@ pub use csv_source::*;
 /// One recording: samples at a fixed rate, axis order ax, ay, az, gx, gy, gz.
 #[derive(Clone, Debug, PartialEq)]
 pub struct Recording {
+    /// The file it was read from.
     pub source: PathBuf,
+    /// Samples per second.
     pub sample_rate_hz: f64,
     /// Time of sample 0, seconds (0 when the file has no time column).
     pub start_time_s: f64,
+    /// The samples, in order.
     pub samples: Vec<[f32; AXES]>,
 }
 
 impl Recording {
+    /// Samples held.
     pub fn len(&self) -> usize {
         self.samples.len()
     }
 
+    /// Whether it holds no sample.
     pub fn is_empty(&self) -> bool {
         self.samples.is_empty()
     }
@@ -58,6 +63,7 @@ pub struct RunStart {
 pub trait SampleSource: Send {
     /// The file the samples come from.
     fn source(&self) -> &Path;
+    /// Samples per second.
     fn sample_rate_hz(&self) -> f64;
     /// Time of sample 0, seconds.
     fn start_time_s(&self) -> f64;
@@ -100,6 +106,7 @@ pub struct NpySource {
 }
 
 impl NpySource {
+    /// Opens an NPY `[T, 6]` recording sampled at `sample_rate_hz`.
     pub fn open(path: &Path, sample_rate_hz: f64) -> Result<Self> {
         if !(sample_rate_hz.is_finite() && sample_rate_hz > 0.0) {
             return Err(Error::InvalidArgument(format!(
@@ -355,10 +362,12 @@ impl Shard {
         self.index
     }
 
+    /// How many shards there are (N).
     pub fn count(&self) -> u32 {
         self.count
     }
 
+    /// Whether `path`'s file name falls in this shard.
     pub fn contains(&self, path: &Path) -> bool {
         let name = path
             .file_name()

@@ -52,13 +52,19 @@ pub enum InputScaling {
 /// Training hyper-parameters.
 #[derive(Clone, Debug, PartialEq)]
 pub struct TrainConfig {
+    /// The architecture trained.
     pub architecture: Architecture,
     /// Min-max for the CNNs, standardization for the recurrent baselines.
     pub input_scaling: InputScaling,
+    /// Epochs.
     pub epochs: usize,
+    /// Windows per step.
     pub batch_size: usize,
+    /// AdamW's learning rate.
     pub learning_rate: f64,
+    /// AdamW's weight decay.
     pub weight_decay: f64,
+    /// The seed (initialization and shuffling).
     pub seed: u64,
     /// Start the LSTM forget gates at this bias (Keras' `unit_forget_bias`
     /// uses 1) instead of PyTorch's uniform draw, so that memory fades slowly
@@ -108,10 +114,15 @@ impl TrainConfig {
 /// What one epoch of one stage did, for progress reports.
 #[derive(Clone, Debug, PartialEq)]
 pub struct EpochReport {
+    /// The stage trained (`root`, a leaf, or the whole model).
     pub stage: String,
+    /// The epoch just finished (1-based).
     pub epoch: usize,
+    /// Epochs in all.
     pub epochs: usize,
+    /// The epoch's mean training loss.
     pub train_loss: f64,
+    /// Accuracy on the validation set after it.
     pub validation_accuracy: f64,
     /// Whether this epoch is the best so far (its parameters are kept).
     pub best: bool,
@@ -119,6 +130,7 @@ pub struct EpochReport {
 
 /// A trained model and how its stages were selected.
 pub struct Trained {
+    /// The trained weights.
     pub weights: ModelWeights,
     /// Best validation accuracy per stage (stage name → accuracy).
     pub stage_validation_accuracy: BTreeMap<String, f64>,

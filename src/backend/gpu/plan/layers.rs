@@ -127,6 +127,7 @@ impl StageLowering<'_> {
         )
     }
 
+    /// The max-pool step.
     pub fn max_pool(
         &mut self,
         name: &str,

@@ -31,7 +31,9 @@ mod layers;
 pub enum Loc {
     /// The batch's input windows.
     Input,
+    /// The first of the two activation buffers.
     Ping,
+    /// The second of the two activation buffers.
     Pong,
 }
 
@@ -54,6 +56,7 @@ pub enum Binding {
     BatchInfo,
     /// Each leaf's list of the batch windows routed to it.
     Indices,
+    /// An activation buffer.
     Activation(Loc),
     /// [`RESULT_STRIDE`] floats per window.
     Results,
@@ -89,6 +92,7 @@ impl PreparedTensor {
         self.words.iter().map(|w| f32::from_bits(*w)).collect()
     }
 
+    /// Bytes the tensor takes on the device.
     pub fn bytes(&self) -> u64 {
         self.words.len() as u64 * 4
     }
@@ -97,6 +101,7 @@ impl PreparedTensor {
 /// One kernel launch of a batch.
 #[derive(Clone, Debug, PartialEq)]
 pub struct PlannedStep {
+    /// Which kernel runs.
     pub kernel: Kernel,
     /// What it computes, e.g. `root.conv1`, for timings and errors.
     pub label: String,
@@ -104,7 +109,9 @@ pub struct PlannedStep {
     pub params: Vec<u8>,
     /// One per binding of the kernel ([`Kernel::bindings`]), in order.
     pub bindings: Vec<Binding>,
+    /// How many workgroups, from the batch.
     pub size: DispatchSize,
+    /// What the step costs per window (for the profile).
     pub cost: Cost,
     /// The host-side batch sizes it runs for: a layer can have one step for
     /// small batches and another for large ones.
@@ -132,9 +139,11 @@ pub struct HeadTarget {
     /// `NONE`, or the offset in `indices` mapping the stage's compact rows
     /// back to batch windows.
     pub scatter_offset: u32,
+    /// Where the head writes in each window's result.
     pub result_offset: u32,
     /// `NONE`, or where to record which leaf ran.
     pub leaf_slot: u32,
+    /// The leaf's number, for leaf heads.
     pub leaf_id: u32,
 }
 
@@ -151,12 +160,14 @@ impl HeadTarget {
 /// Every kernel launch of a batch, and the tensors they read.
 #[derive(Clone, Debug, PartialEq)]
 pub struct Plan {
+    /// The root stage's steps, in order.
     pub root: Vec<PlannedStep>,
     /// Present for two-stage models.
     pub route: Option<PlannedStep>,
     /// Upper then lower leaf; their workgroup counts come from the routing
     /// kernel's indirect arguments, one slot per step.
     pub leaves: Vec<Vec<PlannedStep>>,
+    /// Every tensor the steps read, prepared on the host.
     pub tensors: Vec<PreparedTensor>,
     /// Windows the batch buffers hold.
     pub max_batch: u32,
@@ -191,10 +202,12 @@ impl Plan {
 /// How to lower a model.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub struct LowerOptions {
+    /// Windows per submission the plan is sized for.
     pub max_batch: u32,
     /// Storage of the dense weights: int8 applies to each stage's first dense
     /// layer (fc1, 99 % of the bytes), f16 to all.
     pub precision: Precision,
+    /// The kernel variant the plan uses.
     pub variant: KernelVariant,
 }
 
@@ -329,6 +342,7 @@ pub struct StageLowering<'a> {
 }
 
 impl<'a> StageLowering<'a> {
+    /// A lowering for weights in `precision` with `variant` kernels.
     pub fn new(
         stage: &str,
         batch_slot: u32,
