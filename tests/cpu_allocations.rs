@@ -4,37 +4,18 @@
 
 mod common;
 
-use std::alloc::{GlobalAlloc, Layout, System};
-use std::sync::atomic::{AtomicUsize, Ordering};
-
 use rlcnn::backend::cpu::{CpuBackend, CpuOptions};
 use rlcnn::backend::{Backend, Precision};
 use rlcnn::core::model::Architecture;
 
-/// Counts allocations on every thread (the pool's included).
-struct Counting;
-
-static ALLOCATIONS: AtomicUsize = AtomicUsize::new(0);
-
-unsafe impl GlobalAlloc for Counting {
-    unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
-        ALLOCATIONS.fetch_add(1, Ordering::Relaxed);
-        unsafe { System.alloc(layout) }
-    }
-    unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
-        unsafe { System.dealloc(ptr, layout) }
-    }
-    unsafe fn realloc(&self, ptr: *mut u8, layout: Layout, new_size: usize) -> *mut u8 {
-        ALLOCATIONS.fetch_add(1, Ordering::Relaxed);
-        unsafe { System.realloc(ptr, layout, new_size) }
-    }
-}
-
 #[global_allocator]
-static GLOBAL: Counting = Counting;
+static GLOBAL: common::alloc::Counting = common::alloc::Counting;
 
 #[test]
 fn inference_after_warm_up_allocates_only_its_answers() {
+    // Every backend lives to the end: dropping one stops its pool's threads,
+    // whose teardown allocates while the next case counts.
+    let mut alive = Vec::new();
     for (architecture, precision) in [
         (Architecture::RlCnn, Precision::F32),
         (Architecture::RlCnn, Precision::Int8),
@@ -54,9 +35,9 @@ fn inference_after_warm_up_allocates_only_its_answers() {
         let windows = common::random_windows(19, 4);
         backend.infer(&windows).unwrap(); // warm-up: buffers grow here
         for batch in [19usize, 1, 7] {
-            let before = ALLOCATIONS.load(Ordering::Relaxed);
+            let before = common::alloc::allocations();
             let outputs = backend.infer(&windows[..batch]).unwrap();
-            let made = ALLOCATIONS.load(Ordering::Relaxed) - before;
+            let made = common::alloc::allocations() - before;
             // The result Vec, each window's root probabilities and logits
             // and, for two-stage models, its leaf's.
             let answers = 1 + batch * 2 * (1 + architecture.is_two_stage() as usize);
@@ -71,5 +52,6 @@ fn inference_after_warm_up_allocates_only_its_answers() {
                 precision.as_str()
             );
         }
+        alive.push(backend);
     }
 }

@@ -6,8 +6,6 @@
 
 mod common;
 
-use std::alloc::{GlobalAlloc, Layout, System};
-use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::Arc;
 
 use rlcnn::backend::{BackendChoice, Precision};
@@ -15,32 +13,10 @@ use rlcnn::core::model::Architecture;
 use rlcnn::core::window::WINDOW_VALUES;
 use rlcnn::{Localizer, Rejection, Scored};
 
-struct Counting;
-
-static ALLOCATIONS: AtomicUsize = AtomicUsize::new(0);
-
-unsafe impl GlobalAlloc for Counting {
-    unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
-        ALLOCATIONS.fetch_add(1, Ordering::Relaxed);
-        unsafe { System.alloc(layout) }
-    }
-    unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
-        unsafe { System.dealloc(ptr, layout) }
-    }
-    unsafe fn realloc(&self, ptr: *mut u8, layout: Layout, new_size: usize) -> *mut u8 {
-        ALLOCATIONS.fetch_add(1, Ordering::Relaxed);
-        unsafe { System.realloc(ptr, layout, new_size) }
-    }
-}
+use common::alloc::allocations_in;
 
 #[global_allocator]
-static GLOBAL: Counting = Counting;
-
-fn allocations_in(f: impl FnOnce()) -> usize {
-    let before = ALLOCATIONS.load(Ordering::Relaxed);
-    f();
-    ALLOCATIONS.load(Ordering::Relaxed) - before
-}
+static GLOBAL: common::alloc::Counting = common::alloc::Counting;
 
 fn placeholder() -> Scored {
     Err(Rejection::NonFinite { sample: 0, axis: 0 })
@@ -49,6 +25,10 @@ fn placeholder() -> Scored {
 #[test]
 fn hot_path_matches_localize_and_allocates_nothing_after_warm_up() {
     const BATCH: usize = 5;
+    // Every localizer lives to the end: dropping one stops its pool's
+    // thread, whose teardown allocates, on another thread, while the next
+    // case counts (the counter sees every thread).
+    let mut alive = Vec::new();
     for (architecture, precision) in [
         (Architecture::RlCnn, Precision::F32),
         (Architecture::RlCnn, Precision::Int8),
@@ -100,5 +80,6 @@ fn hot_path_matches_localize_and_allocates_nothing_after_warm_up() {
             made, 0,
             "{label}: {made} heap allocations in 22 hot-path calls after warm-up"
         );
+        alive.push(localizer);
     }
 }

@@ -178,8 +178,9 @@ fn bad_recordings_name_the_file_line_and_problem() {
 
 #[test]
 fn a_short_noise_block_hands_windows_over_while_streaming() {
-    // The controller example's setting: 15-sample chunks, 800-sample noise
-    // blocks. Each shipped sample's collision comes out of `push`, within one
+    // A streaming caller's setting (before the causal monitor, the controller
+    // example's): 15-sample chunks, 800-sample noise blocks. Each shipped
+    // sample's collision comes out of `push`, within one
     // block of its window being complete, and equals the offline segmentation.
     let params = DetectorParams {
         noise_block_samples: 800,
