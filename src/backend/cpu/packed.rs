@@ -396,6 +396,42 @@ fn pack_panels_f32(
     pack_panels(rows, cols, |n, k| w[n * cols + column(k)], 0.0)
 }
 
+/// `len` copies of `value`, backed by transparent huge pages where the
+/// kernel allows it (Linux with THP in `madvise` or `always` mode). Every
+/// window reads a stage's dense panels whole (53 MB per stage for RL-CNN in
+/// f32): with 4 KiB pages that is some 13 000 page-table entries per stage,
+/// which the TLB cannot hold and which go cold between collisions; with
+/// 2 MiB pages, 26. Measured in BENCHMARKS.md ("Huge pages for the dense
+/// panels").
+fn huge_page_vec<T: Copy>(len: usize, value: T) -> Vec<T> {
+    let mut v = Vec::with_capacity(len);
+    #[cfg(target_os = "linux")]
+    advise_huge_pages(v.as_mut_ptr() as *mut u8, len * std::mem::size_of::<T>());
+    v.resize(len, value);
+    v
+}
+
+/// Asks the kernel to back the 2 MiB-aligned part of `[ptr, ptr + bytes)`
+/// with huge pages, before anything touches it.
+#[cfg(target_os = "linux")]
+fn advise_huge_pages(ptr: *mut u8, bytes: usize) {
+    const HUGE_PAGE: usize = 2 << 20;
+    if bytes < 2 * HUGE_PAGE {
+        return;
+    }
+    let start = (ptr as usize).next_multiple_of(HUGE_PAGE);
+    let end = (ptr as usize + bytes) / HUGE_PAGE * HUGE_PAGE;
+    if end > start {
+        // SAFETY: [start, end) lies inside the allocation `ptr` heads, of
+        // at least `bytes` bytes, and is page-aligned. MADV_HUGEPAGE changes
+        // only how the kernel backs the range, never its contents or
+        // validity; if it fails (THP disabled), ordinary pages back it.
+        unsafe {
+            libc::madvise(start as *mut libc::c_void, end - start, libc::MADV_HUGEPAGE);
+        }
+    }
+}
+
 fn pack_panels<T: Copy>(
     rows: usize,
     cols: usize,
@@ -403,7 +439,7 @@ fn pack_panels<T: Copy>(
     zero: T,
 ) -> Vec<T> {
     let panels = rows.div_ceil(PANEL);
-    let mut out = vec![zero; panels * cols * PANEL];
+    let mut out = huge_page_vec(panels * cols * PANEL, zero);
     for p in 0..panels {
         for k in 0..cols {
             let dst = &mut out[(p * cols + k) * PANEL..][..PANEL];
