@@ -49,6 +49,9 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         Localizer::builder(weights)
             .backend(BackendChoice::Auto)
             .max_batch(1)
+            // One CPU thread, so a core stays free for the control loop
+            // (on two cores, two threads made pushes wait: BENCHMARKS.md).
+            .threads(1)
             .build()?,
     );
     let _ = localizer.localize_one(&[0.5; WINDOW_VALUES])?;
