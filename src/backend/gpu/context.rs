@@ -399,6 +399,41 @@ impl GpuContext {
         self.map_and_read(&staging, bytes)
     }
 
+    /// The answer of a `map_async` whose submission the queue has finished.
+    /// Usually the wait that saw it finish ran the callback. But when
+    /// several threads share the device, another thread's poll can collect
+    /// the callback and run it a moment after this thread's wait returned
+    /// (seen as a rare "never answered" in the tests, which share one
+    /// device). So this polls again, without blocking, until the answer
+    /// comes: at most the wait timeout, and a lost device ends it at once.
+    fn mapping_answer<T>(&self, rx: &std::sync::mpsc::Receiver<T>) -> Result<T> {
+        let deadline = std::time::Instant::now() + self.wait_timeout;
+        loop {
+            match rx.try_recv() {
+                Ok(answer) => return Ok(answer),
+                Err(std::sync::mpsc::TryRecvError::Disconnected) => {
+                    return Err(self
+                        .usable("reading results back")
+                        .err()
+                        .unwrap_or_else(|| {
+                            Error::Gpu("result mapping was dropped unanswered".into())
+                        }))
+                }
+                Err(std::sync::mpsc::TryRecvError::Empty) => {
+                    self.usable("reading results back")?;
+                    if std::time::Instant::now() >= deadline {
+                        return Err(Error::Gpu(format!(
+                            "result mapping was not answered within {} s of the queue finishing",
+                            self.wait_timeout.as_secs_f64()
+                        )));
+                    }
+                    let _ = self.device.poll(wgpu::PollType::Poll);
+                    std::thread::sleep(std::time::Duration::from_micros(100));
+                }
+            }
+        }
+    }
+
     /// Maps an already-filled MAP_READ buffer and copies its first `bytes` bytes.
     pub fn map_and_read(&self, staging: &wgpu::Buffer, bytes: u64) -> Result<Vec<u8>> {
         let slice = staging.slice(..bytes.max(4));
@@ -407,13 +442,7 @@ impl GpuContext {
             let _ = tx.send(r);
         });
         self.wait("reading results back")?;
-        // The wait returned, so the callback has run (or never will: a lost device).
-        rx.try_recv()
-            .map_err(|_| {
-                self.usable("reading results back")
-                    .err()
-                    .unwrap_or_else(|| Error::Gpu("result mapping was never answered".into()))
-            })?
+        self.mapping_answer(&rx)?
             .map_err(|e| Error::Gpu(format!("cannot map the results: {e}")))?;
         let data = slice
             .get_mapped_range()
