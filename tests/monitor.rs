@@ -132,12 +132,7 @@ fn assert_same_collisions(
 #[test]
 fn shipped_recordings_give_the_batch_collisions_and_answers() {
     let localizer = shipped_localizer();
-    let mut files: Vec<_> = std::fs::read_dir("weights/samples")
-        .unwrap()
-        .map(|e| e.unwrap().path())
-        .collect();
-    files.sort();
-    assert_eq!(files.len(), 8);
+    let files = common::shipped_sample_recordings();
     for file in files {
         let recording = read_csv(&file, &CsvColumns::default()).unwrap();
         let batch = batch_collisions(&localizer, &recording);

@@ -186,13 +186,7 @@ fn a_short_noise_block_hands_windows_over_while_streaming() {
         noise_block_samples: 800,
         ..DetectorParams::default()
     };
-    let mut files: Vec<_> = std::fs::read_dir("weights/samples")
-        .unwrap()
-        .map(|e| e.unwrap().path())
-        .filter(|p| p.extension().is_some_and(|x| x == "csv"))
-        .collect();
-    files.sort();
-    assert_eq!(files.len(), 8);
+    let files = common::shipped_sample_recordings();
     for path in files {
         let recording = read_csv(&path, &CsvColumns::default()).unwrap();
         let mut segmenter = rlcnn::pipeline::segment::Segmenter::new(params, 30).unwrap();

@@ -3,6 +3,8 @@
 //! regenerated here: the generator is deterministic), and localize the
 //! shipped sample recordings.
 
+mod common;
+
 use std::path::Path;
 use std::sync::Arc;
 
@@ -118,12 +120,7 @@ fn recurrent_baseline_results_reach_their_stated_accuracy() {
 fn shipped_samples_hold_one_collision_each_and_are_localized() {
     let weights = Arc::new(ModelWeights::load(SHIPPED).unwrap());
     let localizer = Localizer::reference(weights);
-    let mut files: Vec<_> = std::fs::read_dir("weights/samples")
-        .unwrap()
-        .map(|e| e.unwrap().path())
-        .collect();
-    files.sort();
-    assert_eq!(files.len(), 8);
+    let files = common::shipped_sample_recordings();
     // What the shipped model answers, as the README shows it: 4 of the 8
     // zero-shot samples right (p01 → R2, p08 → R7, p24 → R4, p30 → R3 wrong).
     let expected = ["R2", "R7", "R3", "R4", "R4", "R3", "R7", "R8"];

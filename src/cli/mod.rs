@@ -159,6 +159,32 @@ pub struct BackendOptions {
     pub kernels: KernelVariantArg,
 }
 
+/// The sensor's full scale, for `score` and `monitor`.
+#[derive(clap::Args, Debug, Clone)]
+pub struct FullScaleArgs {
+    /// Accelerometer full scale (recorded units, e.g. 156.9 for ±16 g in m/s²):
+    /// windows reaching it are rejected as clipped (and `monitor` reports such samples).
+    #[arg(long, value_parser = ranges::full_scale)]
+    pub accel_full_scale: Option<f32>,
+    /// Gyroscope full scale (recorded units): windows reaching it are rejected
+    /// as clipped (and `monitor` reports such samples).
+    #[arg(long, value_parser = ranges::full_scale)]
+    pub gyro_full_scale: Option<f32>,
+}
+
+impl FullScaleArgs {
+    /// `localizer` checking windows against the full scale given, if any
+    /// (an axis group not given is not checked).
+    pub fn apply(&self, localizer: rlcnn::Localizer) -> rlcnn::Localizer {
+        if self.accel_full_scale.is_none() && self.gyro_full_scale.is_none() {
+            return localizer;
+        }
+        let a = self.accel_full_scale.unwrap_or(f32::INFINITY);
+        let g = self.gyro_full_scale.unwrap_or(f32::INFINITY);
+        localizer.with_full_scale([a, a, a, g, g, g])
+    }
+}
+
 /// Which GPU kernel variant runs the dense and convolution layers.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
 pub enum KernelVariantArg {

@@ -18,7 +18,7 @@ use rlcnn::{Localizer, ModelWeights, Rejection};
 
 use super::inputs;
 use super::recording_args::{DetectorArgs, RecordingArgs};
-use super::{BackendOptions, EXIT_INPUTS_FAILED, EXIT_REJECTED};
+use super::{BackendOptions, FullScaleArgs, EXIT_INPUTS_FAILED, EXIT_REJECTED};
 
 #[derive(clap::Args, Debug)]
 pub struct Args {
@@ -52,12 +52,8 @@ pub struct Args {
     #[arg(long, default_value_t = MonitorOptions::default().noise_window_samples as u64,
           value_parser = clap::value_parser!(u64).range(64..=rlcnn::pipeline::segment::DetectorParams::MAX_SAMPLES as u64))]
     noise_window_samples: u64,
-    /// Accelerometer full scale (recorded units): samples reaching it are bad.
-    #[arg(long, value_parser = super::ranges::full_scale)]
-    accel_full_scale: Option<f32>,
-    /// Gyroscope full scale (recorded units): samples reaching it are bad.
-    #[arg(long, value_parser = super::ranges::full_scale)]
-    gyro_full_scale: Option<f32>,
+    #[command(flatten)]
+    full_scale: FullScaleArgs,
     #[command(flatten)]
     recording: RecordingArgs,
     #[command(flatten)]
@@ -119,15 +115,8 @@ pub fn run(args: Args) -> rlcnn::Result<ExitCode> {
     let weights = Arc::new(ModelWeights::load(&args.weights)?);
     let rate_hz = weights.metadata.sample_rate_hz;
     let recording_options = args.recording.options(rate_hz)?;
-    let mut localizer = Localizer::new(weights.clone(), args.backend.build(weights.clone())?);
-    if args.accel_full_scale.is_some() || args.gyro_full_scale.is_some() {
-        let (a, g) = (
-            args.accel_full_scale.unwrap_or(f32::INFINITY),
-            args.gyro_full_scale.unwrap_or(f32::INFINITY),
-        );
-        localizer = localizer.with_full_scale([a, a, a, g, g, g]);
-    }
-    let localizer = Arc::new(localizer);
+    let localizer = Localizer::new(weights.clone(), args.backend.build(weights.clone())?);
+    let localizer = Arc::new(args.full_scale.apply(localizer));
     let options = MonitorOptions {
         detector: args.detector.params()?,
         noise_window_samples: args.noise_window_samples as usize,
@@ -152,7 +141,6 @@ pub fn run(args: Args) -> rlcnn::Result<ExitCode> {
     let timeout = Duration::from_secs_f64(args.backend.gpu_timeout_s) * 2;
     let mut streams = Vec::new();
     let (mut failed, mut unlocalized) = (0usize, 0usize);
-    let mut off_thread = false;
     for path in &inputs.files {
         let result = (|| -> rlcnn::Result<()> {
             let AtModelRate { source, clock } =
@@ -166,7 +154,6 @@ pub fn run(args: Args) -> rlcnn::Result<ExitCode> {
                 let mut chunks = rx.into_iter();
                 loop {
                     let monitor = CollisionMonitor::new(localizer.clone(), options)?;
-                    off_thread = monitor.localizes_off_thread();
                     let mut replay = Replay::new(monitor, chunk, rate_hz, pace);
                     let mut show = |event: &MonitorEvent| {
                         if !matches!(event, MonitorEvent::Collision(c) if c.answer.is_ok()) {
@@ -240,7 +227,7 @@ pub fn run(args: Args) -> rlcnn::Result<ExitCode> {
                 Pace::AsFastAsPossible => "fast",
             },
             chunk_samples: chunk,
-            localizes_off_thread: off_thread,
+            localizes_off_thread: options.execution == Execution::Thread,
             batch1_latency: batch1,
             streams,
         };

@@ -12,7 +12,7 @@ use rlcnn::{Error, Localizer, ModelWeights, Scored};
 
 use super::inputs::{self, Inputs};
 use super::recording_args::{DetectorArgs, RecordingArgs};
-use super::{ranges, BackendOptions, FormatArg, EXIT_INPUTS_FAILED, EXIT_REJECTED};
+use super::{BackendOptions, FormatArg, FullScaleArgs, EXIT_INPUTS_FAILED, EXIT_REJECTED};
 
 #[derive(clap::Args, Debug)]
 pub struct Args {
@@ -25,13 +25,8 @@ pub struct Args {
     /// (any case), hidden files and the run's own outputs left out.
     #[arg(long, num_args = 1.., required = true)]
     input: Vec<PathBuf>,
-    /// Accelerometer full scale (recorded units, e.g. 156.9 for ±16 g in m/s²):
-    /// windows reaching it are rejected as clipped.
-    #[arg(long, value_parser = ranges::full_scale)]
-    accel_full_scale: Option<f32>,
-    /// Gyroscope full scale (recorded units): windows reaching it are rejected as clipped.
-    #[arg(long, value_parser = ranges::full_scale)]
-    gyro_full_scale: Option<f32>,
+    #[command(flatten)]
+    full_scale: FullScaleArgs,
     /// Axis order of pre-segmented NPY windows.
     #[arg(long, value_enum, default_value_t = LayoutArg::SamplesFirst)]
     layout: LayoutArg,
@@ -109,14 +104,7 @@ pub fn run(args: Args) -> rlcnn::Result<ExitCode> {
     let weights = Arc::new(ModelWeights::load(&args.weights)?);
     let options = args.recording.options(weights.metadata.sample_rate_hz)?;
     let backend = args.backend.build(weights.clone())?;
-    let mut localizer = Localizer::new(weights, backend);
-    if args.accel_full_scale.is_some() || args.gyro_full_scale.is_some() {
-        let (a, g) = (
-            args.accel_full_scale.unwrap_or(f32::INFINITY),
-            args.gyro_full_scale.unwrap_or(f32::INFINITY),
-        );
-        localizer = localizer.with_full_scale([a, a, a, g, g, g]);
-    }
+    let localizer = args.full_scale.apply(Localizer::new(weights, backend));
 
     let out_name = args.output.clone().unwrap_or_else(|| "<stdout>".into());
     let io_err = |e| Error::Io {

@@ -53,13 +53,16 @@ pub fn random_windows(n: usize, seed: u64) -> Vec<Window> {
         .collect()
 }
 
-/// The `q`-quantile (0..=1) of sorted values, nearest rank.
+/// The `q`-quantile (0..=1) of sorted values, nearest rank; NaN for none.
 pub fn quantile(sorted: &[f64], q: f64) -> f64 {
-    if sorted.is_empty() {
-        return f64::NAN;
-    }
+    nearest_rank(sorted, q).unwrap_or(f64::NAN)
+}
+
+/// The `q`-quantile (0..=1) of sorted values by nearest rank, `None` for
+/// none: the one rule every percentile rlcnn reports uses.
+pub fn nearest_rank<T: Copy>(sorted: &[T], q: f64) -> Option<T> {
     let rank = (q * sorted.len() as f64).ceil() as usize;
-    sorted[rank.clamp(1, sorted.len()) - 1]
+    sorted.get(rank.clamp(1, sorted.len().max(1)) - 1).copied()
 }
 
 /// Batch-1 latency: `warmup` untimed runs, then `runs` timed ones.

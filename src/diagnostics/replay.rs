@@ -7,6 +7,7 @@
 use std::time::{Duration, Instant};
 
 use crate::core::window::Sample;
+use crate::diagnostics::bench::nearest_rank;
 use crate::error::Result;
 use crate::monitor::{CollisionMonitor, MonitorEvent};
 
@@ -39,14 +40,7 @@ impl Percentiles {
     /// Of `values` (sorted here); all zero for none.
     pub fn of(values: &mut [Duration]) -> Self {
         values.sort_unstable();
-        let at = |q: f64| {
-            if values.is_empty() {
-                Duration::ZERO
-            } else {
-                let rank = ((q * values.len() as f64).ceil() as usize).clamp(1, values.len());
-                values[rank - 1]
-            }
-        };
+        let at = |q: f64| nearest_rank(values, q).unwrap_or_default();
         Percentiles {
             count: values.len(),
             p50: at(0.50),

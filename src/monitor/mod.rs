@@ -57,9 +57,10 @@ pub struct MonitorOptions {
     /// With [`Execution::Thread`]: localize two throwaway windows (the
     /// latest 400 samples) while a collision's window fills, at its onset
     /// and half-way, so that the backend is warm when the window completes.
-    /// Measured here: after 1.5 s idle a CPU localization took about twice
-    /// its back-to-back time (caches, TLB and clocks gone cold); a warm-up
-    /// 230 ms before brought it back within 1.3× (BENCHMARKS.md).
+    /// Measured here with 4 KiB pages: after 1.5 s idle a CPU localization
+    /// took about twice its back-to-back time; a warm-up 230 ms before
+    /// brought it back within 1.3×. With the CPU backend's huge pages the
+    /// warm-up gains much less (1 ms at p99; BENCHMARKS.md).
     pub warm_up: bool,
 }
 
@@ -285,7 +286,10 @@ impl CollisionMonitor {
                     break;
                 }
                 self.waiting.pop_front();
-                self.localize(onset, start, pushed_at, events);
+                // Windows complete one sample at a time, so this one ends
+                // at the latest sample.
+                debug_assert_eq!(start + WINDOW_SAMPLES, self.pushed);
+                self.localize(onset, pushed_at, events);
             }
         }
         self.collect(events, None);
@@ -358,10 +362,8 @@ impl CollisionMonitor {
         if self.pushed < WINDOW_SAMPLES {
             return;
         }
-        let mut values = Vec::with_capacity(WINDOW_VALUES);
-        for t in self.pushed - WINDOW_SAMPLES..self.pushed {
-            values.extend_from_slice(&self.ring[t % WINDOW_SAMPLES]);
-        }
+        let mut values = vec![0.0; WINDOW_VALUES];
+        latest_window(&self.ring, self.pushed, &mut values);
         // Dropping the handle discards the answer; a failure shows on the
         // real window's localization.
         drop(thread.submit(values));
@@ -380,20 +382,12 @@ impl CollisionMonitor {
         }));
     }
 
-    /// Localizes the window `[start, start + 400)`, the latest 400 samples.
-    fn localize(
-        &mut self,
-        onset: usize,
-        start: usize,
-        pushed_at: Instant,
-        events: &mut Vec<MonitorEvent>,
-    ) {
+    /// Localizes the collision at `onset`, whose window is the latest 400 samples.
+    fn localize(&mut self, onset: usize, pushed_at: Instant, events: &mut Vec<MonitorEvent>) {
         self.windows_cut += 1;
         if let Some(thread) = &self.thread {
-            let mut values = Vec::with_capacity(WINDOW_VALUES);
-            for t in start..start + WINDOW_SAMPLES {
-                values.extend_from_slice(&self.ring[t % WINDOW_SAMPLES]);
-            }
+            let mut values = vec![0.0; WINDOW_VALUES];
+            latest_window(&self.ring, self.pushed, &mut values);
             match thread.submit(values) {
                 Ok(pending) => self.in_flight.push_back(InFlight {
                     onset_sample: onset,
@@ -407,9 +401,7 @@ impl CollisionMonitor {
             }
             return;
         }
-        for (i, t) in (start..start + WINDOW_SAMPLES).enumerate() {
-            self.window[i * AXES..(i + 1) * AXES].copy_from_slice(&self.ring[t % WINDOW_SAMPLES]);
-        }
+        latest_window(&self.ring, self.pushed, &mut self.window);
         let window: &[f32; WINDOW_VALUES] = self.window[..].try_into().expect("one window");
         let started_at = Instant::now();
         let answer = self.localizer.localize_one(window);
@@ -471,5 +463,15 @@ impl CollisionMonitor {
             };
             events.push(event);
         }
+    }
+}
+
+/// Copies the latest [`WINDOW_SAMPLES`] samples of `ring` (sample t at
+/// `t % WINDOW_SAMPLES`, `pushed` so far), oldest first, into `out`.
+fn latest_window(ring: &[Sample], pushed: usize, out: &mut [f32]) {
+    let oldest = pushed % WINDOW_SAMPLES;
+    let in_order = ring[oldest..].iter().chain(&ring[..oldest]);
+    for (slot, sample) in out.chunks_exact_mut(AXES).zip(in_order) {
+        slot.copy_from_slice(sample);
     }
 }

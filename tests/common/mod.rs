@@ -283,3 +283,16 @@ pub fn csv_of(rec: &rlcnn::pipeline::recording::Recording, header: &str) -> Stri
     }
     out
 }
+
+/// The shipped sample recordings (`weights/samples/*.csv`), in name order:
+/// all 8 of them.
+pub fn shipped_sample_recordings() -> Vec<std::path::PathBuf> {
+    let mut files: Vec<_> = std::fs::read_dir("weights/samples")
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .filter(|p| p.extension().is_some_and(|x| x == "csv"))
+        .collect();
+    files.sort();
+    assert_eq!(files.len(), 8, "{files:?}");
+    files
+}

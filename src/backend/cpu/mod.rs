@@ -241,20 +241,6 @@ impl CpuBackend {
         self.precision
     }
 
-    /// Reads one byte of every cache line of the packed weights, so that a
-    /// call after a long idle spell finds them in the caches.
-    pub fn touch_weights(&self) {
-        let mut sum = 0u8;
-        for stage in std::iter::once(&self.root).chain(&self.leaves) {
-            for buffer in stage.weight_buffers() {
-                for line in buffer.iter().step_by(64) {
-                    sum = sum.wrapping_add(*line);
-                }
-            }
-        }
-        std::hint::black_box(sum);
-    }
-
     /// Bytes of packed weights held (all stages).
     pub fn weight_bytes(&self) -> usize {
         std::iter::once(&self.root)

@@ -134,38 +134,6 @@ impl PackedStage {
     }
 
     /// Bytes of packed weights.
-    /// Every weight buffer of the stage, as bytes.
-    pub fn weight_buffers(&self) -> Vec<&[u8]> {
-        let mut buffers: Vec<&[u8]> = Vec::new();
-        match &self.features {
-            Features::Cnn { conv1, conv2 } => {
-                for c in [conv1, conv2] {
-                    buffers.push(bytemuck::cast_slice(&c.weights));
-                    buffers.push(bytemuck::cast_slice(&c.bias));
-                }
-            }
-            Features::Recurrent(r) => {
-                for d in &r.directions {
-                    for w in [&d.w_ih, &d.w_hh, &d.b_ih, &d.b_hh] {
-                        buffers.push(bytemuck::cast_slice(w));
-                    }
-                }
-            }
-        }
-        for layer in &self.dense {
-            match &layer.store {
-                PanelStore::F32(w) => buffers.push(bytemuck::cast_slice(w)),
-                PanelStore::F16(w) => buffers.push(bytemuck::cast_slice(w)),
-                PanelStore::Int8 { values, scale } => {
-                    buffers.push(bytemuck::cast_slice(values));
-                    buffers.push(bytemuck::cast_slice(scale));
-                }
-            }
-            buffers.push(bytemuck::cast_slice(&layer.bias));
-        }
-        buffers
-    }
-
     /// Bytes of weights held.
     pub fn weight_bytes(&self) -> usize {
         let conv = match &self.features {
@@ -400,9 +368,9 @@ fn pack_panels_f32(
 /// kernel allows it (Linux with THP in `madvise` or `always` mode). Every
 /// window reads a stage's dense panels whole (53 MB per stage for RL-CNN in
 /// f32): with 4 KiB pages that is some 13 000 page-table entries per stage,
-/// which the TLB cannot hold and which go cold between collisions; with
-/// 2 MiB pages, 26. Measured in BENCHMARKS.md ("Huge pages for the dense
-/// panels").
+/// far more than a TLB holds; with 2 MiB pages, 26. The effect (faster
+/// batch-1 calls, and far less slowdown after idling) is measured in
+/// BENCHMARKS.md ("Huge pages for the dense panels").
 fn huge_page_vec<T: Copy>(len: usize, value: T) -> Vec<T> {
     let mut v = Vec::with_capacity(len);
     #[cfg(target_os = "linux")]
