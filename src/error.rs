@@ -34,6 +34,18 @@ pub enum Error {
         problems: Vec<String>,
     },
 
+    /// A safetensors file without rlcnn's metadata (a plain PyTorch
+    /// `state_dict`, a Hugging Face export): `rlcnn import` converts it once.
+    #[error("{path}: not an rlcnn weights file yet: its metadata lacks {}. Convert it once with\n  rlcnn import {path} --out {suggested_out} --normalization none|minmax|window-minmax|standard [--normalization-min … --normalization-max … | --normalization-mean … --normalization-std … | --fit-normalization TRAINING_WINDOWS.npy]\n(the normalization the model was trained with is the one thing import cannot infer; --architecture, --flatten, --bn-eps, --sample-rate-hz and --pre-trigger-samples are inferred or defaulted, and import says which)", .missing.join(", "))]
+    NotImported {
+        /// The file.
+        path: PathBuf,
+        /// The rlcnn metadata keys it lacks.
+        missing: Vec<String>,
+        /// Where the import command would write the converted file.
+        suggested_out: PathBuf,
+    },
+
     /// An input file that cannot be used (wrong shape, dtype, truncated, …).
     #[error("{path}: {reason}")]
     InvalidInput {

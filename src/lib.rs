@@ -22,6 +22,8 @@ pub mod backend;
 pub mod core;
 pub mod diagnostics;
 pub mod error;
+#[cfg(feature = "interop")]
+pub mod interop;
 pub mod localizer;
 pub mod monitor;
 #[cfg(feature = "formats")]

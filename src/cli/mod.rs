@@ -3,6 +3,8 @@
 
 mod bench;
 mod eval;
+mod export_onnx;
+mod import;
 mod info;
 mod init_weights;
 mod inputs;
@@ -55,6 +57,10 @@ enum Command {
     Score(score::Args),
     /// Write randomly initialized (He-normal) weights marked `untrained`.
     InitWeights(init_weights::Args),
+    /// Convert a model from PyTorch (state_dict safetensors), ONNX or Keras (a tools/keras_weights.py dump) into an rlcnn weights file.
+    Import(import::Args),
+    /// Write the model's stages as ONNX graphs (opset 17), for ONNX Runtime or TensorRT.
+    ExportOnnx(export_onnx::Args),
     /// Run a backend (the GPU by default, or the native CPU one) and the f64 reference on the same windows and compare them.
     Verify(verify::Args),
     /// Batch-1 latency, throughput per batch size and device memory.
@@ -296,6 +302,8 @@ pub fn run(cli: Cli) -> rlcnn::Result<ExitCode> {
         Command::Info(a) => info::run(a),
         Command::Score(a) => score::run(a),
         Command::InitWeights(a) => init_weights::run(a),
+        Command::Import(a) => import::run(a),
+        Command::ExportOnnx(a) => export_onnx::run(a),
         Command::Verify(a) => verify::run(a),
         Command::Bench(a) => bench::run(a),
         Command::Segment(a) => segment::run(a),

@@ -51,6 +51,26 @@ pub mod keys {
     pub const SEED: &str = "seed";
     /// Metadata key: the command that made the file.
     pub const COMMAND: &str = "command";
+    /// Metadata key: another tool's `format` value (e.g. Hugging Face's
+    /// "pt"), kept when rlcnn writes its own.
+    pub const SOURCE_FORMAT: &str = "source_format";
+    /// Metadata key: that tool's `format_version`, kept likewise.
+    pub const SOURCE_FORMAT_VERSION: &str = "source_format_version";
+
+    /// The keys every rlcnn file must have: a file that lacks any of them
+    /// and is not marked `format: rlcnn` is taken for a foreign export
+    /// (e.g. a plain PyTorch `state_dict`) that `rlcnn import` converts.
+    pub const REQUIRED: [&str; 9] = [
+        ARCHITECTURE,
+        BN_EPS,
+        SAMPLE_RATE_HZ,
+        WINDOW_SAMPLES,
+        PRE_TRIGGER_SAMPLES,
+        AXES,
+        NORMALIZATION,
+        CLASSES,
+        PROVENANCE,
+    ];
 }
 
 /// The value of `format`.
@@ -94,6 +114,76 @@ impl Normalization {
             Normalization::WindowMinMax => "window-minmax",
             Normalization::Standard { .. } => "standard",
         }
+    }
+
+    /// Per-axis min and max over windows' values (sample-major, 6 per
+    /// sample). A constant axis gets max = min + 1 (it maps to 0); no
+    /// windows at all give [0, 1].
+    pub fn fit_min_max<'a>(windows: impl IntoIterator<Item = &'a [f32]>) -> Self {
+        let mut min = [f64::INFINITY; AXES];
+        let mut max = [f64::NEG_INFINITY; AXES];
+        for values in windows {
+            for row in values.chunks_exact(AXES) {
+                for a in 0..AXES {
+                    min[a] = min[a].min(row[a] as f64);
+                    max[a] = max[a].max(row[a] as f64);
+                }
+            }
+        }
+        for a in 0..AXES {
+            if !min[a].is_finite() {
+                (min[a], max[a]) = (0.0, 1.0);
+            } else if max[a] <= min[a] {
+                max[a] = min[a] + 1.0;
+            }
+        }
+        Normalization::MinMax { min, max }
+    }
+
+    /// Per-axis mean and (population) standard deviation over windows'
+    /// values. A constant axis keeps std 1 (it maps to 0).
+    pub fn fit_standard<'a>(windows: impl IntoIterator<Item = &'a [f32]>) -> Self {
+        let mut sum = [0.0f64; AXES];
+        let mut sum_sq = [0.0f64; AXES];
+        let mut n = 0usize;
+        for values in windows {
+            for row in values.chunks_exact(AXES) {
+                for a in 0..AXES {
+                    sum[a] += row[a] as f64;
+                    sum_sq[a] += (row[a] as f64).powi(2);
+                }
+                n += 1;
+            }
+        }
+        let mut mean = [0.0; AXES];
+        let mut std = [1.0; AXES];
+        for a in 0..AXES {
+            if n > 0 {
+                mean[a] = sum[a] / n as f64;
+                let var = (sum_sq[a] / n as f64 - mean[a] * mean[a]).max(0.0);
+                if var.sqrt() > 1e-12 * mean[a].abs().max(1.0) {
+                    std[a] = var.sqrt();
+                }
+            }
+        }
+        Normalization::Standard { mean, std }
+    }
+
+    /// The metadata entries that record this normalization.
+    pub fn to_entries(&self) -> Vec<(&'static str, String)> {
+        let mut entries = vec![(keys::NORMALIZATION, self.kind().to_string())];
+        match self {
+            Normalization::MinMax { min, max } => {
+                entries.push((keys::NORMALIZATION_MIN, join_floats(min)));
+                entries.push((keys::NORMALIZATION_MAX, join_floats(max)));
+            }
+            Normalization::Standard { mean, std } => {
+                entries.push((keys::NORMALIZATION_MEAN, join_floats(mean)));
+                entries.push((keys::NORMALIZATION_STD, join_floats(std)));
+            }
+            Normalization::None | Normalization::WindowMinMax => {}
+        }
+        entries
     }
 
     /// Normalizes a window in place. The window must hold finite values.
@@ -253,14 +343,8 @@ impl Metadata {
             self.pre_trigger_samples.to_string(),
         );
         put(keys::AXES, self.axes.join(","));
-        put(keys::NORMALIZATION, self.normalization.kind().into());
-        if let Normalization::MinMax { min, max } = &self.normalization {
-            put(keys::NORMALIZATION_MIN, join_floats(min));
-            put(keys::NORMALIZATION_MAX, join_floats(max));
-        }
-        if let Normalization::Standard { mean, std } = &self.normalization {
-            put(keys::NORMALIZATION_MEAN, join_floats(mean));
-            put(keys::NORMALIZATION_STD, join_floats(std));
+        for (k, v) in self.normalization.to_entries() {
+            put(k, v);
         }
         put(keys::CLASSES, self.classes.join(","));
         let p = &self.provenance;
@@ -289,18 +373,17 @@ impl Metadata {
         problems: &mut Vec<String>,
     ) -> Option<(Metadata, FlattenOrder)> {
         let mut p = Parser { map, problems };
-        if let Some(f) = p.optional(keys::FORMAT) {
-            if f != FORMAT_NAME {
-                p.problem(format!(
-                    "metadata `format` is {f:?}, expected {FORMAT_NAME:?}"
-                ));
-            }
-        }
-        if let Some(v) = p.optional(keys::FORMAT_VERSION) {
-            if v.parse::<u32>().ok() != Some(FORMAT_VERSION) {
-                p.problem(format!(
-                    "metadata `format_version` is {v:?}; this build reads version {FORMAT_VERSION}"
-                ));
+        // Another tool's `format` (Hugging Face writes "pt") says nothing
+        // about rlcnn's keys: it is kept (as `source_format`) and ignored.
+        // Only rlcnn's own format carries a version to check.
+        let foreign_format = p.optional(keys::FORMAT).filter(|f| *f != FORMAT_NAME);
+        if foreign_format.is_none() {
+            if let Some(v) = p.optional(keys::FORMAT_VERSION) {
+                if v.parse::<u32>().ok() != Some(FORMAT_VERSION) {
+                    p.problem(format!(
+                        "metadata `format_version` is {v:?}; this build reads version {FORMAT_VERSION}"
+                    ));
+                }
             }
         }
         let architecture = p.parse_with(
@@ -437,11 +520,17 @@ impl Metadata {
             keys::SEED,
             keys::COMMAND,
         ];
-        let extra = map
+        let mut extra: BTreeMap<String, String> = map
             .iter()
             .filter(|(k, _)| !known.contains(&k.as_str()))
             .map(|(k, v)| (k.clone(), v.clone()))
             .collect();
+        if let Some(f) = foreign_format {
+            extra.insert(keys::SOURCE_FORMAT.to_string(), f.to_string());
+            if let Some(v) = map.get(keys::FORMAT_VERSION) {
+                extra.insert(keys::SOURCE_FORMAT_VERSION.to_string(), v.clone());
+            }
+        }
         Some((
             Metadata {
                 architecture: architecture?,

@@ -16,7 +16,7 @@ use safetensors::SafeTensors;
 pub use init::InitOptions;
 pub use metadata::{keys, region_class_names, FlattenOrder, Metadata, Normalization, Provenance};
 
-use crate::core::model::{Architecture, Dense, Layer, Model, Shape};
+use crate::core::model::{Architecture, Dense, Layer, MapShape, Model, Shape, Stage};
 use crate::error::{Error, Result};
 
 /// The element type tensors are stored with in the file.
@@ -125,6 +125,13 @@ impl ModelWeights {
             .into_iter()
             .collect();
 
+        if let Some(missing) = foreign_file(&raw_meta) {
+            return Err(Error::NotImported {
+                path: origin.to_path_buf(),
+                missing,
+                suggested_out: imported_name(origin),
+            });
+        }
         let mut problems = Vec::new();
         let parsed = Metadata::from_map(&raw_meta, &mut problems);
         // Without a readable architecture, check the tensors against the one
@@ -262,6 +269,29 @@ impl ModelWeights {
         })?;
         crate::core::files::PendingFile::create(path)?.write_all_and_commit(&bytes)
     }
+}
+
+/// The required rlcnn keys a file lacks, when it is not marked as rlcnn's
+/// own: such a file is a foreign export to convert, not a damaged rlcnn file.
+fn foreign_file(meta: &BTreeMap<String, String>) -> Option<Vec<String>> {
+    if meta.get(keys::FORMAT).map(String::as_str) == Some(metadata::FORMAT_NAME) {
+        return None;
+    }
+    let missing: Vec<String> = keys::REQUIRED
+        .iter()
+        .filter(|k| !meta.contains_key(**k))
+        .map(|k| k.to_string())
+        .collect();
+    (!missing.is_empty()).then_some(missing)
+}
+
+/// `model.safetensors` → `model.rlcnn.safetensors`, beside it.
+fn imported_name(origin: &Path) -> std::path::PathBuf {
+    let stem = origin
+        .file_stem()
+        .map(|s| s.to_string_lossy().into_owned())
+        .unwrap_or_else(|| "model".into());
+    origin.with_file_name(format!("{stem}.rlcnn.safetensors"))
 }
 
 /// The largest safetensors header accepted (the safetensors crate's own limit).
@@ -432,50 +462,65 @@ fn read_tensors(
     (problems.len() == start).then_some(tensors)
 }
 
-/// Reorders the columns of the first dense layer after each flatten from
-/// Keras' (h, w, c) feature order to PyTorch's (c, h, w).
-fn permute_flatten_hwc_to_chw(model: &Model, tensors: &mut BTreeMap<String, Tensor>) {
-    for stage in model.stages() {
-        let shapes = stage.shapes().expect("model description is consistent");
-        let Some(flatten_at) = stage
-            .layers
-            .iter()
-            .position(|l| matches!(l, Layer::Flatten))
-        else {
-            continue;
-        };
-        let Shape::Map(map) = (if flatten_at == 0 {
-            Shape::Map(stage.input)
-        } else {
-            shapes[flatten_at - 1]
-        }) else {
-            continue;
-        };
-        let Some(Layer::Dense(Dense { name, .. })) = stage.layers[flatten_at + 1..]
-            .iter()
-            .find(|l| matches!(l, Layer::Dense(_)))
-        else {
-            continue;
-        };
-        let t = tensors
-            .get_mut(&format!("{}.{name}.weight", stage.name))
-            .expect("validated");
-        let features = map.len();
-        let (c_n, h_n, w_n) = (map.channels, map.height, map.width);
-        let mut permuted = vec![0.0f32; t.data.len()];
-        for (row_in, row_out) in t
-            .data
-            .chunks_exact(features)
-            .zip(permuted.chunks_exact_mut(features))
-        {
-            for c in 0..c_n {
-                for h in 0..h_n {
-                    for w in 0..w_n {
-                        row_out[(c * h_n + h) * w_n + w] = row_in[(h * w_n + w) * c_n + c];
+/// Where a stage flattens its feature maps: the map's shape and the name of
+/// the dense layer that reads the flattened features (`None` for a stage
+/// without a flatten, e.g. a recurrent one).
+pub fn flatten_site(stage: &Stage) -> Option<(MapShape, String)> {
+    let shapes = stage.shapes().expect("model description is consistent");
+    let flatten_at = stage
+        .layers
+        .iter()
+        .position(|l| matches!(l, Layer::Flatten))?;
+    let Shape::Map(map) = (if flatten_at == 0 {
+        Shape::Map(stage.input)
+    } else {
+        shapes[flatten_at - 1]
+    }) else {
+        return None;
+    };
+    stage.layers[flatten_at + 1..].iter().find_map(|l| match l {
+        Layer::Dense(Dense { name, .. }) => Some((map, name.clone())),
+        _ => None,
+    })
+}
+
+/// The columns of a dense weight (`[rows][map.len()]`, row-major) that reads
+/// a flattened `map`, reordered from the flatten order `from` to the other
+/// one: Keras' (h, w, c) to PyTorch's (c, h, w), or back.
+pub fn reorder_flattened_columns(weight: &[f32], map: MapShape, from: FlattenOrder) -> Vec<f32> {
+    let features = map.len();
+    let (c_n, h_n, w_n) = (map.channels, map.height, map.width);
+    let mut out = vec![0.0f32; weight.len()];
+    for (row_in, row_out) in weight
+        .chunks_exact(features)
+        .zip(out.chunks_exact_mut(features))
+    {
+        for c in 0..c_n {
+            for h in 0..h_n {
+                for w in 0..w_n {
+                    let chw = (c * h_n + h) * w_n + w;
+                    let hwc = (h * w_n + w) * c_n + c;
+                    match from {
+                        FlattenOrder::Hwc => row_out[chw] = row_in[hwc],
+                        FlattenOrder::Chw => row_out[hwc] = row_in[chw],
                     }
                 }
             }
         }
-        t.data = permuted;
+    }
+    out
+}
+
+/// Reorders the columns of the first dense layer after each flatten from
+/// Keras' (h, w, c) feature order to PyTorch's (c, h, w).
+pub(crate) fn permute_flatten_hwc_to_chw(model: &Model, tensors: &mut BTreeMap<String, Tensor>) {
+    for stage in model.stages() {
+        let Some((map, dense)) = flatten_site(stage) else {
+            continue;
+        };
+        let t = tensors
+            .get_mut(&format!("{}.{dense}.weight", stage.name))
+            .expect("validated");
+        t.data = reorder_flattened_columns(&t.data, map, FlattenOrder::Hwc);
     }
 }

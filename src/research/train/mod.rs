@@ -144,53 +144,12 @@ fn candle_err(e: candle_core::Error) -> Error {
 
 /// Per-axis min and max over the training windows.
 pub fn fit_min_max(examples: &[&Example]) -> Normalization {
-    let mut min = [f64::INFINITY; AXES];
-    let mut max = [f64::NEG_INFINITY; AXES];
-    for e in examples {
-        for row in e.window.values().chunks_exact(AXES) {
-            for a in 0..AXES {
-                min[a] = min[a].min(row[a] as f64);
-                max[a] = max[a].max(row[a] as f64);
-            }
-        }
-    }
-    for a in 0..AXES {
-        if !min[a].is_finite() {
-            (min[a], max[a]) = (0.0, 1.0); // no windows
-        } else if max[a] <= min[a] {
-            max[a] = min[a] + 1.0; // a constant axis maps to 0
-        }
-    }
-    Normalization::MinMax { min, max }
+    Normalization::fit_min_max(examples.iter().map(|e| e.window.values()))
 }
 
 /// Per-axis mean and standard deviation over the training windows.
 pub fn fit_standard(examples: &[&Example]) -> Normalization {
-    let mut sum = [0.0f64; AXES];
-    let mut sum_sq = [0.0f64; AXES];
-    let mut n = 0usize;
-    for e in examples {
-        for row in e.window.values().chunks_exact(AXES) {
-            for a in 0..AXES {
-                sum[a] += row[a] as f64;
-                sum_sq[a] += (row[a] as f64).powi(2);
-            }
-            n += 1;
-        }
-    }
-    let mut mean = [0.0; AXES];
-    let mut std = [1.0; AXES];
-    for a in 0..AXES {
-        if n > 0 {
-            mean[a] = sum[a] / n as f64;
-            let var = (sum_sq[a] / n as f64 - mean[a] * mean[a]).max(0.0);
-            // A constant axis keeps scale 1 (it maps to 0).
-            if var.sqrt() > 1e-12 * mean[a].abs().max(1.0) {
-                std[a] = var.sqrt();
-            }
-        }
-    }
-    Normalization::Standard { mean, std }
+    Normalization::fit_standard(examples.iter().map(|e| e.window.values()))
 }
 
 /// Windows, normalized, as one flat buffer, and each one's class.

@@ -1,0 +1,75 @@
+use std::path::PathBuf;
+use std::process::ExitCode;
+
+use rlcnn::core::files::PathGuard;
+use rlcnn::interop::{export_onnx, ExportOptions};
+use rlcnn::ModelWeights;
+
+use super::import::FlattenArg;
+
+#[derive(clap::Args, Debug)]
+pub struct Args {
+    /// The rlcnn weights file to export.
+    #[arg(long)]
+    weights: PathBuf,
+    /// The folder to write root.onnx (and upper.onnx, lower.onnx for RL-CNN) into.
+    #[arg(long)]
+    out: PathBuf,
+    /// The order fc1 reads the flattened features in: chw flattens NCHW maps
+    /// (PyTorch), hwc transposes to NHWC first (Keras).
+    #[arg(long, value_enum, default_value_t = FlattenArg::Chw)]
+    flatten: FlattenArg,
+    /// Where the normalization goes: graph (the graphs take recorded units and
+    /// normalize), or metadata (they take normalized windows; it is recorded only).
+    #[arg(long, value_enum, default_value_t = NormalizationIn::Graph)]
+    normalization_in: NormalizationIn,
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+pub enum NormalizationIn {
+    Graph,
+    Metadata,
+}
+
+pub fn run(args: Args) -> rlcnn::Result<ExitCode> {
+    let weights = ModelWeights::load(&args.weights)?;
+    let mut guard = PathGuard::default();
+    guard.input("--weights", &args.weights)?;
+    if args.out.exists() && !args.out.is_dir() {
+        return Err(rlcnn::Error::InvalidArgument(format!(
+            "--out {} is a file; name a folder to write the graphs into",
+            args.out.display()
+        )));
+    }
+    std::fs::create_dir_all(&args.out).map_err(|e| {
+        rlcnn::Error::InvalidArgument(format!(
+            "--out {}: cannot create the folder: {e}",
+            args.out.display()
+        ))
+    })?;
+    for stage in weights.model.stages() {
+        guard.output("--out", &args.out.join(format!("{}.onnx", stage.name)))?;
+    }
+    let options = ExportOptions {
+        flatten: args.flatten.into(),
+        normalization_in_graph: args.normalization_in == NormalizationIn::Graph,
+    };
+    let written = export_onnx(&weights, &args.out, options)?;
+    for path in &written {
+        eprintln!("wrote {}", path.display());
+    }
+    eprintln!(
+        "{} as ONNX opset {}: input `window` [batch, 400, 6] in {}, outputs `logits` and `probabilities`",
+        weights.model.architecture,
+        rlcnn::interop::onnx::OPSET,
+        if options.normalization_in_graph {
+            "recorded units (the graphs normalize)".to_string()
+        } else {
+            format!(
+                "model units (normalize first: {}, recorded in the metadata)",
+                weights.metadata.normalization.kind()
+            )
+        }
+    );
+    Ok(ExitCode::SUCCESS)
+}

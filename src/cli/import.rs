@@ -1,0 +1,229 @@
+use std::path::PathBuf;
+use std::process::ExitCode;
+
+use rlcnn::core::files::PathGuard;
+use rlcnn::core::model::AXES;
+use rlcnn::core::weights::{FlattenOrder, Normalization, StorageDtype};
+use rlcnn::interop::{self, ImportOptions};
+use rlcnn::pipeline::input::NpyWindows;
+use rlcnn::Error;
+
+use super::{ArchitectureArg, DtypeArg};
+
+#[derive(clap::Args, Debug)]
+pub struct Args {
+    /// The model to convert: a PyTorch `state_dict` safetensors file, an ONNX
+    /// file or a folder of them (root.onnx, upper.onnx, lower.onnx), or a
+    /// Keras dump from tools/keras_weights.py.
+    input: PathBuf,
+    /// Where to write the rlcnn weights file.
+    #[arg(long)]
+    out: PathBuf,
+    /// The architecture; inferred from the tensors (or the graph) when left out.
+    #[arg(long, value_enum)]
+    architecture: Option<ArchitectureArg>,
+    /// The order fc1 reads the flattened conv features in: chw (PyTorch) or hwc (Keras).
+    #[arg(long, value_enum)]
+    flatten: Option<FlattenArg>,
+    /// The batch norms' epsilon (PyTorch's default 1e-5, Keras' 1e-3).
+    #[arg(long)]
+    bn_eps: Option<f64>,
+    /// How the training windows were normalized; required unless the file
+    /// records it (an rlcnn ONNX export does).
+    #[arg(long, value_enum)]
+    normalization: Option<NormalizationArg>,
+    /// Per-axis minima for minmax: 6 comma-separated numbers (ax,ay,az,gx,gy,gz).
+    #[arg(long, value_delimiter = ',', allow_hyphen_values = true)]
+    normalization_min: Option<Vec<f64>>,
+    /// Per-axis maxima for minmax.
+    #[arg(long, value_delimiter = ',', allow_hyphen_values = true)]
+    normalization_max: Option<Vec<f64>>,
+    /// Per-axis means for standard.
+    #[arg(long, value_delimiter = ',', allow_hyphen_values = true)]
+    normalization_mean: Option<Vec<f64>>,
+    /// Per-axis standard deviations for standard.
+    #[arg(long, value_delimiter = ',', allow_hyphen_values = true)]
+    normalization_std: Option<Vec<f64>>,
+    /// Fit the minmax or standard normalization on these training windows
+    /// (NPY [N, 400, 6], recorded units) instead of giving its numbers.
+    #[arg(long)]
+    fit_normalization: Option<PathBuf>,
+    /// The sample rate the model was trained at, Hz.
+    #[arg(long)]
+    sample_rate_hz: Option<f64>,
+    /// Samples before the collision onset in each window.
+    #[arg(long)]
+    pre_trigger_samples: Option<usize>,
+    /// Storage type of the tensors written.
+    #[arg(long, value_enum, default_value_t = DtypeArg::F32)]
+    dtype: DtypeArg,
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+pub enum FlattenArg {
+    Chw,
+    Hwc,
+}
+
+impl From<FlattenArg> for FlattenOrder {
+    fn from(f: FlattenArg) -> Self {
+        match f {
+            FlattenArg::Chw => FlattenOrder::Chw,
+            FlattenArg::Hwc => FlattenOrder::Hwc,
+        }
+    }
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+pub enum NormalizationArg {
+    None,
+    Minmax,
+    WindowMinmax,
+    Standard,
+}
+
+pub fn run(args: Args) -> rlcnn::Result<ExitCode> {
+    let mut guard = PathGuard::default();
+    guard.input("IN", &args.input)?;
+    if let Some(fit) = &args.fit_normalization {
+        guard.input("--fit-normalization", fit)?;
+    }
+    guard.output("--out", &args.out)?;
+    let options = ImportOptions {
+        architecture: args.architecture.map(Into::into),
+        flatten: args.flatten.map(Into::into),
+        bn_eps: args.bn_eps,
+        normalization: normalization(&args)?,
+        sample_rate_hz: args.sample_rate_hz,
+        pre_trigger_samples: args.pre_trigger_samples,
+        command: Some(std::env::args().collect::<Vec<_>>().join(" ")),
+    };
+    let imported = interop::import(&args.input, &options)?;
+    let dtype = match args.dtype {
+        DtypeArg::F32 => StorageDtype::F32,
+        DtypeArg::F16 => StorageDtype::F16,
+    };
+    imported.weights.save(&args.out, dtype)?;
+    let w = &imported.weights;
+    eprintln!(
+        "wrote {} ({}, {} parameters, {}, normalization {})",
+        args.out.display(),
+        w.model.architecture,
+        w.model.parameter_count(),
+        dtype.as_str(),
+        w.metadata.normalization.kind()
+    );
+    for a in &imported.assumptions {
+        eprintln!("assumed {a}");
+    }
+    for n in &imported.notes {
+        eprintln!("note: {n}");
+    }
+    Ok(ExitCode::SUCCESS)
+}
+
+/// The normalization the options give, fitted or stated; `None` when none
+/// is given (the file may record one).
+fn normalization(args: &Args) -> rlcnn::Result<Option<Normalization>> {
+    let axes = |name: &str, v: &Option<Vec<f64>>| -> rlcnn::Result<Option<[f64; AXES]>> {
+        match v {
+            None => Ok(None),
+            Some(v) => <[f64; AXES]>::try_from(v.as_slice())
+                .map(Some)
+                .map_err(|_| {
+                    Error::InvalidArgument(format!(
+                        "--{name} takes {AXES} comma-separated numbers (ax,ay,az,gx,gy,gz), got {}",
+                        v.len()
+                    ))
+                }),
+        }
+    };
+    let min = axes("normalization-min", &args.normalization_min)?;
+    let max = axes("normalization-max", &args.normalization_max)?;
+    let mean = axes("normalization-mean", &args.normalization_mean)?;
+    let std = axes("normalization-std", &args.normalization_std)?;
+    let given_values = min.is_some() || max.is_some() || mean.is_some() || std.is_some();
+    let Some(kind) = args.normalization else {
+        if given_values || args.fit_normalization.is_some() {
+            return Err(Error::InvalidArgument(
+                "normalization values or --fit-normalization were given without --normalization minmax|standard".into(),
+            ));
+        }
+        return Ok(None);
+    };
+    if let Some(path) = &args.fit_normalization {
+        if given_values {
+            return Err(Error::InvalidArgument(
+                "give either --fit-normalization or the normalization's numbers, not both".into(),
+            ));
+        }
+        let kind = match kind {
+            NormalizationArg::Minmax => "minmax",
+            NormalizationArg::Standard => "standard",
+            NormalizationArg::None | NormalizationArg::WindowMinmax => "none or window-minmax",
+        };
+        let mut npy = NpyWindows::open(path)?;
+        let windows = npy.next_chunk(npy.len())?;
+        if let Some((i, (sample, axis))) = windows
+            .iter()
+            .enumerate()
+            .find_map(|(i, w)| w.first_non_finite().map(|at| (i, at)))
+        {
+            return Err(Error::InvalidInput {
+                path: path.clone(),
+                reason: format!(
+                    "window {i} holds a non-finite value (sample {sample}, axis {axis}); a normalization fitted on it would be meaningless"
+                ),
+            });
+        }
+        if windows.is_empty() {
+            return Err(Error::InvalidInput {
+                path: path.clone(),
+                reason: "holds no windows to fit a normalization on".into(),
+            });
+        }
+        return interop::fit_normalization(kind, &windows).map(Some);
+    }
+    let need =
+        |what: &str, v: Option<[f64; AXES]>| {
+            v.ok_or_else(|| {
+                Error::InvalidArgument(format!(
+                "--normalization {} needs --{what} (or --fit-normalization TRAINING_WINDOWS.npy)",
+                if what.contains("min") || what.contains("max") { "minmax" } else { "standard" }
+            ))
+            })
+        };
+    let unexpected = |ok: bool| {
+        if ok {
+            Ok(())
+        } else {
+            Err(Error::InvalidArgument(
+                "normalization numbers given that this --normalization does not use".into(),
+            ))
+        }
+    };
+    Ok(Some(match kind {
+        NormalizationArg::None => {
+            unexpected(!given_values)?;
+            Normalization::None
+        }
+        NormalizationArg::WindowMinmax => {
+            unexpected(!given_values)?;
+            Normalization::WindowMinMax
+        }
+        NormalizationArg::Minmax => {
+            unexpected(mean.is_none() && std.is_none())?;
+            Normalization::MinMax {
+                min: need("normalization-min", min)?,
+                max: need("normalization-max", max)?,
+            }
+        }
+        NormalizationArg::Standard => {
+            unexpected(min.is_none() && max.is_none())?;
+            Normalization::Standard {
+                mean: need("normalization-mean", mean)?,
+                std: need("normalization-std", std)?,
+            }
+        }
+    }))
+}

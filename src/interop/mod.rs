@@ -1,0 +1,412 @@
+//! Weights in from other frameworks and models out to ONNX (feature
+//! `interop`). Depends on [`crate::core`] and, for `--fit-normalization`'s
+//! windows, on `pipeline`.
+//!
+//! Every importer reads its source into a [`ForeignModel`] (tensors renamed
+//! and laid out as PyTorch's `state_dict`, plus what the source says about
+//! itself); [`complete`] then fills the rlcnn metadata from the options, the
+//! source and stated defaults, refusing what it cannot know, and validates
+//! the result like any weights file.
+//!
+//! - `state_dict.rs`: a plain PyTorch `state_dict` safetensors file;
+//! - `keras.rs`: Keras weights, dumped from `.weights.h5` / `.keras` by
+//!   `tools/keras_weights.py` (h5py), mapped by layer kind and shape;
+//! - `onnx/`: ONNX graphs in and out.
+
+mod keras;
+pub mod onnx;
+mod state_dict;
+mod structure;
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+use crate::core::model::{Architecture, Model};
+use crate::core::weights::{
+    flatten_site, keys, reorder_flattened_columns, FlattenOrder, Metadata, ModelWeights,
+    Normalization, Tensor,
+};
+use crate::error::{Error, Result};
+
+pub use onnx::{export_onnx, ExportOptions};
+
+/// What the user says about a model that its file may not: every field
+/// given here wins over what the source file says.
+#[derive(Clone, Debug, Default)]
+pub struct ImportOptions {
+    /// The architecture; inferred from the tensors' names and shapes (or the
+    /// graph) when `None`.
+    pub architecture: Option<Architecture>,
+    /// The order `fc1` reads the flattened features in.
+    pub flatten: Option<FlattenOrder>,
+    /// The batch norms' epsilon.
+    pub bn_eps: Option<f64>,
+    /// The normalization of the training data: the one thing no source
+    /// reliably records, so import fails without it unless the source is an
+    /// rlcnn export that recorded it.
+    pub normalization: Option<Normalization>,
+    /// The sample rate the model was trained at, Hz.
+    pub sample_rate_hz: Option<f64>,
+    /// Samples before the onset in each window.
+    pub pre_trigger_samples: Option<usize>,
+    /// Recorded as the file's `command` (how it was made).
+    pub command: Option<String>,
+}
+
+/// What a source file holds, before the rlcnn metadata is complete.
+#[derive(Clone, Debug, Default)]
+pub struct ForeignModel {
+    /// What kind of file: `pytorch`, `onnx` or `keras`.
+    pub source_format: &'static str,
+    /// The files read.
+    pub files: Vec<PathBuf>,
+    /// The architecture the tensors' names, shapes or graph say.
+    pub architecture: Option<Architecture>,
+    /// Tensors under rlcnn's (PyTorch's) names and layouts; `fc1`'s columns
+    /// in the order `flatten` says.
+    pub tensors: BTreeMap<String, Tensor>,
+    /// The flatten order the source shows (a Transpose before Flatten, Keras).
+    pub flatten: Option<FlattenOrder>,
+    /// The epsilon the source records (ONNX's BatchNormalization, Keras' config).
+    pub bn_eps: Option<f64>,
+    /// String metadata the source carries (rlcnn keys from an rlcnn export).
+    pub metadata: BTreeMap<String, String>,
+    /// What the reader noticed and the user should know.
+    pub notes: Vec<String>,
+}
+
+/// An imported model and what the import filled in.
+#[derive(Debug)]
+pub struct Imported {
+    /// The complete, validated weights.
+    pub weights: ModelWeights,
+    /// Each value that came from neither the options nor the source: a default.
+    pub assumptions: Vec<String>,
+    /// What the readers noticed (ignored tensors, graph nodes left out).
+    pub notes: Vec<String>,
+}
+
+/// Reads a model from another framework (see the module docs for the
+/// formats) and completes it as rlcnn weights.
+///
+/// `source`: a `.onnx` file, a folder of them (`root.onnx`, `upper.onnx`,
+/// `lower.onnx`), or a safetensors file: a PyTorch `state_dict` or a Keras
+/// dump written by `tools/keras_weights.py`.
+pub fn import(source: &Path, options: &ImportOptions) -> Result<Imported> {
+    let foreign = read_source(source)?;
+    complete(foreign, options)
+}
+
+/// The source file read as a [`ForeignModel`], its kind told by its name
+/// and contents.
+pub fn read_source(source: &Path) -> Result<ForeignModel> {
+    let ext = source
+        .extension()
+        .map(|e| e.to_string_lossy().to_ascii_lowercase());
+    match ext.as_deref() {
+        _ if source.is_dir() => onnx::read_onnx(source),
+        Some("onnx") => onnx::read_onnx(source),
+        Some("h5") | Some("keras") => Err(Error::input(
+            source,
+            "Keras files are read through a dump of their weights: run\n  python3 tools/keras_weights.py root=MODEL.keras --out MODEL.keras.safetensors\n(h5py and numpy only; for RL-CNN name all three: root=… upper=… lower=…) and import that file",
+        )),
+        _ => {
+            let bytes = read_safetensors_bytes(source)?;
+            if keras::is_keras_dump(&bytes, source)? {
+                keras::read(&bytes, source)
+            } else {
+                state_dict::read(&bytes, source)
+            }
+        }
+    }
+}
+
+/// Fills the rlcnn metadata of `foreign` (options first, then what the
+/// source says, then stated defaults), converts `fc1` to channel-major
+/// order, and validates the whole like a weights file.
+pub fn complete(foreign: ForeignModel, options: &ImportOptions) -> Result<Imported> {
+    let origin = foreign
+        .files
+        .first()
+        .cloned()
+        .unwrap_or_else(|| PathBuf::from("<in memory>"));
+    let mut assumptions = Vec::new();
+    let architecture = match (options.architecture, foreign.architecture) {
+        (Some(given), Some(found)) if given != found => {
+            return Err(Error::InvalidArgument(format!(
+                "{}: --architecture {given} was given, but the tensors are those of {found}",
+                origin.display()
+            )))
+        }
+        (Some(a), _) | (None, Some(a)) => a,
+        (None, None) => {
+            return Err(Error::InvalidArgument(format!(
+                "{}: the architecture cannot be told from its tensors; give --architecture ({})",
+                origin.display(),
+                Architecture::names()
+            )))
+        }
+    };
+    let model = Model::new(architecture);
+    let has_flatten = model.stages().any(|s| flatten_site(s).is_some());
+
+    let mut map = BTreeMap::new();
+    let source_meta = |k: &str| foreign.metadata.get(k).cloned();
+    map.insert(
+        keys::ARCHITECTURE.to_string(),
+        architecture.as_str().to_string(),
+    );
+
+    let flatten = options
+        .flatten
+        .or(foreign.flatten)
+        .or_else(|| match source_meta(keys::FLATTEN).as_deref() {
+            Some("hwc") => Some(FlattenOrder::Hwc),
+            Some("chw") => Some(FlattenOrder::Chw),
+            _ => None,
+        })
+        .unwrap_or_else(|| {
+            if has_flatten {
+                assumptions.push("flatten: chw (PyTorch's: fc1 reads the features channel-major; give --flatten hwc for a Keras-ordered fc1)".into());
+            }
+            FlattenOrder::Chw
+        });
+
+    let bn_eps = options
+        .bn_eps
+        .or(foreign.bn_eps)
+        .or_else(|| source_meta(keys::BN_EPS).and_then(|v| v.parse().ok()))
+        .unwrap_or_else(|| {
+            let (eps, whose) = if foreign.source_format == "keras" {
+                (1e-3, "Keras'")
+            } else {
+                (1e-5, "PyTorch's")
+            };
+            if model.has_batch_norm() {
+                assumptions.push(format!(
+                    "bn_eps: {eps} ({whose} default; give --bn-eps if the model used another)"
+                ));
+            }
+            eps
+        });
+    map.insert(keys::BN_EPS.to_string(), bn_eps.to_string());
+
+    let mut defaulted = |key: &str, given: Option<String>, default: String, why: &str| {
+        let value = given.or_else(|| source_meta(key)).unwrap_or_else(|| {
+            assumptions.push(format!("{key}: {default} ({why})"));
+            default
+        });
+        map.insert(key.to_string(), value);
+    };
+    defaulted(
+        keys::SAMPLE_RATE_HZ,
+        options.sample_rate_hz.map(|v| v.to_string()),
+        crate::core::model::SAMPLE_RATE_HZ.to_string(),
+        "the paper's IMU rate; give --sample-rate-hz if the model was trained at another",
+    );
+    defaulted(
+        keys::PRE_TRIGGER_SAMPLES,
+        options.pre_trigger_samples.map(|v| v.to_string()),
+        crate::core::model::PRE_TRIGGER_SAMPLES.to_string(),
+        "the paper's 20 ms before the onset; give --pre-trigger-samples otherwise",
+    );
+    for (key, default) in [
+        (
+            keys::WINDOW_SAMPLES,
+            crate::core::model::WINDOW_SAMPLES.to_string(),
+        ),
+        (keys::AXES, crate::core::model::AXIS_NAMES.join(",")),
+        (
+            keys::CLASSES,
+            crate::core::weights::region_class_names().join(","),
+        ),
+    ] {
+        map.insert(key.to_string(), source_meta(key).unwrap_or(default));
+    }
+    match (&options.normalization, source_meta(keys::NORMALIZATION)) {
+        (Some(n), _) => {
+            for (k, v) in n.to_entries() {
+                map.insert(k.to_string(), v);
+            }
+        }
+        (None, Some(_)) => {
+            for k in [
+                keys::NORMALIZATION,
+                keys::NORMALIZATION_MIN,
+                keys::NORMALIZATION_MAX,
+                keys::NORMALIZATION_MEAN,
+                keys::NORMALIZATION_STD,
+            ] {
+                if let Some(v) = source_meta(k) {
+                    map.insert(k.to_string(), v);
+                }
+            }
+        }
+        (None, None) => {
+            return Err(Error::InvalidArgument(format!(
+                "{}: the normalization the model was trained with is not recorded in the file and cannot be inferred; give one of\n  --normalization none   (the model takes windows in recorded units)\n  --normalization window-minmax\n  --normalization minmax --normalization-min A,B,C,D,E,F --normalization-max A,B,C,D,E,F\n  --normalization standard --normalization-mean … --normalization-std …\n  --normalization minmax|standard --fit-normalization TRAINING_WINDOWS.npy   (fitted on the training windows)",
+                origin.display()
+            )))
+        }
+    }
+    let provenance = source_meta(keys::PROVENANCE).unwrap_or_else(|| "trained".into());
+    map.insert(keys::PROVENANCE.to_string(), provenance);
+    for key in [
+        keys::DATASET,
+        keys::CASE,
+        keys::EPOCHS,
+        keys::VAL_ACCURACY,
+        keys::SEED,
+    ] {
+        if let Some(v) = source_meta(key) {
+            map.insert(key.to_string(), v);
+        }
+    }
+    if let Some(c) = options
+        .command
+        .clone()
+        .or_else(|| source_meta(keys::COMMAND))
+    {
+        map.insert(keys::COMMAND.to_string(), c);
+    }
+    map.insert(
+        IMPORTED_FROM.to_string(),
+        format!(
+            "{} ({})",
+            foreign.source_format,
+            foreign
+                .files
+                .iter()
+                .filter_map(|f| f.file_name().map(|n| n.to_string_lossy().into_owned()))
+                .collect::<Vec<_>>()
+                .join(", ")
+        ),
+    );
+
+    if let Some(f) = source_meta(keys::FORMAT).filter(|f| f != "rlcnn") {
+        map.insert(keys::SOURCE_FORMAT.to_string(), f);
+    }
+    let mut problems = Vec::new();
+    let parsed = Metadata::from_map(&map, &mut problems);
+    let invalid = |problems: Vec<String>| Error::InvalidWeights {
+        path: origin.clone(),
+        problems,
+    };
+    let Some((metadata, _)) = parsed else {
+        return Err(invalid(problems));
+    };
+    if !problems.is_empty() {
+        return Err(invalid(problems));
+    }
+
+    let mut tensors = foreign.tensors;
+    if flatten == FlattenOrder::Hwc {
+        for stage in model.stages() {
+            if let Some((map, dense)) = flatten_site(stage) {
+                if let Some(t) = tensors.get_mut(&format!("{}.{dense}.weight", stage.name)) {
+                    if t.data.len() % map.len() == 0 {
+                        t.data = reorder_flattened_columns(&t.data, map, FlattenOrder::Hwc);
+                    }
+                }
+            }
+        }
+    }
+    let weights = ModelWeights::from_tensors(metadata, tensors).map_err(|e| match e {
+        Error::InvalidWeights { problems, .. } => invalid(problems),
+        other => other,
+    })?;
+    Ok(Imported {
+        weights,
+        assumptions,
+        notes: foreign.notes,
+    })
+}
+
+/// Metadata key recording what an imported file was converted from.
+pub const IMPORTED_FROM: &str = "imported_from";
+
+/// Reads a safetensors file whole (it is checked again by the parser).
+fn read_safetensors_bytes(path: &Path) -> Result<Vec<u8>> {
+    crate::core::files::require_regular_file(path)?;
+    std::fs::read(path).map_err(|e| Error::io(path, e))
+}
+
+/// Per-axis normalization fitted on windows (`[N, 400, 6]` values, sample
+/// major): `minmax` or `standard`.
+pub fn fit_normalization(
+    kind: &str,
+    windows: &[crate::core::window::Window],
+) -> Result<Normalization> {
+    let values = windows.iter().map(|w| w.values());
+    match kind {
+        "minmax" => Ok(Normalization::fit_min_max(values)),
+        "standard" => Ok(Normalization::fit_standard(values)),
+        other => Err(Error::InvalidArgument(format!(
+            "--fit-normalization fits minmax or standard, not {other} (none and window-minmax have nothing to fit)"
+        ))),
+    }
+}
+
+/// Reads tensors from a parsed safetensors file as f32 (F32, F16, BF16 or
+/// F64), in their own names and shapes; integer tensors are skipped.
+pub(crate) fn safetensors_f32(
+    st: &safetensors::SafeTensors,
+    origin: &Path,
+) -> Result<BTreeMap<String, Tensor>> {
+    use safetensors::tensor::Dtype;
+    let mut out = BTreeMap::new();
+    for (name, view) in st.iter() {
+        let data = view.data();
+        let values: Vec<f32> = match view.dtype() {
+            Dtype::F32 => data
+                .chunks_exact(4)
+                .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
+                .collect(),
+            Dtype::F16 => data
+                .chunks_exact(2)
+                .map(|b| half::f16::from_le_bytes([b[0], b[1]]).to_f32())
+                .collect(),
+            Dtype::BF16 => data
+                .chunks_exact(2)
+                .map(|b| half::bf16::from_le_bytes([b[0], b[1]]).to_f32())
+                .collect(),
+            Dtype::F64 => data
+                .chunks_exact(8)
+                .map(|b| f64::from_le_bytes(b.try_into().expect("8 bytes")) as f32)
+                .collect(),
+            _ if name.ends_with("num_batches_tracked") => continue,
+            other => {
+                return Err(Error::input(
+                    origin,
+                    format!("tensor `{name}` has dtype {other:?}; expected a float type (F32, F16, BF16, F64)"),
+                ))
+            }
+        };
+        out.insert(
+            name.to_string(),
+            Tensor {
+                shape: view.shape().to_vec(),
+                data: values,
+            },
+        );
+    }
+    Ok(out)
+}
+
+/// The string metadata of a parsed safetensors file.
+pub(crate) fn safetensors_metadata(
+    bytes: &[u8],
+    origin: &Path,
+) -> Result<BTreeMap<String, String>> {
+    let (_, header) =
+        safetensors::SafeTensors::read_metadata(bytes).map_err(|e| Error::CorruptWeights {
+            path: origin.to_path_buf(),
+            reason: e.to_string(),
+        })?;
+    Ok(header
+        .metadata()
+        .clone()
+        .unwrap_or_default()
+        .into_iter()
+        .collect())
+}

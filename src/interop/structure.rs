@@ -1,0 +1,153 @@
+//! Naming a stage's layers by their place in the network, not by the names
+//! another framework gave them: the ONNX and Keras readers list the layers
+//! they find, in order, already in PyTorch's layouts; this names them
+//! (`conv1`, `bn2`, `fc1`, `rnn`, …) and tells the architecture.
+
+use std::collections::BTreeMap;
+
+use crate::core::model::{recurrent_tensor_names, Architecture, RecurrentCell, BATCH_NORM_TENSORS};
+use crate::core::weights::Tensor;
+
+/// One layer found in a foreign model, in PyTorch's layouts.
+#[derive(Clone, Debug)]
+pub enum FoundLayer {
+    /// A convolution: weight `[out, in, kh, kw]`, bias `[out]`.
+    Conv { weight: Tensor, bias: Tensor },
+    /// A batch norm: gamma, beta, running mean, running variance.
+    BatchNorm([Tensor; 4]),
+    /// A dense layer: weight `[out, in]`, bias `[out]`.
+    Dense { weight: Tensor, bias: Tensor },
+    /// A recurrent layer: per direction (forward first) PyTorch's
+    /// `weight_ih`, `weight_hh`, `bias_ih`, `bias_hh`.
+    Recurrent {
+        cell: RecurrentCell,
+        directions: Vec<[Tensor; 4]>,
+    },
+}
+
+/// What one stage's layers make.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum StageKind {
+    /// RL-CNN's root: two convs, three dense layers ending in one output.
+    RlCnnRoot,
+    /// An RL-CNN leaf: two convs, two dense layers ending in four outputs.
+    RlCnnLeaf,
+    /// A whole single-stage model.
+    SingleStage(Architecture),
+}
+
+/// The stage's kind and its tensors named under `prefix`.
+pub fn name_stage(
+    prefix: &str,
+    layers: Vec<FoundLayer>,
+) -> Result<(StageKind, BTreeMap<String, Tensor>), String> {
+    let count = |f: fn(&FoundLayer) -> bool| layers.iter().filter(|l| f(l)).count();
+    let convs = count(|l| matches!(l, FoundLayer::Conv { .. }));
+    let bns = count(|l| matches!(l, FoundLayer::BatchNorm(_)));
+    let denses = count(|l| matches!(l, FoundLayer::Dense { .. }));
+    let recurrent = layers.iter().find_map(|l| match l {
+        FoundLayer::Recurrent { cell, directions } => Some((*cell, directions.len())),
+        _ => None,
+    });
+    let last_outputs = layers.iter().rev().find_map(|l| match l {
+        FoundLayer::Dense { weight, .. } => weight.shape.first().copied(),
+        _ => None,
+    });
+    let summary = format!(
+        "{convs} convolution(s), {bns} batch norm(s), {denses} dense layer(s){}, last output {}",
+        match recurrent {
+            Some((cell, d)) => format!(", a {cell} with {d} direction(s)"),
+            None => String::new(),
+        },
+        last_outputs.map_or("none".to_string(), |n| n.to_string())
+    );
+    let kind = match (recurrent, convs, bns, denses, last_outputs) {
+        (Some((cell, d)), 0, 0, 1, Some(8)) => StageKind::SingleStage(match (cell, d) {
+            (RecurrentCell::Lstm, 1) => Architecture::Lstm,
+            (RecurrentCell::Lstm, _) => Architecture::BiLstm,
+            (RecurrentCell::Gru, 1) => Architecture::Gru,
+            (RecurrentCell::Gru, _) => Architecture::BiGru,
+        }),
+        (None, 2, 2, 3, Some(1)) => StageKind::RlCnnRoot,
+        (None, 2, 2, 2, Some(4)) => StageKind::RlCnnLeaf,
+        (None, 2, 2, 2, Some(8)) => StageKind::SingleStage(Architecture::BnDcnn),
+        (None, 2, 0, 2, Some(8)) => StageKind::SingleStage(Architecture::Dcnn),
+        _ => {
+            return Err(format!(
+                "found {summary}: not a stage of any of rlcnn's architectures (RL-CNN root: 2 conv + 2 batch norm + 3 dense ending in 1; leaf: 2 + 2 + 2 ending in 4; BN-DCNN/DCNN: 2 conv (+ 2 batch norm) + 2 dense ending in 8; LSTM/GRU (bidirectional or not) + 1 dense ending in 8)"
+            ))
+        }
+    };
+    let recurrent_model = recurrent.is_some();
+    let mut tensors = BTreeMap::new();
+    let (mut conv_i, mut bn_i, mut dense_i) = (0, 0, 0);
+    let mut put = |layer: &str, t: &str, v: Tensor| {
+        tensors.insert(format!("{prefix}.{layer}.{t}"), v);
+    };
+    for layer in layers {
+        match layer {
+            FoundLayer::Conv { weight, bias } => {
+                conv_i += 1;
+                put(&format!("conv{conv_i}"), "weight", weight);
+                put(&format!("conv{conv_i}"), "bias", bias);
+            }
+            FoundLayer::BatchNorm(ts) => {
+                bn_i += 1;
+                for (t, v) in BATCH_NORM_TENSORS.iter().zip(ts) {
+                    put(&format!("bn{bn_i}"), t, v);
+                }
+            }
+            FoundLayer::Dense { weight, bias } => {
+                dense_i += 1;
+                let name = if recurrent_model {
+                    "fc".to_string()
+                } else {
+                    format!("fc{dense_i}")
+                };
+                put(&name, "weight", weight);
+                put(&name, "bias", bias);
+            }
+            FoundLayer::Recurrent { directions, .. } => {
+                for (d, ts) in directions.into_iter().enumerate() {
+                    for (t, v) in recurrent_tensor_names(d == 1).iter().zip(ts) {
+                        put("rnn", t, v);
+                    }
+                }
+            }
+        }
+    }
+    Ok((kind, tensors))
+}
+
+/// The architecture of a model whose stages are `kinds`, by prefix.
+pub fn architecture_of(kinds: &BTreeMap<String, StageKind>) -> Result<Architecture, String> {
+    let get = |k: &str| kinds.get(k).copied();
+    match (get("root"), get("upper"), get("lower"), kinds.len()) {
+        (Some(StageKind::RlCnnRoot), Some(StageKind::RlCnnLeaf), Some(StageKind::RlCnnLeaf), 3) => {
+            Ok(Architecture::RlCnn)
+        }
+        (Some(StageKind::SingleStage(a)), None, None, 1) => Ok(a),
+        (Some(StageKind::RlCnnRoot), _, _, _) => Err(
+            "the root is RL-CNN's, so the upper and lower leaves must come with it (root, upper, lower)".into(),
+        ),
+        _ => Err(format!(
+            "stages {:?} do not make a model: RL-CNN needs root, upper and lower; the baselines one root",
+            kinds
+        )),
+    }
+}
+
+/// A 2-D tensor transposed: `[a, b]` → `[b, a]`.
+pub fn transpose(t: &Tensor) -> Tensor {
+    let (a, b) = (t.shape[0], t.shape[1]);
+    let mut data = vec![0.0; t.data.len()];
+    for i in 0..a {
+        for j in 0..b {
+            data[j * a + i] = t.data[i * b + j];
+        }
+    }
+    Tensor {
+        shape: vec![b, a],
+        data,
+    }
+}
