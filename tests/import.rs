@@ -220,8 +220,10 @@ fn import_refuses_to_guess_the_normalization_and_checks_what_it_is_told() {
 }
 
 /// The Keras layout of `w`'s stage: variables as a Keras 3 `.weights.h5`
-/// holds them, under `{stage}/layers/{layer}/…/vars/{i}`.
-fn keras_stage(w: &ModelWeights, stage: &Stage, out: &mut BTreeMap<String, Tensor>) -> Vec<String> {
+/// holds them, under `{stage}/layers/{layer}/…/vars/{i}`, each layer's group
+/// named after its class and number among the model's layers of that class
+/// (`dense`, `dense_1`, …), as Keras 3 names them.
+fn keras_stage(w: &ModelWeights, stage: &Stage, out: &mut BTreeMap<String, Tensor>) {
     let t = |layer: &str, name: &str| w.tensor(&format!("{}.{layer}.{name}", stage.name)).clone();
     let transpose = |t: &Tensor| {
         let (a, b) = (t.shape[0], t.shape[1]);
@@ -236,7 +238,6 @@ fn keras_stage(w: &ModelWeights, stage: &Stage, out: &mut BTreeMap<String, Tenso
             data,
         }
     };
-    let mut order = Vec::new();
     let mut counts: HashMap<&str, usize> = HashMap::new();
     let mut name = |kind: &'static str| {
         let n = counts.entry(kind).or_insert(0);
@@ -278,19 +279,14 @@ fn keras_stage(w: &ModelWeights, stage: &Stage, out: &mut BTreeMap<String, Tenso
                     },
                 );
                 put(&n, "", 1, t(&c.name, "bias"));
-                order.push(n);
             }
             Layer::BatchNorm(bn) => {
                 let n = name("batch_normalization");
                 for (i, v) in BATCH_NORM_TENSORS.iter().enumerate() {
                     put(&n, "", i, t(&bn.name, v));
                 }
-                order.push(n);
             }
-            Layer::Relu => order.push(name("re_lu")),
-            Layer::MaxPool(_) => order.push(name("max_pooling2d")),
-            Layer::Dropout { .. } => order.push(name("dropout")),
-            Layer::Flatten => order.push(name("flatten")),
+            Layer::Relu | Layer::MaxPool(_) | Layer::Dropout { .. } | Layer::Flatten => {}
             Layer::Dense(d) => {
                 let mut weight = t(&d.name, "weight");
                 if let Some((map, dense)) = &flatten {
@@ -302,7 +298,6 @@ fn keras_stage(w: &ModelWeights, stage: &Stage, out: &mut BTreeMap<String, Tenso
                 let n = name("dense");
                 put(&n, "", 0, transpose(&weight));
                 put(&n, "", 1, t(&d.name, "bias"));
-                order.push(n);
             }
             Layer::Recurrent(r) => {
                 let (kind, to_keras): (&'static str, &[usize]) = match r.cell {
@@ -358,11 +353,9 @@ fn keras_stage(w: &ModelWeights, stage: &Stage, out: &mut BTreeMap<String, Tenso
                     put(&n, &sub, 1, recurrent);
                     put(&n, &sub, 2, bias);
                 }
-                order.push(n);
             }
         }
     }
-    order
 }
 
 #[test]
@@ -372,14 +365,9 @@ fn a_keras_dump_maps_by_layer_kind_and_shape_for_every_architecture() {
     for (k, &architecture) in ALL.iter().enumerate() {
         let w = common::random_weights(architecture, 30 + k as u64);
         let mut dump = BTreeMap::new();
-        let mut meta = HashMap::from([("source".to_string(), "keras".to_string())]);
+        let meta = HashMap::from([("source".to_string(), "keras".to_string())]);
         for stage in w.model.stages() {
-            let order = keras_stage(&w, stage, &mut dump);
-            // Half the cases carry the config's layer order (a .keras
-            // file), half not (a bare .weights.h5: name order).
-            if k % 2 == 0 {
-                meta.insert(format!("keras_layer_order.{}", stage.name), order.join(","));
-            }
+            keras_stage(&w, stage, &mut dump);
         }
         let path = dir.path().join(format!("{architecture}.keras.safetensors"));
         write(&path, &dump, Some(meta));

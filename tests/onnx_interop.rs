@@ -139,9 +139,17 @@ fn compare(
     let root = stage("root");
     let mut problems = Vec::new();
     let mut regions_compared = 0;
+    let mut max_diff = 0.0f32;
+    let mut track = |a: &[f32], b: &[f32]| {
+        for (x, y) in a.iter().zip(b) {
+            max_diff = max_diff.max((x - y).abs());
+        }
+    };
     for (i, out) in got.iter().enumerate() {
         let row = |s: &OrtStage, v: &'_ [f32]| v[i * s.width..(i + 1) * s.width].to_vec();
         let (root_logits, root_p) = (row(root, &root.logits), row(root, &root.probabilities));
+        track(&out.root_logits, &root_logits);
+        track(&out.root, &root_p);
         problems.extend(worst(
             &format!("window {i} root logits"),
             &out.root_logits,
@@ -156,6 +164,11 @@ fn compare(
             let p_upper = root_p[0] as f64;
             let (leaf_index, leaf_p) = out.leaf.as_ref().expect("two-stage output has a leaf");
             let leaf_stage = stage(if *leaf_index == 0 { "upper" } else { "lower" });
+            track(
+                out.leaf_logits.as_ref().unwrap(),
+                &row(leaf_stage, &leaf_stage.logits),
+            );
+            track(leaf_p, &row(leaf_stage, &leaf_stage.probabilities));
             problems.extend(worst(
                 &format!("window {i} leaf logits"),
                 out.leaf_logits.as_ref().unwrap(),
@@ -189,6 +202,9 @@ fn compare(
             }
         }
     }
+    eprintln!(
+        "{backend} vs ONNX Runtime ({architecture}): max |difference| {max_diff:.2e}, {regions_compared} regions compared"
+    );
     assert!(
         problems.is_empty(),
         "{backend} against ONNX Runtime ({architecture}), {} difference(s) beyond abs {ABS} + rel {REL}:\n  {}",
@@ -269,27 +285,40 @@ struct Case {
     flatten: FlattenOrder,
     stored_as: StorageDtype,
     normalization_in_graph: bool,
+    fold_batch_norm: bool,
 }
 
-/// The cases: every architecture, with each flatten order, f16 files and
-/// the normalization in the metadata covered somewhere.
+impl Case {
+    fn export_options(&self) -> ExportOptions {
+        ExportOptions {
+            flatten: self.flatten,
+            normalization_in_graph: self.normalization_in_graph,
+            fold_batch_norm: self.fold_batch_norm,
+        }
+    }
+}
+
+/// The cases: every architecture, with each flatten order, f16 files, the
+/// normalization in the metadata and folded batch norms covered somewhere.
 fn cases() -> Vec<Case> {
     use Architecture::*;
-    let case = |architecture, flatten, stored_as, normalization_in_graph| Case {
+    let case = |architecture, flatten, stored_as, normalization_in_graph, fold_batch_norm| Case {
         architecture,
         flatten,
         stored_as,
         normalization_in_graph,
+        fold_batch_norm,
     };
     vec![
-        case(RlCnn, FlattenOrder::Chw, StorageDtype::F32, true),
-        case(RlCnn, FlattenOrder::Hwc, StorageDtype::F16, false),
-        case(Dcnn, FlattenOrder::Hwc, StorageDtype::F32, true),
-        case(BnDcnn, FlattenOrder::Chw, StorageDtype::F16, true),
-        case(Lstm, FlattenOrder::Chw, StorageDtype::F32, true),
-        case(BiLstm, FlattenOrder::Chw, StorageDtype::F16, false),
-        case(Gru, FlattenOrder::Chw, StorageDtype::F16, true),
-        case(BiGru, FlattenOrder::Chw, StorageDtype::F32, true),
+        case(RlCnn, FlattenOrder::Chw, StorageDtype::F32, true, false),
+        case(RlCnn, FlattenOrder::Hwc, StorageDtype::F16, false, false),
+        case(RlCnn, FlattenOrder::Chw, StorageDtype::F32, true, true),
+        case(Dcnn, FlattenOrder::Hwc, StorageDtype::F32, true, false),
+        case(BnDcnn, FlattenOrder::Chw, StorageDtype::F16, true, false),
+        case(Lstm, FlattenOrder::Chw, StorageDtype::F32, true, false),
+        case(BiLstm, FlattenOrder::Chw, StorageDtype::F16, false, false),
+        case(Gru, FlattenOrder::Chw, StorageDtype::F16, true, false),
+        case(BiGru, FlattenOrder::Chw, StorageDtype::F32, true, false),
     ]
 }
 
@@ -315,15 +344,7 @@ fn every_architecture_matches_onnx_runtime_on_random_windows() {
         let windows = recorded_windows(12, seed);
         let weights = case_weights(case, seed, &windows, dir.path());
         let model_dir = dir.path().join(format!("onnx-{k}"));
-        export_onnx(
-            &weights,
-            &model_dir,
-            ExportOptions {
-                flatten: case.flatten,
-                normalization_in_graph: case.normalization_in_graph,
-            },
-        )
-        .unwrap();
+        export_onnx(&weights, &model_dir, case.export_options()).unwrap();
         let norm = normalized(&weights, &windows);
         let ort_input = if case.normalization_in_graph {
             &windows
@@ -334,13 +355,18 @@ fn every_architecture_matches_onnx_runtime_on_random_windows() {
         let weights = Arc::new(weights);
         let label = |b: &str| {
             format!(
-                "{b} ({:?} flatten, {} file, normalization in the {})",
+                "{b} ({:?} flatten, {} file, normalization in the {}{})",
                 case.flatten,
                 case.stored_as.as_str(),
                 if case.normalization_in_graph {
                     "graph"
                 } else {
                     "metadata"
+                },
+                if case.fold_batch_norm {
+                    ", batch norms folded"
+                } else {
+                    ""
                 }
             )
         };
@@ -456,15 +482,7 @@ fn every_export_imports_back_with_identical_tensors() {
         let windows = recorded_windows(4, 200 + k as u64);
         let weights = case_weights(case, 200 + k as u64, &windows, dir.path());
         let model_dir = dir.path().join(format!("onnx-{k}"));
-        export_onnx(
-            &weights,
-            &model_dir,
-            ExportOptions {
-                flatten: case.flatten,
-                normalization_in_graph: case.normalization_in_graph,
-            },
-        )
-        .unwrap();
+        export_onnx(&weights, &model_dir, case.export_options()).unwrap();
         // The folder, and for single-stage models the one file, with no
         // options: the architecture from the graph, the rest from its metadata.
         let mut sources = vec![model_dir.clone()];
@@ -481,6 +499,26 @@ fn every_export_imports_back_with_identical_tensors() {
             );
             let back = back.weights;
             assert_eq!(back.model.architecture, case.architecture);
+            if case.fold_batch_norm {
+                // Folded: the same network with other tensors (rescaled
+                // convolutions, identity batch norms).
+                let norm = normalized(&weights, &windows);
+                let want = ReferenceBackend::new(Arc::new(weights.clone()))
+                    .infer(&norm)
+                    .unwrap();
+                let got = ReferenceBackend::new(Arc::new(back.clone()))
+                    .infer(&norm)
+                    .unwrap();
+                for (g, w) in got.iter().zip(&want) {
+                    let (g, w) = (&g.root_logits, &w.root_logits);
+                    assert!(
+                        g.iter().zip(w).all(|(a, b)| close(*a, *b)),
+                        "{g:?} vs {w:?}"
+                    );
+                }
+                assert!(bits(&back) != bits(&weights), "folding changed the tensors");
+                continue;
+            }
             assert!(
                 bits(&back) == bits(&weights),
                 "{}: tensors differ",

@@ -23,6 +23,11 @@ pub struct Args {
     /// normalize), or metadata (they take normalized windows; it is recorded only).
     #[arg(long, value_enum, default_value_t = NormalizationIn::Graph)]
     normalization_in: NormalizationIn,
+    /// Fold each batch norm into the convolution before it (fewer nodes for
+    /// deployment; the file then imports back with identity batch norms and
+    /// rescaled convolutions, the same network but not the same tensors).
+    #[arg(long)]
+    fold_batch_norm: bool,
 }
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
@@ -53,6 +58,7 @@ pub fn run(args: Args) -> rlcnn::Result<ExitCode> {
     let options = ExportOptions {
         flatten: args.flatten.into(),
         normalization_in_graph: args.normalization_in == NormalizationIn::Graph,
+        fold_batch_norm: args.fold_batch_norm,
     };
     let written = export_onnx(&weights, &args.out, options)?;
     for path in &written {

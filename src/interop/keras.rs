@@ -1,8 +1,7 @@
 //! Keras 3 weights, from the safetensors dump `tools/keras_weights.py`
 //! writes of a `.weights.h5` or `.keras` file: each HDF5 dataset under its
-//! path (`root/layers/conv2d/vars/0`), with `source: keras`, the layer
-//! order from the model's config (`keras_layer_order.<stage>`) and the batch
-//! norms' epsilon (`bn_eps`) when the file has a config.
+//! path (`root/layers/conv2d/vars/0`), with `source: keras` and the batch
+//! norms' epsilon (`bn_eps`) when the file has a config (a `.keras` file).
 //!
 //! Layers are told apart by their variables, not their names: a 4-D kernel
 //! and a bias is a convolution (HWIO, transposed to OIHW), four vectors a
@@ -26,8 +25,6 @@ use crate::error::{Error, Result};
 
 /// Metadata key the dump carries: `keras`.
 pub const SOURCE_KEY: &str = "source";
-/// Metadata key prefix of each stage's layer order (comma-separated names).
-pub const LAYER_ORDER_PREFIX: &str = "keras_layer_order.";
 
 pub(super) fn is_keras_dump(bytes: &[u8], origin: &Path) -> Result<bool> {
     let meta = safetensors_metadata(bytes, origin)?;
@@ -87,8 +84,9 @@ pub(super) fn read(bytes: &[u8], origin: &Path) -> Result<ForeignModel> {
 
     let mut kinds = BTreeMap::new();
     let mut tensors = BTreeMap::new();
+    let mut folded_batch_norms = Vec::new();
     for (stage, layers) in stages {
-        let order = layer_order(&metadata, &stage, &layers, &mut notes);
+        let order = layer_order(&layers);
         let mut found = Vec::new();
         for layer_name in order {
             let groups = &layers[&layer_name];
@@ -96,10 +94,10 @@ pub(super) fn read(bytes: &[u8], origin: &Path) -> Result<ForeignModel> {
                 .map_err(|e| bad(format!("stage `{stage}`, layer `{layer_name}`: {e}")))?;
             found.extend(found_layer);
         }
-        let (kind, named) =
-            name_stage(&stage, found).map_err(|e| bad(format!("stage `{stage}`: {e}")))?;
-        kinds.insert(stage, kind);
-        tensors.extend(named);
+        let named = name_stage(&stage, found).map_err(|e| bad(format!("stage `{stage}`: {e}")))?;
+        kinds.insert(stage, named.kind);
+        tensors.extend(named.tensors);
+        folded_batch_norms.extend(named.folded_batch_norms);
     }
     let architecture = architecture_of(&kinds).map_err(bad)?;
     let bn_eps = metadata
@@ -114,33 +112,16 @@ pub(super) fn read(bytes: &[u8], origin: &Path) -> Result<ForeignModel> {
         bn_eps,
         metadata: BTreeMap::new(),
         notes,
+        folded_batch_norms,
     })
 }
 
-/// The stage's layers in model order: the config's when the dump has it,
-/// else by name with numbers compared as numbers (`dense`, `dense_1`,
-/// `dense_2`, … `dense_10`), Keras' default naming.
-fn layer_order<V>(
-    metadata: &BTreeMap<String, String>,
-    stage: &str,
-    layers: &BTreeMap<String, V>,
-    notes: &mut Vec<String>,
-) -> Vec<String> {
-    if let Some(order) = metadata.get(&format!("{LAYER_ORDER_PREFIX}{stage}")) {
-        let listed: Vec<String> = order
-            .split(',')
-            .map(str::trim)
-            .filter(|n| layers.contains_key(*n))
-            .map(str::to_string)
-            .collect();
-        if listed.len() == layers.len() {
-            return listed;
-        }
-    }
-    notes.push(format!(
-        "stage `{stage}`: no layer order in the dump (a bare .weights.h5 has no config), so the layers are taken in name order: {}",
-        "Keras' default names (conv2d, conv2d_1, …) keep model order; renamed layers may not"
-    ));
+/// The stage's layers in model order. Keras 3 names each layer's group in
+/// the weights file after its class and its place among the model's layers
+/// of that class (`dense`, `dense_1`, … `dense_10`), whatever the layer's own
+/// name: ordered by class and number, each class's layers are in model
+/// order, which is all the naming needs.
+fn layer_order<V>(layers: &BTreeMap<String, V>) -> Vec<String> {
     let mut names: Vec<String> = layers.keys().cloned().collect();
     names.sort_by_key(|n| natural_key(n));
     names

@@ -73,6 +73,10 @@ pub struct ForeignModel {
     pub metadata: BTreeMap<String, String>,
     /// What the reader noticed and the user should know.
     pub notes: Vec<String>,
+    /// Batch norms the source had folded into the convolutions (tensor
+    /// prefixes such as `root.bn1`): identity placeholders, their variance
+    /// set to `1 − eps` once the epsilon is known.
+    pub folded_batch_norms: Vec<String>,
 }
 
 /// An imported model and what the import filled in.
@@ -182,7 +186,8 @@ pub fn complete(foreign: ForeignModel, options: &ImportOptions) -> Result<Import
             } else {
                 (1e-5, "PyTorch's")
             };
-            if model.has_batch_norm() {
+            // Folded batch norms are identities whatever the epsilon.
+            if model.has_batch_norm() && foreign.folded_batch_norms.is_empty() {
                 assumptions.push(format!(
                     "bn_eps: {eps} ({whose} default; give --bn-eps if the model used another)"
                 ));
@@ -311,6 +316,19 @@ pub fn complete(foreign: ForeignModel, options: &ImportOptions) -> Result<Import
             }
         }
     }
+    let mut notes = foreign.notes;
+    if !foreign.folded_batch_norms.is_empty() {
+        let identity_var = (1.0 - metadata.bn_eps) as f32;
+        for bn in &foreign.folded_batch_norms {
+            if let Some(var) = tensors.get_mut(&format!("{bn}.running_var")) {
+                var.data.iter_mut().for_each(|v| *v = identity_var);
+            }
+        }
+        notes.push(format!(
+            "batch norms {} were folded into the convolutions in the source (as torch.onnx.export does in eval mode): identity batch norms (gamma 1, beta 0, mean 0, var 1 - eps) hold their place",
+            foreign.folded_batch_norms.join(", ")
+        ));
+    }
     let weights = ModelWeights::from_tensors(metadata, tensors).map_err(|e| match e {
         Error::InvalidWeights { problems, .. } => invalid(problems),
         other => other,
@@ -318,7 +336,7 @@ pub fn complete(foreign: ForeignModel, options: &ImportOptions) -> Result<Import
     Ok(Imported {
         weights,
         assumptions,
-        notes: foreign.notes,
+        notes,
     })
 }
 

@@ -53,6 +53,7 @@ pub(super) fn read(bytes: &[u8], origin: &Path) -> Result<ForeignModel> {
         bn_eps: None,
         metadata,
         notes,
+        folded_batch_norms: Vec::new(),
     })
 }
 

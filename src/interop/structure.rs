@@ -36,8 +36,81 @@ pub enum StageKind {
     SingleStage(Architecture),
 }
 
-/// The stage's kind and its tensors named under `prefix`.
-pub fn name_stage(
+/// A stage named: its kind, its tensors under the stage prefix, and the
+/// batch norms that were folded into the convolutions in the source (their
+/// tensor prefixes, e.g. `root.bn1`), held by identity placeholders that
+/// [`crate::interop::complete`] finishes once the epsilon is known.
+pub struct NamedStage {
+    /// What the layers make.
+    pub kind: StageKind,
+    /// The tensors, named.
+    pub tensors: BTreeMap<String, Tensor>,
+    /// Batch norms the source had folded away.
+    pub folded_batch_norms: Vec<String>,
+}
+
+/// The stage's kind and its tensors named under `prefix`. RL-CNN stages
+/// without batch norms are taken as exported with the batch norms folded
+/// into the convolutions (as `torch.onnx.export` does in eval mode).
+pub fn name_stage(prefix: &str, mut layers: Vec<FoundLayer>) -> Result<NamedStage, String> {
+    let convs_only = layers
+        .iter()
+        .filter(|l| matches!(l, FoundLayer::BatchNorm(_)))
+        .count()
+        == 0;
+    let dense_outputs: Vec<usize> = layers
+        .iter()
+        .filter_map(|l| match l {
+            FoundLayer::Dense { weight, .. } => weight.shape.first().copied(),
+            _ => None,
+        })
+        .collect();
+    let rl_cnn_stage = matches!(dense_outputs.as_slice(), [_, _, 1] | [_, 4]);
+    let mut folded_batch_norms = Vec::new();
+    if convs_only && rl_cnn_stage {
+        folded_batch_norms = insert_identity_batch_norms(&mut layers)
+            .into_iter()
+            .map(|i| format!("{prefix}.bn{i}"))
+            .collect();
+    }
+    let (kind, tensors) = name_layers(prefix, layers)?;
+    Ok(NamedStage {
+        kind,
+        tensors,
+        folded_batch_norms,
+    })
+}
+
+/// Puts an identity batch norm after each convolution; returns their
+/// numbers (1, 2, …). The variance is set to `1 − eps` later.
+pub fn insert_identity_batch_norms(layers: &mut Vec<FoundLayer>) -> Vec<usize> {
+    let mut out = Vec::with_capacity(layers.len() + 2);
+    let mut numbers = Vec::new();
+    for layer in layers.drain(..) {
+        let channels = match &layer {
+            FoundLayer::Conv { bias, .. } => Some(bias.data.len()),
+            _ => None,
+        };
+        out.push(layer);
+        if let Some(n) = channels {
+            let filled = |v: f32| Tensor {
+                shape: vec![n],
+                data: vec![v; n],
+            };
+            out.push(FoundLayer::BatchNorm([
+                filled(1.0),
+                filled(0.0),
+                filled(0.0),
+                filled(1.0),
+            ]));
+            numbers.push(numbers.len() + 1);
+        }
+    }
+    *layers = out;
+    numbers
+}
+
+fn name_layers(
     prefix: &str,
     layers: Vec<FoundLayer>,
 ) -> Result<(StageKind, BTreeMap<String, Tensor>), String> {

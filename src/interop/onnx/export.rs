@@ -33,6 +33,11 @@ pub struct ExportOptions {
     /// `false`: it takes normalized windows and the normalization is only
     /// recorded in the metadata. Recorded in the metadata either way.
     pub normalization_in_graph: bool,
+    /// `true`: each batch norm is folded into the convolution before it
+    /// (weights and bias rescaled in f64), as deployment runtimes prefer;
+    /// `false`: BatchNormalization nodes, so the file imports back with
+    /// byte-identical tensors.
+    pub fold_batch_norm: bool,
 }
 
 impl Default for ExportOptions {
@@ -40,6 +45,7 @@ impl Default for ExportOptions {
         ExportOptions {
             flatten: FlattenOrder::Chw,
             normalization_in_graph: true,
+            fold_batch_norm: false,
         }
     }
 }
@@ -87,8 +93,27 @@ pub fn stage_model(weights: &ModelWeights, stage: &Stage, options: ExportOptions
     for (i, layer) in stage.layers.iter().enumerate() {
         match layer {
             Layer::Conv2d(c) => {
-                let w = g.initializer(&format!("{}.weight", c.name), tensor(&c.name, "weight"));
-                let b = g.initializer(&format!("{}.bias", c.name), tensor(&c.name, "bias"));
+                let (weight, bias) = (tensor(&c.name, "weight"), tensor(&c.name, "bias"));
+                let (w, b) = match stage.layers.get(i + 1) {
+                    Some(Layer::BatchNorm(bn)) if options.fold_batch_norm => {
+                        let [gamma, beta, mean, var] =
+                            BATCH_NORM_TENSORS.map(|t| &tensor(&bn.name, t).data);
+                        let (w, b) = fold_into_conv(
+                            weight,
+                            bias,
+                            [gamma, beta, mean, var],
+                            weights.metadata.bn_eps,
+                        );
+                        (
+                            g.initializer_data(&format!("{}.weight", c.name), &weight.shape, &w),
+                            g.initializer_data(&format!("{}.bias", c.name), &bias.shape, &b),
+                        )
+                    }
+                    _ => (
+                        g.initializer(&format!("{}.weight", c.name), weight),
+                        g.initializer(&format!("{}.bias", c.name), bias),
+                    ),
+                };
                 let (k, p) = (c.kernel as i64, c.padding as i64);
                 x = g.node(
                     "Conv",
@@ -100,6 +125,7 @@ pub fn stage_model(weights: &ModelWeights, stage: &Stage, options: ExportOptions
                     ],
                 );
             }
+            Layer::BatchNorm(_) if options.fold_batch_norm => {}
             Layer::BatchNorm(bn) => {
                 let [scale, bias, mean, var] = BATCH_NORM_TENSORS
                     .map(|t| g.initializer(&format!("{}.{t}", bn.name), tensor(&bn.name, t)));
@@ -262,6 +288,32 @@ pub fn stage_model(weights: &ModelWeights, stage: &Stage, options: ExportOptions
         metadata_props: metadata_props(weights, stage, options),
         ..Default::default()
     }
+}
+
+/// A convolution followed by an eval-mode batch norm, as one convolution:
+/// each output channel's kernel and bias scaled by `gamma / sqrt(var + eps)`
+/// and shifted by `beta - mean · scale`, in f64.
+fn fold_into_conv(
+    weight: &crate::core::weights::Tensor,
+    bias: &crate::core::weights::Tensor,
+    [gamma, beta, mean, var]: [&Vec<f32>; 4],
+    eps: f64,
+) -> (Vec<f32>, Vec<f32>) {
+    let out_channels = bias.data.len();
+    let per_channel = weight.data.len() / out_channels;
+    let scale: Vec<f64> = (0..out_channels)
+        .map(|o| gamma[o] as f64 / (var[o] as f64 + eps).sqrt())
+        .collect();
+    let w = weight
+        .data
+        .chunks_exact(per_channel)
+        .zip(&scale)
+        .flat_map(|(k, s)| k.iter().map(move |v| (*v as f64 * s) as f32))
+        .collect();
+    let b = (0..out_channels)
+        .map(|o| ((bias.data[o] as f64 - mean[o] as f64) * scale[o] + beta[o] as f64) as f32)
+        .collect();
+    (w, b)
 }
 
 fn weight_shape(d: &crate::core::model::Dense) -> [usize; 2] {

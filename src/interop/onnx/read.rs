@@ -104,10 +104,11 @@ pub fn read_onnx(source: &Path) -> Result<ForeignModel> {
                 .into_iter()
                 .map(|n| format!("{}: {n}", path.display())),
         );
-        let (kind, named) =
+        let named =
             name_stage(&stage, walked.layers).map_err(|e| bad(format!("stage `{stage}`: {e}")))?;
-        kinds.insert(stage, kind);
-        out.tensors.extend(named);
+        kinds.insert(stage, named.kind);
+        out.tensors.extend(named.tensors);
+        out.folded_batch_norms.extend(named.folded_batch_norms);
         for (k, v) in meta {
             out.metadata.entry(k).or_insert(v);
         }
