@@ -1,6 +1,5 @@
 //! Weights in from other frameworks and models out to ONNX (feature
-//! `interop`). Depends on [`crate::core`] and, for `--fit-normalization`'s
-//! windows, on `pipeline`.
+//! `interop`). Depends on [`crate::core`] only.
 //!
 //! Every importer reads its source into a [`ForeignModel`] (tensors renamed
 //! and laid out as PyTorch's `state_dict`, plus what the source says about
