@@ -418,7 +418,8 @@ fn import_and_export_onnx_on_the_command_line() {
     let plain = dir.path().join("torch.safetensors");
     write(&plain, &tensors_of(&w), None);
     let windows = dir.path().join("train.npy");
-    rlcnn::pipeline::input::write_npy_windows(&windows, &common::random_windows(5, 1)).unwrap();
+    let train = common::random_windows(5, 1);
+    rlcnn::pipeline::input::write_npy_windows(&windows, &train).unwrap();
 
     // score says what to do with a file that is not imported yet.
     let o = rlcnn(&[
@@ -470,10 +471,32 @@ fn import_and_export_onnx_on_the_command_line() {
     assert!(said.contains("assumed bn_eps: 0.00001"), "{said}");
     assert!(said.contains("assumed sample_rate_hz: 1500"), "{said}");
     let imported = ModelWeights::load(&out).unwrap();
-    assert!(matches!(
+    assert_eq!(
         imported.metadata.normalization,
-        Normalization::Standard { .. }
-    ));
+        Normalization::fit_standard(train.iter().map(|w| w.values())),
+        "fitted on the training windows"
+    );
+    // A non-finite training value stops the fit, naming the window.
+    let mut poisoned = train.clone();
+    poisoned[3].values_mut()[7] = f32::NAN;
+    let bad_windows = dir.path().join("nan.npy");
+    rlcnn::pipeline::input::write_npy_windows(&bad_windows, &poisoned).unwrap();
+    let o = rlcnn(&[
+        "import",
+        s(&plain),
+        "--out",
+        s(&dir.path().join("x.safetensors")),
+        "--normalization",
+        "minmax",
+        "--fit-normalization",
+        s(&bad_windows),
+    ]);
+    assert_eq!(o.status.code(), Some(1));
+    assert!(
+        stderr(&o).contains("window 3 holds a non-finite value (sample 1, axis 1)"),
+        "{}",
+        stderr(&o)
+    );
     assert!(imported
         .metadata
         .provenance
@@ -537,5 +560,69 @@ fn import_and_export_onnx_on_the_command_line() {
         stderr(&o).contains("tools/keras_weights.py"),
         "{}",
         stderr(&o)
+    );
+}
+
+#[test]
+fn damaged_onnx_files_and_dumps_are_errors_naming_the_file_never_panics() {
+    use rlcnn::core::rng::SplitMix64;
+    let dir = tempfile::tempdir().unwrap();
+    let w = common::random_weights(Architecture::BiGru, 9);
+    let model_dir = dir.path().join("onnx");
+    rlcnn::interop::export_onnx(&w, &model_dir, Default::default()).unwrap();
+    let bytes = std::fs::read(model_dir.join("root.onnx")).unwrap();
+    let damaged = dir.path().join("damaged.onnx");
+    let mut rng = SplitMix64::new(3);
+    let mut refused = 0;
+    for trial in 0..200 {
+        let mut b = bytes.clone();
+        if trial % 2 == 0 {
+            b.truncate((rng.uniform() * bytes.len() as f64) as usize);
+        } else {
+            for _ in 0..1 + trial % 7 {
+                let i = (rng.uniform() * b.len() as f64) as usize;
+                b[i] ^= 1 << (trial % 8);
+            }
+        }
+        std::fs::write(&damaged, &b).unwrap();
+        // Either a clean error naming the file, or (a flip in a weight's
+        // value) a model that imports: never a panic.
+        match import(&damaged, &none()) {
+            Err(e) => {
+                refused += 1;
+                assert!(e.to_string().contains("damaged.onnx"), "{e}");
+            }
+            Ok(back) => assert_eq!(back.weights.model.architecture, Architecture::BiGru),
+        }
+    }
+    assert!(refused > 100, "{refused} of 200 damaged files refused");
+    // Not a regular file: refused before reading (a device would never end).
+    for device in ["/dev/zero", "/dev/zero.onnx"] {
+        let err = import(Path::new(device), &none()).unwrap_err();
+        assert!(err.to_string().contains(device), "{err}");
+    }
+    let fifo_like = import(Path::new("/dev"), &none()).unwrap_err();
+    assert!(fifo_like.to_string().contains("root.onnx"), "{fifo_like}");
+    // A Keras dump whose LSTM kernel disagrees with its recurrent kernel.
+    let mut dump = BTreeMap::new();
+    let t = |shape: Vec<usize>| Tensor {
+        data: vec![0.1; shape.iter().product()],
+        shape,
+    };
+    dump.insert("layers/lstm/cell/vars/0".to_string(), t(vec![6, 8]));
+    dump.insert("layers/lstm/cell/vars/1".to_string(), t(vec![30, 120]));
+    dump.insert("layers/lstm/cell/vars/2".to_string(), t(vec![120]));
+    dump.insert("layers/dense/vars/0".to_string(), t(vec![30, 8]));
+    dump.insert("layers/dense/vars/1".to_string(), t(vec![8]));
+    let path = dir.path().join("bad.keras.safetensors");
+    write(
+        &path,
+        &dump,
+        Some(HashMap::from([("source".into(), "keras".into())])),
+    );
+    let err = import(&path, &none()).unwrap_err().to_string();
+    assert!(
+        err.contains("layer `lstm`") && err.contains("gate rows"),
+        "{err}"
     );
 }

@@ -163,26 +163,51 @@ fn normalization(args: &Args) -> rlcnn::Result<Option<Normalization>> {
             NormalizationArg::None | NormalizationArg::WindowMinmax => "none or window-minmax",
         };
         let mut npy = NpyWindows::open(path)?;
-        let windows = npy.next_chunk(npy.len())?;
-        if let Some((i, (sample, axis))) = windows
-            .iter()
-            .enumerate()
-            .find_map(|(i, w)| w.first_non_finite().map(|at| (i, at)))
-        {
-            return Err(Error::InvalidInput {
-                path: path.clone(),
-                reason: format!(
-                    "window {i} holds a non-finite value (sample {sample}, axis {axis}); a normalization fitted on it would be meaningless"
-                ),
-            });
-        }
-        if windows.is_empty() {
+        if npy.is_empty() {
             return Err(Error::InvalidInput {
                 path: path.clone(),
                 reason: "holds no windows to fit a normalization on".into(),
             });
         }
-        return interop::fit_normalization(kind, &windows).map(Some);
+        // Streamed in chunks: a training set is never held whole. The first
+        // unreadable chunk or non-finite value stops the fit with its error.
+        let failure: std::cell::RefCell<Option<Error>> = Default::default();
+        let mut index = 0usize;
+        let windows = std::iter::from_fn(|| {
+            if failure.borrow().is_some() {
+                return None;
+            }
+            match npy.next_chunk(4096) {
+                Ok(chunk) if chunk.is_empty() => None,
+                Ok(chunk) => Some(chunk),
+                Err(e) => {
+                    *failure.borrow_mut() = Some(e);
+                    None
+                }
+            }
+        })
+        .flatten()
+        .map_while(|w| {
+            let i = index;
+            index += 1;
+            match w.first_non_finite() {
+                None => Some(w),
+                Some((sample, axis)) => {
+                    failure.borrow_mut().get_or_insert(Error::InvalidInput {
+                        path: path.clone(),
+                        reason: format!(
+                            "window {i} holds a non-finite value (sample {sample}, axis {axis}); a normalization fitted on it would be meaningless"
+                        ),
+                    });
+                    None
+                }
+            }
+        });
+        let fitted = interop::fit_normalization(kind, windows.map(|w| w.values().to_vec()));
+        if let Some(e) = failure.into_inner() {
+            return Err(e);
+        }
+        return fitted.map(Some);
     }
     let need =
         |what: &str, v: Option<[f64; AXES]>| {

@@ -239,6 +239,12 @@ fn recurrent(vars: &[&Tensor]) -> std::result::Result<(RecurrentCell, [Tensor; 4
             ))
         }
     };
+    if kernel.shape[1] != rows {
+        return Err(format!(
+            "kernel {:?} and recurrent kernel {:?} disagree on the gate rows",
+            kernel.shape, recurrent_kernel.shape
+        ));
+    }
     let order = gates::keras_to_pytorch(cell);
     let input = kernel.shape[0];
     let w_ih = transpose(kernel);

@@ -348,16 +348,16 @@ fn read_safetensors_bytes(path: &Path) -> Result<Vec<u8>> {
     std::fs::read(path).map_err(|e| Error::io(path, e))
 }
 
-/// Per-axis normalization fitted on windows (`[N, 400, 6]` values, sample
-/// major): `minmax` or `standard`.
-pub fn fit_normalization(
+/// Per-axis normalization fitted on windows (each `[400 × 6]` values,
+/// sample major): `minmax` or `standard`. The windows are consumed one at a
+/// time, so a training set streamed from disk is never held whole.
+pub fn fit_normalization<W: AsRef<[f32]>>(
     kind: &str,
-    windows: &[crate::core::window::Window],
+    windows: impl IntoIterator<Item = W>,
 ) -> Result<Normalization> {
-    let values = windows.iter().map(|w| w.values());
     match kind {
-        "minmax" => Ok(Normalization::fit_min_max(values)),
-        "standard" => Ok(Normalization::fit_standard(values)),
+        "minmax" => Ok(Normalization::fit_min_max(windows)),
+        "standard" => Ok(Normalization::fit_standard(windows)),
         other => Err(Error::InvalidArgument(format!(
             "--fit-normalization fits minmax or standard, not {other} (none and window-minmax have nothing to fit)"
         ))),

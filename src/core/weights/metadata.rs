@@ -119,11 +119,11 @@ impl Normalization {
     /// Per-axis min and max over windows' values (sample-major, 6 per
     /// sample). A constant axis gets max = min + 1 (it maps to 0); no
     /// windows at all give [0, 1].
-    pub fn fit_min_max<'a>(windows: impl IntoIterator<Item = &'a [f32]>) -> Self {
+    pub fn fit_min_max<W: AsRef<[f32]>>(windows: impl IntoIterator<Item = W>) -> Self {
         let mut min = [f64::INFINITY; AXES];
         let mut max = [f64::NEG_INFINITY; AXES];
         for values in windows {
-            for row in values.chunks_exact(AXES) {
+            for row in values.as_ref().chunks_exact(AXES) {
                 for a in 0..AXES {
                     min[a] = min[a].min(row[a] as f64);
                     max[a] = max[a].max(row[a] as f64);
@@ -142,12 +142,12 @@ impl Normalization {
 
     /// Per-axis mean and (population) standard deviation over windows'
     /// values. A constant axis keeps std 1 (it maps to 0).
-    pub fn fit_standard<'a>(windows: impl IntoIterator<Item = &'a [f32]>) -> Self {
+    pub fn fit_standard<W: AsRef<[f32]>>(windows: impl IntoIterator<Item = W>) -> Self {
         let mut sum = [0.0f64; AXES];
         let mut sum_sq = [0.0f64; AXES];
         let mut n = 0usize;
         for values in windows {
-            for row in values.chunks_exact(AXES) {
+            for row in values.as_ref().chunks_exact(AXES) {
                 for a in 0..AXES {
                     sum[a] += row[a] as f64;
                     sum_sq[a] += (row[a] as f64).powi(2);

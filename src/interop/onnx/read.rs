@@ -57,6 +57,8 @@ pub fn read_onnx(source: &Path) -> Result<ForeignModel> {
     };
     let mut flatten_seen: Option<FlattenOrder> = None;
     for (stage, path) in &files {
+        // Only a regular file: a device such as /dev/zero would never end.
+        crate::core::files::require_regular_file(path)?;
         let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
         let model = ModelProto::decode(&bytes[..]).map_err(|e| {
             Error::input(path, format!("not a readable ONNX model (protobuf): {e}"))
@@ -471,7 +473,10 @@ fn tensor_of(t: &TensorProto) -> std::result::Result<Tensor, String> {
         .iter()
         .map(|&d| usize::try_from(d).map_err(|_| format!("negative dimension {d}")))
         .collect::<std::result::Result<_, _>>()?;
-    let n: usize = shape.iter().product();
+    let n = shape
+        .iter()
+        .try_fold(1usize, |n, &d| n.checked_mul(d))
+        .ok_or_else(|| format!("shape {shape:?} has more values than this machine can address"))?;
     let raw = &t.raw_data;
     let data: Vec<f32> = match t.data_type {
         data_type::FLOAT if !raw.is_empty() => raw
