@@ -23,15 +23,7 @@ use rlcnn::interop::{import, ImportOptions};
 use rlcnn::Error;
 use safetensors::tensor::{Dtype, TensorView};
 
-const ALL: [Architecture; 7] = [
-    Architecture::RlCnn,
-    Architecture::Dcnn,
-    Architecture::BnDcnn,
-    Architecture::Lstm,
-    Architecture::BiLstm,
-    Architecture::Gru,
-    Architecture::BiGru,
-];
+const ALL: [Architecture; 7] = Architecture::ALL;
 
 fn write(path: &Path, tensors: &BTreeMap<String, Tensor>, meta: Option<HashMap<String, String>>) {
     let bytes: Vec<(String, Vec<usize>, Vec<u8>)> = tensors
@@ -623,6 +615,109 @@ fn damaged_onnx_files_and_dumps_are_errors_naming_the_file_never_panics() {
     let err = import(&path, &none()).unwrap_err().to_string();
     assert!(
         err.contains("layer `lstm`") && err.contains("gate rows"),
+        "{err}"
+    );
+}
+
+/// `w`'s tensors under other names: `rename(stage, layer)` gives the new
+/// module path of each layer.
+fn renamed(w: &ModelWeights, rename: impl Fn(&str, &str) -> String) -> BTreeMap<String, Tensor> {
+    w.tensors()
+        .map(|(n, t)| {
+            let mut parts = n.splitn(3, '.');
+            let (stage, layer, leaf) = (
+                parts.next().unwrap(),
+                parts.next().unwrap(),
+                parts.next().unwrap(),
+            );
+            (format!("{}.{leaf}", rename(stage, layer)), t.clone())
+        })
+        .collect()
+}
+
+#[test]
+fn a_state_dict_with_other_names_is_mapped_by_structure() {
+    let dir = tempfile::tempdir().unwrap();
+    // An nn.Sequential BN-DCNN: 0 conv, 1 bn, (relu, pool, dropout), 5 conv,
+    // 6 bn, (relu, pool, flatten), 10 linear, (relu), 12 linear; no prefix.
+    let w = common::random_weights(Architecture::BnDcnn, 21);
+    let sequential = |_: &str, layer: &str| {
+        match layer {
+            "conv1" => "0",
+            "bn1" => "1",
+            "conv2" => "5",
+            "bn2" => "6",
+            "fc1" => "10",
+            "fc2" => "12",
+            other => panic!("{other}"),
+        }
+        .to_string()
+    };
+    let path = dir.path().join("sequential.safetensors");
+    write(&path, &renamed(&w, sequential), None);
+    let back = import(&path, &none()).unwrap();
+    assert_eq!(back.weights.model.architecture, Architecture::BnDcnn);
+    assert!(back.weights.tensors().eq(w.tensors()));
+    let said = back.notes.join("\n");
+    assert!(
+        said.contains("root.10 → root.fc1") && said.contains("root.6 → root.bn2"),
+        "{said}"
+    );
+
+    // RL-CNN with its own module names, the dense layers named so that
+    // they sort out of order: chained by their shapes.
+    let w = common::random_weights(Architecture::RlCnn, 22);
+    let own = |stage: &str, layer: &str| {
+        let module = match layer {
+            "conv1" => "features.conv_a",
+            "bn1" => "features.norm_a",
+            "conv2" => "features.conv_b",
+            "bn2" => "features.norm_b",
+            "fc1" => "head.z_wide",
+            "fc2" => "head.m_mid",
+            "fc3" => "head.a_out",
+            other => panic!("{other}"),
+        };
+        format!("{stage}.{module}")
+    };
+    let path = dir.path().join("own-names.safetensors");
+    write(&path, &renamed(&w, own), None);
+    let back = import(&path, &none()).unwrap();
+    assert_eq!(back.weights.model.architecture, Architecture::RlCnn);
+    assert!(back.weights.tensors().eq(w.tensors()));
+
+    // A GRU under other names.
+    let w = common::random_weights(Architecture::BiGru, 23);
+    let path = dir.path().join("gru.safetensors");
+    write(
+        &path,
+        &renamed(&w, |_, l| {
+            if l == "rnn" {
+                "encoder".into()
+            } else {
+                "classifier".into()
+            }
+        }),
+        None,
+    );
+    let back = import(&path, &none()).unwrap();
+    assert_eq!(back.weights.model.architecture, Architecture::BiGru);
+    assert!(back.weights.tensors().eq(w.tensors()));
+
+    // What maps to nothing keeps its names, and validation names them.
+    let mut odd = tensors_of(&common::random_weights(Architecture::Dcnn, 24));
+    odd.insert(
+        "root.extra.weight".into(),
+        Tensor {
+            shape: vec![3],
+            data: vec![0.0; 3],
+        },
+    );
+    let path = dir.path().join("odd.safetensors");
+    write(&path, &odd, None);
+    let err = import(&path, &none()).unwrap_err().to_string();
+    assert!(
+        err.contains("`root.extra.weight` is not part of a dcnn model"),
         "{err}"
     );
 }

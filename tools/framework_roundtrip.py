@@ -100,7 +100,29 @@ def torch_models():
             h = h[0] if isinstance(h, tuple) else h  # LSTM: (h_n, c_n)
             return self.fc(h.permute(1, 0, 2).reshape(x.shape[0], -1))
 
-    def build(arch):
+    class Lambda(nn.Module):
+        def __init__(self, f):
+            super().__init__()
+            self.f = f
+
+        def forward(self, x):
+            return self.f(x)
+
+    def sequential(bn):
+        """The CNN as a user might write it: one nn.Sequential, so the
+        state_dict names are 1.weight, 2.running_mean, ... (mapped by
+        structure on import)."""
+        norm = (lambda: [nn.BatchNorm2d(64)]) if bn else (lambda: [])
+        return nn.Sequential(
+            Lambda(lambda x: x.unsqueeze(1)),
+            nn.Conv2d(1, 64, 3, padding=1), *norm(), nn.ReLU(), Lambda(same_pool), nn.Dropout(0.5),
+            nn.Conv2d(64, 64, 3, padding=1), *norm(), nn.ReLU(), Lambda(same_pool), nn.Flatten(),
+            nn.Linear(12800, 1024), nn.ReLU(), nn.Linear(1024, 8),
+        )
+
+    def build(arch, as_sequential=False):
+        if as_sequential:
+            return sequential(arch == "bn-dcnn")
         if arch == "rl-cnn":
             return RlCnn()
         if arch in ("dcnn", "bn-dcnn"):
@@ -315,6 +337,19 @@ def main():
         want, tie = expected(arch, *torch_outputs(arch, model.double(), x))
         got = score(a.rlcnn, imported, x_path, work, f"{arch}.torch")
         all_ok &= compare(f"{arch:8} PyTorch save_file(state_dict)", got, want, tie, a.tol)
+
+        if arch in ("dcnn", "bn-dcnn"):
+            torch.manual_seed(a.seed + 100 + k)
+            seq = build(arch, as_sequential=True)
+            randomize_bn_torch(seq, rng)
+            seq.eval()
+            path = os.path.join(work, f"{arch}.sequential.safetensors")
+            save_file(seq.state_dict(), path)
+            imported = os.path.join(work, f"{arch}.sequential.rlcnn.safetensors")
+            run_rlcnn(a.rlcnn, ["import", path, "--out", imported, "--normalization", "none"])
+            want_seq, tie_seq = expected(arch, *torch_outputs(arch, seq.double(), x))
+            got = score(a.rlcnn, imported, x_path, work, f"{arch}.sequential")
+            all_ok &= compare(f"{arch:8} PyTorch nn.Sequential save_file(state_dict)", got, want_seq, tie_seq, a.tol)
 
         if have_onnx:
             onnx_dir = os.path.join(work, f"{arch}.torch-onnx")

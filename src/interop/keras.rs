@@ -14,11 +14,9 @@
 use std::collections::BTreeMap;
 use std::path::Path;
 
-use safetensors::SafeTensors;
-
 use super::onnx::gates;
 use super::structure::{architecture_of, name_stage, transpose, FoundLayer};
-use super::{safetensors_f32, safetensors_metadata, ForeignModel};
+use super::{parse_safetensors, safetensors_f32, safetensors_metadata, ForeignModel};
 use crate::core::model::RecurrentCell;
 use crate::core::weights::{FlattenOrder, Tensor};
 use crate::error::{Error, Result};
@@ -31,18 +29,12 @@ pub(super) fn is_keras_dump(bytes: &[u8], origin: &Path) -> Result<bool> {
     if meta.get(SOURCE_KEY).map(String::as_str) == Some("keras") {
         return Ok(true);
     }
-    let st = SafeTensors::deserialize(bytes).map_err(|e| Error::CorruptWeights {
-        path: origin.to_path_buf(),
-        reason: e.to_string(),
-    })?;
+    let st = parse_safetensors(bytes, origin)?;
     Ok(st.names().iter().any(|n| n.contains("/vars/")))
 }
 
 pub(super) fn read(bytes: &[u8], origin: &Path) -> Result<ForeignModel> {
-    let st = SafeTensors::deserialize(bytes).map_err(|e| Error::CorruptWeights {
-        path: origin.to_path_buf(),
-        reason: e.to_string(),
-    })?;
+    let st = parse_safetensors(bytes, origin)?;
     let metadata = safetensors_metadata(bytes, origin)?;
     let all = safetensors_f32(&st, origin)?;
     let bad = |reason: String| Error::input(origin, reason);

@@ -410,6 +410,17 @@ pub(crate) fn safetensors_f32(
     Ok(out)
 }
 
+/// The safetensors file in `bytes`, or why it is not one.
+pub(crate) fn parse_safetensors<'a>(
+    bytes: &'a [u8],
+    origin: &Path,
+) -> Result<safetensors::SafeTensors<'a>> {
+    safetensors::SafeTensors::deserialize(bytes).map_err(|e| Error::CorruptWeights {
+        path: origin.to_path_buf(),
+        reason: e.to_string(),
+    })
+}
+
 /// The string metadata of a parsed safetensors file.
 pub(crate) fn safetensors_metadata(
     bytes: &[u8],
