@@ -93,6 +93,7 @@ fn a_plain_pytorch_state_dict_imports_for_every_architecture() {
         );
         let said = back.assumptions.join("\n");
         assert!(said.contains("sample_rate_hz: 1500"), "{said}");
+        assert!(said.contains("provenance: trained"), "{said}");
         assert!(said.contains("pre_trigger_samples: 30"), "{said}");
         assert_eq!(
             said.contains("bn_eps: 0.00001"),

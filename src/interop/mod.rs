@@ -253,7 +253,10 @@ pub fn complete(foreign: ForeignModel, options: &ImportOptions) -> Result<Import
             )))
         }
     }
-    let provenance = source_meta(keys::PROVENANCE).unwrap_or_else(|| "trained".into());
+    let provenance = source_meta(keys::PROVENANCE).unwrap_or_else(|| {
+        assumptions.push("provenance: trained (an imported model is taken to be trained)".into());
+        "trained".into()
+    });
     map.insert(keys::PROVENANCE.to_string(), provenance);
     for key in [
         keys::DATASET,
