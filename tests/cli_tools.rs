@@ -282,6 +282,12 @@ fn bench_reports_latency_throughput_and_memory_as_json() {
     assert!(v["kernel_profiles"]["1"]
         .as_array()
         .is_some_and(|k| !k.is_empty()));
+    // Each dispatch's geometry, and the fixed cost of a batch.
+    let conv1 = &v["kernel_profiles"]["1"][0];
+    assert_eq!(conv1["label"], "root.conv1");
+    assert!(conv1["invocations"].as_u64().unwrap() >= 64 * 400 * 6 / 64);
+    assert_eq!(conv1["workgroups"].as_array().unwrap().len(), 3);
+    assert!(v["fixed_overhead"]["p50_ms"].as_f64().unwrap() > 0.0);
     assert!(v["floor"]["flops_per_inference"].as_u64().unwrap() > 140_000_000);
     let o = rlcnn(&["bench", "--budget-s", "0"]);
     assert_eq!(o.status.code(), Some(2), "a usage error: {}", stderr(&o));

@@ -401,3 +401,49 @@ fn recurrent_baselines_run_on_the_gpu_at_two_batch_sizes_and_every_precision() {
         }
     }
 }
+
+#[test]
+fn the_profile_reports_each_dispatch_geometry_leaves_from_their_indirect_arguments() {
+    use rlcnn::backend::gpu::params::WORKGROUP;
+    // Every window up: the upper leaf's launches must have exactly the
+    // root's geometry for the same layer (same shapes, same window count),
+    // read back from the indirect arguments the routing kernel wrote; the
+    // lower leaf gets none.
+    let windows = common::random_windows(6, 31);
+    let mut w = common::random_weights(Architecture::RlCnn, 32);
+    w.tensor_mut("root.fc3.bias").unwrap().data[0] = 40.0;
+    let gpu = GpuBackend::new(common::gpu(), &w, 8).unwrap();
+    let times = gpu
+        .profile(&windows)
+        .unwrap()
+        .expect("lavapipe has timestamp queries");
+    let of = |label: &str| times.iter().find(|t| t.label == label).unwrap();
+    for layer in ["conv1", "conv2", "fc1"] {
+        let (root, upper, lower) = (
+            of(&format!("root.{layer}")),
+            of(&format!("upper.{layer}")),
+            of(&format!("lower.{layer}")),
+        );
+        assert_eq!(upper.windows, 6);
+        assert_eq!(upper.workgroups, root.workgroups, "{layer}");
+        assert_eq!(lower.windows, 0);
+        assert_eq!(lower.invocations, 0, "{layer}: {:?}", lower.workgroups);
+    }
+    for t in &times {
+        let groups: u64 = t.workgroups.iter().map(|&g| g as u64).product();
+        let per_group = if t.label == "routing" {
+            256
+        } else {
+            WORKGROUP as u64
+        };
+        assert_eq!(t.invocations, groups * per_group, "{}", t.label);
+    }
+    // A conv launch covers every output value of the batch at least once:
+    // 64 channels × 400 × 6 positions, 16 channels and 4 positions an invocation.
+    let conv1 = of("root.conv1");
+    assert!(conv1.invocations * 16 * 4 >= 6 * 64 * 400 * 6, "{conv1:?}");
+    // The fixed cost of a batch without kernels runs and is repeatable.
+    for _ in 0..3 {
+        gpu.round_trip().unwrap();
+    }
+}

@@ -183,16 +183,16 @@ fn every_kernel_runs_the_workgroup_size_the_host_dispatches_for() {
             .find(|e| e.name == kernel.entry_point())
             .unwrap();
         // The routing kernel is one workgroup of its own size; every other
-        // kernel is dispatched as WORKGROUP invocations per workgroup.
-        if kernel == Kernel::Route {
-            assert_eq!(entry.workgroup_size[1..], [1, 1]);
-            continue;
-        }
+        // kernel is dispatched as WORKGROUP invocations per workgroup. The
+        // profile's invocation counts use the same figure.
         assert_eq!(
             entry.workgroup_size,
-            [WORKGROUP, 1, 1],
+            [kernel.workgroup_invocations(), 1, 1],
             "{}",
             kernel.entry_point()
         );
+        if kernel != Kernel::Route {
+            assert_eq!(kernel.workgroup_invocations(), WORKGROUP);
+        }
     }
 }

@@ -242,6 +242,19 @@ fn gpu_details(
     lat: &rlcnn::diagnostics::bench::Latency,
     report: &mut serde_json::Value,
 ) -> rlcnn::Result<()> {
+    // What every batch pays before any kernel: upload, one submission, the
+    // wait and the read-back of one result row.
+    let overhead =
+        rlcnn::diagnostics::bench::time_calls(args.warmup as usize, args.runs as usize, || {
+            gpu.round_trip()
+        })?;
+    println!(
+        "fixed overhead per batch (a window up, no kernel, one result row back): p50 {:.3} ms, p99 {:.3} ms; batch 1 spends {:.1}% of its p50 there",
+        overhead.p50_ms,
+        overhead.p99_ms,
+        100.0 * overhead.p50_ms / lat.p50_ms
+    );
+    report["fixed_overhead"] = serde_json::to_value(&overhead).expect("serializable");
     let ceilings = gpu.ceilings()?;
     println!(
         "ceilings ({} clock): vec4 copy {:.2} GB/s, FMA loop {:.2} GFLOP/s",
@@ -263,14 +276,16 @@ fn gpu_details(
                 let total: f64 = times.iter().map(|t| t.ms).sum();
                 for t in &times {
                     println!(
-                        "  {:<22} {:>5} win {:>10.3} ms {:>9.2} GFLOP/s {:>6.1}% fma {:>8.2} GB/s weights {:>6.1}% copy",
+                        "  {:<22} {:>5} win {:>10.3} ms {:>9.2} GFLOP/s {:>6.1}% fma {:>8.2} GB/s weights {:>6.1}% copy {:>8} wg {:>9} inv",
                         t.label,
                         t.windows,
                         t.ms,
                         t.gflop_s,
                         100.0 * t.gflop_s / ceilings.fma_gflop_s,
                         t.weight_gb_s,
-                        100.0 * t.weight_gb_s / ceilings.copy_gb_s
+                        100.0 * t.weight_gb_s / ceilings.copy_gb_s,
+                        t.workgroups.iter().map(|&g| g as u64).product::<u64>(),
+                        t.invocations
                     );
                 }
                 println!("  {:<22} {:>5} win {:>10.3} ms", "total", batch, total);

@@ -68,13 +68,23 @@ pub fn nearest_rank<T: Copy>(sorted: &[T], q: f64) -> Option<T> {
 /// Batch-1 latency: `warmup` untimed runs, then `runs` timed ones.
 pub fn latency(backend: &dyn Backend, warmup: usize, runs: usize) -> Result<Latency> {
     let window = random_windows(1, 1);
+    time_calls(warmup, runs, || backend.infer(&window).map(|_| ()))
+}
+
+/// The latency of any call: `warmup` untimed calls, then `runs` timed ones
+/// (e.g. the GPU's fixed cost per batch, [`crate::backend::gpu::GpuBackend::round_trip`]).
+pub fn time_calls(
+    warmup: usize,
+    runs: usize,
+    mut call: impl FnMut() -> Result<()>,
+) -> Result<Latency> {
     for _ in 0..warmup {
-        backend.infer(&window)?;
+        call()?;
     }
     let mut ms = Vec::with_capacity(runs);
     for _ in 0..runs.max(1) {
         let t = Instant::now();
-        backend.infer(&window)?;
+        call()?;
         ms.push(t.elapsed().as_secs_f64() * 1e3);
     }
     ms.sort_by(f64::total_cmp);

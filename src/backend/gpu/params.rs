@@ -377,6 +377,8 @@ pub fn conv_weight_out_last(
 
 /// Threads per workgroup of the elementwise kernels (WGSL `WORKGROUP`).
 pub const WORKGROUP: u32 = 64;
+/// Threads of the routing kernel's single workgroup (routing.wgsl).
+pub const ROUTE_WORKGROUP: u32 = 256;
 /// Windows per dense workgroup (WGSL `TILE` in dense.wgsl).
 pub const DENSE_TILE: u32 = 8;
 /// Output rows per dense workgroup (WGSL `ROWS` in dense.wgsl).

@@ -26,6 +26,12 @@ pub struct KernelTime {
     pub gflop_s: f64,
     /// Weight bytes read / time, counting each weight once.
     pub weight_gb_s: f64,
+    /// The workgroups it was dispatched with (x, y, z): for a leaf, read
+    /// back from the indirect arguments the routing kernel wrote.
+    pub workgroups: [u32; 3],
+    /// Invocations launched: workgroups × the kernel's workgroup size (an
+    /// occupancy figure: how much of a large GPU the launch can fill).
+    pub invocations: u64,
 }
 
 /// One kernel launch of a batch.
@@ -157,6 +163,13 @@ impl GpuBackend {
             let ms = timer.read_ms(&self.ctx)?;
             let info: Vec<u32> =
                 bytemuck::cast_slice(&self.ctx.read_back(&self.buffers.batch_info, 16)?).to_vec();
+            let args_bytes = self.buffers.dispatch_args.size();
+            let indirect: Vec<u32> = bytemuck::cast_slice(
+                &self
+                    .ctx
+                    .read_back(&self.buffers.dispatch_args, args_bytes)?,
+            )
+            .to_vec();
             Ok(Some(
                 launches
                     .iter()
@@ -168,7 +181,21 @@ impl GpuBackend {
                             Some(leaf) => info[1 + leaf],
                         };
                         let s = ms / 1e3;
+                        let workgroups = match launch.indirect {
+                            None => {
+                                let (x, y, z) = step.size.workgroups(n);
+                                [x, y, z]
+                            }
+                            Some(offset) => {
+                                let i = offset as usize / 4;
+                                [indirect[i], indirect[i + 1], indirect[i + 2]]
+                            }
+                        };
+                        let invocations = workgroups.iter().map(|&w| w as u64).product::<u64>()
+                            * step.kernel.workgroup_invocations() as u64;
                         KernelTime {
+                            workgroups,
+                            invocations,
                             label: step.label.clone(),
                             windows,
                             ms,
@@ -211,6 +238,33 @@ impl GpuBackend {
     pub fn ceilings(&self) -> Result<super::ceiling::Ceilings> {
         let _guard = self.busy.lock().unwrap_or_else(|p| p.into_inner());
         super::ceiling::measure(&self.ctx, &self.pipelines)
+    }
+
+    /// One batch's fixed cost with no kernel in it: a window uploaded, one
+    /// submission copying one result row to the read-back buffer, the wait,
+    /// the mapping and the read: what every batch pays before any compute
+    /// (the `bench` line "fixed overhead").
+    pub fn round_trip(&self) -> Result<()> {
+        let _guard = self.busy.lock().unwrap_or_else(|p| p.into_inner());
+        self.ctx.checked("an empty round trip", || {
+            self.upload(&[
+                Window::from_values(vec![0.0; crate::core::window::WINDOW_VALUES])
+                    .expect("a whole window"),
+            ]);
+            let mut encoder = self.ctx.device.create_command_encoder(&Default::default());
+            let bytes = RESULT_STRIDE as u64 * 4;
+            encoder.copy_buffer_to_buffer(
+                &self.buffers.results,
+                0,
+                &self.buffers.staging,
+                0,
+                bytes,
+            );
+            self.ctx.queue.submit([encoder.finish()]);
+            self.ctx
+                .map_and_read(&self.buffers.staging, bytes)
+                .map(|_| ())
+        })
     }
 
     fn infer_chunk(&self, windows: &[Window]) -> Result<Vec<StageOutputs>> {

@@ -4,7 +4,7 @@
 /// Definitions shared by every kernel, prepended to each file.
 const COMMON: &str = include_str!("../../../shaders/common.wgsl");
 
-use super::params::Precision;
+use super::params::{Precision, ROUTE_WORKGROUP, WORKGROUP};
 
 /// One operation family per file. The dense and conv families have two
 /// kernels each, a portable one and one for 8-lane subgroups
@@ -154,6 +154,15 @@ pub enum Kernel {
 }
 
 impl Kernel {
+    /// Invocations per workgroup (the WGSL `@workgroup_size`): the routing
+    /// kernel's own [`ROUTE_WORKGROUP`], [`WORKGROUP`] for every other.
+    pub fn workgroup_invocations(self) -> u32 {
+        match self {
+            Kernel::Route => ROUTE_WORKGROUP,
+            _ => WORKGROUP,
+        }
+    }
+
     /// Every kernel; the shader files are derived from it ([`ShaderFile::all`]).
     pub const ALL: [Kernel; 17] = [
         Kernel::Conv2d,
