@@ -31,9 +31,5 @@ fn conv2d(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups
             }
         }
     }
-    let out_base = s.window * p.out_channels * p.out_height * p.out_width;
-    store(out_base, s.pos0, s.block, acc[0], acc[1], acc[2], acc[3]);
-    store(out_base, s.pos0 + 1u, s.block, acc[4], acc[5], acc[6], acc[7]);
-    store(out_base, s.pos0 + 2u, s.block, acc[8], acc[9], acc[10], acc[11]);
-    store(out_base, s.pos0 + 3u, s.block, acc[12], acc[13], acc[14], acc[15]);
+    store_site(s, &acc);
 }

@@ -1,6 +1,11 @@
 // What both conv kernels (conv2d.wgsl, conv2d_subgroup.wgsl) share: the
 // block sizes, the parameter block, the bindings, where an invocation works,
 // the input tap, the 16 FMAs of a tap and the store.
+//
+// With `pool` set, a 2×2 / 2 max pool that follows the conv (TensorFlow
+// 'same': cells past the map's edge hold nothing and never win) runs in the
+// store: an invocation's 4 positions are then exactly one pool cell, and it
+// writes the cell's maximum, so the full-size map is never stored.
 // Maps are channel-major per window: [window][channel][y][x]. Weights are
 // stored output-channel-last ([in][ky][kx][out], out padded to a multiple of
 // CO_BLOCK, see `conv_weight_out_last` on the host).
@@ -24,7 +29,14 @@ struct Conv2dParams {
     // 1: ReLU on the output. The host folds a following batch norm into the
     // weights and bias, so conv + batch norm + ReLU is this one kernel.
     relu: u32,
-    _pad0: u32,
+    // 1: a 2×2 / 2 max pool in the store; the output is then the pooled map.
+    pool: u32,
+    pooled_height: u32,
+    pooled_width: u32,
+    // Pool padding before the first row and column ('same': 0 here, the
+    // padding is at the end), subtracted from the cell's first position.
+    pool_pad_top: u32,
+    pool_pad_left: u32,
 }
 
 @group(0) @binding(0) var<uniform> p: Conv2dParams;
@@ -67,11 +79,32 @@ struct ConvSite {
     ok: vec4<bool>,
 }
 
+// Position groups per channel block: 4 consecutive positions each, or with
+// pooling one pool cell each.
+fn position_groups() -> u32 {
+    if p.pool != 0u {
+        return p.pooled_height * p.pooled_width;
+    }
+    return (p.out_height * p.out_width + POS_BLOCK - 1u) / POS_BLOCK;
+}
+
+// Values per channel plane of the output.
+fn out_plane() -> u32 {
+    if p.pool != 0u {
+        return p.pooled_height * p.pooled_width;
+    }
+    return p.out_height * p.out_width;
+}
+
+// Index of a window's first output value.
+fn out_base(window: u32) -> u32 {
+    return window * p.out_channels * out_plane();
+}
+
 fn conv_site(idx: u32, group_multiple: u32) -> ConvSite {
     var s: ConvSite;
     let plane = p.out_height * p.out_width;
-    let groups = ((plane + POS_BLOCK - 1u) / POS_BLOCK + group_multiple - 1u)
-        / group_multiple * group_multiple;
+    let groups = (position_groups() + group_multiple - 1u) / group_multiple * group_multiple;
     let blocks = (p.out_channels + CO_BLOCK - 1u) / CO_BLOCK;
     let per_window = blocks * groups;
     s.live = idx < batch_info[p.batch_slot] * per_window;
@@ -88,6 +121,24 @@ fn conv_site(idx: u32, group_multiple: u32) -> ConvSite {
     s.in_base = src * p.in_channels * p.height * p.width;
     s.w_stride = blocks * 4u;
     let pad = i32(p.padding);
+    if p.pool != 0u {
+        // The cell's 2×2 positions, row-major; a position past the map's
+        // edge (the 'same' padding) or a group past the last cell is off.
+        let cell = idx % groups;
+        let cells = p.pooled_height * p.pooled_width;
+        let c = min(cell, cells - 1u);
+        let y0 = i32(c / p.pooled_width * 2u) - i32(p.pool_pad_top);
+        let x0 = i32(c % p.pooled_width * 2u) - i32(p.pool_pad_left);
+        let y = vec4<i32>(y0, y0, y0 + 1, y0 + 1);
+        let x = vec4<i32>(x0, x0 + 1, x0, x0 + 1);
+        s.ok = vec4<bool>(cell < cells) & (y >= vec4<i32>(0)) & (y < vec4<i32>(i32(p.out_height)))
+            & (x >= vec4<i32>(0)) & (x < vec4<i32>(i32(p.out_width)));
+        s.y = y - pad;
+        s.x = x - pad;
+        // pos0 is the cell: store_site writes one value per channel there.
+        s.pos0 = cell;
+        return s;
+    }
     let q = min(vec4<u32>(s.pos0) + vec4<u32>(0u, 1u, 2u, 3u), vec4<u32>(plane - 1u));
     s.y = vec4<i32>(q / p.out_width) - pad;
     s.x = vec4<i32>(q % p.out_width) - pad;
@@ -148,6 +199,55 @@ fn store(out_base: u32, pos: u32, block: u32, a0: vec4<f32>, a1: vec4<f32>, a2: 
                 v = max(v, 0.0);
             }
             output[out_base + co * plane + pos] = v;
+        }
+    }
+}
+
+// Writes the site's results: its 4 positions' 16 channels each, or with
+// pooling the maximum over the cell's positions that exist (ReLU after the
+// maximum: the two commute).
+fn store_site(s: ConvSite, acc: ptr<function, array<vec4<f32>, 16>>) {
+    let base = out_base(s.window);
+    if p.pool == 0u {
+        store(base, s.pos0, s.block, (*acc)[0], (*acc)[1], (*acc)[2], (*acc)[3]);
+        store(base, s.pos0 + 1u, s.block, (*acc)[4], (*acc)[5], (*acc)[6], (*acc)[7]);
+        store(base, s.pos0 + 2u, s.block, (*acc)[8], (*acc)[9], (*acc)[10], (*acc)[11]);
+        store(base, s.pos0 + 3u, s.block, (*acc)[12], (*acc)[13], (*acc)[14], (*acc)[15]);
+        return;
+    }
+    let cells = p.pooled_height * p.pooled_width;
+    if s.pos0 >= cells {
+        return;
+    }
+    // Per block of 4 channels, the max over the positions that exist; the
+    // cell's first position always exists ('same' pads only at the end).
+    var m = array<vec4<f32>, 4>((*acc)[0], (*acc)[1], (*acc)[2], (*acc)[3]);
+    if s.ok.y {
+        m[0] = max(m[0], (*acc)[4]);
+        m[1] = max(m[1], (*acc)[5]);
+        m[2] = max(m[2], (*acc)[6]);
+        m[3] = max(m[3], (*acc)[7]);
+    }
+    if s.ok.z {
+        m[0] = max(m[0], (*acc)[8]);
+        m[1] = max(m[1], (*acc)[9]);
+        m[2] = max(m[2], (*acc)[10]);
+        m[3] = max(m[3], (*acc)[11]);
+    }
+    if s.ok.w {
+        m[0] = max(m[0], (*acc)[12]);
+        m[1] = max(m[1], (*acc)[13]);
+        m[2] = max(m[2], (*acc)[14]);
+        m[3] = max(m[3], (*acc)[15]);
+    }
+    for (var k = 0u; k < CO_BLOCK; k++) {
+        let co = s.block * CO_BLOCK + k;
+        if co < p.out_channels {
+            var v = m[k / 4u][k % 4u] + bias[co];
+            if p.relu != 0u {
+                v = max(v, 0.0);
+            }
+            output[base + co * cells + s.pos0] = v;
         }
     }
 }

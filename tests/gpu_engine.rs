@@ -257,10 +257,11 @@ fn max_batch_respects_the_adapter_binding_limit() {
     let ctx = common::gpu();
     let w = common::random_weights(Architecture::RlCnn, 26);
     let gpu = GpuBackend::new(ctx.clone(), &w, 1_000_000).unwrap();
-    // The largest activation is conv1's output, 64 channels × 400 × 6
-    // floats a window, and it must fit one storage binding (and stay below
-    // 2^31 values): that is the batch the adapter's limits imply.
-    let per_window_floats = 64 * 400 * 6u64;
+    // The largest activation is conv1's pooled output (the pool runs in the
+    // conv's store), 64 channels × 200 × 3 floats a window, and it must fit
+    // one storage binding (and stay below 2^31 values): that is the batch
+    // the adapter's limits imply.
+    let per_window_floats = 64 * 200 * 3u64;
     let binding = ctx
         .limits
         .max_storage_buffer_binding_size

@@ -65,6 +65,59 @@ fn conv2d_matches_cpu() {
 }
 
 #[test]
+fn conv2d_with_relu_and_a_fused_pool_matches_the_layers_one_by_one() {
+    // The engine's conv + ReLU + 2×2 / 2 pool in one kernel, both variants,
+    // against the reference's conv, then ReLU, then 'same' pool: odd heights
+    // and widths (the last cell holds 1 or 2 positions), one cell per
+    // plane, more cells than a subgroup, and with and without the ReLU (the
+    // maximum of negative values must survive without it).
+    let cases = [
+        (shape(1, 7, 5), 3, 1, true),
+        (shape(3, 9, 4), 20, 3, true),
+        (shape(64, 11, 3), 64, 2, false),
+        (shape(2, 1, 1), 3, 2, true),
+        (shape(1, 40, 6), 64, 3, true),
+        (shape(5, 13, 3), 17, 1, false),
+    ];
+    for (variant, ctx) in common::kernel_variant_devices() {
+        let gpu = GpuOps::new(ctx).unwrap();
+        for (i, (s, cout, batch, relu)) in cases.into_iter().enumerate() {
+            let seed = 900 + i as u64 * 10;
+            let input = common::random_f32(batch * s.len(), seed, -1.0, 1.0);
+            let weight = common::random_f32(cout * s.channels * 9, seed + 1, -0.5, 0.5);
+            let bias = common::random_f32(cout, seed + 2, -0.5, 0.5);
+            let got = gpu
+                .conv2d_fused(
+                    &input,
+                    batch as u32,
+                    s,
+                    (&weight, &bias),
+                    (cout, 3, 1),
+                    (relu, true),
+                    variant,
+                )
+                .unwrap();
+            let want: Vec<f64> = input
+                .chunks_exact(s.len())
+                .flat_map(|w| {
+                    let (mut out, conv_shape) =
+                        ops::conv2d(&to_f64(w), s, &weight, &bias, cout, 3, 1);
+                    if relu {
+                        ops::relu(&mut out);
+                    }
+                    ops::max_pool_same(&out, conv_shape, 2, 2).0
+                })
+                .collect();
+            common::assert_all_close(
+                &format!("conv2d + relu {relu} + pool, {variant:?} {s:?} batch {batch}"),
+                &got,
+                &want,
+            );
+        }
+    }
+}
+
+#[test]
 fn batch_norm_matches_cpu_with_and_without_relu() {
     let gpu = gpu_ops();
     for (i, (s, batch)) in [(shape(3, 5, 7), 2), (shape(64, 4, 3), 1)]

@@ -42,22 +42,20 @@ fn tensor<'p>(plan: &'p Plan, step: &PlannedStep, binding: usize) -> &'p [u32] {
 fn rl_cnn_lowers_to_fused_convolutions_dense_layers_heads_and_routing() {
     let weights = common::random_weights(Architecture::RlCnn, 3);
     let plan = plan(&weights, Precision::F32, KernelVariant::Tiled);
-    // Batch norm and ReLU live in the convolutions; dropout and flatten are
-    // no steps.
+    // Batch norm, ReLU and the 2×2 pool live in the convolutions; dropout
+    // and flatten are no steps.
     assert_eq!(
         labels(&plan.root),
         [
             "root.conv1",
-            "root.pool#3",
             "root.conv2",
-            "root.pool#8",
             "root.fc1",
             "root.fc2",
             "root.fc3",
             "root.fc3.sigmoid"
         ]
     );
-    assert_eq!(labels(&plan.leaves[1])[6], "lower.fc2.softmax");
+    assert_eq!(labels(&plan.leaves[1])[4], "lower.fc2.softmax");
     assert_eq!(plan.route.as_ref().unwrap().kernel, Kernel::Route);
     assert_eq!(plan.dispatch_slots, 2 * plan.leaves[0].len() as u64);
     // Activations ping-pong from the input.
@@ -75,12 +73,30 @@ fn rl_cnn_lowers_to_fused_convolutions_dense_layers_heads_and_routing() {
     let conv = |s: &PlannedStep| *bytemuck::from_bytes::<Conv2dParams>(&s.params);
     assert_eq!(conv(&plan.root[0]).gather_offset, NONE);
     assert_eq!(conv(&plan.leaves[1][0]).gather_offset, 16);
-    assert_eq!(conv(&plan.root[2]).gather_offset, NONE, "conv2 reads ping");
+    assert_eq!(conv(&plan.root[1]).gather_offset, NONE, "conv2 reads ping");
     assert_eq!(conv(&plan.root[0]).relu, 1);
+    // Each conv writes its pooled map: 400×6 → 200×3, 200×3 → 100×2 (the
+    // 'same' pool's last column cell holds one position).
+    let pooled = |s: &PlannedStep| {
+        let c = conv(s);
+        (
+            c.pool,
+            c.pooled_height,
+            c.pooled_width,
+            c.pool_pad_top,
+            c.pool_pad_left,
+        )
+    };
+    assert_eq!(pooled(&plan.root[0]), (1, 200, 3, 0, 0));
+    assert_eq!(pooled(&plan.root[1]), (1, 100, 2, 0, 0));
+    assert_eq!(pooled(&plan.leaves[0][1]), (1, 100, 2, 0, 0));
     // The parameter blocks and tensors are what the engine uploads.
     let tensor_bytes: u64 = plan.tensors.iter().map(|t| t.bytes()).sum();
     assert!(plan.model_bytes() > tensor_bytes);
-    assert_eq!(activation_floats(&weights.model), 64 * 400 * 6);
+    // The largest activation written is conv1's pooled map, a quarter of
+    // its full-size output.
+    assert_eq!(activation_floats(&weights.model), 64 * 200 * 3);
+    assert_eq!(plan.activation_floats, 64 * 200 * 3);
 }
 
 #[test]
@@ -204,10 +220,11 @@ fn a_recurrent_layer_pads_its_rows_and_the_dense_weights_get_zero_columns() {
 #[test]
 fn the_batch_capacity_follows_the_binding_limit() {
     let model = rlcnn::core::model::Model::new(Architecture::RlCnn);
-    let per_window = 64 * 400 * 6 * 4u64;
+    // Floats per window of the largest activation: conv1's pooled map.
+    let per_window = 64 * 200 * 3 * 4u64;
     assert_eq!(max_batch_for(&model, 256, 300 * per_window), 256);
     assert_eq!(
-        max_batch_for(&model, 256, 128 << 20),
+        max_batch_for(&model, 4096, 128 << 20),
         (128 << 20) / per_window as u32
     );
     assert_eq!(max_batch_for(&model, 256, 10 * per_window), 10);
@@ -216,6 +233,6 @@ fn the_batch_capacity_follows_the_binding_limit() {
     // Indices are u32: never 2^31 values in one buffer, whatever the limit.
     assert_eq!(
         max_batch_for(&model, u32::MAX, u64::MAX),
-        ((1u64 << 31) / (64 * 400 * 6)) as u32
+        ((1u64 << 31) / (64 * 200 * 3)) as u32
     );
 }

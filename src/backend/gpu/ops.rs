@@ -205,6 +205,31 @@ impl GpuOps {
         padding: usize,
         variant: KernelVariant,
     ) -> Result<Vec<f32>> {
+        self.conv2d_fused(
+            input,
+            batch,
+            shape,
+            (weight, bias),
+            (out_channels, kernel, padding),
+            (false, false),
+            variant,
+        )
+    }
+
+    /// As [`GpuOps::conv2d`] with what the engine fuses into the kernel:
+    /// `(relu, pool)`, a ReLU and a 2×2 / 2 TensorFlow-'same' max pool in
+    /// the store (the output is then the pooled map).
+    #[allow(clippy::too_many_arguments)]
+    pub fn conv2d_fused(
+        &self,
+        input: &[f32],
+        batch: u32,
+        shape: MapShape,
+        (weight, bias): (&[f32], &[f32]),
+        (out_channels, kernel, padding): (usize, usize, usize),
+        (relu, pool): (bool, bool),
+        variant: KernelVariant,
+    ) -> Result<Vec<f32>> {
         self.ctx.check_variant(variant)?;
         let conv = Conv2d {
             name: "conv".into(),
@@ -216,6 +241,12 @@ impl GpuOps {
         let out = conv
             .output_shape(shape)
             .map_err(crate::Error::InvalidArgument)?;
+        let max_pool = MaxPool { size: 2, stride: 2 };
+        let out_len = if pool {
+            max_pool.output_shape(out).len()
+        } else {
+            out.len()
+        };
         let mut tensors = Vec::new();
         let step = Self::lowering(&mut tensors, Precision::F32, variant).conv2d(
             &conv,
@@ -223,11 +254,12 @@ impl GpuOps {
             weight,
             bias,
             None,
-            false,
+            relu,
+            pool.then_some(&max_pool),
             variant,
             (Loc::Input, Loc::Ping),
         );
-        let host = HostBuffers::new(batch, input, batch as usize * out.len());
+        let host = HostBuffers::new(batch, input, batch as usize * out_len);
         Ok(floats(self.run(&[step], &tensors, host, false)?.output))
     }
 

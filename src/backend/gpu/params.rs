@@ -130,8 +130,16 @@ pub struct Conv2dParams {
     pub gather_offset: u32,
     /// 1: ReLU on the output (after the folded batch norm).
     pub relu: u32,
-    /// Padding to 16 bytes.
-    pub _pad: u32,
+    /// 1: a 2×2 / 2 max pool in the store (the output is the pooled map).
+    pub pool: u32,
+    /// Pooled map height (with `pool`).
+    pub pooled_height: u32,
+    /// Pooled map width (with `pool`).
+    pub pooled_width: u32,
+    /// Pool padding before the first row (TensorFlow 'same': 0 for 2×2 / 2).
+    pub pool_pad_top: u32,
+    /// Pool padding before the first column.
+    pub pool_pad_left: u32,
 }
 
 #[repr(C)]
@@ -340,8 +348,7 @@ pub const CONV_POS_BLOCK: u32 = 4;
 /// `conv_site`'s `group_multiple`).
 pub fn conv_invocations_per_window(
     out_channels: usize,
-    out_height: usize,
-    out_width: usize,
+    position_groups: usize,
     variant: KernelVariant,
 ) -> u32 {
     let group_multiple = match variant {
@@ -349,10 +356,21 @@ pub fn conv_invocations_per_window(
         KernelVariant::Subgroup8 => 8,
     };
     let blocks = out_channels.div_ceil(CONV_CO_BLOCK as usize);
-    let groups = (out_height * out_width)
-        .div_ceil(CONV_POS_BLOCK as usize)
-        .next_multiple_of(group_multiple);
-    (blocks * groups) as u32
+    (blocks * position_groups.next_multiple_of(group_multiple)) as u32
+}
+
+/// Position groups per channel block of a conv's output: [`CONV_POS_BLOCK`]
+/// consecutive positions each, or with a fused 2×2 pool one pool cell
+/// (its 4 positions) each.
+pub fn conv_position_groups(
+    out_height: usize,
+    out_width: usize,
+    pooled: Option<(usize, usize)>,
+) -> usize {
+    match pooled {
+        Some((h, w)) => h * w,
+        None => (out_height * out_width).div_ceil(CONV_POS_BLOCK as usize),
+    }
 }
 
 /// Reorders PyTorch's conv weight `[out][in][k][k]` to the kernel's

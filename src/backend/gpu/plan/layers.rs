@@ -13,7 +13,8 @@ use super::{Binding, Cost, HeadTarget, Loc, PlannedStep, PreparedTensor, StageLo
 
 impl StageLowering<'_> {
     /// A convolution, with the batch norm `(scale, shift, name)` folded into
-    /// its weights and bias and an optional ReLU in its store.
+    /// its weights and bias, an optional ReLU and an optional 2×2 / 2 max
+    /// pool (`pool`, see [`fusable_pool`](super::fusable_pool)) in its store.
     #[allow(clippy::too_many_arguments)]
     pub fn conv2d(
         &mut self,
@@ -23,10 +24,12 @@ impl StageLowering<'_> {
         bias: &[f32],
         folded_batch_norm: Option<(&[f32], &[f32], &str)>,
         relu: bool,
+        pool: Option<&MaxPool>,
         variant: KernelVariant,
         (from, to): (Loc, Loc),
     ) -> PlannedStep {
         let o = conv.output_shape(input).expect("validated");
+        let pooled = pool.map(|p| (p.output_shape(o), p.padding_before(o)));
         let params = Conv2dParams {
             in_channels: conv.in_channels as u32,
             height: input.height as u32,
@@ -39,7 +42,11 @@ impl StageLowering<'_> {
             batch_slot: self.batch_slot,
             gather_offset: self.gather(from),
             relu: relu as u32,
-            _pad: 0,
+            pool: pooled.is_some() as u32,
+            pooled_height: pooled.map_or(0, |(m, _)| m.height as u32),
+            pooled_width: pooled.map_or(0, |(m, _)| m.width as u32),
+            pool_pad_top: pooled.map_or(0, |(_, (top, _))| top as u32),
+            pool_pad_left: pooled.map_or(0, |(_, (_, left))| left as u32),
         };
         let mut weight = weight.to_vec();
         let mut bias = bias.to_vec();
@@ -59,7 +66,9 @@ impl StageLowering<'_> {
         let weight_bytes = w.bytes();
         let w = self.add(w);
         let b = self.add(PreparedTensor::f32(format!("{base}.bias{what}"), &bias));
-        let per_window = conv_invocations_per_window(o.channels, o.height, o.width, variant);
+        let groups =
+            conv_position_groups(o.height, o.width, pooled.map(|(m, _)| (m.height, m.width)));
+        let per_window = conv_invocations_per_window(o.channels, groups, variant);
         let mut step = self.step(
             variant.conv_kernel(),
             base,

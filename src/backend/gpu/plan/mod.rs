@@ -15,7 +15,8 @@ use std::ops::RangeInclusive;
 
 use crate::backend::lowering::fold_batch_norm;
 use crate::core::model::{
-    recurrent_tensor_names, Layer, Model, Shape, Stage, BATCH_NORM_TENSORS, UPPER_THRESHOLD,
+    recurrent_tensor_names, BatchNorm, Layer, MaxPool, Model, Shape, Stage, BATCH_NORM_TENSORS,
+    UPPER_THRESHOLD,
 };
 use crate::core::weights::ModelWeights;
 use crate::core::window::WINDOW_VALUES;
@@ -211,15 +212,60 @@ pub struct LowerOptions {
     pub variant: KernelVariant,
 }
 
-/// The largest activation of any stage, in floats per window (recurrent
-/// rows padded to whole vec4s).
+/// What runs in a convolution's kernel besides the convolution: the layers
+/// right after it that the fusion policy folds in (a batch norm into the
+/// weights, a ReLU and a 2×2 / 2 max pool into the store), as
+/// `(batch norm, relu, pool, layers folded)`.
+pub fn conv_fusion(
+    layers: &[Layer],
+    conv_at: usize,
+) -> (Option<&BatchNorm>, bool, Option<&MaxPool>, usize) {
+    let mut next = conv_at + 1;
+    let batch_norm = match layers.get(next) {
+        Some(Layer::BatchNorm(bn)) => {
+            next += 1;
+            Some(bn)
+        }
+        _ => None,
+    };
+    let relu = matches!(layers.get(next), Some(Layer::Relu));
+    next += relu as usize;
+    let pool = match layers.get(next) {
+        Some(Layer::MaxPool(pool)) if fusable_pool(pool) => {
+            next += 1;
+            Some(pool)
+        }
+        _ => None,
+    };
+    (batch_norm, relu, pool, next - conv_at - 1)
+}
+
+/// Whether a max pool can run in the conv kernel's store: 2×2 with stride 2,
+/// whose cell is exactly an invocation's 4 positions.
+pub fn fusable_pool(pool: &MaxPool) -> bool {
+    pool.size == 2 && pool.stride == 2
+}
+
+/// The largest activation any step writes, in floats per window (recurrent
+/// rows padded to whole vec4s): after fusion, a conv with its pool writes
+/// the pooled map, never the full-size one.
 pub fn activation_floats(model: &Model) -> u64 {
-    model
-        .stages()
-        .flat_map(|s| s.shapes().unwrap_or_default())
-        .map(|s| recurrent_out_stride(s.len()) as u64)
-        .max()
-        .unwrap_or(1)
+    let mut largest = 1u64;
+    for stage in model.stages() {
+        let shapes = stage.shapes().unwrap_or_default();
+        let mut i = 0;
+        while i < stage.layers.len().min(shapes.len()) {
+            let folded = match &stage.layers[i] {
+                Layer::Conv2d(_) => conv_fusion(&stage.layers, i).3,
+                _ => 0,
+            };
+            // What the step writes is the shape after its last folded layer.
+            let written = shapes[(i + folded).min(shapes.len() - 1)];
+            largest = largest.max(recurrent_out_stride(written.len()) as u64);
+            i += 1 + folded;
+        }
+    }
+    largest
 }
 
 /// The batch the buffers can hold for `model` when one storage binding may
@@ -400,8 +446,9 @@ impl<'a> StageLowering<'a> {
     }
 
     /// The fusion policy for one stage: batch norm right after a conv is
-    /// folded into its weights, a ReLU after either runs in its store, a
-    /// sigmoid or softmax dense layer is followed by its head.
+    /// folded into its weights, a ReLU after either runs in its store, so
+    /// does a 2×2 / 2 max pool after a conv (and its ReLU), and a sigmoid or
+    /// softmax dense layer is followed by its head.
     fn stage<'t>(
         mut self,
         stage: &Stage,
@@ -441,15 +488,12 @@ impl<'a> StageLowering<'a> {
             };
             match layer {
                 Layer::Conv2d(conv) => {
-                    let folded = match next(1) {
-                        Some(Layer::BatchNorm(bn)) => {
-                            let [g, b, m, v] = BATCH_NORM_TENSORS.map(|n| t(&bn.name, n));
-                            Some((fold_batch_norm(g, b, m, v, eps), bn.name.as_str()))
-                        }
-                        _ => None,
-                    };
-                    let relu = matches!(next(1 + folded.is_some() as usize), Some(Layer::Relu));
-                    skip = folded.is_some() as usize + relu as usize;
+                    let (batch_norm, relu, pool, folded_layers) = conv_fusion(&stage.layers, i);
+                    let folded = batch_norm.map(|bn| {
+                        let [g, b, m, v] = BATCH_NORM_TENSORS.map(|n| t(&bn.name, n));
+                        (fold_batch_norm(g, b, m, v, eps), bn.name.as_str())
+                    });
+                    skip = folded_layers;
                     let out = loc.next();
                     steps.push(
                         self.conv2d(
@@ -461,6 +505,7 @@ impl<'a> StageLowering<'a> {
                                 .as_ref()
                                 .map(|((s, h), n)| (s.as_slice(), h.as_slice(), *n)),
                             relu,
+                            pool,
                             self.options.variant,
                             (loc, out),
                         ),
