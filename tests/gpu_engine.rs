@@ -103,6 +103,12 @@ fn inputs_larger_than_the_batch_are_scored_in_chunks() {
     // sums round differently): the first 16 windows.
     assert_eq!(chunked[..16], whole[..16], "chunking changes nothing");
     common::assert_agree(Architecture::RlCnn, &chunked, &whole);
+    // Many chunks in flight in turn (each submitted before the one before
+    // it is read back, through two read-back buffers): 6 chunks of 4 and a
+    // last of 3, each window's answer in its place.
+    let (pipelined, _) = compare(&w, &windows[..19], 4);
+    assert_eq!(pipelined.len(), 19);
+    common::assert_agree(Architecture::RlCnn, &pipelined, &whole[..19]);
 }
 
 #[test]

@@ -98,8 +98,9 @@ pub struct BatchBuffers {
     pub batch_info: wgpu::Buffer,
     pub indices: wgpu::Buffer,
     pub results: wgpu::Buffer,
-    /// The results' read-back copy.
-    pub staging: wgpu::Buffer,
+    /// The results' read-back copies, two so that one chunk's results are
+    /// mapped and read while the next chunk runs.
+    pub staging: [wgpu::Buffer; 2],
     pub dispatch_args: wgpu::Buffer,
 }
 
@@ -115,11 +116,13 @@ impl BatchBuffers {
             batch_info: scratch_buffer(device, "batch info", 16, usage),
             indices: scratch_buffer(device, "leaf window lists", 2 * b * 4, usage),
             results: scratch_buffer(device, "results", b * RESULT_STRIDE as u64 * 4, usage),
-            staging: device.create_buffer(&wgpu::BufferDescriptor {
-                label: Some("results read-back"),
-                size: b * RESULT_STRIDE as u64 * 4,
-                usage: wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST,
-                mapped_at_creation: false,
+            staging: ["results read-back 0", "results read-back 1"].map(|label| {
+                device.create_buffer(&wgpu::BufferDescriptor {
+                    label: Some(label),
+                    size: b * RESULT_STRIDE as u64 * 4,
+                    usage: wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST,
+                    mapped_at_creation: false,
+                })
             }),
             dispatch_args: scratch_buffer(
                 device,
@@ -152,7 +155,8 @@ impl BatchBuffers {
             &self.batch_info,
             &self.indices,
             &self.results,
-            &self.staging,
+            &self.staging[0],
+            &self.staging[1],
             &self.dispatch_args,
         ]
         .iter()

@@ -360,9 +360,16 @@ impl GpuContext {
     /// Blocks until the queue is idle, or fails with [`Error::GpuTimeout`]
     /// after the wait timeout (and the context refuses every later call).
     pub fn wait(&self, what: &str) -> Result<()> {
+        self.wait_for(what, None)
+    }
+
+    /// As [`GpuContext::wait`], for one submission (and those before it)
+    /// only: later submissions go on running.
+    pub fn wait_for(&self, what: &str, submission: Option<wgpu::SubmissionIndex>) -> Result<()> {
         self.usable(what)?;
+        let one_submission = submission.is_some();
         let poll = self.device.poll(wgpu::PollType::Wait {
-            submission_index: None,
+            submission_index: submission,
             timeout: Some(self.wait_timeout),
         });
         match poll {
@@ -378,6 +385,11 @@ impl GpuContext {
                     what: what.to_string(),
                     seconds,
                 });
+            }
+            // A submission to a lost device is never "successful", so its
+            // index is refused; a full wait reports the loss as before.
+            Err(wgpu::PollError::WrongSubmissionIndex(..)) if one_submission => {
+                return self.wait_for(what, None);
             }
             Err(e) => return Err(Error::Gpu(format!("{what}: {e}"))),
         }
@@ -436,12 +448,23 @@ impl GpuContext {
 
     /// Maps an already-filled MAP_READ buffer and copies its first `bytes` bytes.
     pub fn map_and_read(&self, staging: &wgpu::Buffer, bytes: u64) -> Result<Vec<u8>> {
+        self.map_and_read_after(staging, bytes, None)
+    }
+
+    /// As [`GpuContext::map_and_read`], waiting only for `submission` (the
+    /// one that filled `staging`): work submitted after it keeps running.
+    pub fn map_and_read_after(
+        &self,
+        staging: &wgpu::Buffer,
+        bytes: u64,
+        submission: Option<wgpu::SubmissionIndex>,
+    ) -> Result<Vec<u8>> {
         let slice = staging.slice(..bytes.max(4));
         let (tx, rx) = std::sync::mpsc::channel();
         slice.map_async(wgpu::MapMode::Read, move |r| {
             let _ = tx.send(r);
         });
-        self.wait("reading results back")?;
+        self.wait_for("reading results back", submission)?;
         self.mapping_answer(&rx)?
             .map_err(|e| Error::Gpu(format!("cannot map the results: {e}")))?;
         let data = slice

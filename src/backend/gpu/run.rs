@@ -253,29 +253,35 @@ impl GpuBackend {
             ]);
             let mut encoder = self.ctx.device.create_command_encoder(&Default::default());
             let bytes = RESULT_STRIDE as u64 * 4;
-            encoder.copy_buffer_to_buffer(
-                &self.buffers.results,
-                0,
-                &self.buffers.staging,
-                0,
-                bytes,
-            );
+            let staging = &self.buffers.staging[0];
+            encoder.copy_buffer_to_buffer(&self.buffers.results, 0, staging, 0, bytes);
             self.ctx.queue.submit([encoder.finish()]);
-            self.ctx
-                .map_and_read(&self.buffers.staging, bytes)
-                .map(|_| ())
+            self.ctx.map_and_read(staging, bytes).map(|_| ())
         })
     }
 
-    fn infer_chunk(&self, windows: &[Window]) -> Result<Vec<StageOutputs>> {
+    /// Uploads and submits one chunk, its results copied to read-back
+    /// buffer `slot`; returns the submission to wait for.
+    fn submit_chunk(&self, windows: &[Window], slot: usize) -> wgpu::SubmissionIndex {
         let n = windows.len() as u32;
         self.upload(windows);
         let mut encoder = self.ctx.device.create_command_encoder(&Default::default());
         self.encode(&mut encoder, n, None);
         let bytes = n as u64 * RESULT_STRIDE as u64 * 4;
-        encoder.copy_buffer_to_buffer(&self.buffers.results, 0, &self.buffers.staging, 0, bytes);
-        self.ctx.queue.submit([encoder.finish()]);
-        let raw = self.ctx.map_and_read(&self.buffers.staging, bytes)?;
+        let staging = &self.buffers.staging[slot];
+        encoder.copy_buffer_to_buffer(&self.buffers.results, 0, staging, 0, bytes);
+        self.ctx.queue.submit([encoder.finish()])
+    }
+
+    /// The outputs of a submitted chunk, once its submission (not the ones
+    /// after it) is done.
+    fn collect_chunk(&self, chunk: SubmittedChunk) -> Result<Vec<StageOutputs>> {
+        let bytes = chunk.windows as u64 * RESULT_STRIDE as u64 * 4;
+        let raw = self.ctx.map_and_read_after(
+            &self.buffers.staging[chunk.slot],
+            bytes,
+            Some(chunk.submission),
+        )?;
         let results: &[f32] = bytemuck::cast_slice(&raw);
         Ok(results
             .chunks_exact(RESULT_STRIDE as usize)
@@ -299,6 +305,41 @@ impl GpuBackend {
             })
             .collect())
     }
+
+    /// Every chunk, pipelined: chunk k + 1 is uploaded and submitted before
+    /// chunk k's results are waited for, mapped and decoded, so the device
+    /// runs one chunk while the host reads the one before. The queue runs
+    /// submissions in order, so the shared input, activation and routing
+    /// buffers are never overwritten under a chunk that still needs them
+    /// (`write_buffer` lands in queue order too); only the read-back buffer
+    /// is doubled.
+    fn infer_pipelined(&self, windows: &[Window]) -> Result<Vec<StageOutputs>> {
+        let mut out = Vec::with_capacity(windows.len());
+        let mut in_flight: Option<SubmittedChunk> = None;
+        for (k, chunk) in windows.chunks(self.max_batch as usize).enumerate() {
+            let slot = k % 2;
+            let submitted = SubmittedChunk {
+                submission: self.submit_chunk(chunk, slot),
+                slot,
+                windows: chunk.len() as u32,
+            };
+            if let Some(previous) = in_flight.replace(submitted) {
+                out.extend(self.collect_chunk(previous)?);
+            }
+        }
+        if let Some(last) = in_flight {
+            out.extend(self.collect_chunk(last)?);
+        }
+        Ok(out)
+    }
+}
+
+/// A chunk whose submission may still be running.
+struct SubmittedChunk {
+    submission: wgpu::SubmissionIndex,
+    /// Which read-back buffer its results go to.
+    slot: usize,
+    windows: u32,
 }
 
 impl Backend for GpuBackend {
@@ -314,13 +355,7 @@ impl Backend for GpuBackend {
 
     fn infer(&self, windows: &[Window]) -> Result<Vec<StageOutputs>> {
         let _guard = self.busy.lock().unwrap_or_else(|p| p.into_inner());
-        let mut out = Vec::with_capacity(windows.len());
-        for chunk in windows.chunks(self.max_batch as usize) {
-            out.extend(
-                self.ctx
-                    .checked("scoring a batch", || self.infer_chunk(chunk))?,
-            );
-        }
-        Ok(out)
+        self.ctx
+            .checked("scoring a batch", || self.infer_pipelined(windows))
     }
 }

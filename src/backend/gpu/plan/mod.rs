@@ -194,9 +194,9 @@ impl Plan {
     }
 
     /// Bytes per window of the batch buffers: input, ping and pong, two
-    /// leaf-list entries, results and their read-back copy.
+    /// leaf-list entries, results and their two read-back copies.
     pub fn bytes_per_window(&self) -> u64 {
-        (WINDOW_VALUES as u64 + 2 * self.activation_floats + 2 + 2 * RESULT_STRIDE as u64) * 4
+        (WINDOW_VALUES as u64 + 2 * self.activation_floats + 2 + 3 * RESULT_STRIDE as u64) * 4
     }
 }
 
