@@ -585,7 +585,8 @@ pub fn uniform_layouts() -> Vec<UniformLayout> {
     vec![
         uniform_layout!(Conv2dParams, "Conv2dParams" in ShaderFile::Conv2d;
             in_channels, height, width, out_channels, kernel, padding, out_height,
-            out_width, batch_slot, gather_offset, relu),
+            out_width, batch_slot, gather_offset, relu, pool, pooled_height, pooled_width,
+            pool_pad_top, pool_pad_left),
         uniform_layout!(BatchNormParams, "BatchNormParams" in ShaderFile::BatchNorm;
             channels, plane, batch_slot, relu),
         uniform_layout!(MaxPoolParams, "MaxPoolParams" in ShaderFile::MaxPool;
