@@ -454,3 +454,23 @@ fn the_profile_reports_each_dispatch_geometry_leaves_from_their_indirect_argumen
         gpu.round_trip().unwrap();
     }
 }
+
+#[test]
+fn the_largest_batch_the_bindings_hold_runs_as_one_chunk_and_matches_the_reference() {
+    // With the pool in the conv's store, WebGPU's default 128 MiB binding
+    // holds at least 800 windows' largest activation: one chunk, both
+    // leaves, against the f64 reference.
+    let mut w = common::random_weights(Architecture::RlCnn, 41);
+    let windows = common::random_windows(873, 42);
+    balance_root(&mut w, &windows[..64]);
+    let gpu = GpuBackend::new(common::gpu(), &w, 1_000_000).unwrap();
+    assert!(gpu.max_batch() >= 800, "max batch {}", gpu.max_batch());
+    let n = (gpu.max_batch() as usize).min(windows.len());
+    let got = gpu.infer(&windows[..n]).unwrap();
+    let want = ReferenceBackend::new(Arc::new(w.clone()))
+        .infer(&windows[..n])
+        .unwrap();
+    common::assert_agree(Architecture::RlCnn, &got, &want);
+    let (up, down) = leaves_used(&got);
+    assert!(up > 0 && down > 0, "both leaves: {up} up, {down} down");
+}
