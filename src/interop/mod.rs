@@ -373,34 +373,19 @@ pub(crate) fn safetensors_f32(
     st: &safetensors::SafeTensors,
     origin: &Path,
 ) -> Result<BTreeMap<String, Tensor>> {
-    use safetensors::tensor::Dtype;
     let mut out = BTreeMap::new();
     for (name, view) in st.iter() {
-        let data = view.data();
-        let values: Vec<f32> = match view.dtype() {
-            Dtype::F32 => data
-                .chunks_exact(4)
-                .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
-                .collect(),
-            Dtype::F16 => data
-                .chunks_exact(2)
-                .map(|b| half::f16::from_le_bytes([b[0], b[1]]).to_f32())
-                .collect(),
-            Dtype::BF16 => data
-                .chunks_exact(2)
-                .map(|b| half::bf16::from_le_bytes([b[0], b[1]]).to_f32())
-                .collect(),
-            Dtype::F64 => data
-                .chunks_exact(8)
-                .map(|b| f64::from_le_bytes(b.try_into().expect("8 bytes")) as f32)
-                .collect(),
-            _ if name.ends_with("num_batches_tracked") => continue,
-            other => {
-                return Err(Error::input(
-                    origin,
-                    format!("tensor `{name}` has dtype {other:?}; expected a float type (F32, F16, BF16, F64)"),
-                ))
+        let Some(values) = crate::core::weights::float_values(&view) else {
+            if name.ends_with("num_batches_tracked") {
+                continue;
             }
+            return Err(Error::input(
+                origin,
+                format!(
+                    "tensor `{name}` has dtype {:?}; expected a float type (F32, F16, BF16, F64)",
+                    view.dtype()
+                ),
+            ));
         };
         out.insert(
             name.to_string(),

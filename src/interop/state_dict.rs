@@ -69,31 +69,11 @@ pub(super) fn read(bytes: &[u8], origin: &Path) -> Result<ForeignModel> {
 
 /// The architecture rlcnn's tensor names say.
 fn infer_architecture(tensors: &BTreeMap<String, Tensor>) -> Option<Architecture> {
-    let has = |n: &str| tensors.contains_key(n);
-    if tensors
-        .keys()
-        .any(|n| n.starts_with("upper.") || n.starts_with("lower."))
-    {
-        return Some(Architecture::RlCnn);
-    }
-    if let Some(hh) = tensors.get("root.rnn.weight_hh_l0") {
-        // [gates · hidden, hidden]: 4 gates for an LSTM, 3 for a GRU.
-        let lstm = hh.shape.len() == 2 && hh.shape[0] == 4 * hh.shape[1];
-        let bidirectional = has("root.rnn.weight_hh_l0_reverse");
-        return Some(match (lstm, bidirectional) {
-            (true, false) => Architecture::Lstm,
-            (true, true) => Architecture::BiLstm,
-            (false, false) => Architecture::Gru,
-            (false, true) => Architecture::BiGru,
-        });
-    }
-    if has("root.bn1.weight") {
-        Some(Architecture::BnDcnn)
-    } else if has("root.conv1.weight") {
-        Some(Architecture::Dcnn)
-    } else {
-        None
-    }
+    crate::core::weights::architecture_from_names(
+        tensors
+            .iter()
+            .map(|(n, t)| (n.as_str(), t.shape.as_slice())),
+    )
 }
 
 /// Whether the tensors carry exactly the names `architecture`'s model expects.

@@ -358,27 +358,39 @@ fn check_values(name: &str, t: &Tensor) -> Option<String> {
 }
 
 fn guess_architecture(st: &SafeTensors) -> Architecture {
-    let names = st.names();
-    if names
+    let tensors: Vec<(String, Vec<usize>)> = st
         .iter()
-        .any(|n| n.starts_with("upper.") || n.starts_with("lower."))
-    {
-        Architecture::RlCnn
-    } else if let Some((_, view)) = st.iter().find(|(n, _)| n.ends_with(".weight_hh_l0")) {
+        .map(|(n, v)| (n.to_string(), v.shape().to_vec()))
+        .collect();
+    architecture_from_names(tensors.iter().map(|(n, s)| (n.as_str(), s.as_slice())))
+        .unwrap_or(Architecture::Dcnn)
+}
+
+/// The architecture rlcnn's tensor names (and the recurrent weights'
+/// shape) say, from `(name, shape)` pairs; `None` when they name no layer
+/// rlcnn knows.
+pub(crate) fn architecture_from_names<'a>(
+    tensors: impl Iterator<Item = (&'a str, &'a [usize])> + Clone,
+) -> Option<Architecture> {
+    let any = |f: &dyn Fn(&str) -> bool| tensors.clone().any(|(n, _)| f(n));
+    if any(&|n| n.starts_with("upper.") || n.starts_with("lower.")) {
+        Some(Architecture::RlCnn)
+    } else if let Some((_, shape)) = tensors.clone().find(|(n, _)| n.ends_with(".weight_hh_l0")) {
         // [gates · hidden, hidden]: 4 gates for an LSTM, 3 for a GRU.
-        let shape = view.shape();
         let lstm = shape.len() == 2 && shape[0] == 4 * shape[1];
-        let bidirectional = names.iter().any(|n| n.ends_with("_reverse"));
-        match (lstm, bidirectional) {
+        let bidirectional = any(&|n| n.ends_with("_reverse"));
+        Some(match (lstm, bidirectional) {
             (true, false) => Architecture::Lstm,
             (true, true) => Architecture::BiLstm,
             (false, false) => Architecture::Gru,
             (false, true) => Architecture::BiGru,
-        }
-    } else if names.iter().any(|n| n.contains(".bn1.")) {
-        Architecture::BnDcnn
+        })
+    } else if any(&|n| n.contains(".bn1.")) {
+        Some(Architecture::BnDcnn)
+    } else if any(&|n| n.contains(".conv1.")) {
+        Some(Architecture::Dcnn)
     } else {
-        Architecture::Dcnn
+        None
     }
 }
 
@@ -421,17 +433,8 @@ fn read_tensors(
             ));
             continue;
         }
-        let data: Vec<f32> = match view.dtype() {
-            Dtype::F32 => view
-                .data()
-                .chunks_exact(4)
-                .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
-                .collect(),
-            Dtype::F16 => view
-                .data()
-                .chunks_exact(2)
-                .map(|b| f16::from_le_bytes([b[0], b[1]]).to_f32())
-                .collect(),
+        let data = match view.dtype() {
+            Dtype::F32 | Dtype::F16 => float_values(&view).expect("a float dtype"),
             other => {
                 problems.push(format!(
                     "tensor `{}` has dtype {other:?}, expected F32 or F16",
@@ -509,6 +512,32 @@ pub fn reorder_flattened_columns(weight: &[f32], map: MapShape, from: FlattenOrd
         }
     }
     out
+}
+
+/// A tensor's values widened to f32, for the float dtypes (F32, F16, BF16,
+/// F64; little-endian, as safetensors stores them); `None` for the others.
+/// Weights files take F32 and F16; importers take all four.
+pub(crate) fn float_values(view: &TensorView<'_>) -> Option<Vec<f32>> {
+    let data = view.data();
+    Some(match view.dtype() {
+        Dtype::F32 => data
+            .chunks_exact(4)
+            .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
+            .collect(),
+        Dtype::F16 => data
+            .chunks_exact(2)
+            .map(|b| f16::from_le_bytes([b[0], b[1]]).to_f32())
+            .collect(),
+        Dtype::BF16 => data
+            .chunks_exact(2)
+            .map(|b| half::bf16::from_le_bytes([b[0], b[1]]).to_f32())
+            .collect(),
+        Dtype::F64 => data
+            .chunks_exact(8)
+            .map(|b| f64::from_le_bytes(b.try_into().expect("8 bytes")) as f32)
+            .collect(),
+        _ => return None,
+    })
 }
 
 /// Reorders the columns of the first dense layer after each flatten from
