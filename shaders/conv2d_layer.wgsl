@@ -37,6 +37,12 @@ struct Conv2dParams {
     // padding is at the end), subtracted from the cell's first position.
     pool_pad_top: u32,
     pool_pad_left: u32,
+    // conv2d_split.wgsl only: invocations sharing a site, each adding a
+    // slice of the (input channel, kernel row) pairs (a power of two ≤ 16).
+    k_slices: u32,
+    _pad0: u32,
+    _pad1: u32,
+    _pad2: u32,
 }
 
 @group(0) @binding(0) var<uniform> p: Conv2dParams;
@@ -102,43 +108,51 @@ fn out_base(window: u32) -> u32 {
 }
 
 fn conv_site(idx: u32, group_multiple: u32) -> ConvSite {
-    var s: ConvSite;
-    let plane = p.out_height * p.out_width;
     let groups = (position_groups() + group_multiple - 1u) / group_multiple * group_multiple;
     let blocks = (p.out_channels + CO_BLOCK - 1u) / CO_BLOCK;
     let per_window = blocks * groups;
-    s.live = idx < batch_info[p.batch_slot] * per_window;
-    if !s.live {
-        return s;
+    if idx >= batch_info[p.batch_slot] * per_window {
+        var dead: ConvSite;
+        return dead;
     }
-    s.window = idx / per_window;
+    var s = group_site(idx / per_window, idx % groups);
     s.block = (idx % per_window) / groups;
-    s.pos0 = (idx % groups) * POS_BLOCK;
-    var src = s.window;
+    return s;
+}
+
+// The site of position group `group` of `window` (channel block 0): where
+// its input starts and its 4 positions. A group past the last (padding)
+// has no position that exists.
+fn group_site(window: u32, group: u32) -> ConvSite {
+    var s: ConvSite;
+    s.live = true;
+    s.window = window;
+    let plane = p.out_height * p.out_width;
+    var src = window;
     if p.gather_offset != NONE {
-        src = indices[p.gather_offset + s.window];
+        src = indices[p.gather_offset + window];
     }
     s.in_base = src * p.in_channels * p.height * p.width;
-    s.w_stride = blocks * 4u;
+    s.w_stride = (p.out_channels + CO_BLOCK - 1u) / CO_BLOCK * 4u;
     let pad = i32(p.padding);
     if p.pool != 0u {
         // The cell's 2×2 positions, row-major; a position past the map's
         // edge (the 'same' padding) or a group past the last cell is off.
-        let cell = idx % groups;
         let cells = p.pooled_height * p.pooled_width;
-        let c = min(cell, cells - 1u);
+        let c = min(group, cells - 1u);
         let y0 = i32(c / p.pooled_width * 2u) - i32(p.pool_pad_top);
         let x0 = i32(c % p.pooled_width * 2u) - i32(p.pool_pad_left);
         let y = vec4<i32>(y0, y0, y0 + 1, y0 + 1);
         let x = vec4<i32>(x0, x0 + 1, x0, x0 + 1);
-        s.ok = vec4<bool>(cell < cells) & (y >= vec4<i32>(0)) & (y < vec4<i32>(i32(p.out_height)))
+        s.ok = vec4<bool>(group < cells) & (y >= vec4<i32>(0)) & (y < vec4<i32>(i32(p.out_height)))
             & (x >= vec4<i32>(0)) & (x < vec4<i32>(i32(p.out_width)));
         s.y = y - pad;
         s.x = x - pad;
-        // pos0 is the cell: store_site writes one value per channel there.
-        s.pos0 = cell;
+        // pos0 is the cell: the stores write one value per channel there.
+        s.pos0 = group;
         return s;
     }
+    s.pos0 = group * POS_BLOCK;
     let q = min(vec4<u32>(s.pos0) + vec4<u32>(0u, 1u, 2u, 3u), vec4<u32>(plane - 1u));
     s.y = vec4<i32>(q / p.out_width) - pad;
     s.x = vec4<i32>(q % p.out_width) - pad;
@@ -252,3 +266,56 @@ fn store_site(s: ConvSite, acc: ptr<function, array<vec4<f32>, 16>>) {
     }
 }
 
+
+// Writes 4 channels (channels 4·quad …) at the site's 4 positions, or with
+// pooling their maximum over the cell's positions that exist; `a_j` holds
+// position j's 4 channels. The quad-sized store of conv2d_split.wgsl and
+// conv2d_gemm.wgsl.
+fn store_quad(s: ConvSite, quad: u32, a0: vec4<f32>, a1: vec4<f32>, a2: vec4<f32>, a3: vec4<f32>) {
+    let base = out_base(s.window);
+    let co0 = quad * 4u;
+    if p.pool == 0u {
+        let plane = p.out_height * p.out_width;
+        let a = array<vec4<f32>, 4>(a0, a1, a2, a3);
+        for (var j = 0u; j < POS_BLOCK; j++) {
+            let pos = s.pos0 + j;
+            if pos < plane {
+                for (var c = 0u; c < 4u; c++) {
+                    let co = co0 + c;
+                    if co < p.out_channels {
+                        var v = a[j][c] + bias[co];
+                        if p.relu != 0u {
+                            v = max(v, 0.0);
+                        }
+                        output[base + co * plane + pos] = v;
+                    }
+                }
+            }
+        }
+        return;
+    }
+    let cells = p.pooled_height * p.pooled_width;
+    if s.pos0 >= cells {
+        return;
+    }
+    var m = a0;
+    if s.ok.y {
+        m = max(m, a1);
+    }
+    if s.ok.z {
+        m = max(m, a2);
+    }
+    if s.ok.w {
+        m = max(m, a3);
+    }
+    for (var c = 0u; c < 4u; c++) {
+        let co = co0 + c;
+        if co < p.out_channels {
+            var v = m[c] + bias[co];
+            if p.relu != 0u {
+                v = max(v, 0.0);
+            }
+            output[base + co * cells + s.pos0] = v;
+        }
+    }
+}

@@ -12,15 +12,10 @@
 const TILE: u32 = 8u;
 const ROWS: u32 = 4u;
 
-// The parameters, the other bindings and `store_output` come from
+// The parameters, the other bindings, `rows4` and `store_output` come from
 // dense_layer.wgsl, also prepended.
 
 var<workgroup> partial: array<array<vec4<f32>, TILE>, WORKGROUP>;
-
-// The 4 rows' products with one input vec4.
-fn rows4(w0: vec4<f32>, w1: vec4<f32>, w2: vec4<f32>, w3: vec4<f32>, x: vec4<f32>) -> vec4<f32> {
-    return vec4<f32>(dot(w0, x), dot(w1, x), dot(w2, x), dot(w3, x));
-}
 
 @compute @workgroup_size(64)
 fn dense(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) lid: u32) {

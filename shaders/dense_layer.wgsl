@@ -1,11 +1,17 @@
-// What both dense kernels (dense.wgsl, dense_subgroup.wgsl) share: the
-// parameter block, the bindings other than the weights, and the output store.
+// What the dense kernels (dense.wgsl, dense_subgroup.wgsl, dense_gemv.wgsl,
+// dense_gemm.wgsl) share: the parameter block, the bindings other than the
+// weights, the output store and the 4-row product.
 
 struct DenseParams {
     in_features: u32,
     out_features: u32,
     batch_slot: u32,
     relu: u32,
+    // dense_gemv.wgsl only: the K slices partial sums are split into.
+    splits: u32,
+    _pad0: u32,
+    _pad1: u32,
+    _pad2: u32,
 }
 
 @group(0) @binding(0) var<uniform> p: DenseParams;
@@ -23,4 +29,9 @@ fn store_output(window: u32, row: u32, sum: f32) {
         v = max(v, 0.0);
     }
     output[window * p.out_features + row] = v;
+}
+
+// The 4 rows' products with one input vec4.
+fn rows4(w0: vec4<f32>, w1: vec4<f32>, w2: vec4<f32>, w3: vec4<f32>, x: vec4<f32>) -> vec4<f32> {
+    return vec4<f32>(dot(w0, x), dot(w1, x), dot(w2, x), dot(w3, x));
 }

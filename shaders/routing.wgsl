@@ -17,8 +17,10 @@ struct RoutingParams {
 // How one leaf kernel's workgroup count follows from its window count:
 // mode 0 (elementwise): n = ceil(count · per_window / divisor) workgroups,
 //   split as (min(n, 65535), ceil(n / 65535));
-// mode 1 (dense): (fixed_x, ceil(count / divisor));
-// mode 2 (single workgroup): (1, 1) when count > 0.
+// mode 1 (dense): (fixed_x, ceil(count / divisor) · per_window);
+// mode 2 (single workgroup): (1, 1) when count > 0;
+// mode 3 (tiles): n = ceil(count · per_window / divisor) · fixed_x
+//   workgroups, split as in mode 0.
 struct PlanEntry {
     mode: u32,
     per_window: u32,
@@ -48,7 +50,11 @@ fn write_args(slot: u32, e: PlanEntry, count: u32) {
         y = (n + MAX_X - 1u) / MAX_X;
     } else if e.mode == 1u {
         x = e.fixed_x;
-        y = (count + e.divisor - 1u) / e.divisor;
+        y = (count + e.divisor - 1u) / e.divisor * e.per_window;
+    } else if e.mode == 3u {
+        let n = (count * e.per_window + e.divisor - 1u) / e.divisor * e.fixed_x;
+        x = min(n, MAX_X);
+        y = (n + MAX_X - 1u) / MAX_X;
     } else {
         x = 1u;
         y = min(count, 1u);

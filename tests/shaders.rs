@@ -4,8 +4,12 @@
 
 use std::collections::HashMap;
 
-use rlcnn::backend::gpu::params::{uniform_layouts, SHARED_CONSTANTS, WORKGROUP};
-use rlcnn::backend::gpu::shaders::{validate, validate_source, Kernel, ShaderFile};
+use rlcnn::backend::gpu::params::{
+    uniform_layouts, GEMM_WORKGROUP, ROUTE_WORKGROUP, SHARED_CONSTANTS, WORKGROUP,
+};
+use rlcnn::backend::gpu::shaders::{
+    validate, validate_native_f16, validate_source, Kernel, ShaderFile,
+};
 
 #[test]
 fn every_shader_validates_with_naga() {
@@ -14,6 +18,44 @@ fn every_shader_validates_with_naga() {
             panic!("{e}");
         }
     }
+}
+
+#[test]
+fn the_f16_weight_modules_validate_with_native_f16_and_declare_f16_arrays() {
+    let mut native = 0;
+    for file in ShaderFile::all() {
+        let module = validate_native_f16(file).unwrap_or_else(|e| panic!("{e}"));
+        let has_f16_array = module.types.iter().any(|(_, t)| match &t.inner {
+            naga::TypeInner::Array { base, .. } => matches!(
+                module.types[*base].inner,
+                naga::TypeInner::Vector {
+                    scalar: naga::Scalar {
+                        kind: naga::ScalarKind::Float,
+                        width: 2
+                    },
+                    ..
+                }
+            ),
+            _ => false,
+        });
+        // Only the f16 dense modules change, and those read f16 arrays.
+        assert_eq!(
+            has_f16_array,
+            file.has_f16_weights(),
+            "{}",
+            file.file_name()
+        );
+        native += has_f16_array as usize;
+        if !file.has_f16_weights() {
+            assert_eq!(
+                file.source_with(true),
+                file.source(),
+                "{}",
+                file.file_name()
+            );
+        }
+    }
+    assert_eq!(native, 5, "every f16 dense module has a native form");
 }
 
 #[test]
@@ -57,7 +99,7 @@ fn a_broken_shader_is_reported_with_its_file_name() {
         .source()
         .replacen("fn batch_norm(", "fn batch_norm((", 1);
     assert_ne!(broken, file.source(), "the test must change the source");
-    let err = validate_source(file.file_name(), &broken, false).unwrap_err();
+    let err = validate_source(&file.file_name(), &broken, false).unwrap_err();
     assert!(
         err.starts_with("batch_norm.wgsl: "),
         "the message names the file: {err}"
@@ -70,10 +112,10 @@ fn a_broken_shader_is_reported_with_its_file_name() {
         1,
     );
     assert_ne!(mistyped, file.source(), "the test must change the source");
-    let err = validate_source(file.file_name(), &mistyped, false).unwrap_err();
+    let err = validate_source(&file.file_name(), &mistyped, false).unwrap_err();
     assert!(err.starts_with("batch_norm.wgsl: "), "{err}");
     // The unbroken source passes the same call.
-    validate_source(file.file_name(), &file.source(), false).unwrap();
+    validate_source(&file.file_name(), &file.source(), false).unwrap();
 }
 
 /// A module's `const NAME: u32 = …;` values.
@@ -182,8 +224,8 @@ fn every_kernel_runs_the_workgroup_size_the_host_dispatches_for() {
             .iter()
             .find(|e| e.name == kernel.entry_point())
             .unwrap();
-        // The routing kernel is one workgroup of its own size; every other
-        // kernel is dispatched as WORKGROUP invocations per workgroup. The
+        // The routing kernel is one workgroup of its own size, the GEMMs
+        // 256, every other kernel WORKGROUP invocations per workgroup. The
         // profile's invocation counts use the same figure.
         assert_eq!(
             entry.workgroup_size,
@@ -191,8 +233,11 @@ fn every_kernel_runs_the_workgroup_size_the_host_dispatches_for() {
             "{}",
             kernel.entry_point()
         );
-        if kernel != Kernel::Route {
-            assert_eq!(kernel.workgroup_invocations(), WORKGROUP);
-        }
+        let want = match kernel {
+            Kernel::Route => ROUTE_WORKGROUP,
+            Kernel::Conv2dGemm | Kernel::DenseGemm(_) => GEMM_WORKGROUP,
+            _ => WORKGROUP,
+        };
+        assert_eq!(kernel.workgroup_invocations(), want, "{kernel:?}");
     }
 }

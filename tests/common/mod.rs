@@ -91,11 +91,27 @@ pub fn gpu_with_subgroups_of_8() -> Arc<GpuContext> {
     .clone()
 }
 
-/// Each dense kernel with a device that runs it.
+/// A device with wgpu's SUBGROUP feature (any width), for the
+/// `wide-subgroup` kernels: the default adapter. Fails (never skips)
+/// without one.
+pub fn gpu_with_subgroups() -> Arc<GpuContext> {
+    let ctx = gpu();
+    assert!(
+        ctx.subgroups,
+        "the wide-subgroup kernels need an adapter with wgpu's SUBGROUP feature; {} has none \
+         (lavapipe has it: apt-get install mesa-vulkan-drivers, WGPU_ADAPTER_NAME=llvmpipe)",
+        ctx.adapter
+    );
+    ctx
+}
+
+/// Each kernel variant with a device that runs it.
 pub fn kernel_variant_devices() -> Vec<(KernelVariant, Arc<GpuContext>)> {
     vec![
         (KernelVariant::Tiled, gpu()),
         (KernelVariant::Subgroup8, gpu_with_subgroups_of_8()),
+        (KernelVariant::Wide, gpu()),
+        (KernelVariant::WideSubgroup, gpu_with_subgroups()),
     ]
 }
 

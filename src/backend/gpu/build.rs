@@ -102,6 +102,8 @@ pub struct BatchBuffers {
     /// mapped and read while the next chunk runs.
     pub staging: [wgpu::Buffer; 2],
     pub dispatch_args: wgpu::Buffer,
+    /// The split-K GEMV's partial sums (see [`Plan::partial_floats`]).
+    pub partials: wgpu::Buffer,
 }
 
 impl BatchBuffers {
@@ -130,6 +132,7 @@ impl BatchBuffers {
                 (plan.dispatch_slots * 12).max(16),
                 wgpu::BufferUsages::INDIRECT,
             ),
+            partials: scratch_buffer(device, "partial sums", plan.partial_floats * 4, usage),
         }
     }
 
@@ -143,6 +146,7 @@ impl BatchBuffers {
             Binding::Indices => &self.indices,
             Binding::Results => &self.results,
             Binding::DispatchArgs => &self.dispatch_args,
+            Binding::Partials => &self.partials,
             Binding::Params | Binding::Tensor(_) => return None,
         })
     }
@@ -158,6 +162,7 @@ impl BatchBuffers {
             &self.staging[0],
             &self.staging[1],
             &self.dispatch_args,
+            &self.partials,
         ]
         .iter()
         .map(|b| b.size())

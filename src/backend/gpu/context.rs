@@ -220,6 +220,12 @@ pub struct GpuContext {
     /// The subgroup width, when wgpu's `SUBGROUP` feature was enabled and the
     /// adapter has one fixed width (it selects the dense kernel).
     pub subgroup_size: Option<u32>,
+    /// Whether wgpu's `SUBGROUP` feature was enabled (at any width: what
+    /// the `wide-subgroup` kernels need).
+    pub subgroups: bool,
+    /// Whether wgpu's `SHADER_F16` feature was enabled: f16 dense weights
+    /// are then read as WGSL `f16`.
+    pub native_f16: bool,
     /// Errors no scope caught, as reported by wgpu's callback.
     async_errors: Arc<Mutex<Vec<String>>>,
     /// Set when the device was lost or a wait timed out: every later call
@@ -244,10 +250,14 @@ impl GpuContext {
         let adapter = choose_adapter(&instance, request)?;
         let summary = AdapterSummary::of(&adapter);
         let limits = adapter.limits();
-        // Timestamps only serve `bench`, subgroups one dense kernel; take them
-        // where the adapter has them.
-        let features =
-            adapter.features() & (wgpu::Features::TIMESTAMP_QUERY | wgpu::Features::SUBGROUP);
+        // Timestamps only serve `bench`, subgroups and f16 some kernels; take
+        // them where the adapter has them. RLCNN_NO_SHADER_F16=1 leaves f16
+        // out (to compare both ways of reading f16 weights on one adapter).
+        let mut wanted = wgpu::Features::TIMESTAMP_QUERY | wgpu::Features::SUBGROUP;
+        if std::env::var_os("RLCNN_NO_SHADER_F16").is_none_or(|v| v != "1") {
+            wanted |= wgpu::Features::SHADER_F16;
+        }
+        let features = adapter.features() & wanted;
         let subgroup_size = summary
             .subgroup_lanes
             .filter(|(min, max)| min == max)
@@ -280,6 +290,8 @@ impl GpuContext {
             limits,
             timestamps: features.contains(wgpu::Features::TIMESTAMP_QUERY),
             subgroup_size,
+            subgroups: features.contains(wgpu::Features::SUBGROUP),
+            native_f16: features.contains(wgpu::Features::SHADER_F16),
             async_errors,
             broken,
             wait_timeout: request.wait_timeout.unwrap_or(DEFAULT_WAIT_TIMEOUT),
@@ -299,7 +311,22 @@ impl GpuContext {
                 )
             )));
         }
+        if variant == super::params::KernelVariant::WideSubgroup && !self.subgroups {
+            return Err(Error::InvalidArgument(format!(
+                "the {} kernels need wgpu's SUBGROUP feature, which adapter {} lacks",
+                variant.as_str(),
+                self.adapter
+            )));
+        }
         Ok(())
+    }
+
+    /// The kernel variants this device can run.
+    pub fn runnable_variants(&self) -> Vec<super::params::KernelVariant> {
+        super::params::KernelVariant::ALL
+            .into_iter()
+            .filter(|v| self.check_variant(*v).is_ok())
+            .collect()
     }
 
     /// Runs `f` inside out-of-memory and validation error scopes and turns
@@ -324,6 +351,28 @@ impl GpuContext {
         if let Some(e) = validation {
             return Err(Error::Gpu(format!("{what}: {e}")));
         }
+        self.take_async_error(what)?;
+        value
+    }
+
+    /// [`GpuContext::checked`] for the hot path: no error scopes, so nothing
+    /// is pushed, popped or waited for around each batch. wgpu hands every
+    /// error no scope catches to the device's error callback as the call
+    /// that caused it returns, so the errors are the same, read from what
+    /// the callback stored; an error raised by another thread's work on the
+    /// same device at that moment may be reported here too.
+    pub fn checked_without_scopes<T>(
+        &self,
+        what: &str,
+        f: impl FnOnce() -> Result<T>,
+    ) -> Result<T> {
+        self.usable(what)?;
+        let value = f();
+        let value = match value {
+            Err(e @ (Error::GpuTimeout { .. } | Error::DeviceLost { .. })) => return Err(e),
+            other => other,
+        };
+        self.usable(what)?;
         self.take_async_error(what)?;
         value
     }

@@ -13,6 +13,7 @@ use super::context::GpuContext;
 use super::params::{KernelVariant, Precision};
 use super::pipelines::Pipelines;
 use super::plan::{lower, max_batch_for, LowerOptions};
+use super::shaders::Kernel;
 
 /// Batch size the engine is built for unless told otherwise; larger inputs
 /// are scored in chunks of this many windows.
@@ -106,12 +107,11 @@ impl GpuBackend {
                 variant: kernels,
             },
         )?;
+        // What the plan runs, and the ceilings' micro-kernels for `bench`.
+        let mut needed: Vec<Kernel> = plan.steps().map(|s| s.kernel).collect();
+        needed.extend([Kernel::CopyVec4, Kernel::FmaLoop]);
         let pipelines = ctx.checked("compiling the shaders", || {
-            Ok(Pipelines::new(
-                &ctx.device,
-                &[Precision::F32, precision],
-                kernels == KernelVariant::Subgroup8,
-            ))
+            Ok(Pipelines::new(&ctx.device, &needed, ctx.native_f16))
         })?;
         let Built {
             batch,

@@ -18,8 +18,8 @@ use super::context::GpuContext;
 use super::params::*;
 use super::pipelines::{scratch_buffer, storage_buffer, uniform_buffer, Pipelines};
 use super::plan::{
-    dispatch_plan_table, route_step, Binding, HeadTarget, Loc, LowerOptions, PlannedStep,
-    PreparedTensor, StageLowering, ALL_BATCHES,
+    dispatch_plan_table, route_step, wide_conv_steps, wide_dense_steps, Binding, HeadTarget, Loc,
+    LowerOptions, PlannedStep, PreparedTensor, StageLowering, ALL_BATCHES,
 };
 use super::shaders::Kernel;
 
@@ -80,11 +80,19 @@ impl GpuOps {
     /// A harness on `ctx`.
     pub fn new(ctx: Arc<GpuContext>) -> Result<Self> {
         let pipelines = ctx.checked("compiling the shaders", || {
-            Ok(Pipelines::new(
-                &ctx.device,
+            let kernels = Pipelines::available(
                 &[Precision::F32, Precision::F16, Precision::Int8],
-                ctx.subgroup_size == Some(8),
-            ))
+                ctx.subgroups,
+            )
+            .into_iter()
+            // The 8-lane kernels compile anywhere with subgroups but are
+            // only right with exactly 8 lanes.
+            .filter(|k| {
+                ctx.subgroup_size == Some(8)
+                    || !matches!(k, Kernel::Conv2dSubgroup | Kernel::DenseSubgroup(_))
+            })
+            .collect::<Vec<_>>();
+            Ok(Pipelines::new(&ctx.device, &kernels, ctx.native_f16))
         })?;
         Ok(GpuOps { ctx, pipelines })
     }
@@ -150,7 +158,24 @@ impl GpuOps {
                 .iter()
                 .map(|t| storage_buffer(d, &t.label, &t.words))
                 .collect();
+            let partial_floats = steps
+                .iter()
+                .filter_map(|s| match s.size {
+                    DispatchSize::DenseGemv { rows, splits } => {
+                        Some(rows as u64 * splits as u64 * host.windows as u64)
+                    }
+                    _ => None,
+                })
+                .max()
+                .unwrap_or(0);
+            let partials = scratch_buffer(
+                d,
+                "partial sums",
+                partial_floats * 4,
+                wgpu::BufferUsages::empty(),
+            );
             let resolve = |b: Binding| match b {
+                Binding::Partials => &partials,
                 Binding::Activation(Loc::Input) => &input,
                 Binding::Activation(_) => &output,
                 Binding::BatchInfo => &batch_info,
@@ -231,6 +256,51 @@ impl GpuOps {
         variant: KernelVariant,
     ) -> Result<Vec<f32>> {
         self.ctx.check_variant(variant)?;
+        let by = if variant.is_wide() {
+            if batch <= WIDE_SMALL_MAX_BATCH {
+                Kernel::Conv2dSplit
+            } else if batch < WIDE_GEMM_MIN_BATCH {
+                Kernel::Conv2d
+            } else {
+                Kernel::Conv2dGemm
+            }
+        } else {
+            variant.conv_kernel()
+        };
+        self.conv2d_by(
+            input,
+            batch,
+            shape,
+            (weight, bias),
+            (out_channels, kernel, padding),
+            (relu, pool),
+            by,
+        )
+    }
+
+    /// As [`GpuOps::conv2d_fused`], run by one convolution kernel whatever
+    /// the batch (`Conv2d`, `Conv2dSubgroup`, `Conv2dSplit` or `Conv2dGemm`).
+    #[allow(clippy::too_many_arguments)]
+    pub fn conv2d_by(
+        &self,
+        input: &[f32],
+        batch: u32,
+        shape: MapShape,
+        (weight, bias): (&[f32], &[f32]),
+        (out_channels, kernel, padding): (usize, usize, usize),
+        (relu, pool): (bool, bool),
+        by: Kernel,
+    ) -> Result<Vec<f32>> {
+        let variant = match by {
+            Kernel::Conv2dSubgroup => KernelVariant::Subgroup8,
+            Kernel::Conv2d | Kernel::Conv2dSplit | Kernel::Conv2dGemm => KernelVariant::Tiled,
+            other => {
+                return Err(crate::Error::InvalidArgument(format!(
+                    "{other:?} is not a convolution kernel"
+                )))
+            }
+        };
+        self.ctx.check_variant(variant)?;
         let conv = Conv2d {
             name: "conv".into(),
             in_channels: shape.channels,
@@ -259,8 +329,15 @@ impl GpuOps {
             variant,
             (Loc::Input, Loc::Ping),
         );
+        let steps: Vec<PlannedStep> = match by {
+            Kernel::Conv2dSplit | Kernel::Conv2dGemm => wide_conv_steps(step)
+                .into_iter()
+                .filter(|s| s.kernel == by)
+                .collect(),
+            _ => vec![step],
+        };
         let host = HostBuffers::new(batch, input, batch as usize * out_len);
-        Ok(floats(self.run(&[step], &tensors, host, false)?.output))
+        Ok(floats(self.run(&steps, &tensors, host, false)?.output))
     }
 
     /// Batch norm as the affine map the engine folds it into, optionally with ReLU.
@@ -364,6 +441,57 @@ impl GpuOps {
         kernel: KernelVariant,
     ) -> Result<Vec<f32>> {
         self.ctx.check_variant(kernel)?;
+        let by = match kernel {
+            KernelVariant::Tiled => Kernel::Dense(precision),
+            KernelVariant::Subgroup8 => Kernel::DenseSubgroup(precision),
+            wide => {
+                if batch <= WIDE_SMALL_MAX_BATCH && gemv_splits(bias.len(), in_features) > 1 {
+                    wide.gemv_kernel(precision)
+                } else if batch < WIDE_GEMM_MIN_BATCH {
+                    Kernel::Dense(precision)
+                } else {
+                    Kernel::DenseGemm(precision)
+                }
+            }
+        };
+        self.dense_by(
+            input,
+            batch,
+            in_features,
+            (weight, bias),
+            relu,
+            precision,
+            by,
+        )
+    }
+
+    /// As [`GpuOps::dense`], run by one dense kernel whatever the batch
+    /// (`Dense`, `DenseSubgroup`, `DenseGemv` with its reduction,
+    /// `DenseGemvSubgroup` likewise, or `DenseGemm`, in `precision`).
+    #[allow(clippy::too_many_arguments)]
+    pub fn dense_by(
+        &self,
+        input: &[f32],
+        batch: u32,
+        in_features: usize,
+        (weight, bias): (&[f32], &[f32]),
+        relu: bool,
+        precision: Precision,
+        by: Kernel,
+    ) -> Result<Vec<f32>> {
+        let (kernel, wide) = match by {
+            Kernel::Dense(_) | Kernel::DenseGemm(_) => (KernelVariant::Tiled, KernelVariant::Wide),
+            Kernel::DenseGemv(_) => (KernelVariant::Tiled, KernelVariant::Wide),
+            Kernel::DenseSubgroup(_) => (KernelVariant::Subgroup8, KernelVariant::Wide),
+            Kernel::DenseGemvSubgroup(_) => (KernelVariant::Tiled, KernelVariant::WideSubgroup),
+            other => {
+                return Err(crate::Error::InvalidArgument(format!(
+                    "{other:?} is not a dense kernel"
+                )))
+            }
+        };
+        self.ctx.check_variant(kernel)?;
+        self.ctx.check_variant(wide)?;
         let dense = Dense {
             name: "dense".into(),
             in_features,
@@ -384,8 +512,26 @@ impl GpuOps {
             kernel,
             (Loc::Input, Loc::Ping),
         )?;
+        let steps: Vec<PlannedStep> = match by {
+            Kernel::DenseGemv(_) | Kernel::DenseGemvSubgroup(_) | Kernel::DenseGemm(_) => {
+                wide_dense_steps(step, wide, precision, in_features)
+                    .into_iter()
+                    .filter(|s| {
+                        s.kernel == by
+                            || (s.kernel == Kernel::DenseReduce
+                                && by != Kernel::DenseGemm(precision))
+                    })
+                    .collect()
+            }
+            _ => vec![step],
+        };
+        if steps.is_empty() || steps[0].kernel != by {
+            return Err(crate::Error::InvalidArgument(format!(
+                "a {in_features}-input layer is not split: {by:?} does not run it"
+            )));
+        }
         let host = HostBuffers::new(batch, input, batch as usize * bias.len());
-        Ok(floats(self.run(&[step], &tensors, host, false)?.output))
+        Ok(floats(self.run(&steps, &tensors, host, false)?.output))
     }
 
     /// ReLU over `data`.

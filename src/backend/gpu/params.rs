@@ -22,6 +22,22 @@ pub enum KernelVariant {
     /// fewer than 16 rows, and every dense layer in batches under
     /// [`DENSE_SUBGROUP_MIN_BATCH`], keep the tiled kernel.
     Subgroup8,
+    /// Kernels shaped to fill a large GPU, by batch size (every dense layer
+    /// of at least 16 rows, every convolution):
+    /// - up to [`WIDE_SMALL_MAX_BATCH`] windows: dense_gemv.wgsl (a GEMV
+    ///   over row blocks × input slices, fc1 in ≥ 1 024 workgroups, then
+    ///   dense_reduce) and conv2d_split.wgsl (4 channels × 4 positions per
+    ///   invocation, the taps split over up to 16 invocations, ≥ 256
+    ///   workgroups at batch 1);
+    /// - from [`WIDE_GEMM_MIN_BATCH`]: dense_gemm.wgsl and conv2d_gemm.wgsl,
+    ///   GEMMs with 64 × 64 workgroup-memory tiles;
+    /// - in between, the tiled kernels.
+    ///
+    /// Runs anywhere; the GEMV's reduction goes through workgroup memory.
+    Wide,
+    /// `Wide` with the GEMV's reduction by `subgroupAdd`, at any subgroup
+    /// width: needs wgpu's `SUBGROUP` feature.
+    WideSubgroup,
 }
 
 impl KernelVariant {
@@ -30,7 +46,27 @@ impl KernelVariant {
         match self {
             KernelVariant::Tiled => "tiled",
             KernelVariant::Subgroup8 => "subgroup8",
+            KernelVariant::Wide => "wide",
+            KernelVariant::WideSubgroup => "wide-subgroup",
         }
+    }
+
+    /// Every variant, in the order a measured pick tries them.
+    pub const ALL: [KernelVariant; 4] = [
+        KernelVariant::Tiled,
+        KernelVariant::Subgroup8,
+        KernelVariant::Wide,
+        KernelVariant::WideSubgroup,
+    ];
+
+    /// The variant named `name` ([`KernelVariant::as_str`]).
+    pub fn from_name(name: &str) -> Option<Self> {
+        Self::ALL.into_iter().find(|v| v.as_str() == name)
+    }
+
+    /// Whether the variant runs the split-K and GEMM kernels.
+    pub fn is_wide(&self) -> bool {
+        matches!(self, KernelVariant::Wide | KernelVariant::WideSubgroup)
     }
 
     /// The faster variant this adapter can run: `Subgroup8` where subgroups
@@ -140,6 +176,11 @@ pub struct Conv2dParams {
     pub pool_pad_top: u32,
     /// Pool padding before the first column.
     pub pool_pad_left: u32,
+    /// conv2d_split.wgsl: invocations adding slices of one site's sum (a
+    /// power of two ≤ [`CONV_MAX_K_SLICES`]; 1 for the other kernels).
+    pub k_slices: u32,
+    /// Padding to 16 bytes.
+    pub _pad: [u32; 3],
 }
 
 #[repr(C)]
@@ -269,6 +310,11 @@ pub struct DenseParams {
     pub batch_slot: u32,
     /// 1 when a ReLU follows (fused into the store).
     pub relu: u32,
+    /// dense_gemv.wgsl: the input slices the partial sums are split into
+    /// (1 for the other kernels).
+    pub splits: u32,
+    /// Padding to 16 bytes.
+    pub _pad: [u32; 3],
 }
 
 #[repr(C)]
@@ -352,8 +398,8 @@ pub fn conv_invocations_per_window(
     variant: KernelVariant,
 ) -> u32 {
     let group_multiple = match variant {
-        KernelVariant::Tiled => 1,
         KernelVariant::Subgroup8 => 8,
+        _ => 1,
     };
     let blocks = out_channels.div_ceil(CONV_CO_BLOCK as usize);
     (blocks * position_groups.next_multiple_of(group_multiple)) as u32
@@ -414,6 +460,58 @@ pub const DENSE_SUBGROUP_TILE: u32 = 16;
 /// below it the tiled kernel, which at batch 1 streams the weights faster
 /// (measured on lavapipe, BENCHMARKS.md).
 pub const DENSE_SUBGROUP_MIN_BATCH: u32 = 8;
+/// Host-side batch sizes up to which the `Wide` variants run the split-K
+/// kernels (dense_gemv.wgsl, conv2d_split.wgsl; WGSL `GEMV_WINDOWS` windows
+/// per GEMV workgroup).
+pub const WIDE_SMALL_MAX_BATCH: u32 = 4;
+/// Host-side batch size from which the `Wide` variants run the GEMM kernels.
+pub const WIDE_GEMM_MIN_BATCH: u32 = 32;
+/// Rows per GEMV workgroup (WGSL `GEMV_ROWS`).
+pub const GEMV_ROWS: u32 = 4;
+/// Windows per GEMV workgroup (WGSL `GEMV_WINDOWS`).
+pub const GEMV_WINDOWS: u32 = 4;
+/// Workgroups a GEMV aims for at batch 1 (split-K until reached).
+pub const GEMV_TARGET_WORKGROUPS: u32 = 1024;
+/// Most input slices of a GEMV.
+pub const GEMV_MAX_SPLITS: u32 = 64;
+/// Output tile of dense_gemm.wgsl, windows and rows (WGSL `GEMM_TILE`).
+pub const DENSE_GEMM_TILE: u32 = 64;
+/// Invocations per workgroup of the GEMM kernels.
+pub const GEMM_WORKGROUP: u32 = 256;
+/// Position groups per conv2d_gemm.wgsl tile (WGSL `GEMM_GROUPS`).
+pub const CONV_GEMM_GROUPS: u32 = 16;
+/// Channel quads per conv2d_gemm.wgsl tile (WGSL `GEMM_QUADS`).
+pub const CONV_GEMM_QUADS: u32 = 16;
+/// Most invocations sharing a conv2d_split.wgsl site.
+pub const CONV_MAX_K_SLICES: u32 = 16;
+/// Workgroups conv2d_split.wgsl aims for at batch 1.
+pub const CONV_SPLIT_TARGET_WORKGROUPS: u32 = 256;
+
+/// The input slices of a GEMV over `rows` × `in_features`: enough for
+/// [`GEMV_TARGET_WORKGROUPS`] at batch 1, each slice at least one vec4 per
+/// invocation, at most [`GEMV_MAX_SPLITS`]. 1 means: not worth splitting.
+pub fn gemv_splits(rows: usize, in_features: usize) -> u32 {
+    let blocks = (rows as u32).div_ceil(GEMV_ROWS);
+    let wanted = GEMV_TARGET_WORKGROUPS.div_ceil(blocks.max(1));
+    let most = (in_features as u32 / 4 / WORKGROUP).max(1);
+    wanted.min(most).clamp(1, GEMV_MAX_SPLITS)
+}
+
+/// Invocations sharing one conv2d_split.wgsl site: the smallest power of two
+/// giving [`CONV_SPLIT_TARGET_WORKGROUPS`] at batch 1, no more than the
+/// layer's (input channel, kernel row) pairs nor [`CONV_MAX_K_SLICES`].
+pub fn conv_k_slices(sites_per_window: usize, kernel_rows: usize) -> u32 {
+    let mut slices = 1u32;
+    while (sites_per_window as u64 * slices as u64).div_ceil(WORKGROUP as u64)
+        < CONV_SPLIT_TARGET_WORKGROUPS as u64
+        && slices * 2 <= CONV_MAX_K_SLICES
+        && (slices * 2) as usize <= kernel_rows
+    {
+        slices *= 2;
+    }
+    slices
+}
+
 /// Largest workgroup count per dispatch dimension WebGPU guarantees.
 pub const MAX_WORKGROUPS: u32 = 65_535;
 
@@ -434,6 +532,26 @@ pub enum DispatchSize {
     DenseSubgroup {
         /// Output rows of the layer.
         rows: u32,
+    },
+    /// dense_gemv.wgsl: row blocks × (input slices · window tiles).
+    DenseGemv {
+        /// Output rows of the layer.
+        rows: u32,
+        /// Input slices.
+        splits: u32,
+    },
+    /// dense_gemm.wgsl: 64-row × 64-window tiles.
+    DenseGemm {
+        /// Output rows of the layer.
+        rows: u32,
+    },
+    /// conv2d_gemm.wgsl: tiles of 16 position groups × channel tiles,
+    /// numbered linearly over (x, y).
+    ConvGemm {
+        /// Position groups per window.
+        groups: u32,
+        /// Tiles of 64 channels.
+        channel_tiles: u32,
     },
     /// A single workgroup (routing).
     Single,
@@ -461,6 +579,25 @@ impl DispatchSize {
                 windows.div_ceil(DENSE_SUBGROUP_TILE).max(1),
                 1,
             ),
+            DispatchSize::DenseGemv { rows, splits } => (
+                rows.div_ceil(GEMV_ROWS),
+                windows.div_ceil(GEMV_WINDOWS).max(1) * splits,
+                1,
+            ),
+            DispatchSize::DenseGemm { rows } => (
+                rows.div_ceil(DENSE_GEMM_TILE),
+                windows.div_ceil(DENSE_GEMM_TILE).max(1),
+                1,
+            ),
+            DispatchSize::ConvGemm {
+                groups,
+                channel_tiles,
+            } => {
+                let n = (windows as u64 * groups as u64).div_ceil(CONV_GEMM_GROUPS as u64)
+                    * channel_tiles as u64;
+                let y = n.div_ceil(MAX_WORKGROUPS as u64);
+                (n.min(MAX_WORKGROUPS as u64) as u32, y.max(1) as u32, 1)
+            }
             DispatchSize::Single => (1, 1, 1),
             DispatchSize::WorkgroupPerWindow => DispatchSize::Elementwise {
                 per_window: WORKGROUP,
@@ -489,6 +626,27 @@ impl DispatchSize {
                 per_window: 1,
                 divisor: DENSE_SUBGROUP_TILE,
                 fixed_x: rows.div_ceil(DENSE_SUBGROUP_ROWS),
+            },
+            DispatchSize::DenseGemv { rows, splits } => PlanEntry {
+                mode: 1,
+                per_window: splits,
+                divisor: GEMV_WINDOWS,
+                fixed_x: rows.div_ceil(GEMV_ROWS),
+            },
+            DispatchSize::DenseGemm { rows } => PlanEntry {
+                mode: 1,
+                per_window: 1,
+                divisor: DENSE_GEMM_TILE,
+                fixed_x: rows.div_ceil(DENSE_GEMM_TILE),
+            },
+            DispatchSize::ConvGemm {
+                groups,
+                channel_tiles,
+            } => PlanEntry {
+                mode: 3,
+                per_window: groups,
+                divisor: CONV_GEMM_GROUPS,
+                fixed_x: channel_tiles,
             },
             DispatchSize::WorkgroupPerWindow => DispatchSize::Elementwise {
                 per_window: WORKGROUP,
@@ -520,7 +678,7 @@ const fn shared(wgsl: &'static str, file: ShaderFile, value: u32) -> SharedConst
 
 /// Every constant the host and the kernels must agree on; `tests/shaders.rs`
 /// reads each file through naga and compares the values.
-pub const SHARED_CONSTANTS: [SharedConstant; 14] = [
+pub const SHARED_CONSTANTS: [SharedConstant; 20] = [
     // common.wgsl is prepended to every file.
     shared("WORKGROUP", ShaderFile::BatchNorm, WORKGROUP),
     shared("NONE", ShaderFile::BatchNorm, NONE),
@@ -552,6 +710,24 @@ pub const SHARED_CONSTANTS: [SharedConstant; 14] = [
     ),
     shared("LOGIT_OFFSET", ShaderFile::Activation, LOGIT_OFFSET),
     shared("MAX_X", ShaderFile::Routing, MAX_WORKGROUPS),
+    shared("ROUTE_WG", ShaderFile::Routing, ROUTE_WORKGROUP),
+    shared(
+        "GEMV_ROWS",
+        ShaderFile::DenseGemv(Precision::F32),
+        GEMV_ROWS,
+    ),
+    shared(
+        "GEMV_WINDOWS",
+        ShaderFile::DenseGemv(Precision::F32),
+        GEMV_WINDOWS,
+    ),
+    shared(
+        "GEMM_TILE",
+        ShaderFile::DenseGemm(Precision::F32),
+        DENSE_GEMM_TILE,
+    ),
+    shared("GEMM_GROUPS", ShaderFile::Conv2dGemm, CONV_GEMM_GROUPS),
+    shared("GEMM_QUADS", ShaderFile::Conv2dGemm, CONV_GEMM_QUADS),
 ];
 
 /// A `#[repr(C)]` parameter block and its WGSL twin: the struct's name,
@@ -586,7 +762,7 @@ pub fn uniform_layouts() -> Vec<UniformLayout> {
         uniform_layout!(Conv2dParams, "Conv2dParams" in ShaderFile::Conv2d;
             in_channels, height, width, out_channels, kernel, padding, out_height,
             out_width, batch_slot, gather_offset, relu, pool, pooled_height, pooled_width,
-            pool_pad_top, pool_pad_left),
+            pool_pad_top, pool_pad_left, k_slices),
         uniform_layout!(BatchNormParams, "BatchNormParams" in ShaderFile::BatchNorm;
             channels, plane, batch_slot, relu),
         uniform_layout!(MaxPoolParams, "MaxPoolParams" in ShaderFile::MaxPool;
@@ -596,7 +772,7 @@ pub fn uniform_layouts() -> Vec<UniformLayout> {
             steps, input_size, hidden, cell, reverse, out_stride, out_offset, zero_tail,
             batch_slot, gather_offset),
         uniform_layout!(DenseParams, "DenseParams" in dense;
-            in_features, out_features, batch_slot, relu),
+            in_features, out_features, batch_slot, relu, splits),
         uniform_layout!(ActivationParams, "ActivationParams" in ShaderFile::Activation;
             per_window, batch_slot, scatter_offset, result_offset, leaf_slot, leaf_id,
             result_stride),

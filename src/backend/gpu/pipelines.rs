@@ -13,43 +13,55 @@ pub struct Pipelines {
 }
 
 impl Pipelines {
-    /// Compiles every kernel, with the dense kernels in each of `dense`
-    /// precisions only (an adapter lacking what one precision needs can still
-    /// run the others), and the subgroup kernel only where `subgroups`.
-    pub fn new(device: &wgpu::Device, dense: &[Precision], subgroups: bool) -> Self {
-        let wanted = |f: &ShaderFile| match f {
-            ShaderFile::Dense(p) => dense.contains(p),
-            ShaderFile::DenseSubgroup(p) => subgroups && dense.contains(p),
-            ShaderFile::Conv2dSubgroup => subgroups,
-            _ => true,
-        };
-        let modules: HashMap<ShaderFile, wgpu::ShaderModule> = ShaderFile::all()
-            .iter()
-            .filter(|f| wanted(f))
-            .map(|f| {
-                let module = device.create_shader_module(wgpu::ShaderModuleDescriptor {
-                    label: Some(f.file_name()),
-                    source: wgpu::ShaderSource::Wgsl(f.source().into()),
-                });
-                (*f, module)
-            })
-            .collect();
-        let pipelines = Kernel::ALL
-            .iter()
-            .filter(|k| wanted(&k.file()))
-            .map(|k| {
-                let pipeline = device.create_compute_pipeline(&wgpu::ComputePipelineDescriptor {
-                    label: Some(k.entry_point()),
-                    layout: None,
-                    module: &modules[&k.file()],
-                    entry_point: Some(k.entry_point()),
-                    compilation_options: Default::default(),
-                    cache: None,
-                });
-                (*k, pipeline)
-            })
-            .collect();
+    /// Compiles `kernels` (each once, in their files' modules); with
+    /// `native_f16`, f16 dense weights are read as WGSL `f16` (the device
+    /// must have `SHADER_F16`). Compiling only what a plan runs keeps engine
+    /// builds short where compiling is slow (lavapipe's LLVM).
+    pub fn new(device: &wgpu::Device, kernels: &[Kernel], native_f16: bool) -> Self {
+        let mut modules: HashMap<ShaderFile, wgpu::ShaderModule> = HashMap::new();
+        let mut pipelines = HashMap::new();
+        for kernel in kernels {
+            if pipelines.contains_key(kernel) {
+                continue;
+            }
+            let file = kernel.file();
+            let module = modules.entry(file).or_insert_with(|| {
+                device.create_shader_module(wgpu::ShaderModuleDescriptor {
+                    label: Some(&file.file_name()),
+                    source: wgpu::ShaderSource::Wgsl(file.source_with(native_f16).into()),
+                })
+            });
+            let pipeline = device.create_compute_pipeline(&wgpu::ComputePipelineDescriptor {
+                label: Some(kernel.entry_point()),
+                layout: None,
+                module,
+                entry_point: Some(kernel.entry_point()),
+                compilation_options: Default::default(),
+                cache: None,
+            });
+            pipelines.insert(*kernel, pipeline);
+        }
         Pipelines { pipelines }
+    }
+
+    /// Every kernel an adapter can compile: the dense kernels in each of
+    /// `dense` precisions, the subgroup kernels only where `subgroups`.
+    pub fn available(dense: &[Precision], subgroups: bool) -> Vec<Kernel> {
+        Kernel::ALL
+            .into_iter()
+            .filter(|k| {
+                let file = k.file();
+                let precision_ok = match file {
+                    ShaderFile::Dense(p)
+                    | ShaderFile::DenseSubgroup(p)
+                    | ShaderFile::DenseGemv(p)
+                    | ShaderFile::DenseGemvSubgroup(p)
+                    | ShaderFile::DenseGemm(p) => dense.contains(&p),
+                    _ => true,
+                };
+                precision_ok && (subgroups || !file.needs_subgroups())
+            })
+            .collect()
     }
 
     /// A bind group with `buffers` at the kernel's bindings, in order.

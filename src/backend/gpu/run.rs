@@ -246,7 +246,7 @@ impl GpuBackend {
     /// (the `bench` line "fixed overhead").
     pub fn round_trip(&self) -> Result<()> {
         let _guard = self.busy.lock().unwrap_or_else(|p| p.into_inner());
-        self.ctx.checked("an empty round trip", || {
+        self.ctx.checked_without_scopes("an empty round trip", || {
             self.upload(&[
                 Window::from_values(vec![0.0; crate::core::window::WINDOW_VALUES])
                     .expect("a whole window"),
@@ -356,6 +356,6 @@ impl Backend for GpuBackend {
     fn infer(&self, windows: &[Window]) -> Result<Vec<StageOutputs>> {
         let _guard = self.busy.lock().unwrap_or_else(|p| p.into_inner());
         self.ctx
-            .checked("scoring a batch", || self.infer_pipelined(windows))
+            .checked_without_scopes("scoring a batch", || self.infer_pipelined(windows))
     }
 }

@@ -47,6 +47,8 @@ impl StageLowering<'_> {
             pooled_width: pooled.map_or(0, |(m, _)| m.width as u32),
             pool_pad_top: pooled.map_or(0, |(_, (top, _))| top as u32),
             pool_pad_left: pooled.map_or(0, |(_, (_, left))| left as u32),
+            k_slices: 1,
+            _pad: [0; 3],
         };
         let mut weight = weight.to_vec();
         let mut bias = bias.to_vec();
@@ -274,6 +276,8 @@ impl StageLowering<'_> {
             out_features: dense.out_features as u32,
             batch_slot: self.batch_slot,
             relu: (dense.activation == Activation::Relu) as u32,
+            splits: 1,
+            _pad: [0; 3],
         };
         let padded: Vec<f32>;
         let weight = if in_stride == dense.in_features {
@@ -313,12 +317,14 @@ impl StageLowering<'_> {
         ];
         bound.extend(ids.get(1));
         let rows = dense.out_features as u32;
+        // The `Wide` variants' steps derive from the tiled one
+        // (`wide_dense_steps`).
         let (kernel, size) = match variant {
-            KernelVariant::Tiled => (Kernel::Dense(precision), DispatchSize::Dense { rows }),
             KernelVariant::Subgroup8 => (
                 Kernel::DenseSubgroup(precision),
                 DispatchSize::DenseSubgroup { rows },
             ),
+            _ => (Kernel::Dense(precision), DispatchSize::Dense { rows }),
         };
         let mut step = self.step(kernel, base, &params, &bound, size, Binding::Activation(to));
         step.cost = Cost {

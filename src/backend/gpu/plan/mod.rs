@@ -65,6 +65,8 @@ pub enum Binding {
     Tensor(usize),
     /// The leaves' indirect dispatch arguments, written by the routing kernel.
     DispatchArgs,
+    /// The split-K GEMV's partial sums, between its two passes.
+    Partials,
 }
 
 /// A weight or table prepared on the host, uploaded once.
@@ -176,6 +178,9 @@ pub struct Plan {
     pub activation_floats: u64,
     /// Indirect argument slots (3 u32 each) the routing kernel writes.
     pub dispatch_slots: u64,
+    /// Floats of the split-K GEMV's partial-sum buffer: the largest GEMV's
+    /// slices × rows for the most windows it runs on (0 without one).
+    pub partial_floats: u64,
 }
 
 impl Plan {
@@ -195,6 +200,7 @@ impl Plan {
 
     /// Bytes per window of the batch buffers: input, ping and pong, two
     /// leaf-list entries, results and their two read-back copies.
+    /// (The partial sums, a fixed few windows' worth, are not per window.)
     pub fn bytes_per_window(&self) -> u64 {
         (WINDOW_VALUES as u64 + 2 * self.activation_floats + 2 + 3 * RESULT_STRIDE as u64) * 4
     }
@@ -322,6 +328,18 @@ pub fn lower(weights: &ModelWeights, options: LowerOptions) -> Result<Plan> {
         )
     });
     let dispatch_slots = 2 * leaves.first().map_or(0, |l| l.len()) as u64;
+    // A GEMV runs for host batches up to WIDE_SMALL_MAX_BATCH, and a leaf
+    // never gets more windows than its batch.
+    let gemv_windows = options.max_batch.min(WIDE_SMALL_MAX_BATCH) as u64;
+    let partial_floats = root
+        .iter()
+        .chain(leaves.iter().flatten())
+        .filter_map(|s| match s.size {
+            DispatchSize::DenseGemv { rows, splits } => Some(rows as u64 * splits as u64),
+            _ => None,
+        })
+        .max()
+        .map_or(0, |per_window| per_window * gemv_windows);
     Ok(Plan {
         root,
         route,
@@ -330,6 +348,7 @@ pub fn lower(weights: &ModelWeights, options: LowerOptions) -> Result<Plan> {
         max_batch: options.max_batch,
         activation_floats: activation_floats(model),
         dispatch_slots,
+        partial_floats,
     })
 }
 
@@ -495,21 +514,25 @@ impl<'a> StageLowering<'a> {
                     });
                     skip = folded_layers;
                     let out = loc.next();
-                    steps.push(
-                        self.conv2d(
-                            conv,
-                            map(shape),
-                            t(&conv.name, "weight"),
-                            t(&conv.name, "bias"),
-                            folded
-                                .as_ref()
-                                .map(|((s, h), n)| (s.as_slice(), h.as_slice(), *n)),
-                            relu,
-                            pool,
-                            self.options.variant,
-                            (loc, out),
-                        ),
+                    let variant = self.options.variant;
+                    let step = self.conv2d(
+                        conv,
+                        map(shape),
+                        t(&conv.name, "weight"),
+                        t(&conv.name, "bias"),
+                        folded
+                            .as_ref()
+                            .map(|((s, h), n)| (s.as_slice(), h.as_slice(), *n)),
+                        relu,
+                        pool,
+                        variant,
+                        (loc, out),
                     );
+                    if variant.is_wide() {
+                        steps.extend(wide_conv_steps(step));
+                    } else {
+                        steps.push(step);
+                    }
                     loc = out;
                 }
                 Layer::BatchNorm(bn) => {
@@ -560,7 +583,10 @@ impl<'a> StageLowering<'a> {
                     // A 16-row block would mostly idle on the small heads,
                     // and a 16-window tile on small batches.
                     let rows = dense.out_features as u32;
-                    if self.options.variant == KernelVariant::Subgroup8 && rows >= 16 {
+                    let variant = self.options.variant;
+                    if variant.is_wide() && rows >= 16 {
+                        steps.extend(wide_dense_steps(tiled, variant, precision, in_stride));
+                    } else if variant == KernelVariant::Subgroup8 && rows >= 16 {
                         let mut subgroup = tiled.clone();
                         subgroup.kernel = Kernel::DenseSubgroup(precision);
                         subgroup.size = DispatchSize::DenseSubgroup { rows };
@@ -579,4 +605,96 @@ impl<'a> StageLowering<'a> {
         }
         Ok(steps)
     }
+}
+
+/// A convolution's steps under a `Wide` variant, from its tiled step (same
+/// tensors and bindings): conv2d_split.wgsl up to [`WIDE_SMALL_MAX_BATCH`]
+/// windows, the tiled kernel up to [`WIDE_GEMM_MIN_BATCH`], then
+/// conv2d_gemm.wgsl.
+pub fn wide_conv_steps(tiled: PlannedStep) -> [PlannedStep; 3] {
+    let params: Conv2dParams = bytemuck::pod_read_unaligned(&tiled.params);
+    let pooled =
+        (params.pool != 0).then_some((params.pooled_height as usize, params.pooled_width as usize));
+    let groups = conv_position_groups(
+        params.out_height as usize,
+        params.out_width as usize,
+        pooled,
+    ) as u32;
+    let quads = params.out_channels.div_ceil(4);
+    let k_slices = conv_k_slices(
+        (quads * groups) as usize,
+        (params.in_channels * params.kernel) as usize,
+    );
+    let mut split = tiled.clone();
+    split.kernel = Kernel::Conv2dSplit;
+    split.params = bytemuck::bytes_of(&Conv2dParams { k_slices, ..params }).to_vec();
+    split.size = DispatchSize::Elementwise {
+        per_window: quads * groups * k_slices,
+    };
+    split.batches = 0..=WIDE_SMALL_MAX_BATCH;
+    let padded_quads = params.out_channels.div_ceil(CONV_CO_BLOCK) * CONV_CO_BLOCK / 4;
+    let mut gemm = tiled.clone();
+    gemm.kernel = Kernel::Conv2dGemm;
+    gemm.size = DispatchSize::ConvGemm {
+        groups,
+        channel_tiles: padded_quads.div_ceil(CONV_GEMM_QUADS),
+    };
+    gemm.batches = WIDE_GEMM_MIN_BATCH..=u32::MAX;
+    let mut tiled = tiled;
+    tiled.batches = WIDE_SMALL_MAX_BATCH + 1..=WIDE_GEMM_MIN_BATCH - 1;
+    [split, tiled, gemm]
+}
+
+/// A dense layer's steps under a `Wide` variant, from its tiled step (same
+/// tensors): up to [`WIDE_SMALL_MAX_BATCH`] windows the split-K GEMV
+/// ([`gemv_splits`] slices into [`Binding::Partials`]) and its reduction,
+/// unless one slice is all the layer allows; the tiled kernel up to
+/// [`WIDE_GEMM_MIN_BATCH`]; then dense_gemm.wgsl.
+pub fn wide_dense_steps(
+    tiled: PlannedStep,
+    variant: KernelVariant,
+    precision: Precision,
+    in_features: usize,
+) -> Vec<PlannedStep> {
+    let params: DenseParams = bytemuck::pod_read_unaligned(&tiled.params);
+    let rows = params.out_features;
+    let splits = gemv_splits(rows as usize, in_features);
+    let mut steps = Vec::new();
+    let mut tiled = tiled;
+    tiled.batches = 0..=WIDE_GEMM_MIN_BATCH - 1;
+    if splits > 1 {
+        let small = 0..=WIDE_SMALL_MAX_BATCH;
+        let split_params = bytemuck::bytes_of(&DenseParams { splits, ..params }).to_vec();
+        let mut gemv = tiled.clone();
+        gemv.kernel = variant.gemv_kernel(precision);
+        gemv.params = split_params.clone();
+        // Binding 5, the output, is the partial sums.
+        gemv.bindings[5] = Binding::Partials;
+        gemv.output = Binding::Partials;
+        gemv.size = DispatchSize::DenseGemv { rows, splits };
+        gemv.batches = small.clone();
+        let reduce = PlannedStep {
+            kernel: Kernel::DenseReduce,
+            label: format!("{}.reduce", tiled.label),
+            params: split_params,
+            bindings: vec![
+                Binding::Params,
+                Binding::BatchInfo,
+                Binding::Partials,
+                tiled.output,
+            ],
+            size: DispatchSize::Elementwise { per_window: rows },
+            cost: Cost::default(),
+            batches: small,
+            output: tiled.output,
+        };
+        steps.extend([gemv, reduce]);
+        tiled.batches = WIDE_SMALL_MAX_BATCH + 1..=WIDE_GEMM_MIN_BATCH - 1;
+    }
+    let mut gemm = tiled.clone();
+    gemm.kernel = Kernel::DenseGemm(precision);
+    gemm.size = DispatchSize::DenseGemm { rows };
+    gemm.batches = WIDE_GEMM_MIN_BATCH..=u32::MAX;
+    steps.extend([tiled, gemm]);
+    steps
 }
