@@ -240,3 +240,46 @@ fn the_wide_plan_spreads_fc1_and_the_convs_over_a_large_gpu_at_batch_1() {
         (256, 4, 1)
     );
 }
+
+#[test]
+fn past_four_windows_wide_subgroup_runs_exactly_the_steps_of_wide() {
+    // What lets the engine tests run wide-subgroup only where it differs.
+    let weights = common::random_weights(Architecture::RlCnn, 62);
+    let plan = |variant| {
+        lower(
+            &weights,
+            LowerOptions {
+                max_batch: 800,
+                precision: Precision::F32,
+                variant,
+            },
+        )
+        .unwrap()
+    };
+    let (wide, subgroup) = (plan(KernelVariant::Wide), plan(KernelVariant::WideSubgroup));
+    assert_eq!(wide.tensors, subgroup.tensors);
+    let at = |p: &rlcnn::backend::gpu::plan::Plan, n: u32| -> Vec<_> {
+        p.steps()
+            .filter(|s| s.batches.contains(&n))
+            .cloned()
+            .collect()
+    };
+    for n in [5u32, 31, 32, 67, 218, 800] {
+        assert_eq!(at(&wide, n), at(&subgroup, n), "batch {n}");
+    }
+    // At 1 to 4 windows they differ in the GEMV's reduction only.
+    for n in 1u32..=4 {
+        let (a, b) = (at(&wide, n), at(&subgroup, n));
+        assert_eq!(a.len(), b.len());
+        for (x, y) in a.iter().zip(&b) {
+            match (x.kernel, y.kernel) {
+                (Kernel::DenseGemv(p), Kernel::DenseGemvSubgroup(q)) => assert_eq!(p, q),
+                (k, l) => assert_eq!(k, l, "{}", x.label),
+            }
+            assert_eq!(
+                (&x.params, &x.bindings, x.size),
+                (&y.params, &y.bindings, y.size)
+            );
+        }
+    }
+}

@@ -105,7 +105,8 @@ pub struct BuildOptions {
     pub max_batch: u32,
     /// Storage of the dense weights, on the GPU and the CPU backend alike.
     pub precision: Precision,
-    /// The GPU kernel variant; `None`: the one the adapter prefers.
+    /// The GPU kernel variant; `None`: measured once per adapter, driver and
+    /// model, and cached ([`gpu::GpuBackend::with_measured_kernels`]).
     pub kernels: Option<gpu::params::KernelVariant>,
     /// Threads of the CPU backends; `None`: every core.
     pub cpu_threads: Option<usize>,
@@ -170,16 +171,24 @@ pub fn build_with(
         })
     };
     let gpu = |ctx: std::sync::Arc<gpu::GpuContext>| -> Result<Box<dyn Backend>> {
-        let kernels = options
-            .kernels
-            .unwrap_or_else(|| gpu::params::KernelVariant::preferred(ctx.subgroup_size));
-        Ok(Box::new(gpu::GpuBackend::with_kernel_variant(
-            ctx,
-            &weights,
-            options.max_batch,
-            options.precision,
-            kernels,
-        )?))
+        Ok(Box::new(match options.kernels {
+            Some(kernels) => gpu::GpuBackend::with_kernel_variant(
+                ctx,
+                &weights,
+                options.max_batch,
+                options.precision,
+                kernels,
+            )?,
+            None => {
+                gpu::GpuBackend::with_measured_kernels(
+                    ctx,
+                    &weights,
+                    options.max_batch,
+                    options.precision,
+                )?
+                .0
+            }
+        }))
     };
     let adapter = &options.adapter;
     match choice {

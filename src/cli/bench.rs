@@ -4,7 +4,6 @@ use std::sync::Arc;
 use std::time::Duration;
 
 use rlcnn::backend::cpu::{CpuBackend, CpuOptions};
-use rlcnn::backend::gpu::params::KernelVariant;
 use rlcnn::backend::gpu::{GpuBackend, GpuContext};
 use rlcnn::backend::{reference::ReferenceBackend, Backend};
 use rlcnn::core::model::Architecture;
@@ -51,8 +50,10 @@ pub struct Args {
     /// Instruction set of the CPU backend's kernels.
     #[arg(long, value_enum, default_value_t = CpuIsaArg::Auto)]
     cpu_isa: CpuIsaArg,
-    /// Kernel for the dense layers: `auto` takes the adapter's preferred one
-    /// (`subgroup8` where subgroups are 8 lanes, as on lavapipe; else `tiled`).
+    /// GPU kernels for the dense and convolution layers: `auto` times every
+    /// variant the adapter runs once and keeps the fastest (cached per
+    /// adapter, driver and model; the times are printed and in `--json`);
+    /// or one variant by name, to compare them.
     #[arg(long, value_enum, default_value_t = KernelVariantArg::Auto)]
     kernels: KernelVariantArg,
     /// Buffers allocated for this many windows (larger batches go in chunks).
@@ -138,17 +139,27 @@ pub fn run(args: Args) -> rlcnn::Result<ExitCode> {
                 index: args.adapter_index,
                 wait_timeout: Some(Duration::from_secs_f64(args.gpu_timeout_s)),
             })?;
-            let kernels = args
-                .kernels
-                .variant()
-                .unwrap_or_else(|| KernelVariant::preferred(ctx.subgroup_size));
-            let gpu = GpuBackend::with_kernel_variant(
-                ctx,
-                &weights,
-                args.max_batch,
-                args.precision.into(),
-                kernels,
-            )?;
+            let (gpu, pick) = match args.kernels.variant() {
+                Some(kernels) => (
+                    GpuBackend::with_kernel_variant(
+                        ctx,
+                        &weights,
+                        args.max_batch,
+                        args.precision.into(),
+                        kernels,
+                    )?,
+                    None,
+                ),
+                None => {
+                    let (gpu, pick) = GpuBackend::with_measured_kernels(
+                        ctx,
+                        &weights,
+                        args.max_batch,
+                        args.precision.into(),
+                    )?;
+                    (gpu, Some(pick))
+                }
+            };
             let a = &gpu.context().adapter;
             println!(
                 "adapter: {} (backend {}, {}, driver {} {})",
@@ -167,6 +178,36 @@ pub fn run(args: Args) -> rlcnn::Result<ExitCode> {
                 "driver": a.driver, "driver_info": a.driver_info, "software": a.software,
             });
             report["kernels"] = serde_json::json!(gpu.kernel_variant().as_str());
+            if let Some(pick) = &pick {
+                let source = match (&pick.cache_file, pick.from_cache) {
+                    (Some(f), true) => format!("cached in {}", f.display()),
+                    (Some(f), false) => format!("measured now, cached in {}", f.display()),
+                    (None, _) => "measured now, no cache folder".into(),
+                };
+                let times: Vec<String> = pick
+                    .timings
+                    .iter()
+                    .map(|t| {
+                        format!(
+                            "{} {:.3} ms at batch 1, {:.3} ms/window at batch {}",
+                            t.variant,
+                            t.batch_1_ms,
+                            t.batch_ms / t.batch as f64,
+                            t.batch
+                        )
+                    })
+                    .collect();
+                println!(
+                    "kernel pick ({}): {} — {} ({source})",
+                    pick.criterion,
+                    pick.chosen,
+                    times.join("; ")
+                );
+                report["kernel_pick"] = serde_json::json!({
+                    "chosen": pick.chosen, "criterion": pick.criterion,
+                    "timings": pick.timings, "from_cache": pick.from_cache,
+                });
+            }
             report["memory"] = serde_json::json!({
                 "model_bytes": m.model_bytes, "batch_bytes": m.batch_bytes,
                 "bytes_per_window": m.bytes_per_window, "max_batch": gpu.max_batch(),

@@ -158,9 +158,10 @@ pub struct BackendOptions {
     /// Instruction set of the CPU backend's kernels.
     #[arg(long, value_enum, default_value_t = CpuIsaArg::Auto)]
     pub cpu_isa: CpuIsaArg,
-    /// GPU kernels for the dense and convolution layers: `auto` takes the
-    /// adapter's preferred ones (`subgroup8` where subgroups are 8 lanes, as
-    /// on lavapipe; else `tiled`, whose results do not depend on the batch size).
+    /// GPU kernels for the dense and convolution layers: `auto` times every
+    /// variant the adapter runs on this model once and keeps the fastest,
+    /// cached per adapter and driver in the user's cache folder
+    /// (`$RLCNN_CACHE_DIR`, else `~/.cache/rlcnn`); or one variant by name.
     #[arg(long, value_enum, default_value_t = KernelVariantArg::Auto)]
     pub kernels: KernelVariantArg,
 }
@@ -194,9 +195,16 @@ impl FullScaleArgs {
 /// Which GPU kernel variant runs the dense and convolution layers.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
 pub enum KernelVariantArg {
+    /// Measured once per adapter, driver and model, then cached.
     Auto,
+    /// Portable: 4 rows × 8 windows dense tiles, 16 channels × 4 positions per conv invocation.
     Tiled,
+    /// For 8-lane subgroups (lavapipe): loads shared by subgroupBroadcast.
     Subgroup8,
+    /// For large GPUs: split-K GEMV and split convs at batches ≤ 4, workgroup-tiled GEMMs from 32.
+    Wide,
+    /// `wide` with the GEMV reduced by subgroupAdd (needs SUBGROUP, any width).
+    WideSubgroup,
 }
 
 impl KernelVariantArg {
@@ -206,6 +214,8 @@ impl KernelVariantArg {
             KernelVariantArg::Auto => None,
             KernelVariantArg::Tiled => Some(KernelVariant::Tiled),
             KernelVariantArg::Subgroup8 => Some(KernelVariant::Subgroup8),
+            KernelVariantArg::Wide => Some(KernelVariant::Wide),
+            KernelVariantArg::WideSubgroup => Some(KernelVariant::WideSubgroup),
         }
     }
 }

@@ -5,7 +5,8 @@
 //! tensors (pure, no device) → `build` allocates buffers and bind groups →
 //! `run` encodes, submits and reads back. [`shaders`] and [`params`] are
 //! what Rust and WGSL share; `context` chooses the adapter; [`ops`] runs
-//! single planned steps for the per-kernel tests. Depends on
+//! single planned steps for the per-kernel tests; [`pick`] chooses the
+//! kernel variant by measuring. Depends on
 //! [`crate::core`] and [`crate::backend::lowering`] only.
 
 mod build;
@@ -14,6 +15,7 @@ mod context;
 mod engine;
 pub mod ops;
 pub mod params;
+pub mod pick;
 mod pipelines;
 pub mod plan;
 mod run;
@@ -25,5 +27,6 @@ pub use context::{
     list_adapters, AdapterRequest, AdapterSummary, GpuContext, DEFAULT_WAIT_TIMEOUT,
 };
 pub use engine::{fold_batch_norm, GpuBackend, DEFAULT_MAX_BATCH};
+pub use pick::{VariantPick, VariantTiming};
 pub use plan::Cost;
 pub use run::KernelTime;
