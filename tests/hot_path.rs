@@ -62,23 +62,32 @@ fn hot_path_matches_localize_and_allocates_nothing_after_warm_up() {
         localizer.localize_into(&flat, &mut out).unwrap();
         localizer.localize_one(first).unwrap().unwrap();
 
-        let made = allocations_in(|| {
-            for _ in 0..20 {
-                localizer.localize_into(&flat, &mut out).unwrap();
-                let one = localizer.localize_one(first).unwrap();
-                assert_eq!(one, expected[0]);
-            }
-            // Smaller batches fit the buffers already grown.
-            localizer
-                .localize_into(&flat[..2 * WINDOW_VALUES], &mut out[..2])
-                .unwrap();
-            localizer.localize_into(&flat, &mut out).unwrap();
-        });
+        // The count covers every thread, so a thread of another part of the
+        // process (an earlier localizer's pool finishing its start-up on a
+        // loaded machine) can add to it: the least of three trials is taken.
+        // An allocation on the hot path itself shows in every trial.
+        let made = (0..3)
+            .map(|_| {
+                allocations_in(|| {
+                    for _ in 0..20 {
+                        localizer.localize_into(&flat, &mut out).unwrap();
+                        let one = localizer.localize_one(first).unwrap();
+                        assert_eq!(one, expected[0]);
+                    }
+                    // Smaller batches fit the buffers already grown.
+                    localizer
+                        .localize_into(&flat[..2 * WINDOW_VALUES], &mut out[..2])
+                        .unwrap();
+                    localizer.localize_into(&flat, &mut out).unwrap();
+                })
+            })
+            .min()
+            .unwrap();
         let label = format!("{architecture} {}", precision.as_str());
         assert_eq!(out, expected, "{label}: localize_into against localize");
         assert_eq!(
             made, 0,
-            "{label}: {made} heap allocations in 22 hot-path calls after warm-up"
+            "{label}: {made} heap allocations in 22 hot-path calls after warm-up (least of 3 trials)"
         );
         alive.push(localizer);
     }

@@ -72,8 +72,9 @@ pub fn run(args: Args) -> rlcnn::Result<ExitCode> {
             Some((lo, hi)) => format!(", subgroups of {lo}-{hi} lanes"),
             None => String::new(),
         };
+        let f16 = if a.shader_f16 { ", SHADER_F16" } else { "" };
         println!(
-            "  [{index}] {}  backend {}, type {}, driver {} {}{subgroups}",
+            "  [{index}] {}  backend {}, type {}, driver {} {}{subgroups}{f16}",
             a.name, a.backend, a.device_type, a.driver, a.driver_info
         );
     }

@@ -36,6 +36,10 @@ pub struct Args {
     /// Storage of the dense weights (GPU or CPU backend): f16 and int8 show their accuracy cost here.
     #[arg(long, value_enum, default_value_t = super::PrecisionArg::F32)]
     precision: super::PrecisionArg,
+    /// GPU kernels: `auto` (measured once per adapter and model, cached) or
+    /// one variant by name, to verify each.
+    #[arg(long, value_enum, default_value_t = super::KernelVariantArg::Auto)]
+    kernels: super::KernelVariantArg,
     /// Absolute tolerance on probabilities (0 to 1).
     #[arg(long, default_value_t = Tolerance::default().abs, value_parser = super::ranges::tolerance)]
     abs_tol: f32,
@@ -66,7 +70,7 @@ pub fn run(args: Args) -> rlcnn::Result<ExitCode> {
         adapter: request,
         max_batch: args.max_batch,
         precision: args.precision.into(),
-        kernels: None,
+        kernels: args.kernels.variant(),
         cpu_threads: args.threads.map(|t| t as usize),
         cpu_isa: args.cpu_isa.isa(),
     };

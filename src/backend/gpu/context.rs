@@ -25,6 +25,9 @@ pub struct AdapterSummary {
     /// Subgroup width range (min, max) where the adapter has wgpu's
     /// `SUBGROUP` feature.
     pub subgroup_lanes: Option<(u32, u32)>,
+    /// Whether the adapter has wgpu's `SHADER_F16` feature (f16 weights
+    /// read as WGSL `f16`).
+    pub shader_f16: bool,
 }
 
 impl AdapterSummary {
@@ -35,6 +38,7 @@ impl AdapterSummary {
             .contains(wgpu::Features::SUBGROUP)
             .then_some((info.subgroup_min_size, info.subgroup_max_size));
         AdapterSummary {
+            shader_f16: adapter.features().contains(wgpu::Features::SHADER_F16),
             subgroup_lanes,
             name: info.name.clone(),
             backend: format!("{:?}", info.backend),
