@@ -11,9 +11,11 @@
 # the measured kernel pick), variants.{txt,json} (tiled, wide, wide-subgroup
 # forced, batch 1 and 4096, per-kernel times), precisions.txt (f16, int8),
 # pytorch.{txt,json}.
-# About 5 minutes. ADAPTER, PY_DEVICE and BENCH_ARGS override the defaults,
-# so the same script can be tried on lavapipe first:
+# About 5 minutes. ADAPTER, PY_DEVICE, BENCH_ARGS (added to the default
+# bench runs) and VARIANT_ARGS (replacing the per-variant runs' sizes)
+# override the defaults, so the same script can be tried on lavapipe first:
 #   ADAPTER=llvmpipe PY_DEVICE=cpu BENCH_ARGS="--runs 5 --batches 1,8 --budget-s 1 --max-batch 64" \
+#     VARIANT_ARGS="--batches 1,8 --budget-s 1 --runs 3 --profile-batches 1 --max-batch 64" \
 #     OUT=/tmp/out bash benchmarks/device/h100.sh
 set -u
 OUT=${OUT:-/tmp/rlcnn-device-out}
@@ -21,6 +23,7 @@ mkdir -p "$OUT"
 ADAPTER=${ADAPTER:-nvidia}
 PY_DEVICE=${PY_DEVICE:-cuda}
 BENCH_ARGS=${BENCH_ARGS:-}
+VARIANT_ARGS=${VARIANT_ARGS:---batches 1,4096 --budget-s 3 --runs 50 --profile-batches 1,4096}
 B=./target/release/rlcnn
 PY="python3 benchmarks/device/pytorch_rlcnn.py"
 export XDG_RUNTIME_DIR=/tmp/xdg-rlcnn
@@ -73,9 +76,8 @@ timeout 240 $B bench --weights $W/w.safetensors --adapter "$ADAPTER" --profile-b
 # invocations per dispatch included), into one text and one JSON file.
 for k in tiled wide wide-subgroup; do
   echo "== --kernels $k" >> "$OUT/variants.txt"
-  timeout 150 $B bench --weights $W/w.safetensors --adapter "$ADAPTER" --kernels $k --batches 1,4096 \
-    --budget-s 3 --runs 50 --profile-batches 1,4096 $BENCH_ARGS --json "$W/variant-$k.json" \
-    >> "$OUT/variants.txt" 2>&1
+  timeout 150 $B bench --weights $W/w.safetensors --adapter "$ADAPTER" --kernels $k $VARIANT_ARGS \
+    --json "$W/variant-$k.json" >> "$OUT/variants.txt" 2>&1
 done
 python3 - "$W" "$OUT/variants.json" <<'PY'
 import json, sys, os
