@@ -97,17 +97,8 @@ fn conv2d_with_relu_and_a_fused_pool_matches_the_layers_one_by_one() {
                     variant,
                 )
                 .unwrap();
-            let want: Vec<f64> = input
-                .chunks_exact(s.len())
-                .flat_map(|w| {
-                    let (mut out, conv_shape) =
-                        ops::conv2d(&to_f64(w), s, &weight, &bias, cout, 3, 1);
-                    if relu {
-                        ops::relu(&mut out);
-                    }
-                    ops::max_pool_same(&out, conv_shape, 2, 2).0
-                })
-                .collect();
+            let want =
+                common::conv_relu_pool_reference(&input, s, (&weight, &bias), cout, (relu, true));
             common::assert_all_close(
                 &format!("conv2d + relu {relu} + pool, {variant:?} {s:?} batch {batch}"),
                 &got,

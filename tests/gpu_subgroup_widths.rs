@@ -36,8 +36,8 @@ fn wide_subgroup_kernels_match_the_reference_with_4_lane_subgroups() {
     // 3 windows: the split-K GEMV's batches (up to 4 windows).
     let input = dir.path().join("in.npy");
     write_npy_windows(&input, &common::random_windows(3, 17)).unwrap();
-    for kernels in ["wide-subgroup", "wide"] {
-        let o = rlcnn_with_lanes(
+    let verify = |kernels: &str| {
+        rlcnn_with_lanes(
             "128",
             &[
                 "verify",
@@ -50,7 +50,10 @@ fn wide_subgroup_kernels_match_the_reference_with_4_lane_subgroups() {
                 "--kernels",
                 kernels,
             ],
-        );
+        )
+    };
+    for kernels in ["wide-subgroup", "wide"] {
+        let o = verify(kernels);
         let out = stdout(&o);
         assert!(o.status.success(), "{kernels}: {out}{}", stderr(&o));
         assert!(
@@ -59,20 +62,7 @@ fn wide_subgroup_kernels_match_the_reference_with_4_lane_subgroups() {
         );
     }
     // The 8-lane kernels are refused at 4 lanes, with the reason.
-    let o = rlcnn_with_lanes(
-        "128",
-        &[
-            "verify",
-            "--weights",
-            s(&weights),
-            "--input",
-            s(&input),
-            "--adapter",
-            "llvmpipe",
-            "--kernels",
-            "subgroup8",
-        ],
-    );
+    let o = verify("subgroup8");
     assert!(!o.status.success());
     assert!(stderr(&o).contains("4-lane subgroups"), "{}", stderr(&o));
 }

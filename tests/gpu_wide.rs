@@ -69,21 +69,13 @@ fn split_and_gemm_convolutions_match_the_cpu_with_and_without_the_pool() {
                             kernel,
                         )
                         .unwrap();
-                    let want: Vec<f64> = input
-                        .chunks_exact(s.len())
-                        .flat_map(|w| {
-                            let (mut out, conv_shape) =
-                                ops::conv2d(&to_f64(w), s, &weight, &bias, cout, 3, 1);
-                            if relu {
-                                ops::relu(&mut out);
-                            }
-                            if pool {
-                                ops::max_pool_same(&out, conv_shape, 2, 2).0
-                            } else {
-                                out
-                            }
-                        })
-                        .collect();
+                    let want = common::conv_relu_pool_reference(
+                        &input,
+                        s,
+                        (&weight, &bias),
+                        cout,
+                        (relu, pool),
+                    );
                     common::assert_all_close(
                         &format!(
                             "{kernel:?} {s:?} → {cout}, relu {relu}, pool {pool}, batch {batch}"

@@ -312,3 +312,31 @@ pub fn shipped_sample_recordings() -> Vec<std::path::PathBuf> {
     assert_eq!(files.len(), 8, "{files:?}");
     files
 }
+
+/// The reference's 3×3 / pad 1 convolution of each window of `input`
+/// (channel-major maps of `shape`), then a ReLU and a 2×2 / 2 'same' max pool
+/// where asked: what the GPU's fused conv kernels compute.
+pub fn conv_relu_pool_reference(
+    input: &[f32],
+    shape: rlcnn::core::model::MapShape,
+    (weight, bias): (&[f32], &[f32]),
+    out_channels: usize,
+    (relu, pool): (bool, bool),
+) -> Vec<f64> {
+    use rlcnn::backend::reference::ops;
+    input
+        .chunks_exact(shape.len())
+        .flat_map(|w| {
+            let w: Vec<f64> = w.iter().map(|v| *v as f64).collect();
+            let (mut out, conv_shape) = ops::conv2d(&w, shape, weight, bias, out_channels, 3, 1);
+            if relu {
+                ops::relu(&mut out);
+            }
+            if pool {
+                ops::max_pool_same(&out, conv_shape, 2, 2).0
+            } else {
+                out
+            }
+        })
+        .collect()
+}
