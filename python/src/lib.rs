@@ -1,0 +1,615 @@
+//! rlcnn for Python: the [`rlcnn::Localizer`], the collision monitor and the
+//! segmenter over numpy arrays, thin over the Rust library (PyO3 + rust-numpy).
+//!
+//! What the binding keeps:
+//! - Windows are read without a copy when the array is float32 and
+//!   C-contiguous; float64 and strided arrays are converted once.
+//! - The GIL is released while a backend runs, so Python threads can
+//!   localize at once (calls on one localizer take turns inside it).
+//! - Every rlcnn error becomes a Python exception carrying rlcnn's message:
+//!   `ValueError` for bad arguments and arrays, and under `RlcnnError`,
+//!   `WeightsError` for weights files, `InputError` for recordings,
+//!   `DeviceError` for the GPU. No panic reaches Python (PyO3 turns one into
+//!   `PanicException`).
+
+use std::path::PathBuf;
+use std::sync::{Arc, Mutex};
+use std::time::Duration;
+
+use numpy::{PyArray1, PyArray3, PyArrayDyn, PyArrayMethods, PyUntypedArrayMethods};
+use pyo3::create_exception;
+use pyo3::exceptions::{PyException, PyValueError};
+use pyo3::prelude::*;
+use pyo3::types::{PyDict, PyList};
+
+use rlcnn::backend::{BackendChoice, Precision};
+use rlcnn::core::model::{AXES, WINDOW_SAMPLES};
+use rlcnn::core::window::WINDOW_VALUES;
+use rlcnn::monitor::Execution;
+use rlcnn::{CollisionMonitor, Localizer, ModelWeights, MonitorEvent, MonitorOptions, Scored};
+
+create_exception!(rlcnn, RlcnnError, PyException, "Any error rlcnn reports.");
+create_exception!(
+    rlcnn,
+    WeightsError,
+    RlcnnError,
+    "A weights file that cannot be used."
+);
+create_exception!(
+    rlcnn,
+    InputError,
+    RlcnnError,
+    "A recording or windows file that cannot be read."
+);
+create_exception!(
+    rlcnn,
+    DeviceError,
+    RlcnnError,
+    "The GPU failed, timed out, was lost, or none was found."
+);
+
+/// [`to_py`] for an error loading weights: a file that cannot be opened is
+/// a weights problem too.
+fn weights_to_py(error: rlcnn::Error) -> PyErr {
+    match error {
+        rlcnn::Error::Io { .. } => WeightsError::new_err(error.to_string()),
+        other => to_py(other),
+    }
+}
+
+fn to_py(error: rlcnn::Error) -> PyErr {
+    use rlcnn::Error as E;
+    let message = error.to_string();
+    match error {
+        E::InvalidArgument(_) => PyValueError::new_err(message),
+        E::CorruptWeights { .. } | E::InvalidWeights { .. } | E::NotImported { .. } => {
+            WeightsError::new_err(message)
+        }
+        E::InvalidInput { .. } | E::Io { .. } => InputError::new_err(message),
+        E::NoAdapter(_) | E::Gpu(_) | E::DeviceLost { .. } | E::GpuTimeout { .. } => {
+            DeviceError::new_err(message)
+        }
+        _ => RlcnnError::new_err(message),
+    }
+}
+
+/// `x`'s values as f32, borrowed when the array allows it, and its shape.
+enum Values<'py> {
+    Borrowed(numpy::PyReadonlyArrayDyn<'py, f32>),
+    Owned(Vec<f32>),
+}
+
+impl Values<'_> {
+    fn as_slice(&self) -> &[f32] {
+        match self {
+            Values::Borrowed(a) => a.as_slice().expect("checked contiguous"),
+            Values::Owned(v) => v,
+        }
+    }
+}
+
+/// Reads a float32 or float64 array whose last axes are `tail`, with at
+/// most one leading axis; returns the values and the leading length (None
+/// when there is no leading axis).
+fn read_array<'py>(
+    x: &Bound<'py, PyAny>,
+    tail: &[usize],
+    what: &str,
+) -> PyResult<(Values<'py>, Option<usize>)> {
+    let expected = format!(
+        "{what} must be a float32 or float64 array of shape [N, {dims}] or [{dims}]",
+        dims = tail
+            .iter()
+            .map(|d| d.to_string())
+            .collect::<Vec<_>>()
+            .join(", ")
+    );
+    let shape_of = |shape: &[usize]| -> PyResult<Option<usize>> {
+        if shape == tail {
+            Ok(None)
+        } else if shape.len() == tail.len() + 1 && shape[1..] == *tail {
+            Ok(Some(shape[0]))
+        } else {
+            Err(PyValueError::new_err(format!(
+                "{expected}, got shape {shape:?}"
+            )))
+        }
+    };
+    if let Ok(a) = x.cast::<PyArrayDyn<f32>>() {
+        let leading = shape_of(a.shape())?;
+        let readonly = a.readonly();
+        if readonly.as_slice().is_ok() {
+            return Ok((Values::Borrowed(readonly), leading));
+        }
+        let values = readonly.as_array().iter().copied().collect();
+        return Ok((Values::Owned(values), leading));
+    }
+    if let Ok(a) = x.cast::<PyArrayDyn<f64>>() {
+        let leading = shape_of(a.shape())?;
+        let values = a.readonly().as_array().iter().map(|v| *v as f32).collect();
+        return Ok((Values::Owned(values), leading));
+    }
+    let described = match x.getattr("dtype") {
+        Ok(dtype) => format!("an array of dtype {dtype}"),
+        Err(_) => format!("a {}", x.get_type().name()?),
+    };
+    Err(PyValueError::new_err(format!(
+        "{expected}, got {described}"
+    )))
+}
+
+/// The backend, precision and other options of [`Localizer::builder`].
+fn build_localizer(
+    weights_path: PathBuf,
+    backend: &str,
+    precision: &str,
+    adapter: Option<String>,
+    max_batch: Option<u32>,
+    threads: Option<usize>,
+) -> PyResult<Localizer> {
+    let choice = match backend {
+        "auto" => BackendChoice::Auto,
+        "cpu" => BackendChoice::Cpu,
+        "gpu" => BackendChoice::Gpu,
+        "reference" => BackendChoice::Reference,
+        other => {
+            return Err(PyValueError::new_err(format!(
+                "backend {other:?}: expected \"auto\", \"cpu\", \"gpu\" or \"reference\""
+            )))
+        }
+    };
+    let precision = match precision {
+        "f32" => Precision::F32,
+        "f16" => Precision::F16,
+        "int8" => Precision::Int8,
+        other => {
+            return Err(PyValueError::new_err(format!(
+                "precision {other:?}: expected \"f32\", \"f16\" or \"int8\""
+            )))
+        }
+    };
+    let weights = Arc::new(ModelWeights::load(&weights_path).map_err(weights_to_py)?);
+    let mut builder = Localizer::builder(weights)
+        .backend(choice)
+        .precision(precision);
+    if let Some(name) = &adapter {
+        builder = builder.adapter_name(name);
+    }
+    if let Some(n) = max_batch {
+        builder = builder.max_batch(n);
+    }
+    if let Some(n) = threads {
+        builder = builder.threads(n);
+    }
+    builder.build().map_err(to_py)
+}
+
+/// Validates, normalizes (as the weights' metadata says) and localizes
+/// 400 × 6 IMU windows in recorded units.
+#[pyclass(name = "Localizer", module = "rlcnn", frozen)]
+struct PyLocalizer {
+    inner: Arc<Localizer>,
+    /// One batch's answers, kept between calls.
+    answers: Mutex<Vec<Scored>>,
+}
+
+#[pymethods]
+impl PyLocalizer {
+    #[new]
+    #[pyo3(signature = (weights_path, backend = "auto", precision = "f32", adapter = None, max_batch = None, threads = None))]
+    fn new(
+        py: Python<'_>,
+        weights_path: PathBuf,
+        backend: &str,
+        precision: &str,
+        adapter: Option<String>,
+        max_batch: Option<u32>,
+        threads: Option<usize>,
+    ) -> PyResult<Self> {
+        let (backend, precision) = (backend.to_string(), precision.to_string());
+        let localizer = py.detach(|| {
+            build_localizer(
+                weights_path,
+                &backend,
+                &precision,
+                adapter,
+                max_batch,
+                threads,
+            )
+        })?;
+        Ok(PyLocalizer {
+            inner: Arc::new(localizer),
+            answers: Mutex::new(Vec::new()),
+        })
+    }
+
+    /// The backend, as rlcnn describes it (e.g. `cpu (avx2, 2 threads, ...)`).
+    #[getter]
+    fn backend(&self) -> String {
+        self.inner.backend().describe()
+    }
+
+    /// Localizes `x`, float32 or float64, `[N, 400, 6]` or `[400, 6]`.
+    /// Returns a dict: `p_upper` [N], `half` [N] ("U", "L"; "" when
+    /// rejected), `leaf_probs` [N, 4], `region` [N] (0 = R1 … 7 = R8; -1
+    /// when rejected), `p_region` [N], `reason` [N] ("" when scored). For a
+    /// `[400, 6]` input the leading axis is dropped. Rejected windows hold
+    /// NaN probabilities.
+    fn localize<'py>(
+        &self,
+        py: Python<'py>,
+        x: &Bound<'py, PyAny>,
+    ) -> PyResult<Bound<'py, PyDict>> {
+        let (values, leading) = read_array(x, &[WINDOW_SAMPLES, AXES], "x")?;
+        let n = leading.unwrap_or(1);
+        let flat = values.as_slice();
+        // The backend runs without the GIL, and the answers' buffer is
+        // locked only there: a thread holding the GIL never waits on it
+        // (which would deadlock against a call that needs the GIL back).
+        // `flat` stays borrowed from the array meanwhile (a Python thread
+        // writing into that array during the call gets whichever values the
+        // backend read).
+        let columns = py
+            .detach(|| {
+                let mut answers = self.answers.lock().unwrap_or_else(|p| p.into_inner());
+                answers.resize(n, Err(rlcnn::Rejection::NonFinite { sample: 0, axis: 0 }));
+                self.inner.localize_into(flat, &mut answers[..n])?;
+                Ok(Columns::of(&answers[..n]))
+            })
+            .map_err(to_py)?;
+        columns.into_dict(py, leading.is_none())
+    }
+
+    /// Times `runs` calls of the Rust `localize_into` on `x`'s values, in
+    /// Rust, with the GIL released; returns each call's seconds. For
+    /// `python/bench.py`, which compares them with `localize` called from
+    /// Python (what the binding adds).
+    #[pyo3(signature = (x, runs = 5))]
+    fn _time_native(
+        &self,
+        py: Python<'_>,
+        x: &Bound<'_, PyAny>,
+        runs: usize,
+    ) -> PyResult<Vec<f64>> {
+        let (values, leading) = read_array(x, &[WINDOW_SAMPLES, AXES], "x")?;
+        let n = leading.unwrap_or(1);
+        let flat = values.as_slice();
+        py.detach(|| {
+            let mut answers = vec![Err(rlcnn::Rejection::NonFinite { sample: 0, axis: 0 }); n];
+            (0..runs)
+                .map(|_| {
+                    let start = std::time::Instant::now();
+                    self.inner.localize_into(flat, &mut answers)?;
+                    Ok(start.elapsed().as_secs_f64())
+                })
+                .collect::<rlcnn::Result<Vec<f64>>>()
+        })
+        .map_err(to_py)
+    }
+
+    /// A collision monitor on this localizer: push IMU samples, get
+    /// collision events. With `inline=True` a collision is localized in the
+    /// push that completes its window; otherwise on the monitor's own
+    /// thread, and `push` never waits for it.
+    #[pyo3(signature = (inline = false))]
+    fn monitor(&self, inline: bool) -> PyResult<PyMonitor> {
+        let options = MonitorOptions {
+            execution: if inline {
+                Execution::Inline
+            } else {
+                Execution::Thread
+            },
+            ..MonitorOptions::default()
+        };
+        let monitor = CollisionMonitor::new(self.inner.clone(), options).map_err(to_py)?;
+        Ok(PyMonitor {
+            inner: Mutex::new(monitor),
+        })
+    }
+
+    fn __repr__(&self) -> String {
+        format!("rlcnn.Localizer({})", self.inner.backend().describe())
+    }
+}
+
+/// A batch's answers as plain columns (made without the GIL).
+struct Columns {
+    p_upper: Vec<f32>,
+    half: Vec<String>,
+    leaf: Vec<f32>,
+    region: Vec<i64>,
+    p_region: Vec<f32>,
+    reason: Vec<String>,
+}
+
+impl Columns {
+    fn of(answers: &[Scored]) -> Self {
+        let n = answers.len();
+        let mut c = Columns {
+            p_upper: Vec::with_capacity(n),
+            half: Vec::with_capacity(n),
+            leaf: Vec::with_capacity(n * 4),
+            region: Vec::with_capacity(n),
+            p_region: Vec::with_capacity(n),
+            reason: Vec::with_capacity(n),
+        };
+        for answer in answers {
+            match answer {
+                Ok(l) => {
+                    c.p_upper.push(l.p_upper);
+                    c.half.push(l.half.label().to_string());
+                    c.leaf.extend(l.p_leaf);
+                    c.region.push(l.region.index() as i64);
+                    c.p_region.push(l.p_region);
+                    c.reason.push(String::new());
+                }
+                Err(r) => {
+                    c.p_upper.push(f32::NAN);
+                    c.half.push(String::new());
+                    c.leaf.extend([f32::NAN; 4]);
+                    c.region.push(-1);
+                    c.p_region.push(f32::NAN);
+                    c.reason.push(r.to_string());
+                }
+            }
+        }
+        c
+    }
+
+    /// The dict `localize` returns; for one window, scalars and a [4] array.
+    fn into_dict(self, py: Python<'_>, single: bool) -> PyResult<Bound<'_, PyDict>> {
+        let n = self.region.len();
+        let dict = PyDict::new(py);
+        if single {
+            dict.set_item("p_upper", self.p_upper[0])?;
+            dict.set_item("half", &self.half[0])?;
+            dict.set_item("leaf_probs", PyArray1::from_slice(py, &self.leaf[..4]))?;
+            dict.set_item("region", self.region[0])?;
+            dict.set_item("p_region", self.p_region[0])?;
+            dict.set_item("reason", &self.reason[0])?;
+            return Ok(dict);
+        }
+        let numpy = py.import("numpy")?;
+        let strings = |values: Vec<String>, dtype: &str| -> PyResult<Bound<'_, PyAny>> {
+            numpy.call_method1("array", (PyList::new(py, values)?, dtype))
+        };
+        dict.set_item("p_upper", PyArray1::from_vec(py, self.p_upper))?;
+        dict.set_item("half", strings(self.half, "U1")?)?;
+        dict.set_item(
+            "leaf_probs",
+            PyArray1::from_vec(py, self.leaf).reshape([n, 4])?,
+        )?;
+        dict.set_item("region", PyArray1::from_vec(py, self.region))?;
+        dict.set_item("p_region", PyArray1::from_vec(py, self.p_region))?;
+        dict.set_item("reason", strings(self.reason, "U")?)?;
+        Ok(dict)
+    }
+}
+
+/// One collision the monitor found.
+#[pyclass(name = "Event", module = "rlcnn", frozen, get_all)]
+#[derive(Clone)]
+struct PyEvent {
+    /// The onset, counted in samples pushed since the monitor started.
+    onset_sample: u64,
+    /// The onset in seconds since the first sample.
+    onset_time_s: f64,
+    /// The region, 0 (R1) to 7 (R8), or None when there is none.
+    region: Option<i64>,
+    /// Probability of the region within its half; None when there is none.
+    p_region: Option<f32>,
+    /// P(upper half); None when there is none.
+    p_upper: Option<f32>,
+    /// "" when localized; else why not (a bad value, the stream's end, or
+    /// the backend's error).
+    reason: String,
+    /// From the push that completed the window to the answer, ms; None for
+    /// a window the stream's end cut short or a failed localization.
+    decision_latency_ms: Option<f64>,
+}
+
+#[pymethods]
+impl PyEvent {
+    fn __repr__(&self) -> String {
+        match self.region {
+            Some(r) => format!(
+                "Event(onset_sample={}, region=R{}, p_region={:.3})",
+                self.onset_sample,
+                r + 1,
+                self.p_region.unwrap_or(f32::NAN)
+            ),
+            None => format!(
+                "Event(onset_sample={}, reason={:?})",
+                self.onset_sample, self.reason
+            ),
+        }
+    }
+}
+
+fn events_of(events: Vec<MonitorEvent>) -> Vec<PyEvent> {
+    events
+        .into_iter()
+        .filter_map(|event| match event {
+            MonitorEvent::Collision(c) => Some(match &c.answer {
+                Ok(l) => PyEvent {
+                    onset_sample: c.onset_sample as u64,
+                    onset_time_s: c.onset_time_s,
+                    region: Some(l.region.index() as i64),
+                    p_region: Some(l.p_region),
+                    p_upper: Some(l.p_upper),
+                    reason: String::new(),
+                    decision_latency_ms: c.decision_latency.map(|d| d.as_secs_f64() * 1e3),
+                },
+                Err(r) => PyEvent {
+                    onset_sample: c.onset_sample as u64,
+                    onset_time_s: c.onset_time_s,
+                    region: None,
+                    p_region: None,
+                    p_upper: None,
+                    reason: r.to_string(),
+                    decision_latency_ms: c.decision_latency.map(|d| d.as_secs_f64() * 1e3),
+                },
+            }),
+            MonitorEvent::LocalizationFailed {
+                onset_sample,
+                error,
+            } => Some(PyEvent {
+                onset_sample: onset_sample as u64,
+                onset_time_s: f64::NAN,
+                region: None,
+                p_region: None,
+                p_upper: None,
+                reason: format!("localization failed: {error}"),
+                decision_latency_ms: None,
+            }),
+            MonitorEvent::BadSamplesBegan { .. } | MonitorEvent::BadSamplesEnded { .. } => None,
+        })
+        .collect()
+}
+
+/// IMU samples in, collision events out (see `Localizer.monitor`).
+#[pyclass(name = "Monitor", module = "rlcnn", frozen)]
+struct PyMonitor {
+    inner: Mutex<CollisionMonitor>,
+}
+
+#[pymethods]
+impl PyMonitor {
+    /// Pushes `samples`, `[M, 6]` (ax, ay, az, gx, gy, gz, recorded units),
+    /// and returns the collisions whose answers are ready.
+    fn push(&self, py: Python<'_>, samples: &Bound<'_, PyAny>) -> PyResult<Vec<PyEvent>> {
+        let (values, _) = read_array(samples, &[AXES], "samples")?;
+        let samples: Vec<[f32; AXES]> = values
+            .as_slice()
+            .chunks_exact(AXES)
+            .map(|s| s.try_into().expect("6 values"))
+            .collect();
+        let mut events = Vec::new();
+        py.detach(|| {
+            let mut monitor = self.inner.lock().unwrap_or_else(|p| p.into_inner());
+            monitor.push(&samples, &mut events)
+        });
+        Ok(events_of(events))
+    }
+
+    /// Waits up to `timeout_s` for the localizations still running and
+    /// returns their collisions: call it when the stream ends.
+    #[pyo3(signature = (timeout_s = 10.0))]
+    fn wait(&self, py: Python<'_>, timeout_s: f64) -> PyResult<Vec<PyEvent>> {
+        if !(timeout_s.is_finite() && timeout_s >= 0.0) {
+            return Err(PyValueError::new_err(format!(
+                "timeout_s must be a finite number of seconds ≥ 0, got {timeout_s}"
+            )));
+        }
+        let mut events = Vec::new();
+        py.detach(|| {
+            let mut monitor = self.inner.lock().unwrap_or_else(|p| p.into_inner());
+            monitor.wait(Duration::from_secs_f64(timeout_s), &mut events)
+        })
+        .map_err(to_py)?;
+        Ok(events_of(events))
+    }
+
+    /// Samples pushed so far.
+    #[getter]
+    fn samples_pushed(&self) -> usize {
+        self.inner
+            .lock()
+            .unwrap_or_else(|p| p.into_inner())
+            .samples_pushed()
+    }
+}
+
+/// Detects the collisions in a recording (CSV `t,ax,ay,az,gx,gy,gz`, or NPY
+/// `[N, 6]` at `sample_rate_hz`) and cuts their windows, as `rlcnn segment`
+/// does. Returns a dict: `windows` float32 [K, 400, 6] (zeros where a window
+/// could not be cut), `onset_sample` int64 [K], `reason` [K] ("" when cut).
+#[pyfunction]
+#[pyo3(signature = (recording_path, pre_trigger_samples = 30, sample_rate_hz = 1500.0))]
+fn segment<'py>(
+    py: Python<'py>,
+    recording_path: PathBuf,
+    pre_trigger_samples: usize,
+    sample_rate_hz: f64,
+) -> PyResult<Bound<'py, PyDict>> {
+    use rlcnn::pipeline::recording::{open_recording, read_all, CsvFormat};
+    use rlcnn::pipeline::segment::segment as cut;
+    if pre_trigger_samples >= WINDOW_SAMPLES {
+        return Err(PyValueError::new_err(format!(
+            "pre_trigger_samples must be below {WINDOW_SAMPLES}, got {pre_trigger_samples}"
+        )));
+    }
+    let segments = py
+        .detach(|| -> rlcnn::Result<_> {
+            let source = open_recording(&recording_path, &CsvFormat::default(), sample_rate_hz)?;
+            let recording = read_all(source)?;
+            cut(
+                &recording,
+                &rlcnn::monitor::detector::DetectorParams::default(),
+                pre_trigger_samples,
+            )
+        })
+        .map_err(to_py)?;
+    let k = segments.len();
+    let mut windows = vec![0f32; k * WINDOW_VALUES];
+    let mut onsets = Vec::with_capacity(k);
+    let mut reasons = Vec::with_capacity(k);
+    for (i, s) in segments.iter().enumerate() {
+        onsets.push(s.onset_sample as i64);
+        match &s.window {
+            Ok(w) => {
+                windows[i * WINDOW_VALUES..(i + 1) * WINDOW_VALUES].copy_from_slice(w.values());
+                reasons.push(String::new());
+            }
+            Err(r) => reasons.push(r.to_string()),
+        }
+    }
+    let dict = PyDict::new(py);
+    let windows: Bound<'py, PyArray3<f32>> =
+        PyArray1::from_vec(py, windows).reshape([k, WINDOW_SAMPLES, AXES])?;
+    dict.set_item("windows", windows)?;
+    dict.set_item("onset_sample", PyArray1::from_vec(py, onsets))?;
+    let numpy = py.import("numpy")?;
+    dict.set_item(
+        "reason",
+        numpy.call_method1("array", (PyList::new(py, reasons)?, "U"))?,
+    )?;
+    Ok(dict)
+}
+
+/// The metadata of a weights file: architecture, sample rate, window and
+/// pre-trigger lengths, axes, normalization, classes, batch-norm epsilon.
+#[pyfunction]
+fn read_weights_metadata<'py>(py: Python<'py>, path: PathBuf) -> PyResult<Bound<'py, PyDict>> {
+    let weights = py
+        .detach(|| ModelWeights::load(&path))
+        .map_err(weights_to_py)?;
+    let m = &weights.metadata;
+    let dict = PyDict::new(py);
+    dict.set_item("architecture", m.architecture.as_str())?;
+    dict.set_item("sample_rate_hz", m.sample_rate_hz)?;
+    dict.set_item("window_samples", m.window_samples)?;
+    dict.set_item("pre_trigger_samples", m.pre_trigger_samples)?;
+    dict.set_item("axes", m.axes.clone())?;
+    dict.set_item("normalization", format!("{:?}", m.normalization))?;
+    dict.set_item("classes", m.classes.clone())?;
+    dict.set_item("bn_eps", m.bn_eps)?;
+    Ok(dict)
+}
+
+#[pymodule]
+#[pyo3(name = "rlcnn")]
+fn rlcnn_module(m: &Bound<'_, PyModule>) -> PyResult<()> {
+    m.add("__version__", env!("CARGO_PKG_VERSION"))?;
+    m.add_class::<PyLocalizer>()?;
+    m.add_class::<PyMonitor>()?;
+    m.add_class::<PyEvent>()?;
+    m.add_function(wrap_pyfunction!(segment, m)?)?;
+    m.add_function(wrap_pyfunction!(read_weights_metadata, m)?)?;
+    let py = m.py();
+    m.add("RlcnnError", py.get_type::<RlcnnError>())?;
+    m.add("WeightsError", py.get_type::<WeightsError>())?;
+    m.add("InputError", py.get_type::<InputError>())?;
+    m.add("DeviceError", py.get_type::<DeviceError>())?;
+    Ok(())
+}
