@@ -578,12 +578,10 @@ pub unsafe extern "C" fn rlcnn_monitor_push(
                 .ok_or_else(|| invalid("rlcnn_monitor_push: count is too large"))?;
             // SAFETY: the caller passes count × 6 readable floats.
             let flat = unsafe { std::slice::from_raw_parts(samples, values) };
-            let samples: Vec<[f32; RLCNN_AXES]> = flat
-                .chunks_exact(RLCNN_AXES)
-                .map(|s| s.try_into().expect("6 values"))
-                .collect();
+            // Viewed as samples in place: a push copies nothing.
+            let (samples, _) = flat.as_chunks::<RLCNN_AXES>();
             let mut scratch = std::mem::take(&mut handle.scratch);
-            handle.monitor.push(&samples, &mut scratch);
+            handle.monitor.push(samples, &mut scratch);
             handle.scratch = scratch;
             handle.collect();
         }

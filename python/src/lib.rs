@@ -479,15 +479,11 @@ impl PyMonitor {
     /// and returns the collisions whose answers are ready.
     fn push(&self, py: Python<'_>, samples: &Bound<'_, PyAny>) -> PyResult<Vec<PyEvent>> {
         let (values, _) = read_array(samples, &[AXES], "samples")?;
-        let samples: Vec<[f32; AXES]> = values
-            .as_slice()
-            .chunks_exact(AXES)
-            .map(|s| s.try_into().expect("6 values"))
-            .collect();
+        let (samples, _) = values.as_slice().as_chunks::<AXES>();
         let mut events = Vec::new();
         py.detach(|| {
             let mut monitor = self.inner.lock().unwrap_or_else(|p| p.into_inner());
-            monitor.push(&samples, &mut events)
+            monitor.push(samples, &mut events)
         });
         Ok(events_of(events))
     }

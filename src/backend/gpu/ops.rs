@@ -18,8 +18,9 @@ use super::context::GpuContext;
 use super::params::*;
 use super::pipelines::{scratch_buffer, storage_buffer, uniform_buffer, Pipelines};
 use super::plan::{
-    dispatch_plan_table, route_step, wide_conv_steps, wide_dense_steps, Binding, HeadTarget, Loc,
-    LowerOptions, PlannedStep, PreparedTensor, StageLowering, ALL_BATCHES,
+    dispatch_plan_table, route_step, wide_conv_steps, wide_dense_steps, wide_dense_steps_any_rows,
+    Binding, HeadTarget, Loc, LowerOptions, PlannedStep, PreparedTensor, StageLowering,
+    ALL_BATCHES,
 };
 use super::shaders::Kernel;
 
@@ -70,6 +71,14 @@ struct ReadBack {
     output: Vec<u32>,
     batch_info: Vec<u32>,
     indices: Vec<u32>,
+}
+
+/// The steps that run for a host batch of `batch` windows.
+fn for_batch(steps: Vec<PlannedStep>, batch: u32) -> Vec<PlannedStep> {
+    steps
+        .into_iter()
+        .filter(|s| s.batches.contains(&batch))
+        .collect()
 }
 
 fn floats(words: Vec<u32>) -> Vec<f32> {
@@ -256,25 +265,28 @@ impl GpuOps {
         variant: KernelVariant,
     ) -> Result<Vec<f32>> {
         self.ctx.check_variant(variant)?;
-        let by = if variant.is_wide() {
-            if batch <= WIDE_SMALL_MAX_BATCH {
-                Kernel::Conv2dSplit
-            } else if batch < WIDE_GEMM_MIN_BATCH {
-                Kernel::Conv2d
-            } else {
-                Kernel::Conv2dGemm
-            }
+        let lowered_as = if variant.is_wide() {
+            KernelVariant::Tiled
         } else {
-            variant.conv_kernel()
+            variant
         };
-        self.conv2d_by(
+        // The engine's own policy picks the kernel: the steps whose batch
+        // range holds `batch`.
+        self.conv2d_steps(
             input,
             batch,
             shape,
             (weight, bias),
             (out_channels, kernel, padding),
             (relu, pool),
-            by,
+            lowered_as,
+            |step| {
+                if variant.is_wide() {
+                    for_batch(wide_conv_steps(step).into(), batch)
+                } else {
+                    vec![step]
+                }
+            },
         )
     }
 
@@ -301,6 +313,38 @@ impl GpuOps {
             }
         };
         self.ctx.check_variant(variant)?;
+        self.conv2d_steps(
+            input,
+            batch,
+            shape,
+            (weight, bias),
+            (out_channels, kernel, padding),
+            (relu, pool),
+            variant,
+            |step| match by {
+                Kernel::Conv2dSplit | Kernel::Conv2dGemm => wide_conv_steps(step)
+                    .into_iter()
+                    .filter(|s| s.kernel == by)
+                    .collect(),
+                _ => vec![step],
+            },
+        )
+    }
+
+    /// Lowers one convolution as `variant` and runs the steps `pick` makes
+    /// of it.
+    #[allow(clippy::too_many_arguments)]
+    fn conv2d_steps(
+        &self,
+        input: &[f32],
+        batch: u32,
+        shape: MapShape,
+        (weight, bias): (&[f32], &[f32]),
+        (out_channels, kernel, padding): (usize, usize, usize),
+        (relu, pool): (bool, bool),
+        variant: KernelVariant,
+        pick: impl FnOnce(PlannedStep) -> Vec<PlannedStep>,
+    ) -> Result<Vec<f32>> {
         let conv = Conv2d {
             name: "conv".into(),
             in_channels: shape.channels,
@@ -329,13 +373,7 @@ impl GpuOps {
             variant,
             (Loc::Input, Loc::Ping),
         );
-        let steps: Vec<PlannedStep> = match by {
-            Kernel::Conv2dSplit | Kernel::Conv2dGemm => wide_conv_steps(step)
-                .into_iter()
-                .filter(|s| s.kernel == by)
-                .collect(),
-            _ => vec![step],
-        };
+        let steps = pick(step);
         let host = HostBuffers::new(batch, input, batch as usize * out_len);
         Ok(floats(self.run(&steps, &tensors, host, false)?.output))
     }
@@ -441,28 +479,33 @@ impl GpuOps {
         kernel: KernelVariant,
     ) -> Result<Vec<f32>> {
         self.ctx.check_variant(kernel)?;
-        let by = match kernel {
-            KernelVariant::Tiled => Kernel::Dense(precision),
-            KernelVariant::Subgroup8 => Kernel::DenseSubgroup(precision),
-            wide => {
-                if batch <= WIDE_SMALL_MAX_BATCH && gemv_splits(bias.len(), in_features) > 1 {
-                    wide.gemv_kernel(precision)
-                } else if batch < WIDE_GEMM_MIN_BATCH {
-                    Kernel::Dense(precision)
-                } else {
-                    Kernel::DenseGemm(precision)
-                }
+        let lowered_as = if kernel.is_wide() {
+            KernelVariant::Tiled
+        } else {
+            kernel
+        };
+        // The engine's own policy picks the kernels: the steps whose batch
+        // range holds `batch`.
+        let steps = |step| {
+            if kernel.is_wide() {
+                for_batch(
+                    wide_dense_steps(step, kernel, precision, in_features),
+                    batch,
+                )
+            } else {
+                vec![step]
             }
         };
-        self.dense_by(
+        self.dense_steps(
             input,
             batch,
             in_features,
             (weight, bias),
             relu,
-            precision,
-            by,
-        )
+            (precision, lowered_as),
+            steps,
+        )?
+        .ok_or_else(|| crate::Error::InvalidArgument("no dense step for this batch".into()))
     }
 
     /// As [`GpuOps::dense`], run by one dense kernel whatever the batch
@@ -492,6 +535,57 @@ impl GpuOps {
         };
         self.ctx.check_variant(kernel)?;
         self.ctx.check_variant(wide)?;
+        // The forced kernel's steps (the GEMV with its reduction); none
+        // when the layer is too small to split.
+        let pick = |step| -> Vec<PlannedStep> {
+            let picked: Vec<PlannedStep> = match by {
+                Kernel::DenseGemv(_) | Kernel::DenseGemvSubgroup(_) | Kernel::DenseGemm(_) => {
+                    wide_dense_steps_any_rows(step, wide, precision, in_features)
+                        .into_iter()
+                        .filter(|s| {
+                            s.kernel == by
+                                || (s.kernel == Kernel::DenseReduce
+                                    && by != Kernel::DenseGemm(precision))
+                        })
+                        .collect()
+                }
+                _ => vec![step],
+            };
+            if picked.first().is_some_and(|s| s.kernel == by) {
+                picked
+            } else {
+                Vec::new()
+            }
+        };
+        self.dense_steps(
+            input,
+            batch,
+            in_features,
+            (weight, bias),
+            relu,
+            (precision, kernel),
+            pick,
+        )?
+        .ok_or_else(|| {
+            crate::Error::InvalidArgument(format!(
+                "a {in_features}-input layer is not split: {by:?} does not run it"
+            ))
+        })
+    }
+
+    /// Lowers one dense layer in `precision` as `variant` and runs the
+    /// steps `pick` makes of it; `None` when `pick` makes none.
+    #[allow(clippy::too_many_arguments)]
+    fn dense_steps(
+        &self,
+        input: &[f32],
+        batch: u32,
+        in_features: usize,
+        (weight, bias): (&[f32], &[f32]),
+        relu: bool,
+        (precision, kernel): (Precision, KernelVariant),
+        pick: impl FnOnce(PlannedStep) -> Vec<PlannedStep>,
+    ) -> Result<Option<Vec<f32>>> {
         let dense = Dense {
             name: "dense".into(),
             in_features,
@@ -512,26 +606,14 @@ impl GpuOps {
             kernel,
             (Loc::Input, Loc::Ping),
         )?;
-        let steps: Vec<PlannedStep> = match by {
-            Kernel::DenseGemv(_) | Kernel::DenseGemvSubgroup(_) | Kernel::DenseGemm(_) => {
-                wide_dense_steps(step, wide, precision, in_features)
-                    .into_iter()
-                    .filter(|s| {
-                        s.kernel == by
-                            || (s.kernel == Kernel::DenseReduce
-                                && by != Kernel::DenseGemm(precision))
-                    })
-                    .collect()
-            }
-            _ => vec![step],
-        };
-        if steps.is_empty() || steps[0].kernel != by {
-            return Err(crate::Error::InvalidArgument(format!(
-                "a {in_features}-input layer is not split: {by:?} does not run it"
-            )));
+        let steps = pick(step);
+        if steps.is_empty() {
+            return Ok(None);
         }
         let host = HostBuffers::new(batch, input, batch as usize * bias.len());
-        Ok(floats(self.run(&steps, &tensors, host, false)?.output))
+        Ok(Some(floats(
+            self.run(&steps, &tensors, host, false)?.output,
+        )))
     }
 
     /// ReLU over `data`.

@@ -464,6 +464,8 @@ pub const DENSE_SUBGROUP_MIN_BATCH: u32 = 8;
 /// kernels (dense_gemv.wgsl, conv2d_split.wgsl; WGSL `GEMV_WINDOWS` windows
 /// per GEMV workgroup).
 pub const WIDE_SMALL_MAX_BATCH: u32 = 4;
+/// Dense layers with fewer rows keep the tiled kernel in the `Wide` variants.
+pub const WIDE_MIN_ROWS: u32 = 16;
 /// Host-side batch size from which the `Wide` variants run the GEMM kernels.
 pub const WIDE_GEMM_MIN_BATCH: u32 = 32;
 /// Rows per GEMV workgroup (WGSL `GEMV_ROWS`).

@@ -584,7 +584,7 @@ impl<'a> StageLowering<'a> {
                     // and a 16-window tile on small batches.
                     let rows = dense.out_features as u32;
                     let variant = self.options.variant;
-                    if variant.is_wide() && rows >= 16 {
+                    if variant.is_wide() {
                         steps.extend(wide_dense_steps(tiled, variant, precision, in_stride));
                     } else if variant == KernelVariant::Subgroup8 && rows >= 16 {
                         let mut subgroup = tiled.clone();
@@ -649,8 +649,25 @@ pub fn wide_conv_steps(tiled: PlannedStep) -> [PlannedStep; 3] {
 /// tensors): up to [`WIDE_SMALL_MAX_BATCH`] windows the split-K GEMV
 /// ([`gemv_splits`] slices into [`Binding::Partials`]) and its reduction,
 /// unless one slice is all the layer allows; the tiled kernel up to
-/// [`WIDE_GEMM_MIN_BATCH`]; then dense_gemm.wgsl.
+/// [`WIDE_GEMM_MIN_BATCH`]; then dense_gemm.wgsl. A layer of fewer than
+/// [`WIDE_MIN_ROWS`] rows (a head) keeps the tiled kernel throughout: a
+/// 4-row GEMV block or a 64-row tile would mostly idle.
 pub fn wide_dense_steps(
+    tiled: PlannedStep,
+    variant: KernelVariant,
+    precision: Precision,
+    in_features: usize,
+) -> Vec<PlannedStep> {
+    let params: DenseParams = bytemuck::pod_read_unaligned(&tiled.params);
+    if params.out_features < WIDE_MIN_ROWS {
+        return vec![tiled];
+    }
+    wide_dense_steps_any_rows(tiled, variant, precision, in_features)
+}
+
+/// [`wide_dense_steps`] whatever the row count (what the single-kernel
+/// tests force).
+pub fn wide_dense_steps_any_rows(
     tiled: PlannedStep,
     variant: KernelVariant,
     precision: Precision,
