@@ -8,6 +8,7 @@ mod import;
 mod info;
 mod init_weights;
 mod inputs;
+mod merge;
 mod monitor;
 mod ranges;
 mod recording_args;
@@ -55,6 +56,8 @@ enum Command {
     Info(info::Args),
     /// Score pre-segmented windows: one output row per window.
     Score(score::Args),
+    /// Merge the parts of a sharded `score` run (`--shard K/N`) into what one run writes.
+    Merge(merge::Args),
     /// Write randomly initialized (He-normal) weights marked `untrained`.
     InitWeights(init_weights::Args),
     /// Convert a model from PyTorch (state_dict safetensors), ONNX or Keras (a tools/keras_weights.py dump) into an rlcnn weights file.
@@ -311,6 +314,7 @@ pub fn run(cli: Cli) -> rlcnn::Result<ExitCode> {
     match cli.command {
         Command::Info(a) => info::run(a),
         Command::Score(a) => score::run(a),
+        Command::Merge(a) => merge::run(a),
         Command::InitWeights(a) => init_weights::run(a),
         Command::Import(a) => import::run(a),
         Command::ExportOnnx(a) => export_onnx::run(a),

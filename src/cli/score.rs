@@ -73,21 +73,28 @@ pub fn run(args: Args) -> rlcnn::Result<ExitCode> {
     guard.input("--weights", &args.weights)?;
     if let Some(out) = &args.output {
         guard.output("--output", out)?;
+        if args.shard.is_some() {
+            guard.output(
+                "--output (its shard manifest)",
+                &rlcnn::pipeline::merge::manifest_path(out),
+            )?;
+        }
     }
     if let Some(summary) = &args.summary_json {
         guard.output("--summary-json", summary)?;
     }
-    let Inputs { mut files, notes } = inputs::expand(&args.input, &mut guard)?;
+    let Inputs { files, notes } = inputs::expand(&args.input, &mut guard)?;
     if files.is_empty() {
         return Err(Error::InvalidArgument(
             "no input files (a folder holds no .csv or .npy)".into(),
         ));
     }
-    if let Some(shard) = &args.shard {
-        // A shard may get no file: it then writes an empty (header-only) result.
-        let shard = rlcnn::pipeline::recording::Shard::parse(shard)?;
-        files.retain(|f| shard.contains(f));
-    }
+    // A shard may own no window: it then writes an empty (header-only) result.
+    let shard = args
+        .shard
+        .as_deref()
+        .map(rlcnn::pipeline::shard::Shard::parse)
+        .transpose()?;
     let detector = args.detector.params()?;
     // Created now, so an unwritable folder fails before the model loads.
     let pending_output = args
@@ -170,10 +177,11 @@ pub fn run(args: Args) -> rlcnn::Result<ExitCode> {
         }
         Ok(())
     };
-    let mut done_files = 0usize;
-    let mut on_file = |_: &Path, outcome: FileOutcome<'_>| {
-        progress.inc(file_bytes[done_files]);
-        done_files += 1;
+    let mut on_file = |path: &Path, outcome: FileOutcome<'_>| {
+        // A shard skips the files it has no part of, so find this one.
+        if let Some(i) = files.iter().position(|f| f == path) {
+            progress.inc(file_bytes[i]);
+        }
         if let FileOutcome::Scored {
             too_short_note: Some(note),
         } = outcome
@@ -182,7 +190,7 @@ pub fn run(args: Args) -> rlcnn::Result<ExitCode> {
         }
     };
     let result = scorer
-        .score_files(&files, &mut write, &mut on_file)
+        .score_shard(&files, shard, &mut write, &mut on_file)
         .and_then(|mut summary| {
             show(summary.windows);
             if !files.is_empty() && summary.failed.len() == files.len() {
@@ -204,6 +212,16 @@ pub fn run(args: Args) -> rlcnn::Result<ExitCode> {
     let summary = result?;
     sink.finish().map_err(io_err)?;
     if let Some(pending) = pending_output {
+        // A shard's part has its manifest beside it, for `rlcnn merge`;
+        // written first, so a part never exists without one.
+        if let Some(shard) = shard {
+            let manifest =
+                rlcnn::pipeline::merge::ShardManifest::new(shard, format, &files, &file_bytes);
+            let manifest_file =
+                PendingFile::create(&rlcnn::pipeline::merge::manifest_path(pending.target()))?;
+            manifest_file
+                .write_all_and_commit(format!("{:#}\n", serde_json::json!(manifest)).as_bytes())?;
+        }
         pending.commit()?;
     }
     let secs = started.elapsed().as_secs_f64();

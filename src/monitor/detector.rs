@@ -135,7 +135,7 @@ impl CompensatedSum {
 /// Median of the norm of a 3-D standard normal vector.
 pub(crate) const CHI3_MEDIAN: f64 = 1.538;
 /// How far back an onset may be moved from the first sample above threshold.
-pub(crate) const MAX_BACKTRACK: usize = 10;
+pub const MAX_BACKTRACK: usize = 10;
 /// A noise estimate needs at least this many finite deviations: a median of
 /// a handful of samples is no noise estimate.
 pub(crate) const MIN_NOISE_SAMPLES: usize = 64;
@@ -164,6 +164,21 @@ impl RunningBaseline {
             sum: Default::default(),
             finite: 0,
             since_resum: 0,
+        }
+    }
+
+    /// A baseline whose next sample is sample `at` of its run, as if the run
+    /// had been pushed from its start, for reading a run from the middle
+    /// (a shard's cut). Its sums are recomputed from scratch on the same
+    /// samples as in a run read from the start (every `baseline_samples`
+    /// pushes, counted from the run's start), so once `2 × baseline_samples`
+    /// samples have been pushed its deviations are bit for bit those of
+    /// the run read from its start.
+    pub(crate) fn resume(baseline_samples: usize, at: usize) -> Self {
+        RunningBaseline {
+            pushed: at,
+            since_resum: at % baseline_samples.max(1),
+            ..Self::new(baseline_samples)
         }
     }
 

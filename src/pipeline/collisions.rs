@@ -8,9 +8,12 @@
 
 use crate::core::window::{Rejection, Window};
 use crate::error::Result;
-use crate::pipeline::recording::{RunStart, Sample};
-use crate::pipeline::resample::{AtModelRate, OnsetClock};
-use crate::pipeline::segment::{DetectorParams, Segmenter};
+use std::path::Path;
+
+use crate::pipeline::recording::{has_extension, CsvSource, NpySource, RunStart, Sample};
+use crate::pipeline::resample::{AtModelRate, OnsetClock, RecordingOptions};
+use crate::pipeline::segment::{DetectorParams, ResumePoint, Segmenter, MAX_BACKTRACK};
+use crate::pipeline::shard::FilePart;
 
 /// One detected collision, located in its file.
 #[derive(Clone, Debug, PartialEq)]
@@ -86,6 +89,9 @@ impl ScanReport {
 /// # Ok::<(), rlcnn::Error>(())
 /// ```
 pub struct CollisionScanner {
+    /// Only collisions with an onset in these file samples are returned
+    /// (a shard's part); `None`: all.
+    owned: Option<Owned>,
     recording: AtModelRate,
     params: DetectorParams,
     pre_trigger_samples: usize,
@@ -111,6 +117,7 @@ impl CollisionScanner {
             ..ScanReport::default()
         };
         Ok(CollisionScanner {
+            owned: None,
             recording,
             params,
             pre_trigger_samples,
@@ -153,7 +160,12 @@ impl CollisionScanner {
         };
         if read > 0 {
             let segments = segmenter.push(&self.chunk);
-            return Ok(Some(locate(segments)));
+            let mut collisions = locate(segments);
+            if self.keep_owned(&mut collisions) {
+                // The rest of the file belongs to later parts.
+                self.segmenter = None;
+            }
+            return Ok(Some(collisions));
         }
         // The run is over: decide what is left of it, then go on with the
         // next run, if a gap started one.
@@ -165,8 +177,14 @@ impl CollisionScanner {
                 samples: run_samples,
             });
         }
-        let collisions = locate(finished.finish());
-        if let Some(run) = self.recording.source.next_run()? {
+        let mut collisions = locate(finished.finish());
+        self.keep_owned(&mut collisions);
+        let past_part = |run: &RunStart| {
+            self.owned
+                .and_then(|o| o.to)
+                .is_some_and(|to| run.first_sample >= to)
+        };
+        if let Some(run) = self.recording.source.next_run()?.filter(|r| !past_part(r)) {
             self.report.runs += 1;
             self.run_start = run;
             self.clock = self.recording.clock.for_run(run);
@@ -182,4 +200,201 @@ impl CollisionScanner {
     pub fn report(&self) -> &ScanReport {
         &self.report
     }
+
+    /// A scanner over the collisions of `path` whose onset sample is in a
+    /// shard's `part` of the file (see [`crate::pipeline::shard`]): the same
+    /// collisions, with the same sample numbers, times and windows, that a
+    /// scanner over the whole file returns for those onsets. `None` when the
+    /// part owns no sample. A recording that cannot be cut (resampled, or a
+    /// format without sample offsets) is scanned whole by the shard owning
+    /// its first byte.
+    ///
+    /// The file is read from a little before the part (a few noise blocks,
+    /// see [`Segmenter::resume`]) to a little after it (until every onset
+    /// before the part's end is decided and its window complete).
+    pub fn for_part(
+        path: &Path,
+        options: &RecordingOptions,
+        model_rate_hz: f64,
+        params: DetectorParams,
+        pre_trigger_samples: usize,
+        part: &FilePart,
+    ) -> Result<Option<Self>> {
+        let whole = |owned: Option<Owned>| -> Result<Option<Self>> {
+            let mut recording = AtModelRate::open(path, options, model_rate_hz)?;
+            if owned.is_some_and(|o| o.to.is_none()) && part.bytes.end < part.file_bytes {
+                // A CSV part read from the file's start: its end is found while reading.
+                let mut csv = CsvSource::open_with(path, &options.csv)?;
+                csv.mark_byte(part.bytes.end);
+                recording.source = Box::new(csv);
+            }
+            let mut scanner = Self::new(recording, params, pre_trigger_samples)?;
+            scanner.owned = owned;
+            Ok(Some(scanner))
+        };
+        if part.is_whole() {
+            return whole(None);
+        }
+        let recording = AtModelRate::open(path, options, model_rate_hz)?;
+        let cuttable = recording.clock.input_samples_per_sample == 1.0
+            && (has_extension(path, "npy") || has_extension(path, "csv"));
+        if !cuttable {
+            return if part.owns_start {
+                whole(None)
+            } else {
+                Ok(None)
+            };
+        }
+        drop(recording);
+        let w = params.baseline_samples;
+        let b = params.noise_block_samples;
+        // How far back a resumed read may start: beyond it, the file is read
+        // from its start (and only the part's collisions kept).
+        const MAX_BLOCKS_BACK: usize = 4;
+        let keep = 3 * w + (MAX_BLOCKS_BACK + 1) * b;
+        for blocks_back in 1..=MAX_BLOCKS_BACK {
+            let mut recording = AtModelRate::open(path, options, model_rate_hz)?;
+            let (owned, run, at) = if has_extension(path, "npy") {
+                let mut npy = NpySource::open(path, options.npy_rate_hz)?;
+                let (offset, row_bytes) = npy.layout();
+                let samples = ((part.file_bytes.saturating_sub(offset)) / row_bytes) as usize;
+                let units = part.units(offset, row_bytes, samples);
+                if units.is_empty() {
+                    return Ok(None);
+                }
+                let owned = Owned {
+                    from: units.start,
+                    to: Some(units.end),
+                };
+                let run = RunStart {
+                    first_sample: 0,
+                    time_s: recording.clock.start_time_s,
+                };
+                let Some(at) = ResumePoint::before(&params, units.start, blocks_back) else {
+                    return whole(Some(owned));
+                };
+                npy.seek_sample(at.feed_from)?;
+                recording.source = Box::new(npy);
+                (owned, run, at)
+            } else {
+                let mut csv = CsvSource::open_with(path, &options.csv)?;
+                let prefix = csv.scan_prefix(part.bytes.start, keep)?;
+                let owned = Owned {
+                    from: prefix.rows,
+                    to: None,
+                };
+                let run = prefix.run;
+                let rel = prefix.rows - run.first_sample;
+                let Some(at) = ResumePoint::before(&params, rel, blocks_back) else {
+                    return whole(Some(owned));
+                };
+                let feed_from = run.first_sample + at.feed_from;
+                let Some(index) = prefix.tail.iter().position(|r| r.0 == feed_from) else {
+                    return whole(Some(owned));
+                };
+                let position = prefix.tail[index].1.clone();
+                let previous = index
+                    .checked_sub(1)
+                    .map(|i| prefix.tail[i].2)
+                    .filter(|_| feed_from > run.first_sample);
+                csv.seek_sample(feed_from, position, run, previous)?;
+                if part.bytes.end < part.file_bytes {
+                    csv.mark_byte(part.bytes.end);
+                }
+                recording.source = Box::new(csv);
+                (owned, run, at)
+            };
+            let clock = recording.clock.for_run(run);
+            let segmenter = Segmenter::resume(params, pre_trigger_samples, at)?;
+            let mut scanner = Self::new(recording, params, pre_trigger_samples)?;
+            scanner.segmenter = Some(segmenter);
+            scanner.clock = clock;
+            scanner.run_start = run;
+            scanner.owned = Some(owned);
+            if scanner.warm_up()? {
+                return Ok(Some(scanner));
+            }
+        }
+        // No resume point resynchronized: read from the start, keeping only
+        // the part's collisions.
+        whole(Some(Self::owned_from_start(path, options, part)?))
+    }
+
+    /// The part's samples, found by reading the file from its start.
+    fn owned_from_start(path: &Path, options: &RecordingOptions, part: &FilePart) -> Result<Owned> {
+        if has_extension(path, "npy") {
+            let npy = NpySource::open(path, options.npy_rate_hz)?;
+            let (offset, row_bytes) = npy.layout();
+            let samples = ((part.file_bytes.saturating_sub(offset)) / row_bytes) as usize;
+            let units = part.units(offset, row_bytes, samples);
+            return Ok(Owned {
+                from: units.start,
+                to: Some(units.end),
+            });
+        }
+        let csv = CsvSource::open_with(path, &options.csv)?;
+        let from = csv.scan_prefix(part.bytes.start, 0)?.rows;
+        let to = if part.bytes.end < part.file_bytes {
+            Some(csv.scan_prefix(part.bytes.end, 0)?.rows)
+        } else {
+            None
+        };
+        Ok(Owned { from, to })
+    }
+
+    /// Pushes samples until a resumed segmenter has decided its first block;
+    /// whether the onsets after it are the run's own (the collisions it
+    /// found are all before the part, so dropped).
+    fn warm_up(&mut self) -> Result<bool> {
+        loop {
+            let Some(segmenter) = self.segmenter.as_mut() else {
+                return Ok(false);
+            };
+            if let Some(resynced) = segmenter.resynced() {
+                return Ok(resynced);
+            }
+            self.chunk.clear();
+            let read = self.recording.source.read_chunk(1 << 14, &mut self.chunk)?;
+            if read == 0 {
+                // The run ended within the first block: not a resume point.
+                return Ok(false);
+            }
+            segmenter.push(&self.chunk);
+        }
+    }
+
+    /// Keeps the collisions of the owned samples; whether every owned
+    /// collision has been returned (reading can stop).
+    fn keep_owned(&mut self, collisions: &mut Vec<Collision>) -> bool {
+        let Some(owned) = self.owned.as_mut() else {
+            return false;
+        };
+        if owned.to.is_none() {
+            owned.to = self.recording.source.sample_at_byte();
+        }
+        let (from, to) = (owned.from, owned.to);
+        collisions.retain(|c| c.onset_sample >= from && to.is_none_or(|to| c.onset_sample < to));
+        let Some(to) = to else { return false };
+        match &self.segmenter {
+            // Every onset before `to` is decided once the segmenter is past
+            // it by a backtrack, and returned once none is pending before it.
+            Some(segmenter) => {
+                let decided = self.run_start.first_sample + segmenter.decided_until();
+                let pending = segmenter
+                    .first_pending()
+                    .map(|p| self.run_start.first_sample + p);
+                decided > to + MAX_BACKTRACK && pending.is_none_or(|p| p >= to)
+            }
+            // A later run starting at or after `to` holds nothing owned.
+            None => false,
+        }
+    }
+}
+
+/// The file samples whose collisions a scanner returns.
+#[derive(Clone, Copy, Debug)]
+struct Owned {
+    from: usize,
+    /// `None` until known (a CSV part's end is found while reading).
+    to: Option<usize>,
 }

@@ -25,6 +25,8 @@ pub struct NpyWindows {
     npy: NpyArray,
     total: usize,
     read: usize,
+    /// Reading stops before this window (the file's end unless restricted).
+    end: usize,
 }
 
 /// The shape in an NPY file's header (after checking it is NPY at all and
@@ -63,6 +65,7 @@ impl NpyWindows {
             npy,
             total,
             read: 0,
+            end: total,
         })
     }
 
@@ -76,9 +79,32 @@ impl NpyWindows {
         self.total == 0
     }
 
+    /// Where the windows start in the file and the bytes of one window.
+    pub fn layout(&self) -> (u64, u64) {
+        (
+            self.npy.data_offset(),
+            WINDOW_VALUES as u64 * self.npy.dtype.item_bytes(),
+        )
+    }
+
+    /// Reads only windows `range` (clamped to the file's) from now on.
+    pub fn restrict(&mut self, range: std::ops::Range<usize>) -> Result<()> {
+        let end = range.end.min(self.total);
+        let start = range.start.min(end);
+        self.npy.seek_value((start * WINDOW_VALUES) as u64)?;
+        self.read = start;
+        self.end = end;
+        Ok(())
+    }
+
+    /// The index in the file of the next window read.
+    pub fn position(&self) -> usize {
+        self.read
+    }
+
     /// The next up to `max` windows; empty at the end of the file.
     pub fn next_chunk(&mut self, max: usize) -> Result<Vec<Window>> {
-        let n = max.min(self.total - self.read);
+        let n = max.min(self.end - self.read);
         let mut windows = Vec::with_capacity(n);
         for _ in 0..n {
             let mut values = Vec::with_capacity(WINDOW_VALUES);

@@ -7,9 +7,11 @@
 
 pub mod collisions;
 pub mod input;
+pub mod merge;
 pub mod npy;
 pub mod output;
 pub mod recording;
 pub mod resample;
 pub mod scorer;
 pub mod segment;
+pub mod shard;

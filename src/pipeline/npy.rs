@@ -291,6 +291,9 @@ pub struct NpyArray {
     /// Values not read yet.
     remaining: u64,
     bytes: Vec<u8>,
+    /// Where the values start in the file.
+    data_offset: u64,
+    values: u64,
 }
 
 impl NpyArray {
@@ -373,7 +376,30 @@ impl NpyArray {
             dtype,
             reader: BufReader::new(file),
             bytes: Vec::new(),
+            data_offset: offset,
+            values: (expected - offset) / item_bytes,
         })
+    }
+
+    /// Where the values start in the file, bytes.
+    pub fn data_offset(&self) -> u64 {
+        self.data_offset
+    }
+
+    /// Goes on reading from value `value` (0-based over the whole array).
+    pub fn seek_value(&mut self, value: u64) -> Result<()> {
+        if value > self.values {
+            return Err(Error::input(
+                &self.path,
+                format!("value {value} is past the array's {}", self.values),
+            ));
+        }
+        let byte = self.data_offset + value * self.dtype.item_bytes();
+        self.reader
+            .seek(SeekFrom::Start(byte))
+            .map_err(|e| Error::io(&self.path, e))?;
+        self.remaining = self.values - value;
+        Ok(())
     }
 
     /// Values not read yet.

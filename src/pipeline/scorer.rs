@@ -17,8 +17,9 @@ use crate::pipeline::collisions::{Collision, CollisionScanner, ScanReport};
 use crate::pipeline::input::{Layout, NpyWindows};
 use crate::pipeline::output::Provenance;
 use crate::pipeline::recording::has_extension;
-use crate::pipeline::resample::{AtModelRate, RecordingOptions};
+use crate::pipeline::resample::RecordingOptions;
 use crate::pipeline::segment::DetectorParams;
+use crate::pipeline::shard::{file_sizes, FilePart, Shard};
 
 /// How inputs are read and batched.
 #[derive(Clone, Debug)]
@@ -95,6 +96,12 @@ enum Batch {
     Done(ScanReport),
 }
 
+/// What a file is read as.
+enum Reading {
+    Windows(NpyWindows),
+    Recording(Box<CollisionScanner>),
+}
+
 /// Samples read from a recording at a time. With a batch of windows in
 /// flight (two batches queued), this bounds what a file of any size keeps in
 /// memory to a few MB beyond the model.
@@ -162,16 +169,38 @@ impl<'a> BatchScorer<'a> {
         rows: &mut RowSink<'_>,
         on_file: &mut dyn FnMut(&Path, FileOutcome<'_>),
     ) -> Result<ScoreSummary> {
+        self.score_shard(files, None, rows, on_file)
+    }
+
+    /// [`BatchScorer::score_files`] for one shard of the files (see
+    /// [`crate::pipeline::shard`]): only the windows and collisions of its
+    /// part of each file, with the file's own window numbers for NPY windows
+    /// and, for recordings, collision numbers counted within the part
+    /// (`rlcnn merge` renumbers them). `None`: every file whole.
+    pub fn score_shard(
+        &self,
+        files: &[PathBuf],
+        shard: Option<Shard>,
+        rows: &mut RowSink<'_>,
+        on_file: &mut dyn FnMut(&Path, FileOutcome<'_>),
+    ) -> Result<ScoreSummary> {
+        let parts: Vec<FilePart> = match shard {
+            Some(shard) => shard.parts(&file_sizes(files)),
+            None => file_sizes(files).into_iter().map(FilePart::whole).collect(),
+        };
         let mut summary = ScoreSummary {
             inputs: files.len(),
             ..ScoreSummary::default()
         };
-        for file in files {
+        for (file, part) in files.iter().zip(&parts) {
+            if part.bytes.is_empty() && !part.owns_start {
+                continue;
+            }
             let mut counted = |from: &Provenance, scored: &Scored| -> Result<()> {
                 summary.count(scored);
                 rows(from, scored)
             };
-            match self.score_file(file, &mut counted) {
+            match self.score_part(file, part, &mut counted) {
                 Ok(report) => {
                     let note = report.and_then(|r| r.too_short_note(file));
                     on_file(
@@ -200,6 +229,17 @@ impl<'a> BatchScorer<'a> {
         file: &Path,
         rows: &mut RowSink<'_>,
     ) -> std::result::Result<Option<ScanReport>, FileError> {
+        let bytes = std::fs::metadata(file).map(|m| m.len()).unwrap_or(0);
+        self.score_part(file, &FilePart::whole(bytes), rows)
+    }
+
+    /// [`BatchScorer::score_file`] for a shard's part of the file.
+    pub fn score_part(
+        &self,
+        file: &Path,
+        part: &FilePart,
+        rows: &mut RowSink<'_>,
+    ) -> std::result::Result<Option<ScanReport>, FileError> {
         use FileError::{Fatal, Input};
         let source = file.display().to_string();
         let meta = &self.localizer.weights().metadata;
@@ -209,19 +249,35 @@ impl<'a> BatchScorer<'a> {
                 .len()
                 == 3;
         // Opened here so a bad rate is refused before reading starts.
-        let recording = if is_windows {
-            None
+        let (recording, first_window) = if is_windows {
+            let mut windows =
+                NpyWindows::open_with_layout(file, self.options.layout).map_err(Input)?;
+            if !part.is_whole() {
+                let (offset, window_bytes) = windows.layout();
+                let units = part.units(offset, window_bytes, windows.len());
+                windows.restrict(units).map_err(Input)?;
+            }
+            let first = windows.position();
+            (Reading::Windows(windows), first)
         } else {
-            Some(
-                AtModelRate::open(file, &self.options.recording, meta.sample_rate_hz)
-                    .map_err(Input)?,
+            let scanner = CollisionScanner::for_part(
+                file,
+                &self.options.recording,
+                meta.sample_rate_hz,
+                self.options.detector,
+                meta.pre_trigger_samples,
+                part,
             )
+            .map_err(Input)?;
+            match scanner {
+                Some(scanner) => (Reading::Recording(Box::new(scanner)), 0),
+                None => return Ok(None),
+            }
         };
         let (tx, rx) = sync_channel(QUEUED_BATCHES);
-        let pre_trigger_samples = meta.pre_trigger_samples;
         std::thread::scope(|scope| {
-            scope.spawn(|| self.read_batches(file, recording, pre_trigger_samples, tx));
-            let mut window = 0usize;
+            scope.spawn(|| self.read_batches(recording, tx));
+            let mut window = first_window;
             let mut report = None;
             let mut emit = |onset: Option<(usize, f64)>, scored: Scored| -> Result<()> {
                 let from = Provenance {
@@ -274,26 +330,18 @@ impl<'a> BatchScorer<'a> {
 
     /// Reads the file into batches on its own thread while the caller scores
     /// the previous batch. Stops early if the receiver hangs up.
-    fn read_batches(
-        &self,
-        file: &Path,
-        recording: Option<AtModelRate>,
-        pre_trigger_samples: usize,
-        tx: SyncSender<Result<Batch>>,
-    ) {
+    fn read_batches(&self, reading: Reading, tx: SyncSender<Result<Batch>>) {
         let batch_size = self.options.batch_size;
         let result = (|| -> Result<()> {
-            let Some(recording) = recording else {
-                let mut input = NpyWindows::open_with_layout(file, self.options.layout)?;
-                loop {
+            let mut scanner = match reading {
+                Reading::Windows(mut input) => loop {
                     let chunk = input.next_chunk(batch_size)?;
                     if chunk.is_empty() || tx.send(Ok(Batch::Windows(chunk))).is_err() {
                         return Ok(());
                     }
-                }
+                },
+                Reading::Recording(scanner) => scanner,
             };
-            let mut scanner =
-                CollisionScanner::new(recording, self.options.detector, pre_trigger_samples)?;
             let mut ready: Vec<Collision> = Vec::new();
             loop {
                 let more = match scanner.next_collisions(RECORDING_CHUNK_SAMPLES) {

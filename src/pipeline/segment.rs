@@ -31,7 +31,8 @@ use crate::error::{Error, Result};
 use crate::pipeline::recording::{Recording, Sample};
 
 pub use crate::monitor::detector::DetectorParams;
-use crate::monitor::detector::{RunningBaseline, CHI3_MEDIAN, MAX_BACKTRACK, MIN_NOISE_SAMPLES};
+pub use crate::monitor::detector::MAX_BACKTRACK;
+use crate::monitor::detector::{RunningBaseline, CHI3_MEDIAN, MIN_NOISE_SAMPLES};
 
 /// One detected collision.
 #[derive(Clone, Debug, PartialEq)]
@@ -75,6 +76,39 @@ pub struct Segmenter {
     previous_sigma: Option<f64>,
     /// Onsets whose window is not complete yet.
     pending: VecDeque<usize>,
+    /// A resumed segmenter's check on its first block (see [`Segmenter::resume`]):
+    /// `None` until that block is decided.
+    resync: Option<bool>,
+    checks_resync: bool,
+}
+
+/// Where a run read from its middle resumes (see [`Segmenter::resume`]).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct ResumePoint {
+    /// The run's sample pushed first.
+    pub feed_from: usize,
+    /// The first block decided: a block start of the run (`baseline + j ×
+    /// noise_block_samples`) at least `3 × baseline` samples after `feed_from`.
+    pub first_block: usize,
+}
+
+impl ResumePoint {
+    /// The resume point whose first block is the `blocks_back`-th block
+    /// (1: the one just before) ending at or before run sample `own_from`,
+    /// or `None` when there is no such block far enough from the run's
+    /// start: then the run is read from its start.
+    pub fn before(params: &DetectorParams, own_from: usize, blocks_back: usize) -> Option<Self> {
+        let (w, b) = (params.baseline_samples, params.noise_block_samples);
+        // Blocks are [w + j·b, w + (j+1)·b); the last one ending by own_from:
+        let ends_by = own_from.checked_sub(w)? / b;
+        let j = ends_by.checked_sub(blocks_back)?;
+        let first_block = w + j * b;
+        let feed_from = first_block.checked_sub(3 * w)?;
+        Some(ResumePoint {
+            feed_from,
+            first_block,
+        })
+    }
 }
 
 impl Segmenter {
@@ -103,7 +137,66 @@ impl Segmenter {
             resume_at: baseline,
             previous_sigma: None,
             pending: VecDeque::new(),
+            resync: None,
+            checks_resync: false,
         })
+    }
+
+    /// A segmenter for a run read from its middle (a shard's cut): samples are
+    /// pushed from run sample `at.feed_from` on, and onsets are decided from
+    /// the block at `at.first_block`, where the running mean is already exact
+    /// (see `RunningBaseline::resume`).
+    ///
+    /// What a run read from its start would still carry into that block is
+    /// the refractory period of an earlier onset. After a stretch of
+    /// `refractory_samples` samples none of which crosses the threshold, a
+    /// scan started anywhere before it decides as the run's own scan does
+    /// (neither can jump over such a stretch, and both walk out of it at the
+    /// same sample). [`Segmenter::resynced`] says whether the first block
+    /// holds such a stretch after its first `refractory_samples` samples
+    /// (where the run's own scan may still rest): if it does, every onset
+    /// decided after the first block is the run's own; if not, resume from an
+    /// earlier block.
+    pub fn resume(
+        params: DetectorParams,
+        pre_trigger_samples: usize,
+        at: ResumePoint,
+    ) -> Result<Self> {
+        let mut segmenter = Self::new(params, pre_trigger_samples)?;
+        let w = segmenter.baseline;
+        let grid = at.first_block >= w
+            && (at.first_block - w).is_multiple_of(params.noise_block_samples)
+            && at.feed_from + 3 * w <= at.first_block;
+        if !grid {
+            return Err(Error::InvalidArgument(format!(
+                "resume point {at:?}: the first block must start a noise block and follow 3 baselines of samples"
+            )));
+        }
+        segmenter.pushed = at.feed_from;
+        segmenter.running = RunningBaseline::resume(w, at.feed_from);
+        segmenter.history_start = at.feed_from;
+        segmenter.deviation_start = at.feed_from;
+        segmenter.block_start = at.first_block;
+        segmenter.resume_at = at.first_block;
+        segmenter.checks_resync = true;
+        Ok(segmenter)
+    }
+
+    /// For a resumed segmenter, whether its first block showed that the
+    /// onsets after it are the run's own (`None` until that block is decided).
+    pub fn resynced(&self) -> Option<bool> {
+        self.resync
+    }
+
+    /// Onsets are decided for every sample before this one: later pushes
+    /// can add only onsets from here back ([`MAX_BACKTRACK`] samples) on.
+    pub fn decided_until(&self) -> usize {
+        self.block_start
+    }
+
+    /// The earliest onset found whose window is not complete yet.
+    pub fn first_pending(&self) -> Option<usize> {
+        self.pending.front().copied()
     }
 
     /// Samples pushed so far.
@@ -127,9 +220,8 @@ impl Segmenter {
             self.deviation.push(d);
             self.history.push_back(*s);
             self.pushed += 1;
-            if self.pushed >= self.baseline
-                && self.pushed - self.block_start.max(self.baseline) >= block
-            {
+            // (A resumed segmenter pushes samples before its first block.)
+            if self.pushed >= self.block_start.max(self.baseline) + block {
                 self.decide_block(None);
             }
         }
@@ -183,6 +275,19 @@ impl Segmenter {
             self.params.threshold_k * sigma,
             self.params.backtrack_k * sigma,
         );
+        if self.checks_resync && self.resync.is_none() {
+            self.resync = Some(
+                sigma.is_finite() && {
+                    let r = self.params.refractory_samples;
+                    let mut quiet = 0usize;
+                    // `!(d > high)`: a NaN deviation never triggers, so it is quiet.
+                    (first + r..self.pushed).any(|t| {
+                        quiet = if d(t, self) > high { 0 } else { quiet + 1 };
+                        quiet >= r
+                    })
+                },
+            );
+        }
         let mut t = first.max(self.resume_at);
         while t < self.pushed {
             if d(t, self) > high {

@@ -168,6 +168,8 @@ pub struct CsvSource {
     last_handed_time_s: Option<f64>,
     /// A gap was found before the front of `read_ahead`: the run is over.
     run_ended: Option<RunStart>,
+    /// (byte offset, the first sample whose record starts there or later).
+    byte_mark: Option<(u64, Option<usize>)>,
 }
 
 impl CsvSource {
@@ -236,6 +238,7 @@ impl CsvSource {
             handed_out: 0,
             last_handed_time_s: None,
             run_ended: None,
+            byte_mark: None,
         };
         while source.read_ahead.len() < RATE_PROBE_ROWS {
             match source.next_row()? {
@@ -263,6 +266,12 @@ impl CsvSource {
     }
 
     fn next_row(&mut self) -> Result<Option<(f64, Sample)>> {
+        if let Some((offset, None)) = self.byte_mark {
+            if self.reader.position().byte() >= offset {
+                // Rows are read in order, so this row is sample `line - 1`.
+                self.byte_mark = Some((offset, Some(self.line - 1)));
+            }
+        }
         let more = self
             .reader
             .read_record(&mut self.record)
@@ -320,7 +329,138 @@ impl CsvSource {
     }
 }
 
+/// A CSV recording's rows before a byte offset, as a shard starting there
+/// needs them: how many, where the last continuous run starts, and where the
+/// last rows start in the file (to read again from there).
+#[derive(Clone, Debug)]
+pub struct CsvPrefix {
+    /// Data rows whose record starts before the offset: the first row at or
+    /// after it is sample `rows`.
+    pub rows: usize,
+    /// The continuous run that row belongs to.
+    pub run: RunStart,
+    /// (sample, record position, time in seconds) of the last rows before
+    /// the offset, oldest first (at most the number asked for).
+    pub tail: std::collections::VecDeque<(usize, csv::Position, f64)>,
+}
+
+impl CsvSource {
+    /// Reads the rows whose records start before byte `offset` with a
+    /// second reader, parsing only the time column (a fraction of a full
+    /// read), with the checks and gap rule of a full read; keeps the last
+    /// `keep` rows' positions.
+    pub fn scan_prefix(&self, offset: u64, keep: usize) -> Result<CsvPrefix> {
+        let path = &self.path;
+        let file = File::open(path).map_err(|e| Error::io(path, e))?;
+        let mut reader = csv::ReaderBuilder::new()
+            .trim(csv::Trim::All)
+            .from_reader(BufReader::with_capacity(1 << 20, file));
+        reader
+            .byte_headers()
+            .map_err(|e| Error::input(path, format!("unreadable CSV header: {e}")))?;
+        let mut record = csv::ByteRecord::new();
+        let time_col = self.columns[0];
+        let mut prefix = CsvPrefix {
+            rows: 0,
+            run: RunStart {
+                first_sample: 0,
+                time_s: self.start_time_s,
+            },
+            tail: Default::default(),
+        };
+        let mut previous: Option<f64> = None;
+        loop {
+            let position = reader.position().clone();
+            if position.byte() >= offset {
+                break;
+            }
+            let line = prefix.rows + 2;
+            let more = reader
+                .read_byte_record(&mut record)
+                .map_err(|e| Error::input(path, format!("line {line}: {e}")))?;
+            if !more {
+                break;
+            }
+            let text = std::str::from_utf8(record.get(time_col).unwrap_or(b"")).unwrap_or("");
+            let time_s = text
+                .parse::<f64>()
+                .ok()
+                .map(|t| t * self.seconds_per_unit)
+                .filter(|t| t.is_finite())
+                .ok_or_else(|| {
+                    Error::input(
+                        path,
+                        format!(
+                            "line {line}, column {:?}: time {text:?} is not a finite number",
+                            self.names[0]
+                        ),
+                    )
+                })?;
+            if let Some(prev) = previous {
+                if time_s <= prev {
+                    return Err(Error::input(
+                        path,
+                        format!(
+                            "line {line}: time {} does not increase (previous {})",
+                            time_s / self.seconds_per_unit,
+                            prev / self.seconds_per_unit
+                        ),
+                    ));
+                }
+                if time_s - prev > self.max_step_s {
+                    prefix.run = RunStart {
+                        first_sample: prefix.rows,
+                        time_s,
+                    };
+                }
+            }
+            previous = Some(time_s);
+            if keep > 0 {
+                if prefix.tail.len() == keep {
+                    prefix.tail.pop_front();
+                }
+                prefix.tail.push_back((prefix.rows, position, time_s));
+            }
+            prefix.rows += 1;
+        }
+        Ok(prefix)
+    }
+
+    /// Goes on reading from sample `sample`, whose record starts at
+    /// `position` (from [`CsvSource::scan_prefix`]), in the run `run`;
+    /// `previous_time_s` is the time of the sample before it.
+    pub fn seek_sample(
+        &mut self,
+        sample: usize,
+        position: csv::Position,
+        run: RunStart,
+        previous_time_s: Option<f64>,
+    ) -> Result<()> {
+        self.reader
+            .seek(position)
+            .map_err(|e| Error::input(&self.path, format!("seeking to sample {sample}: {e}")))?;
+        self.line = sample + 1;
+        self.previous_time_s = previous_time_s;
+        self.read_ahead.clear();
+        self.handed_out = sample;
+        self.last_handed_time_s = previous_time_s.filter(|_| sample > run.first_sample);
+        self.run_ended = None;
+        self.byte_mark = None;
+        Ok(())
+    }
+
+    /// From now on, note the first sample whose record starts at or after
+    /// byte `offset` (see [`SampleSource::sample_at_byte`]).
+    pub fn mark_byte(&mut self, offset: u64) {
+        self.byte_mark = Some((offset, None));
+    }
+}
+
 impl SampleSource for CsvSource {
+    fn sample_at_byte(&self) -> Option<usize> {
+        self.byte_mark.and_then(|(_, sample)| sample)
+    }
+
     fn source(&self) -> &Path {
         &self.path
     }

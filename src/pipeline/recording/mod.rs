@@ -77,6 +77,11 @@ pub trait SampleSource: Send {
     fn next_run(&mut self) -> Result<Option<RunStart>> {
         Ok(None)
     }
+    /// For a source told where a shard's part ends: the first sample whose
+    /// record starts at or after that byte, once reading has got there.
+    fn sample_at_byte(&self) -> Option<usize> {
+        None
+    }
 }
 
 impl<S: SampleSource + ?Sized> SampleSource for Box<S> {
@@ -94,6 +99,9 @@ impl<S: SampleSource + ?Sized> SampleSource for Box<S> {
     }
     fn next_run(&mut self) -> Result<Option<RunStart>> {
         (**self).next_run()
+    }
+    fn sample_at_byte(&self) -> Option<usize> {
+        (**self).sample_at_byte()
     }
 }
 
@@ -124,6 +132,21 @@ impl NpySource {
             sample_rate_hz,
             values: Vec::new(),
         })
+    }
+}
+
+impl NpySource {
+    /// Where the samples start in the file and the bytes of one sample.
+    pub fn layout(&self) -> (u64, u64) {
+        (
+            self.npy.data_offset(),
+            AXES as u64 * self.npy.dtype.item_bytes(),
+        )
+    }
+
+    /// Goes on reading from sample `sample`.
+    pub fn seek_sample(&mut self, sample: usize) -> Result<()> {
+        self.npy.seek_value(sample as u64 * AXES as u64)
     }
 }
 
@@ -312,72 +335,4 @@ fn fmt_rate(hz: f64) -> String {
     }
 }
 
-/// A deterministic 1-of-N split of input files, so N machines (a Slurm job
-/// array, a Kubernetes indexed Job) cover a data set exactly once: file `f`
-/// belongs to shard `FNV-1a(file name) mod N`. Hashing the file name, not the
-/// path or the position in a listing, gives the same split however each
-/// machine mounts or lists the data. Only valid shards (1 ≤ K ≤ N) can be made.
-///
-/// ```
-/// use rlcnn::pipeline::recording::Shard;
-/// let shard = Shard::new(3, 8).unwrap();
-/// assert_eq!((shard.index(), shard.count()), (3, 8));
-/// assert!(Shard::new(0, 0).is_err());
-/// assert_eq!(Shard::parse("3/8").unwrap(), shard);
-/// ```
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
-pub struct Shard {
-    index: u32,
-    count: u32,
-}
-
-impl Shard {
-    /// Shard `index` (1-based, as on the command line) of `count`.
-    pub fn new(index: u32, count: u32) -> Result<Self> {
-        if index == 0 || index > count {
-            return Err(Error::InvalidArgument(format!(
-                "shard {index}/{count}: expected K/N with 1 ≤ K ≤ N, e.g. 3/8"
-            )));
-        }
-        Ok(Shard { index, count })
-    }
-
-    /// Parses `K/N` with 1 ≤ K ≤ N.
-    pub fn parse(s: &str) -> Result<Self> {
-        let bad = || {
-            Error::InvalidArgument(format!(
-                "--shard {s:?}: expected K/N with 1 ≤ K ≤ N, e.g. 3/8"
-            ))
-        };
-        let (k, n) = s.split_once('/').ok_or_else(bad)?;
-        let (index, count): (u32, u32) = (
-            k.trim().parse().map_err(|_| bad())?,
-            n.trim().parse().map_err(|_| bad())?,
-        );
-        Shard::new(index, count).map_err(|_| bad())
-    }
-
-    /// 1-based.
-    pub fn index(&self) -> u32 {
-        self.index
-    }
-
-    /// How many shards there are (N).
-    pub fn count(&self) -> u32 {
-        self.count
-    }
-
-    /// Whether `path`'s file name falls in this shard.
-    pub fn contains(&self, path: &Path) -> bool {
-        let name = path
-            .file_name()
-            .map(|n| n.to_string_lossy().into_owned())
-            .unwrap_or_default();
-        let mut hash: u64 = 0xcbf2_9ce4_8422_2325;
-        for byte in name.bytes() {
-            hash ^= byte as u64;
-            hash = hash.wrapping_mul(0x0000_0100_0000_01b3);
-        }
-        hash % self.count as u64 == (self.index - 1) as u64
-    }
-}
+pub use crate::pipeline::shard::Shard;
