@@ -344,9 +344,16 @@ fn case16_only_valid_shards_can_be_made() {
     ] {
         assert!(Shard::parse(bad).is_err(), "{bad}");
     }
-    let all: Vec<Shard> = (1..=3).map(|k| Shard::new(k, 3).unwrap()).collect();
-    for name in ["a.csv", "b.csv", "rec-0001.npy", ""] {
-        let owners = all.iter().filter(|s| s.contains(Path::new(name))).count();
-        assert_eq!(owners, 1, "{name}");
+    // The valid ones tile any byte count, an empty data set included.
+    for total in [0u64, 1, 2, 10, 1_000_003] {
+        let ranges: Vec<_> = (1..=3)
+            .map(|k| Shard::new(k, 3).unwrap().byte_range(total))
+            .collect();
+        assert_eq!(ranges[0].start, 0, "{total}");
+        assert_eq!(ranges[2].end, total, "{total}");
+        assert!(
+            ranges.windows(2).all(|r| r[0].end == r[1].start),
+            "{total}: {ranges:?}"
+        );
     }
 }

@@ -343,8 +343,9 @@ impl CollisionScanner {
     }
 
     /// Pushes samples until a resumed segmenter has decided its first block;
-    /// whether the onsets after it are the run's own (the collisions it
-    /// found are all before the part, so dropped).
+    /// whether the onsets after it are the run's own. The collisions it
+    /// returns are all before the part (the first block ends before it), so
+    /// they are dropped.
     fn warm_up(&mut self) -> Result<bool> {
         loop {
             let Some(segmenter) = self.segmenter.as_mut() else {
@@ -353,8 +354,16 @@ impl CollisionScanner {
             if let Some(resynced) = segmenter.resynced() {
                 return Ok(resynced);
             }
+            // Up to the sample that decides the first block and no further, so
+            // that every onset decided here is before the part (and dropped).
+            let to_decision = (segmenter.decided_until() + self.params.noise_block_samples)
+                .saturating_sub(segmenter.samples_pushed())
+                .max(1);
             self.chunk.clear();
-            let read = self.recording.source.read_chunk(1 << 14, &mut self.chunk)?;
+            let read = self
+                .recording
+                .source
+                .read_chunk(to_decision.min(1 << 14), &mut self.chunk)?;
             if read == 0 {
                 // The run ended within the first block: not a resume point.
                 return Ok(false);
