@@ -31,6 +31,7 @@ fn options() -> RecordingOptions {
         csv: Default::default(),
         npy_rate_hz: common::RATE,
         resample: false,
+        mcap: Default::default(),
     }
 }
 

@@ -4,7 +4,7 @@
 use std::path::{Path, PathBuf};
 
 use rlcnn::core::files::PathGuard;
-use rlcnn::pipeline::recording::has_extension;
+use rlcnn::pipeline::recording::{has_extension, is_ros_recording};
 use rlcnn::Error;
 
 /// The files to read, in order, and notes for the user (inputs named twice).
@@ -13,7 +13,8 @@ pub struct Inputs {
     pub notes: Vec<String>,
 }
 
-/// Expands folders into their `.csv` and `.npy` files (any case: `B.CSV`),
+/// Expands folders into their `.csv`, `.npy` and `.mcap` files and rosbag2
+/// folders (any case: `B.CSV`),
 /// sorted by name, leaving out hidden files (a run's temporary files start
 /// with a dot) and the run's own outputs, which `guard` already holds. Each
 /// file is recorded in `guard` as an input (refused if it is an output); a
@@ -22,15 +23,19 @@ pub fn expand(inputs: &[PathBuf], guard: &mut PathGuard) -> rlcnn::Result<Inputs
     let mut files = Vec::new();
     let mut notes = Vec::new();
     for input in inputs {
-        if input.is_dir() {
+        // A rosbag2 folder is one recording.
+        if input.is_dir() && !is_ros_recording(input) {
             let mut found: Vec<PathBuf> = std::fs::read_dir(input)
                 .map_err(|e| Error::Io {
                     path: input.clone(),
                     source: e,
                 })?
                 .filter_map(|e| e.ok().map(|e| e.path()))
-                .filter(|p| p.is_file() && !is_hidden(p))
-                .filter(|p| has_extension(p, "csv") || has_extension(p, "npy"))
+                .filter(|p| !is_hidden(p))
+                .filter(|p| {
+                    (p.is_file() && ["csv", "npy", "mcap"].iter().any(|e| has_extension(p, e)))
+                        || is_ros_recording(p)
+                })
                 .collect();
             found.sort();
             // A file the run writes is not read back; but one that is not an

@@ -1,7 +1,9 @@
 //! Options of `score` and `segment` for continuous recordings: how to read
 //! them, and the collision detector.
 
-use rlcnn::pipeline::recording::{CsvColumns, CsvFormat, TimeUnit, DEFAULT_MAX_GAP_PERIODS};
+use rlcnn::pipeline::recording::{
+    CsvColumns, CsvFormat, McapOptions, TimeSource, TimeUnit, DEFAULT_MAX_GAP_PERIODS,
+};
 use rlcnn::pipeline::resample::RecordingOptions;
 use rlcnn::pipeline::segment::DetectorParams;
 
@@ -47,6 +49,19 @@ pub struct RecordingArgs {
     /// recording is split there and each part segmented on its own.
     #[arg(long, default_value_t = DEFAULT_MAX_GAP_PERIODS, value_parser = ranges::gap_periods)]
     pub max_gap_periods: f64,
+    /// The topic of an MCAP recording or rosbag2 folder (default: its one
+    /// sensor_msgs/msg/Imu topic).
+    #[arg(long)]
+    pub topic: Option<String>,
+    /// Time of each ROS 2 sample: the message's header stamp or the MCAP log time.
+    #[arg(long, value_enum, default_value_t = TimeSourceArg::Header)]
+    pub time_source: TimeSourceArg,
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+pub enum TimeSourceArg {
+    Header,
+    Log,
 }
 
 impl RecordingArgs {
@@ -59,6 +74,13 @@ impl RecordingArgs {
             },
             npy_rate_hz: self.rate_hz.unwrap_or(default_rate_hz),
             resample: self.resample,
+            mcap: McapOptions {
+                topic: self.topic.clone(),
+                time_source: match self.time_source {
+                    TimeSourceArg::Header => TimeSource::Header,
+                    TimeSourceArg::Log => TimeSource::Log,
+                },
+            },
         })
     }
 }

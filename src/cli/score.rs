@@ -133,10 +133,7 @@ pub fn run(args: Args) -> rlcnn::Result<ExitCode> {
 
     let started = Instant::now();
     let mut index = 0usize;
-    let file_bytes: Vec<u64> = files
-        .iter()
-        .map(|f| std::fs::metadata(f).map(|m| m.len()).unwrap_or(0))
-        .collect();
+    let file_bytes = rlcnn::pipeline::shard::file_sizes(&files);
     let progress = if args.quiet {
         indicatif::ProgressBar::hidden()
     } else {

@@ -78,7 +78,7 @@ impl ScanReport {
 /// use rlcnn::pipeline::collisions::CollisionScanner;
 /// use rlcnn::pipeline::resample::{AtModelRate, RecordingOptions};
 /// use rlcnn::pipeline::segment::DetectorParams;
-/// let options = RecordingOptions { csv: Default::default(), npy_rate_hz: 1500.0, resample: false };
+/// let options = RecordingOptions { csv: Default::default(), npy_rate_hz: 1500.0, resample: false, mcap: Default::default() };
 /// let recording = AtModelRate::open("rec.csv".as_ref(), &options, 1500.0)?;
 /// let mut scanner = CollisionScanner::new(recording, DetectorParams::default(), 30)?;
 /// while let Some(collisions) = scanner.next_collisions(1 << 16)? {
@@ -100,6 +100,8 @@ pub struct CollisionScanner {
     run_start: RunStart,
     chunk: Vec<Sample>,
     report: ScanReport,
+    /// A read failed; returned once the collisions before it are out.
+    failed: Option<crate::error::Error>,
 }
 
 impl CollisionScanner {
@@ -129,6 +131,7 @@ impl CollisionScanner {
             },
             chunk: Vec::new(),
             report,
+            failed: None,
         })
     }
 
@@ -136,14 +139,50 @@ impl CollisionScanner {
     /// completed (often none), in onset order; `None` once the recording has
     /// been read to its end and every collision returned.
     pub fn next_collisions(&mut self, max_samples: usize) -> Result<Option<Vec<Collision>>> {
+        if let Some(e) = self.failed.take() {
+            return Err(e);
+        }
         let Some(segmenter) = self.segmenter.as_mut() else {
             return Ok(None);
         };
         self.chunk.clear();
-        let read = self
+        let read = match self
             .recording
             .source
-            .read_chunk(max_samples.max(1), &mut self.chunk)?;
+            .read_chunk(max_samples.max(1), &mut self.chunk)
+        {
+            Ok(read) => read,
+            Err(e) => {
+                // The file fails here (cut off, say): what was read before
+                // is decided as if the recording ended there, so those
+                // collisions keep their rows, then the error is returned.
+                self.failed = Some(e);
+                let mut finished = self.segmenter.take().expect("checked above");
+                // The samples the failed read got before the failure count.
+                let mut segments = finished.push(&self.chunk);
+                segments.extend(finished.finish());
+                let clock = self.clock;
+                let mut collisions: Vec<Collision> = segments
+                    .into_iter()
+                    .map(|s| {
+                        let (onset_sample, onset_time_s) = clock.locate(s.onset_sample);
+                        Collision {
+                            onset_sample,
+                            onset_time_s,
+                            window: s.window,
+                        }
+                    })
+                    .collect();
+                self.keep_owned(&mut collisions);
+                return match self.failed.take() {
+                    Some(e) if collisions.is_empty() => Err(e),
+                    e => {
+                        self.failed = e;
+                        Ok(Some(collisions))
+                    }
+                };
+            }
+        };
         let clock = self.clock;
         let locate = |segments: Vec<crate::pipeline::segment::Segment>| -> Vec<Collision> {
             segments

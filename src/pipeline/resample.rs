@@ -260,6 +260,8 @@ pub struct RecordingOptions {
     pub npy_rate_hz: f64,
     /// Whether a recording at another rate is resampled (else refused).
     pub resample: bool,
+    /// How ROS 2 recordings (MCAP files, rosbag2 folders) are read.
+    pub mcap: crate::pipeline::recording::McapOptions,
 }
 
 /// A recording opened at the model's rate.
@@ -277,11 +279,12 @@ impl AtModelRate {
     /// unless `options.resample` and within [`MAX_RATIO`]; the error names
     /// what would work (see [`crate::pipeline::recording::plan_rate`]).
     pub fn open(path: &Path, options: &RecordingOptions, model_rate_hz: f64) -> Result<Self> {
-        let source =
-            crate::pipeline::recording::open_recording(path, &options.csv, options.npy_rate_hz)?;
+        let source = open_any(path, options)?;
         let rate = source.sample_rate_hz();
-        let time_unit = (!crate::pipeline::recording::has_extension(path, "npy"))
-            .then_some(options.csv.time_unit);
+        // Only a CSV or Parquet time column has a unit to get wrong.
+        let time_unit = (!crate::pipeline::recording::has_extension(path, "npy")
+            && !crate::pipeline::recording::is_ros_recording(path))
+        .then_some(options.csv.time_unit);
         crate::pipeline::recording::plan_rate(
             path,
             rate,
@@ -308,4 +311,24 @@ impl AtModelRate {
         };
         Ok(AtModelRate { source, clock })
     }
+}
+
+/// Opens a recording of any format by its name: a ROS 2 recording (`.mcap`,
+/// a rosbag2 folder), Parquet, NPY `[T, 6]` or CSV.
+fn open_any(path: &Path, options: &RecordingOptions) -> Result<Box<dyn SampleSource>> {
+    use crate::pipeline::recording as rec;
+    if rec::is_ros_recording(path) {
+        #[cfg(feature = "mcap")]
+        return Ok(Box::new(rec::open_mcap(
+            path,
+            &options.mcap,
+            options.csv.max_gap_periods,
+        )?));
+        #[cfg(not(feature = "mcap"))]
+        return Err(crate::error::Error::input(
+            path,
+            "a ROS 2 recording, and this build of rlcnn has no MCAP reader (build with --features mcap)",
+        ));
+    }
+    rec::open_recording(path, &options.csv, options.npy_rate_hz)
 }

@@ -127,6 +127,7 @@ const QUEUED_BATCHES: usize = 2;
 ///         csv: Default::default(),
 ///         npy_rate_hz: weights.metadata.sample_rate_hz,
 ///         resample: false,
+///         mcap: Default::default(),
 ///     },
 /// };
 /// let scorer = BatchScorer::new(&localizer, options);

@@ -152,9 +152,22 @@ impl FilePart {
 
 /// The sizes of `files`, for [`Shard::parts`]; a file whose size cannot be
 /// read counts as empty (reading it then fails in the shard that owns its start).
+/// A folder (a rosbag2 recording) counts as the files in it.
 pub fn file_sizes(files: &[impl AsRef<Path>]) -> Vec<u64> {
-    files
-        .iter()
-        .map(|f| std::fs::metadata(f).map(|m| m.len()).unwrap_or(0))
-        .collect()
+    let size = |path: &Path| -> u64 {
+        if path.is_dir() {
+            std::fs::read_dir(path)
+                .map(|entries| {
+                    entries
+                        .filter_map(|e| e.ok()?.metadata().ok())
+                        .filter(|m| m.is_file())
+                        .map(|m| m.len())
+                        .sum()
+                })
+                .unwrap_or(0)
+        } else {
+            std::fs::metadata(path).map(|m| m.len()).unwrap_or(0)
+        }
+    };
+    files.iter().map(|f| size(f.as_ref())).collect()
 }

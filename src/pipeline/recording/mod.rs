@@ -12,6 +12,36 @@ use crate::error::{Error, Result};
 
 mod csv_source;
 pub use csv_source::*;
+#[cfg(feature = "mcap")]
+mod mcap_source;
+#[cfg(feature = "mcap")]
+pub use mcap_source::*;
+mod timed;
+pub use timed::*;
+
+/// Which clock gives a sample its time.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub enum TimeSource {
+    /// The message's `header.stamp` (when the IMU sampled).
+    #[default]
+    Header,
+    /// The MCAP log time (when the recorder received it).
+    Log,
+}
+
+/// How ROS 2 recordings are read.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct McapOptions {
+    /// The topic; `None`: the one `sensor_msgs/msg/Imu` topic.
+    pub topic: Option<String>,
+    /// Which clock gives each sample its time.
+    pub time_source: TimeSource,
+}
+
+/// Whether `path` is a ROS 2 recording: an `.mcap` file or a rosbag2 folder.
+pub fn is_ros_recording(path: &Path) -> bool {
+    has_extension(path, "mcap") || (path.is_dir() && path.join("metadata.yaml").is_file())
+}
 
 /// One recording: samples at a fixed rate, axis order ax, ay, az, gx, gy, gz.
 #[derive(Clone, Debug, PartialEq)]

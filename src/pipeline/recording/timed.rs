@@ -1,0 +1,172 @@
+//! A recording whose samples each carry a time (MCAP messages, Parquet
+//! rows): the same rules as a CSV time column, once for every such format.
+//! The rate is measured over the first [`RATE_PROBE_ROWS`] samples,
+//! time must be finite and increase strictly, and a step beyond
+//! [`CsvFormat::max_gap_periods`] periods ends a run.
+
+use std::collections::VecDeque;
+use std::path::{Path, PathBuf};
+
+use crate::error::{Error, Result};
+
+use super::*;
+
+/// Where timed samples come from: one sample at a time, with its time in
+/// seconds, and where the last one was in the file (for error messages).
+pub trait TimedRows: Send {
+    /// The next sample and its time, seconds; `None` at the end.
+    fn next_row(&mut self) -> Result<Option<(f64, Sample)>>;
+    /// Where the last sample returned is, e.g. "message 12" or "row 40".
+    fn position(&self) -> String;
+}
+
+/// A [`SampleSource`] over [`TimedRows`].
+pub struct TimedSource<R: TimedRows> {
+    path: PathBuf,
+    rows: R,
+    previous_time_s: Option<f64>,
+    read_ahead: VecDeque<(f64, Sample)>,
+    sample_rate_hz: f64,
+    start_time_s: f64,
+    max_step_s: f64,
+    handed_out: usize,
+    last_handed_time_s: Option<f64>,
+    run_ended: Option<RunStart>,
+}
+
+impl<R: TimedRows> TimedSource<R> {
+    /// Reads ahead to measure the rate; refuses fewer than 2 samples.
+    pub fn open(path: &Path, rows: R, max_gap_periods: f64) -> Result<Self> {
+        if !(max_gap_periods.is_finite() && max_gap_periods > 1.0) {
+            return Err(Error::InvalidArgument(format!(
+                "the gap tolerance must be a finite number of sample periods above 1, not {max_gap_periods}"
+            )));
+        }
+        let mut source = TimedSource {
+            path: path.to_path_buf(),
+            rows,
+            previous_time_s: None,
+            read_ahead: VecDeque::new(),
+            sample_rate_hz: 0.0,
+            start_time_s: 0.0,
+            max_step_s: f64::INFINITY,
+            handed_out: 0,
+            last_handed_time_s: None,
+            run_ended: None,
+        };
+        while source.read_ahead.len() < RATE_PROBE_ROWS {
+            match source.next_checked()? {
+                Some(row) => source.read_ahead.push_back(row),
+                None => break,
+            }
+        }
+        if source.read_ahead.len() < 2 {
+            return Err(Error::input(
+                path,
+                format!(
+                    "{} sample(s): a recording needs at least 2",
+                    source.read_ahead.len()
+                ),
+            ));
+        }
+        let times: Vec<f64> = source.read_ahead.iter().map(|r| r.0).collect();
+        let mut steps: Vec<f64> = times.windows(2).map(|w| w[1] - w[0]).collect();
+        steps.sort_by(f64::total_cmp);
+        // The median step, robust to a gap among the first samples; where
+        // there is none, the mean step over all of them, which a clock that
+        // ticks in whole nanoseconds (ROS stamps) does not bias: the median
+        // of 666 666 and 666 667 ns steps is one of the two, 0.5 ppm off,
+        // a microsecond per two seconds of onset time.
+        let median = steps[steps.len() / 2];
+        let span = times[times.len() - 1] - times[0];
+        let period = if steps.last().is_some_and(|&s| s <= median * 1.5) {
+            span / steps.len() as f64
+        } else {
+            median
+        };
+        source.sample_rate_hz = 1.0 / period;
+        source.start_time_s = times[0];
+        source.max_step_s = period * max_gap_periods;
+        Ok(source)
+    }
+
+    fn next_checked(&mut self) -> Result<Option<(f64, Sample)>> {
+        let Some((time_s, sample)) = self.rows.next_row()? else {
+            return Ok(None);
+        };
+        if !time_s.is_finite() {
+            return Err(Error::input(
+                &self.path,
+                format!(
+                    "{}: time {time_s} is not a finite number",
+                    self.rows.position()
+                ),
+            ));
+        }
+        if let Some(prev) = self.previous_time_s {
+            if time_s <= prev {
+                return Err(Error::input(
+                    &self.path,
+                    format!(
+                        "{}: time {time_s} s does not increase (previous {prev} s)",
+                        self.rows.position()
+                    ),
+                ));
+            }
+        }
+        self.previous_time_s = Some(time_s);
+        Ok(Some((time_s, sample)))
+    }
+}
+
+impl<R: TimedRows> SampleSource for TimedSource<R> {
+    fn source(&self) -> &Path {
+        &self.path
+    }
+    fn sample_rate_hz(&self) -> f64 {
+        self.sample_rate_hz
+    }
+    fn start_time_s(&self) -> f64 {
+        self.start_time_s
+    }
+    fn read_chunk(&mut self, max: usize, out: &mut Vec<Sample>) -> Result<usize> {
+        let mut n = 0;
+        while n < max && self.run_ended.is_none() {
+            if self.read_ahead.is_empty() {
+                match self.next_checked()? {
+                    Some(row) => self.read_ahead.push_back(row),
+                    None => break,
+                }
+            }
+            let &(time_s, sample) = self.read_ahead.front().expect("filled above");
+            if let Some(last) = self.last_handed_time_s {
+                if time_s - last > self.max_step_s {
+                    self.run_ended = Some(RunStart {
+                        first_sample: self.handed_out,
+                        time_s,
+                    });
+                    break;
+                }
+            }
+            self.read_ahead.pop_front();
+            self.last_handed_time_s = Some(time_s);
+            self.handed_out += 1;
+            out.push(sample);
+            n += 1;
+        }
+        Ok(n)
+    }
+    fn next_run(&mut self) -> Result<Option<RunStart>> {
+        if self.run_ended.is_none() && !self.read_ahead.is_empty() {
+            return Err(Error::InvalidArgument(format!(
+                "{}: next_run called before the run was read to its end",
+                self.path.display()
+            )));
+        }
+        let run = self.run_ended.take();
+        if run.is_some() {
+            self.last_handed_time_s = None;
+        }
+        Ok(run)
+    }
+}
