@@ -4,7 +4,7 @@
 use std::path::{Path, PathBuf};
 
 use rlcnn::core::files::PathGuard;
-use rlcnn::pipeline::recording::{has_extension, is_ros_recording};
+use rlcnn::pipeline::recording::{has_extension, is_ros_recording, is_table_recording};
 use rlcnn::Error;
 
 /// The files to read, in order, and notes for the user (inputs named twice).
@@ -13,8 +13,8 @@ pub struct Inputs {
     pub notes: Vec<String>,
 }
 
-/// Expands folders into their `.csv`, `.npy` and `.mcap` files and rosbag2
-/// folders (any case: `B.CSV`),
+/// Expands folders into their recordings: `.csv`, `.npy`, `.mcap`, Parquet
+/// and Arrow IPC files and rosbag2 folders (any case: `B.CSV`),
 /// sorted by name, leaving out hidden files (a run's temporary files start
 /// with a dot) and the run's own outputs, which `guard` already holds. Each
 /// file is recorded in `guard` as an input (refused if it is an output); a
@@ -33,7 +33,9 @@ pub fn expand(inputs: &[PathBuf], guard: &mut PathGuard) -> rlcnn::Result<Inputs
                 .filter_map(|e| e.ok().map(|e| e.path()))
                 .filter(|p| !is_hidden(p))
                 .filter(|p| {
-                    (p.is_file() && ["csv", "npy", "mcap"].iter().any(|e| has_extension(p, e)))
+                    (p.is_file()
+                        && (["csv", "npy", "mcap"].iter().any(|e| has_extension(p, e))
+                            || is_table_recording(p)))
                         || is_ros_recording(p)
                 })
                 .collect();

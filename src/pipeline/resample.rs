@@ -314,7 +314,7 @@ impl AtModelRate {
 }
 
 /// Opens a recording of any format by its name: a ROS 2 recording (`.mcap`,
-/// a rosbag2 folder), Parquet, NPY `[T, 6]` or CSV.
+/// a rosbag2 folder), Parquet or Arrow IPC, NPY `[T, 6]` or CSV.
 fn open_any(path: &Path, options: &RecordingOptions) -> Result<Box<dyn SampleSource>> {
     use crate::pipeline::recording as rec;
     if rec::is_ros_recording(path) {
@@ -328,6 +328,15 @@ fn open_any(path: &Path, options: &RecordingOptions) -> Result<Box<dyn SampleSou
         return Err(crate::error::Error::input(
             path,
             "a ROS 2 recording, and this build of rlcnn has no MCAP reader (build with --features mcap)",
+        ));
+    }
+    if rec::is_table_recording(path) {
+        #[cfg(feature = "parquet")]
+        return Ok(Box::new(rec::open_table(path, &options.csv)?));
+        #[cfg(not(feature = "parquet"))]
+        return Err(crate::error::Error::input(
+            path,
+            "a Parquet or Arrow IPC recording, and this build of rlcnn has no reader for it (build with --features parquet)",
         ));
     }
     rec::open_recording(path, &options.csv, options.npy_rate_hz)

@@ -16,6 +16,10 @@ pub use csv_source::*;
 mod mcap_source;
 #[cfg(feature = "mcap")]
 pub use mcap_source::*;
+#[cfg(feature = "parquet")]
+mod table_source;
+#[cfg(feature = "parquet")]
+pub use table_source::*;
 mod timed;
 pub use timed::*;
 
@@ -36,6 +40,14 @@ pub struct McapOptions {
     pub topic: Option<String>,
     /// Which clock gives each sample its time.
     pub time_source: TimeSource,
+}
+
+/// Whether `path` names a Parquet or Arrow IPC recording, by extension.
+#[cfg(not(feature = "parquet"))]
+pub fn is_table_recording(path: &Path) -> bool {
+    ["parquet", "arrow", "arrows", "feather", "ipc"]
+        .iter()
+        .any(|e| has_extension(path, e))
 }
 
 /// Whether `path` is a ROS 2 recording: an `.mcap` file or a rosbag2 folder.
