@@ -76,6 +76,19 @@ fn budget(len: usize) -> usize {
     8 * len + (2 << 20)
 }
 
+/// The Parquet and Arrow readers (the `parquet` and `arrow-ipc` crates) size
+/// some buffers from what a file's headers declare (a page's decompressed
+/// size, say): on a corrupt file that can be more than a small multiple of
+/// its size, though bounded by those formats' own limits. The tests hold
+/// them to: never a crash (rlcnn turns a reader's panic into an error
+/// naming the file), and never more than this.
+const CONTAINER_CAP: usize = 1 << 30;
+
+/// The most a zstd frame header can make its decoder hold (zstd's own
+/// window limit): MCAP's only buffer sized by a header, since rlcnn parses
+/// its records itself within their bounds.
+const ZSTD_WINDOW: usize = 128 << 20;
+
 fn file_with(dir: &Path, name: &str, bytes: &[u8]) -> std::path::PathBuf {
     let path = dir.join(name);
     std::fs::write(&path, bytes).unwrap();
@@ -139,6 +152,73 @@ fn valid_recording_npy() -> Vec<u8> {
 fn valid_csv() -> Vec<u8> {
     let rec = common::synthetic_recording(120, &[60], 2);
     common::csv_of(&rec, "t,ax,ay,az,gx,gy,gz").into_bytes()
+}
+
+fn valid_mcap() -> Vec<u8> {
+    let rec = common::synthetic_recording(300, &[120], 2);
+    let mut out = std::io::Cursor::new(Vec::new());
+    let mut writer = mcap::WriteOptions::new()
+        .compression(Some(mcap::Compression::Zstd))
+        .chunk_size(Some(4096))
+        .create(&mut out)
+        .unwrap();
+    let schema = writer
+        .add_schema("sensor_msgs/msg/Imu", "ros2msg", b"")
+        .unwrap();
+    let channel = writer
+        .add_channel(schema, "/imu", "cdr", &BTreeMap::new())
+        .unwrap();
+    for (i, sample) in rec.samples.iter().enumerate() {
+        let stamp = i as f64 / 1500.0;
+        let header = mcap::records::MessageHeader {
+            channel_id: channel,
+            sequence: i as u32,
+            log_time: (stamp * 1e9) as u64,
+            publish_time: (stamp * 1e9) as u64,
+        };
+        let data = rlcnn::pipeline::recording::encode_imu(stamp, "imu", sample);
+        writer.write_to_known_channel(&header, &data).unwrap();
+    }
+    writer.finish().unwrap();
+    drop(writer);
+    out.into_inner()
+}
+
+fn valid_parquet() -> Vec<u8> {
+    use std::sync::Arc;
+    let rec = common::synthetic_recording(300, &[120], 2);
+    let mut columns: Vec<arrow_array::ArrayRef> = vec![Arc::new(
+        arrow_array::Float64Array::from_iter_values((0..300).map(|i| i as f64 / 1500.0)),
+    )];
+    for a in 0..6 {
+        columns.push(Arc::new(arrow_array::Float32Array::from_iter_values(
+            rec.samples.iter().map(|s| s[a]),
+        )));
+    }
+    let fields: Vec<arrow_schema::Field> = ["t", "ax", "ay", "az", "gx", "gy", "gz"]
+        .iter()
+        .enumerate()
+        .map(|(k, n)| {
+            let ty = if k == 0 {
+                arrow_schema::DataType::Float64
+            } else {
+                arrow_schema::DataType::Float32
+            };
+            arrow_schema::Field::new(*n, ty, false)
+        })
+        .collect();
+    let batch =
+        arrow_array::RecordBatch::try_new(Arc::new(arrow_schema::Schema::new(fields)), columns)
+            .unwrap();
+    let props = parquet::file::properties::WriterProperties::builder()
+        .set_max_row_group_row_count(Some(100))
+        .build();
+    let mut out = Vec::new();
+    let mut writer =
+        parquet::arrow::ArrowWriter::try_new(&mut out, batch.schema(), Some(props)).unwrap();
+    writer.write(&batch).unwrap();
+    writer.close().unwrap();
+    out
 }
 
 fn valid_weights() -> Vec<u8> {
@@ -224,6 +304,39 @@ proptest! {
             CsvSource::open_with(&path, &CsvFormat::default()).and_then(read_source)
         });
         prop_assert!(peak <= budget(bytes.len()), "{peak} bytes for {} bytes", bytes.len());
+        if let Err(e) = &result {
+            prop_assert!(names_the_file(e, &path), "{e}");
+        }
+    }
+
+    #[test]
+    fn mcap_recordings_from_any_bytes((edits, cut) in mutations(), noise in proptest::collection::vec(any::<u8>(), 0..512), raw in any::<bool>()) {
+        let dir = tempfile::tempdir().unwrap();
+        let bytes = if raw { noise } else { mutate(&valid_mcap(), &edits, cut) };
+        let path = file_with(dir.path(), "r.mcap", &bytes);
+        let (result, peak) = peak_bytes(|| {
+            rlcnn::pipeline::recording::open_mcap(&path, &Default::default(), 1.5).and_then(read_source)
+        });
+        prop_assert!(peak <= budget(bytes.len()) + ZSTD_WINDOW, "{peak} bytes for {} bytes", bytes.len());
+        if let Err(e) = &result {
+            prop_assert!(names_the_file(e, &path), "{e}");
+        }
+    }
+
+    #[test]
+    fn imu_messages_from_any_bytes(bytes in proptest::collection::vec(any::<u8>(), 0..400)) {
+        let _ = rlcnn::pipeline::recording::decode_imu(&bytes);
+    }
+
+    #[test]
+    fn parquet_recordings_from_any_bytes((edits, cut) in mutations(), noise in proptest::collection::vec(any::<u8>(), 0..512), raw in any::<bool>()) {
+        let dir = tempfile::tempdir().unwrap();
+        let bytes = if raw { noise } else { mutate(&valid_parquet(), &edits, cut) };
+        let path = file_with(dir.path(), "r.parquet", &bytes);
+        let (result, peak) = peak_bytes(|| {
+            rlcnn::pipeline::recording::open_table(&path, &CsvFormat::default()).and_then(read_source)
+        });
+        prop_assert!(peak <= CONTAINER_CAP, "{peak} bytes for {} bytes", bytes.len());
         if let Err(e) = &result {
             prop_assert!(names_the_file(e, &path), "{e}");
         }

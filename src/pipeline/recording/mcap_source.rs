@@ -12,8 +12,7 @@ use std::fs::File;
 use std::io::{BufReader, Read, Seek};
 use std::path::{Path, PathBuf};
 
-use mcap::sans_io::linear_reader::{LinearReadEvent, LinearReader};
-use mcap::sans_io::summary_reader::{SummaryReadEvent, SummaryReader};
+use mcap::sans_io::linear_reader::{LinearReadEvent, LinearReader, LinearReaderOptions};
 
 use crate::error::{Error, Result};
 
@@ -151,29 +150,8 @@ fn bag_files(path: &Path) -> Result<Vec<PathBuf>> {
 /// where it has none (a recording cut short), from the channel records
 /// found before the cut.
 fn file_topics(file: &Path) -> Result<Vec<(String, String)>> {
-    let mut f = File::open(file).map_err(|e| Error::io(file, e))?;
-    let mut reader = SummaryReader::new();
-    let summary = (|| -> std::result::Result<Option<mcap::Summary>, Box<dyn std::error::Error>> {
-        while let Some(event) = reader.next_event() {
-            match event? {
-                SummaryReadEvent::ReadRequest(need) => {
-                    let n = f.read(reader.insert(need))?;
-                    reader.notify_read(n);
-                }
-                SummaryReadEvent::SeekRequest(to) => reader.notify_seeked(f.seek(to)?),
-            }
-        }
-        Ok(reader.finish())
-    })();
-    if let Ok(Some(summary)) = summary {
-        return Ok(summary
-            .channels
-            .values()
-            .map(|c| {
-                let schema = c.schema.as_ref().map_or(String::new(), |s| s.name.clone());
-                (c.topic.clone(), schema)
-            })
-            .collect());
+    if let Some(topics) = summary_topics(file) {
+        return Ok(topics);
     }
     let mut rows = McapRows {
         files: vec![file.to_path_buf()].into(),
@@ -192,6 +170,128 @@ fn file_topics(file: &Path) -> Result<Vec<(String, String)>> {
         .values()
         .map(|c| (c.topic.clone(), schema_of(c)))
         .collect())
+}
+
+// The opcodes rlcnn reads; every other record is skipped unparsed (a
+// corrupt index or statistics record then costs nothing).
+const OP_FOOTER: u8 = 0x02;
+const OP_SCHEMA: u8 = 0x03;
+const OP_CHANNEL: u8 = 0x04;
+const OP_MESSAGE: u8 = 0x05;
+
+/// The channels in `file`'s summary section (found through its footer), or
+/// `None` where there is no summary or it does not hold together. Reads
+/// only the summary's bytes, and parses only its schema and channel records.
+fn summary_topics(file: &Path) -> Option<Vec<(String, String)>> {
+    const MAGIC: &[u8; 8] = b"\x89MCAP0\r\n";
+    const FOOTER: u64 = 1 + 8 + 20;
+    let mut f = File::open(file).ok()?;
+    let len = f.metadata().ok()?.len();
+    let tail_at = len.checked_sub(FOOTER + 8)?;
+    let mut tail = [0u8; (FOOTER + 8) as usize];
+    f.seek(std::io::SeekFrom::Start(tail_at)).ok()?;
+    f.read_exact(&mut tail).ok()?;
+    let u64_at =
+        |b: &[u8], at: usize| u64::from_le_bytes(b[at..at + 8].try_into().expect("8 bytes"));
+    if tail[0] != OP_FOOTER || u64_at(&tail, 1) != 20 || &tail[FOOTER as usize..] != MAGIC {
+        return None;
+    }
+    let (summary_start, offsets_start) = (u64_at(&tail, 9), u64_at(&tail, 17));
+    let end = if offsets_start != 0 {
+        offsets_start
+    } else {
+        tail_at
+    };
+    if summary_start < 8 || summary_start > end || end > tail_at {
+        return None;
+    }
+    let mut summary = vec![0u8; (end - summary_start) as usize];
+    f.seek(std::io::SeekFrom::Start(summary_start)).ok()?;
+    f.read_exact(&mut summary).ok()?;
+    let mut schemas: HashMap<u16, String> = HashMap::new();
+    let mut channels: Vec<(String, u16)> = Vec::new();
+    let mut rest = summary.as_slice();
+    while !rest.is_empty() {
+        let opcode = *rest.first()?;
+        let body_len = usize::try_from(u64_at(rest.get(..9)?, 1)).ok()?;
+        let body = rest.get(9..9usize.checked_add(body_len)?)?;
+        match opcode {
+            OP_SCHEMA => {
+                let (id, name) = parse_schema(body)?;
+                schemas.insert(id, name);
+            }
+            OP_CHANNEL => {
+                let (_, channel) = parse_channel(body)?;
+                channels.push((channel.topic, channel.schema_id));
+            }
+            _ => {}
+        }
+        rest = &rest[9 + body_len..];
+    }
+    if channels.is_empty() {
+        return None;
+    }
+    Some(
+        channels
+            .into_iter()
+            .map(|(topic, schema)| (topic, schemas.get(&schema).cloned().unwrap_or_default()))
+            .collect(),
+    )
+}
+
+// The three records rlcnn reads, parsed by hand within the record's
+// bounds: nothing is allocated from a length the record does not hold (a
+// general record parser sized a channel's metadata map from a corrupt
+// length, over a gigabyte).
+
+/// A length-prefixed string at `at`; the string and where the next field starts.
+fn mcap_str(body: &[u8], at: usize) -> Option<(String, usize)> {
+    let len = u32::from_le_bytes(body.get(at..at + 4)?.try_into().ok()?) as usize;
+    let end = (at + 4).checked_add(len)?;
+    let text = std::str::from_utf8(body.get(at + 4..end)?).ok()?;
+    Some((text.to_string(), end))
+}
+
+fn u16_at(body: &[u8], at: usize) -> Option<u16> {
+    Some(u16::from_le_bytes(body.get(at..at + 2)?.try_into().ok()?))
+}
+
+/// A Schema record's id and name.
+fn parse_schema(body: &[u8]) -> Option<(u16, String)> {
+    let id = u16_at(body, 0)?;
+    let (name, _) = mcap_str(body, 2)?;
+    Some((id, name))
+}
+
+/// A Channel record's id, topic, schema and encoding (its metadata skipped).
+fn parse_channel(body: &[u8]) -> Option<(u16, ChannelInfo)> {
+    let id = u16_at(body, 0)?;
+    let schema_id = u16_at(body, 2)?;
+    let (topic, next) = mcap_str(body, 4)?;
+    let (encoding, _) = mcap_str(body, next)?;
+    Some((
+        id,
+        ChannelInfo {
+            topic,
+            schema_id,
+            encoding,
+        },
+    ))
+}
+
+struct MessageRecord<'a> {
+    channel_id: u16,
+    log_time: u64,
+    data: &'a [u8],
+}
+
+/// A Message record: channel, sequence, log and publish times, then data.
+fn parse_message(body: &[u8]) -> Option<MessageRecord<'_>> {
+    Some(MessageRecord {
+        channel_id: u16_at(body, 0)?,
+        log_time: u64::from_le_bytes(body.get(6..14)?.try_into().ok()?),
+        data: body.get(22..)?,
+    })
 }
 
 struct ChannelInfo {
@@ -221,14 +321,18 @@ impl TimedRows for McapRows {
                     return Ok(None);
                 };
                 let f = File::open(&file).map_err(|e| Error::io(&file, e))?;
+                let len = f.metadata().map_err(|e| Error::io(&file, e))?.len();
+                // No record is longer than the file (an IMU message is a few
+                // hundred bytes): a corrupt length must not make the reader
+                // allocate what it claims.
+                let limit = usize::try_from(len).unwrap_or(usize::MAX).max(1 << 16);
+                let reader = LinearReader::new_with_options(
+                    LinearReaderOptions::default().with_record_length_limit(limit),
+                );
                 // Channel ids are per file.
                 self.channels.clear();
                 self.schemas.clear();
-                self.current = Some((
-                    file,
-                    BufReader::with_capacity(1 << 20, f),
-                    LinearReader::new(),
-                ));
+                self.current = Some((file, BufReader::with_capacity(1 << 16, f), reader));
             }
             let (file, f, reader) = self.current.as_mut().expect("opened above");
             let bad = |what: String| Error::input(file.as_path(), what);
@@ -250,28 +354,27 @@ impl TimedRows for McapRows {
                     }
                     reader.notify_read(n);
                 }
+                LinearReadEvent::Record { opcode, .. }
+                    if ![OP_SCHEMA, OP_CHANNEL, OP_MESSAGE].contains(&opcode) => {}
                 LinearReadEvent::Record { data, opcode } => {
-                    let record = mcap::parse_record(opcode, data)
-                        .map_err(|e| bad(format!("after message {after} on {topic}: {e}")))?;
-                    match record {
-                        mcap::records::Record::Schema { header, .. } => {
-                            self.schemas.insert(header.id, header.name);
+                    let malformed = || {
+                        bad(format!("after message {after} on {topic}: a malformed record (opcode {opcode:#04x})"))
+                    };
+                    match opcode {
+                        OP_SCHEMA => {
+                            let (id, name) = parse_schema(data).ok_or_else(malformed)?;
+                            self.schemas.insert(id, name);
                         }
-                        mcap::records::Record::Channel(c) => {
-                            self.channels.insert(
-                                c.id,
-                                ChannelInfo {
-                                    topic: c.topic,
-                                    schema_id: c.schema_id,
-                                    encoding: c.message_encoding,
-                                },
-                            );
+                        OP_CHANNEL => {
+                            let channel = parse_channel(data).ok_or_else(malformed)?;
+                            self.channels.insert(channel.0, channel.1);
                         }
-                        mcap::records::Record::Message { header, data } => {
-                            let Some(channel) = self.channels.get(&header.channel_id) else {
+                        _ => {
+                            let message = parse_message(data).ok_or_else(malformed)?;
+                            let Some(channel) = self.channels.get(&message.channel_id) else {
                                 return Err(bad(format!(
                                     "a message on channel {} before its channel record",
-                                    header.channel_id
+                                    message.channel_id
                                 )));
                             };
                             if channel.topic != self.topic {
@@ -295,15 +398,14 @@ impl TimedRows for McapRows {
                                     channel.encoding
                                 )));
                             }
-                            let imu = decode_imu(&data)
+                            let imu = decode_imu(message.data)
                                 .map_err(|e| bad(format!("message {n} on {topic}: {e}")))?;
                             let time_s = match self.time_source {
                                 TimeSource::Header => imu.stamp_s,
-                                TimeSource::Log => header.log_time as f64 * 1e-9,
+                                TimeSource::Log => message.log_time as f64 * 1e-9,
                             };
                             return Ok(Some((time_s, imu.sample)));
                         }
-                        _ => {}
                     }
                 }
             }

@@ -44,45 +44,17 @@ type Batches = Box<dyn Iterator<Item = std::result::Result<RecordBatch, String>>
 pub fn open_table(path: &Path, format: &CsvFormat) -> Result<TableSource> {
     crate::core::files::require_regular_file(path)?;
     let file = File::open(path).map_err(|e| Error::io(path, e))?;
-    let (schema, batches): (SchemaRef, Batches) = if has_extension(path, "parquet") {
-        let builder = parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder::try_new(file)
-            .map_err(|e| Error::input(path, format!("not a readable Parquet file: {e}")))?;
-        let schema = builder.schema().clone();
-        let reader = builder
-            .with_batch_size(BATCH_ROWS)
-            .build()
-            .map_err(|e| Error::input(path, format!("not a readable Parquet file: {e}")))?;
-        (
-            schema,
-            Box::new(reader.map(|b| b.map_err(|e| e.to_string()))),
-        )
-    } else {
-        let mut magic = [0u8; 6];
-        let is_file_format = File::open(path)
-            .and_then(|mut f| f.read_exact(&mut magic))
-            .is_ok()
-            && &magic == b"ARROW1";
-        if is_file_format {
-            let reader = arrow_ipc::reader::FileReader::try_new(BufReader::new(file), None)
-                .map_err(|e| Error::input(path, format!("not a readable Arrow IPC file: {e}")))?;
-            (
-                reader.schema(),
-                Box::new(reader.map(|b| b.map_err(|e| e.to_string()))),
-            )
-        } else {
-            let reader = arrow_ipc::reader::StreamReader::try_new(BufReader::new(file), None)
-                .map_err(|e| {
-                    Error::input(
-                        path,
-                        format!("not a readable Arrow IPC file or stream: {e}"),
-                    )
-                })?;
-            (
-                reader.schema(),
-                Box::new(reader.map(|b| b.map_err(|e| e.to_string()))),
-            )
-        }
-    };
+    // The readers assert on some malformed files instead of returning an
+    // error; a corrupt file is an input error here, never a crash.
+    let opened =
+        std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| open_batches(path, file)))
+            .unwrap_or_else(|_| {
+                Err(Error::input(
+                    path,
+                    "a corrupt Parquet or Arrow file (its reader gave up)",
+                ))
+            });
+    let (schema, batches) = opened?;
     let names: [String; AXES + 1] = std::array::from_fn(|k| {
         if k == 0 {
             format.columns.time.clone()
@@ -144,6 +116,48 @@ pub fn open_table(path: &Path, format: &CsvFormat) -> Result<TableSource> {
     TimedSource::open(path, rows, format.max_gap_periods)
 }
 
+fn open_batches(path: &Path, file: File) -> Result<(SchemaRef, Batches)> {
+    Ok(if has_extension(path, "parquet") {
+        let builder = parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder::try_new(file)
+            .map_err(|e| Error::input(path, format!("not a readable Parquet file: {e}")))?;
+        let schema = builder.schema().clone();
+        let reader = builder
+            .with_batch_size(BATCH_ROWS)
+            .build()
+            .map_err(|e| Error::input(path, format!("not a readable Parquet file: {e}")))?;
+        (
+            schema,
+            Box::new(reader.map(|b| b.map_err(|e| e.to_string()))),
+        )
+    } else {
+        let mut magic = [0u8; 6];
+        let is_file_format = File::open(path)
+            .and_then(|mut f| f.read_exact(&mut magic))
+            .is_ok()
+            && &magic == b"ARROW1";
+        if is_file_format {
+            let reader = arrow_ipc::reader::FileReader::try_new(BufReader::new(file), None)
+                .map_err(|e| Error::input(path, format!("not a readable Arrow IPC file: {e}")))?;
+            (
+                reader.schema(),
+                Box::new(reader.map(|b| b.map_err(|e| e.to_string()))),
+            )
+        } else {
+            let reader = arrow_ipc::reader::StreamReader::try_new(BufReader::new(file), None)
+                .map_err(|e| {
+                    Error::input(
+                        path,
+                        format!("not a readable Arrow IPC file or stream: {e}"),
+                    )
+                })?;
+            (
+                reader.schema(),
+                Box::new(reader.map(|b| b.map_err(|e| e.to_string()))),
+            )
+        }
+    })
+}
+
 fn numeric(ty: &DataType) -> bool {
     matches!(
         ty,
@@ -175,7 +189,9 @@ pub struct TableRows {
 impl TableRows {
     /// Converts one batch; `Ok(false)` at the end of the table.
     fn load(&mut self) -> Result<bool> {
-        let Some(batch) = self.batches.next() else {
+        let next = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| self.batches.next()))
+            .unwrap_or_else(|_| Some(Err("a corrupt batch (its reader gave up)".into())));
+        let Some(batch) = next else {
             return Ok(false);
         };
         let batch =
