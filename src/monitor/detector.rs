@@ -174,6 +174,7 @@ impl RunningBaseline {
     /// pushes, counted from the run's start), so once `2 × baseline_samples`
     /// samples have been pushed its deviations are bit for bit those of
     /// the run read from its start.
+    #[cfg(feature = "formats")]
     pub(crate) fn resume(baseline_samples: usize, at: usize) -> Self {
         RunningBaseline {
             pushed: at,

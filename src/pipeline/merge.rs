@@ -204,7 +204,7 @@ fn merge_text(parts: &[PathBuf], out: &mut dyn Write, csv: bool) -> Result<usize
                     csv_record_end(tail).ok_or_else(|| bad("unterminated row"))?;
                 let window = windows.entry(source.to_string()).or_default();
                 write(format!("{index},{source},{window},").as_bytes())?;
-                write(tail[..record_end].as_bytes())?;
+                write(&tail.as_bytes()[..record_end])?;
                 *window += 1;
                 body = next;
             } else {
