@@ -161,18 +161,7 @@ impl CollisionScanner {
                 // The samples the failed read got before the failure count.
                 let mut segments = finished.push(&self.chunk);
                 segments.extend(finished.finish());
-                let clock = self.clock;
-                let mut collisions: Vec<Collision> = segments
-                    .into_iter()
-                    .map(|s| {
-                        let (onset_sample, onset_time_s) = clock.locate(s.onset_sample);
-                        Collision {
-                            onset_sample,
-                            onset_time_s,
-                            window: s.window,
-                        }
-                    })
-                    .collect();
+                let mut collisions = locate(&self.clock, segments);
                 self.keep_owned(&mut collisions);
                 return match self.failed.take() {
                     Some(e) if collisions.is_empty() => Err(e),
@@ -184,19 +173,7 @@ impl CollisionScanner {
             }
         };
         let clock = self.clock;
-        let locate = |segments: Vec<crate::pipeline::segment::Segment>| -> Vec<Collision> {
-            segments
-                .into_iter()
-                .map(|s| {
-                    let (onset_sample, onset_time_s) = clock.locate(s.onset_sample);
-                    Collision {
-                        onset_sample,
-                        onset_time_s,
-                        window: s.window,
-                    }
-                })
-                .collect()
-        };
+        let locate = |segments| locate(&clock, segments);
         if read > 0 {
             let segments = segmenter.push(&self.chunk);
             let mut collisions = locate(segments);
@@ -437,6 +414,21 @@ impl CollisionScanner {
             None => false,
         }
     }
+}
+
+/// Each segment as a collision in the file's own sample numbers and time.
+fn locate(clock: &OnsetClock, segments: Vec<crate::pipeline::segment::Segment>) -> Vec<Collision> {
+    segments
+        .into_iter()
+        .map(|s| {
+            let (onset_sample, onset_time_s) = clock.locate(s.onset_sample);
+            Collision {
+                onset_sample,
+                onset_time_s,
+                window: s.window,
+            }
+        })
+        .collect()
 }
 
 /// The file samples whose collisions a scanner returns.

@@ -156,18 +156,10 @@ pub struct CsvSource {
     /// The last line read (1-based, the header is line 1).
     line: usize,
     previous_time_s: Option<f64>,
-    /// Rows read but not handed out: (time, sample).
-    read_ahead: std::collections::VecDeque<(f64, Sample)>,
+    /// Rows read ahead and handed out run by run.
+    runs: super::timed::Runs,
     sample_rate_hz: f64,
     start_time_s: f64,
-    /// Steps longer than this, seconds, are gaps.
-    max_step_s: f64,
-    /// Rows handed out so far (the next row's sample number).
-    handed_out: usize,
-    /// Time of the last row handed out.
-    last_handed_time_s: Option<f64>,
-    /// A gap was found before the front of `read_ahead`: the run is over.
-    run_ended: Option<RunStart>,
     /// (byte offset, the first sample whose record starts there or later).
     byte_mark: Option<(u64, Option<usize>)>,
 }
@@ -231,37 +223,33 @@ impl CsvSource {
             record: csv::StringRecord::new(),
             line: 1,
             previous_time_s: None,
-            read_ahead: Default::default(),
+            runs: Default::default(),
             sample_rate_hz: 0.0,
             start_time_s: 0.0,
-            max_step_s: f64::INFINITY,
-            handed_out: 0,
-            last_handed_time_s: None,
-            run_ended: None,
             byte_mark: None,
         };
-        while source.read_ahead.len() < RATE_PROBE_ROWS {
+        while source.runs.read_ahead.len() < RATE_PROBE_ROWS {
             match source.next_row()? {
-                Some(row) => source.read_ahead.push_back(row),
+                Some(row) => source.runs.read_ahead.push_back(row),
                 None => break,
             }
         }
-        if source.read_ahead.len() < 2 {
+        if source.runs.read_ahead.len() < 2 {
             return Err(Error::input(
                 path,
                 format!(
                     "{} data row(s): a recording needs at least 2",
-                    source.read_ahead.len()
+                    source.runs.read_ahead.len()
                 ),
             ));
         }
-        let times: Vec<f64> = source.read_ahead.iter().map(|r| r.0).collect();
+        let times: Vec<f64> = source.runs.read_ahead.iter().map(|r| r.0).collect();
         let mut steps: Vec<f64> = times.windows(2).map(|w| w[1] - w[0]).collect();
         steps.sort_by(f64::total_cmp);
         let period = steps[steps.len() / 2];
         source.sample_rate_hz = 1.0 / period;
         source.start_time_s = times[0];
-        source.max_step_s = period * format.max_gap_periods;
+        source.runs.max_step_s = period * format.max_gap_periods;
         Ok(source)
     }
 
@@ -407,7 +395,7 @@ impl CsvSource {
                         ),
                     ));
                 }
-                if time_s - prev > self.max_step_s {
+                if time_s - prev > self.runs.max_step_s {
                     prefix.run = RunStart {
                         first_sample: prefix.rows,
                         time_s,
@@ -441,10 +429,10 @@ impl CsvSource {
             .map_err(|e| Error::input(&self.path, format!("seeking to sample {sample}: {e}")))?;
         self.line = sample + 1;
         self.previous_time_s = previous_time_s;
-        self.read_ahead.clear();
-        self.handed_out = sample;
-        self.last_handed_time_s = previous_time_s.filter(|_| sample > run.first_sample);
-        self.run_ended = None;
+        self.runs.read_ahead.clear();
+        self.runs.handed_out = sample;
+        self.runs.last_handed_time_s = previous_time_s.filter(|_| sample > run.first_sample);
+        self.runs.run_ended = None;
         self.byte_mark = None;
         Ok(())
     }
@@ -471,45 +459,12 @@ impl SampleSource for CsvSource {
         self.start_time_s
     }
     fn read_chunk(&mut self, max: usize, out: &mut Vec<Sample>) -> Result<usize> {
-        let mut n = 0;
-        while n < max && self.run_ended.is_none() {
-            if self.read_ahead.is_empty() {
-                match self.next_row()? {
-                    Some(row) => self.read_ahead.push_back(row),
-                    None => break,
-                }
-            }
-            let &(time_s, sample) = self.read_ahead.front().expect("filled above");
-            if let Some(last) = self.last_handed_time_s {
-                if time_s - last > self.max_step_s {
-                    self.run_ended = Some(RunStart {
-                        first_sample: self.handed_out,
-                        time_s,
-                    });
-                    break;
-                }
-            }
-            self.read_ahead.pop_front();
-            self.last_handed_time_s = Some(time_s);
-            self.handed_out += 1;
-            out.push(sample);
-            n += 1;
-        }
-        Ok(n)
+        let mut runs = std::mem::take(&mut self.runs);
+        let read = runs.read_chunk(max, out, &mut || self.next_row());
+        self.runs = runs;
+        read
     }
     fn next_run(&mut self) -> Result<Option<RunStart>> {
-        // Any sample of the current run still unread would be skipped.
-        if self.run_ended.is_none() && !self.read_ahead.is_empty() {
-            return Err(Error::InvalidArgument(format!(
-                "{}: next_run called before the run was read to its end",
-                self.path.display()
-            )));
-        }
-        let run = self.run_ended.take();
-        if run.is_some() {
-            // The gap is behind us: the new run's first step is measured from its first sample.
-            self.last_handed_time_s = None;
-        }
-        Ok(run)
+        self.runs.next_run(&self.path)
     }
 }

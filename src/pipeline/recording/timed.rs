@@ -11,6 +11,75 @@ use crate::error::{Error, Result};
 
 use super::*;
 
+/// Samples read ahead and handed out run by run, a gap ending a run: what
+/// every format with a time per sample (CSV, MCAP, Parquet) shares.
+#[derive(Default)]
+pub(crate) struct Runs {
+    /// Samples read but not handed out: (time, sample).
+    pub(crate) read_ahead: VecDeque<(f64, Sample)>,
+    /// Steps longer than this, seconds, are gaps.
+    pub(crate) max_step_s: f64,
+    /// Samples handed out so far (the next one's sample number).
+    pub(crate) handed_out: usize,
+    /// Time of the last sample handed out.
+    pub(crate) last_handed_time_s: Option<f64>,
+    /// A gap was found before the front of `read_ahead`: the run is over.
+    pub(crate) run_ended: Option<RunStart>,
+}
+
+impl Runs {
+    /// [`SampleSource::read_chunk`], reading samples with `next`.
+    pub(crate) fn read_chunk(
+        &mut self,
+        max: usize,
+        out: &mut Vec<Sample>,
+        next: &mut dyn FnMut() -> Result<Option<(f64, Sample)>>,
+    ) -> Result<usize> {
+        let mut n = 0;
+        while n < max && self.run_ended.is_none() {
+            if self.read_ahead.is_empty() {
+                match next()? {
+                    Some(row) => self.read_ahead.push_back(row),
+                    None => break,
+                }
+            }
+            let &(time_s, sample) = self.read_ahead.front().expect("filled above");
+            if let Some(last) = self.last_handed_time_s {
+                if time_s - last > self.max_step_s {
+                    self.run_ended = Some(RunStart {
+                        first_sample: self.handed_out,
+                        time_s,
+                    });
+                    break;
+                }
+            }
+            self.read_ahead.pop_front();
+            self.last_handed_time_s = Some(time_s);
+            self.handed_out += 1;
+            out.push(sample);
+            n += 1;
+        }
+        Ok(n)
+    }
+
+    /// [`SampleSource::next_run`] of the file at `path`.
+    pub(crate) fn next_run(&mut self, path: &Path) -> Result<Option<RunStart>> {
+        // Any sample of the current run still unread would be skipped.
+        if self.run_ended.is_none() && !self.read_ahead.is_empty() {
+            return Err(Error::InvalidArgument(format!(
+                "{}: next_run called before the run was read to its end",
+                path.display()
+            )));
+        }
+        let run = self.run_ended.take();
+        if run.is_some() {
+            // The gap is behind us: the new run's first step is measured from its first sample.
+            self.last_handed_time_s = None;
+        }
+        Ok(run)
+    }
+}
+
 /// Where timed samples come from: one sample at a time, with its time in
 /// seconds, and where the last one was in the file (for error messages).
 pub trait TimedRows: Send {
@@ -25,13 +94,9 @@ pub struct TimedSource<R: TimedRows> {
     path: PathBuf,
     rows: R,
     previous_time_s: Option<f64>,
-    read_ahead: VecDeque<(f64, Sample)>,
+    runs: Runs,
     sample_rate_hz: f64,
     start_time_s: f64,
-    max_step_s: f64,
-    handed_out: usize,
-    last_handed_time_s: Option<f64>,
-    run_ended: Option<RunStart>,
 }
 
 impl<R: TimedRows> TimedSource<R> {
@@ -46,30 +111,26 @@ impl<R: TimedRows> TimedSource<R> {
             path: path.to_path_buf(),
             rows,
             previous_time_s: None,
-            read_ahead: VecDeque::new(),
+            runs: Runs::default(),
             sample_rate_hz: 0.0,
             start_time_s: 0.0,
-            max_step_s: f64::INFINITY,
-            handed_out: 0,
-            last_handed_time_s: None,
-            run_ended: None,
         };
-        while source.read_ahead.len() < RATE_PROBE_ROWS {
+        while source.runs.read_ahead.len() < RATE_PROBE_ROWS {
             match source.next_checked()? {
-                Some(row) => source.read_ahead.push_back(row),
+                Some(row) => source.runs.read_ahead.push_back(row),
                 None => break,
             }
         }
-        if source.read_ahead.len() < 2 {
+        if source.runs.read_ahead.len() < 2 {
             return Err(Error::input(
                 path,
                 format!(
                     "{} sample(s): a recording needs at least 2",
-                    source.read_ahead.len()
+                    source.runs.read_ahead.len()
                 ),
             ));
         }
-        let times: Vec<f64> = source.read_ahead.iter().map(|r| r.0).collect();
+        let times: Vec<f64> = source.runs.read_ahead.iter().map(|r| r.0).collect();
         let mut steps: Vec<f64> = times.windows(2).map(|w| w[1] - w[0]).collect();
         steps.sort_by(f64::total_cmp);
         // The median step, robust to a gap among the first samples; where
@@ -86,7 +147,7 @@ impl<R: TimedRows> TimedSource<R> {
         };
         source.sample_rate_hz = 1.0 / period;
         source.start_time_s = times[0];
-        source.max_step_s = period * max_gap_periods;
+        source.runs.max_step_s = period * max_gap_periods;
         Ok(source)
     }
 
@@ -130,43 +191,12 @@ impl<R: TimedRows> SampleSource for TimedSource<R> {
         self.start_time_s
     }
     fn read_chunk(&mut self, max: usize, out: &mut Vec<Sample>) -> Result<usize> {
-        let mut n = 0;
-        while n < max && self.run_ended.is_none() {
-            if self.read_ahead.is_empty() {
-                match self.next_checked()? {
-                    Some(row) => self.read_ahead.push_back(row),
-                    None => break,
-                }
-            }
-            let &(time_s, sample) = self.read_ahead.front().expect("filled above");
-            if let Some(last) = self.last_handed_time_s {
-                if time_s - last > self.max_step_s {
-                    self.run_ended = Some(RunStart {
-                        first_sample: self.handed_out,
-                        time_s,
-                    });
-                    break;
-                }
-            }
-            self.read_ahead.pop_front();
-            self.last_handed_time_s = Some(time_s);
-            self.handed_out += 1;
-            out.push(sample);
-            n += 1;
-        }
-        Ok(n)
+        let mut runs = std::mem::take(&mut self.runs);
+        let read = runs.read_chunk(max, out, &mut || self.next_checked());
+        self.runs = runs;
+        read
     }
     fn next_run(&mut self) -> Result<Option<RunStart>> {
-        if self.run_ended.is_none() && !self.read_ahead.is_empty() {
-            return Err(Error::InvalidArgument(format!(
-                "{}: next_run called before the run was read to its end",
-                self.path.display()
-            )));
-        }
-        let run = self.run_ended.take();
-        if run.is_some() {
-            self.last_handed_time_s = None;
-        }
-        Ok(run)
+        self.runs.next_run(&self.path)
     }
 }
