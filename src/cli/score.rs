@@ -20,9 +20,10 @@ pub struct Args {
     #[arg(long)]
     weights: PathBuf,
     /// Inputs, one or more (files or folders): pre-segmented windows (NPY
-    /// [N, 400, 6], f32/f64) or continuous recordings (CSV, or NPY [T, 6]),
-    /// which are segmented first. A folder means its .csv and .npy files
-    /// (any case), hidden files and the run's own outputs left out.
+    /// [N, 400, 6], f32/f64) or continuous recordings (CSV, NPY [T, 6],
+    /// MCAP or a rosbag2 folder, Parquet, Arrow IPC), which are segmented
+    /// first. A folder means its recordings and window files (any case),
+    /// hidden files and the run's own outputs left out.
     #[arg(long, num_args = 1.., required = true)]
     input: Vec<PathBuf>,
     #[command(flatten)]
@@ -34,8 +35,9 @@ pub struct Args {
     recording: RecordingArgs,
     #[command(flatten)]
     detector: DetectorArgs,
-    /// Score only shard K of N of the input files (K/N, 1-based), for N machines
-    /// sharing a data set; see the README for running and merging.
+    /// Score only shard K of N of the inputs (K/N, 1-based), split by bytes
+    /// with cuts inside files, for N machines given the same inputs; with
+    /// --output, a manifest is written beside the part for `rlcnn merge`.
     #[arg(long)]
     shard: Option<String>,
     /// Output file; standard output when absent. Written to a hidden

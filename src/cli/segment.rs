@@ -16,9 +16,10 @@ use super::{EXIT_INPUTS_FAILED, EXIT_REJECTED};
 
 #[derive(clap::Args, Debug)]
 pub struct Args {
-    /// Recordings: CSV (header with t, ax, ay, az, gx, gy, gz) or NPY [T, 6];
-    /// a folder means every .csv and .npy in it (any case), in name order,
-    /// hidden files and the run's own outputs left out.
+    /// Recordings: CSV (header with t, ax, ay, az, gx, gy, gz), NPY [T, 6],
+    /// MCAP or a rosbag2 folder, Parquet or Arrow IPC; a folder means every
+    /// recording in it (any case), in name order, hidden files and the run's
+    /// own outputs left out.
     #[arg(required = true)]
     inputs: Vec<PathBuf>,
     /// Windows out: NPY [N, 400, 6], raw (unnormalized) values.
