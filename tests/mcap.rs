@@ -326,3 +326,50 @@ fn a_folder_of_recordings_takes_its_mcap_files_and_bags() {
         .collect();
     assert_eq!(sources.len(), 2, "{out}");
 }
+
+#[test]
+fn a_sharded_run_scores_an_mcap_file_whole_in_one_shard_and_merges_to_one_run() {
+    let dir = tempfile::tempdir().unwrap();
+    let weights = init_weights(dir.path());
+    let rec = recording();
+    let data = dir.path().join("data");
+    std::fs::create_dir(&data).unwrap();
+    write_mcap(&data.join("a.mcap"), &rec, 0..rec.len(), &Bag::default());
+    std::fs::write(data.join("b.csv"), common::csv_of(&rec, HEADER)).unwrap();
+    let single = dir.path().join("single.csv");
+    let o = score(&weights, &data, &["--output", s(&single)]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let parts: Vec<PathBuf> = (1..=3)
+        .map(|k| {
+            let part = dir.path().join(format!("part-{k}.csv"));
+            let o = score(
+                &weights,
+                &data,
+                &["--shard", &format!("{k}/3"), "--output", s(&part)],
+            );
+            assert!(o.status.success(), "{k}: {}", stderr(&o));
+            part
+        })
+        .collect();
+    // The MCAP file (cannot be cut) is in exactly one part, whole.
+    let holding: Vec<usize> = parts
+        .iter()
+        .map(|p| {
+            std::fs::read_to_string(p)
+                .unwrap()
+                .matches("a.mcap")
+                .count()
+        })
+        .collect();
+    assert_eq!(holding.iter().filter(|&&n| n > 0).count(), 1, "{holding:?}");
+    assert_eq!(holding.iter().sum::<usize>(), 6, "{holding:?}");
+    let merged = dir.path().join("merged.csv");
+    let mut args = vec!["merge", "--output", s(&merged), "-q"];
+    args.extend(parts.iter().map(|p| s(p)));
+    let o = rlcnn(&args);
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert_eq!(
+        std::fs::read(&merged).unwrap(),
+        std::fs::read(&single).unwrap()
+    );
+}
