@@ -267,7 +267,11 @@ impl CollisionScanner {
         // How far back a resumed read may start: beyond it, the file is read
         // from its start (and only the part's collisions kept).
         const MAX_BLOCKS_BACK: usize = 4;
-        let keep = 3 * w + (MAX_BLOCKS_BACK + 1) * b;
+        // The CSV rows whose positions are kept for that (40 bytes each): at
+        // most 2²⁰, 40 MB; with noise blocks so long that the resume point
+        // falls before them, the file is read from its start instead.
+        const MAX_KEPT_ROWS: usize = 1 << 20;
+        let keep = (3 * w + (MAX_BLOCKS_BACK + 1) * b).min(MAX_KEPT_ROWS);
         for blocks_back in 1..=MAX_BLOCKS_BACK {
             let mut recording = AtModelRate::open(path, options, model_rate_hz)?;
             let (owned, run, at) = if has_extension(path, "npy") {
