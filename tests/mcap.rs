@@ -10,7 +10,7 @@ mod common;
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
-use common::cli::{init_weights, rlcnn, s, stderr, stdout};
+use common::cli::{answers, init_weights, rlcnn, s, score_input as score, stderr, stdout};
 use common::hardening::HEADER;
 use rlcnn::pipeline::recording::{encode_imu, Recording};
 
@@ -91,32 +91,6 @@ fn write_mcap(path: &Path, rec: &Recording, range: std::ops::Range<usize>, bag: 
 fn recording() -> Recording {
     let onsets: Vec<usize> = (0..6).map(|k| 800 + k * 1600).collect();
     common::synthetic_recording(10_500, &onsets, 21)
-}
-
-fn score(weights: &Path, input: &Path, extra: &[&str]) -> std::process::Output {
-    let mut args = vec![
-        "score",
-        "--weights",
-        s(weights),
-        "--input",
-        s(input),
-        "--backend",
-        "cpu",
-        "-q",
-    ];
-    args.extend_from_slice(extra);
-    rlcnn(&args)
-}
-
-/// (onset sample, answer columns) of each row: what must match a CSV run.
-fn answers(csv: &str) -> Vec<(String, String)> {
-    csv.lines()
-        .skip(1)
-        .map(|l| {
-            let f: Vec<&str> = l.split(',').collect();
-            (f[3].to_string(), f[5..].join(","))
-        })
-        .collect()
 }
 
 fn onset_times(csv: &str) -> Vec<f64> {

@@ -12,7 +12,7 @@ use std::sync::Arc;
 
 use arrow_array::{ArrayRef, Float32Array, Float64Array, Int64Array, RecordBatch, StringArray};
 use arrow_schema::{DataType, Field, Schema};
-use common::cli::{init_weights, rlcnn, s, stderr, stdout};
+use common::cli::{answers, init_weights, score_input as score, stderr, stdout};
 use common::hardening::HEADER;
 use rlcnn::pipeline::recording::Recording;
 
@@ -73,32 +73,6 @@ fn write_ipc_stream(path: &Path, batch: &RecordBatch) {
     let mut writer = arrow_ipc::writer::StreamWriter::try_new(file, &batch.schema()).unwrap();
     writer.write(batch).unwrap();
     writer.finish().unwrap();
-}
-
-fn score(weights: &Path, input: &Path, extra: &[&str]) -> std::process::Output {
-    let mut args = vec![
-        "score",
-        "--weights",
-        s(weights),
-        "--input",
-        s(input),
-        "--backend",
-        "cpu",
-        "-q",
-    ];
-    args.extend_from_slice(extra);
-    rlcnn(&args)
-}
-
-/// (onset sample, answer columns) of each row.
-fn answers(csv: &str) -> Vec<(String, String)> {
-    csv.lines()
-        .skip(1)
-        .map(|l| {
-            let f: Vec<&str> = l.split(',').collect();
-            (f[3].to_string(), f[5..].join(","))
-        })
-        .collect()
 }
 
 #[test]

@@ -272,57 +272,71 @@ impl CollisionScanner {
         // falls before them, the file is read from its start instead.
         const MAX_KEPT_ROWS: usize = 1 << 20;
         let keep = (3 * w + (MAX_BLOCKS_BACK + 1) * b).min(MAX_KEPT_ROWS);
+        // What the part owns, and for CSV where the rows before it are,
+        // found once for every resume point tried.
+        let is_npy = has_extension(path, "npy");
+        let (owned, prefix) = if is_npy {
+            let npy = NpySource::open(path, options.npy_rate_hz)?;
+            let (offset, row_bytes) = npy.layout();
+            let samples = ((part.file_bytes.saturating_sub(offset)) / row_bytes) as usize;
+            let units = part.units(offset, row_bytes, samples);
+            if units.is_empty() {
+                return Ok(None);
+            }
+            let owned = Owned {
+                from: units.start,
+                to: Some(units.end),
+            };
+            (owned, None)
+        } else {
+            let prefix =
+                CsvSource::open_with(path, &options.csv)?.scan_prefix(part.bytes.start, keep)?;
+            // The part's end is found while reading (see `whole`).
+            let owned = Owned {
+                from: prefix.rows,
+                to: None,
+            };
+            (owned, Some(prefix))
+        };
         for blocks_back in 1..=MAX_BLOCKS_BACK {
             let mut recording = AtModelRate::open(path, options, model_rate_hz)?;
-            let (owned, run, at) = if has_extension(path, "npy") {
-                let mut npy = NpySource::open(path, options.npy_rate_hz)?;
-                let (offset, row_bytes) = npy.layout();
-                let samples = ((part.file_bytes.saturating_sub(offset)) / row_bytes) as usize;
-                let units = part.units(offset, row_bytes, samples);
-                if units.is_empty() {
-                    return Ok(None);
+            let (run, at) = match &prefix {
+                None => {
+                    let run = RunStart {
+                        first_sample: 0,
+                        time_s: recording.clock.start_time_s,
+                    };
+                    let Some(at) = ResumePoint::before(&params, owned.from, blocks_back) else {
+                        return whole(Some(owned));
+                    };
+                    let mut npy = NpySource::open(path, options.npy_rate_hz)?;
+                    npy.seek_sample(at.feed_from)?;
+                    recording.source = Box::new(npy);
+                    (run, at)
                 }
-                let owned = Owned {
-                    from: units.start,
-                    to: Some(units.end),
-                };
-                let run = RunStart {
-                    first_sample: 0,
-                    time_s: recording.clock.start_time_s,
-                };
-                let Some(at) = ResumePoint::before(&params, units.start, blocks_back) else {
-                    return whole(Some(owned));
-                };
-                npy.seek_sample(at.feed_from)?;
-                recording.source = Box::new(npy);
-                (owned, run, at)
-            } else {
-                let mut csv = CsvSource::open_with(path, &options.csv)?;
-                let prefix = csv.scan_prefix(part.bytes.start, keep)?;
-                let owned = Owned {
-                    from: prefix.rows,
-                    to: None,
-                };
-                let run = prefix.run;
-                let rel = prefix.rows - run.first_sample;
-                let Some(at) = ResumePoint::before(&params, rel, blocks_back) else {
-                    return whole(Some(owned));
-                };
-                let feed_from = run.first_sample + at.feed_from;
-                let Some(index) = prefix.tail.iter().position(|r| r.0 == feed_from) else {
-                    return whole(Some(owned));
-                };
-                let position = prefix.tail[index].1.clone();
-                let previous = index
-                    .checked_sub(1)
-                    .map(|i| prefix.tail[i].2)
-                    .filter(|_| feed_from > run.first_sample);
-                csv.seek_sample(feed_from, position, run, previous)?;
-                if part.bytes.end < part.file_bytes {
-                    csv.mark_byte(part.bytes.end);
+                Some(prefix) => {
+                    let run = prefix.run;
+                    let rel = prefix.rows - run.first_sample;
+                    let Some(at) = ResumePoint::before(&params, rel, blocks_back) else {
+                        return whole(Some(owned));
+                    };
+                    let feed_from = run.first_sample + at.feed_from;
+                    let Some(index) = prefix.tail.iter().position(|r| r.0 == feed_from) else {
+                        return whole(Some(owned));
+                    };
+                    let position = prefix.tail[index].1.clone();
+                    let previous = index
+                        .checked_sub(1)
+                        .map(|i| prefix.tail[i].2)
+                        .filter(|_| feed_from > run.first_sample);
+                    let mut csv = CsvSource::open_with(path, &options.csv)?;
+                    csv.seek_sample(feed_from, position, run, previous)?;
+                    if part.bytes.end < part.file_bytes {
+                        csv.mark_byte(part.bytes.end);
+                    }
+                    recording.source = Box::new(csv);
+                    (run, at)
                 }
-                recording.source = Box::new(csv);
-                (owned, run, at)
             };
             let clock = recording.clock.for_run(run);
             let segmenter = Segmenter::resume(params, pre_trigger_samples, at)?;
@@ -337,29 +351,7 @@ impl CollisionScanner {
         }
         // No resume point resynchronized: read from the start, keeping only
         // the part's collisions.
-        whole(Some(Self::owned_from_start(path, options, part)?))
-    }
-
-    /// The part's samples, found by reading the file from its start.
-    fn owned_from_start(path: &Path, options: &RecordingOptions, part: &FilePart) -> Result<Owned> {
-        if has_extension(path, "npy") {
-            let npy = NpySource::open(path, options.npy_rate_hz)?;
-            let (offset, row_bytes) = npy.layout();
-            let samples = ((part.file_bytes.saturating_sub(offset)) / row_bytes) as usize;
-            let units = part.units(offset, row_bytes, samples);
-            return Ok(Owned {
-                from: units.start,
-                to: Some(units.end),
-            });
-        }
-        let csv = CsvSource::open_with(path, &options.csv)?;
-        let from = csv.scan_prefix(part.bytes.start, 0)?.rows;
-        let to = if part.bytes.end < part.file_bytes {
-            Some(csv.scan_prefix(part.bytes.end, 0)?.rows)
-        } else {
-            None
-        };
-        Ok(Owned { from, to })
+        whole(Some(owned))
     }
 
     /// Pushes samples until a resumed segmenter has decided its first block;

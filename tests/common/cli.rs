@@ -60,3 +60,31 @@ pub fn regions(csv: &str) -> Vec<String> {
         .map(|l| l.split(',').nth(11).unwrap().to_string())
         .collect()
 }
+
+/// `rlcnn score` of `input` on the CPU backend, quiet, with `extra` options.
+pub fn score_input(weights: &Path, input: &Path, extra: &[&str]) -> Output {
+    let mut args = vec![
+        "score",
+        "--weights",
+        s(weights),
+        "--input",
+        s(input),
+        "--backend",
+        "cpu",
+        "-q",
+    ];
+    args.extend_from_slice(extra);
+    rlcnn(&args)
+}
+
+/// (onset sample, answer columns) of each row of a `score` CSV: what must
+/// match between two formats of the same samples.
+pub fn answers(csv: &str) -> Vec<(String, String)> {
+    csv.lines()
+        .skip(1)
+        .map(|l| {
+            let f: Vec<&str> = l.split(',').collect();
+            (f[3].to_string(), f[5..].join(","))
+        })
+        .collect()
+}

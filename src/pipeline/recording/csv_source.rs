@@ -31,6 +31,41 @@ impl Default for CsvColumns {
 }
 
 impl CsvColumns {
+    /// Time's and the six axes' column names, in that order.
+    pub fn names(&self) -> [String; AXES + 1] {
+        std::array::from_fn(|k| {
+            if k == 0 {
+                self.time.clone()
+            } else {
+                self.axes[k - 1].clone()
+            }
+        })
+    }
+
+    /// Where time and the axes are among the columns `found` (a CSV
+    /// header, a table's fields); an error naming `path`, the missing names
+    /// and what `found` holds (introduced by `holds`, e.g. "the header has").
+    pub fn find_in(&self, path: &Path, found: &[&str], holds: &str) -> Result<[usize; AXES + 1]> {
+        let names = self.names();
+        let find = |name: &str| found.iter().position(|h| *h == name);
+        let missing: Vec<&str> = names
+            .iter()
+            .map(String::as_str)
+            .filter(|n| find(n).is_none())
+            .collect();
+        if !missing.is_empty() {
+            return Err(Error::input(
+                path,
+                format!(
+                    "missing column(s) {}; {holds}: {} (map other names with --columns, e.g. t=time,ax=acc_x)",
+                    missing.join(", "),
+                    found.join(", ")
+                ),
+            ));
+        }
+        Ok(std::array::from_fn(|k| find(&names[k]).expect("checked")))
+    }
+
     /// Applies `NAME=COLUMN` pairs (e.g. `t=time,ax=acc_x`) to the defaults.
     pub fn with_mapping(mapping: &str) -> Result<Self> {
         let mut c = CsvColumns::default();
@@ -191,33 +226,13 @@ impl CsvSource {
         if headers.is_empty() || headers.iter().all(str::is_empty) {
             return Err(Error::input(path, "empty file: no CSV header"));
         }
-        let names: [String; AXES + 1] = std::array::from_fn(|k| {
-            if k == 0 {
-                columns.time.clone()
-            } else {
-                columns.axes[k - 1].clone()
-            }
-        });
-        let find = |name: &str| headers.iter().position(|h| h == name);
-        let missing: Vec<&str> = names
-            .iter()
-            .map(String::as_str)
-            .filter(|n| find(n).is_none())
-            .collect();
-        if !missing.is_empty() {
-            return Err(Error::input(
-                path,
-                format!(
-                    "missing column(s) {}; the header has: {} (map other names with --columns, e.g. t=time,ax=acc_x)",
-                    missing.join(", "),
-                    headers.iter().collect::<Vec<_>>().join(", ")
-                ),
-            ));
-        }
+        let names = columns.names();
+        let found: Vec<&str> = headers.iter().collect();
+        let indices = columns.find_in(path, &found, "the header has")?;
         let mut source = CsvSource {
             path: path.to_path_buf(),
             reader,
-            columns: std::array::from_fn(|k| find(&names[k]).expect("checked")),
+            columns: indices,
             names,
             seconds_per_unit: format.time_unit.seconds(),
             record: csv::StringRecord::new(),
@@ -228,28 +243,18 @@ impl CsvSource {
             start_time_s: 0.0,
             byte_mark: None,
         };
-        while source.runs.read_ahead.len() < RATE_PROBE_ROWS {
-            match source.next_row()? {
-                Some(row) => source.runs.read_ahead.push_back(row),
-                None => break,
-            }
-        }
-        if source.runs.read_ahead.len() < 2 {
-            return Err(Error::input(
-                path,
-                format!(
-                    "{} data row(s): a recording needs at least 2",
-                    source.runs.read_ahead.len()
-                ),
-            ));
-        }
-        let times: Vec<f64> = source.runs.read_ahead.iter().map(|r| r.0).collect();
-        let mut steps: Vec<f64> = times.windows(2).map(|w| w[1] - w[0]).collect();
-        steps.sort_by(f64::total_cmp);
-        let period = steps[steps.len() / 2];
-        source.sample_rate_hz = 1.0 / period;
-        source.start_time_s = times[0];
-        source.runs.max_step_s = period * format.max_gap_periods;
+        // CSV keeps the median step (its rows' times are decimal text, not
+        // nanosecond ticks; the golden outputs depend on it).
+        let mut runs = std::mem::take(&mut source.runs);
+        let probed = runs.probe(
+            path,
+            "data row(s)",
+            format.max_gap_periods,
+            false,
+            &mut || source.next_row(),
+        );
+        source.runs = runs;
+        (source.start_time_s, source.sample_rate_hz) = probed?;
         Ok(source)
     }
 
@@ -334,7 +339,7 @@ pub struct CsvPrefix {
 
 impl CsvSource {
     /// Reads the rows whose records start before byte `offset` with a
-    /// second reader, parsing only the time column (a fraction of a full
+    /// second reader, parsing only the time column (less than a full
     /// read), with the checks and gap rule of a full read; keeps the last
     /// `keep` rows' positions.
     pub fn scan_prefix(&self, offset: u64, keep: usize) -> Result<CsvPrefix> {

@@ -55,35 +55,9 @@ pub fn open_table(path: &Path, format: &CsvFormat) -> Result<TableSource> {
                 ))
             });
     let (schema, batches) = opened?;
-    let names: [String; AXES + 1] = std::array::from_fn(|k| {
-        if k == 0 {
-            format.columns.time.clone()
-        } else {
-            format.columns.axes[k - 1].clone()
-        }
-    });
-    let find = |name: &str| schema.fields().iter().position(|f| f.name() == name);
-    let missing: Vec<&str> = names
-        .iter()
-        .map(String::as_str)
-        .filter(|n| find(n).is_none())
-        .collect();
-    if !missing.is_empty() {
-        return Err(Error::input(
-            path,
-            format!(
-                "missing column(s) {}; the file has: {} (map other names with --columns, e.g. t=time,ax=acc_x)",
-                missing.join(", "),
-                schema
-                    .fields()
-                    .iter()
-                    .map(|f| f.name().as_str())
-                    .collect::<Vec<_>>()
-                    .join(", ")
-            ),
-        ));
-    }
-    let columns: [usize; AXES + 1] = std::array::from_fn(|k| find(&names[k]).expect("checked"));
+    let names = format.columns.names();
+    let found: Vec<&str> = schema.fields().iter().map(|f| f.name().as_str()).collect();
+    let columns = format.columns.find_in(path, &found, "the file has")?;
     for (k, &c) in columns.iter().enumerate() {
         let ty = schema.field(c).data_type();
         if !numeric(ty) {

@@ -62,6 +62,51 @@ impl Runs {
         Ok(n)
     }
 
+    /// Reads ahead up to [`RATE_PROBE_ROWS`] samples with `next` and
+    /// measures the period from them: the median step, robust to a gap
+    /// among them, or, with `mean_without_gap` and no gap there, the mean
+    /// step, which a clock ticking in whole nanoseconds (ROS stamps) does
+    /// not bias (the median of 666 666 and 666 667 ns steps is one of the
+    /// two, 0.5 ppm off, a microsecond per two seconds of onset time).
+    /// Sets the gap threshold; returns (start time, rate). Fewer than 2
+    /// samples is an error naming `path` and counting `what`.
+    pub(crate) fn probe(
+        &mut self,
+        path: &Path,
+        what: &str,
+        max_gap_periods: f64,
+        mean_without_gap: bool,
+        next: &mut dyn FnMut() -> Result<Option<(f64, Sample)>>,
+    ) -> Result<(f64, f64)> {
+        while self.read_ahead.len() < RATE_PROBE_ROWS {
+            match next()? {
+                Some(row) => self.read_ahead.push_back(row),
+                None => break,
+            }
+        }
+        if self.read_ahead.len() < 2 {
+            return Err(Error::input(
+                path,
+                format!(
+                    "{} {what}: a recording needs at least 2",
+                    self.read_ahead.len()
+                ),
+            ));
+        }
+        let times: Vec<f64> = self.read_ahead.iter().map(|r| r.0).collect();
+        let mut steps: Vec<f64> = times.windows(2).map(|w| w[1] - w[0]).collect();
+        steps.sort_by(f64::total_cmp);
+        let median = steps[steps.len() / 2];
+        let no_gap = steps.last().is_some_and(|&s| s <= median * 1.5);
+        let period = if mean_without_gap && no_gap {
+            (times[times.len() - 1] - times[0]) / steps.len() as f64
+        } else {
+            median
+        };
+        self.max_step_s = period * max_gap_periods;
+        Ok((times[0], 1.0 / period))
+    }
+
     /// [`SampleSource::next_run`] of the file at `path`.
     pub(crate) fn next_run(&mut self, path: &Path) -> Result<Option<RunStart>> {
         // Any sample of the current run still unread would be skipped.
@@ -115,39 +160,12 @@ impl<R: TimedRows> TimedSource<R> {
             sample_rate_hz: 0.0,
             start_time_s: 0.0,
         };
-        while source.runs.read_ahead.len() < RATE_PROBE_ROWS {
-            match source.next_checked()? {
-                Some(row) => source.runs.read_ahead.push_back(row),
-                None => break,
-            }
-        }
-        if source.runs.read_ahead.len() < 2 {
-            return Err(Error::input(
-                path,
-                format!(
-                    "{} sample(s): a recording needs at least 2",
-                    source.runs.read_ahead.len()
-                ),
-            ));
-        }
-        let times: Vec<f64> = source.runs.read_ahead.iter().map(|r| r.0).collect();
-        let mut steps: Vec<f64> = times.windows(2).map(|w| w[1] - w[0]).collect();
-        steps.sort_by(f64::total_cmp);
-        // The median step, robust to a gap among the first samples; where
-        // there is none, the mean step over all of them, which a clock that
-        // ticks in whole nanoseconds (ROS stamps) does not bias: the median
-        // of 666 666 and 666 667 ns steps is one of the two, 0.5 ppm off,
-        // a microsecond per two seconds of onset time.
-        let median = steps[steps.len() / 2];
-        let span = times[times.len() - 1] - times[0];
-        let period = if steps.last().is_some_and(|&s| s <= median * 1.5) {
-            span / steps.len() as f64
-        } else {
-            median
-        };
-        source.sample_rate_hz = 1.0 / period;
-        source.start_time_s = times[0];
-        source.runs.max_step_s = period * max_gap_periods;
+        let mut runs = std::mem::take(&mut source.runs);
+        let probed = runs.probe(path, "sample(s)", max_gap_periods, true, &mut || {
+            source.next_checked()
+        });
+        source.runs = runs;
+        (source.start_time_s, source.sample_rate_hz) = probed?;
         Ok(source)
     }
 
