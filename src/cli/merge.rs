@@ -29,6 +29,11 @@ pub fn run(args: Args) -> rlcnn::Result<ExitCode> {
     let pending = PendingFile::create(&args.output)?;
     let summary = rlcnn::pipeline::merge::merge(&args.parts, pending.writer()?)?;
     pending.commit()?;
+    // As from one run: the rows of the inputs that could be read are
+    // written, and those that failed are named, always, with exit 4.
+    for failed in &summary.failed_inputs {
+        eprintln!("input failed (when its part was scored): {failed}");
+    }
     if !args.quiet {
         eprintln!(
             "merged {} shards: {} rows into {}",
@@ -37,5 +42,9 @@ pub fn run(args: Args) -> rlcnn::Result<ExitCode> {
             args.output.display()
         );
     }
-    Ok(ExitCode::SUCCESS)
+    Ok(if summary.failed_inputs.is_empty() {
+        ExitCode::SUCCESS
+    } else {
+        ExitCode::from(super::EXIT_INPUTS_FAILED)
+    })
 }

@@ -38,8 +38,8 @@ pub struct Args {
     /// Score only shard K of N of the inputs (K/N, 1-based), split by bytes
     /// with cuts inside files, for N machines given the same inputs; with
     /// --output, a manifest is written beside the part for `rlcnn merge`.
-    #[arg(long)]
-    shard: Option<String>,
+    #[arg(long, value_parser = parse_shard)]
+    shard: Option<rlcnn::pipeline::shard::Shard>,
     /// Output file; standard output when absent. Written to a hidden
     /// temporary file beside it and renamed when complete.
     #[arg(long)]
@@ -58,6 +58,11 @@ pub struct Args {
     /// Write the run's summary as JSON.
     #[arg(long)]
     summary_json: Option<PathBuf>,
+}
+
+/// `--shard K/N`: a bad value is a usage error (exit 2) before any work.
+fn parse_shard(s: &str) -> Result<rlcnn::pipeline::shard::Shard, String> {
+    rlcnn::pipeline::shard::Shard::parse(s).map_err(|e| e.to_string())
 }
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
@@ -92,11 +97,7 @@ pub fn run(args: Args) -> rlcnn::Result<ExitCode> {
         ));
     }
     // A shard may own no window: it then writes an empty (header-only) result.
-    let shard = args
-        .shard
-        .as_deref()
-        .map(rlcnn::pipeline::shard::Shard::parse)
-        .transpose()?;
+    let shard = args.shard;
     let detector = args.detector.params()?;
     // Created now, so an unwritable folder fails before the model loads.
     let pending_output = args
@@ -136,6 +137,19 @@ pub fn run(args: Args) -> rlcnn::Result<ExitCode> {
     let started = Instant::now();
     let mut index = 0usize;
     let file_bytes = rlcnn::pipeline::shard::file_sizes(&files);
+    // A part's manifest says what the part was made from, measured before
+    // scoring: the inputs as they were read.
+    let mut manifest = match (shard, &pending_output) {
+        (Some(shard), Some(_)) => Some(rlcnn::pipeline::merge::ShardManifest::new(
+            shard,
+            format,
+            &files,
+            &file_bytes,
+            shard_settings(&args, &detector, &options, &localizer)?,
+            localizer.backend().describe(),
+        )),
+        _ => None,
+    };
     let progress = if args.quiet {
         indicatif::ProgressBar::hidden()
     } else {
@@ -212,14 +226,14 @@ pub fn run(args: Args) -> rlcnn::Result<ExitCode> {
     sink.finish().map_err(io_err)?;
     if let Some(pending) = pending_output {
         // A shard's part has its manifest beside it, for `rlcnn merge`;
-        // written first, so a part never exists without one.
-        if let Some(shard) = shard {
-            let manifest =
-                rlcnn::pipeline::merge::ShardManifest::new(shard, format, &files, &file_bytes);
+        // written first, so a part never exists without one (and a part
+        // left beside an older manifest is refused by its checksum).
+        if let Some(manifest) = manifest.as_mut() {
+            let failed = summary.failed.iter().map(|e| e.to_string()).collect();
+            manifest.seal(pending.temp_path(), index as u64, failed)?;
             let manifest_file =
                 PendingFile::create(&rlcnn::pipeline::merge::manifest_path(pending.target()))?;
-            manifest_file
-                .write_all_and_commit(format!("{:#}\n", serde_json::json!(manifest)).as_bytes())?;
+            manifest_file.write_all_and_commit(manifest.to_json().as_bytes())?;
         }
         pending.commit()?;
     }
@@ -285,4 +299,42 @@ pub fn run(args: Args) -> rlcnn::Result<ExitCode> {
     } else {
         ExitCode::SUCCESS
     })
+}
+
+/// Everything besides the inputs that changes a part's rows, by name, for
+/// its manifest: parts that differ in any of these are not merged.
+fn shard_settings(
+    args: &Args,
+    detector: &rlcnn::pipeline::segment::DetectorParams,
+    options: &rlcnn::pipeline::resample::RecordingOptions,
+    localizer: &Localizer,
+) -> rlcnn::Result<std::collections::BTreeMap<String, String>> {
+    let description = localizer.backend().describe();
+    // "cpu (…)", "gpu: …", "reference (…)": the kind, not the machine.
+    let kind = description
+        .split([' ', ':'])
+        .next()
+        .unwrap_or_default()
+        .to_string();
+    Ok([
+        (
+            "weights_sha256",
+            rlcnn::pipeline::merge::file_sha256(&args.weights)?,
+        ),
+        ("detector", format!("{detector:?}")),
+        ("recording", format!("{options:?}")),
+        ("layout", format!("{:?}", args.layout)),
+        (
+            "full_scale",
+            format!(
+                "accel {:?}, gyro {:?}",
+                args.full_scale.accel_full_scale, args.full_scale.gyro_full_scale
+            ),
+        ),
+        ("backend", kind),
+        ("precision", format!("{:?}", args.backend.precision)),
+    ]
+    .into_iter()
+    .map(|(k, v)| (k.to_string(), v))
+    .collect())
 }

@@ -239,9 +239,9 @@ impl CollisionScanner {
         let whole = |owned: Option<Owned>| -> Result<Option<Self>> {
             let mut recording = AtModelRate::open(path, options, model_rate_hz)?;
             if owned.is_some_and(|o| o.to.is_none()) && part.bytes.end < part.file_bytes {
-                // A CSV part read from the file's start: its end is found while reading.
-                let mut csv = CsvSource::open_with(path, &options.csv)?;
-                csv.mark_byte(part.bytes.end);
+                // A CSV part read from the file's start: its end is found
+                // while reading, from the rows read ahead at open on.
+                let csv = CsvSource::open_part(path, &options.csv, part.bytes.end)?;
                 recording.source = Box::new(csv);
             }
             let mut scanner = Self::new(recording, params, pre_trigger_samples)?;

@@ -207,6 +207,18 @@ impl CsvSource {
 
     /// Opens `path` with `format`'s columns, unit and gap rule.
     pub fn open_with(path: &Path, format: &CsvFormat) -> Result<Self> {
+        Self::open_marked(path, format, None)
+    }
+
+    /// [`CsvSource::open_with`] for a shard's part of the file that ends at
+    /// byte `part_end`: the first sample whose record starts at or after it
+    /// is noted while reading (see [`SampleSource::sample_at_byte`]). The
+    /// mark is set before the rows read ahead at open, so those count too.
+    pub fn open_part(path: &Path, format: &CsvFormat, part_end: u64) -> Result<Self> {
+        Self::open_marked(path, format, Some(part_end))
+    }
+
+    fn open_marked(path: &Path, format: &CsvFormat, part_end: Option<u64>) -> Result<Self> {
         crate::core::files::require_regular_file(path)?;
         if !(format.max_gap_periods.is_finite() && format.max_gap_periods > 1.0) {
             return Err(Error::InvalidArgument(format!(
@@ -241,7 +253,7 @@ impl CsvSource {
             runs: Default::default(),
             sample_rate_hz: 0.0,
             start_time_s: 0.0,
-            byte_mark: None,
+            byte_mark: part_end.map(|offset| (offset, None)),
         };
         // CSV keeps the median step (its rows' times are decimal text, not
         // nanosecond ticks; the golden outputs depend on it).
@@ -443,7 +455,11 @@ impl CsvSource {
     }
 
     /// From now on, note the first sample whose record starts at or after
-    /// byte `offset` (see [`SampleSource::sample_at_byte`]).
+    /// byte `offset` (see [`SampleSource::sample_at_byte`]). Only rows read
+    /// from now on are looked at, and [`CsvSource::open_with`] has already
+    /// read rows ahead to measure the rate: call it after
+    /// [`CsvSource::seek_sample`] (which drops them), or open with
+    /// [`CsvSource::open_part`] instead.
     pub fn mark_byte(&mut self, offset: u64) {
         self.byte_mark = Some((offset, None));
     }

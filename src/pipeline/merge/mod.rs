@@ -2,65 +2,24 @@
 //! what one run over the same inputs writes, byte for byte: rows in input
 //! order, `index` counted over the whole run and `window` within each file.
 //!
-//! Each part has a manifest beside it ([`manifest_path`]): the shard, the
-//! output format and the inputs (paths as given, and sizes). The parts must
-//! agree on the inputs and the format, and hold each shard 1..=N exactly once.
+//! Each part has a manifest beside it ([`manifest_path`], see
+//! [`ShardManifest`]). The parts must be whole (their bytes those `score`
+//! wrote), agree on everything that changes rows (the weights, the options,
+//! the inputs and the format), hold each shard 1..=N exactly once, and hold
+//! no collision twice.
+
+mod manifest;
 
 use std::collections::HashMap;
 use std::io::{Read, Seek, Write};
 use std::path::{Path, PathBuf};
 
-use serde::{Deserialize, Serialize};
-
 use crate::error::{Error, Result};
-use crate::pipeline::output::{OutputFormat, CSV_COLUMNS, NPY_COLUMNS};
-use crate::pipeline::shard::Shard;
+use crate::pipeline::output::{CSV_COLUMNS, NPY_COLUMNS};
 
-/// What a shard's output was made from, written beside it.
-#[derive(Clone, Debug, PartialEq, Eq, Serialize, Deserialize)]
-pub struct ShardManifest {
-    /// `"rlcnn-shard/1"`.
-    pub kind: String,
-    /// K/N.
-    pub shard: String,
-    /// `csv`, `jsonl` or `npy`.
-    pub format: String,
-    /// The inputs in reading order: (path as given, size in bytes).
-    pub inputs: Vec<(String, u64)>,
-}
-
-const MANIFEST_KIND: &str = "rlcnn-shard/1";
-
-impl ShardManifest {
-    /// The manifest of `shard`'s output in `format` over `inputs`.
-    pub fn new(shard: Shard, format: OutputFormat, inputs: &[PathBuf], sizes: &[u64]) -> Self {
-        ShardManifest {
-            kind: MANIFEST_KIND.into(),
-            shard: format!("{}/{}", shard.index(), shard.count()),
-            format: format_name(format).into(),
-            inputs: inputs
-                .iter()
-                .zip(sizes)
-                .map(|(p, &s)| (p.display().to_string(), s))
-                .collect(),
-        }
-    }
-}
-
-/// The manifest beside `part`: `PART.shard.json`.
-pub fn manifest_path(part: &Path) -> PathBuf {
-    let mut name = part.as_os_str().to_owned();
-    name.push(".shard.json");
-    PathBuf::from(name)
-}
-
-fn format_name(format: OutputFormat) -> &'static str {
-    match format {
-        OutputFormat::Csv => "csv",
-        OutputFormat::Jsonl => "jsonl",
-        OutputFormat::Npy => "npy",
-    }
-}
+pub use manifest::{
+    file_sha256, manifest_path, ManifestInput, ShardManifest, MANIFEST_KIND, WHOLE_HASH_BYTES,
+};
 
 /// What [`merge`] put together.
 #[derive(Clone, Debug, PartialEq, Eq)]
@@ -69,67 +28,30 @@ pub struct MergeSummary {
     pub shards: u32,
     /// Rows written.
     pub rows: usize,
+    /// The inputs that failed when the parts were scored (as `score`
+    /// reported them): their rows are missing, as from one run's output.
+    pub failed_inputs: Vec<String>,
 }
 
 /// Merges `parts` (each with its manifest) into `out`, checking first that
-/// they are the N parts of one sharded run: the same inputs and format,
-/// every shard present once. Returns how many rows were written.
+/// they are the N whole parts of one sharded run (see the module's notes),
+/// and while merging that no collision has a row in two parts. Returns
+/// how many rows were written.
 pub fn merge<W: Write + Seek>(parts: &[PathBuf], mut out: W) -> Result<MergeSummary> {
     let mut manifests = Vec::with_capacity(parts.len());
     for part in parts {
-        let path = manifest_path(part);
-        let text = std::fs::read_to_string(&path).map_err(|e| {
-            Error::io(
-                &path,
-                std::io::Error::new(
-                    e.kind(),
-                    format!(
-                        "{e}; a part of `score --shard` is written with its manifest beside it"
-                    ),
-                ),
-            )
-        })?;
-        let manifest: ShardManifest = serde_json::from_str(&text)
-            .map_err(|e| Error::input(&path, format!("not a shard manifest: {e}")))?;
-        if manifest.kind != MANIFEST_KIND {
-            return Err(Error::input(
-                &path,
-                format!(
-                    "manifest kind {:?}, expected {MANIFEST_KIND:?}",
-                    manifest.kind
-                ),
-            ));
-        }
-        let shard =
-            Shard::parse(&manifest.shard).map_err(|e| Error::input(&path, e.to_string()))?;
+        let (shard, manifest) = ShardManifest::read_checked(part)?;
         manifests.push((shard, manifest, part.clone()));
     }
     let Some((first_shard, first, first_part)) = manifests.first().cloned() else {
         return Err(Error::InvalidArgument("no parts to merge".into()));
     };
     let n = first_shard.count();
-    let mut by_index: Vec<Option<PathBuf>> = vec![None; n as usize];
+    let mut by_index: Vec<Option<(PathBuf, u64)>> = vec![None; n as usize];
     for (shard, manifest, part) in &manifests {
-        let differs = |what: &str| {
-            Error::input(
-                part,
-                format!(
-                    "{what} differ from {}'s: the parts are not of one sharded run",
-                    first_part.display()
-                ),
-            )
-        };
-        if shard.count() != n {
-            return Err(differs("the shard count (N)"));
-        }
-        if manifest.format != first.format {
-            return Err(differs("the output format"));
-        }
-        if manifest.inputs != first.inputs {
-            return Err(differs("the inputs (paths or sizes)"));
-        }
+        manifest.check_same_run(part, &first, &first_part)?;
         let slot = &mut by_index[shard.index() as usize - 1];
-        if let Some(other) = slot {
+        if let Some((other, _)) = slot {
             return Err(Error::InvalidArgument(format!(
                 "shard {}/{n} is given twice: {} and {}",
                 shard.index(),
@@ -137,7 +59,7 @@ pub fn merge<W: Write + Seek>(parts: &[PathBuf], mut out: W) -> Result<MergeSumm
                 part.display()
             )));
         }
-        *slot = Some(part.clone());
+        *slot = Some((part.clone(), manifest.rows));
     }
     let missing: Vec<String> = (1..=n)
         .filter(|k| by_index[*k as usize - 1].is_none())
@@ -149,7 +71,7 @@ pub fn merge<W: Write + Seek>(parts: &[PathBuf], mut out: W) -> Result<MergeSumm
             missing.join(", ")
         )));
     }
-    let ordered: Vec<PathBuf> = by_index.into_iter().flatten().collect();
+    let ordered: Vec<(PathBuf, u64)> = by_index.into_iter().flatten().collect();
     let rows = match first.format.as_str() {
         "csv" => merge_text(&ordered, &mut out, true)?,
         "jsonl" => merge_text(&ordered, &mut out, false)?,
@@ -161,15 +83,34 @@ pub fn merge<W: Write + Seek>(parts: &[PathBuf], mut out: W) -> Result<MergeSumm
             ))
         }
     };
-    Ok(MergeSummary { shards: n, rows })
+    let failed_inputs = manifests
+        .iter()
+        .flat_map(|(_, m, _)| m.failed_inputs.iter().cloned())
+        .collect();
+    Ok(MergeSummary {
+        shards: n,
+        rows,
+        failed_inputs,
+    })
+}
+
+/// A part holding another row count than its manifest says.
+fn rows_differ(part: &Path, rows: usize, expected: u64) -> Error {
+    Error::input(
+        part,
+        format!("{rows} rows, its manifest says {expected}: score this part again"),
+    )
 }
 
 /// Rewrites `index` and `window` of every row; the rest of each row is
 /// copied as it is.
-fn merge_text(parts: &[PathBuf], out: &mut dyn Write, csv: bool) -> Result<usize> {
+fn merge_text(parts: &[(PathBuf, u64)], out: &mut dyn Write, csv: bool) -> Result<usize> {
     let header = CSV_COLUMNS.join(",");
     let mut index = 0usize;
     let mut windows: HashMap<String, usize> = HashMap::new();
+    // (source, onset sample or, for NPY windows, the file's window number)
+    // → (part, line) of its first row: a second row is an overlap of parts.
+    let mut seen: HashMap<(String, String), (usize, usize)> = HashMap::new();
     let mut write = |bytes: &[u8]| -> Result<()> {
         out.write_all(bytes)
             .map_err(|e| Error::io(Path::new("<merge output>"), e))
@@ -177,7 +118,8 @@ fn merge_text(parts: &[PathBuf], out: &mut dyn Write, csv: bool) -> Result<usize
     if csv {
         write(format!("{header}\n").as_bytes())?;
     }
-    for part in parts {
+    for (k, (part, expected_rows)) in parts.iter().enumerate() {
+        let first_index = index;
         let mut text = String::new();
         std::fs::File::open(part)
             .and_then(|mut f| f.read_to_string(&mut text))
@@ -200,6 +142,15 @@ fn merge_text(parts: &[PathBuf], out: &mut dyn Write, csv: bool) -> Result<usize
                 let (fields, rest) =
                     split_csv_fields(body, 3).ok_or_else(|| bad("not a row of `score`"))?;
                 let (source, tail) = (fields[1], rest);
+                let onset = &tail[..field_end(tail).ok_or_else(|| bad("not a row of `score`"))?];
+                let key = if onset.is_empty() { fields[2] } else { onset };
+                once(
+                    &mut seen,
+                    parts,
+                    (source.to_string(), key.to_string()),
+                    k,
+                    line_no,
+                )?;
                 let (record_end, next) =
                     csv_record_end(tail).ok_or_else(|| bad("unterminated row"))?;
                 let window = windows.entry(source.to_string()).or_default();
@@ -219,6 +170,11 @@ fn merge_text(parts: &[PathBuf], out: &mut dyn Write, csv: bool) -> Result<usize
                     .and_then(|s| s.as_str())
                     .ok_or_else(|| bad("no \"source\""))?
                     .to_string();
+                let key = match row.get("onset_sample") {
+                    Some(onset) if !onset.is_null() => onset.to_string(),
+                    _ => row.get("window").map(|w| w.to_string()).unwrap_or_default(),
+                };
+                once(&mut seen, parts, (source.clone(), key), k, line_no)?;
                 let window = windows.entry(source).or_default();
                 row.insert("index".into(), index.into());
                 row.insert("window".into(), (*window).into());
@@ -228,10 +184,41 @@ fn merge_text(parts: &[PathBuf], out: &mut dyn Write, csv: bool) -> Result<usize
             }
             index += 1;
         }
+        if (index - first_index) as u64 != *expected_rows {
+            return Err(rows_differ(part, index - first_index, *expected_rows));
+        }
     }
     out.flush()
         .map_err(|e| Error::io(Path::new("<merge output>"), e))?;
     Ok(index)
+}
+
+/// Notes the row of `key` at `line` of part `k`; an error if an earlier
+/// row had that key (one collision scored by two parts).
+fn once(
+    seen: &mut HashMap<(String, String), (usize, usize)>,
+    parts: &[(PathBuf, u64)],
+    key: (String, String),
+    k: usize,
+    line: usize,
+) -> Result<()> {
+    use std::collections::hash_map::Entry;
+    match seen.entry(key) {
+        Entry::Vacant(slot) => {
+            slot.insert((k, line));
+            Ok(())
+        }
+        Entry::Occupied(first) => {
+            let ((source, at), (first_k, first_line)) = (first.key(), *first.get());
+            Err(Error::input(
+                &parts[k].0,
+                format!(
+                    "line {line}: a second row for {source} at {at} (the first is line {first_line} of {}): the parts overlap",
+                    parts[first_k].0.display()
+                ),
+            ))
+        }
+    }
 }
 
 /// The first `n` fields of a CSV record (quoted fields kept with their
@@ -287,13 +274,14 @@ fn csv_record_end(text: &str) -> Option<(usize, &str)> {
 
 /// Concatenates `[n, 6]` float32 parts into one array, streamed the way
 /// `score` streams its own (the row count patched into the header at the end).
-fn merge_npy<W: Write + Seek>(parts: &[PathBuf], out: W) -> Result<usize> {
+fn merge_npy<W: Write + Seek>(parts: &[(PathBuf, u64)], out: W) -> Result<usize> {
     let columns = NPY_COLUMNS.len();
     let err = |e| Error::io(Path::new("<merge output>"), e);
     let mut writer =
         crate::pipeline::npy::NpyStreamWriter::new(out, &[columns as u64]).map_err(err)?;
     let mut values: Vec<f32> = Vec::new();
-    for part in parts {
+    for (part, expected_rows) in parts {
+        let first_row = writer.rows();
         let mut npy = crate::pipeline::npy::NpyArray::open(part, "rows", |shape| {
             (shape.len() == 2 && shape[1] == columns as u64)
                 .then_some(())
@@ -306,6 +294,10 @@ fn merge_npy<W: Write + Seek>(parts: &[PathBuf], out: W) -> Result<usize> {
             for row in values.chunks_exact(columns) {
                 writer.write_row(row).map_err(err)?;
             }
+        }
+        let rows = (writer.rows() - first_row) as usize;
+        if rows as u64 != *expected_rows {
+            return Err(rows_differ(part, rows, *expected_rows));
         }
     }
     let rows = writer.rows() as usize;
