@@ -191,7 +191,8 @@ fn shards_cover_the_inputs_exactly_once() {
             "--shard",
             bad,
         ]);
-        assert_eq!(o.status.code(), Some(1), "{bad}");
+        // A usage error, before any work.
+        assert_eq!(o.status.code(), Some(2), "{bad}");
     }
 }
 

@@ -138,11 +138,12 @@ fn every_cut_of_a_ragged_csv_gives_each_collision_to_one_part() {
 }
 
 // 2. Case: N parts from 2 up, cuts drawn anywhere (row starts and inside
-//    rows), LF and CRLF rows: the parts' collisions are one run's, once.
+//    rows), rows ending in LF, in CRLF, or followed by a blank line: the
+//    parts' collisions are one run's, once.
 #[test]
 fn random_cuts_into_n_parts_union_to_one_scan_without_duplicates() {
     let dir = tempfile::tempdir().unwrap();
-    for (k, newline) in ["\n", "\r\n"].into_iter().enumerate() {
+    for (k, newline) in ["\n", "\r\n", "\n\n"].into_iter().enumerate() {
         let path = dir.path().join(format!("ragged-{k}.csv"));
         let rows = ragged_csv(
             &path,

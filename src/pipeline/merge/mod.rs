@@ -83,10 +83,13 @@ pub fn merge<W: Write + Seek>(parts: &[PathBuf], mut out: W) -> Result<MergeSumm
             ))
         }
     };
-    let failed_inputs = manifests
-        .iter()
-        .flat_map(|(_, m, _)| m.failed_inputs.iter().cloned())
-        .collect();
+    // A file failing where two parts read it is named once.
+    let mut failed_inputs: Vec<String> = Vec::new();
+    for failed in manifests.iter().flat_map(|(_, m, _)| &m.failed_inputs) {
+        if !failed_inputs.contains(failed) {
+            failed_inputs.push(failed.clone());
+        }
+    }
     Ok(MergeSummary {
         shards: n,
         rows,
