@@ -9,6 +9,8 @@ use clap::Parser;
 
 fn main() -> ExitCode {
     let args = cli::Cli::parse();
+    let runtime_dir = cli::process::private_runtime_dir();
+    cli::process::remove_temporary_files_on_signals(runtime_dir.as_ref().map(|d| d.path()));
     match cli::run(args) {
         Ok(code) => code,
         Err(e) => {

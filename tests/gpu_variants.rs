@@ -124,12 +124,27 @@ fn the_measured_pick_times_every_runnable_variant_and_is_cached() {
     assert_eq!(pick.criterion, "throughput");
     let measured: Vec<&str> = pick.timings.iter().map(|t| t.variant.as_str()).collect();
     let runnable: Vec<&str> = ctx.runnable_variants().iter().map(|v| v.as_str()).collect();
-    assert_eq!(measured, runnable, "every variant the device runs is timed");
+    // Every variant the device runs is timed, in order, unless the pick's
+    // time budget ran out first (a loaded machine).
+    let budget = if ctx.adapter.software {
+        rlcnn::backend::gpu::pick::SOFTWARE_PICK_BUDGET
+    } else {
+        rlcnn::backend::gpu::pick::PICK_BUDGET
+    };
+    assert!(!measured.is_empty() && runnable.starts_with(&measured));
+    assert!(
+        measured == runnable || pick.seconds >= budget.as_secs_f64(),
+        "{measured:?} of {runnable:?} in {} s",
+        pick.seconds
+    );
+    // The probe batch: 16, or 8 on a software adapter.
+    let batch = rlcnn::backend::gpu::pick::probe_batch(&ctx, 16);
+    assert_eq!(batch, if ctx.adapter.software { 8 } else { 16 });
     assert!(pick
         .timings
         .iter()
-        .all(|t| t.batch_1_ms > 0.0 && t.batch_ms > 0.0 && t.batch == 16));
-    // The fastest per window at batch 16 is the one chosen and built.
+        .all(|t| t.batch_1_ms > 0.0 && t.batch_ms > 0.0 && t.batch == batch));
+    // The fastest per window at the probe batch is the one chosen and built.
     let best = pick
         .timings
         .iter()

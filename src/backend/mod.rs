@@ -147,11 +147,42 @@ pub fn build(
     build_with(choice, weights, &options)
 }
 
+/// What building a backend reports on its way, for a program to show (the
+/// library prints nothing): see [`build_reporting`].
+#[derive(Clone, Debug, PartialEq)]
+pub enum BuildEvent {
+    /// The GPU backend runs on a software adapter (llvmpipe, lavapipe,
+    /// WARP): because it was named, or because no other adapter exists.
+    SoftwareAdapter {
+        /// The adapter.
+        adapter: gpu::AdapterSummary,
+        /// Whether the request named an adapter (else it is the only kind found).
+        named: bool,
+    },
+    /// What the kernel pick reports while it works.
+    KernelPick(gpu::pick::PickEvent),
+    /// The kernel pick is done (measured or read from the cache): its
+    /// choice and the seconds it took.
+    KernelsChosen(gpu::VariantPick),
+}
+
 /// [`build`] with every option.
 pub fn build_with(
     choice: BackendChoice,
     weights: std::sync::Arc<crate::core::weights::ModelWeights>,
     options: &BuildOptions,
+) -> Result<Box<dyn Backend>> {
+    build_reporting(choice, weights, options, &mut |_| {})
+}
+
+/// [`build_with`], telling `on_event` what a program should show: a
+/// software adapter, the kernel pick starting (it can take tens of
+/// seconds), cache problems, and the pick's choice and time.
+pub fn build_reporting(
+    choice: BackendChoice,
+    weights: std::sync::Arc<crate::core::weights::ModelWeights>,
+    options: &BuildOptions,
+    on_event: &mut dyn FnMut(BuildEvent),
 ) -> Result<Box<dyn Backend>> {
     let cpu = || -> Result<Box<dyn Backend>> {
         let cpu_options = cpu::CpuOptions {
@@ -170,7 +201,14 @@ pub fn build_with(
             None => reference::ReferenceBackend::new(weights.clone()),
         })
     };
-    let gpu = |ctx: std::sync::Arc<gpu::GpuContext>| -> Result<Box<dyn Backend>> {
+    let adapter = &options.adapter;
+    let mut gpu = |ctx: std::sync::Arc<gpu::GpuContext>| -> Result<Box<dyn Backend>> {
+        if ctx.adapter.software {
+            on_event(BuildEvent::SoftwareAdapter {
+                adapter: ctx.adapter.clone(),
+                named: adapter.names_an_adapter(),
+            });
+        }
         Ok(Box::new(match options.kernels {
             Some(kernels) => gpu::GpuBackend::with_kernel_variant(
                 ctx,
@@ -180,17 +218,27 @@ pub fn build_with(
                 kernels,
             )?,
             None => {
-                gpu::GpuBackend::with_measured_kernels(
+                let cache = gpu::pick::cache_dir();
+                if cache.is_none() {
+                    on_event(BuildEvent::KernelPick(gpu::pick::PickEvent::CacheWarning(
+                        "no cache folder for the kernel pick (RLCNN_CACHE_DIR, XDG_CACHE_HOME \
+                         and HOME are unset): it is measured on every run"
+                            .into(),
+                    )));
+                }
+                let (engine, pick) = gpu::GpuBackend::with_measured_kernels_reporting(
                     ctx,
                     &weights,
                     options.max_batch,
                     options.precision,
-                )?
-                .0
+                    cache.as_deref(),
+                    &mut |e| on_event(BuildEvent::KernelPick(e)),
+                )?;
+                on_event(BuildEvent::KernelsChosen(pick));
+                engine
             }
         }))
     };
-    let adapter = &options.adapter;
     match choice {
         BackendChoice::Cpu => cpu(),
         BackendChoice::Reference => Ok(reference()),

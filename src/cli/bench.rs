@@ -139,6 +139,12 @@ pub fn run(args: Args) -> rlcnn::Result<ExitCode> {
                 index: args.adapter_index,
                 wait_timeout: Some(Duration::from_secs_f64(args.gpu_timeout_s)),
             })?;
+            if ctx.adapter.software {
+                eprintln!(
+                    "warning: benchmarking {}, a software adapter (the CPU emulating a GPU)",
+                    ctx.adapter
+                );
+            }
             let (gpu, pick) = match args.kernels.variant() {
                 Some(kernels) => (
                     GpuBackend::with_kernel_variant(
@@ -151,11 +157,14 @@ pub fn run(args: Args) -> rlcnn::Result<ExitCode> {
                     None,
                 ),
                 None => {
-                    let (gpu, pick) = GpuBackend::with_measured_kernels(
+                    let cache = rlcnn::backend::gpu::pick::cache_dir();
+                    let (gpu, pick) = GpuBackend::with_measured_kernels_reporting(
                         ctx,
                         &weights,
                         args.max_batch,
                         args.precision.into(),
+                        cache.as_deref(),
+                        &mut |e| super::print_pick_event(&e),
                     )?;
                     (gpu, Some(pick))
                 }

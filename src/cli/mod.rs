@@ -10,6 +10,7 @@ mod init_weights;
 mod inputs;
 mod merge;
 mod monitor;
+pub mod process;
 mod ranges;
 mod recording_args;
 mod report;
@@ -267,7 +268,104 @@ impl BackendOptions {
             cpu_threads: self.threads.map(|t| t as usize),
             cpu_isa: self.cpu_isa.isa(),
         };
-        rlcnn::backend::build_with(choice, weights, &options)
+        Ok(build_reporting(choice, weights, &options)?.0)
+    }
+
+    /// [`BackendOptions::build`], also returning the kernel pick (with the
+    /// seconds it took) when the GPU backend measured or read one.
+    pub fn build_with_pick(
+        &self,
+        weights: std::sync::Arc<rlcnn::ModelWeights>,
+    ) -> rlcnn::Result<(
+        Box<dyn rlcnn::backend::Backend>,
+        Option<rlcnn::backend::gpu::VariantPick>,
+    )> {
+        let options = rlcnn::backend::BuildOptions {
+            adapter: self.request(),
+            max_batch: self.max_batch,
+            precision: self.precision.into(),
+            kernels: self.kernels.variant(),
+            cpu_threads: self.threads.map(|t| t as usize),
+            cpu_isa: self.cpu_isa.isa(),
+        };
+        build_reporting(self.backend.choice(), weights, &options)
+    }
+}
+
+/// Builds a backend, printing on stderr what the library reports on the way.
+pub fn build_reporting(
+    choice: rlcnn::backend::BackendChoice,
+    weights: std::sync::Arc<rlcnn::ModelWeights>,
+    options: &rlcnn::backend::BuildOptions,
+) -> rlcnn::Result<(
+    Box<dyn rlcnn::backend::Backend>,
+    Option<rlcnn::backend::gpu::VariantPick>,
+)> {
+    use rlcnn::backend::BuildEvent;
+    let mut chosen = None;
+    let backend =
+        rlcnn::backend::build_reporting(choice, weights, options, &mut |event| match event {
+            BuildEvent::SoftwareAdapter { adapter, named } => eprintln!(
+                "warning: running on {adapter}, a software adapter (the CPU emulating a GPU), \
+                 far slower than `--backend cpu`{}",
+                if named {
+                    ""
+                } else {
+                    "; it is the only adapter found (no GPU driver: for Vulkan, check \
+                     `vulkaninfo` or VK_ICD_FILENAMES)"
+                }
+            ),
+            BuildEvent::KernelPick(e) => print_pick_event(&e),
+            BuildEvent::KernelsChosen(pick) => {
+                print_pick_done(&pick);
+                chosen = Some(pick);
+            }
+        })?;
+    Ok((backend, chosen))
+}
+
+/// Prints what the kernel pick reports: that it is measuring, how long it
+/// may take and where it caches; cache problems as warnings.
+pub fn print_pick_event(event: &rlcnn::backend::gpu::pick::PickEvent) {
+    use rlcnn::backend::gpu::pick::PickEvent;
+    match event {
+        PickEvent::Measuring {
+            adapter,
+            software,
+            variants,
+            probe_batch,
+            time_budget,
+            cache_file,
+        } => {
+            let cached = match cache_file {
+                Some(f) => format!("the choice is cached in {}", f.display()),
+                None => "with no cache folder it is measured on every run".into(),
+            };
+            eprintln!(
+                "note: choosing GPU kernels: timing {} variant(s) ({}) on {adapter}, batches of 1 \
+                 and {probe_batch}; {} (variants left after {} s are skipped); {cached}; \
+                 `--kernels NAME` skips this",
+                variants.len(),
+                variants.join(", "),
+                if *software {
+                    "a software adapter takes up to about half a minute"
+                } else {
+                    "a few seconds on a GPU"
+                },
+                time_budget.as_secs()
+            );
+        }
+        PickEvent::CacheWarning(w) => eprintln!("warning: {w}"),
+    }
+}
+
+/// Says which kernels a measured pick chose, and in how long.
+pub fn print_pick_done(pick: &rlcnn::backend::gpu::VariantPick) {
+    if !pick.from_cache {
+        eprintln!(
+            "note: GPU kernels {} chosen ({}) in {:.1} s",
+            pick.chosen, pick.criterion, pick.seconds
+        );
     }
 }
 

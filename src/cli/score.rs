@@ -75,7 +75,9 @@ pub fn run(args: Args) -> rlcnn::Result<ExitCode> {
     guard.input("--weights", &args.weights)?;
     if let Some(out) = &args.output {
         guard.output("--output", out)?;
-        if args.shard.is_some() {
+        // A part written into a device or FIFO is not kept for `merge`, so
+        // it has no manifest.
+        if args.shard.is_some() && !rlcnn::core::files::is_written_in_place(out) {
             guard.output(
                 "--output (its shard manifest)",
                 &rlcnn::pipeline::merge::manifest_path(out),
@@ -112,7 +114,7 @@ pub fn run(args: Args) -> rlcnn::Result<ExitCode> {
 
     let weights = Arc::new(ModelWeights::load(&args.weights)?);
     let options = args.recording.options(weights.metadata.sample_rate_hz)?;
-    let backend = args.backend.build(weights.clone())?;
+    let (backend, kernel_pick) = args.backend.build_with_pick(weights.clone())?;
     let localizer = args.full_scale.apply(Localizer::new(weights, backend));
 
     let out_name = args.output.clone().unwrap_or_else(|| "<stdout>".into());
@@ -126,7 +128,11 @@ pub fn run(args: Args) -> rlcnn::Result<ExitCode> {
         FormatArg::Npy => OutputFormat::Npy,
     };
     let mut sink: Box<dyn RowSink> = match &pending_output {
-        Some(pending) => output::file_rows(format, pending.writer()?).map_err(io_err)?,
+        Some(pending) if pending.is_seekable() => {
+            output::file_rows(format, pending.writer()?).map_err(io_err)?
+        }
+        // A FIFO or terminal: NPY rows are held until the end, as for stdout.
+        Some(pending) => output::stream_rows(format, pending.writer()?),
         None => output::stream_rows(format, BufWriter::new(std::io::stdout().lock())),
     };
     for note in &notes {
@@ -213,7 +219,7 @@ pub fn run(args: Args) -> rlcnn::Result<ExitCode> {
     if let Some(pending) = pending_output {
         // A shard's part has its manifest beside it, for `rlcnn merge`;
         // written first, so a part never exists without one.
-        if let Some(shard) = shard {
+        if let Some(shard) = shard.filter(|_| !pending.is_in_place()) {
             let manifest =
                 rlcnn::pipeline::merge::ShardManifest::new(shard, format, &files, &file_bytes);
             let manifest_file =
@@ -240,6 +246,14 @@ pub fn run(args: Args) -> rlcnn::Result<ExitCode> {
         "seconds": secs,
         "windows_per_s": windows as f64 / secs.max(1e-9),
         "backend": localizer.backend().describe(),
+        // Choosing GPU kernels happens before the first window, so outside
+        // `seconds`; a measured pick can take far longer than the run.
+        "kernel_pick": kernel_pick.as_ref().map(|p| serde_json::json!({
+            "chosen": p.chosen,
+            "from_cache": p.from_cache,
+            "seconds": p.seconds,
+            "cache_file": p.cache_file.as_ref().map(|f| f.display().to_string()),
+        })),
     });
     if let Some(pending) = pending_summary {
         let target = pending.target().to_path_buf();
@@ -262,8 +276,12 @@ pub fn run(args: Args) -> rlcnn::Result<ExitCode> {
             .iter()
             .map(|(k, v)| format!("{v} {k}"))
             .collect();
+        let pick_time = match &kernel_pick {
+            Some(p) if !p.from_cache => format!(" (after {:.1} s choosing GPU kernels)", p.seconds),
+            _ => String::new(),
+        };
         eprintln!(
-            "scored {} of {} windows ({rejected} rejected{}) from {} of {} input(s){} in {secs:.2} s, {:.1} windows/s, backend: {}",
+            "scored {} of {} windows ({rejected} rejected{}) from {} of {} input(s){} in {secs:.2} s{pick_time}, {:.1} windows/s, backend: {}",
             windows - rejected,
             windows,
             if reasons.is_empty() { String::new() } else { format!(": {}", reasons.join(", ")) },

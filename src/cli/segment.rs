@@ -164,6 +164,14 @@ pub fn run(args: Args) -> rlcnn::Result<ExitCode> {
     }
 
     let windows_file = PendingFile::create(&args.output)?;
+    if !windows_file.is_seekable() {
+        return Err(Error::InvalidArgument(format!(
+            "--output {}: the windows NPY is streamed and its row count patched into the \
+             header at the end, which needs a file or device it can seek in, not a FIFO \
+             or terminal; write it to a file",
+            args.output.display()
+        )));
+    }
     let index_file = PendingFile::create(&args.index)?;
     let io = |path: &Path| {
         let path = path.to_path_buf();

@@ -76,7 +76,7 @@ pub fn run(args: Args) -> rlcnn::Result<ExitCode> {
     };
     let gpu = Localizer::new(
         weights.clone(),
-        rlcnn::backend::build_with(args.backend.choice(), weights.clone(), &options)?,
+        super::build_reporting(args.backend.choice(), weights.clone(), &options)?.0,
     );
     let cpu = Localizer::new(
         weights.clone(),

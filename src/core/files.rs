@@ -6,11 +6,19 @@
 //! (so a hard link or a symbolic link to an input is caught too).
 //! [`PendingFile`] is an output under construction: a uniquely named hidden
 //! temporary file in the output's own folder (so two runs never share one),
-//! renamed over the target only when complete, and removed if dropped before.
+//! renamed over the target only when complete, and removed if dropped before;
+//! a character device or FIFO (`/dev/null`, a pipe) is written in place
+//! instead. [`remove_temporary_files`] removes every one still open, for a
+//! program ending on a signal.
 
-use std::fs::File;
-use std::io::{BufWriter, Write};
+mod pending;
+
 use std::path::{Path, PathBuf};
+
+pub(crate) use pending::track_temporary_file;
+pub use pending::{
+    is_written_in_place, remove_temporary_files, temporary_files_removed, PendingFile,
+};
 
 use crate::error::{Error, Result};
 
@@ -114,11 +122,23 @@ impl PathGuard {
                 path.display()
             )));
         }
+        if pending::ends_in_separator(path) {
+            return Err(Error::InvalidArgument(format!(
+                "{role} {} ends in a slash, so it names a folder; name a file to write",
+                path.display()
+            )));
+        }
         let named = Self::named(role, path)?;
         if let Some(input) = self.inputs.iter().find(|i| i.id.same_file(&named.id)) {
             return Err(conflict(role, path, input, NEVER_OVER_AN_INPUT));
         }
-        if let Some(out) = self.outputs.iter().find(|o| o.id.same_file(&named.id)) {
+        // Several outputs may go to one character device (`/dev/null`),
+        // which keeps nothing; never to one file or FIFO.
+        if let Some(out) = self
+            .outputs
+            .iter()
+            .find(|o| o.id.same_file(&named.id) && !is_char_device(path))
+        {
             return Err(conflict(role, path, out, OUTPUTS_APART));
         }
         self.outputs.push(named);
@@ -141,6 +161,19 @@ impl PathGuard {
     }
 }
 
+fn is_char_device(path: &Path) -> bool {
+    #[cfg(unix)]
+    {
+        use std::os::unix::fs::FileTypeExt;
+        std::fs::metadata(path).is_ok_and(|m| m.file_type().is_char_device())
+    }
+    #[cfg(not(unix))]
+    {
+        let _ = path;
+        false
+    }
+}
+
 fn conflict(role: &str, path: &Path, other: &Named, why: &str) -> Error {
     Error::InvalidArgument(format!(
         "{role} {} is the same file as {} {}: {why}",
@@ -152,92 +185,6 @@ fn conflict(role: &str, path: &Path, other: &Named, why: &str) -> Error {
 
 const NEVER_OVER_AN_INPUT: &str = "rlcnn never writes over a file the run reads";
 const OUTPUTS_APART: &str = "two outputs cannot share a file";
-
-/// An output file under construction: writes go to a hidden temporary file
-/// beside the target, `.NAME.XXXXXX.partial`, unique per run, which
-/// [`PendingFile::commit`] renames over the target. Dropped uncommitted (an
-/// error, a panic), the temporary file is removed and the target untouched.
-pub struct PendingFile {
-    target: PathBuf,
-    temp: tempfile::NamedTempFile,
-}
-
-impl PendingFile {
-    /// Creates the temporary file in the target's folder.
-    pub fn create(target: &Path) -> Result<Self> {
-        let name = target
-            .file_name()
-            .ok_or_else(|| {
-                Error::InvalidArgument(format!("{} does not name a file", target.display()))
-            })?
-            .to_string_lossy()
-            .into_owned();
-        let folder = match target.parent() {
-            Some(p) if !p.as_os_str().is_empty() => p,
-            _ => Path::new("."),
-        };
-        let prefix = format!(".{name}.");
-        let mut builder = tempfile::Builder::new();
-        builder.prefix(&prefix).suffix(".partial");
-        // An output gets the permissions any new file gets (0666 less the
-        // umask), not a temporary file's owner-only 0600.
-        #[cfg(unix)]
-        {
-            use std::os::unix::fs::PermissionsExt;
-            builder.permissions(std::fs::Permissions::from_mode(0o666));
-        }
-        let temp = builder
-            .tempfile_in(folder)
-            .map_err(|e| Error::io(folder, e))?;
-        Ok(PendingFile {
-            target: target.to_path_buf(),
-            temp,
-        })
-    }
-
-    /// The file the output will have once committed.
-    pub fn target(&self) -> &Path {
-        &self.target
-    }
-
-    /// Where the bytes go until then.
-    pub fn temp_path(&self) -> &Path {
-        self.temp.path()
-    }
-
-    /// A buffered writer to the temporary file (a second handle to it).
-    pub fn writer(&self) -> Result<BufWriter<File>> {
-        let file = self
-            .temp
-            .as_file()
-            .try_clone()
-            .map_err(|e| Error::io(self.temp.path(), e))?;
-        Ok(BufWriter::new(file))
-    }
-
-    /// Flushes to disk and renames the temporary file over the target.
-    pub fn commit(self) -> Result<()> {
-        self.temp
-            .as_file()
-            .sync_all()
-            .map_err(|e| Error::io(self.temp.path(), e))?;
-        let target = self.target;
-        self.temp
-            .persist(&target)
-            .map_err(|e| Error::io(&target, e.error))?;
-        Ok(())
-    }
-
-    /// Writes `bytes` and commits.
-    pub fn write_all_and_commit(self, bytes: &[u8]) -> Result<()> {
-        let mut w = self.writer()?;
-        w.write_all(bytes)
-            .and_then(|()| w.flush())
-            .map_err(|e| Error::io(self.temp.path(), e))?;
-        drop(w);
-        self.commit()
-    }
-}
 
 /// Whether two paths name the same file (by canonical path, and on Unix by
 /// device and inode, so hard links count); `false` when either cannot be resolved.
