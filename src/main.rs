@@ -13,6 +13,13 @@ fn main() -> ExitCode {
     cli::process::remove_temporary_files_on_signals(runtime_dir.as_ref().map(|d| d.path()));
     match cli::run(args) {
         Ok(code) => code,
+        // The reader of a pipe went away (`rlcnn score … | head`): end as
+        // any Unix filter does then, quietly, by SIGPIPE.
+        Err(e) if cli::process::is_broken_pipe(&e) => {
+            drop(runtime_dir);
+            cli::process::end_by_sigpipe();
+            ExitCode::from(cli::EXIT_FAILURE)
+        }
         Err(e) => {
             eprintln!("error: {e}");
             ExitCode::from(cli::EXIT_FAILURE)

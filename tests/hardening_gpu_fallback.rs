@@ -34,7 +34,7 @@ fn score_gpu(weights: &Path, input: &Path, cache: Option<&Path>, extra: &[&str])
             "--max-batch",
             "16",
             "--output",
-            "/dev/null",
+            s(&input.with_extension("csv")),
         ])
         .args(extra);
     match cache {
@@ -94,7 +94,7 @@ fn case1_a_software_adapter_is_named_and_the_kernel_pick_says_what_it_does() {
             "--max-batch",
             "16",
             "--output",
-            "/dev/null",
+            s(&input.with_extension("csv")),
         ])
         .args(["--summary-json", s(&summary)])
         .env("RLCNN_CACHE_DIR", &cache)
@@ -244,5 +244,44 @@ fn case5_an_adapter_request_that_names_nothing_lists_what_there_is() {
             "the adapters are listed: {}",
             stderr(&o)
         );
+    }
+}
+
+#[test]
+fn case6_with_no_vulkan_driver_the_gl_fallback_is_named_or_the_error_says_how_to_get_one() {
+    let dir = tempfile::tempdir().unwrap();
+    let weights = gru_weights(dir.path());
+    let input = windows_input(dir.path(), 2);
+    let cache = dir.path().join("cache");
+    let nowhere = dir.path().join("no-such-driver.json");
+    let o = Command::new(env!("CARGO_BIN_EXE_rlcnn"))
+        .args(["score", "--weights", s(&weights), "--input", s(&input)])
+        .args([
+            "--backend",
+            "gpu",
+            "--max-batch",
+            "16",
+            "--output",
+            s(&input.with_extension("csv")),
+        ])
+        .env("RLCNN_CACHE_DIR", &cache)
+        .env("VK_ICD_FILENAMES", &nowhere)
+        .env("VK_DRIVER_FILES", &nowhere)
+        .env_remove("XDG_RUNTIME_DIR")
+        .output()
+        .unwrap();
+    let err = stderr(&o);
+    match o.status.code() {
+        // Mesa's OpenGL (llvmpipe) is installed: it runs, said so.
+        Some(0) => {
+            assert!(err.contains("warning: running on llvmpipe"), "{err}");
+            assert!(err.contains("(Gl, Cpu"), "the GL adapter is named: {err}");
+            assert!(err.contains(MEASURING), "{err}");
+            assert!(err.contains("choosing GPU kernels)"), "{err}");
+            assert_no_error_line(&o);
+        }
+        // Nothing at all: the error says how to get an adapter.
+        Some(1) => assert!(err.contains("mesa-vulkan-drivers"), "{err}"),
+        other => panic!("exit {other:?}: {err}"),
     }
 }

@@ -352,6 +352,7 @@ fn case7_an_output_path_ending_in_a_slash_is_refused_before_any_work() {
 }
 
 #[test]
+#[cfg(target_os = "linux")]
 fn case8_the_summary_and_the_rows_share_a_file_only_when_it_is_a_device() {
     let dir = tempfile::tempdir().unwrap();
     let weights = gru_weights(dir.path());
@@ -375,18 +376,20 @@ fn case8_the_summary_and_the_rows_share_a_file_only_when_it_is_a_device() {
         stderr(&o)
     );
     assert!(!out.exists());
+    let null = char_device(dir.path(), "null", 3, "/dev/null");
     let o = score_cpu(
         &weights,
         &[
             "--input",
             s(&input),
             "--output",
-            "/dev/null",
+            s(&null),
             "--summary-json",
-            "/dev/null",
+            s(&null),
         ],
     );
     assert_eq!(o.status.code(), Some(0), "{}", stderr(&o));
+    assert_eq!(file_kind(&null), "char device");
 }
 
 #[test]
@@ -458,4 +461,91 @@ fn case11_segment_refuses_windows_into_a_fifo_and_a_shard_into_a_device_has_no_m
     assert_eq!(o.status.code(), Some(0), "{}", stderr(&o));
     let manifest = rlcnn::pipeline::merge::manifest_path(&null);
     assert!(!manifest.exists(), "{} was written", manifest.display());
+}
+
+#[test]
+#[cfg(unix)]
+fn case12_a_reader_that_goes_away_ends_the_run_quietly_by_sigpipe() {
+    use std::io::Read;
+    use std::os::unix::process::ExitStatusExt;
+    let dir = tempfile::tempdir().unwrap();
+    let weights = gru_weights(dir.path());
+    // Far more rows than a pipe's buffer holds, so the run is still writing.
+    let input = windows_input(dir.path(), 3000);
+    for output in [None, Some("/dev/stdout")] {
+        let mut cmd = Command::new(env!("CARGO_BIN_EXE_rlcnn"));
+        cmd.args(["score", "--weights", s(&weights), "--input", s(&input)])
+            .args(["--backend", "cpu", "-q"]);
+        if let Some(out) = output {
+            cmd.args(["--output", out]);
+        }
+        let mut child = cmd
+            .stdout(Stdio::piped())
+            .stderr(Stdio::piped())
+            .spawn()
+            .unwrap();
+        let mut head = [0u8; 16];
+        child.stdout.take().unwrap().read_exact(&mut head).unwrap();
+        // The read end is dropped here, as `| head -c 16` does.
+        let o = child.wait_with_output().unwrap();
+        assert_eq!(o.status.signal(), Some(libc::SIGPIPE), "{:?}", o.status);
+        assert_eq!(stderr(&o), "", "no error line for a reader that left");
+    }
+}
+
+#[test]
+#[cfg(unix)]
+fn case13_output_dash_is_standard_output() {
+    let dir = tempfile::tempdir().unwrap();
+    let weights = gru_weights(dir.path());
+    let input = windows_input(dir.path(), 3);
+    let o = Command::new(env!("CARGO_BIN_EXE_rlcnn"))
+        .args(["score", "--weights", s(&weights), "--input", s(&input)])
+        .args([
+            "--backend",
+            "cpu",
+            "-q",
+            "--output",
+            "-",
+            "--summary-json",
+            "-",
+        ])
+        .current_dir(dir.path())
+        .output()
+        .unwrap();
+    assert_eq!(o.status.code(), Some(0), "{}", stderr(&o));
+    let out = stdout(&o);
+    assert!(out.starts_with("index,source"), "{out}");
+    assert!(
+        out.contains("\"windows\": 3"),
+        "the summary follows the rows: {out}"
+    );
+    assert!(!dir.path().join("-").exists(), "no file named -");
+}
+
+#[test]
+#[cfg(unix)]
+fn case14_dev_stdout_onto_a_file_opened_for_appending_appends() {
+    let dir = tempfile::tempdir().unwrap();
+    let weights = gru_weights(dir.path());
+    let input = windows_input(dir.path(), 2);
+    let log = dir.path().join("log.csv");
+    std::fs::write(&log, "earlier lines\n").unwrap();
+    let appending = std::fs::OpenOptions::new().append(true).open(&log).unwrap();
+    let o = Command::new(env!("CARGO_BIN_EXE_rlcnn"))
+        .args(["score", "--weights", s(&weights), "--input", s(&input)])
+        .args(["--backend", "cpu", "-q", "--output", "/dev/stdout"])
+        .stdout(appending)
+        .stderr(Stdio::piped())
+        .output()
+        .unwrap();
+    assert_eq!(o.status.code(), Some(0), "{}", stderr(&o));
+    let text = std::fs::read_to_string(&log).unwrap();
+    assert!(text.starts_with("earlier lines\nindex,source"), "{text}");
+    assert_eq!(text.lines().count(), 4, "{text}");
+    assert!(
+        hidden_files(dir.path()).is_empty(),
+        "{:?}",
+        hidden_files(dir.path())
+    );
 }

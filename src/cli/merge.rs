@@ -12,7 +12,7 @@ pub struct Args {
     #[arg(required = true)]
     parts: Vec<PathBuf>,
     /// The merged output: what one `score` run over the same inputs writes.
-    #[arg(long)]
+    #[arg(long, value_parser = super::process::output_path)]
     output: PathBuf,
     /// No summary on standard error.
     #[arg(short, long)]

@@ -61,3 +61,27 @@ pub fn remove_temporary_files_on_signals(runtime_dir: Option<&Path>) {
 /// Signals are not caught where there are none.
 #[cfg(not(unix))]
 pub fn remove_temporary_files_on_signals(_runtime_dir: Option<&Path>) {}
+
+/// Whether `e` is a write into a pipe whose reader has gone.
+pub fn is_broken_pipe(e: &rlcnn::Error) -> bool {
+    matches!(e, rlcnn::Error::Io { source, .. } if source.kind() == std::io::ErrorKind::BrokenPipe)
+}
+
+/// Ends the process by SIGPIPE's default action, as a filter whose reader
+/// went away ends (Rust programs ignore SIGPIPE and see the error instead).
+/// Returns only where there is no such signal.
+pub fn end_by_sigpipe() {
+    #[cfg(unix)]
+    {
+        let _ = signal_hook::low_level::emulate_default_handler(signal_hook::consts::SIGPIPE);
+    }
+}
+
+/// An output path as given, `-` meaning standard output (`/dev/stdout`,
+/// written in place like any descriptor).
+pub fn output_path(text: &str) -> Result<PathBuf, String> {
+    if text == "-" && cfg!(unix) {
+        return Ok(PathBuf::from("/dev/stdout"));
+    }
+    Ok(PathBuf::from(text))
+}

@@ -40,9 +40,10 @@ pub struct Args {
     /// --output, a manifest is written beside the part for `rlcnn merge`.
     #[arg(long)]
     shard: Option<String>,
-    /// Output file; standard output when absent. Written to a hidden
-    /// temporary file beside it and renamed when complete.
-    #[arg(long)]
+    /// Output file; standard output when absent or `-`. Written to a hidden
+    /// temporary file beside it and renamed when complete; a device or FIFO
+    /// (`/dev/null`) is written into directly.
+    #[arg(long, value_parser = super::process::output_path)]
     output: Option<PathBuf>,
     #[arg(long, value_enum, default_value_t = FormatArg::Csv)]
     format: FormatArg,
@@ -55,8 +56,8 @@ pub struct Args {
     /// notes on inputs are still reported).
     #[arg(short, long)]
     quiet: bool,
-    /// Write the run's summary as JSON.
-    #[arg(long)]
+    /// Write the run's summary as JSON (`-`: standard output).
+    #[arg(long, value_parser = super::process::output_path)]
     summary_json: Option<PathBuf>,
 }
 

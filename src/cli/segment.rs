@@ -25,8 +25,9 @@ pub struct Args {
     /// Windows out: NPY [N, 400, 6], raw (unnormalized) values.
     #[arg(long)]
     output: PathBuf,
-    /// Index out (CSV): one row per detected collision, in input order.
-    #[arg(long)]
+    /// Index out (CSV): one row per detected collision, in input order
+    /// (`-`: standard output).
+    #[arg(long, value_parser = super::process::output_path)]
     index: PathBuf,
     /// Take the sample rate and pre-trigger length from these weights.
     #[arg(long)]

@@ -132,12 +132,13 @@ impl PathGuard {
         if let Some(input) = self.inputs.iter().find(|i| i.id.same_file(&named.id)) {
             return Err(conflict(role, path, input, NEVER_OVER_AN_INPUT));
         }
-        // Several outputs may go to one character device (`/dev/null`),
-        // which keeps nothing; never to one file or FIFO.
+        // Several outputs may go to one device, FIFO or descriptor
+        // (`/dev/null`, standard output), written in place one after the
+        // other; never to one file, which each would replace.
         if let Some(out) = self
             .outputs
             .iter()
-            .find(|o| o.id.same_file(&named.id) && !is_char_device(path))
+            .find(|o| o.id.same_file(&named.id) && !pending::is_written_in_place(path))
         {
             return Err(conflict(role, path, out, OUTPUTS_APART));
         }
@@ -158,19 +159,6 @@ impl PathGuard {
             path: path.to_path_buf(),
             id,
         })
-    }
-}
-
-fn is_char_device(path: &Path) -> bool {
-    #[cfg(unix)]
-    {
-        use std::os::unix::fs::FileTypeExt;
-        std::fs::metadata(path).is_ok_and(|m| m.file_type().is_char_device())
-    }
-    #[cfg(not(unix))]
-    {
-        let _ = path;
-        false
     }
 }
 
