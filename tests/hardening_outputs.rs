@@ -549,3 +549,33 @@ fn case14_dev_stdout_onto_a_file_opened_for_appending_appends() {
         hidden_files(dir.path())
     );
 }
+
+#[test]
+#[cfg(target_os = "linux")]
+fn case15_a_run_started_with_sighup_ignored_as_by_nohup_goes_on_after_a_hangup() {
+    use std::os::unix::process::CommandExt;
+    let dir = tempfile::tempdir().unwrap();
+    let weights = gru_weights(dir.path());
+    let input = windows_input(dir.path(), 300);
+    let out = dir.path().join("scores.csv");
+    let mut cmd = Command::new(env!("CARGO_BIN_EXE_rlcnn"));
+    cmd.args(["score", "--weights", s(&weights), "--input", s(&input)])
+        .args(["--backend", "reference", "--batch-size", "1", "-q"])
+        .args(["--output", s(&out)])
+        .stdout(Stdio::null())
+        .stderr(Stdio::piped());
+    // SAFETY: only async-signal-safe calls between fork and exec.
+    unsafe {
+        cmd.pre_exec(|| {
+            libc::signal(libc::SIGHUP, libc::SIG_IGN);
+            Ok(())
+        });
+    }
+    let mut child = cmd.spawn().unwrap();
+    wait_for_rows_in_a_temporary_file(dir.path(), &mut child);
+    // SAFETY: signals a child process of this test.
+    assert_eq!(unsafe { libc::kill(child.id() as i32, libc::SIGHUP) }, 0);
+    let o = child.wait_with_output().unwrap();
+    assert_eq!(o.status.code(), Some(0), "{:?} {}", o.status, stderr(&o));
+    assert_eq!(std::fs::read_to_string(&out).unwrap().lines().count(), 301);
+}

@@ -37,7 +37,14 @@ pub fn private_runtime_dir() -> Option<tempfile::TempDir> {
 #[cfg(unix)]
 pub fn remove_temporary_files_on_signals(runtime_dir: Option<&Path>) {
     use signal_hook::consts::{SIGHUP, SIGINT, SIGTERM};
-    let Ok(mut signals) = signal_hook::iterator::Signals::new([SIGINT, SIGTERM, SIGHUP]) else {
+    // A signal the run was started ignoring stays ignored: under `nohup`
+    // (SIGHUP) or as a shell script's background job (SIGINT) a handler
+    // would make the run end where its user asked it not to.
+    let caught: Vec<i32> = [SIGINT, SIGTERM, SIGHUP]
+        .into_iter()
+        .filter(|&s| !ignored(s))
+        .collect();
+    let Ok(mut signals) = signal_hook::iterator::Signals::new(caught) else {
         // Without the handler a signal ends the run as it always did.
         return;
     };
@@ -56,6 +63,25 @@ pub fn remove_temporary_files_on_signals(runtime_dir: Option<&Path>) {
             }
         });
     drop(started);
+}
+
+/// Whether `signal` is ignored (SIG_IGN) as the process starts.
+#[cfg(target_os = "linux")]
+fn ignored(signal: i32) -> bool {
+    // SAFETY: sigaction with no new action only reads the current one into
+    // `old`, a zeroed struct of the right type.
+    unsafe {
+        let mut old: libc::sigaction = std::mem::zeroed();
+        libc::sigaction(signal, std::ptr::null(), &mut old) == 0
+            && old.sa_sigaction == libc::SIG_IGN
+    }
+}
+
+/// Where the current action cannot be read, SIGHUP is left as it is (so
+/// `nohup` keeps working) and the others are caught.
+#[cfg(all(unix, not(target_os = "linux")))]
+fn ignored(signal: i32) -> bool {
+    signal == signal_hook::consts::SIGHUP
 }
 
 /// Signals are not caught where there are none.
