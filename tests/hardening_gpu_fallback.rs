@@ -97,13 +97,15 @@ fn case1_a_software_adapter_is_named_and_the_kernel_pick_says_what_it_does() {
             s(&input.with_extension("csv")),
         ])
         .args(["--summary-json", s(&summary)])
+        // lavapipe (Vulkan) or llvmpipe (GL): a software adapter even on a
+        // machine with a GPU.
+        .args(["--adapter", "llvmpipe"])
         .env("RLCNN_CACHE_DIR", &cache)
         .env_remove("XDG_RUNTIME_DIR");
     let o = cmd.output().unwrap();
     assert_eq!(o.status.code(), Some(0), "{}", stderr(&o));
     let err = stderr(&o);
-    let adapter = rlcnn::backend::gpu::list_adapters();
-    assert!(adapter.iter().any(|a| a.software), "{adapter:?}");
+    assert!(err.contains("warning: running on llvmpipe"), "{err}");
     assert!(err.contains("software adapter"), "{err}");
     assert!(err.contains(MEASURING), "{err}");
     assert!(err.contains(s(&cache)), "the cache folder is named: {err}");
@@ -121,7 +123,7 @@ fn case1_a_software_adapter_is_named_and_the_kernel_pick_says_what_it_does() {
         &weights,
         &input,
         Some(&cache),
-        &["--summary-json", s(&summary)],
+        &["--summary-json", s(&summary), "--adapter", "llvmpipe"],
     );
     assert_eq!(o.status.code(), Some(0), "{}", stderr(&o));
     assert!(!stderr(&o).contains(MEASURING), "{}", stderr(&o));
@@ -274,8 +276,11 @@ fn case6_with_no_vulkan_driver_the_gl_fallback_is_named_or_the_error_says_how_to
     match o.status.code() {
         // Mesa's OpenGL (llvmpipe) is installed: it runs, said so.
         Some(0) => {
-            assert!(err.contains("warning: running on llvmpipe"), "{err}");
-            assert!(err.contains("(Gl, Cpu"), "the GL adapter is named: {err}");
+            assert!(err.contains("(Gl, "), "an OpenGL adapter runs it: {err}");
+            // Mesa's llvmpipe (a machine with a GPU may have its own GL).
+            if err.contains("(Gl, Cpu") {
+                assert!(err.contains("warning: running on llvmpipe"), "{err}");
+            }
             assert!(err.contains(MEASURING), "{err}");
             assert!(err.contains("choosing GPU kernels)"), "{err}");
             assert_no_error_line(&o);
