@@ -661,7 +661,7 @@ fn a_state_dict_with_other_names_is_mapped_by_structure() {
     assert!(back.weights.tensors().eq(w.tensors()));
     let said = back.notes.join("\n");
     assert!(
-        said.contains("root.10 → root.fc1") && said.contains("root.6 → root.bn2"),
+        said.contains("10 → root.fc1") && said.contains("6 → root.bn2"),
         "{said}"
     );
 

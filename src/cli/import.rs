@@ -57,6 +57,61 @@ pub struct Args {
     /// Storage type of the tensors written.
     #[arg(long, value_enum, default_value_t = DtypeArg::F32)]
     dtype: DtypeArg,
+    /// For a PyTorch state_dict whose stage modules are not named root,
+    /// upper and lower: STAGE=PREFIX, the tensors under PREFIX are that
+    /// stage's (e.g. --stage-prefix root=model_root. --stage-prefix
+    /// upper=leaf_up. --stage-prefix lower=leaf_down.).
+    #[arg(long = "stage-prefix", value_name = "STAGE=PREFIX", value_parser = stage_prefix)]
+    stage_prefixes: Vec<(String, String)>,
+    /// For a PyTorch state_dict whose structure leaves two readings (import
+    /// says which): MODULE=LAYER pins the file's module MODULE as rlcnn's
+    /// LAYER (conv1, bn1, conv2, bn2, fc1, fc2, fc3; bnN follows convN),
+    /// e.g. --layer root.bn_pre=bn1.
+    #[arg(long = "layer", value_name = "MODULE=LAYER", value_parser = module_layer)]
+    layers: Vec<(String, String)>,
+    /// For an RL-CNN root ending in two softmax units: the unit that is
+    /// P(upper), 0 or 1 (1 when left out, and import says so).
+    #[arg(long, value_parser = clap::value_parser!(u8).range(0..=1))]
+    root_upper_unit: Option<u8>,
+}
+
+/// `STAGE=PREFIX`: a stage rlcnn has and a tensor-name prefix, ending at a
+/// module boundary (a `.` is added where missing).
+fn stage_prefix(v: &str) -> Result<(String, String), String> {
+    let (stage, prefix) = v
+        .split_once('=')
+        .ok_or("takes STAGE=PREFIX, e.g. root=model_root.")?;
+    if !["root", "upper", "lower"].contains(&stage) {
+        return Err(format!(
+            "stage `{stage}` is not one of rlcnn's: root, upper, lower"
+        ));
+    }
+    if prefix.is_empty() || prefix == "." {
+        return Err("the prefix is empty; name the module the stage's tensors are under".into());
+    }
+    let prefix = if prefix.ends_with('.') {
+        prefix.to_string()
+    } else {
+        format!("{prefix}.")
+    };
+    Ok((stage.to_string(), prefix))
+}
+
+/// `MODULE=LAYER`.
+fn module_layer(v: &str) -> Result<(String, String), String> {
+    let (module, layer) = v
+        .split_once('=')
+        .ok_or("takes MODULE=LAYER, e.g. root.bn_pre=bn1")?;
+    let known = [
+        "conv1", "conv2", "bn1", "bn2", "fc1", "fc2", "fc3", "rnn", "fc",
+    ];
+    if module.is_empty() || !known.contains(&layer) {
+        return Err(format!(
+            "LAYER must be one of rlcnn's layers ({}), MODULE the file's module name",
+            known.join(", ")
+        ));
+    }
+    Ok((module.trim_end_matches('.').to_string(), layer.to_string()))
 }
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
@@ -89,6 +144,22 @@ pub fn run(args: Args) -> rlcnn::Result<ExitCode> {
         guard.input("--fit-normalization", fit)?;
     }
     guard.output("--out", &args.out)?;
+    for (i, (stage, prefix)) in args.stage_prefixes.iter().enumerate() {
+        for (other, other_prefix) in &args.stage_prefixes[..i] {
+            if other == stage || other_prefix == prefix {
+                return Err(Error::InvalidArgument(format!(
+                    "--stage-prefix {stage}={prefix} repeats a stage or a prefix of --stage-prefix {other}={other_prefix}"
+                )));
+            }
+        }
+    }
+    for (i, (module, _)) in args.layers.iter().enumerate() {
+        if args.layers[..i].iter().any(|(m, _)| m == module) {
+            return Err(Error::InvalidArgument(format!(
+                "--layer {module}=… is given twice"
+            )));
+        }
+    }
     let options = ImportOptions {
         architecture: args.architecture.map(Into::into),
         flatten: args.flatten.map(Into::into),
@@ -97,6 +168,9 @@ pub fn run(args: Args) -> rlcnn::Result<ExitCode> {
         sample_rate_hz: args.sample_rate_hz,
         pre_trigger_samples: args.pre_trigger_samples,
         command: Some(std::env::args().collect::<Vec<_>>().join(" ")),
+        stage_prefixes: args.stage_prefixes.clone(),
+        layers: args.layers.clone(),
+        root_upper_unit: args.root_upper_unit.map(usize::from),
     };
     let imported = interop::import(&args.input, &options)?;
     let dtype = match args.dtype {

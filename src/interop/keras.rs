@@ -105,6 +105,7 @@ pub(super) fn read(bytes: &[u8], origin: &Path) -> Result<ForeignModel> {
         metadata: BTreeMap::new(),
         notes,
         folded_batch_norms,
+        source_names: BTreeMap::new(),
     })
 }
 

@@ -12,8 +12,10 @@
 //!   `tools/keras_weights.py` (h5py), mapped by layer kind and shape;
 //! - `onnx/`: ONNX graphs in and out.
 
+mod hints;
 mod keras;
 pub mod onnx;
+mod order;
 mod state_dict;
 mod structure;
 
@@ -50,6 +52,17 @@ pub struct ImportOptions {
     pub pre_trigger_samples: Option<usize>,
     /// Recorded as the file's `command` (how it was made).
     pub command: Option<String>,
+    /// For a PyTorch `state_dict` whose stage modules are not named `root`,
+    /// `upper`, `lower`: `(stage, prefix)`, e.g. `("root", "model_root.")`
+    /// (the tensors under `prefix` are that stage's).
+    pub stage_prefixes: Vec<(String, String)>,
+    /// Modules of a PyTorch `state_dict` pinned to rlcnn's layers where the
+    /// file leaves two readings: `(module as the file names it, layer)`,
+    /// e.g. `("root.bn_pre", "bn1")`.
+    pub layers: Vec<(String, String)>,
+    /// For a root ending in two softmax units: the unit that is P(upper)
+    /// (0 or 1; taken as 1, and said, when `None`).
+    pub root_upper_unit: Option<usize>,
 }
 
 /// What a source file holds, before the rlcnn metadata is complete.
@@ -76,6 +89,9 @@ pub struct ForeignModel {
     /// prefixes such as `root.bn1`): identity placeholders, their variance
     /// set to `1 − eps` once the epsilon is known.
     pub folded_batch_norms: Vec<String>,
+    /// The file's own name of each tensor the reader renamed (rlcnn name →
+    /// the file's), so problems name what the user knows.
+    pub source_names: BTreeMap<String, String>,
 }
 
 /// An imported model and what the import filled in.
@@ -96,32 +112,57 @@ pub struct Imported {
 /// `lower.onnx`), or a safetensors file: a PyTorch `state_dict` or a Keras
 /// dump written by `tools/keras_weights.py`.
 pub fn import(source: &Path, options: &ImportOptions) -> Result<Imported> {
-    let foreign = read_source(source)?;
+    let foreign = read_source_with(source, options)?;
     complete(foreign, options)
 }
 
 /// The source file read as a [`ForeignModel`], its kind told by its name
 /// and contents.
 pub fn read_source(source: &Path) -> Result<ForeignModel> {
+    read_source_with(source, &ImportOptions::default())
+}
+
+/// [`read_source`] with the options that steer reading a PyTorch
+/// `state_dict` (`stage_prefixes`, `layers`).
+pub fn read_source_with(source: &Path, options: &ImportOptions) -> Result<ForeignModel> {
     let ext = source
         .extension()
         .map(|e| e.to_string_lossy().to_ascii_lowercase());
+    let onnx = source.is_dir() || ext.as_deref() == Some("onnx");
+    if onnx {
+        refuse_state_dict_options(source, options, "ONNX graphs")?;
+        return onnx::read_onnx(source);
+    }
     match ext.as_deref() {
-        _ if source.is_dir() => onnx::read_onnx(source),
-        Some("onnx") => onnx::read_onnx(source),
         Some("h5") | Some("keras") => Err(Error::input(
             source,
             "Keras files are read through a dump of their weights: run\n  python3 tools/keras_weights.py root=MODEL.keras --out MODEL.keras.safetensors\n(h5py and numpy only; for RL-CNN name all three: root=… upper=… lower=…) and import that file",
         )),
         _ => {
             let bytes = read_safetensors_bytes(source)?;
+            if let Err(e) = parse_safetensors(&bytes, source) {
+                return Err(hints::sniff(&bytes, source).unwrap_or(e));
+            }
             if keras::is_keras_dump(&bytes, source)? {
+                refuse_state_dict_options(source, options, "a Keras dump")?;
                 keras::read(&bytes, source)
             } else {
-                state_dict::read(&bytes, source)
+                state_dict::read(&bytes, source, options)
             }
         }
     }
+}
+
+/// `--stage-prefix` and `--layer` steer a PyTorch `state_dict` only: the
+/// other sources name their stages by file and order their layers.
+fn refuse_state_dict_options(source: &Path, options: &ImportOptions, what: &str) -> Result<()> {
+    if options.stage_prefixes.is_empty() && options.layers.is_empty() {
+        return Ok(());
+    }
+    Err(Error::InvalidArgument(format!(
+        "{}: --stage-prefix and --layer are for a PyTorch state_dict; {what} name their stages by file and order their layers themselves",
+        source.display()
+    )))
 }
 
 /// Fills the rlcnn metadata of `foreign` (options first, then what the
@@ -307,6 +348,22 @@ pub fn complete(foreign: ForeignModel, options: &ImportOptions) -> Result<Import
     }
 
     let mut tensors = foreign.tensors;
+    let mut notes = foreign.notes;
+    if architecture == Architecture::RlCnn {
+        let unit = options.root_upper_unit.unwrap_or(1);
+        match hints::softmax_root_as_sigmoid(&mut tensors, unit) {
+            Some(Ok(note)) if options.root_upper_unit.is_none() => assumptions.push(note),
+            Some(Ok(note)) => notes.push(note),
+            Some(Err(e)) => return Err(Error::InvalidArgument(e)),
+            None if options.root_upper_unit.is_some() => {
+                return Err(Error::InvalidArgument(format!(
+                    "{}: --root-upper-unit is for a root ending in two softmax units; this root ends in one (a sigmoid)",
+                    origin.display()
+                )))
+            }
+            None => {}
+        }
+    }
     if flatten == FlattenOrder::Hwc {
         for stage in model.stages() {
             if let Some((map, dense)) = flatten_site(stage) {
@@ -318,7 +375,6 @@ pub fn complete(foreign: ForeignModel, options: &ImportOptions) -> Result<Import
             }
         }
     }
-    let mut notes = foreign.notes;
     if !foreign.folded_batch_norms.is_empty() {
         let identity_var = (1.0 - metadata.bn_eps) as f32;
         for bn in &foreign.folded_batch_norms {
@@ -331,8 +387,13 @@ pub fn complete(foreign: ForeignModel, options: &ImportOptions) -> Result<Import
             foreign.folded_batch_norms.join(", ")
         ));
     }
+    let pooling = hints::pooling_hint(&tensors);
     let weights = ModelWeights::from_tensors(metadata, tensors).map_err(|e| match e {
-        Error::InvalidWeights { problems, .. } => invalid(problems),
+        Error::InvalidWeights { problems, .. } => invalid(hints::bounded_problems(
+            problems,
+            &foreign.source_names,
+            pooling,
+        )),
         other => other,
     })?;
     Ok(Imported {

@@ -65,7 +65,9 @@ pub fn name_stage(prefix: &str, mut layers: Vec<FoundLayer>) -> Result<NamedStag
             _ => None,
         })
         .collect();
-    let rl_cnn_stage = matches!(dense_outputs.as_slice(), [_, _, 1] | [_, 4]);
+    // A root may end in two softmax units instead of one sigmoid
+    // (`crate::interop::complete` converts it exactly).
+    let rl_cnn_stage = matches!(dense_outputs.as_slice(), [_, _, 1 | 2] | [_, 4]);
     let mut folded_batch_norms = Vec::new();
     if convs_only && rl_cnn_stage {
         folded_batch_norms = insert_identity_batch_norms(&mut layers)
@@ -141,14 +143,20 @@ fn name_layers(
             (RecurrentCell::Gru, 1) => Architecture::Gru,
             (RecurrentCell::Gru, _) => Architecture::BiGru,
         }),
-        (None, 2, 2, 3, Some(1)) => StageKind::RlCnnRoot,
+        (None, 2, 2, 3, Some(1 | 2)) => StageKind::RlCnnRoot,
         (None, 2, 2, 2, Some(4)) => StageKind::RlCnnLeaf,
         (None, 2, 2, 2, Some(8)) => StageKind::SingleStage(Architecture::BnDcnn),
         (None, 2, 0, 2, Some(8)) => StageKind::SingleStage(Architecture::Dcnn),
         _ => {
+            let whole = convs > 2 || denses > 3;
             return Err(format!(
-                "found {summary}: not a stage of any of rlcnn's architectures (RL-CNN root: 2 conv + 2 batch norm + 3 dense ending in 1; leaf: 2 + 2 + 2 ending in 4; BN-DCNN/DCNN: 2 conv (+ 2 batch norm) + 2 dense ending in 8; LSTM/GRU (bidirectional or not) + 1 dense ending in 8)"
-            ))
+                "found {summary}{}: not a stage of any of rlcnn's architectures (RL-CNN root: 2 conv + 2 batch norm + 3 dense ending in 1; leaf: 2 + 2 + 2 ending in 4; BN-DCNN/DCNN: 2 conv (+ 2 batch norm) + 2 dense ending in 8; LSTM/GRU (bidirectional or not) + 1 dense ending in 8)",
+                if whole {
+                    " (more layers than one stage has: is this a whole RL-CNN in one graph or module? rlcnn reads one per stage: root, upper and lower, e.g. torch.onnx.export(model.root, x, \"onnx/root.onnx\") and the same for model.upper and model.lower, then import the folder)"
+                } else {
+                    ""
+                }
+            ));
         }
     };
     let recurrent_model = recurrent.is_some();
@@ -201,7 +209,7 @@ pub fn architecture_of(kinds: &BTreeMap<String, StageKind>) -> Result<Architectu
         }
         (Some(StageKind::SingleStage(a)), None, None, 1) => Ok(a),
         (Some(StageKind::RlCnnRoot), _, _, _) => Err(
-            "the root is RL-CNN's, so the upper and lower leaves must come with it (root, upper, lower)".into(),
+            "the root is RL-CNN's, so the upper and lower leaves must come with it (root, upper, lower): a folder of root.onnx, upper.onnx and lower.onnx, one graph per stage (torch.onnx.export(model.root, x, \"onnx/root.onnx\"), the same for model.upper and model.lower), or a state_dict with all three".into(),
         ),
         _ => Err(format!(
             "stages {:?} do not make a model: RL-CNN needs root, upper and lower; the baselines one root",

@@ -5,6 +5,7 @@
 mod export;
 pub mod proto;
 mod read;
+mod tensor;
 
 pub use export::{export_onnx, stage_model, ExportOptions};
 pub use read::read_onnx;

@@ -9,7 +9,8 @@ use std::path::{Path, PathBuf};
 
 use prost::Message;
 
-use super::proto::{data_type, AttributeProto, ModelProto, NodeProto, TensorProto};
+use super::proto::{AttributeProto, ModelProto, NodeProto};
+use super::tensor::{tensor_of, ExternalData};
 use super::{gates, meta_keys};
 use crate::core::model::RecurrentCell;
 use crate::core::weights::{FlattenOrder, Tensor};
@@ -136,12 +137,18 @@ struct Walked {
 fn walk(graph: &super::proto::GraphProto, path: &Path) -> Result<Walked> {
     let bad = |e: String| Error::input(path, e);
     let mut constants: BTreeMap<String, Tensor> = BTreeMap::new();
+    let mut external = ExternalData::beside(path);
     for init in &graph.initializer {
         constants.insert(
             init.name.clone(),
-            tensor_of(init).map_err(|e| bad(format!("initializer `{}`: {e}", init.name)))?,
+            tensor_of(init, Some(&mut external))
+                .map_err(|e| bad(format!("initializer `{}`: {e}", init.name)))?,
         );
     }
+    // The layer whose output still waits for its ReLU (a convolution's
+    // batch norm, a hidden linear layer): the next layer must not come
+    // first, or the graph computes another function than rlcnn's model.
+    let mut awaiting_relu: Option<String> = None;
     let mut layers = Vec::new();
     let mut convs = 0;
     let mut flatten = FlattenOrder::Chw;
@@ -176,7 +183,7 @@ fn walk(graph: &super::proto::GraphProto, path: &Path) -> Result<Walked> {
                     node.output.first(),
                     attr(node, "value").and_then(|a| a.t.as_ref()),
                 ) {
-                    constants.insert(out.clone(), tensor_of(t).map_err(&what)?);
+                    constants.insert(out.clone(), tensor_of(t, None).map_err(&what)?);
                 }
             }
             "Identity" => {
@@ -217,6 +224,8 @@ fn walk(graph: &super::proto::GraphProto, path: &Path) -> Result<Walked> {
                         )));
                     }
                 }
+                no_relu_missing(&mut awaiting_relu, node).map_err(&what)?;
+                awaiting_relu = Some(describe(node));
                 convs += 1;
                 layers.push(FoundLayer::Conv { weight, bias });
             }
@@ -230,6 +239,13 @@ fn walk(graph: &super::proto::GraphProto, path: &Path) -> Result<Walked> {
                         )))
                     }
                     _ => bn_eps = Some(round_f32_decimal(eps as f32)),
+                }
+                if attr(node, "training_mode").is_some_and(|a| a.i != 0) || node.output.len() > 1 {
+                    return Err(what("exported in training mode (batch statistics); export the model in eval mode: model.eval() before torch.onnx.export".into()));
+                }
+                // A batch norm right after its convolution: the ReLU comes after it.
+                if awaiting_relu.is_some() {
+                    awaiting_relu = Some(describe(node));
                 }
                 layers.push(FoundLayer::BatchNorm([
                     constant(1)?,
@@ -268,6 +284,8 @@ fn walk(graph: &super::proto::GraphProto, path: &Path) -> Result<Walked> {
                     shape: vec![out],
                     data: bias.data,
                 };
+                no_relu_missing(&mut awaiting_relu, node).map_err(&what)?;
+                awaiting_relu = Some(describe(node));
                 layers.push(FoundLayer::Dense { weight, bias });
             }
             "MatMul" => {
@@ -277,6 +295,8 @@ fn walk(graph: &super::proto::GraphProto, path: &Path) -> Result<Walked> {
                 }
                 let weight = transpose(&b);
                 let out = weight.shape[0];
+                no_relu_missing(&mut awaiting_relu, node).map_err(&what)?;
+                awaiting_relu = Some(describe(node));
                 layers.push(FoundLayer::Dense {
                     weight,
                     bias: Tensor {
@@ -333,6 +353,21 @@ fn walk(graph: &super::proto::GraphProto, path: &Path) -> Result<Walked> {
                 if convs > 0 && !dense_seen && perm == [0, 2, 3, 1] {
                     flatten = FlattenOrder::Hwc;
                 }
+            }
+            "Relu" => awaiting_relu = None,
+            "MaxPool" => {
+                check_ints(node, "kernel_shape", &[2, 2]).map_err(&what)?;
+                if attr(node, "strides").map(|a| a.ints.as_slice()) != Some(&[2, 2]) {
+                    return Err(what("strides other than [2, 2]; rlcnn pools 2×2 with stride 2 (nn.MaxPool2d(2, ceil_mode=True))".into()));
+                }
+            }
+            "If" | "Loop" | "Scan" => {
+                return Err(what("a branch or loop in the graph (a whole model's control flow?); rlcnn reads one plain graph per stage: export model.root, model.upper and model.lower each with torch.onnx.export and import the folder of root.onnx, upper.onnx, lower.onnx".into()))
+            }
+            other if REFUSED_OPS.contains(&other) => {
+                return Err(what(format!(
+                    "rlcnn's model has no {other}: ReLU (nn.ReLU) after each convolution's batch norm and after the hidden linear layers, 2×2 max pooling (nn.MaxPool2d(2, ceil_mode=True)); a graph with {other} computes another function"
+                )))
             }
             other => {
                 if layers.is_empty()
@@ -452,6 +487,56 @@ fn recurrent(
     Ok(FoundLayer::Recurrent { cell, directions })
 }
 
+/// Ops that change what a layer computes in a way rlcnn's model never
+/// does: other activations, other pooling, other normalizations.
+const REFUSED_OPS: &[&str] = &[
+    "LeakyRelu",
+    "PRelu",
+    "Elu",
+    "Selu",
+    "Celu",
+    "Gelu",
+    "Tanh",
+    "HardSigmoid",
+    "HardSwish",
+    "Softplus",
+    "Softsign",
+    "ThresholdedRelu",
+    "Mish",
+    "Clip",
+    "AveragePool",
+    "GlobalAveragePool",
+    "GlobalMaxPool",
+    "LpPool",
+    "LayerNormalization",
+    "InstanceNormalization",
+    "GroupNormalization",
+    "LRN",
+    "ConvTranspose",
+];
+
+fn describe(node: &NodeProto) -> String {
+    format!("`{}` ({})", node.name, node.op_type)
+}
+
+/// An error when a layer comes before the ReLU the previous layer's output
+/// needs.
+fn no_relu_missing(
+    awaiting: &mut Option<String>,
+    node: &NodeProto,
+) -> std::result::Result<(), String> {
+    match awaiting.take() {
+        // A convolution after the last linear layer: the next stage of a
+        // whole model in one graph, which the naming refuses with a hint.
+        Some(before) if node.op_type == "Conv" && !before.contains("(Conv)") && !before.contains("(BatchNormalization)") => Ok(()),
+        Some(before) => Err(format!(
+            "follows {before} without a ReLU between them; rlcnn's model has nn.ReLU after each convolution's batch norm and after each linear layer but the last, so this graph computes another function (node `{}` is the next layer)",
+            node.name
+        )),
+        None => Ok(()),
+    }
+}
+
 fn attr<'a>(node: &'a NodeProto, name: &str) -> Option<&'a AttributeProto> {
     node.attribute.iter().find(|a| a.name == name)
 }
@@ -461,61 +546,4 @@ fn check_ints(node: &NodeProto, name: &str, want: &[i64]) -> std::result::Result
         Some(a) if a.ints != want => Err(format!("{name} {:?}, expected {want:?}", a.ints)),
         _ => Ok(()),
     }
-}
-
-/// An ONNX tensor's values as f32 (FLOAT, FLOAT16, BFLOAT16, DOUBLE, INT64).
-fn tensor_of(t: &TensorProto) -> std::result::Result<Tensor, String> {
-    if !t.external_data.is_empty() || t.data_location == 1 {
-        return Err("its values are stored in an external file; save the model with its data inside (onnx.save_model(m, path, save_as_external_data=False))".into());
-    }
-    let shape: Vec<usize> = t
-        .dims
-        .iter()
-        .map(|&d| usize::try_from(d).map_err(|_| format!("negative dimension {d}")))
-        .collect::<std::result::Result<_, _>>()?;
-    let n = shape
-        .iter()
-        .try_fold(1usize, |n, &d| n.checked_mul(d))
-        .ok_or_else(|| format!("shape {shape:?} has more values than this machine can address"))?;
-    let raw = &t.raw_data;
-    let data: Vec<f32> = match t.data_type {
-        data_type::FLOAT if !raw.is_empty() => raw
-            .chunks_exact(4)
-            .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
-            .collect(),
-        data_type::FLOAT => t.float_data.clone(),
-        data_type::FLOAT16 | data_type::BFLOAT16 => {
-            let bits: Vec<u16> = if raw.is_empty() {
-                t.int32_data.iter().map(|&v| v as u16).collect()
-            } else {
-                raw.chunks_exact(2)
-                    .map(|b| u16::from_le_bytes([b[0], b[1]]))
-                    .collect()
-            };
-            if t.data_type == data_type::FLOAT16 {
-                bits.iter()
-                    .map(|&b| half::f16::from_bits(b).to_f32())
-                    .collect()
-            } else {
-                bits.iter()
-                    .map(|&b| half::bf16::from_bits(b).to_f32())
-                    .collect()
-            }
-        }
-        data_type::DOUBLE if !raw.is_empty() => raw
-            .chunks_exact(8)
-            .map(|b| f64::from_le_bytes(b.try_into().expect("8 bytes")) as f32)
-            .collect(),
-        data_type::DOUBLE => t.double_data.iter().map(|&v| v as f32).collect(),
-        data_type::INT64 if !raw.is_empty() => raw
-            .chunks_exact(8)
-            .map(|b| i64::from_le_bytes(b.try_into().expect("8 bytes")) as f32)
-            .collect(),
-        data_type::INT64 => t.int64_data.iter().map(|&v| v as f32).collect(),
-        other => return Err(format!("data type {other}; expected a float type")),
-    };
-    if data.len() != n {
-        return Err(format!("{} values for shape {shape:?}", data.len()));
-    }
-    Ok(Tensor { shape, data })
 }
