@@ -426,3 +426,29 @@ fn own_onnx_ops_rlcnn_has_not_are_refused_not_skipped() {
         stderr(&o)
     );
 }
+
+#[test]
+fn own_rlcnns_own_exports_still_import_through_the_stricter_reader() {
+    use rlcnn::core::weights::FlattenOrder;
+    use rlcnn::interop::ExportOptions;
+    let dir = tempfile::tempdir().unwrap();
+    for (k, architecture) in Architecture::ALL.into_iter().enumerate() {
+        let w = common::random_weights(architecture, 130 + k as u64);
+        // Folded and not, both flatten orders, normalization in the graph or not.
+        let options = ExportOptions {
+            flatten: if k % 2 == 0 {
+                FlattenOrder::Chw
+            } else {
+                FlattenOrder::Hwc
+            },
+            normalization_in_graph: k % 3 != 0,
+            fold_batch_norm: architecture == Architecture::BnDcnn,
+        };
+        let out = dir.path().join(architecture.as_str());
+        rlcnn::interop::export_onnx(&w, &out, options).unwrap();
+        let back = import(&out, &ImportOptions::default())
+            .unwrap_or_else(|e| panic!("{architecture}: {e}"));
+        assert_eq!(back.weights.model.architecture, architecture);
+        std::fs::remove_dir_all(&out).unwrap();
+    }
+}
