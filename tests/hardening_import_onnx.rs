@@ -448,7 +448,13 @@ fn own_rlcnns_own_exports_still_import_through_the_stricter_reader() {
         rlcnn::interop::export_onnx(&w, &out, options).unwrap();
         let back = import(&out, &ImportOptions::default())
             .unwrap_or_else(|e| panic!("{architecture}: {e}"));
-        assert_eq!(back.weights.model.architecture, architecture);
+        // A BN-DCNN with its batch norms folded is a DCNN: the same function.
+        let want = if options.fold_batch_norm {
+            Architecture::Dcnn
+        } else {
+            architecture
+        };
+        assert_eq!(back.weights.model.architecture, want);
         std::fs::remove_dir_all(&out).unwrap();
     }
 }
