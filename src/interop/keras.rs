@@ -15,6 +15,7 @@ use std::collections::BTreeMap;
 use std::path::Path;
 
 use super::onnx::gates;
+use super::order::chain_by_shapes;
 use super::structure::{architecture_of, name_stage, transpose, FoundLayer};
 use super::{parse_safetensors, safetensors_f32, safetensors_metadata, ForeignModel};
 use crate::core::model::RecurrentCell;
@@ -80,12 +81,19 @@ pub(super) fn read(bytes: &[u8], origin: &Path) -> Result<ForeignModel> {
     for (stage, layers) in stages {
         let order = layer_order(&layers);
         let mut found = Vec::new();
+        let mut names = Vec::new();
         for layer_name in order {
             let groups = &layers[&layer_name];
             let found_layer = classify(&layer_name, groups)
                 .map_err(|e| bad(format!("stage `{stage}`, layer `{layer_name}`: {e}")))?;
-            found.extend(found_layer);
+            if let Some(l) = found_layer {
+                found.push(l);
+                names.push(format!("{stage}/layers/{layer_name}"));
+            }
         }
+        // The names' numbers are Keras' order; the shapes prove it, and
+        // win where a hand-made or renamed dump disagrees.
+        chain_by_shapes(&stage, &mut found, &names).map_err(bad)?;
         let named = name_stage(&stage, found).map_err(|e| bad(format!("stage `{stage}`: {e}")))?;
         kinds.insert(stage, named.kind);
         tensors.extend(named.tensors);

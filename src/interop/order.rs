@@ -100,6 +100,35 @@ pub fn place(
     Ok((out, how))
 }
 
+/// The convolutions and the linear layers of `layers` (named `names` in
+/// messages), each kind among its own slots, in the order their shapes
+/// prove; where the shapes leave it open, the order they came in.
+pub fn chain_by_shapes(
+    stage: &str,
+    layers: &mut [FoundLayer],
+    names: &[String],
+) -> Result<(), String> {
+    for kind in [Kind::Conv, Kind::Dense] {
+        let slots: Vec<usize> = (0..layers.len())
+            .filter(|&i| kind_of(&layers[i]) == kind)
+            .collect();
+        let modules: Vec<Module> = slots
+            .iter()
+            .map(|&i| Module {
+                // Their numbers: the order they came in, for ties.
+                path: i.to_string(),
+                shown: names.get(i).cloned().unwrap_or_default(),
+                layer: layers[i].clone(),
+            })
+            .collect();
+        let ordered = chain(stage, modules, &Pins::new())?;
+        for (slot, m) in slots.into_iter().zip(ordered) {
+            layers[slot] = m.layer;
+        }
+    }
+    Ok(())
+}
+
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 enum Kind {
     Conv,

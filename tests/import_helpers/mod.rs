@@ -119,3 +119,31 @@ pub fn assert_bounded(text: &str) {
         text.len()
     );
 }
+
+/// Writes `tensors` (F32) with the string metadata `meta`.
+pub fn write_with(path: &Path, tensors: &BTreeMap<String, Tensor>, meta: &[(&str, &str)]) {
+    let bytes: Vec<(String, Vec<usize>, Vec<u8>)> = tensors
+        .iter()
+        .map(|(n, t)| {
+            (
+                n.clone(),
+                t.shape.clone(),
+                bytemuck::cast_slice(&t.data).to_vec(),
+            )
+        })
+        .collect();
+    let views: Vec<(String, TensorView)> = bytes
+        .iter()
+        .map(|(n, s, b)| {
+            (
+                n.clone(),
+                TensorView::new(Dtype::F32, s.clone(), b).unwrap(),
+            )
+        })
+        .collect();
+    let meta = meta
+        .iter()
+        .map(|(k, v)| (k.to_string(), v.to_string()))
+        .collect();
+    safetensors::serialize_to_file(views, Some(meta), path).unwrap();
+}
