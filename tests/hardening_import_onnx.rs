@@ -90,6 +90,11 @@ fn case11_onnx_external_data_beside_the_model_is_read_and_nothing_else() {
     std::fs::write(&outside, vec![0u8; size as usize]).unwrap();
     #[cfg(unix)]
     std::os::unix::fs::symlink(&outside, ext.join("link.data")).unwrap();
+    // A sparse file of two terabytes: its size is no bound on what to allocate.
+    std::fs::File::create(ext.join("sparse.data"))
+        .unwrap()
+        .set_len(1 << 41)
+        .unwrap();
     let variants: Vec<Variant> = vec![
         (
             "dotdot",
@@ -131,6 +136,15 @@ fn case11_onnx_external_data_beside_the_model_is_read_and_nothing_else() {
             "link",
             vec![("location", "link.data".into())],
             "a link that leads out",
+        ),
+        (
+            "sparse-huge",
+            vec![
+                ("location", "sparse.data".into()),
+                ("offset", "0".into()),
+                ("length", (1u64 << 40).to_string()),
+            ],
+            "more than the 1073741824",
         ),
     ];
     for (name, changes, want) in variants {

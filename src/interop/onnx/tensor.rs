@@ -15,6 +15,9 @@ use std::path::{Component, Path, PathBuf};
 use super::proto::{data_type, TensorProto};
 use crate::core::weights::Tensor;
 
+/// The most bytes one tensor's external data may hold (1 GiB).
+const MAX_EXTERNAL_BYTES: u64 = 1 << 30;
+
 /// The external data files of one model, opened once each.
 pub struct ExternalData {
     folder: PathBuf,
@@ -102,12 +105,23 @@ impl ExternalData {
                 "its external data (offset {offset}, length {length}) lies beyond the end of `{shown}` ({size} bytes): the data file is truncated or belongs to another model"
             ));
         }
+        // Far more than any rlcnn model's largest tensor (fc1: 52 MB in f32):
+        // a sparse data file of terabytes must not become an allocation.
+        if length > MAX_EXTERNAL_BYTES {
+            return Err(format!(
+                "its external data is {length} bytes, more than the {MAX_EXTERNAL_BYTES} any tensor of rlcnn's models needs"
+            ));
+        }
         if length != want_bytes as u64 {
             return Err(format!(
                 "its external data is {length} bytes, but its shape and type need {want_bytes}"
             ));
         }
-        let mut bytes = vec![0u8; want_bytes];
+        let mut bytes = Vec::new();
+        bytes
+            .try_reserve_exact(want_bytes)
+            .map_err(|_| format!("{want_bytes} bytes of external data do not fit in memory"))?;
+        bytes.resize(want_bytes, 0);
         file.seek(SeekFrom::Start(offset))
             .and_then(|_| file.read_exact(&mut bytes))
             .map_err(|e| format!("reading `{shown}` at byte {offset}: {e}"))?;
