@@ -594,48 +594,30 @@ fn own_many_problems_make_a_bounded_message() {
 }
 
 #[test]
-fn own_a_keras_dump_whose_dense_layers_are_numbered_against_their_order_imports_by_shapes() {
+fn own_stages_in_a_module_list_are_named_with_their_full_prefixes() {
     let dir = tempfile::tempdir().unwrap();
-    let t = |shape: Vec<usize>, seed: u64| Tensor {
-        data: common::random_f32(shape.iter().product(), seed, 0.1, 0.9),
-        shape,
-    };
-    // A BN-DCNN as tools/keras_weights.py dumps it: HWIO kernels, [in, out]
-    // dense kernels; `dense_1` is the first dense layer, `dense` the head.
-    let dump = |first: &str, head: &str| {
-        let mut d = BTreeMap::new();
-        let mut put = |layer: &str, i: usize, v: Tensor| {
-            d.insert(format!("layers/{layer}/vars/{i}"), v);
-        };
-        put("conv2d", 0, t(vec![3, 3, 1, 64], 1));
-        put("conv2d", 1, t(vec![64], 2));
-        put("conv2d_1", 0, t(vec![3, 3, 64, 64], 3));
-        put("conv2d_1", 1, t(vec![64], 4));
-        for (k, bn) in ["batch_normalization", "batch_normalization_1"]
+    let w = common::random_weights(Architecture::RlCnn, 119);
+    let t = renamed(&w, |stage, layer| {
+        let i = ["root", "upper", "lower"]
             .iter()
-            .enumerate()
-        {
-            for i in 0..4 {
-                put(bn, i, t(vec![64], 10 + (k * 4 + i) as u64));
-            }
-        }
-        put(first, 0, t(vec![12800, 1024], 20));
-        put(first, 1, t(vec![1024], 21));
-        put(head, 0, t(vec![1024, 8], 22));
-        put(head, 1, t(vec![8], 23));
-        d
+            .position(|s| *s == stage)
+            .unwrap();
+        format!("stages.{i}.{layer}")
+    });
+    let path = dir.path().join("list.safetensors");
+    write(&path, &t);
+    let err = import(&path, &none()).unwrap_err().to_string();
+    assert!(
+        err.contains("`stages.0.`, `stages.1.`, `stages.2.`"),
+        "{err}"
+    );
+    let mapped = ImportOptions {
+        stage_prefixes: vec![
+            ("root".into(), "stages.0.".into()),
+            ("upper".into(), "stages.1.".into()),
+            ("lower".into(), "stages.2.".into()),
+        ],
+        ..none()
     };
-    let write_dump = |path: &std::path::Path, d: &BTreeMap<String, Tensor>| {
-        write_with(path, d, &[("source", "keras")])
-    };
-    let in_order = dir.path().join("in-order.safetensors");
-    write_dump(&in_order, &dump("dense", "dense_1"));
-    let swapped = dir.path().join("swapped.safetensors");
-    write_dump(&swapped, &dump("dense_1", "dense"));
-    let a = import(&in_order, &none()).unwrap().weights;
-    let b = import(&swapped, &none())
-        .unwrap_or_else(|e| panic!("{e}"))
-        .weights;
-    assert_eq!(a.model.architecture, Architecture::BnDcnn);
-    assert!(same_tensors(&a, &b));
+    assert!(same_tensors(&import(&path, &mapped).unwrap().weights, &w));
 }

@@ -1,16 +1,19 @@
-//! `rlcnn import` of ONNX graphs as torch 2.x exports them and of hostile
-//! ones: external data read from beside the model only, a whole model in
-//! one graph, ops rlcnn's model has not.
+//! `rlcnn import` of the sources other than a PyTorch `state_dict`: ONNX
+//! graphs as torch 2.x exports them and hostile ones (external data read
+//! from beside the model only, a whole model in one graph, ops rlcnn's
+//! model has not), and Keras dumps numbered against their order.
 
 mod common;
 mod import_helpers;
 
+use std::collections::BTreeMap;
 use std::path::Path;
 
 use common::cli::{rlcnn, s, stderr};
 use import_helpers::*;
 use prost::Message;
 use rlcnn::core::model::Architecture;
+use rlcnn::core::weights::Tensor;
 use rlcnn::interop::onnx::proto::{
     AttributeProto, GraphProto, ModelProto, NodeProto, StringStringEntryProto, TensorProto,
 };
@@ -471,4 +474,51 @@ fn own_rlcnns_own_exports_still_import_through_the_stricter_reader() {
         assert_eq!(back.weights.model.architecture, want);
         std::fs::remove_dir_all(&out).unwrap();
     }
+}
+
+#[test]
+fn own_a_keras_dump_whose_dense_layers_are_numbered_against_their_order_imports_by_shapes() {
+    let dir = tempfile::tempdir().unwrap();
+    let t = |shape: Vec<usize>, seed: u64| Tensor {
+        data: common::random_f32(shape.iter().product(), seed, 0.1, 0.9),
+        shape,
+    };
+    // A BN-DCNN as tools/keras_weights.py dumps it: HWIO kernels, [in, out]
+    // dense kernels; `dense_1` is the first dense layer, `dense` the head.
+    let dump = |first: &str, head: &str| {
+        let mut d = BTreeMap::new();
+        let mut put = |layer: &str, i: usize, v: Tensor| {
+            d.insert(format!("layers/{layer}/vars/{i}"), v);
+        };
+        put("conv2d", 0, t(vec![3, 3, 1, 64], 1));
+        put("conv2d", 1, t(vec![64], 2));
+        put("conv2d_1", 0, t(vec![3, 3, 64, 64], 3));
+        put("conv2d_1", 1, t(vec![64], 4));
+        for (k, bn) in ["batch_normalization", "batch_normalization_1"]
+            .iter()
+            .enumerate()
+        {
+            for i in 0..4 {
+                put(bn, i, t(vec![64], 10 + (k * 4 + i) as u64));
+            }
+        }
+        put(first, 0, t(vec![12800, 1024], 20));
+        put(first, 1, t(vec![1024], 21));
+        put(head, 0, t(vec![1024, 8], 22));
+        put(head, 1, t(vec![8], 23));
+        d
+    };
+    let write_dump = |path: &std::path::Path, d: &BTreeMap<String, Tensor>| {
+        write_with(path, d, &[("source", "keras")])
+    };
+    let in_order = dir.path().join("in-order.safetensors");
+    write_dump(&in_order, &dump("dense", "dense_1"));
+    let swapped = dir.path().join("swapped.safetensors");
+    write_dump(&swapped, &dump("dense_1", "dense"));
+    let a = import(&in_order, &none()).unwrap().weights;
+    let b = import(&swapped, &none())
+        .unwrap_or_else(|e| panic!("{e}"))
+        .weights;
+    assert_eq!(a.model.architecture, Architecture::BnDcnn);
+    assert!(same_tensors(&a, &b));
 }

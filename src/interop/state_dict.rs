@@ -222,7 +222,11 @@ fn stage_tensors(
         }
     }
     // Several top-level modules that each hold a stage's layers.
-    let stage_like = stage_like(&tensors);
+    // (Below a wrapper, such as an nn.ModuleList's `stages.0.`, `stages.1.`.)
+    let stage_like: Vec<String> = stage_like(&stripped)
+        .into_iter()
+        .map(|p| format!("{wrapper}{p}"))
+        .collect();
     if stage_like.len() >= 2 {
         let guess = |stage: &str, hints: &[&str]| -> String {
             let hit = stage_like
