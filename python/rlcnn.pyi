@@ -3,7 +3,10 @@
 Windows are numpy arrays of IMU samples in recorded units: ``[N, 400, 6]``
 (or one ``[400, 6]``), axes ax, ay, az, gx, gy, gz, 30 samples before the
 collision onset and 370 from it, float32 (read without a copy when
-C-contiguous) or float64. Regions are numbered 0 (R1) to 7 (R8).
+C-contiguous and aligned) or float64, in any layout numpy hands over (other
+layouts are copied C-ordered first; ``MemoryError`` when that copy does not
+fit). Regions are numbered 0 (R1) to 7 (R8). No call raises
+``PanicException``.
 """
 from typing import Optional, TypedDict, Union
 
@@ -48,9 +51,16 @@ class Monitor:
 
     samples_pushed: int
     def push(self, samples: npt.ArrayLike) -> list[Event]:
-        """Pushes ``[M, 6]`` samples; returns the collisions whose answers are ready."""
+        """Pushes ``[M, 6]`` samples; returns the collisions whose answers are
+        ready. ``ValueError`` after ``finish``."""
     def wait(self, timeout_s: float = 10.0) -> list[Event]:
-        """Waits for the localizations still running; call it when the stream ends."""
+        """Waits up to ``timeout_s`` (0 to 86400; else ``ValueError``) for the
+        localizations still running and returns their collisions."""
+    def finish(self, timeout_s: float = 10.0) -> list[Event]:
+        """Ends the stream: returns every collision not yet returned, one the
+        end cut short with reason "... too close to the end ...", one still
+        being localized after ``timeout_s`` with "localization failed: ...".
+        ``push`` raises ``ValueError`` after it."""
 
 class Localizer:
     """Validates, normalizes (as the weights' metadata says) and localizes windows."""
@@ -66,7 +76,8 @@ class Localizer:
         threads: Optional[int] = None,
     ) -> None:
         """Loads the weights; ``backend`` is "auto", "cpu", "gpu" or "reference",
-        ``precision`` "f32", "f16" or "int8"."""
+        ``precision`` "f32", "f16" or "int8". ``threads``: None or 0 is every
+        core; at most 4 per core (at least 8), else ``ValueError``."""
     def localize(self, x: npt.ArrayLike) -> Union[Answers, dict]:
         """Localizes ``[N, 400, 6]`` windows (or one ``[400, 6]``, returning
         scalars). Rejected windows have region -1, NaN probabilities, half ""

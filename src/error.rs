@@ -103,6 +103,16 @@ pub enum Error {
     /// panicked), or a submission's result was already taken.
     #[error("localizer thread: {0}")]
     Worker(String),
+
+    /// Memory for a batch could not be had (the allocation was refused):
+    /// nothing was done; a smaller batch may go through.
+    #[error("out of memory: cannot allocate {bytes} bytes for {what}")]
+    OutOfMemory {
+        /// What the memory was for.
+        what: String,
+        /// How many bytes were asked for.
+        bytes: u128,
+    },
 }
 
 impl Error {
@@ -119,6 +129,16 @@ impl Error {
             reason: reason.into(),
         }
     }
+}
+
+/// Grows `buffer` to hold at least `len` elements without aborting the
+/// process when the allocation is refused: [`Error::OutOfMemory`] instead.
+pub fn try_reserve_for<T>(buffer: &mut Vec<T>, len: usize, what: &str) -> Result<()> {
+    let more = len.saturating_sub(buffer.len());
+    buffer.try_reserve(more).map_err(|_| Error::OutOfMemory {
+        what: what.to_string(),
+        bytes: len as u128 * std::mem::size_of::<T>() as u128,
+    })
 }
 
 /// rlcnn's result type.

@@ -8,7 +8,7 @@ use crate::core::localization::Localization;
 use crate::core::model::AXES;
 use crate::core::weights::ModelWeights;
 use crate::core::window::{check_values, Rejection, Window, WINDOW_VALUES};
-use crate::error::{Error, Result};
+use crate::error::{try_reserve_for, Error, Result};
 
 /// The answer for one window: a localization, or why there is none.
 pub type Scored = std::result::Result<Localization, Rejection>;
@@ -145,6 +145,11 @@ impl Localizer {
         } = &mut *hot;
         normalized.clear();
         valid_at.clear();
+        // A batch too large for memory is an error, not an abort: every
+        // buffer the batch needs is reserved before any is written.
+        try_reserve_for(normalized, windows.len(), "the normalized windows")?;
+        try_reserve_for(valid_at, out.len(), "the batch's window positions")?;
+        try_reserve_for(localizations, out.len(), "the batch's localizations")?;
         let normalization = &self.weights.metadata.normalization;
         for (i, (values, answer)) in windows
             .chunks_exact(WINDOW_VALUES)

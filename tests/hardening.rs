@@ -485,7 +485,7 @@ fn case08_every_numeric_option_has_a_range() {
             "--gpu-timeout-s",
         ),
         (
-            vec!["score", "--weights", w, "--input", r, "--threads", "0"],
+            vec!["score", "--weights", w, "--input", r, "--threads", "100000"],
             "--threads",
         ),
         (

@@ -28,6 +28,9 @@ typedef enum {
   RLCNN_STATUS_DEVICE = 3,
   // A bug in rlcnn: it panicked (the message says where).
   RLCNN_STATUS_PANIC = 4,
+  // Memory for the call's batch could not be allocated; nothing was
+  // done (a smaller batch may go through).
+  RLCNN_STATUS_OUT_OF_MEMORY = 5,
 } RlcnnStatus;
 
 // Why a window got no localization.
@@ -67,7 +70,8 @@ typedef enum {
 // A localizer (opaque).
 typedef struct RlcnnLocalizer RlcnnLocalizer;
 
-// A collision monitor (opaque).
+// A collision monitor (opaque). Calls on one monitor from several threads
+// take turns.
 typedef struct RlcnnMonitor RlcnnMonitor;
 
 // How to build a localizer; start from `rlcnn_options_default()`.
@@ -81,7 +85,9 @@ typedef struct {
   const char *adapter;
   // Windows per GPU submission; 0: the default (256).
   uint32_t max_batch;
-  // Threads of the CPU backends; 0: every core.
+  // Threads of the CPU backends: 0, every core; at most 4 per core (and
+  // at least 8 are allowed); more is `RLCNN_STATUS_INVALID_ARGUMENT`. The
+  // command line's `--threads` and Python's `threads=` mean the same.
   uint32_t threads;
 } RlcnnOptions;
 
@@ -112,11 +118,14 @@ typedef struct {
   uint64_t onset_sample;
   // The onset in seconds since the first sample.
   double onset_time_s;
-  // 1 when the backend failed on the window (the error is in
-  // `rlcnn_last_error` after the call that returned it); `result` is
-  // then a rejection-free zero answer with region -1.
+  // 1 when the backend failed on the window, or its localization was
+  // still running when `rlcnn_monitor_finish`'s timeout ran out (the
+  // error is in `rlcnn_last_error` after the call that returned it);
+  // `result` is then a rejection-free zero answer with region -1.
   int32_t localization_failed;
-  // The localization, or why there is none.
+  // The localization, or why there is none
+  // (`RLCNN_REJECTION_TOO_CLOSE_TO_EDGE`: the stream ended before the
+  // collision's window did).
   RlcnnResult result;
   // From the push that completed the window to the answer, milliseconds;
   // -1 for a window the stream's end cut short.
@@ -165,18 +174,20 @@ RlcnnStatus rlcnn_localize(const RlcnnLocalizer *localizer,
                            size_t count,
                            RlcnnResult *results);
 
-// Releases a localizer (NULL: nothing). A monitor made from it keeps its
-// own reference and stays usable.
+// Releases a localizer (NULL, or one freed already: nothing). A monitor
+// made from it keeps its own reference and stays usable.
 //
 // # Safety
-// `localizer` is NULL or a handle from `rlcnn_localizer_new`, not used after.
+// `localizer` is NULL or a handle from `rlcnn_localizer_new`, not used by
+// another thread meanwhile.
 void rlcnn_localizer_free(RlcnnLocalizer *localizer);
 
 // A collision monitor over `localizer` with the default detector, into
 // `*out`. With `inline_localization` non-zero, a collision is localized in
 // the push that completes its window (its event comes out of that push);
 // otherwise on the monitor's own thread, and `rlcnn_monitor_push` never
-// waits for it (events come out of later pushes or `rlcnn_monitor_wait`).
+// waits for it (events come out of later pushes, `rlcnn_monitor_wait` or
+// `rlcnn_monitor_finish`).
 //
 // # Safety
 // `localizer` is a handle from `rlcnn_localizer_new`; `out` a valid pointer.
@@ -187,7 +198,9 @@ RlcnnStatus rlcnn_monitor_new(const RlcnnLocalizer *localizer,
 // Pushes `count` samples (`count × RLCNN_AXES` floats: ax, ay, az, gx, gy,
 // gz each, recorded units) and writes up to `capacity` collision events to
 // `events`, their number to `*written`. Events that do not fit stay queued
-// for the next push or wait (none is lost); push 0 samples to drain them.
+// for the next push, wait or finish (none is lost); push 0 samples to
+// drain them. After `rlcnn_monitor_finish`, samples are refused
+// (`RLCNN_STATUS_INVALID_ARGUMENT`); pushing 0 still drains.
 //
 // # Safety
 // `monitor` is a handle from `rlcnn_monitor_new`; `samples` points to
@@ -200,9 +213,10 @@ RlcnnStatus rlcnn_monitor_push(RlcnnMonitor *monitor,
                                size_t capacity,
                                size_t *written);
 
-// Waits up to `timeout_ms` for the localizations still running on the
-// monitor's thread, then hands over events as `rlcnn_monitor_push` does.
-// Call it when the stream ends (or pauses) so no collision stays pending.
+// Waits up to `timeout_ms` (at most a day) for the localizations still
+// running on the monitor's thread, then hands over events as
+// `rlcnn_monitor_push` does. A collision whose window is still filling is
+// not reported: call `rlcnn_monitor_finish` when the stream ends.
 //
 // # Safety
 // As `rlcnn_monitor_push`.
@@ -212,10 +226,29 @@ RlcnnStatus rlcnn_monitor_wait(RlcnnMonitor *monitor,
                                size_t capacity,
                                size_t *written);
 
-// Releases a monitor (NULL: nothing), waiting briefly for its thread.
+// Ends the stream so that every collision found has its event: waits up to
+// `timeout_ms` (at most a day) for running localizations (one still
+// running then comes out with `localization_failed` 1), reports each
+// collision the end cut short (`RLCNN_REJECTION_TOO_CLOSE_TO_EDGE`,
+// `result.sample` its onset), and hands over events as
+// `rlcnn_monitor_push` does (call it, or push 0 samples, again to drain
+// the rest). Later pushes of samples are refused.
 //
 // # Safety
-// `monitor` is NULL or a handle from `rlcnn_monitor_new`, not used after.
+// As `rlcnn_monitor_push`.
+RlcnnStatus rlcnn_monitor_finish(RlcnnMonitor *monitor,
+                                 uint64_t timeout_ms,
+                                 RlcnnEvent *events,
+                                 size_t capacity,
+                                 size_t *written);
+
+// Releases a monitor (NULL, or one freed already: nothing), waiting
+// briefly for its thread. Events still queued are dropped: finish and
+// drain first.
+//
+// # Safety
+// `monitor` is NULL or a handle from `rlcnn_monitor_new`, not used by
+// another thread meanwhile.
 void rlcnn_monitor_free(RlcnnMonitor *monitor);
 
 #ifdef __cplusplus

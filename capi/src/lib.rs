@@ -9,25 +9,31 @@
 //!   [`rlcnn_last_error`] gives the message (per thread).
 //! - No panic unwinds into C: each body runs under `catch_unwind`, and a
 //!   panic becomes `RLCNN_STATUS_PANIC` with its message.
-//! - Null pointers and sizes are checked before use.
+//! - Null pointers and sizes are checked before use, and so is every
+//!   handle: one freed already, or of the wrong kind, is refused
+//!   (`RLCNN_STATUS_INVALID_ARGUMENT`), and freeing it again does nothing.
+//! - Memory that grows with a call's input is allocated fallibly: a batch
+//!   that does not fit is `RLCNN_STATUS_OUT_OF_MEMORY`, not an abort.
 //!
 //! The header, `capi/include/rlcnn.h`, is generated from this file by
 //! cbindgen (`capi/cbindgen.toml`).
+
+mod handles;
+mod monitor;
+
+pub use monitor::*;
 
 use std::cell::RefCell;
 use std::ffi::{c_char, CStr, CString};
 use std::panic::{catch_unwind, AssertUnwindSafe};
 use std::path::PathBuf;
 use std::sync::{Arc, Mutex};
-use std::time::Duration;
 
 use rlcnn::backend::{BackendChoice, Precision};
 use rlcnn::core::window::WINDOW_VALUES;
-use rlcnn::monitor::Execution;
-use rlcnn::{
-    CollisionMonitor, Half, Localization, Localizer, MonitorEvent, MonitorOptions, Rejection,
-    Scored,
-};
+use rlcnn::{Half, Localization, Localizer, Rejection, Scored};
+
+use handles::Kind;
 
 /// Values in one window: 400 samples × 6 axes, sample-major.
 pub const RLCNN_WINDOW_VALUES: usize = 2400;
@@ -50,6 +56,9 @@ pub enum RlcnnStatus {
     Device = 3,
     /// A bug in rlcnn: it panicked (the message says where).
     Panic = 4,
+    /// Memory for the call's batch could not be allocated; nothing was
+    /// done (a smaller batch may go through).
+    OutOfMemory = 5,
 }
 
 /// Which backend runs the network.
@@ -91,7 +100,9 @@ pub struct RlcnnOptions {
     pub adapter: *const c_char,
     /// Windows per GPU submission; 0: the default (256).
     pub max_batch: u32,
-    /// Threads of the CPU backends; 0: every core.
+    /// Threads of the CPU backends: 0, every core; at most 4 per core (and
+    /// at least 8 are allowed); more is `RLCNN_STATUS_INVALID_ARGUMENT`. The
+    /// command line's `--threads` and Python's `threads=` mean the same.
     pub threads: u32,
 }
 
@@ -132,25 +143,6 @@ pub struct RlcnnResult {
     pub p_region: f32,
 }
 
-/// One collision the monitor found.
-#[repr(C)]
-#[derive(Clone, Copy, Debug, PartialEq)]
-pub struct RlcnnEvent {
-    /// The onset, counted in samples pushed since the monitor started.
-    pub onset_sample: u64,
-    /// The onset in seconds since the first sample.
-    pub onset_time_s: f64,
-    /// 1 when the backend failed on the window (the error is in
-    /// `rlcnn_last_error` after the call that returned it); `result` is
-    /// then a rejection-free zero answer with region -1.
-    pub localization_failed: i32,
-    /// The localization, or why there is none.
-    pub result: RlcnnResult,
-    /// From the push that completed the window to the answer, milliseconds;
-    /// -1 for a window the stream's end cut short.
-    pub decision_latency_ms: f64,
-}
-
 /// A localizer (opaque).
 pub struct RlcnnLocalizer {
     localizer: Arc<Localizer>,
@@ -159,19 +151,11 @@ pub struct RlcnnLocalizer {
     answers: Mutex<Vec<Scored>>,
 }
 
-/// A collision monitor (opaque).
-pub struct RlcnnMonitor {
-    monitor: CollisionMonitor,
-    /// Events found but not yet handed over (a caller's array was full).
-    queued: std::collections::VecDeque<RlcnnEvent>,
-    scratch: Vec<MonitorEvent>,
-}
-
 thread_local! {
     static LAST_ERROR: RefCell<CString> = RefCell::new(CString::default());
 }
 
-fn set_error(message: &str) {
+pub(crate) fn set_error(message: &str) {
     let text = CString::new(message.replace('\0', " ")).unwrap_or_default();
     LAST_ERROR.with(|e| *e.borrow_mut() = text);
 }
@@ -183,12 +167,13 @@ fn status_of(error: &rlcnn::Error) -> RlcnnStatus {
         E::Gpu(_) | E::NoAdapter(_) | E::GpuTimeout { .. } | E::DeviceLost { .. } => {
             RlcnnStatus::Device
         }
+        E::OutOfMemory { .. } => RlcnnStatus::OutOfMemory,
         _ => RlcnnStatus::BadInput,
     }
 }
 
 /// Runs `body`, turning errors and panics into a status and the last error.
-fn guarded(body: impl FnOnce() -> Result<(), (RlcnnStatus, String)>) -> RlcnnStatus {
+pub(crate) fn guarded(body: impl FnOnce() -> Result<(), (RlcnnStatus, String)>) -> RlcnnStatus {
     match catch_unwind(AssertUnwindSafe(body)) {
         Ok(Ok(())) => RlcnnStatus::Ok,
         Ok(Err((status, message))) => {
@@ -207,16 +192,16 @@ fn guarded(body: impl FnOnce() -> Result<(), (RlcnnStatus, String)>) -> RlcnnSta
     }
 }
 
-fn invalid(message: impl Into<String>) -> (RlcnnStatus, String) {
+pub(crate) fn invalid(message: impl Into<String>) -> (RlcnnStatus, String) {
     (RlcnnStatus::InvalidArgument, message.into())
 }
 
-fn failed(error: rlcnn::Error) -> (RlcnnStatus, String) {
+pub(crate) fn failed(error: rlcnn::Error) -> (RlcnnStatus, String) {
     (status_of(&error), error.to_string())
 }
 
 /// A result with no answer and no rejection (region -1).
-fn no_answer() -> RlcnnResult {
+pub(crate) fn no_answer() -> RlcnnResult {
     RlcnnResult {
         rejection: RlcnnRejection::None,
         sample: 0,
@@ -229,7 +214,7 @@ fn no_answer() -> RlcnnResult {
     }
 }
 
-fn result_of(answer: &Scored) -> RlcnnResult {
+pub(crate) fn result_of(answer: &Scored) -> RlcnnResult {
     let empty = no_answer();
     match answer {
         Ok(Localization {
@@ -312,6 +297,22 @@ unsafe fn optional_str(
         .map_err(|_| invalid(format!("{what} is not UTF-8")))
 }
 
+/// A path as the system takes it: any bytes on Unix (a file name need not
+/// be UTF-8 there); UTF-8 elsewhere.
+fn path_of(text: &CStr) -> Result<PathBuf, (RlcnnStatus, String)> {
+    #[cfg(unix)]
+    {
+        use std::os::unix::ffi::OsStrExt;
+        Ok(PathBuf::from(std::ffi::OsStr::from_bytes(text.to_bytes())))
+    }
+    #[cfg(not(unix))]
+    {
+        text.to_str()
+            .map(PathBuf::from)
+            .map_err(|_| invalid("the weights path is not UTF-8"))
+    }
+}
+
 /// Loads the weights at `weights_path` and builds a localizer on the backend
 /// `options` names (NULL: `rlcnn_options_default()`), into `*out`.
 ///
@@ -331,9 +332,11 @@ pub unsafe extern "C" fn rlcnn_localizer_new(
         }
         // SAFETY: checked non-null; the caller owns the slot.
         unsafe { *out = std::ptr::null_mut() };
-        // SAFETY: the caller passes a NUL-terminated string or NULL.
-        let path = unsafe { optional_str(weights_path, "the weights path") }?
-            .ok_or_else(|| invalid("rlcnn_localizer_new: weights_path is NULL"))?;
+        if weights_path.is_null() {
+            return Err(invalid("rlcnn_localizer_new: weights_path is NULL"));
+        }
+        // SAFETY: checked non-null; the caller passes a NUL-terminated string.
+        let path = unsafe { path_of(CStr::from_ptr(weights_path)) }?;
         let options = if options.is_null() {
             rlcnn_options_default()
         } else {
@@ -363,7 +366,7 @@ pub unsafe extern "C" fn rlcnn_localizer_new(
                 )))
             }
         };
-        let weights = Arc::new(rlcnn::ModelWeights::load(PathBuf::from(path)).map_err(failed)?);
+        let weights = Arc::new(rlcnn::ModelWeights::load(path).map_err(failed)?);
         let mut builder = Localizer::builder(weights)
             .backend(backend)
             .precision(precision);
@@ -373,16 +376,16 @@ pub unsafe extern "C" fn rlcnn_localizer_new(
         if options.max_batch > 0 {
             builder = builder.max_batch(options.max_batch);
         }
-        if options.threads > 0 {
-            builder = builder.threads(options.threads as usize);
-        }
+        // 0 (every core) and the bound are the library's, as for the CLI.
+        builder = builder.threads(options.threads as usize);
         let localizer = builder.build().map_err(failed)?;
-        let handle = Box::new(RlcnnLocalizer {
+        let handle = Box::into_raw(Box::new(RlcnnLocalizer {
             localizer: Arc::new(localizer),
             answers: Mutex::new(Vec::new()),
-        });
+        }));
+        handles::register(handle, Kind::Localizer);
         // SAFETY: checked non-null above.
-        unsafe { *out = Box::into_raw(handle) };
+        unsafe { *out = handle };
         Ok(())
     })
 }
@@ -405,25 +408,42 @@ pub unsafe extern "C" fn rlcnn_localize(
     results: *mut RlcnnResult,
 ) -> RlcnnStatus {
     guarded(|| {
-        if localizer.is_null() {
-            return Err(invalid("rlcnn_localize: localizer is NULL"));
-        }
+        // SAFETY: checked against the live handles; not freed meanwhile.
+        let handle =
+            unsafe { handles::get(localizer, Kind::Localizer, "rlcnn_localize", "localizer") }?;
         if count == 0 {
             return Ok(());
         }
         if windows.is_null() || results.is_null() {
             return Err(invalid("rlcnn_localize: windows or results is NULL"));
         }
+        // No array in memory is larger than isize::MAX bytes: a count past
+        // that cannot be the caller's array (a slice of it would be undefined).
         let values = count
             .checked_mul(RLCNN_WINDOW_VALUES)
-            .ok_or_else(|| invalid("rlcnn_localize: count is too large"))?;
-        // SAFETY: checked non-null; the caller passes a live handle.
-        let handle = unsafe { &*localizer };
+            .filter(|v| v.checked_mul(size_of::<f32>()).is_some_and(|b| b <= isize::MAX as usize))
+            .ok_or_else(|| {
+                invalid(format!(
+                    "rlcnn_localize: count {count} is too large (its windows would be more bytes than memory can hold)"
+                ))
+            })?;
+        if count
+            .checked_mul(size_of::<RlcnnResult>())
+            .is_none_or(|b| b > isize::MAX as usize)
+        {
+            return Err(invalid(format!(
+                "rlcnn_localize: count {count} is too large for its results"
+            )));
+        }
+        let mut answers = handle.answers.lock().unwrap_or_else(|p| p.into_inner());
+        // Before the caller's arrays are read: a batch too large for memory
+        // is refused here, whatever the arrays hold.
+        rlcnn::error::try_reserve_for(&mut answers, count, "the batch's answers")
+            .map_err(failed)?;
         // SAFETY: the caller passes count × 2400 readable floats.
         let windows = unsafe { std::slice::from_raw_parts(windows, values) };
         // SAFETY: the caller passes count writable results.
         let results = unsafe { std::slice::from_raw_parts_mut(results, count) };
-        let mut answers = handle.answers.lock().unwrap_or_else(|p| p.into_inner());
         answers.resize(count, Err(Rejection::NonFinite { sample: 0, axis: 0 }));
         handle
             .localizer
@@ -436,212 +456,18 @@ pub unsafe extern "C" fn rlcnn_localize(
     })
 }
 
-/// Releases a localizer (NULL: nothing). A monitor made from it keeps its
-/// own reference and stays usable.
+/// Releases a localizer (NULL, or one freed already: nothing). A monitor
+/// made from it keeps its own reference and stays usable.
 ///
 /// # Safety
-/// `localizer` is NULL or a handle from `rlcnn_localizer_new`, not used after.
+/// `localizer` is NULL or a handle from `rlcnn_localizer_new`, not used by
+/// another thread meanwhile.
 #[no_mangle]
 pub unsafe extern "C" fn rlcnn_localizer_free(localizer: *mut RlcnnLocalizer) {
-    if !localizer.is_null() {
+    if handles::unregister(localizer, Kind::Localizer) {
         let _ = catch_unwind(AssertUnwindSafe(|| {
             // SAFETY: made by Box::into_raw in rlcnn_localizer_new.
             drop(unsafe { Box::from_raw(localizer) })
-        }));
-    }
-}
-
-/// A collision monitor over `localizer` with the default detector, into
-/// `*out`. With `inline_localization` non-zero, a collision is localized in
-/// the push that completes its window (its event comes out of that push);
-/// otherwise on the monitor's own thread, and `rlcnn_monitor_push` never
-/// waits for it (events come out of later pushes or `rlcnn_monitor_wait`).
-///
-/// # Safety
-/// `localizer` is a handle from `rlcnn_localizer_new`; `out` a valid pointer.
-#[no_mangle]
-pub unsafe extern "C" fn rlcnn_monitor_new(
-    localizer: *const RlcnnLocalizer,
-    inline_localization: i32,
-    out: *mut *mut RlcnnMonitor,
-) -> RlcnnStatus {
-    guarded(|| {
-        if localizer.is_null() || out.is_null() {
-            return Err(invalid("rlcnn_monitor_new: localizer or out is NULL"));
-        }
-        // SAFETY: checked non-null; the caller owns the slot.
-        unsafe { *out = std::ptr::null_mut() };
-        // SAFETY: checked non-null; the caller passes a live handle.
-        let handle = unsafe { &*localizer };
-        let options = MonitorOptions {
-            execution: if inline_localization != 0 {
-                Execution::Inline
-            } else {
-                Execution::Thread
-            },
-            ..MonitorOptions::default()
-        };
-        let monitor = CollisionMonitor::new(handle.localizer.clone(), options).map_err(failed)?;
-        let handle = Box::new(RlcnnMonitor {
-            monitor,
-            queued: Default::default(),
-            scratch: Vec::new(),
-        });
-        // SAFETY: checked non-null above.
-        unsafe { *out = Box::into_raw(handle) };
-        Ok(())
-    })
-}
-
-impl RlcnnMonitor {
-    /// Moves what the monitor reported into the queue, as C events. A
-    /// backend failure is an event too; its message becomes the last error.
-    fn collect(&mut self) {
-        for event in self.scratch.drain(..) {
-            match event {
-                MonitorEvent::Collision(c) => self.queued.push_back(RlcnnEvent {
-                    onset_sample: c.onset_sample as u64,
-                    onset_time_s: c.onset_time_s,
-                    localization_failed: 0,
-                    result: result_of(&c.answer),
-                    decision_latency_ms: c.decision_latency.map_or(-1.0, |d| d.as_secs_f64() * 1e3),
-                }),
-                MonitorEvent::LocalizationFailed {
-                    onset_sample,
-                    error,
-                } => {
-                    set_error(&error.to_string());
-                    self.queued.push_back(RlcnnEvent {
-                        onset_sample: onset_sample as u64,
-                        onset_time_s: 0.0,
-                        localization_failed: 1,
-                        result: no_answer(),
-                        decision_latency_ms: -1.0,
-                    });
-                }
-                // Runs of bad samples show in the collisions they spoil.
-                MonitorEvent::BadSamplesBegan { .. } | MonitorEvent::BadSamplesEnded { .. } => {}
-            }
-        }
-    }
-
-    /// Hands over up to `capacity` queued events; the rest stay queued.
-    ///
-    /// # Safety
-    /// `events` points to `capacity` writable events (NULL when 0).
-    unsafe fn hand_over(&mut self, events: *mut RlcnnEvent, capacity: usize) -> usize {
-        let n = capacity.min(self.queued.len());
-        if n == 0 {
-            return 0;
-        }
-        // SAFETY: the caller passes capacity ≥ n writable events.
-        let out = unsafe { std::slice::from_raw_parts_mut(events, n) };
-        for slot in out {
-            *slot = self.queued.pop_front().expect("n ≤ queued");
-        }
-        n
-    }
-}
-
-/// Pushes `count` samples (`count × RLCNN_AXES` floats: ax, ay, az, gx, gy,
-/// gz each, recorded units) and writes up to `capacity` collision events to
-/// `events`, their number to `*written`. Events that do not fit stay queued
-/// for the next push or wait (none is lost); push 0 samples to drain them.
-///
-/// # Safety
-/// `monitor` is a handle from `rlcnn_monitor_new`; `samples` points to
-/// `count × 6` floats (NULL when 0); `events` to `capacity` events (NULL
-/// when 0); `written` is a valid pointer.
-#[no_mangle]
-pub unsafe extern "C" fn rlcnn_monitor_push(
-    monitor: *mut RlcnnMonitor,
-    samples: *const f32,
-    count: usize,
-    events: *mut RlcnnEvent,
-    capacity: usize,
-    written: *mut usize,
-) -> RlcnnStatus {
-    guarded(|| {
-        if monitor.is_null() || written.is_null() {
-            return Err(invalid("rlcnn_monitor_push: monitor or written is NULL"));
-        }
-        // SAFETY: checked non-null.
-        unsafe { *written = 0 };
-        if (count > 0 && samples.is_null()) || (capacity > 0 && events.is_null()) {
-            return Err(invalid("rlcnn_monitor_push: samples or events is NULL"));
-        }
-        // SAFETY: checked non-null; the caller passes a live handle.
-        let handle = unsafe { &mut *monitor };
-        if count > 0 {
-            let values = count
-                .checked_mul(RLCNN_AXES)
-                .ok_or_else(|| invalid("rlcnn_monitor_push: count is too large"))?;
-            // SAFETY: the caller passes count × 6 readable floats.
-            let flat = unsafe { std::slice::from_raw_parts(samples, values) };
-            // Viewed as samples in place: a push copies nothing.
-            let (samples, _) = flat.as_chunks::<RLCNN_AXES>();
-            let mut scratch = std::mem::take(&mut handle.scratch);
-            handle.monitor.push(samples, &mut scratch);
-            handle.scratch = scratch;
-            handle.collect();
-        }
-        // SAFETY: the caller passes capacity writable events.
-        let n = unsafe { handle.hand_over(events, capacity) };
-        // SAFETY: checked non-null.
-        unsafe { *written = n };
-        Ok(())
-    })
-}
-
-/// Waits up to `timeout_ms` for the localizations still running on the
-/// monitor's thread, then hands over events as `rlcnn_monitor_push` does.
-/// Call it when the stream ends (or pauses) so no collision stays pending.
-///
-/// # Safety
-/// As `rlcnn_monitor_push`.
-#[no_mangle]
-pub unsafe extern "C" fn rlcnn_monitor_wait(
-    monitor: *mut RlcnnMonitor,
-    timeout_ms: u64,
-    events: *mut RlcnnEvent,
-    capacity: usize,
-    written: *mut usize,
-) -> RlcnnStatus {
-    guarded(|| {
-        if monitor.is_null() || written.is_null() {
-            return Err(invalid("rlcnn_monitor_wait: monitor or written is NULL"));
-        }
-        // SAFETY: checked non-null.
-        unsafe { *written = 0 };
-        if capacity > 0 && events.is_null() {
-            return Err(invalid("rlcnn_monitor_wait: events is NULL"));
-        }
-        // SAFETY: checked non-null; the caller passes a live handle.
-        let handle = unsafe { &mut *monitor };
-        let mut scratch = std::mem::take(&mut handle.scratch);
-        let waited = handle
-            .monitor
-            .wait(Duration::from_millis(timeout_ms), &mut scratch);
-        handle.scratch = scratch;
-        handle.collect();
-        // SAFETY: the caller passes capacity writable events.
-        let n = unsafe { handle.hand_over(events, capacity) };
-        // SAFETY: checked non-null.
-        unsafe { *written = n };
-        waited.map_err(failed)
-    })
-}
-
-/// Releases a monitor (NULL: nothing), waiting briefly for its thread.
-///
-/// # Safety
-/// `monitor` is NULL or a handle from `rlcnn_monitor_new`, not used after.
-#[no_mangle]
-pub unsafe extern "C" fn rlcnn_monitor_free(monitor: *mut RlcnnMonitor) {
-    if !monitor.is_null() {
-        let _ = catch_unwind(AssertUnwindSafe(|| {
-            // SAFETY: made by Box::into_raw in rlcnn_monitor_new.
-            drop(unsafe { Box::from_raw(monitor) })
         }));
     }
 }

@@ -60,9 +60,13 @@ fn null_pointers_and_bad_options_are_refused_with_a_message() {
             last_error()
         );
         assert!(localizer.is_null());
+        // A path is any bytes (capi/tests/hardening.rs loads one); an
+        // adapter name must be UTF-8.
         let bad_utf8 = [0xffu8, 0xfe, 0];
+        let mut options = rlcnn_options_default();
+        options.adapter = bad_utf8.as_ptr().cast();
         assert_eq!(
-            rlcnn_localizer_new(bad_utf8.as_ptr().cast(), null(), &mut localizer),
+            rlcnn_localizer_new(weights().as_ptr(), &options, &mut localizer),
             RlcnnStatus::InvalidArgument
         );
         assert!(last_error().contains("not UTF-8"));

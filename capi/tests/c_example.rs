@@ -93,9 +93,7 @@ fn expected_lines(localizer: &Arc<Localizer>, csv: &Path) -> Vec<String> {
     for chunk in samples.chunks(15) {
         monitor.push(chunk, &mut events);
     }
-    monitor
-        .wait(std::time::Duration::from_secs(10), &mut events)
-        .unwrap();
+    monitor.end_stream(std::time::Duration::from_secs(10), &mut events);
     events
         .iter()
         .filter_map(MonitorEvent::collision)

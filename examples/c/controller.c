@@ -89,11 +89,15 @@ int main(int argc, char **argv) {
       RLCNN_STATUS_OK)
     return fail("pushing samples");
   print_events(events, written);
-  /* The end of the stream: whatever is still being localized. */
-  if (rlcnn_monitor_wait(monitor, 10000, events, MAX_EVENTS, &written) !=
-      RLCNN_STATUS_OK)
-    return fail("waiting for the monitor");
-  print_events(events, written);
+  /* The end of the stream: whatever is still being localized, and any
+   * collision the end cut short (its event says so). Repeated until the
+   * queue is drained. */
+  do {
+    if (rlcnn_monitor_finish(monitor, 10000, events, MAX_EVENTS, &written) !=
+        RLCNN_STATUS_OK)
+      return fail("finishing the stream");
+    print_events(events, written);
+  } while (written == MAX_EVENTS);
 
   rlcnn_monitor_free(monitor);
   rlcnn_localizer_free(localizer);

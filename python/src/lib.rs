@@ -2,30 +2,36 @@
 //! segmenter over numpy arrays, thin over the Rust library (PyO3 + rust-numpy).
 //!
 //! What the binding keeps:
-//! - Windows are read without a copy when the array is float32 and
-//!   C-contiguous; float64 and strided arrays are converted once.
+//! - Windows are read without a copy when the array is float32,
+//!   C-contiguous and aligned; every other layout numpy hands over
+//!   (Fortran order, strides, broadcasts, byte-swapped) and float64 are
+//!   copied once, C-ordered, by numpy.
 //! - The GIL is released while a backend runs, so Python threads can
 //!   localize at once (calls on one localizer take turns inside it).
 //! - Every rlcnn error becomes a Python exception carrying rlcnn's message:
 //!   `ValueError` for bad arguments and arrays, and under `RlcnnError`,
 //!   `WeightsError` for weights files, `InputError` for recordings,
-//!   `DeviceError` for the GPU. No panic reaches Python (PyO3 turns one into
-//!   `PanicException`).
+//!   `DeviceError` for the GPU; `MemoryError` when a batch does not fit in
+//!   memory. No panic reaches Python (PyO3 would turn one into
+//!   `PanicException`, which `except Exception` misses): arguments are
+//!   checked first, and allocations that scale with the input are fallible.
 
 use std::path::PathBuf;
 use std::sync::{Arc, Mutex};
-use std::time::Duration;
 
-use numpy::{PyArray1, PyArray3, PyArrayDyn, PyArrayMethods, PyUntypedArrayMethods};
+use numpy::{
+    PyArray1, PyArray3, PyArrayDyn, PyArrayMethods, PyReadonlyArrayDyn, PyUntypedArray,
+    PyUntypedArrayMethods,
+};
 use pyo3::create_exception;
-use pyo3::exceptions::{PyException, PyValueError};
+use pyo3::exceptions::{PyException, PyMemoryError, PyValueError};
 use pyo3::prelude::*;
 use pyo3::types::{PyDict, PyList};
 
 use rlcnn::backend::{BackendChoice, Precision};
 use rlcnn::core::model::{AXES, WINDOW_SAMPLES};
 use rlcnn::core::window::WINDOW_VALUES;
-use rlcnn::monitor::Execution;
+use rlcnn::monitor::{wait_timeout_s, Execution};
 use rlcnn::{CollisionMonitor, Localizer, ModelWeights, MonitorEvent, MonitorOptions, Scored};
 
 create_exception!(rlcnn, RlcnnError, PyException, "Any error rlcnn reports.");
@@ -69,33 +75,28 @@ fn to_py(error: rlcnn::Error) -> PyErr {
         E::NoAdapter(_) | E::Gpu(_) | E::DeviceLost { .. } | E::GpuTimeout { .. } => {
             DeviceError::new_err(message)
         }
+        E::OutOfMemory { .. } => PyMemoryError::new_err(message),
         _ => RlcnnError::new_err(message),
     }
 }
 
-/// `x`'s values as f32, borrowed when the array allows it, and its shape.
-enum Values<'py> {
-    Borrowed(numpy::PyReadonlyArrayDyn<'py, f32>),
-    Owned(Vec<f32>),
-}
-
-impl Values<'_> {
-    fn as_slice(&self) -> &[f32] {
-        match self {
-            Values::Borrowed(a) => a.as_slice().expect("checked contiguous"),
-            Values::Owned(v) => v,
-        }
-    }
-}
-
 /// Reads a float32 or float64 array whose last axes are `tail`, with at
-/// most one leading axis; returns the values and the leading length (None
-/// when there is no leading axis).
+/// most one leading axis; returns its values, C-ordered float32, and the
+/// leading length (None when there is no leading axis).
+///
+/// Only a native float32 array that is C-contiguous and aligned is read in
+/// place: numpy calls a Fortran-ordered array "contiguous" too, but its
+/// memory holds the axes transposed. Every other layout (Fortran, strided,
+/// broadcast, byte-swapped, unaligned) and float64 is copied by numpy
+/// (`np.array(x, dtype=float32, order="C")`, always a fresh, aligned
+/// array; `ascontiguousarray` would hand an unaligned one back as it is),
+/// which raises `MemoryError` when the copy does not fit (a broadcast
+/// array can stand for far more values than memory).
 fn read_array<'py>(
     x: &Bound<'py, PyAny>,
     tail: &[usize],
     what: &str,
-) -> PyResult<(Values<'py>, Option<usize>)> {
+) -> PyResult<(PyReadonlyArrayDyn<'py, f32>, Option<usize>)> {
     let expected = format!(
         "{what} must be a float32 or float64 array of shape [N, {dims}] or [{dims}]",
         dims = tail
@@ -104,38 +105,57 @@ fn read_array<'py>(
             .collect::<Vec<_>>()
             .join(", ")
     );
-    let shape_of = |shape: &[usize]| -> PyResult<Option<usize>> {
-        if shape == tail {
-            Ok(None)
-        } else if shape.len() == tail.len() + 1 && shape[1..] == *tail {
-            Ok(Some(shape[0]))
-        } else {
-            Err(PyValueError::new_err(format!(
-                "{expected}, got shape {shape:?}"
-            )))
-        }
+    let Ok(array) = x.cast::<PyUntypedArray>() else {
+        return Err(PyValueError::new_err(format!(
+            "{expected}, got a {}",
+            x.get_type().name()?
+        )));
     };
-    if let Ok(a) = x.cast::<PyArrayDyn<f32>>() {
-        let leading = shape_of(a.shape())?;
-        let readonly = a.readonly();
-        if readonly.as_slice().is_ok() {
-            return Ok((Values::Borrowed(readonly), leading));
-        }
-        let values = readonly.as_array().iter().copied().collect();
-        return Ok((Values::Owned(values), leading));
+    let dtype = x.getattr("dtype")?;
+    let kind: String = dtype.getattr("kind")?.extract()?;
+    let itemsize: usize = dtype.getattr("itemsize")?.extract()?;
+    if kind != "f" || !(itemsize == 4 || itemsize == 8) {
+        return Err(PyValueError::new_err(format!(
+            "{expected}, got an array of dtype {dtype}"
+        )));
     }
-    if let Ok(a) = x.cast::<PyArrayDyn<f64>>() {
-        let leading = shape_of(a.shape())?;
-        let values = a.readonly().as_array().iter().map(|v| *v as f32).collect();
-        return Ok((Values::Owned(values), leading));
-    }
-    let described = match x.getattr("dtype") {
-        Ok(dtype) => format!("an array of dtype {dtype}"),
-        Err(_) => format!("a {}", x.get_type().name()?),
+    let shape = array.shape();
+    let leading = if shape == tail {
+        None
+    } else if shape.len() == tail.len() + 1 && shape[1..] == *tail {
+        Some(shape[0])
+    } else {
+        return Err(PyValueError::new_err(format!(
+            "{expected}, got shape {shape:?}"
+        )));
     };
-    Err(PyValueError::new_err(format!(
-        "{expected}, got {described}"
-    )))
+    let in_place = match x.cast::<PyArrayDyn<f32>>() {
+        Ok(a) if a.is_c_contiguous() && x.getattr("flags")?.getattr("aligned")?.extract()? => {
+            Some(a.clone())
+        }
+        _ => None,
+    };
+    let values = match in_place {
+        Some(a) => a,
+        None => x
+            .py()
+            .import("numpy")?
+            .getattr("array")?
+            .call((x,), Some(&copy_options(x.py())?))?
+            .cast_into::<PyArrayDyn<f32>>()?,
+    };
+    let values = values
+        .try_readonly()
+        .map_err(|e| PyValueError::new_err(format!("{what} cannot be read: {e}")))?;
+    Ok((values, leading))
+}
+
+/// `dtype="float32", order="C"`: the keywords of the copy [`read_array`] asks numpy for.
+fn copy_options(py: Python<'_>) -> PyResult<Bound<'_, PyDict>> {
+    let options = PyDict::new(py);
+    options.set_item("dtype", "float32")?;
+    options.set_item("order", "C")?;
+    Ok(options)
 }
 
 /// The backend, precision and other options of [`Localizer::builder`].
@@ -242,7 +262,9 @@ impl PyLocalizer {
     ) -> PyResult<Bound<'py, PyDict>> {
         let (values, leading) = read_array(x, &[WINDOW_SAMPLES, AXES], "x")?;
         let n = leading.unwrap_or(1);
-        let flat = values.as_slice();
+        let flat = values
+            .as_slice()
+            .expect("read_array hands over C-ordered arrays");
         // The backend runs without the GIL, and the answers' buffer is
         // locked only there: a thread holding the GIL never waits on it
         // (which would deadlock against a call that needs the GIL back).
@@ -252,6 +274,7 @@ impl PyLocalizer {
         let columns = py
             .detach(|| {
                 let mut answers = self.answers.lock().unwrap_or_else(|p| p.into_inner());
+                rlcnn::error::try_reserve_for(&mut answers, n, "the answers")?;
                 answers.resize(n, Err(rlcnn::Rejection::NonFinite { sample: 0, axis: 0 }));
                 self.inner.localize_into(flat, &mut answers[..n])?;
                 Ok(Columns::of(&answers[..n]))
@@ -273,9 +296,13 @@ impl PyLocalizer {
     ) -> PyResult<Vec<f64>> {
         let (values, leading) = read_array(x, &[WINDOW_SAMPLES, AXES], "x")?;
         let n = leading.unwrap_or(1);
-        let flat = values.as_slice();
+        let flat = values
+            .as_slice()
+            .expect("read_array hands over C-ordered arrays");
         py.detach(|| {
-            let mut answers = vec![Err(rlcnn::Rejection::NonFinite { sample: 0, axis: 0 }); n];
+            let mut answers = Vec::new();
+            rlcnn::error::try_reserve_for(&mut answers, n, "the answers")?;
+            answers.resize(n, Err(rlcnn::Rejection::NonFinite { sample: 0, axis: 0 }));
             (0..runs)
                 .map(|_| {
                     let start = std::time::Instant::now();
@@ -477,32 +504,56 @@ struct PyMonitor {
 impl PyMonitor {
     /// Pushes `samples`, `[M, 6]` (ax, ay, az, gx, gy, gz, recorded units),
     /// and returns the collisions whose answers are ready.
+    /// Raises `ValueError` after `finish`: that stream has ended.
     fn push(&self, py: Python<'_>, samples: &Bound<'_, PyAny>) -> PyResult<Vec<PyEvent>> {
         let (values, _) = read_array(samples, &[AXES], "samples")?;
-        let (samples, _) = values.as_slice().as_chunks::<AXES>();
+        let flat = values
+            .as_slice()
+            .expect("read_array hands over C-ordered arrays");
+        let (samples, _) = flat.as_chunks::<AXES>();
         let mut events = Vec::new();
         py.detach(|| {
             let mut monitor = self.inner.lock().unwrap_or_else(|p| p.into_inner());
-            monitor.push(samples, &mut events)
-        });
+            if monitor.has_ended() {
+                return Err(PyValueError::new_err(
+                    "push after finish: this monitor's stream has ended; make a new monitor for a new stream",
+                ));
+            }
+            monitor.push(samples, &mut events);
+            Ok(())
+        })?;
         Ok(events_of(events))
     }
 
-    /// Waits up to `timeout_s` for the localizations still running and
-    /// returns their collisions: call it when the stream ends.
+    /// Waits up to `timeout_s` (0 to 86400 seconds) for the localizations
+    /// still running and returns their collisions. A collision whose window
+    /// is still filling is not among them: `finish` reports it when the
+    /// stream ends.
     #[pyo3(signature = (timeout_s = 10.0))]
     fn wait(&self, py: Python<'_>, timeout_s: f64) -> PyResult<Vec<PyEvent>> {
-        if !(timeout_s.is_finite() && timeout_s >= 0.0) {
-            return Err(PyValueError::new_err(format!(
-                "timeout_s must be a finite number of seconds ≥ 0, got {timeout_s}"
-            )));
-        }
+        let timeout = wait_timeout_s(timeout_s, "timeout_s").map_err(to_py)?;
         let mut events = Vec::new();
         py.detach(|| {
             let mut monitor = self.inner.lock().unwrap_or_else(|p| p.into_inner());
-            monitor.wait(Duration::from_secs_f64(timeout_s), &mut events)
+            monitor.wait(timeout, &mut events)
         })
         .map_err(to_py)?;
+        Ok(events_of(events))
+    }
+
+    /// Ends the stream and returns every collision not yet returned: waits
+    /// up to `timeout_s` (0 to 86400 seconds) for running localizations
+    /// (one still running then gets reason "localization failed: ..."),
+    /// and a collision the end cut short gets reason "too close to the
+    /// end". Call it when the stream ends; `push` refuses samples after it.
+    #[pyo3(signature = (timeout_s = 10.0))]
+    fn finish(&self, py: Python<'_>, timeout_s: f64) -> PyResult<Vec<PyEvent>> {
+        let timeout = wait_timeout_s(timeout_s, "timeout_s").map_err(to_py)?;
+        let mut events = Vec::new();
+        py.detach(|| {
+            let mut monitor = self.inner.lock().unwrap_or_else(|p| p.into_inner());
+            monitor.end_stream(timeout, &mut events)
+        });
         Ok(events_of(events))
     }
 

@@ -79,6 +79,35 @@ pub trait Backend: Send + Sync {
     }
 }
 
+/// The most CPU threads a backend starts: 4 per core this machine has, and
+/// at least 8. Past a few threads per core a pool only adds stacks and
+/// context switches; a count in the thousands (a typo, `10**6`) would
+/// otherwise start every one of those threads before failing.
+pub fn max_cpu_threads() -> usize {
+    (4 * available_cores()).max(8)
+}
+
+/// The cores this machine offers the process (1 when unknown).
+pub fn available_cores() -> usize {
+    std::thread::available_parallelism().map_or(1, |n| n.get())
+}
+
+/// The one meaning of a requested CPU thread count, shared by the library,
+/// the command line (`--threads`), Python (`threads=`) and C
+/// (`RlcnnOptions.threads`): `None` or 0 is every core; 1 to
+/// [`max_cpu_threads`] is that many; more is refused.
+pub fn cpu_threads(requested: Option<usize>) -> Result<usize> {
+    match requested {
+        None | Some(0) => Ok(available_cores()),
+        Some(n) if n <= max_cpu_threads() => Ok(n),
+        Some(n) => Err(crate::Error::InvalidArgument(format!(
+            "threads must be from 1 to {} (4 per core of this machine's {}, at least 8), or 0 for every core; got {n}",
+            max_cpu_threads(),
+            available_cores()
+        ))),
+    }
+}
+
 /// Which backend to run on.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum BackendChoice {
@@ -108,7 +137,8 @@ pub struct BuildOptions {
     /// The GPU kernel variant; `None`: measured once per adapter, driver and
     /// model, and cached ([`gpu::GpuBackend::with_measured_kernels`]).
     pub kernels: Option<gpu::params::KernelVariant>,
-    /// Threads of the CPU backends; `None`: every core.
+    /// Threads of the CPU backends; `None` or 0: every core (see
+    /// [`cpu_threads`], which refuses more than [`max_cpu_threads`]).
     pub cpu_threads: Option<usize>,
     /// The CPU backend's instruction set; `None`: the best this machine has
     /// (or what `RLCNN_CPU_ISA` names).
@@ -153,6 +183,9 @@ pub fn build_with(
     weights: std::sync::Arc<crate::core::weights::ModelWeights>,
     options: &BuildOptions,
 ) -> Result<Box<dyn Backend>> {
+    // Refused whichever backend runs, so that a bad count never waits for
+    // the day the GPU is missing and the CPU backend takes over.
+    cpu_threads(options.cpu_threads)?;
     let cpu = || -> Result<Box<dyn Backend>> {
         let cpu_options = cpu::CpuOptions {
             threads: options.cpu_threads,
@@ -164,11 +197,12 @@ pub fn build_with(
             cpu_options,
         )?))
     };
-    let reference = || -> Box<dyn Backend> {
-        Box::new(match options.cpu_threads {
-            Some(threads) => reference::ReferenceBackend::with_threads(weights.clone(), threads),
-            None => reference::ReferenceBackend::new(weights.clone()),
-        })
+    let reference = || -> Result<Box<dyn Backend>> {
+        let threads = cpu_threads(options.cpu_threads)?;
+        Ok(Box::new(reference::ReferenceBackend::with_threads(
+            weights.clone(),
+            threads,
+        )))
     };
     let gpu = |ctx: std::sync::Arc<gpu::GpuContext>| -> Result<Box<dyn Backend>> {
         Ok(Box::new(match options.kernels {
@@ -193,7 +227,7 @@ pub fn build_with(
     let adapter = &options.adapter;
     match choice {
         BackendChoice::Cpu => cpu(),
-        BackendChoice::Reference => Ok(reference()),
+        BackendChoice::Reference => reference(),
         BackendChoice::Gpu => gpu(gpu::GpuContext::new(adapter)?),
         BackendChoice::Auto => match gpu::GpuContext::new(adapter) {
             Err(crate::Error::NoAdapter(_)) => cpu(),

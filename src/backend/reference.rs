@@ -280,16 +280,18 @@ pub struct ReferenceBackend {
 impl ReferenceBackend {
     /// Uses every available core.
     pub fn new(weights: Arc<ModelWeights>) -> Self {
-        let threads = std::thread::available_parallelism().map_or(1, |n| n.get());
-        Self::with_threads(weights, threads)
+        Self::with_threads(weights, super::available_cores())
     }
 
-    /// The reference on `threads` threads.
+    /// The reference on `threads` threads (0: every core; more than
+    /// [`super::max_cpu_threads`] is lowered to it: each call starts its
+    /// threads anew, and [`super::build_with`] refuses such a count first).
     pub fn with_threads(weights: Arc<ModelWeights>, threads: usize) -> Self {
-        ReferenceBackend {
-            weights,
-            threads: threads.max(1),
-        }
+        let threads = match threads {
+            0 => super::available_cores(),
+            n => n.min(super::max_cpu_threads()),
+        };
+        ReferenceBackend { weights, threads }
     }
 
     /// Runs one stage on a batch of windows; returns `[batch][stage outputs]` flat.

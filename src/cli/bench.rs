@@ -44,8 +44,9 @@ pub struct Args {
     /// Storage of the dense weights on the GPU or the CPU backend.
     #[arg(long, value_enum, default_value_t = super::PrecisionArg::F32)]
     precision: super::PrecisionArg,
-    /// Threads of the CPU backends (default: every core).
-    #[arg(long, value_parser = clap::value_parser!(u32).range(1..=1024))]
+    /// Threads of the CPU backends: 0 or left out, every core; at most 4 per
+    /// core (at least 8).
+    #[arg(long, value_parser = ranges::threads)]
     threads: Option<u32>,
     /// Instruction set of the CPU backend's kernels.
     #[arg(long, value_enum, default_value_t = CpuIsaArg::Auto)]

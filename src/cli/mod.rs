@@ -155,8 +155,9 @@ pub struct BackendOptions {
     /// with an error (a hung or lost device never blocks forever).
     #[arg(long, default_value_t = rlcnn::backend::gpu::DEFAULT_WAIT_TIMEOUT.as_secs_f64(), value_parser = ranges::timeout_s)]
     pub gpu_timeout_s: f64,
-    /// Threads of the CPU backends (default: every core).
-    #[arg(long, value_parser = clap::value_parser!(u32).range(1..=1024))]
+    /// Threads of the CPU backends: 0 or left out, every core; at most 4 per
+    /// core (at least 8).
+    #[arg(long, value_parser = ranges::threads)]
     pub threads: Option<u32>,
     /// Instruction set of the CPU backend's kernels.
     #[arg(long, value_enum, default_value_t = CpuIsaArg::Auto)]

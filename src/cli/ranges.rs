@@ -47,6 +47,17 @@ pub fn timeout_s(s: &str) -> Result<f64, String> {
     f64_within(s, 0.0, true, 86_400.0, "a timeout in seconds")
 }
 
+/// A CPU thread count: 0 (every core) to the library's bound
+/// ([`rlcnn::backend::cpu_threads`], the one check all front ends share).
+pub fn threads(s: &str) -> Result<u32, String> {
+    let n: u32 = s
+        .trim()
+        .parse()
+        .map_err(|_| format!("{s:?} is not a whole number of threads"))?;
+    rlcnn::backend::cpu_threads(Some(n as usize)).map_err(|e| e.to_string())?;
+    Ok(n)
+}
+
 /// A comparison tolerance.
 pub fn tolerance(s: &str) -> Result<f32, String> {
     f64_within(s, 0.0, false, 1.0, "a tolerance").map(|v| v as f32)

@@ -25,8 +25,9 @@ pub struct Args {
     /// with several GPUs of one name); with --adapter, both must agree.
     #[arg(long, value_name = "N")]
     adapter_index: Option<usize>,
-    /// Threads of the CPU backends (default: every core).
-    #[arg(long, value_parser = clap::value_parser!(u32).range(1..=1024))]
+    /// Threads of the CPU backends: 0 or left out, every core; at most 4 per
+    /// core (at least 8).
+    #[arg(long, value_parser = super::ranges::threads)]
     threads: Option<u32>,
     /// Instruction set of the CPU backend's kernels.
     #[arg(long, value_enum, default_value_t = super::CpuIsaArg::Auto)]

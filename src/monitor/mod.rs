@@ -76,6 +76,25 @@ impl Default for MonitorOptions {
     }
 }
 
+/// The longest wait [`wait_timeout_s`] accepts: one day. A controller
+/// waits milliseconds for a localization; a longer wait is a unit mistake.
+pub const MAX_WAIT: Duration = Duration::from_secs(86_400);
+
+/// A wait's timeout from a number of seconds, as the bindings take it:
+/// refuses NaN, negative and infinite values and anything above
+/// [`MAX_WAIT`] (where converting to a [`Duration`] would overflow or a
+/// wait would never end), naming `what`.
+pub fn wait_timeout_s(seconds: f64, what: &str) -> Result<Duration> {
+    if seconds.is_finite() && (0.0..=MAX_WAIT.as_secs_f64()).contains(&seconds) {
+        Ok(Duration::from_secs_f64(seconds))
+    } else {
+        Err(Error::InvalidArgument(format!(
+            "{what} must be a number of seconds from 0 to {} (a day), not {seconds}",
+            MAX_WAIT.as_secs()
+        )))
+    }
+}
+
 /// One collision, localized (or with the reason it could not be).
 #[derive(Clone, Debug, PartialEq)]
 pub struct CollisionEvent {
@@ -187,6 +206,8 @@ pub struct CollisionMonitor {
     window: Vec<f32>,
     /// The current run of bad samples: its first sample and length.
     bad_run: Option<(usize, usize)>,
+    /// Whether [`CollisionMonitor::end_stream`] was called.
+    ended: bool,
 }
 
 impl CollisionMonitor {
@@ -225,6 +246,7 @@ impl CollisionMonitor {
             in_flight: VecDeque::with_capacity(8),
             window: vec![0.0; WINDOW_VALUES],
             bad_run: None,
+            ended: false,
         })
     }
 
@@ -292,14 +314,17 @@ impl CollisionMonitor {
                 self.localize(onset, pushed_at, events);
             }
         }
-        self.collect(events, None);
+        self.collect(events, Deadline::Poll);
     }
 
     /// Waits up to `timeout` for the localizations still running on the
     /// monitor's thread, appending their events; [`Error::NotReady`] if some
     /// are still running then (they go on, and later calls report them).
+    /// Any timeout is taken, [`Duration::MAX`] included (a wait without a
+    /// limit). Collisions whose window is still filling are not reported:
+    /// [`CollisionMonitor::end_stream`] does that when the stream ends.
     pub fn wait(&mut self, timeout: Duration, events: &mut Vec<MonitorEvent>) -> Result<()> {
-        self.collect(events, Some(Instant::now() + timeout));
+        self.collect(events, Deadline::after(timeout));
         if self.in_flight.is_empty() {
             Ok(())
         } else {
@@ -310,21 +335,49 @@ impl CollisionMonitor {
         }
     }
 
-    /// Ends the stream: waits up to `timeout` for running localizations,
-    /// reports collisions whose window the end cut short
-    /// ([`Rejection::TooCloseToEdge`]) and closes an open run of bad samples.
-    pub fn finish(mut self, timeout: Duration) -> Result<Vec<MonitorEvent>> {
-        let mut events = Vec::new();
-        self.wait(timeout, &mut events)?;
-        while let Some(onset) = self.waiting.pop_front() {
-            self.report_cut_short(onset, &mut events);
+    /// Ends the stream, so that every collision the detector found has its
+    /// event: waits up to `timeout` for running localizations (one still
+    /// running then is reported as [`MonitorEvent::LocalizationFailed`],
+    /// and its answer dropped), reports each collision whose window the end
+    /// cut short ([`Rejection::TooCloseToEdge`]), and closes an open run of
+    /// bad samples. Calling it again reports nothing new. Samples pushed
+    /// after it go on counting from where the stream stopped; a collision
+    /// reported as cut short is not reported again.
+    pub fn end_stream(&mut self, timeout: Duration, events: &mut Vec<MonitorEvent>) {
+        self.collect(events, Deadline::after(timeout));
+        for abandoned in self.in_flight.drain(..) {
+            events.push(MonitorEvent::LocalizationFailed {
+                onset_sample: abandoned.onset_sample,
+                error: Error::Worker(format!(
+                    "the localization was not done {} s after the stream ended; abandoned",
+                    timeout.as_secs_f64()
+                )),
+            });
         }
+        while let Some(onset) = self.waiting.pop_front() {
+            self.report_cut_short(onset, events);
+        }
+        self.warm_ups.clear();
         if let Some((first_sample, samples)) = self.bad_run.take() {
             events.push(MonitorEvent::BadSamplesEnded {
                 first_sample,
                 samples,
             });
         }
+        self.ended = true;
+    }
+
+    /// Whether [`CollisionMonitor::end_stream`] was called.
+    pub fn has_ended(&self) -> bool {
+        self.ended
+    }
+
+    /// [`CollisionMonitor::end_stream`] on a monitor that is done with: its
+    /// events, every collision found among them. Never an error (the
+    /// `Result` is kept for the callers written when a timeout was one).
+    pub fn finish(mut self, timeout: Duration) -> Result<Vec<MonitorEvent>> {
+        let mut events = Vec::new();
+        self.end_stream(timeout, &mut events);
         Ok(events)
     }
 
@@ -433,20 +486,24 @@ impl CollisionMonitor {
 
     /// Appends the events of finished localizations, oldest first; with a
     /// deadline, waits for each until then.
-    fn collect(&mut self, events: &mut Vec<MonitorEvent>, deadline: Option<Instant>) {
+    fn collect(&mut self, events: &mut Vec<MonitorEvent>, deadline: Deadline) {
         while let Some(front) = self.in_flight.front_mut() {
-            let done = match deadline {
+            let left = match deadline {
+                Deadline::Poll => None,
+                Deadline::At(deadline) => Some(deadline.saturating_duration_since(Instant::now())),
+                Deadline::Never => Some(Duration::MAX),
+            };
+            let done = match left {
                 None => match front.pending.poll() {
                     Some(done) => done,
                     None => return,
                 },
-                Some(deadline) => {
-                    let left = deadline.saturating_duration_since(Instant::now());
-                    match front.pending.wait(left) {
-                        Err(Error::NotReady { .. }) => return,
-                        done => done,
-                    }
-                }
+                // A wait of Duration::MAX is one without a limit (std's
+                // channels take it).
+                Some(left) => match front.pending.wait(left) {
+                    Err(Error::NotReady { .. }) => return,
+                    done => done,
+                },
             };
             let front = self.in_flight.pop_front().expect("non-empty");
             let event = match done {
@@ -462,6 +519,26 @@ impl CollisionMonitor {
                 },
             };
             events.push(event);
+        }
+    }
+}
+
+/// How long [`CollisionMonitor::collect`] waits for running localizations.
+#[derive(Clone, Copy)]
+enum Deadline {
+    /// Not at all: only those already done.
+    Poll,
+    /// Until then.
+    At(Instant),
+    /// For as long as they take (a timeout past what an [`Instant`] holds).
+    Never,
+}
+
+impl Deadline {
+    fn after(timeout: Duration) -> Self {
+        match Instant::now().checked_add(timeout) {
+            Some(at) => Deadline::At(at),
+            None => Deadline::Never,
         }
     }
 }

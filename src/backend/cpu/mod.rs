@@ -64,7 +64,8 @@ pub struct CpuCeilings {
 /// How to build the backend.
 #[derive(Clone, Copy, Debug, Default)]
 pub struct CpuOptions {
-    /// Threads of the pool; `None`: every core.
+    /// Threads of the pool; `None` or 0: every core; at most
+    /// [`super::max_cpu_threads`] (see [`super::cpu_threads`]).
     pub threads: Option<usize>,
     /// Storage of the dense weights.
     pub precision: Precision,
@@ -186,10 +187,7 @@ impl CpuBackend {
                 ))
             })?,
         };
-        let threads = options
-            .threads
-            .unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()))
-            .max(1);
+        let threads = super::cpu_threads(options.threads)?;
         let pool = rayon::ThreadPoolBuilder::new()
             .num_threads(threads)
             .thread_name(|i| format!("rlcnn-cpu-{i}"))
