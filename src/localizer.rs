@@ -291,7 +291,9 @@ impl LocalizerBuilder {
         self
     }
 
-    /// Threads of the CPU backends.
+    /// Threads of the CPU backends: 0 is every core; more than
+    /// [`crate::backend::max_cpu_threads`] makes [`LocalizerBuilder::build`]
+    /// fail, whichever backend was chosen ([`crate::backend::cpu_threads`]).
     pub fn threads(mut self, threads: usize) -> Self {
         self.options.cpu_threads = Some(threads);
         self
