@@ -12,7 +12,8 @@ use rlcnn::core::window::Sample;
 use rlcnn::core::window::WINDOW_VALUES;
 use rlcnn::diagnostics::replay::{Pace, Percentiles, Replay, ReplayStats};
 use rlcnn::monitor::{CollisionMonitor, Execution, MonitorEvent, MonitorOptions};
-use rlcnn::pipeline::recording::{RunStart, SampleSource};
+use rlcnn::monitor::detector::MAX_BACKTRACK;
+use rlcnn::pipeline::recording::{RunStart, SampleSource, StampTrack};
 use rlcnn::pipeline::resample::{AtModelRate, OnsetClock};
 use rlcnn::{Localizer, ModelWeights, Rejection};
 
@@ -110,6 +111,9 @@ pub fn run(args: Args) -> rlcnn::Result<ExitCode> {
     for note in &inputs.notes {
         eprintln!("note: {note}");
     }
+    if let Some(note) = args.recording.rate_note(&inputs.files) {
+        eprintln!("note: {note}");
+    }
     let pending_json = args.json.as_deref().map(PendingFile::create).transpose()?;
 
     let weights = Arc::new(ModelWeights::load(&args.weights)?);
@@ -146,6 +150,9 @@ pub fn run(args: Args) -> rlcnn::Result<ExitCode> {
             let AtModelRate { source, clock } =
                 AtModelRate::open(path, &recording_options, rate_hz)?;
             let mut clock: OnsetClock = clock;
+            // Events give the recorded time of their onset sample less the
+            // file's first time stamp, as `score` and `segment` do.
+            let file_start_s = clock.start_time_s;
             // The file is parsed on a thread of its own, a few chunks ahead,
             // so that parsing never delays a control period.
             let (tx, rx) = std::sync::mpsc::sync_channel(4);
@@ -155,7 +162,8 @@ pub fn run(args: Args) -> rlcnn::Result<ExitCode> {
                 loop {
                     let monitor = CollisionMonitor::new(localizer.clone(), options)?;
                     let mut replay = Replay::new(monitor, chunk, rate_hz, pace);
-                    let mut show = |event: &MonitorEvent| {
+                    let mut track = StampTrack::new(clock.start_time_s, rate_hz, 0);
+                    let mut show = |event: &MonitorEvent, track: &StampTrack| {
                         if !matches!(event, MonitorEvent::Collision(c) if c.answer.is_ok()) {
                             unlocalized += matches!(
                                 event,
@@ -164,20 +172,32 @@ pub fn run(args: Args) -> rlcnn::Result<ExitCode> {
                             ) as usize;
                         }
                         if !args.quiet {
-                            println!("{}: {}", path.display(), describe(event, &clock));
+                            let time_s = |n: usize| {
+                                track.time_s(n).unwrap_or_else(|| clock.locate(n).1) - file_start_s
+                            };
+                            println!("{}: {}", path.display(), describe(event, &clock, time_s));
                         }
                     };
                     let next_run = loop {
                         match chunks.next() {
-                            Some(Ok(ReadAhead::Samples(samples))) => {
-                                replay.feed(&samples, &mut show)
+                            Some(Ok(ReadAhead::Samples(samples, times))) => {
+                                track.extend(samples.len(), &times);
+                                replay.feed(&samples, |e| show(e, &track));
+                                // Keep the times an event may still need.
+                                let monitor = replay.monitor();
+                                let next_onsets =
+                                    monitor.samples_pushed().saturating_sub(MAX_BACKTRACK);
+                                let keep_from = monitor
+                                    .oldest_open_onset()
+                                    .map_or(next_onsets, |o| o.min(next_onsets));
+                                track.forget_before(keep_from);
                             }
                             Some(Ok(ReadAhead::RunEnded(next))) => break next,
                             Some(Err(e)) => return Err(e),
                             None => break None,
                         }
                     };
-                    let stats = replay.finish(timeout, &mut show)?;
+                    let stats = replay.finish(timeout, |e| show(e, &track))?;
                     println!(
                         "{}: {}",
                         path.display(),
@@ -245,7 +265,8 @@ pub fn run(args: Args) -> rlcnn::Result<ExitCode> {
 
 /// What the reading thread hands over.
 enum ReadAhead {
-    Samples(Vec<Sample>),
+    /// Samples and their recorded times (none for a format without).
+    Samples(Vec<Sample>, Vec<f64>),
     /// The current run ended; where the next one starts, if any.
     RunEnded(Option<RunStart>),
 }
@@ -257,8 +278,9 @@ fn read_ahead(
     let result = (|| -> rlcnn::Result<()> {
         loop {
             let mut samples = Vec::with_capacity(1 << 14);
-            if source.read_chunk(1 << 14, &mut samples)? > 0 {
-                if tx.send(Ok(ReadAhead::Samples(samples))).is_err() {
+            let mut times = Vec::with_capacity(1 << 14);
+            if source.read_chunk_timed(1 << 14, &mut samples, &mut times)? > 0 {
+                if tx.send(Ok(ReadAhead::Samples(samples, times))).is_err() {
                     return Ok(());
                 }
                 continue;
@@ -321,10 +343,12 @@ fn summary(stats: &ReplayStats, chunk: usize, first_sample: usize) -> String {
     line
 }
 
-fn describe(event: &MonitorEvent, clock: &OnsetClock) -> String {
+/// An event as a line; `time_s` gives a stream sample's time, seconds from
+/// the file's first time stamp.
+fn describe(event: &MonitorEvent, clock: &OnsetClock, time_s: impl Fn(usize) -> f64) -> String {
     match event {
         MonitorEvent::Collision(c) => {
-            let (sample, time_s) = clock.locate(c.onset_sample);
+            let (sample, time_s) = (clock.locate(c.onset_sample).0, time_s(c.onset_sample));
             let at = format!("collision at sample {sample} ({time_s:.4} s)");
             match &c.answer {
                 Ok(l) => format!(
@@ -341,7 +365,7 @@ fn describe(event: &MonitorEvent, clock: &OnsetClock) -> String {
             onset_sample,
             error,
         } => {
-            let (sample, time_s) = clock.locate(*onset_sample);
+            let (sample, time_s) = (clock.locate(*onset_sample).0, time_s(*onset_sample));
             format!("collision at sample {sample} ({time_s:.4} s): localization failed: {error}")
         }
         MonitorEvent::BadSamplesBegan { reason } => {

@@ -65,6 +65,25 @@ pub enum TimeSourceArg {
 }
 
 impl RecordingArgs {
+    /// A note when `--rate-hz` was given and some of `files` are recordings
+    /// with a time per sample, whose rate comes from their stamps instead.
+    pub fn rate_note(&self, files: &[std::path::PathBuf]) -> Option<String> {
+        let rate = self.rate_hz?;
+        let stamped: Vec<_> = files
+            .iter()
+            .filter(|f| !rlcnn::pipeline::recording::has_extension(f, "npy"))
+            .collect();
+        let first = stamped.first()?;
+        Some(format!(
+            "--rate-hz {rate} is the rate of NPY recordings only; {}{} take(s) the rate of their own time stamps",
+            first.display(),
+            match stamped.len() {
+                1 => String::new(),
+                n => format!(" and {} other input(s)", n - 1),
+            }
+        ))
+    }
+
     pub fn options(&self, default_rate_hz: f64) -> rlcnn::Result<RecordingOptions> {
         Ok(RecordingOptions {
             csv: CsvFormat {

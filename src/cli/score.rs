@@ -132,6 +132,9 @@ pub fn run(args: Args) -> rlcnn::Result<ExitCode> {
     for note in &notes {
         eprintln!("note: {note}");
     }
+    if let Some(note) = args.recording.rate_note(&files) {
+        eprintln!("note: {note}");
+    }
 
     let started = Instant::now();
     let mut index = 0usize;
@@ -192,8 +195,11 @@ pub fn run(args: Args) -> rlcnn::Result<ExitCode> {
         .score_shard(&files, shard, &mut write, &mut on_file)
         .and_then(|mut summary| {
             show(summary.windows);
-            if !files.is_empty() && summary.failed.len() == files.len() {
-                // Nothing could be read: an error, not an empty result.
+            if !files.is_empty() && summary.failed.len() == files.len() && summary.windows == 0
+            {
+                // Nothing could be read: an error, not an empty result. (A
+                // file that failed part-way keeps its rows, and the run
+                // ends with exit code 4 as when another input failed.)
                 for e in &summary.failed[1..] {
                     eprintln!("input failed: {e}");
                 }

@@ -162,6 +162,9 @@ pub fn run(args: Args) -> rlcnn::Result<ExitCode> {
     for note in &notes {
         eprintln!("note: {note}");
     }
+    if let Some(note) = args.recording.rate_note(&files) {
+        eprintln!("note: {note}");
+    }
 
     let windows_file = PendingFile::create(&args.output)?;
     let index_file = PendingFile::create(&args.index)?;
@@ -205,8 +208,10 @@ pub fn run(args: Args) -> rlcnn::Result<ExitCode> {
             }
         }
     }
-    if failed.len() == files.len() {
+    if failed.len() == files.len() && out.windows.rows() + rejected as u64 == 0 {
         // Nothing was read: nothing is written, and earlier outputs stay.
+        // (A file that failed part-way keeps the rows of the collisions
+        // before the failure, and the run ends with exit code 4.)
         return Err(Error::InvalidArgument(format!(
             "no input could be read ({} failed); nothing was written",
             failed.len()

@@ -148,6 +148,11 @@ impl Replay {
         }
     }
 
+    /// The monitor being fed.
+    pub fn monitor(&self) -> &CollisionMonitor {
+        &self.monitor
+    }
+
     /// Feeds `samples` in chunks; hands each event to `on_event` as it comes.
     pub fn feed(&mut self, samples: &[Sample], mut on_event: impl FnMut(&MonitorEvent)) {
         for chunk in samples.chunks(self.chunk_samples) {

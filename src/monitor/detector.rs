@@ -11,6 +11,15 @@
 //! at most 10 samples while d stays above `backtrack_k`·σ; after an onset,
 //! detection rests for `refractory_samples`.
 //!
+//! σ never goes below a noise floor ([`noise_floor`]): the quantization
+//! noise of the readings' own step, q/√12 (q: the smallest change between
+//! two consecutive readings of an acceleration axis), and at least
+//! [`MIN_NOISE_SCALE`]. A still sensor's readings are constant but for a
+//! flicker of one step now and then: their median deviation is about 0, and
+//! without a floor every flicker would cross k·σ and be taken for a
+//! collision. With the default k = 8, a flicker of one step on all three
+//! axes at once (√3·q = 1.73 q) stays below 8·q/√12 = 2.31 q.
+//!
 //! They differ only in where σ's median comes from. The batch segmenter
 //! takes it over a whole block of `noise_block_samples` (44 s), future
 //! samples included, and so decides a block only once it is whole. The
@@ -134,6 +143,66 @@ impl CompensatedSum {
 
 /// Median of the norm of a 3-D standard normal vector.
 pub(crate) const CHI3_MEDIAN: f64 = 1.538;
+/// The smallest noise scale σ the detector takes, in the recordings'
+/// acceleration units (m/s² for rlcnn's own data: 10⁻³ m/s², 0.1 mg, some
+/// 20 times below a MEMS accelerometer's noise at 1 500 Hz), whatever the
+/// readings show: with the default k = 8 no deviation below 8·10⁻³ m/s²
+/// starts a collision.
+pub const MIN_NOISE_SCALE: f64 = 1e-3;
+
+/// The floor under σ given `min_step`, the smallest non-zero change
+/// between consecutive readings of one acceleration axis seen
+/// (`f64::INFINITY` if none): q/√12, the standard deviation of rounding to
+/// a step q, and at least [`MIN_NOISE_SCALE`].
+pub fn noise_floor(min_step: f64) -> f64 {
+    if min_step.is_finite() {
+        (min_step / 12f64.sqrt()).max(MIN_NOISE_SCALE)
+    } else {
+        MIN_NOISE_SCALE
+    }
+}
+
+/// The smallest non-zero change between consecutive finite readings of any
+/// acceleration axis: the quantization step of a quantized sensor (or a
+/// multiple of it), and something tiny for readings that are not quantized.
+#[derive(Clone, Copy, Debug)]
+pub(crate) struct StepQuantum {
+    previous: Option<[f32; 3]>,
+    /// The smallest step seen since [`StepQuantum::restart`].
+    pub(crate) min_step: f64,
+}
+
+impl Default for StepQuantum {
+    fn default() -> Self {
+        StepQuantum {
+            previous: None,
+            min_step: f64::INFINITY,
+        }
+    }
+}
+
+impl StepQuantum {
+    /// Takes the next reading in; with `counts`, its step from the one
+    /// before counts towards `min_step`.
+    pub(crate) fn push(&mut self, sample: &Sample, counts: bool) {
+        let a = [sample[0], sample[1], sample[2]];
+        if let (Some(previous), true) = (self.previous, counts) {
+            for (now, before) in a.iter().zip(previous) {
+                let step = (*now as f64 - before as f64).abs();
+                if step > 0.0 && step.is_finite() {
+                    self.min_step = self.min_step.min(step);
+                }
+            }
+        }
+        self.previous = a.iter().all(|v| v.is_finite()).then_some(a);
+    }
+
+    /// Forgets the smallest step seen (a new noise block starts).
+    pub(crate) fn restart(&mut self) {
+        self.min_step = f64::INFINITY;
+    }
+}
+
 /// How far back an onset may be moved from the first sample above threshold.
 pub const MAX_BACKTRACK: usize = 10;
 /// A noise estimate needs at least this many finite deviations: a median of
@@ -360,6 +429,8 @@ pub struct CausalDetector {
     recent: [f64; MAX_BACKTRACK],
     pushed: usize,
     resume_at: usize,
+    /// The readings' step, over the whole stream (a sensor's step does not change).
+    quantum: StepQuantum,
 }
 
 impl CausalDetector {
@@ -382,6 +453,7 @@ impl CausalDetector {
             recent: [f64::NAN; MAX_BACKTRACK],
             pushed: 0,
             resume_at: params.baseline_samples,
+            quantum: StepQuantum::default(),
         })
     }
 
@@ -395,14 +467,14 @@ impl CausalDetector {
         self.pushed
     }
 
-    /// The current noise scale σ, once enough finite deviations were seen.
+    /// The current noise scale σ, once enough finite deviations were seen
+    /// (never below [`noise_floor`] of the readings' step).
     pub fn noise_scale(&self) -> Option<f64> {
         if self.noise.len() < MIN_NOISE_SAMPLES {
             return None;
         }
-        self.noise
-            .median()
-            .map(|m| (m / CHI3_MEDIAN).max(f64::MIN_POSITIVE))
+        let floor = noise_floor(self.quantum.min_step);
+        self.noise.median().map(|m| (m / CHI3_MEDIAN).max(floor))
     }
 
     /// Takes the next sample; returns the onset (absolute sample index) of
@@ -411,6 +483,7 @@ impl CausalDetector {
         let t = self.pushed;
         let w = self.params.baseline_samples;
         let d = self.baseline.push(sample);
+        self.quantum.push(sample, true);
         let mut onset = None;
         if t >= self.resume_at {
             if let Some(sigma) = self.noise_scale() {

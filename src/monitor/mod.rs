@@ -81,7 +81,11 @@ impl Default for MonitorOptions {
 pub struct CollisionEvent {
     /// The onset, counted in samples pushed since the monitor started.
     pub onset_sample: usize,
-    /// The onset in seconds since the first sample (at the weights' rate).
+    /// The onset in seconds since the first sample, at the weights' rate
+    /// (`onset_sample / sample_rate_hz`): the monitor is given samples, not
+    /// their time stamps. A caller that has them takes the onset sample's
+    /// own (`rlcnn monitor` reports the recorded time less the file's first
+    /// time stamp, as `score` does).
     pub onset_time_s: f64,
     /// The localization, or why the window got none (a NaN or clipped
     /// value in it, or a stream that ended before the window did).
@@ -246,6 +250,17 @@ impl CollisionMonitor {
     /// Localizations still running on the monitor's thread.
     pub fn in_flight(&self) -> usize {
         self.in_flight.len()
+    }
+
+    /// The earliest onset whose event is still to come (its window filling,
+    /// or its localization running), counted in samples pushed. A caller
+    /// that keeps each sample's time stamp for the events needs them from
+    /// here on, and the latest [`detector::MAX_BACKTRACK`] (the next onset
+    /// may be found that far back).
+    pub fn oldest_open_onset(&self) -> Option<usize> {
+        let waiting = self.waiting.front().copied();
+        let running = self.in_flight.front().map(|f| f.onset_sample);
+        waiting.into_iter().chain(running).min()
     }
 
     /// The detector's current noise scale σ (m/s²), once it has one.

@@ -10,7 +10,9 @@ use crate::core::window::{Rejection, Window};
 use crate::error::Result;
 use std::path::Path;
 
-use crate::pipeline::recording::{has_extension, CsvSource, NpySource, RunStart, Sample};
+use crate::pipeline::recording::{
+    has_extension, CsvSource, NpySource, RunStart, Sample, StampTrack,
+};
 use crate::pipeline::resample::{AtModelRate, OnsetClock, RecordingOptions};
 use crate::pipeline::segment::{DetectorParams, ResumePoint, Segmenter, MAX_BACKTRACK};
 use crate::pipeline::shard::FilePart;
@@ -20,7 +22,10 @@ use crate::pipeline::shard::FilePart;
 pub struct Collision {
     /// The onset, in the input file's own sample numbers (0-based data rows).
     pub onset_sample: usize,
-    /// The onset's time, seconds (on the file's time axis).
+    /// The onset's time: the time recorded for the onset sample (interpolated
+    /// between the two samples around it when resampled) less the file's
+    /// first time stamp, seconds. Without a time column (NPY): the onset
+    /// sample over the rate, from the start of its run.
     pub onset_time_s: f64,
     /// The window, or why none could be cut.
     pub window: std::result::Result<Window, Rejection>,
@@ -98,7 +103,12 @@ pub struct CollisionScanner {
     segmenter: Option<Segmenter>,
     clock: OnsetClock,
     run_start: RunStart,
+    /// The recorded times of the current run's samples an onset may still
+    /// be found at, and the file's first time stamp (time 0 of every onset).
+    track: StampTrack,
+    file_start_s: f64,
     chunk: Vec<Sample>,
+    chunk_times: Vec<f64>,
     report: ScanReport,
     /// A read failed; returned once the collisions before it are out.
     failed: Option<crate::error::Error>,
@@ -129,7 +139,10 @@ impl CollisionScanner {
                 first_sample: 0,
                 time_s: clock.start_time_s,
             },
+            track: StampTrack::new(clock.start_time_s, clock.sample_rate_hz, 0),
+            file_start_s: clock.start_time_s,
             chunk: Vec::new(),
+            chunk_times: Vec::new(),
             report,
             failed: None,
         })
@@ -146,11 +159,15 @@ impl CollisionScanner {
             return Ok(None);
         };
         self.chunk.clear();
-        let read = match self
-            .recording
-            .source
-            .read_chunk(max_samples.max(1), &mut self.chunk)
-        {
+        self.chunk_times.clear();
+        let read = self.recording.source.read_chunk_timed(
+            max_samples.max(1),
+            &mut self.chunk,
+            &mut self.chunk_times,
+        );
+        // Samples a failed read got before the failure count too.
+        self.track.extend(self.chunk.len(), &self.chunk_times);
+        let read = match read {
             Ok(read) => read,
             Err(e) => {
                 // The file fails here (cut off, say): what was read before
@@ -161,7 +178,7 @@ impl CollisionScanner {
                 // The samples the failed read got before the failure count.
                 let mut segments = finished.push(&self.chunk);
                 segments.extend(finished.finish());
-                let mut collisions = locate(&self.clock, segments);
+                let mut collisions = self.locate(segments);
                 self.keep_owned(&mut collisions);
                 return match self.failed.take() {
                     Some(e) if collisions.is_empty() => Err(e),
@@ -172,11 +189,10 @@ impl CollisionScanner {
                 };
             }
         };
-        let clock = self.clock;
-        let locate = |segments| locate(&clock, segments);
         if read > 0 {
             let segments = segmenter.push(&self.chunk);
-            let mut collisions = locate(segments);
+            let mut collisions = self.locate(segments);
+            self.forget_decided_times();
             if self.keep_owned(&mut collisions) {
                 // The rest of the file belongs to later parts.
                 self.segmenter = None;
@@ -193,7 +209,7 @@ impl CollisionScanner {
                 samples: run_samples,
             });
         }
-        let mut collisions = locate(finished.finish());
+        let mut collisions = self.locate(finished.finish());
         self.keep_owned(&mut collisions);
         let past_part = |run: &RunStart| {
             self.owned
@@ -204,6 +220,7 @@ impl CollisionScanner {
             self.report.runs += 1;
             self.run_start = run;
             self.clock = self.recording.clock.for_run(run);
+            self.track = StampTrack::new(run.time_s, self.clock.sample_rate_hz, 0);
             self.segmenter = Some(Segmenter::new(self.params, self.pre_trigger_samples)?);
         }
         if collisions.is_empty() && self.segmenter.is_none() {
@@ -343,6 +360,7 @@ impl CollisionScanner {
             let mut scanner = Self::new(recording, params, pre_trigger_samples)?;
             scanner.segmenter = Some(segmenter);
             scanner.clock = clock;
+            scanner.track = StampTrack::new(run.time_s, clock.sample_rate_hz, at.feed_from);
             scanner.run_start = run;
             scanner.owned = Some(owned);
             if scanner.warm_up()? {
@@ -372,15 +390,49 @@ impl CollisionScanner {
                 .saturating_sub(segmenter.samples_pushed())
                 .max(1);
             self.chunk.clear();
-            let read = self
-                .recording
-                .source
-                .read_chunk(to_decision.min(1 << 14), &mut self.chunk)?;
+            self.chunk_times.clear();
+            let read = self.recording.source.read_chunk_timed(
+                to_decision.min(1 << 14),
+                &mut self.chunk,
+                &mut self.chunk_times,
+            )?;
+            self.track.extend(read, &self.chunk_times);
             if read == 0 {
                 // The run ended within the first block: not a resume point.
                 return Ok(false);
             }
             segmenter.push(&self.chunk);
+            self.forget_decided_times();
+        }
+    }
+
+    /// Each segment as a collision in the file's own sample numbers and time.
+    fn locate(&self, segments: Vec<crate::pipeline::segment::Segment>) -> Vec<Collision> {
+        segments
+            .into_iter()
+            .map(|s| {
+                let (onset_sample, nominal_s) = self.clock.locate(s.onset_sample);
+                // The track holds every sample an onset can still be found
+                // at (see `forget_decided_times`); the nominal time is only
+                // a guard.
+                let recorded_s = self.track.time_s(s.onset_sample).unwrap_or(nominal_s);
+                Collision {
+                    onset_sample,
+                    onset_time_s: recorded_s - self.file_start_s,
+                    window: s.window,
+                }
+            })
+            .collect()
+    }
+
+    /// Forgets the times of samples no onset can be found at any more: before
+    /// the first pending onset and before the samples still to be decided
+    /// (less a backtrack).
+    fn forget_decided_times(&mut self) {
+        if let Some(segmenter) = &self.segmenter {
+            let undecided = segmenter.decided_until().saturating_sub(MAX_BACKTRACK);
+            let keep_from = segmenter.first_pending().map_or(undecided, |p| p.min(undecided));
+            self.track.forget_before(keep_from);
         }
     }
 
@@ -410,21 +462,6 @@ impl CollisionScanner {
             None => false,
         }
     }
-}
-
-/// Each segment as a collision in the file's own sample numbers and time.
-fn locate(clock: &OnsetClock, segments: Vec<crate::pipeline::segment::Segment>) -> Vec<Collision> {
-    segments
-        .into_iter()
-        .map(|s| {
-            let (onset_sample, onset_time_s) = clock.locate(s.onset_sample);
-            Collision {
-                onset_sample,
-                onset_time_s,
-                window: s.window,
-            }
-        })
-        .collect()
 }
 
 /// The file samples whose collisions a scanner returns.

@@ -7,8 +7,10 @@
 //! either side of each output sample, its taps are normalized to a DC gain of
 //! exactly 1 (gravity stays 9.81), and the recording's first and last samples
 //! are repeated beyond its ends, so the ends show no step a detector would take
-//! for a collision. Output sample `n` lies at time `start + n / out_rate`, the
-//! same instant as input position `n × in_rate / out_rate`.
+//! for a collision. Output sample `n` lies at input position
+//! `n × in_rate / out_rate` (in_rate as measured at open), and its time is the
+//! input's recorded time there, interpolated between the two input samples
+//! around it (for a time stamp per sample; NPY: the nominal rate).
 
 use std::collections::VecDeque;
 use std::path::Path;
@@ -59,9 +61,14 @@ pub struct Resampler<S> {
     half_width: usize,
     /// The kernel at distances 0, 1/TABLE_STEPS, … half_width input samples.
     table: Vec<f64>,
-    /// Input samples from absolute index `buffer_start` on.
+    /// Input samples from absolute index `buffer_start` on, and their
+    /// recorded times (seconds).
     buffer: VecDeque<Sample>,
+    buffer_times: VecDeque<f64>,
     buffer_start: usize,
+    /// The time of the current run's first sample: input samples without a
+    /// recorded time lie at the nominal rate from it.
+    run_start_s: f64,
     first: Option<Sample>,
     input_done: bool,
     input_len: usize,
@@ -105,12 +112,14 @@ impl<S: SampleSource> Resampler<S> {
             })
             .collect();
         Ok(Resampler {
+            run_start_s: inner.start_time_s(),
             inner,
             ratio: input_rate / output_rate_hz,
             output_rate_hz,
             half_width,
             table,
             buffer: VecDeque::new(),
+            buffer_times: VecDeque::new(),
             buffer_start: 0,
             first: None,
             input_done: false,
@@ -144,19 +153,43 @@ impl<S: SampleSource> Resampler<S> {
     }
 
     fn fill_to(&mut self, index: usize) -> Result<()> {
-        let mut chunk = Vec::new();
+        let (mut chunk, mut times) = (Vec::new(), Vec::new());
         while !self.input_done && self.input_len <= index {
             chunk.clear();
-            if self.inner.read_chunk(1 << 14, &mut chunk)? == 0 {
+            times.clear();
+            if self
+                .inner
+                .read_chunk_timed(1 << 14, &mut chunk, &mut times)?
+                == 0
+            {
                 self.input_done = true;
             }
             if self.first.is_none() {
                 self.first = chunk.first().copied();
             }
+            let input_rate_hz = self.ratio * self.output_rate_hz;
+            times.truncate(chunk.len());
+            for k in self.input_len + times.len()..self.input_len + chunk.len() {
+                times.push(self.run_start_s + k as f64 / input_rate_hz);
+            }
             self.input_len += chunk.len();
             self.buffer.extend(chunk.iter().copied());
+            self.buffer_times.extend(times.iter().copied());
         }
         Ok(())
+    }
+
+    /// The recorded time at input position `x` (within the samples read),
+    /// interpolated between the two input samples around it.
+    fn time_at(&self, x: f64) -> f64 {
+        let k = (x.floor() as usize).min(self.input_len - 1);
+        let at = |k: usize| self.buffer_times[k - self.buffer_start];
+        let f = x - k as f64;
+        if f > 0.0 && k + 1 < self.input_len {
+            at(k) + f * (at(k + 1) - at(k))
+        } else {
+            at(k)
+        }
     }
 }
 
@@ -168,8 +201,10 @@ impl<S: SampleSource> SampleSource for Resampler<S> {
     /// reaches across a gap), its output starting at the run's first instant.
     fn next_run(&mut self) -> Result<Option<RunStart>> {
         let run = self.inner.next_run()?;
-        if run.is_some() {
+        if let Some(run) = run {
+            self.run_start_s = run.time_s;
             self.buffer.clear();
+            self.buffer_times.clear();
             self.buffer_start = 0;
             self.first = None;
             self.input_done = false;
@@ -185,6 +220,16 @@ impl<S: SampleSource> SampleSource for Resampler<S> {
         self.inner.start_time_s()
     }
     fn read_chunk(&mut self, max: usize, out: &mut Vec<Sample>) -> Result<usize> {
+        self.read_chunk_timed(max, out, &mut Vec::new())
+    }
+    /// Each output sample's time is the input's recorded time at the same
+    /// position, interpolated between the two input samples around it.
+    fn read_chunk_timed(
+        &mut self,
+        max: usize,
+        out: &mut Vec<Sample>,
+        times: &mut Vec<f64>,
+    ) -> Result<usize> {
         let hw = self.half_width as isize;
         let mut n = 0;
         while n < max {
@@ -205,12 +250,14 @@ impl<S: SampleSource> SampleSource for Resampler<S> {
                 gain += h;
             }
             out.push(std::array::from_fn(|a| (acc[a] / gain) as f32));
+            times.push(self.time_at(x));
             self.next_output += 1;
             n += 1;
             // Drop input no later output can reach.
             let keep_from = (centre - hw).max(0) as usize;
             while self.buffer_start < keep_from && self.buffer.len() > 1 {
                 self.buffer.pop_front();
+                self.buffer_times.pop_front();
                 self.buffer_start += 1;
             }
         }
@@ -232,7 +279,11 @@ pub struct OnsetClock {
 }
 
 impl OnsetClock {
-    /// (the input file's sample number, time in seconds) of sample `n` of the run.
+    /// (the input file's sample number, time in seconds at the nominal rate
+    /// from the run's start) of sample `n` of the run. The time an onset is
+    /// reported at is the recorded one (see [`StampTrack`]), not this.
+    ///
+    /// [`StampTrack`]: crate::pipeline::recording::StampTrack
     pub fn locate(&self, n: usize) -> (usize, f64) {
         (
             self.first_input_sample + (n as f64 * self.input_samples_per_sample).round() as usize,

@@ -6,7 +6,12 @@
 //! mean over the previous `baseline_samples` samples,
 //! d\[t\] = ‖a\[t\] − mean(a\[t−W..t\])‖, compared with `threshold_k` times a robust
 //! noise scale, σ = median(d) / 1.538 (the median of a 3-axis Gaussian
-//! deviation's norm is 1.538 σ; collisions are rare, so the median sees noise).
+//! deviation's norm is 1.538 σ; collisions are rare, so the median sees noise),
+//! never below the noise floor of the block's readings (their quantization
+//! step q, q/√12, and at least [`MIN_NOISE_SCALE`]: see
+//! [`crate::monitor::detector`]).
+//!
+//! [`MIN_NOISE_SCALE`]: crate::monitor::detector::MIN_NOISE_SCALE
 //! The onset is the first sample above threshold, moved back over at most
 //! 10 samples while d stays above `backtrack_k`·σ. After an onset, detection
 //! rests for `refractory_samples` (one window per collision). σ is taken per
@@ -32,7 +37,9 @@ use crate::pipeline::recording::{Recording, Sample};
 
 pub use crate::monitor::detector::DetectorParams;
 pub use crate::monitor::detector::MAX_BACKTRACK;
-use crate::monitor::detector::{RunningBaseline, CHI3_MEDIAN, MIN_NOISE_SAMPLES};
+use crate::monitor::detector::{
+    noise_floor, RunningBaseline, StepQuantum, CHI3_MEDIAN, MIN_NOISE_SAMPLES,
+};
 
 /// One detected collision.
 #[derive(Clone, Debug, PartialEq)]
@@ -63,6 +70,9 @@ pub struct Segmenter {
     pushed: usize,
     /// The running mean the deviations are measured from.
     running: RunningBaseline,
+    /// The step of the readings of the block under decision (from its
+    /// first sample on, each from the sample before).
+    quantum: StepQuantum,
     /// Samples from absolute index `history_start` on, for cutting windows.
     history: VecDeque<Sample>,
     history_start: usize,
@@ -129,6 +139,7 @@ impl Segmenter {
             baseline,
             pushed: 0,
             running: RunningBaseline::new(baseline),
+            quantum: StepQuantum::default(),
             history: VecDeque::new(),
             history_start: 0,
             deviation: Vec::new(),
@@ -217,6 +228,10 @@ impl Segmenter {
         let block = self.params.noise_block_samples;
         for s in samples {
             let d = self.running.push(s);
+            // The same samples count for a run read from its middle (a
+            // shard's) as for the run read from its start: the block's own.
+            self.quantum
+                .push(s, self.pushed >= self.block_start.max(self.baseline));
             self.deviation.push(d);
             self.history.push_back(*s);
             self.pushed += 1;
@@ -263,8 +278,9 @@ impl Segmenter {
             }
             let mid = block.len() / 2;
             let (_, median, _) = block.select_nth_unstable_by(mid, f64::total_cmp);
-            Some((*median / CHI3_MEDIAN).max(f64::MIN_POSITIVE))
+            Some((*median / CHI3_MEDIAN).max(noise_floor(self.quantum.min_step)))
         });
+        self.quantum.restart();
         // No estimate (a block of almost nothing but non-finite samples, and
         // none before it): nothing can be told from noise, so nothing is detected.
         let sigma = sigma.unwrap_or(f64::INFINITY);

@@ -91,7 +91,7 @@ impl CsvColumns {
 }
 
 /// Rows a CSV source reads ahead at open to measure the sample rate
-/// (median step), so the rate is known before the first chunk is handed out.
+/// (see `Runs::probe`), so the rate is known before the first chunk is handed out.
 pub const RATE_PROBE_ROWS: usize = 4096;
 
 /// The unit of a CSV time column.
@@ -149,8 +149,8 @@ pub struct CsvFormat {
     pub columns: CsvColumns,
     /// The time column's unit.
     pub time_unit: TimeUnit,
-    /// A time step longer than this many sample periods (the median step)
-    /// is a gap: the samples after it form a new run (see [`SampleSource::next_run`]).
+    /// A time step longer than this many sample periods (as measured at
+    /// open) is a gap: the samples after it form a new run (see [`SampleSource::next_run`]).
     pub max_gap_periods: f64,
 }
 
@@ -175,8 +175,8 @@ impl From<CsvColumns> for CsvFormat {
 
 /// One IMU sample, axis order ax, ay, az, gx, gy, gz.
 /// A CSV recording with a header, streamed row by row. Time must be finite
-/// and increase strictly; the rate is the median step of the first
-/// [`RATE_PROBE_ROWS`] rows. A step beyond [`CsvFormat::max_gap_periods`]
+/// and increase strictly; the rate is measured over the first
+/// [`RATE_PROBE_ROWS`] rows (their longest stretch without a gap). A step beyond [`CsvFormat::max_gap_periods`]
 /// periods ends a run (see [`SampleSource::next_run`]). An empty axis field is
 /// a dropped sample, read as NaN (the segmenter keeps it out of its
 /// statistics, and a window holding one is rejected as non-finite).
@@ -243,16 +243,10 @@ impl CsvSource {
             start_time_s: 0.0,
             byte_mark: None,
         };
-        // CSV keeps the median step (its rows' times are decimal text, not
-        // nanosecond ticks; the golden outputs depend on it).
         let mut runs = std::mem::take(&mut source.runs);
-        let probed = runs.probe(
-            path,
-            "data row(s)",
-            format.max_gap_periods,
-            false,
-            &mut || source.next_row(),
-        );
+        let probed = runs.probe(path, "data row(s)", format.max_gap_periods, &mut || {
+            source.next_row()
+        });
         source.runs = runs;
         (source.start_time_s, source.sample_rate_hz) = probed?;
         Ok(source)
@@ -465,7 +459,18 @@ impl SampleSource for CsvSource {
     }
     fn read_chunk(&mut self, max: usize, out: &mut Vec<Sample>) -> Result<usize> {
         let mut runs = std::mem::take(&mut self.runs);
-        let read = runs.read_chunk(max, out, &mut || self.next_row());
+        let read = runs.read_chunk(max, out, None, &mut || self.next_row());
+        self.runs = runs;
+        read
+    }
+    fn read_chunk_timed(
+        &mut self,
+        max: usize,
+        out: &mut Vec<Sample>,
+        times: &mut Vec<f64>,
+    ) -> Result<usize> {
+        let mut runs = std::mem::take(&mut self.runs);
+        let read = runs.read_chunk(max, out, Some(times), &mut || self.next_row());
         self.runs = runs;
         read
     }

@@ -112,6 +112,19 @@ pub trait SampleSource: Send {
     /// Appends up to `max` samples of the current run to `out` and returns
     /// how many: 0 at the end of the run.
     fn read_chunk(&mut self, max: usize, out: &mut Vec<Sample>) -> Result<usize>;
+    /// [`SampleSource::read_chunk`], also appending each sample's recorded
+    /// time (seconds, on the file's own clock) to `times`. A source without
+    /// a time per sample (NPY) appends none: its samples lie at the nominal
+    /// rate from the run's start ([`StampTrack`] fills them in).
+    fn read_chunk_timed(
+        &mut self,
+        max: usize,
+        out: &mut Vec<Sample>,
+        times: &mut Vec<f64>,
+    ) -> Result<usize> {
+        let _ = times;
+        self.read_chunk(max, out)
+    }
     /// After [`SampleSource::read_chunk`] returned 0: where the next run starts
     /// when a gap in time ended the last one (reading then goes on with it),
     /// or `None` at the end of the recording. Sources without a time column
@@ -138,6 +151,14 @@ impl<S: SampleSource + ?Sized> SampleSource for Box<S> {
     }
     fn read_chunk(&mut self, max: usize, out: &mut Vec<Sample>) -> Result<usize> {
         (**self).read_chunk(max, out)
+    }
+    fn read_chunk_timed(
+        &mut self,
+        max: usize,
+        out: &mut Vec<Sample>,
+        times: &mut Vec<f64>,
+    ) -> Result<usize> {
+        (**self).read_chunk_timed(max, out, times)
     }
     fn next_run(&mut self) -> Result<Option<RunStart>> {
         (**self).next_run()

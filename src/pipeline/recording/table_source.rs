@@ -86,6 +86,7 @@ pub fn open_table(path: &Path, format: &CsvFormat) -> Result<TableSource> {
         samples: Vec::new(),
         next: 0,
         row: 0,
+        failed: None,
     };
     TimedSource::open(path, rows, format.max_gap_periods)
 }
@@ -158,6 +159,9 @@ pub struct TableRows {
     next: usize,
     /// Rows handed out so far.
     row: usize,
+    /// A null time in the current batch: the error, returned once the rows
+    /// before it are handed out.
+    failed: Option<Error>,
 }
 
 impl TableRows {
@@ -172,18 +176,27 @@ impl TableRows {
             batch.map_err(|e| Error::input(&self.path, format!("after row {}: {e}", self.row)))?;
         let n = batch.num_rows();
         let time = batch.column(self.columns[0]);
-        if time.null_count() > 0 {
-            let at = (0..n).find(|&i| time.is_null(i)).unwrap_or(0);
-            return Err(Error::input(
-                &self.path,
-                format!(
-                    "row {}, column {:?}: no time (null)",
-                    self.row + at,
-                    self.names[0]
-                ),
-            ));
-        }
+        // Rows up to the first null time are read as usual; the error comes after them.
+        let n = match (0..n).find(|&i| time.is_null(i)) {
+            Some(at) => {
+                let error = Error::input(
+                    &self.path,
+                    format!(
+                        "row {}, column {:?}: no time (null)",
+                        self.row + at,
+                        self.names[0]
+                    ),
+                );
+                if at == 0 {
+                    return Err(error);
+                }
+                self.failed = Some(error);
+                at
+            }
+            None => n,
+        };
         self.times = values_f64(time.as_ref(), self.seconds_per_unit);
+        self.times.truncate(n);
         let axes: Vec<Vec<f64>> = (1..=AXES)
             .map(|k| values_f64(batch.column(self.columns[k]).as_ref(), 1.0))
             .collect();
@@ -240,6 +253,9 @@ fn values_f64(array: &dyn Array, scale: f64) -> Vec<f64> {
 impl TimedRows for TableRows {
     fn next_row(&mut self) -> Result<Option<(f64, Sample)>> {
         while self.next >= self.times.len() {
+            if let Some(error) = self.failed.take() {
+                return Err(error);
+            }
             if !self.load()? {
                 return Ok(None);
             }

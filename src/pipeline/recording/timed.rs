@@ -29,10 +29,12 @@ pub(crate) struct Runs {
 
 impl Runs {
     /// [`SampleSource::read_chunk`], reading samples with `next`.
+    /// With `times`, each sample's time is appended to it.
     pub(crate) fn read_chunk(
         &mut self,
         max: usize,
         out: &mut Vec<Sample>,
+        mut times: Option<&mut Vec<f64>>,
         next: &mut dyn FnMut() -> Result<Option<(f64, Sample)>>,
     ) -> Result<usize> {
         let mut n = 0;
@@ -57,17 +59,22 @@ impl Runs {
             self.last_handed_time_s = Some(time_s);
             self.handed_out += 1;
             out.push(sample);
+            if let Some(times) = times.as_mut() {
+                times.push(time_s);
+            }
             n += 1;
         }
         Ok(n)
     }
 
     /// Reads ahead up to [`RATE_PROBE_ROWS`] samples with `next` and
-    /// measures the period from them: the median step, robust to a gap
-    /// among them, or, with `mean_without_gap` and no gap there, the mean
-    /// step, which a clock ticking in whole nanoseconds (ROS stamps) does
-    /// not bias (the median of 666 666 and 666 667 ns steps is one of the
-    /// two, 0.5 ppm off, a microsecond per two seconds of onset time).
+    /// measures the period from them: the span of time over the longest
+    /// stretch without a gap (no step beyond 1.5 × the median step),
+    /// divided by its steps. The median step alone is biased by however
+    /// the stamps were rounded (i/1500 written with 6 decimals steps by
+    /// 0.000667, 500 ppm long, or by 0.000666 now and then; a clock ticking
+    /// in whole nanoseconds by 0.5 ppm); the span is off by at most two
+    /// roundings over thousands of steps. Jitter averages out the same way.
     /// Sets the gap threshold; returns (start time, rate). Fewer than 2
     /// samples is an error naming `path` and counting `what`.
     pub(crate) fn probe(
@@ -75,7 +82,6 @@ impl Runs {
         path: &Path,
         what: &str,
         max_gap_periods: f64,
-        mean_without_gap: bool,
         next: &mut dyn FnMut() -> Result<Option<(f64, Sample)>>,
     ) -> Result<(f64, f64)> {
         while self.read_ahead.len() < RATE_PROBE_ROWS {
@@ -94,15 +100,7 @@ impl Runs {
             ));
         }
         let times: Vec<f64> = self.read_ahead.iter().map(|r| r.0).collect();
-        let mut steps: Vec<f64> = times.windows(2).map(|w| w[1] - w[0]).collect();
-        steps.sort_by(f64::total_cmp);
-        let median = steps[steps.len() / 2];
-        let no_gap = steps.last().is_some_and(|&s| s <= median * 1.5);
-        let period = if mean_without_gap && no_gap {
-            (times[times.len() - 1] - times[0]) / steps.len() as f64
-        } else {
-            median
-        };
+        let period = gapless_period(&times);
         self.max_step_s = period * max_gap_periods;
         Ok((times[0], 1.0 / period))
     }
@@ -161,7 +159,7 @@ impl<R: TimedRows> TimedSource<R> {
             start_time_s: 0.0,
         };
         let mut runs = std::mem::take(&mut source.runs);
-        let probed = runs.probe(path, "sample(s)", max_gap_periods, true, &mut || {
+        let probed = runs.probe(path, "sample(s)", max_gap_periods, &mut || {
             source.next_checked()
         });
         source.runs = runs;
@@ -210,11 +208,99 @@ impl<R: TimedRows> SampleSource for TimedSource<R> {
     }
     fn read_chunk(&mut self, max: usize, out: &mut Vec<Sample>) -> Result<usize> {
         let mut runs = std::mem::take(&mut self.runs);
-        let read = runs.read_chunk(max, out, &mut || self.next_checked());
+        let read = runs.read_chunk(max, out, None, &mut || self.next_checked());
+        self.runs = runs;
+        read
+    }
+    fn read_chunk_timed(
+        &mut self,
+        max: usize,
+        out: &mut Vec<Sample>,
+        times: &mut Vec<f64>,
+    ) -> Result<usize> {
+        let mut runs = std::mem::take(&mut self.runs);
+        let read = runs.read_chunk(max, out, Some(times), &mut || self.next_checked());
         self.runs = runs;
         read
     }
     fn next_run(&mut self) -> Result<Option<RunStart>> {
         self.runs.next_run(&self.path)
+    }
+}
+
+/// The sample period shown by increasing `times` (at least 2): the span of
+/// the longest stretch whose steps are all within 1.5 × the median step,
+/// over its steps (see `Runs::probe`).
+pub(crate) fn gapless_period(times: &[f64]) -> f64 {
+    let steps: Vec<f64> = times.windows(2).map(|w| w[1] - w[0]).collect();
+    let mut sorted = steps.clone();
+    sorted.sort_by(f64::total_cmp);
+    let median = sorted[sorted.len() / 2];
+    // The longest stretch [from, to) of steps without a gap.
+    let (mut best, mut from) = ((0usize, 0usize), 0usize);
+    for (i, &step) in steps.iter().enumerate() {
+        if step > median * 1.5 {
+            from = i + 1;
+        } else if i + 1 - from > best.1 - best.0 {
+            best = (from, i + 1);
+        }
+    }
+    let (from, to) = best;
+    if to > from {
+        (times[to] - times[from]) / (to - from) as f64
+    } else {
+        median
+    }
+}
+
+/// The recorded times of a run's latest samples, so that an onset found
+/// later gets the time its file recorded for that sample. Samples whose
+/// source gave no time (NPY) lie at the nominal rate from the run's start.
+#[derive(Clone, Debug)]
+pub struct StampTrack {
+    /// The run's sample number of `times[0]`.
+    first: usize,
+    times: VecDeque<f64>,
+    run_start_s: f64,
+    sample_rate_hz: f64,
+}
+
+impl StampTrack {
+    /// A track of the run starting at `run_start_s`, its samples at nominally
+    /// `sample_rate_hz`, whose next sample is run sample `first`.
+    pub fn new(run_start_s: f64, sample_rate_hz: f64, first: usize) -> Self {
+        StampTrack {
+            first,
+            times: VecDeque::new(),
+            run_start_s,
+            sample_rate_hz,
+        }
+    }
+
+    /// Takes in the next `read` samples' times: `times` as a
+    /// [`SampleSource::read_chunk_timed`] appended them (one per sample, or
+    /// none, when the nominal rate is filled in).
+    pub fn extend(&mut self, read: usize, times: &[f64]) {
+        let given = times.len().min(read);
+        self.times.extend(&times[..given]);
+        for _ in given..read {
+            let n = self.first + self.times.len();
+            self.times
+                .push_back(self.run_start_s + n as f64 / self.sample_rate_hz);
+        }
+    }
+
+    /// The recorded time of run sample `n`, seconds; `None` once forgotten
+    /// or not read yet.
+    pub fn time_s(&self, n: usize) -> Option<f64> {
+        self.times.get(n.checked_sub(self.first)?).copied()
+    }
+
+    /// Forgets the times of samples before run sample `n`.
+    pub fn forget_before(&mut self, n: usize) {
+        while self.first < n && !self.times.is_empty() {
+            self.times.pop_front();
+            self.first += 1;
+        }
     }
 }
