@@ -8,7 +8,7 @@ use std::path::Path;
 use npyz::WriterBuilder;
 use rlcnn::pipeline::input::write_npy_windows;
 
-use common::cli::{init_weights, rlcnn, s, stderr, write_f64_npy};
+use common::cli::{init_weights, rlcnn, s, stderr, stdout, write_f64_npy};
 
 #[test]
 fn init_weights_then_score_writes_one_row_per_window() {
@@ -354,9 +354,18 @@ fn a_file_failing_part_way_keeps_the_rows_before_the_failure() {
         "cpu",
         "-q",
     ]);
-    // The only input failed: an error, and no output file is left behind.
+    // The only input failed part-way: the collision before the bad line
+    // keeps its row, and the file is listed as failed (exit 4).
     let err = stderr(&o);
-    assert_eq!(o.status.code(), Some(1), "{err}");
+    assert_eq!(o.status.code(), Some(4), "{err}");
+    let rows: Vec<String> = stdout(&o).lines().skip(1).map(String::from).collect();
+    assert_eq!(rows.len(), 1, "{}", stdout(&o));
+    let onset: usize = rows[0].split(',').nth(3).unwrap().parse().unwrap();
+    assert!(
+        rows[0].contains("late.csv") && onset.abs_diff(2_000) <= 3,
+        "{}",
+        rows[0]
+    );
     assert!(
         err.contains("late.csv")
             && err.contains(&format!("line {bad_line}"))

@@ -276,7 +276,8 @@ fn case04_gaps_split_the_recording_and_a_non_finite_time_is_an_error() {
     assert!(got[1][13].is_empty(), "{:?}", got[1]);
 
     // One late sample (a 1.4-period step): continuous by default, a gap
-    // with --max-gap-periods 1.2, which moves the later onsets by 0.4 periods.
+    // with --max-gap-periods 1.2; either way a later onset carries the time
+    // recorded for it, 0.4 periods later.
     let late = csv_timed(&rec, |i| {
         (i as f64 + if i >= 3_000 { 0.4 } else { 0.0 }) / 1_500.0
     });
@@ -290,7 +291,7 @@ fn case04_gaps_split_the_recording_and_a_non_finite_time_is_an_error() {
         rows(&stdout(&o))[1][4].parse().unwrap()
     };
     let base: f64 = want[1][4].parse().unwrap();
-    assert!((onset_time(&[]) - base).abs() < 1e-5);
+    assert!((onset_time(&[]) - base - 0.4 / 1_500.0).abs() < 1e-5);
     assert!((onset_time(&["--max-gap-periods", "1.2"]) - base - 0.4 / 1_500.0).abs() < 1e-5);
 
     // A time that is not a finite number is an error naming the line.

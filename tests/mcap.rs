@@ -23,6 +23,8 @@ struct Bag {
     extra: Vec<(&'static str, &'static str)>,
     /// Log time minus header stamp, seconds.
     log_lag_s: f64,
+    /// The log clock's rate error: its time runs `1 + log_drift` times the stamps'.
+    log_drift: f64,
 }
 
 impl Default for Bag {
@@ -32,6 +34,7 @@ impl Default for Bag {
             chunked: true,
             extra: vec![],
             log_lag_s: 0.0,
+            log_drift: 0.0,
         }
     }
 }
@@ -62,7 +65,7 @@ fn write_mcap(path: &Path, rec: &Recording, range: std::ops::Range<usize>, bag: 
         .collect();
     for i in range {
         let stamp = i as f64 / rec.sample_rate_hz;
-        let log_time = ((stamp + bag.log_lag_s) * 1e9).round() as u64;
+        let log_time = ((stamp * (1.0 + bag.log_drift) + bag.log_lag_s) * 1e9).round() as u64;
         let header = |channel_id| mcap::records::MessageHeader {
             channel_id,
             sequence: i as u32,
@@ -195,7 +198,9 @@ fn the_topic_is_found_or_named_and_the_log_time_can_be_used() {
     assert_eq!(answers(&stdout(&o)).len(), 6);
     let o = score(&weights, &two, &["--topic", "/nope"]);
     assert!(stderr(&o).contains("no topic \"/nope\"; its topics: /imu (sensor_msgs/msg/Imu), /imu2 (sensor_msgs/msg/Imu)"), "{}", stderr(&o));
-    // The log time, 5 ms behind each stamp, moves every onset by 5 ms.
+    // The log time, 5 ms behind each stamp (which onset times, counted from
+    // the first stamp of the clock used, do not show) and running 0.1 %
+    // fast, stretches every onset time by 0.1 %.
     let lagged = dir.path().join("lagged.mcap");
     write_mcap(
         &lagged,
@@ -203,6 +208,7 @@ fn the_topic_is_found_or_named_and_the_log_time_can_be_used() {
         0..rec.len(),
         &Bag {
             log_lag_s: 0.005,
+            log_drift: 1e-3,
             ..Bag::default()
         },
     );
@@ -214,7 +220,7 @@ fn the_topic_is_found_or_named_and_the_log_time_can_be_used() {
     )));
     assert_eq!(header.len(), log.len());
     for (h, l) in header.iter().zip(&log) {
-        assert!((l - h - 0.005).abs() < 1e-6, "{h} {l}");
+        assert!((l - h * (1.0 + 1e-3)).abs() < 2e-6, "{h} {l}");
     }
 }
 
