@@ -1,146 +1,18 @@
-//! Recordings, segmentation and the monitor under hostile input: onset
-//! times on the file's own clock (rounded, jittered, offset stamps, every
-//! format, resampled, sharded, the monitor), a still quantized or clipped
-//! sensor (no invented collisions), a file failing part-way (its earlier
-//! collisions kept, one input or several), and everyday oddities of CSV
-//! files (BOM, CRLF, stamps going backwards or repeated, a header only, one
-//! sample, epoch time stamps, a gap near the start, a --rate-hz that
-//! disagrees with the stamps).
+//! Onset times on the file's own clock (rounded, jittered, offset stamps,
+//! every format, resampled, sharded, the monitor), a still quantized or
+//! clipped sensor (no invented collisions), and a file failing part-way
+//! (its earlier collisions kept, one input or several): cases 1–3. The
+//! other hostile inputs of this area are in `hardening_onsets_inputs.rs`.
 
 mod common;
+mod onsets;
 
-use std::path::{Path, PathBuf};
-use std::process::Output;
+use std::path::PathBuf;
 
 use common::cli::{rlcnn, s, stderr, stdout};
-use common::hardening::{gru_weights, HEADER};
+use common::hardening::gru_weights;
+use onsets::*;
 use rlcnn::core::rng::SplitMix64;
-
-type Sample = [f32; 6];
-const RATE: f64 = 1500.0;
-
-/// Writes `samples` as a CSV with sample `i` stamped `time_text(i)`, lines
-/// ended by `eol`; returns the stamps written.
-fn write_csv_with(
-    path: &Path,
-    samples: &[Sample],
-    time_text: &dyn Fn(usize) -> String,
-    prefix: &str,
-    eol: &str,
-) -> Vec<String> {
-    let mut out = String::with_capacity(samples.len() * 64);
-    out += prefix;
-    out += HEADER;
-    out += eol;
-    let mut stamps = Vec::with_capacity(samples.len());
-    for (i, v) in samples.iter().enumerate() {
-        let t = time_text(i);
-        out += &format!(
-            "{t},{},{},{},{},{},{}{eol}",
-            v[0], v[1], v[2], v[3], v[4], v[5]
-        );
-        stamps.push(t);
-    }
-    std::fs::write(path, out).unwrap();
-    stamps
-}
-
-fn write_csv(path: &Path, samples: &[Sample], time_text: &dyn Fn(usize) -> String) -> Vec<String> {
-    write_csv_with(path, samples, time_text, "", "\n")
-}
-
-/// Stamps i/1500 written with 6 decimals (the shipped samples' format), from `offset_s`.
-fn rounded(offset_s: f64) -> impl Fn(usize) -> String {
-    move |i| format!("{:.6}", offset_s + i as f64 / RATE)
-}
-
-/// The synthetic recording of the other tests: noise, and a damped burst at each onset.
-fn noisy(samples: usize, onsets: &[usize], seed: u64) -> Vec<Sample> {
-    common::synthetic_recording(samples, onsets, seed).samples
-}
-
-/// One row of `segment`'s index.
-#[derive(Debug, Clone)]
-struct IndexRow {
-    onset_sample: usize,
-    onset_time_s: f64,
-    status: String,
-}
-
-struct Run {
-    output: Output,
-    rows: Vec<IndexRow>,
-}
-
-impl Run {
-    fn code(&self) -> Option<i32> {
-        self.output.status.code()
-    }
-    fn err(&self) -> String {
-        stderr(&self.output)
-    }
-}
-
-/// `rlcnn segment INPUTS… EXTRA…` into `dir/NAME-windows.npy` and `dir/NAME-index.csv`.
-fn segment(dir: &Path, name: &str, inputs: &[&Path], extra: &[&str]) -> Run {
-    let windows = dir.join(format!("{name}-windows.npy"));
-    let index = dir.join(format!("{name}-index.csv"));
-    let mut args = vec!["segment"];
-    args.extend(inputs.iter().map(|p| s(p)));
-    args.extend(["--output", s(&windows), "--index", s(&index)]);
-    args.extend_from_slice(extra);
-    let output = rlcnn(&args);
-    let rows = if index.exists() {
-        let mut reader = csv::Reader::from_path(&index).unwrap();
-        reader
-            .records()
-            .map(|r| {
-                let r = r.unwrap();
-                IndexRow {
-                    onset_sample: r[2].parse().unwrap(),
-                    onset_time_s: r[3].parse().unwrap(),
-                    status: r[4].to_string(),
-                }
-            })
-            .collect()
-    } else {
-        Vec::new()
-    };
-    Run { output, rows }
-}
-
-/// `rlcnn score` with the small model on the CPU; the CSV rows as
-/// (onset_sample, onset_time_s, reason).
-fn score(weights: &Path, inputs: &[&Path], extra: &[&str]) -> (Output, Vec<(usize, f64, String)>) {
-    let mut args = vec!["score", "--weights", s(weights), "--backend", "cpu", "-q"];
-    args.push("--input");
-    args.extend(inputs.iter().map(|p| s(p)));
-    args.extend_from_slice(extra);
-    let o = rlcnn(&args);
-    let text = stdout(&o);
-    let mut reader = csv::Reader::from_reader(text.as_bytes());
-    let rows = reader
-        .records()
-        .filter_map(|r| r.ok())
-        .map(|r| (r[3].parse().unwrap(), r[4].parse().unwrap(), r[13].to_string()))
-        .collect();
-    (o, rows)
-}
-
-/// The recorded time of row `n` less the first, as the test computes it.
-fn expected_time(stamps: &[String], n: usize) -> f64 {
-    stamps[n].parse::<f64>().unwrap() - stamps[0].parse::<f64>().unwrap()
-}
-
-fn assert_found(rows: &[IndexRow], planted: &[usize]) {
-    assert_eq!(rows.len(), planted.len(), "{rows:?}");
-    for (row, &onset) in rows.iter().zip(planted) {
-        assert!(
-            row.onset_sample.abs_diff(onset) <= 3,
-            "planted at {onset}: {row:?}"
-        );
-    }
-}
 
 #[test]
 fn case01_onset_times_are_the_recorded_stamp_less_the_first_on_long_rounded_jittered_and_offset_files(
@@ -155,7 +27,7 @@ fn case01_onset_times_are_the_recorded_stamp_less_the_first_on_long_rounded_jitt
             .map(|_| rng.uniform_in(-30e-6, 30e-6))
             .collect()
     };
-    let variants: Vec<(&str, Box<dyn Fn(usize) -> String>)> = vec![
+    let variants: Vec<(&str, TimeText)> = vec![
         ("rounded", Box::new(rounded(0.0))),
         ("offset", Box::new(rounded(100.0))),
         (
@@ -199,60 +71,6 @@ fn case01_the_rate_of_rounded_stamps_is_measured_without_their_rounding_bias() {
             "offset {offset}: measured {rate} Hz"
         );
     }
-}
-
-/// MCAP with `stamps` as header stamps.
-fn write_mcap(path: &Path, samples: &[Sample], stamps: &[f64]) {
-    use rlcnn::pipeline::recording::encode_imu;
-    let file = std::io::BufWriter::new(std::fs::File::create(path).unwrap());
-    let mut writer = mcap::WriteOptions::new().create(file).unwrap();
-    let schema = writer
-        .add_schema("sensor_msgs/msg/Imu", "ros2msg", b"# Imu")
-        .unwrap();
-    let imu = writer
-        .add_channel(schema, "/imu", "cdr", &Default::default())
-        .unwrap();
-    for (i, (sample, &stamp)) in samples.iter().zip(stamps).enumerate() {
-        let log_time = (stamp * 1e9).round() as u64;
-        let header = mcap::records::MessageHeader {
-            channel_id: imu,
-            sequence: i as u32,
-            log_time,
-            publish_time: log_time,
-        };
-        writer
-            .write_to_known_channel(&header, &encode_imu(stamp, "imu", sample))
-            .unwrap();
-    }
-    writer.finish().unwrap();
-}
-
-/// Parquet with time column `times` (f64 seconds), `None` a null time.
-fn write_parquet(path: &Path, samples: &[Sample], times: &[Option<f64>]) {
-    use arrow_array::{ArrayRef, Float64Array, RecordBatch};
-    use arrow_schema::{DataType, Field, Schema};
-    use std::sync::Arc;
-    let mut columns: Vec<ArrayRef> = vec![Arc::new(Float64Array::from(times.to_vec()))];
-    for a in 0..6 {
-        columns.push(Arc::new(Float64Array::from_iter_values(
-            samples.iter().map(|v| v[a] as f64),
-        )));
-    }
-    let schema = Schema::new(
-        ["t", "ax", "ay", "az", "gx", "gy", "gz"]
-            .iter()
-            .map(|n| Field::new(*n, DataType::Float64, true))
-            .collect::<Vec<_>>(),
-    );
-    let batch = RecordBatch::try_new(Arc::new(schema), columns).unwrap();
-    let props = parquet::file::properties::WriterProperties::builder()
-        .set_max_row_group_row_count(Some(4096))
-        .build();
-    let file = std::fs::File::create(path).unwrap();
-    let mut writer =
-        parquet::arrow::ArrowWriter::try_new(file, batch.schema(), Some(props)).unwrap();
-    writer.write(&batch).unwrap();
-    writer.close().unwrap();
 }
 
 #[test]
@@ -315,18 +133,6 @@ fn case01_every_format_and_a_resampled_recording_report_the_recorded_time() {
             row.onset_time_s
         );
     }
-}
-
-/// The (sample, time) of each collision line `rlcnn monitor` printed.
-fn monitor_collisions(out: &str) -> Vec<(usize, f64)> {
-    out.lines()
-        .filter_map(|l| {
-            let rest = l.split("collision at sample ").nth(1)?;
-            let (sample, rest) = rest.split_once(" (")?;
-            let (time, _) = rest.split_once(" s)")?;
-            Some((sample.parse().unwrap(), time.parse().unwrap()))
-        })
-        .collect()
 }
 
 #[test]
@@ -402,46 +208,12 @@ fn case01_the_monitor_and_a_sharded_run_report_the_recorded_time() {
     );
 }
 
-/// A still sensor read through a quantizer of step `lsb`: constant readings
-/// (`base`, rounded to the step), `flicker` of the samples one step off on
-/// one acceleration axis.
-fn still(samples: usize, base: Sample, lsb: f32, flicker: f64, seed: u64) -> Vec<Sample> {
-    let q = |v: f32| (v / lsb).round() * lsb;
-    let mut rng = SplitMix64::new(seed);
-    (0..samples)
-        .map(|_| {
-            let mut s = base.map(q);
-            if rng.uniform() < flicker {
-                let axis = (rng.next_u64() % 3) as usize;
-                let sign = if rng.uniform() < 0.5 { -1.0 } else { 1.0 };
-                s[axis] = q(s[axis] + sign * lsb);
-            }
-            s
-        })
-        .collect()
-}
-
-/// Adds a collision (a damped 120 Hz burst of 3 m/s² on ax, 45 Hz on ay)
-/// at `onset`, quantized to `lsb`.
-fn hit(samples: &mut [Sample], onset: usize, lsb: f32) {
-    for (t, s) in samples.iter_mut().enumerate().skip(onset).take(600) {
-        let dt = (t - onset) as f64 / RATE;
-        let env = 3.0 * (-dt / 0.03).exp();
-        let x = env * (2.0 * std::f64::consts::PI * 120.0 * dt).sin();
-        let y = 0.5 * env * (2.0 * std::f64::consts::PI * 45.0 * dt).sin();
-        s[0] = ((s[0] + x as f32) / lsb).round() * lsb;
-        s[1] = ((s[1] + y as f32) / lsb).round() * lsb;
-    }
-}
-
-const AT_REST: Sample = [0.12, -0.05, 9.81, 0.001, -0.002, 0.0005];
-/// 16 g, a common accelerometer's full scale.
-const FULL_SCALE: f32 = 156.96;
-
 #[test]
 fn case02_a_still_quantized_or_clipped_sensor_invents_no_collision_and_a_real_one_is_found() {
     let dir = tempfile::tempdir().unwrap();
-    let clipped = [AT_REST[0], AT_REST[1], FULL_SCALE, AT_REST[3], AT_REST[4], AT_REST[5]];
+    let clipped = [
+        AT_REST[0], AT_REST[1], FULL_SCALE, AT_REST[3], AT_REST[4], AT_REST[5],
+    ];
     for (name, base) in [("still", AT_REST), ("clipped", clipped)] {
         // 30 s, 2 % of samples one step (0.01 m/s²) off.
         let mut samples = still(45_000, base, 0.01, 0.02, 1);
@@ -568,205 +340,15 @@ fn case03_an_mcap_or_parquet_input_failing_part_way_keeps_its_earlier_collisions
         if path == &parquet {
             // Every collision whose window ends before the null time is kept,
             // the rows before it in its batch included.
-            let kept: Vec<usize> = rows.iter().filter(|r| r.2.is_empty()).map(|r| r.0).collect();
+            let kept: Vec<usize> = rows
+                .iter()
+                .filter(|r| r.2.is_empty())
+                .map(|r| r.0)
+                .collect();
             assert_eq!(kept.len(), 3, "{rows:?}");
         }
         let run = segment(dir.path(), "part-way", &[path], &[]);
         assert_eq!(run.code(), Some(4), "{}", run.err());
         assert_eq!(run.rows.len(), rows.len());
-    }
-}
-
-#[test]
-fn case04_case05_stamps_going_backwards_or_repeated_end_the_file_there() {
-    let dir = tempfile::tempdir().unwrap();
-    let planted = [1_000, 5_000];
-    let samples = noisy(12_000, &planted, 8);
-    for (name, at, stamp_of, needle) in [
-        ("backwards", 8_000usize, 7_990usize, "line 8002: time 5.326667 does not increase"),
-        ("repeated", 8_000, 7_999, "line 8002: time 5.332667 does not increase"),
-    ] {
-        let path = dir.path().join(format!("{name}.csv"));
-        write_csv(&path, &samples, &|i| {
-            let i = if i == at { stamp_of } else { i };
-            format!("{:.6}", i as f64 / RATE)
-        });
-        // Deep in the file: the collisions before it are kept (exit 4).
-        let run = segment(dir.path(), name, &[&path], &[]);
-        assert_eq!(run.code(), Some(4), "{name}: {}", run.err());
-        assert!(run.err().contains(needle), "{name}: {}", run.err());
-        assert_found(&run.rows, &planted);
-        // At the start: nothing read, exit 1, no output.
-        let path = dir.path().join(format!("{name}-early.csv"));
-        write_csv(&path, &samples[..100], &|i| {
-            let i = if i == 2 { i - 1 - (name == "backwards") as usize } else { i };
-            format!("{:.6}", i as f64 / RATE)
-        });
-        let run = segment(dir.path(), &format!("{name}-early"), &[&path], &[]);
-        assert_eq!(run.code(), Some(1), "{name}: {}", run.err());
-        assert!(run.err().contains("line 4"), "{name}: {}", run.err());
-        assert!(!dir.path().join(format!("{name}-early-windows.npy")).exists());
-    }
-}
-
-#[test]
-fn case06_case12_a_header_only_or_one_sample_csv_is_an_error_naming_the_file() {
-    let dir = tempfile::tempdir().unwrap();
-    let samples = noisy(1, &[], 9);
-    for (name, rows, needle) in [
-        ("header-only", 0usize, "0 data row(s): a recording needs at least 2"),
-        ("one-sample", 1, "1 data row(s): a recording needs at least 2"),
-    ] {
-        let path = dir.path().join(format!("{name}.csv"));
-        write_csv(&path, &samples[..rows], &rounded(0.0));
-        let run = segment(dir.path(), name, &[&path], &[]);
-        assert_eq!(run.code(), Some(1), "{name}: {}", run.err());
-        assert!(
-            run.err().contains(needle) && run.err().contains(s(&path)),
-            "{name}: {}",
-            run.err()
-        );
-    }
-}
-
-#[test]
-fn case07_case08_a_bom_and_crlf_line_ends_read_as_a_plain_csv() {
-    let dir = tempfile::tempdir().unwrap();
-    let planted = [2_000, 6_000];
-    let samples = noisy(9_000, &planted, 10);
-    let plain = dir.path().join("plain.csv");
-    write_csv(&plain, &samples, &rounded(0.0));
-    let want = segment(dir.path(), "plain", &[&plain], &[]);
-    assert_eq!(want.code(), Some(0), "{}", want.err());
-    assert_found(&want.rows, &planted);
-    for (name, prefix, eol) in [
-        ("bom", "\u{feff}", "\n"),
-        ("crlf", "", "\r\n"),
-        ("bom-crlf", "\u{feff}", "\r\n"),
-    ] {
-        let path = dir.path().join(format!("{name}.csv"));
-        write_csv_with(&path, &samples, &rounded(0.0), prefix, eol);
-        let run = segment(dir.path(), name, &[&path], &[]);
-        assert_eq!(run.code(), Some(0), "{name}: {}", run.err());
-        assert_eq!(
-            std::fs::read(dir.path().join(format!("{name}-windows.npy"))).unwrap(),
-            std::fs::read(dir.path().join("plain-windows.npy")).unwrap(),
-            "{name}"
-        );
-        let times = |r: &Run| r.rows.iter().map(|r| r.onset_time_s).collect::<Vec<_>>();
-        assert_eq!(times(&run), times(&want), "{name}");
-    }
-}
-
-#[test]
-fn case09_case10_a_constant_zero_recording_and_seconds_at_full_scale() {
-    let dir = tempfile::tempdir().unwrap();
-    let weights = gru_weights(dir.path());
-    // All zeros (a sensor not powered): no collision, exit 0.
-    let zeros = vec![[0f32; 6]; 30_000];
-    let path = dir.path().join("zeros.csv");
-    write_csv(&path, &zeros, &rounded(0.0));
-    let run = segment(dir.path(), "zeros", &[&path], &[]);
-    assert_eq!(run.code(), Some(0), "{}", run.err());
-    assert!(run.rows.is_empty(), "{:?}", run.rows);
-    // A still quantized sensor driven to full scale on ax for 3 s (a hard
-    // push): a collision where it starts and where it ends, none while the
-    // reading is pinned; with --accel-full-scale their windows are
-    // rejected as clipped, naming the sample.
-    let mut samples = still(30_000, AT_REST, 0.01, 0.02, 4);
-    for s in &mut samples[10_000..14_500] {
-        s[0] = FULL_SCALE;
-    }
-    let path = dir.path().join("pinned.csv");
-    write_csv(&path, &samples, &rounded(0.0));
-    let run = segment(dir.path(), "pinned", &[&path], &[]);
-    assert_eq!(run.code(), Some(0), "{}", run.err());
-    assert_found(&run.rows, &[10_000, 14_500]);
-    let (o, rows) = score(&weights, &[&path], &["--accel-full-scale", "156.96"]);
-    assert_eq!(o.status.code(), Some(3), "{}", stderr(&o));
-    assert_eq!(rows.len(), 2, "{rows:?}");
-    assert!(rows.iter().all(|r| r.2.contains("clipped")), "{rows:?}");
-}
-
-#[test]
-fn case11_epoch_time_stamps_in_seconds_or_nanoseconds_keep_microsecond_onset_times() {
-    let dir = tempfile::tempdir().unwrap();
-    let planted = [3_000, 40_000];
-    let samples = noisy(45_000, &planted, 12);
-    let epoch_s = 1_700_000_000.0;
-    let seconds = dir.path().join("epoch-s.csv");
-    let stamps = write_csv(&seconds, &samples, &rounded(epoch_s));
-    let run = segment(dir.path(), "epoch-s", &[&seconds], &[]);
-    assert_eq!(run.code(), Some(0), "{}", run.err());
-    assert_found(&run.rows, &planted);
-    for row in &run.rows {
-        let want = expected_time(&stamps, row.onset_sample);
-        assert!((row.onset_time_s - want).abs() <= 1e-6, "{row:?} vs {want}");
-    }
-    // Whole nanoseconds since the epoch (1.7e18: an f64 holds them to 256 ns).
-    let nanos = dir.path().join("epoch-ns.csv");
-    let ns = |i: usize| 1_700_000_000_000_000_000u64 + (i as u64 * 2_000_000_000).div_ceil(3_000);
-    write_csv(&nanos, &samples, &|i| ns(i).to_string());
-    let run = segment(dir.path(), "epoch-ns", &[&nanos], &["--time-unit", "ns"]);
-    assert_eq!(run.code(), Some(0), "{}", run.err());
-    assert_found(&run.rows, &planted);
-    for row in &run.rows {
-        let want = (ns(row.onset_sample) - ns(0)) as f64 * 1e-9;
-        // 256 ns for each stamp, and 0.5 µs in printing.
-        assert!((row.onset_time_s - want).abs() <= 1.5e-6, "{row:?} vs {want}");
-    }
-}
-
-#[test]
-fn case13_a_rate_hz_for_a_recording_with_time_stamps_is_named_as_unused() {
-    let dir = tempfile::tempdir().unwrap();
-    let planted = [2_000];
-    let samples = noisy(6_000, &planted, 13);
-    let path = dir.path().join("rec.csv");
-    write_csv(&path, &samples, &rounded(0.0));
-    let run = segment(dir.path(), "rate", &[&path], &["--rate-hz", "3000"]);
-    assert_eq!(run.code(), Some(0), "{}", run.err());
-    assert!(
-        run.err().contains("--rate-hz") && run.err().contains("time stamps"),
-        "{}",
-        run.err()
-    );
-    assert_found(&run.rows, &planted);
-    assert!((run.rows[0].onset_time_s - run.rows[0].onset_sample as f64 / RATE).abs() < 1e-6);
-}
-
-#[test]
-fn case14_resample_leaves_a_recording_at_the_models_rate_with_rounded_stamps_as_it_is() {
-    let dir = tempfile::tempdir().unwrap();
-    let planted = [2_000, 7_000];
-    let samples = noisy(9_000, &planted, 14);
-    let path = dir.path().join("rec.csv");
-    write_csv(&path, &samples, &rounded(0.0));
-    let plain = segment(dir.path(), "plain", &[&path], &[]);
-    let resampled = segment(dir.path(), "resampled", &[&path], &["--resample"]);
-    assert_eq!(plain.code(), Some(0), "{}", plain.err());
-    assert_eq!(resampled.code(), Some(0), "{}", resampled.err());
-    // Read as 1 499.25 Hz, it was resampled by 500 ppm: other windows.
-    assert_eq!(
-        std::fs::read(dir.path().join("resampled-windows.npy")).unwrap(),
-        std::fs::read(dir.path().join("plain-windows.npy")).unwrap()
-    );
-}
-
-#[test]
-fn case15_a_gap_among_the_first_rows_neither_skews_the_rate_nor_the_times() {
-    let dir = tempfile::tempdir().unwrap();
-    let planted = [3_000, 9_000];
-    let samples = noisy(12_000, &planted, 15);
-    // 2 s missing after sample 1 000 (a recorder that paused).
-    let time_of = |i: usize| format!("{:.6}", i as f64 / RATE + if i >= 1_000 { 2.0 } else { 0.0 });
-    let path = dir.path().join("gap.csv");
-    let stamps = write_csv(&path, &samples, &time_of);
-    let run = segment(dir.path(), "gap", &[&path], &[]);
-    assert_eq!(run.code(), Some(0), "{}", run.err());
-    assert_found(&run.rows, &planted);
-    for row in &run.rows {
-        let want = expected_time(&stamps, row.onset_sample);
-        assert!((row.onset_time_s - want).abs() <= 1e-6, "{row:?} vs {want}");
     }
 }

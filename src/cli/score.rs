@@ -195,8 +195,7 @@ pub fn run(args: Args) -> rlcnn::Result<ExitCode> {
         .score_shard(&files, shard, &mut write, &mut on_file)
         .and_then(|mut summary| {
             show(summary.windows);
-            if !files.is_empty() && summary.failed.len() == files.len() && summary.windows == 0
-            {
+            if !files.is_empty() && summary.failed.len() == files.len() && summary.windows == 0 {
                 // Nothing could be read: an error, not an empty result. (A
                 // file that failed part-way keeps its rows, and the run
                 // ends with exit code 4 as when another input failed.)

@@ -431,7 +431,9 @@ impl CollisionScanner {
     fn forget_decided_times(&mut self) {
         if let Some(segmenter) = &self.segmenter {
             let undecided = segmenter.decided_until().saturating_sub(MAX_BACKTRACK);
-            let keep_from = segmenter.first_pending().map_or(undecided, |p| p.min(undecided));
+            let keep_from = segmenter
+                .first_pending()
+                .map_or(undecided, |p| p.min(undecided));
             self.track.forget_before(keep_from);
         }
     }

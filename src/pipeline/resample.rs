@@ -265,6 +265,12 @@ impl<S: SampleSource> SampleSource for Resampler<S> {
     }
 }
 
+/// A measured rate within this fraction of the model's (100 ppm) is the
+/// model's: jittered stamps (±30 µs at 1 500 Hz) measure 20 ppm off over
+/// the rate probe, and resampling by so little only low-passes the signal
+/// (a 400-sample window drifts by 0.04 samples at 100 ppm).
+pub const SAME_RATE: f64 = 1e-4;
+
 /// Where model-rate sample `n` of a run lies in its input file.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct OnsetClock {
@@ -344,8 +350,9 @@ impl AtModelRate {
             time_unit,
         )?;
         // With --resample, any rate other than the model's is resampled, even
-        // one within the tolerance.
-        let resample = options.resample && (rate / model_rate_hz - 1.0).abs() > 1e-9;
+        // one within the tolerance, but not one the stamps cannot tell from
+        // it (see SAME_RATE).
+        let resample = options.resample && (rate / model_rate_hz - 1.0).abs() > SAME_RATE;
         let (source, input_samples_per_sample): (Box<dyn SampleSource>, f64) = if resample {
             (
                 Box::new(Resampler::new(source, model_rate_hz)?),
