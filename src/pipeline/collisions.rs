@@ -25,7 +25,7 @@ pub struct Collision {
     /// The onset's time: the time recorded for the onset sample (interpolated
     /// between the two samples around it when resampled) less the file's
     /// first time stamp, seconds. Without a time column (NPY): the onset
-    /// sample over the rate, from the start of its run.
+    /// sample over the rate.
     pub onset_time_s: f64,
     /// The window, or why none could be cut.
     pub window: std::result::Result<Window, Rejection>,
