@@ -197,7 +197,9 @@ impl StepQuantum {
         self.previous = a.iter().all(|v| v.is_finite()).then_some(a);
     }
 
-    /// Forgets the smallest step seen (a new noise block starts).
+    /// Forgets the smallest step seen (a new noise block of the batch
+    /// segmenter starts; the monitor keeps its step over the whole stream).
+    #[cfg(feature = "formats")]
     pub(crate) fn restart(&mut self) {
         self.min_step = f64::INFINITY;
     }
