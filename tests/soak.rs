@@ -6,9 +6,11 @@
 //! accounted for (one event or row each, at its true onset), and memory does
 //! not grow once the run is warm. The bound: the largest resident set of the
 //! run's second half exceeds the largest of its first half (after a warm-up
-//! of the first tenth) by at most [`GROWTH_BOUND_BYTES`]. A leak of one
-//! window (9.6 KB) per collision would break it: 1 500 collisions in the
-//! second half of the hour leak 14 MB.
+//! of the first tenth) by at most [`MONITOR_GROWTH_BOUND_BYTES`] for the
+//! monitor and [`SCORE_GROWTH_BOUND_BYTES`] for `score`. A leak of one window
+//! (9.6 KB) per collision would break either: 1 200 collisions in the second
+//! half of the hour leak 11.5 MB, 5 700 in the second half of the score run
+//! 55 MB.
 
 mod common;
 
@@ -21,9 +23,14 @@ use common::cli::s;
 use rlcnn::core::rng::SplitMix64;
 
 const RATE_HZ: f64 = 1_500.0;
-/// How much more the second half may hold than the first (allocator noise,
-/// thread stacks touched late, the event log's lines): 8 MiB.
-const GROWTH_BOUND_BYTES: u64 = 8 << 20;
+/// How much more the monitor's second half may hold than its first
+/// (allocator noise, the event log's lines): 8 MiB.
+const MONITOR_GROWTH_BOUND_BYTES: u64 = 8 << 20;
+/// The same for `score`, whose reading and scoring threads hand buffers to
+/// each other: the allocator then sometimes takes one more step of about
+/// 10 MiB late in the run (seen in one run of three here, never growing
+/// further), so 16 MiB.
+const SCORE_GROWTH_BOUND_BYTES: u64 = 16 << 20;
 
 /// Writes a float32 NPY recording `[T, 6]` at 1 500 Hz: noise (σ 0.02) with
 /// a damped burst every `spacing` ± 20 % samples; returns the true onsets.
@@ -124,7 +131,7 @@ fn run_sampled(args: &[&str]) -> (String, String, Option<i32>, Vec<u64>) {
 }
 
 /// Checks the memory samples against the growth bound; returns a summary.
-fn assert_no_growth(what: &str, rss: &[u64]) -> String {
+fn assert_no_growth(what: &str, rss: &[u64], bound_bytes: u64) -> String {
     assert!(
         rss.len() >= 20,
         "{what}: only {} memory samples; the run was too short to judge",
@@ -141,9 +148,9 @@ fn assert_no_growth(what: &str, rss: &[u64]) -> String {
         second as f64 / 1048576.0
     );
     assert!(
-        second <= first + GROWTH_BOUND_BYTES,
+        second <= first + bound_bytes,
         "{summary}: memory grew by more than {} MiB",
-        GROWTH_BOUND_BYTES >> 20
+        bound_bytes >> 20
     );
     summary
 }
@@ -201,7 +208,7 @@ fn the_monitor_runs_an_hour_of_recording_without_losing_a_collision_or_growing()
     let stats = &report["streams"][0]["stats"];
     assert_eq!(stats["samples"], hour, "{report}");
     assert_eq!(stats["collisions"], truth.len(), "{report}");
-    let memory = assert_no_growth("monitor", &rss);
+    let memory = assert_no_growth("monitor", &rss, MONITOR_GROWTH_BOUND_BYTES);
     // Printed, not asserted: the speed is a benchmark's business.
     eprintln!(
         "{memory}; {} collisions; one hour fed in {:.1} s ({:.0}x real time)",
@@ -258,6 +265,6 @@ fn score_runs_over_ten_thousand_collisions_without_losing_one_or_growing() {
             .collect();
         assert_each_found(&name, onsets, &found);
     }
-    let memory = assert_no_growth("score", &rss);
+    let memory = assert_no_growth("score", &rss, SCORE_GROWTH_BOUND_BYTES);
     eprintln!("{memory}; {total} collisions scored");
 }
