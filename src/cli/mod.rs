@@ -260,16 +260,7 @@ impl BackendOptions {
         &self,
         weights: std::sync::Arc<rlcnn::ModelWeights>,
     ) -> rlcnn::Result<Box<dyn rlcnn::backend::Backend>> {
-        let choice = self.backend.choice();
-        let options = rlcnn::backend::BuildOptions {
-            adapter: self.request(),
-            max_batch: self.max_batch,
-            precision: self.precision.into(),
-            kernels: self.kernels.variant(),
-            cpu_threads: self.threads.map(|t| t as usize),
-            cpu_isa: self.cpu_isa.isa(),
-        };
-        Ok(build_reporting(choice, weights, &options)?.0)
+        Ok(self.build_with_pick(weights)?.0)
     }
 
     /// [`BackendOptions::build`], also returning the kernel pick (with the
