@@ -39,6 +39,13 @@ use crate::research::synth::Example;
 mod net;
 use net::Net;
 
+mod conv;
+mod dense;
+pub mod layer;
+mod loss;
+mod recurrent;
+pub mod stage;
+
 /// How training windows are scaled before the network; the fitted
 /// parameters go into the weights' metadata, so scoring does the same.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
