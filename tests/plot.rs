@@ -1,7 +1,7 @@
 //! The research figures: valid PNGs of the expected size, with their text
 //! really drawn (a different title changes the title's pixels; without a
 //! font nothing would), and nothing written on a bad call.
-#![cfg(feature = "train")]
+#![cfg(feature = "figures")]
 
 mod common;
 

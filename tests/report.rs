@@ -195,7 +195,7 @@ fn the_cli_writes_the_tables_and_fails_on_a_bad_file() {
 
 /// `--png-dir` draws both confusion matrices of every evaluation, named
 /// after its file (dots as dashes), as `eval --png-prefix` would.
-#[cfg(feature = "train")]
+#[cfg(feature = "figures")]
 #[test]
 fn the_cli_redraws_the_confusion_matrices_from_the_json() {
     let dir = tempfile::tempdir().unwrap();

@@ -1,6 +1,5 @@
-//! Training (`--features train`): a tiny run writes a file the engine loads
+//! Training: a tiny run writes a file the engine loads
 //! and scores, with the metadata filled in, and learning actually happens.
-#![cfg(feature = "train")]
 
 use std::sync::Arc;
 
@@ -77,12 +76,12 @@ fn a_tiny_rl_cnn_run_writes_weights_the_engine_scores() {
     assert!(answers.iter().all(|a| a.is_ok()));
 }
 
-/// The engine's 8-region accuracy on `examples` is candle's `candle_accuracy`
+/// The engine's 8-region accuracy on `examples` is the trainer's `trainer_accuracy`
 /// on the same windows, within 2 windows (float differences near ties).
 fn assert_engine_agrees(
     weights: ModelWeights,
     examples: &[&rlcnn::research::synth::Example],
-    candle_accuracy: f64,
+    trainer_accuracy: f64,
 ) {
     let answers = Localizer::reference(Arc::new(weights))
         .localize(examples.iter().map(|e| e.window.clone()).collect())
@@ -94,17 +93,17 @@ fn assert_engine_agrees(
         .count();
     let engine_accuracy = correct as f64 / examples.len() as f64;
     assert!(
-        (engine_accuracy - candle_accuracy).abs() <= 2.0 / examples.len() as f64,
-        "candle {candle_accuracy} vs engine {engine_accuracy}"
+        (engine_accuracy - trainer_accuracy).abs() <= 2.0 / examples.len() as f64,
+        "trainer {trainer_accuracy} vs engine {engine_accuracy}"
     );
 }
 
-/// The candle network and the engine compute the same function: a trained
-/// stage's validation accuracy (candle, eval mode) equals the engine's on
+/// The trainer's network and the engine compute the same function: a trained
+/// stage's validation accuracy (the trainer, eval mode) equals the engine's on
 /// the same windows. Here for a single-stage BN-DCNN, whose head is the
 /// 8-region softmax.
 #[test]
-fn training_learns_and_the_engine_agrees_with_candle() {
+fn training_learns_and_the_engine_agrees_with_the_trainer() {
     let params = SynthParams {
         trials_per_point: 3,
         ..SynthParams::default()
@@ -119,12 +118,12 @@ fn training_learns_and_the_engine_agrees_with_candle() {
     };
     // Validation = the training windows: this checks learning and agreement, not generalization.
     let trained = train(&config, &all, &all, provenance(), &mut |_| {}).unwrap();
-    let candle_accuracy = trained.stage_validation_accuracy["root"];
+    let trainer_accuracy = trained.stage_validation_accuracy["root"];
     assert!(
-        candle_accuracy > 0.3,
-        "8 regions after 3 epochs: {candle_accuracy}"
+        trainer_accuracy > 0.3,
+        "8 regions after 3 epochs: {trainer_accuracy}"
     );
-    assert_engine_agrees(trained.weights, &all, candle_accuracy);
+    assert_engine_agrees(trained.weights, &all, trainer_accuracy);
 }
 
 /// The engine's recurrent reference against a second implementation:
@@ -255,12 +254,12 @@ fn a_gru_learns_and_the_engine_agrees_with_candle() {
         trained.weights.metadata.normalization,
         Normalization::Standard { .. }
     ));
-    let candle_accuracy = trained.stage_validation_accuracy["root"];
+    let trainer_accuracy = trained.stage_validation_accuracy["root"];
     assert!(
-        candle_accuracy > 0.25,
-        "8 regions after 8 epochs: {candle_accuracy}"
+        trainer_accuracy > 0.25,
+        "8 regions after 8 epochs: {trainer_accuracy}"
     );
-    assert_engine_agrees(trained.weights, &all, candle_accuracy);
+    assert_engine_agrees(trained.weights, &all, trainer_accuracy);
 }
 
 /// The engine's seeded initialization, which training starts from.
@@ -327,5 +326,55 @@ fn lstm_forget_bias_sets_only_the_forget_gates() {
     let plain = plain_start(Architecture::Gru);
     for (name, tensor) in initial_weights(&gru, 4).tensors() {
         assert_eq!(&tensor.data, &plain.tensor(name).data, "{name}");
+    }
+}
+
+/// A short run gives bit-identical weights on 1 and 2 threads, and again
+/// on a second run: every reduction's order is fixed by the shapes.
+#[test]
+fn training_is_bit_identical_across_thread_counts() {
+    let params = SynthParams {
+        trials_per_point: 1,
+        ..SynthParams::default()
+    };
+    let set = synth::generate(&params, |_| Ok(())).unwrap();
+    let split = synth::split_case(&params, &set.examples, 0);
+    let pick = |ix: &[usize]| ix.iter().map(|&i| &set.examples[i]).collect::<Vec<_>>();
+    let (tr, va) = (pick(&split.train), pick(&split.validation));
+    let tr: Vec<_> = tr.into_iter().step_by(4).collect();
+    let run = |architecture: Architecture, threads: usize| {
+        let config = TrainConfig {
+            epochs: 1,
+            batch_size: 7,
+            threads: Some(threads),
+            ..TrainConfig::new(architecture)
+        };
+        let trained = train(&config, &tr, &va, provenance(), &mut |_| {}).unwrap();
+        trained
+            .weights
+            .tensors()
+            .map(|(k, t)| {
+                (
+                    k.clone(),
+                    t.data.iter().map(|v| v.to_bits()).collect::<Vec<_>>(),
+                )
+            })
+            .collect::<Vec<_>>()
+    };
+    for architecture in [Architecture::RlCnn, Architecture::BiGru] {
+        let one = run(architecture, 1);
+        let two = run(architecture, 2);
+        assert!(one == two, "{architecture}: 1 and 2 threads differ");
+        assert!(
+            run(architecture, 2) == two,
+            "{architecture}: two runs differ"
+        );
+        let initial = rlcnn::research::train::initial_weights(&TrainConfig::new(architecture), 1);
+        let moved = one.iter().any(|(k, bits)| {
+            bits.iter()
+                .zip(&initial.tensor(k).data)
+                .any(|(b, v)| *b != v.to_bits())
+        });
+        assert!(moved, "{architecture}: training changed no weight");
     }
 }

@@ -69,9 +69,33 @@ pub struct Args {
     /// Write every figure as JSON.
     #[arg(long)]
     json: Option<PathBuf>,
+    /// Time one stage's training step (forward, backward, optimizer) on
+    /// random windows instead of inference, on the CPU; with the FMA ceiling
+    /// of the same threads and kernels.
+    #[arg(long)]
+    train: bool,
+    /// With --train: the architecture whose root stage is timed.
+    #[arg(long, value_enum, default_value_t = super::ArchitectureArg::RlCnn, requires = "train")]
+    architecture: super::ArchitectureArg,
+    /// With --train: windows per step.
+    #[arg(long, default_value_t = 64, value_parser = clap::value_parser!(u32).range(2..=4096), requires = "train")]
+    batch: u32,
+    /// With --train: steps timed (after 3 untimed).
+    #[arg(long, default_value_t = 20, value_parser = clap::value_parser!(u32).range(1..=100_000), requires = "train")]
+    steps: u32,
 }
 
 pub fn run(args: Args) -> rlcnn::Result<ExitCode> {
+    if args.train {
+        return super::bench_train::run(super::bench_train::TrainArgs {
+            architecture: args.architecture.into(),
+            batch: args.batch as usize,
+            steps: args.steps as usize,
+            threads: args.threads.map(|t| t as usize),
+            isa: args.cpu_isa.isa(),
+            json: args.json,
+        });
+    }
     let mut guard = PathGuard::default();
     if let Some(w) = &args.weights {
         guard.input("--weights", w)?;

@@ -40,7 +40,7 @@ pub struct Args {
 }
 
 pub fn run(args: Args) -> rlcnn::Result<ExitCode> {
-    if args.png_prefix.is_some() && !cfg!(feature = "train") {
+    if args.png_prefix.is_some() && !cfg!(feature = "figures") {
         // Refused before the evaluation runs, not after.
         return Err(Error::InvalidArgument(
             "--png-prefix needs an rlcnn built with `--features train`".into(),
@@ -150,7 +150,7 @@ pub(super) fn with_suffix(prefix: &std::path::Path, suffix: &str) -> PathBuf {
 
 /// Both confusion matrices of an evaluation, titled with the model, case
 /// and split (`eval --png-prefix`, `report --png-dir`).
-#[cfg(feature = "train")]
+#[cfg(feature = "figures")]
 pub(super) fn draw(
     prefix: &std::path::Path,
     evaluation: &Evaluation,
@@ -184,7 +184,7 @@ pub(super) fn draw(
     )
 }
 
-#[cfg(not(feature = "train"))]
+#[cfg(not(feature = "figures"))]
 pub(super) fn draw(
     _prefix: &std::path::Path,
     _evaluation: &Evaluation,

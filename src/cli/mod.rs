@@ -2,6 +2,7 @@
 //! arguments, call it, print and map errors to the documented exit codes.
 
 mod bench;
+mod bench_train;
 mod eval;
 mod export_onnx;
 mod import;

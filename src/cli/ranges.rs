@@ -73,6 +73,11 @@ pub fn learning_rate(s: &str) -> Result<f64, String> {
     f64_within(s, 0.0, true, 10.0, "a learning rate")
 }
 
+/// A weight decay: from 0 to 1.
+pub fn weight_decay(s: &str) -> Result<f64, String> {
+    f64_within(s, 0.0, false, 1.0, "a weight decay")
+}
+
 /// An initial LSTM forget-gate bias.
 pub fn forget_bias(s: &str) -> Result<f32, String> {
     f64_within(s, -100.0, false, 100.0, "a forget-gate bias").map(|v| v as f32)

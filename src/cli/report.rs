@@ -44,7 +44,7 @@ pub fn run(args: Args) -> rlcnn::Result<ExitCode> {
         guard.output("--out", out)?;
     }
     if let Some(dir) = &args.png_dir {
-        if !cfg!(feature = "train") {
+        if !cfg!(feature = "figures") {
             return Err(rlcnn::Error::InvalidArgument(
                 "--png-dir needs an rlcnn built with `--features train`".into(),
             ));

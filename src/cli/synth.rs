@@ -28,7 +28,7 @@ pub struct Args {
     picture: Option<PathBuf>,
 }
 
-#[cfg(feature = "train")]
+#[cfg(feature = "figures")]
 fn draw(path: &std::path::Path, set: &synth::DataSet) -> rlcnn::Result<()> {
     let panels: Vec<(String, &rlcnn::Window)> = (0..synth::REGIONS)
         .filter_map(|r| {
@@ -47,13 +47,13 @@ fn draw(path: &std::path::Path, set: &synth::DataSet) -> rlcnn::Result<()> {
     )
 }
 
-#[cfg(not(feature = "train"))]
+#[cfg(not(feature = "figures"))]
 fn draw(_path: &std::path::Path, _set: &synth::DataSet) -> rlcnn::Result<()> {
     unreachable!("run() refuses --picture without the train feature")
 }
 
 pub fn run(args: Args) -> rlcnn::Result<ExitCode> {
-    if args.picture.is_some() && !cfg!(feature = "train") {
+    if args.picture.is_some() && !cfg!(feature = "figures") {
         // Refused before anything is generated, not after.
         return Err(Error::InvalidArgument(
             "--picture needs an rlcnn built with `--features train`".into(),

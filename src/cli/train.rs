@@ -61,19 +61,32 @@ pub struct Args {
     /// Also write an f16 copy of the weights here (the shipped format).
     #[arg(long)]
     f16_copy: Option<PathBuf>,
+    /// The optimizer (the preset's when left out: AdamW for `default`,
+    /// Adam for `paper`).
+    #[arg(long, value_enum)]
+    optimizer: Option<OptimizerArg>,
+    /// Overrides the preset's weight decay (Adam's L2 penalty, AdamW's decoupled decay).
+    #[arg(long, value_parser = super::ranges::weight_decay)]
+    weight_decay: Option<f64>,
+    /// Training threads: 0 or left out, every core; the result does not depend on it.
+    #[arg(long, value_parser = super::ranges::threads)]
+    threads: Option<u32>,
+    /// Instruction set of the training kernels.
+    #[arg(long, value_enum, default_value_t = super::CpuIsaArg::Auto)]
+    cpu_isa: super::CpuIsaArg,
     /// No progress bar.
     #[arg(short, long)]
     quiet: bool,
 }
 
-#[cfg(not(feature = "train"))]
-pub fn run(_args: Args) -> rlcnn::Result<ExitCode> {
-    Err(rlcnn::Error::InvalidArgument(
-        "this rlcnn was built without training; build it with `cargo build --release --features train`".into(),
-    ))
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+pub enum OptimizerArg {
+    /// Adam, the weight decay added to the gradient (the paper's).
+    Adam,
+    /// Adam with decoupled weight decay.
+    Adamw,
 }
 
-#[cfg(feature = "train")]
 pub fn run(args: Args) -> rlcnn::Result<ExitCode> {
     use rlcnn::core::weights::{Provenance, StorageDtype};
     use rlcnn::research::train::{train, TrainConfig};
@@ -128,6 +141,17 @@ pub fn run(args: Args) -> rlcnn::Result<ExitCode> {
     if let Some(b) = args.batch_size {
         config.batch_size = b as usize;
     }
+    if let Some(o) = args.optimizer {
+        config.optimizer = match o {
+            OptimizerArg::Adam => rlcnn::research::train::optimizer::OptimizerKind::Adam,
+            OptimizerArg::Adamw => rlcnn::research::train::optimizer::OptimizerKind::AdamW,
+        };
+    }
+    if let Some(d) = args.weight_decay {
+        config.weight_decay = d;
+    }
+    config.threads = args.threads.map(|t| t as usize);
+    config.isa = args.cpu_isa.isa();
     if let Some(scaling) = args.input_scaling {
         config.input_scaling = match scaling {
             InputScalingArg::Minmax => rlcnn::research::train::InputScaling::MinMax,

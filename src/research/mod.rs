@@ -1,14 +1,13 @@
 //! The research tools (the `research` feature): the synthetic data set
 //! ([`synth`], [`dataset`]), scores ([`metrics`]), the results tables
-//! ([`report`]), and with the `train` feature, training ([`train`], on
-//! candle) and figures ([`plot`]). Depends on [`crate::core`],
+//! ([`report`]), training on the CPU backend's kernels ([`train`]), and
+//! with the `figures` feature the PNG figures ([`plot`]). Depends on [`crate::core`],
 //! [`crate::pipeline`] and the public API; inference never depends on it.
 
 pub mod dataset;
 pub mod metrics;
-#[cfg(feature = "train")]
+#[cfg(feature = "figures")]
 pub mod plot;
 pub mod report;
 pub mod synth;
-#[cfg(feature = "train")]
 pub mod train;

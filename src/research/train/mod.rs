@@ -1,15 +1,16 @@
 //! Training RL-CNN and its six baselines (DCNN, BN-DCNN, LSTM, BiLSTM, GRU,
-//! BiGRU) with candle (`--features train`); the network as candle modules is
-//! `net.rs`. Depends on [`crate::core`] and [`crate::research::synth`].
+//! BiGRU) natively on the CPU backend's kernels: forward and backward passes
+//! of every layer ([`layer`], one file per layer kind), the stage built from
+//! the engine's own [`Stage`] description ([`stage`]), Adam and AdamW
+//! ([`optimizer`]), on a thread pool whose size never changes a result.
+//! Depends on [`crate::core`], the CPU backend's kernels and
+//! [`crate::research::synth`].
 //!
-//! The network is built from the same [`Model`] description the engine runs,
-//! layer by layer, with the engine's tensor names, so a trained VarMap is a
-//! weights file without renaming. Two deliberate equivalences:
-//! - the 'same' max pool is zero padding after ReLU then a 2×2/2 pool
-//!   (candle's pool backward needs kernel = stride; ReLU outputs are ≥ 0, so
-//!   a zero pad never wins a max the engine's "padding never wins" would
-//!   have given to a real cell);
-//! - dropout (0.5, after the first pool) is active only in training.
+//! The trainer is built from the same [`Model`] description the engine runs,
+//! layer by layer, with the engine's tensor names, so its tensors are a
+//! weights file without renaming. Dropout (0.5, after the first pool) is
+//! active only in training; batch norm uses batch statistics in training and
+//! keeps running averages as PyTorch does (momentum 0.1, unbiased variance).
 //!
 //! Protocol (paper Section 5.1): only a case's collision points train; an 8:2
 //! train/validation split selects the epoch (best validation accuracy); the
@@ -18,16 +19,18 @@
 //! Normalization is fitted on the training windows: a per-axis min-max to
 //! [0, 1] for the CNNs (the paper's), a per-axis standardization for the
 //! recurrent baselines.
+//!
+//! Results depend only on the seed: the same seed gives bit-identical
+//! weights whatever the thread count (each layer splits its work by the
+//! shapes, never by the pool, and reduces over the batch in a fixed order).
 
 use std::collections::BTreeMap;
 
-use candle_core::{DType, Device, Tensor as CTensor, D};
-use candle_nn::{Optimizer, VarBuilder, VarMap};
-
+use crate::backend::cpu::kernels::{Isa, Kernels};
 use crate::core::localization::Half;
 use crate::core::model::{
-    recurrent_directions, recurrent_tensor_names, Architecture, Layer, Model, RecurrentCell, Stage,
-    AXES, WINDOW_SAMPLES,
+    recurrent_directions, recurrent_tensor_names, Architecture, Model, RecurrentCell, Stage, AXES,
+    WINDOW_SAMPLES,
 };
 use crate::core::rng::SplitMix64;
 use crate::core::weights::{
@@ -36,15 +39,17 @@ use crate::core::weights::{
 use crate::error::{Error, Result};
 use crate::research::synth::Example;
 
-mod net;
-use net::Net;
-
+pub mod bench;
 mod conv;
 mod dense;
 pub mod layer;
 mod loss;
+pub mod optimizer;
 mod recurrent;
 pub mod stage;
+
+use optimizer::{Adam, AdamConfig, OptimizerKind};
+use stage::StageNet;
 
 /// How training windows are scaled before the network; the fitted
 /// parameters go into the weights' metadata, so scoring does the same.
@@ -67,9 +72,11 @@ pub struct TrainConfig {
     pub epochs: usize,
     /// Windows per step.
     pub batch_size: usize,
-    /// AdamW's learning rate.
+    /// Adam or AdamW.
+    pub optimizer: OptimizerKind,
+    /// The optimizer's learning rate.
     pub learning_rate: f64,
-    /// AdamW's weight decay.
+    /// Adam's L2 penalty or AdamW's decoupled weight decay.
     pub weight_decay: f64,
     /// The seed (initialization and shuffling).
     pub seed: u64,
@@ -77,6 +84,11 @@ pub struct TrainConfig {
     /// uses 1) instead of PyTorch's uniform draw, so that memory fades slowly
     /// from the first step; `None` keeps PyTorch's. Ignored by other models.
     pub lstm_forget_bias: Option<f32>,
+    /// Threads of the training pool (`None` or 0: every core); the result
+    /// does not depend on it.
+    pub threads: Option<usize>,
+    /// The instruction set of the kernels (`None`: the best this machine has).
+    pub isa: Option<Isa>,
 }
 
 impl TrainConfig {
@@ -95,10 +107,13 @@ impl TrainConfig {
             },
             epochs: 12,
             batch_size: if recurrent { 16 } else { 64 },
+            optimizer: OptimizerKind::AdamW,
             learning_rate: if recurrent { 1e-2 } else { 1e-4 },
             weight_decay: 1e-4,
             seed: 1,
             lstm_forget_bias: None,
+            threads: None,
+            isa: None,
         }
     }
 
@@ -111,6 +126,7 @@ impl TrainConfig {
             } else {
                 1e-5
             },
+            optimizer: OptimizerKind::Adam,
             weight_decay: 0.0,
             batch_size: 64,
             ..TrainConfig::new(architecture)
@@ -145,10 +161,6 @@ pub struct Trained {
     pub stage_best_epoch: BTreeMap<String, usize>,
 }
 
-fn candle_err(e: candle_core::Error) -> Error {
-    Error::InvalidArgument(format!("training: {e}"))
-}
-
 /// Per-axis min and max over the training windows.
 pub fn fit_min_max(examples: &[&Example]) -> Normalization {
     Normalization::fit_min_max(examples.iter().map(|e| e.window.values()))
@@ -159,110 +171,82 @@ pub fn fit_standard(examples: &[&Example]) -> Normalization {
     Normalization::fit_standard(examples.iter().map(|e| e.window.values()))
 }
 
-/// Windows, normalized, as one flat buffer, and each one's class.
-struct StageData {
-    windows: Vec<f32>,
+/// One stage's windows: indices into the normalized set, each one's class.
+struct StageData<'a> {
+    /// The normalized windows of the whole set, back to back (held once).
+    windows: &'a [f32],
+    indices: Vec<usize>,
     classes: Vec<u32>,
 }
 
-impl StageData {
+impl StageData<'_> {
     fn len(&self) -> usize {
         self.classes.len()
     }
 
-    fn batch(&self, order: &[usize], device: &Device) -> candle_core::Result<(CTensor, CTensor)> {
-        let n = WINDOW_SAMPLES * AXES;
-        let mut data = Vec::with_capacity(order.len() * n);
+    /// Copies the windows `order` (positions in this stage's list) into `x`
+    /// and their classes into `y`.
+    fn batch(&self, order: &[usize], x: &mut Vec<f32>, y: &mut Vec<u32>) {
+        x.clear();
+        y.clear();
         for &i in order {
-            data.extend_from_slice(&self.windows[i * n..(i + 1) * n]);
+            let w = self.indices[i];
+            x.extend_from_slice(&self.windows[w * WINDOW_VALUES..(w + 1) * WINDOW_VALUES]);
+            y.push(self.classes[i]);
         }
-        let x = CTensor::from_vec(data, (order.len(), 1, WINDOW_SAMPLES, AXES), device)?;
-        let y: Vec<u32> = order.iter().map(|&i| self.classes[i]).collect();
-        Ok((x, CTensor::from_vec(y, order.len(), device)?))
     }
 }
 
-fn stage_data(
-    examples: &[&Example],
-    normalization: &Normalization,
-    class_of: impl Fn(&Example) -> Option<u32>,
-) -> StageData {
-    let mut windows = Vec::new();
-    let mut classes = Vec::new();
+const WINDOW_VALUES: usize = WINDOW_SAMPLES * AXES;
+
+/// Every window of `examples`, normalized, back to back.
+fn normalized_windows(examples: &[&Example], normalization: &Normalization) -> Vec<f32> {
+    let mut windows = Vec::with_capacity(examples.len() * WINDOW_VALUES);
     for e in examples {
+        let mut w = e.window.clone();
+        normalization.apply(&mut w);
+        windows.extend_from_slice(w.values());
+    }
+    windows
+}
+
+fn stage_data<'a>(
+    examples: &[&Example],
+    windows: &'a [f32],
+    class_of: impl Fn(&Example) -> Option<u32>,
+) -> StageData<'a> {
+    let (mut indices, mut classes) = (Vec::new(), Vec::new());
+    for (i, e) in examples.iter().enumerate() {
         if let Some(c) = class_of(e) {
-            let mut w = e.window.clone();
-            normalization.apply(&mut w);
-            windows.extend_from_slice(w.values());
+            indices.push(i);
             classes.push(c);
         }
     }
-    StageData { windows, classes }
-}
-
-fn binary(stage: &Stage) -> bool {
-    matches!(stage.layers.last(), Some(Layer::Dense(d)) if d.out_features == 1)
-}
-
-/// The loss of a batch of logits (binary cross-entropy for the root's one
-/// output, cross-entropy otherwise).
-fn loss(logits: &CTensor, classes: &CTensor, is_binary: bool) -> candle_core::Result<CTensor> {
-    if is_binary {
-        // Class 0 is U and the logit is that of P(upper): the target is 1 − class.
-        let target = classes.to_dtype(DType::F32)?.affine(-1.0, 1.0)?;
-        candle_nn::loss::binary_cross_entropy_with_logit(&logits.squeeze(1)?, &target)
-    } else {
-        candle_nn::loss::cross_entropy(logits, classes)
+    StageData {
+        windows,
+        indices,
+        classes,
     }
 }
 
-/// The predicted class of each row of logits.
-fn predictions(logits: &CTensor, is_binary: bool) -> candle_core::Result<Vec<u32>> {
-    if is_binary {
-        let l: Vec<f32> = logits.squeeze(1)?.to_vec1()?;
-        Ok(l.iter().map(|&l| u32::from(l < 0.0)).collect())
-    } else {
-        logits.argmax(D::Minus1)?.to_vec1()
-    }
-}
+/// Windows per evaluation pass.
+const EVAL_BATCH: usize = 128;
 
-fn accuracy(
-    net: &Net,
-    data: &StageData,
-    is_binary: bool,
-    device: &Device,
-) -> candle_core::Result<f64> {
+fn accuracy(net: &mut StageNet, kernels: Kernels, data: &StageData) -> f64 {
     if data.len() == 0 {
-        return Ok(0.0);
+        return 0.0;
     }
+    let (mut x, mut y) = (Vec::new(), Vec::new());
     let mut correct = 0;
     let all: Vec<usize> = (0..data.len()).collect();
-    for chunk in all.chunks(128) {
-        let (x, y) = data.batch(chunk, device)?;
-        let logits = net.forward(&x, None)?;
-        let p = predictions(&logits, is_binary)?;
-        let truth: Vec<u32> = y.to_vec1()?;
-        correct += p.iter().zip(&truth).filter(|(a, b)| a == b).count();
+    for chunk in all.chunks(EVAL_BATCH) {
+        data.batch(chunk, &mut x, &mut y);
+        let outputs = net.outputs();
+        let logits = net.forward(kernels, &x, chunk.len(), None);
+        let p = loss::predictions(logits, outputs);
+        correct += p.iter().zip(&y).filter(|(a, b)| a == b).count();
     }
-    Ok(correct as f64 / data.len() as f64)
-}
-
-fn snapshot(varmap: &VarMap, prefix: &str) -> candle_core::Result<BTreeMap<String, Tensor>> {
-    let vars = varmap.data().lock().expect("varmap lock");
-    let mut out = BTreeMap::new();
-    for (name, var) in vars.iter() {
-        if name.starts_with(&format!("{prefix}.")) {
-            let t = var.as_tensor();
-            out.insert(
-                name.clone(),
-                Tensor {
-                    shape: t.dims().to_vec(),
-                    data: t.flatten_all()?.to_vec1::<f32>()?,
-                },
-            );
-        }
-    }
-    Ok(out)
+    correct as f64 / data.len() as f64
 }
 
 /// The weights training starts from: the engine's seeded initialization
@@ -298,44 +282,55 @@ pub fn initial_weights(config: &TrainConfig, seed: u64) -> ModelWeights {
     weights
 }
 
+/// The kernels and the pool a training run computes on.
+struct Machine {
+    kernels: Kernels,
+    pool: rayon::ThreadPool,
+}
+
+impl Machine {
+    fn new(threads: Option<usize>, isa: Option<Isa>) -> Result<Self> {
+        let kernels = match isa {
+            None => Kernels::best(),
+            Some(isa) => Kernels::new(isa).ok_or_else(|| {
+                Error::InvalidArgument(format!("this machine cannot run the {isa} kernels"))
+            })?,
+        };
+        let threads = crate::backend::cpu_threads(threads)?;
+        let pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(threads)
+            .thread_name(|i| format!("rlcnn-train-{i}"))
+            .build()
+            .map_err(|e| Error::InvalidArgument(format!("training threads: {e}")))?;
+        Ok(Machine { kernels, pool })
+    }
+}
+
+/// The optimizer `config` asks for.
+fn adam_config(config: &TrainConfig) -> AdamConfig {
+    AdamConfig::new(config.optimizer, config.learning_rate, config.weight_decay)
+}
+
 /// Trains one stage; returns its best parameters, accuracy and epoch.
 #[allow(clippy::too_many_arguments)]
 fn train_stage(
+    machine: &Machine,
     stage: &Stage,
+    initial: &BTreeMap<String, Tensor>,
     bn_eps: f64,
     config: &TrainConfig,
     train: &StageData,
     validation: &StageData,
     seed: u64,
     on_epoch: &mut dyn FnMut(&EpochReport),
-) -> candle_core::Result<(BTreeMap<String, Tensor>, f64, usize)> {
-    let device = Device::Cpu;
-    let varmap = VarMap::new();
-    let vb = VarBuilder::from_varmap(&varmap, DType::F32, &device);
-    let net = Net::new(stage, vb, bn_eps)?;
-    // candle's CPU initializers cannot be seeded either: start from the
-    // engine's own seeded He-normal weights (`init-weights`), by name.
-    let initial = initial_weights(config, seed);
-    for (name, var) in varmap.data().lock().expect("varmap lock").iter() {
-        let t = initial.tensor(name);
-        var.set(&CTensor::from_vec(
-            t.data.clone(),
-            t.shape.as_slice(),
-            &device,
-        )?)?;
-    }
-    let is_binary = binary(stage);
-    let mut optimizer = candle_nn::AdamW::new(
-        varmap.all_vars(),
-        candle_nn::ParamsAdamW {
-            lr: config.learning_rate,
-            weight_decay: config.weight_decay,
-            ..Default::default()
-        },
-    )?;
+) -> Result<(BTreeMap<String, Tensor>, f64, usize)> {
+    let kernels = machine.kernels;
+    let mut net = StageNet::new(stage, initial, bn_eps)?;
+    let mut optimizer = Adam::new(adam_config(config), &net.params_mut());
     let mut rng = SplitMix64::new(seed);
     let mut dropout_rng = rng.fork(0xD80);
-    let (mut best, mut best_accuracy, mut best_epoch) = (snapshot(&varmap, &stage.name)?, -1.0, 0);
+    let (mut best, mut best_accuracy, mut best_epoch) = (net.tensors(), -1.0, 0);
+    let (mut x, mut y) = (Vec::new(), Vec::new());
     for epoch in 1..=config.epochs {
         let mut order: Vec<usize> = (0..train.len()).collect();
         for i in (1..order.len()).rev() {
@@ -346,17 +341,27 @@ fn train_stage(
             if chunk.len() < 2 {
                 continue; // batch norm needs two windows for a variance
             }
-            let (x, y) = train.batch(chunk, &device)?;
-            let logits = net.forward(&x, Some(&mut dropout_rng))?;
-            let batch_loss = loss(&logits, &y, is_binary)?;
-            optimizer.backward_step(&batch_loss)?;
-            loss_sum += batch_loss.to_scalar::<f32>()? as f64;
+            train.batch(chunk, &mut x, &mut y);
+            let batch_loss = machine.pool.install(|| {
+                let loss = net.forward_backward(kernels, &x, &y, &mut dropout_rng);
+                optimizer.step(net.params_mut());
+                loss
+            });
+            if !batch_loss.is_finite() {
+                return Err(Error::InvalidArgument(format!(
+                    "stage {}: the training loss became {batch_loss} at epoch {epoch}; lower the learning rate",
+                    stage.name
+                )));
+            }
+            loss_sum += batch_loss;
             batches += 1;
         }
-        let validation_accuracy = accuracy(&net, validation, is_binary, &device)?;
+        let validation_accuracy = machine
+            .pool
+            .install(|| accuracy(&mut net, kernels, validation));
         let improved = validation_accuracy > best_accuracy;
         if improved {
-            best = snapshot(&varmap, &stage.name)?;
+            best = net.tensors();
             best_accuracy = validation_accuracy;
             best_epoch = epoch;
         }
@@ -387,6 +392,7 @@ pub fn train(
             "training needs windows, at least one epoch and a batch of at least 2".into(),
         ));
     }
+    let machine = Machine::new(config.threads, config.isa)?;
     let model = Model::new(config.architecture);
     // The CNNs take the paper's [0, 1] inputs; the recurrent baselines get
     // zero-mean, unit-variance inputs, without which they did not learn.
@@ -394,6 +400,8 @@ pub fn train(
         InputScaling::MinMax => fit_min_max(train),
         InputScaling::Standard => fit_standard(train),
     };
+    let train_windows = normalized_windows(train, &normalization);
+    let validation_windows = normalized_windows(validation, &normalization);
     let bn_eps = 1e-5;
     let mut tensors = BTreeMap::new();
     let mut stage_validation_accuracy = BTreeMap::new();
@@ -409,24 +417,31 @@ pub fn train(
                 _ => (!upper(e)).then(|| e.region.index() as u32 - 4),
             }
         };
-        let train_data = stage_data(train, &normalization, class_of);
-        let validation_data = stage_data(validation, &normalization, class_of);
+        let train_data = stage_data(train, &train_windows, class_of);
+        let validation_data = stage_data(validation, &validation_windows, class_of);
         if train_data.len() < 2 {
             return Err(Error::InvalidArgument(format!(
                 "stage {}: fewer than 2 training windows",
                 stage.name
             )));
         }
+        let seed = config.seed.wrapping_add(k as u64 * 0x9E37);
+        let initial = initial_weights(config, seed);
+        let initial: BTreeMap<String, Tensor> = initial
+            .tensors()
+            .map(|(k, v)| (k.clone(), v.clone()))
+            .collect();
         let (best, acc, epoch) = train_stage(
+            &machine,
             stage,
+            &initial,
             bn_eps,
             config,
             &train_data,
             &validation_data,
-            config.seed.wrapping_add(k as u64 * 0x9E37),
+            seed,
             on_epoch,
-        )
-        .map_err(candle_err)?;
+        )?;
         tensors.extend(best);
         stage_validation_accuracy.insert(stage.name.clone(), acc);
         stage_best_epoch.insert(stage.name.clone(), epoch);
@@ -448,6 +463,9 @@ pub fn train(
     metadata
         .extra
         .insert("batch_size".into(), config.batch_size.to_string());
+    metadata
+        .extra
+        .insert("optimizer".into(), config.optimizer.as_str().into());
     let weights = ModelWeights::from_tensors(metadata, tensors)?;
     Ok(Trained {
         weights,

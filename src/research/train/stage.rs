@@ -3,6 +3,7 @@
 //! tensors, and written back as tensors with the engine's names.
 
 use std::collections::BTreeMap;
+use std::time::Instant;
 
 use super::conv::ConvFeatures;
 use super::dense::Dense;
@@ -20,6 +21,11 @@ pub struct StageNet {
     /// The stage's name, the prefix of its tensors in the weights file.
     pub name: String,
     layers: Vec<Box<dyn TrainLayer>>,
+    /// Each layer's name for reports (`conv` for the convolution blocks).
+    names: Vec<String>,
+    /// Seconds spent in each layer's forward and backward passes, when
+    /// timing is on.
+    seconds: Option<Vec<[f64; 2]>>,
     /// Logits per window: 1 (binary, the root's P(upper)) or the classes.
     outputs: usize,
     /// `activations[i]` is layer `i`'s output; the input is not copied.
@@ -40,6 +46,7 @@ impl StageNet {
             .filter_map(|(k, v)| k.strip_prefix(&prefix).map(|k| (k.to_string(), v.clone())))
             .collect();
         let mut layers: Vec<Box<dyn TrainLayer>> = Vec::new();
+        let mut names = Vec::new();
         let mut i = 0;
         let specs = &stage.layers;
         while i < specs.len() {
@@ -56,21 +63,26 @@ impl StageNet {
                             ))
                         })?;
                     layers.push(Box::new(ConvFeatures::new(&specs[i..end], &local, bn_eps)?));
+                    names.push("conv".to_string());
                     i = end;
                 }
                 Layer::Dense(d) => {
                     let last = i + 1 == specs.len();
                     layers.push(Box::new(Dense::new(d, !last, &local)?));
+                    names.push(d.name.clone());
                     i += 1;
                 }
                 Layer::Recurrent(r) => {
                     layers.push(Box::new(RecurrentLayer::new(r, &local)?));
+                    names.push(r.name.clone());
                     i += 1;
                 }
-                other => return Err(Error::InvalidArgument(format!(
+                other => {
+                    return Err(Error::InvalidArgument(format!(
                     "stage {}: the native trainer has no {other:?} outside the convolution blocks",
                     stage.name
-                ))),
+                )))
+                }
             }
         }
         let outputs = layers.last().map_or(0, |l| l.output_len());
@@ -78,6 +90,8 @@ impl StageNet {
         Ok(StageNet {
             name: stage.name.clone(),
             layers,
+            names,
+            seconds: None,
             outputs,
             activations,
             d_next: Vec::new(),
@@ -104,7 +118,11 @@ impl StageNet {
         for i in 0..self.layers.len() {
             let (before, after) = self.activations.split_at_mut(i);
             let input = if i == 0 { windows } else { &before[i - 1][..] };
+            let started = self.seconds.is_some().then(Instant::now);
             self.layers[i].forward(&mut pass, input, batch, &mut after[0]);
+            if let (Some(s), Some(t)) = (self.seconds.as_mut(), started) {
+                s[i][0] += t.elapsed().as_secs_f64();
+            }
         }
         self.activations.last().map_or(&[], |a| &a[..])
     }
@@ -125,11 +143,33 @@ impl StageNet {
         std::mem::swap(&mut self.d_next, &mut self.d_logits);
         for i in (0..self.layers.len()).rev() {
             let d_input = (i > 0).then_some(&mut self.d_here);
+            let started = self.seconds.is_some().then(Instant::now);
             self.layers[i].backward(kernels, &self.d_next, batch, d_input);
+            if let (Some(s), Some(t)) = (self.seconds.as_mut(), started) {
+                s[i][1] += t.elapsed().as_secs_f64();
+            }
             std::mem::swap(&mut self.d_next, &mut self.d_here);
         }
         std::mem::swap(&mut self.d_next, &mut self.d_logits);
         loss
+    }
+
+    /// Starts timing each layer's passes from zero (for benchmarks).
+    pub fn start_timing(&mut self) {
+        self.seconds = Some(vec![[0.0; 2]; self.layers.len()]);
+    }
+
+    /// Each layer's name and the seconds its forward and backward passes
+    /// took since [`StageNet::start_timing`] (empty when timing is off).
+    pub fn layer_seconds(&self) -> Vec<(String, f64, f64)> {
+        let Some(seconds) = &self.seconds else {
+            return Vec::new();
+        };
+        self.names
+            .iter()
+            .zip(seconds)
+            .map(|(n, [f, b])| (n.clone(), *f, *b))
+            .collect()
     }
 
     /// Every parameter, layer by layer, in a fixed order.

@@ -1,14 +1,14 @@
-//! One stage of the model as candle modules, built from the same layer
+//! One stage of the model as candle modules (the trainer's oracle), built from the same layer
 //! description the engine runs and with the engine's tensor names.
 
 use candle_core::{DType, Tensor as CTensor};
 use candle_nn::{Module, ModuleT, VarBuilder};
 
-use crate::core::model::{
+use rlcnn::core::model::{
     recurrent_directions, recurrent_tensor_names, same_pool_padding, Activation, Layer,
     RecurrentCell, Stage,
 };
-use crate::core::rng::SplitMix64;
+use rlcnn::core::rng::SplitMix64;
 
 /// One stage as candle modules.
 enum Op {
@@ -60,7 +60,7 @@ impl Recurrent {
 
     /// `x` is `[batch, 1, steps, features]`; returns the last hidden state of
     /// each direction, concatenated: `[batch, hidden · directions]`.
-    pub(super) fn forward(&self, x: &CTensor) -> candle_core::Result<CTensor> {
+    fn forward(&self, x: &CTensor) -> candle_core::Result<CTensor> {
         let (batch, _, steps, _) = x.dims4()?;
         // Input slices carry no gradient, so cutting them per step costs nothing
         // in the backward pass (slicing a projected [batch, steps, gates]
@@ -103,12 +103,12 @@ impl Recurrent {
     }
 }
 
-pub(super) struct Net {
+pub struct Net {
     ops: Vec<Op>,
 }
 
 impl Net {
-    pub(super) fn new(stage: &Stage, vb: VarBuilder, bn_eps: f64) -> candle_core::Result<Self> {
+    pub fn new(stage: &Stage, vb: VarBuilder, bn_eps: f64) -> candle_core::Result<Self> {
         let vb = vb.pp(&stage.name);
         let ops = stage
             .layers
@@ -163,7 +163,7 @@ impl Net {
     /// to the loss.
     /// `dropout_rng` is `Some` in training: candle's CPU random numbers
     /// cannot be seeded, so the dropout masks are drawn here, from the seed.
-    pub(super) fn forward(
+    pub fn forward(
         &self,
         x: &CTensor,
         mut dropout_rng: Option<&mut SplitMix64>,
