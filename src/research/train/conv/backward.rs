@@ -17,7 +17,7 @@ use rayon::prelude::*;
 
 use super::forward::{conv1_patches, conv1_row, pool2_cells, Sums};
 use super::{
-    BatchNorm, Cell, ConvFeatures, Norm, C, H1, H2, H3, OUT, P2, QT, SLAB, SW, W1, W2, W3,
+    on_isa, BatchNorm, Cell, ConvFeatures, Norm, C, H1, H2, H3, OUT, P2, QT, SLAB, SW, W1, W2, W3,
 };
 use crate::backend::cpu::kernels::Kernels;
 
@@ -71,6 +71,7 @@ fn norm_backward(bn: &mut Option<BatchNorm>, norm: &Norm, sums: &[Sums], count: 
 
 /// Σ dy and Σ dy·xhat of bn2 over one window: dy is the output's gradient
 /// at each pool2 winner.
+#[inline(always)]
 fn bn2_sums(z2: &[Cell], win2: &[[u8; C]], d: &[f32], norm: &Norm, sums: &mut Sums) {
     *sums = [[0.0; C]; 3];
     for h in 0..H3 {
@@ -93,6 +94,7 @@ fn bn2_sums(z2: &[Cell], win2: &[[u8; C]], d: &[f32], norm: &Norm, sums: &mut Su
 /// d(loss)/d(conv2 output) of one window into the real cells of `dz_slab`
 /// and into `dz_t` (`[64][QT]`); Σ dz per channel (conv2's bias gradient)
 /// into `bias_sum`.
+#[inline(always)]
 #[allow(clippy::too_many_arguments)]
 fn dz2_window(
     z2: &[Cell],
@@ -138,7 +140,8 @@ fn dz2_window(
 }
 
 /// conv2's weight gradient of one window, `[tap][cout]` cells of 64 cin.
-fn dw2_window(k: Kernels, dz_t: &[f32], slab: &[Cell], dw2: &mut [Cell]) {
+#[inline(always)]
+pub(super) fn dw2_window(k: Kernels, dz_t: &[f32], slab: &[Cell], dw2: &mut [Cell]) {
     dw2.fill([0.0; C]);
     let s = slab.as_flattened();
     for q0 in (0..QT).step_by(QC) {
@@ -153,6 +156,20 @@ fn dw2_window(k: Kernels, dz_t: &[f32], slab: &[Cell], dw2: &mut [Cell]) {
             }
         }
     }
+}
+
+/// conv2's input gradient at the 6 positions of pool1 rows `2t`, `2t + 1`.
+#[inline(always)]
+pub(super) fn input_grad_tile(k: Kernels, dz: &[f32], w2: &[f32], t: usize) -> [Cell; 6] {
+    let mut acc = [[0.0f32; C]; 6];
+    for ky in 0..3 {
+        let rows: [&[f32]; 6] = std::array::from_fn(|r| {
+            let (qy, qx) = (2 * t + r / 3, r % 3);
+            &dz[((qy + 2 - ky) * SW + qx) * C..][..3 * C]
+        });
+        k.tile_rows(&rows, &w2[ky * 3 * C * C..][..3 * C * C], &mut acc);
+    }
+    acc
 }
 
 /// What the pool1 side of one window needs besides its own buffers.
@@ -174,6 +191,7 @@ impl Block1<'_> {
 /// conv2's input gradient for one window, then back through dropout,
 /// ReLU and pool1: `dy1`/`win1` get d(loss)/d(bn1 output) at each pool1
 /// winner; `sums` Σ dy1 and Σ dy1·xhat1.
+#[inline(always)]
 #[allow(clippy::too_many_arguments)]
 fn input_grad_window(
     b1: &Block1<'_>,
@@ -189,14 +207,7 @@ fn input_grad_window(
     sums[0] = [0.0; C];
     sums[1] = [0.0; C];
     for t in 0..H2 / 2 {
-        let mut acc = [[0.0f32; C]; 6];
-        for ky in 0..3 {
-            let rows: [&[f32]; 6] = std::array::from_fn(|r| {
-                let (qy, qx) = (2 * t + r / 3, r % 3);
-                &dz[((qy + 2 - ky) * SW + qx) * C..][..3 * C]
-            });
-            b1.k.tile_rows(&rows, &w2[ky * 3 * C * C..][..3 * C * C], &mut acc);
-        }
+        let acc = input_grad_tile(b1.k, dz, w2, t);
         for dy in 0..2 {
             let h = 2 * t + dy;
             let rows = [b1.conv1_row(2 * h), b1.conv1_row(2 * h + 1)];
@@ -248,6 +259,7 @@ fn input_grad_window(
 
 /// conv1's weight and bias gradients of one window (`dw1`: 9 taps, then
 /// the bias), and where asked d(loss)/d(window).
+#[inline(always)]
 fn dw1_window(
     b1: &Block1<'_>,
     back: &NormBack,
@@ -336,7 +348,9 @@ impl ConvFeatures {
                 .zip(b.win2[..batch * H3 * W3].par_chunks(H3 * W3))
                 .enumerate()
                 .for_each(|(n, ((s, z2), win2))| {
-                    bn2_sums(z2, win2, &d_output[n * OUT..][..OUT], &norm2, s)
+                    on_isa(k, || {
+                        bn2_sums(z2, win2, &d_output[n * OUT..][..OUT], &norm2, s)
+                    })
                 });
         }
         let back2 = norm_backward(&mut self.bn2, &self.norm2, &b.sums[..batch], P2);
@@ -362,13 +376,15 @@ impl ConvFeatures {
             .zip(b.sums[..batch].par_iter_mut())
             .enumerate()
             .for_each(|(n, (((((dz_slab, dz_t), dw2), dy1), win1), sums))| {
-                let slab = &slab_all[n * SLAB..][..SLAB];
-                let z2 = &z2_all[n * P2..][..P2];
-                let win2 = &win2_all[n * H3 * W3..][..H3 * W3];
-                let d = &d_output[n * OUT..][..OUT];
-                dz2_window(z2, win2, d, &norm2, &back2, dz_slab, dz_t, &mut sums[2]);
-                dw2_window(k, dz_t, slab, dw2);
-                input_grad_window(&block1(n), dz_slab, w2, slab, scale, dy1, win1, sums);
+                on_isa(k, || {
+                    let slab = &slab_all[n * SLAB..][..SLAB];
+                    let z2 = &z2_all[n * P2..][..P2];
+                    let win2 = &win2_all[n * H3 * W3..][..H3 * W3];
+                    let d = &d_output[n * OUT..][..OUT];
+                    dz2_window(z2, win2, d, &norm2, &back2, dz_slab, dz_t, &mut sums[2]);
+                    dw2_window(k, dz_t, slab, dw2);
+                    input_grad_window(&block1(n), dz_slab, w2, slab, scale, dy1, win1, sums);
+                })
             });
         let sums = &b.sums[..batch];
         for c in 0..C {
@@ -380,7 +396,7 @@ impl ConvFeatures {
         let dw1_all = &mut b.dw1[..batch * 10];
         let window = |n: usize, dw1: &mut [Cell], dx: Option<&mut [f32]>| {
             let (dy1, win1) = (&dy1_all[n * P2..][..P2], &win1_all[n * P2..][..P2]);
-            dw1_window(&block1(n), &back1, dy1, win1, dw1, dx)
+            on_isa(k, || dw1_window(&block1(n), &back1, dy1, win1, dw1, dx))
         };
         match d_input {
             Some(dx) => {

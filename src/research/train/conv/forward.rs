@@ -7,8 +7,8 @@
 use rayon::prelude::*;
 
 use super::{
-    BatchNorm, Cell, ConvFeatures, Norm, Pass, C, H1, H2, H3, MOMENTUM, OUT, P2, SLAB, SW, W1, W2,
-    W3,
+    on_isa, BatchNorm, Cell, ConvFeatures, Norm, Pass, C, H1, H2, H3, MOMENTUM, OUT, P2, SLAB, SW,
+    W1, W2, W3,
 };
 use crate::backend::cpu::kernels::Kernels;
 
@@ -68,6 +68,7 @@ fn add_sums(sums: &mut Sums, cells: &[Cell]) {
 }
 
 /// Σ and Σ² of conv1's output over one window.
+#[inline(always)]
 fn conv1_sums(k: Kernels, x: &[f32], w1: &[f32], bias: &Cell, sums: &mut Sums) {
     *sums = [[0.0; C]; 3];
     for y in 0..H1 {
@@ -123,6 +124,7 @@ fn statistics(bn: &mut Option<BatchNorm>, sums: Option<(&[Sums], usize)>, eps: f
 /// dropout (`keep`: the window's flags `[c][200][3]`, kept values times
 /// `scale`) into the real cells of `slab`.
 #[allow(clippy::too_many_arguments)]
+#[inline(always)]
 fn pool1_window(
     k: Kernels,
     x: &[f32],
@@ -166,7 +168,8 @@ fn pool1_window(
 
 /// conv2 over one window's slab (bias added): a tile is 6 positions (two
 /// rows of 3), each ky one 192-value run of the slab per position.
-fn conv2_window(k: Kernels, slab: &[Cell], w2: &[f32], bias: &Cell, z2: &mut [Cell]) {
+#[inline(always)]
+pub(super) fn conv2_window(k: Kernels, slab: &[Cell], w2: &[f32], bias: &Cell, z2: &mut [Cell]) {
     let s = slab.as_flattened();
     for (t, out) in z2.chunks_exact_mut(6).enumerate() {
         let mut acc = [[0.0f32; C]; 6];
@@ -200,6 +203,7 @@ pub(super) fn pool2_cells(h: usize, w3: usize) -> ([usize; 4], usize) {
 /// The second block's norm, ReLU, 'same' pool and flatten for one window;
 /// `win` gets each pool window's first maximal cell (255 where the max is
 /// ≤ 0: ReLU then passes no gradient).
+#[inline(always)]
 fn pool2_window(z2: &[Cell], norm: &Norm, out: &mut [f32], win: &mut [[u8; C]]) {
     for h in 0..H3 {
         for w3 in 0..W3 {
@@ -266,7 +270,9 @@ impl ConvFeatures {
             || {
                 if stats1 {
                     sums.par_iter_mut().enumerate().for_each(|(n, s)| {
-                        conv1_sums(k, &input[n * H1 * W1..][..H1 * W1], w1, bias1, s)
+                        on_isa(k, || {
+                            conv1_sums(k, &input[n * H1 * W1..][..H1 * W1], w1, bias1, s)
+                        })
                     });
                 }
             },
@@ -288,16 +294,18 @@ impl ConvFeatures {
             .zip(b.sums[..batch].par_iter_mut())
             .enumerate()
             .for_each(|(n, ((slab, z2), sums))| {
-                let x = &input[n * H1 * W1..][..H1 * W1];
-                let keep = is_training.then(|| &keep_all[n * C * P2..][..C * P2]);
-                pool1_window(k, x, w1, bias1, &norm1, keep, scale, slab);
-                conv2_window(k, slab, w2, bias2, z2);
-                *sums = [[0.0; C]; 3];
-                if stats2 {
-                    for cells in z2.chunks_exact(6) {
-                        add_sums(sums, cells);
+                on_isa(k, || {
+                    let x = &input[n * H1 * W1..][..H1 * W1];
+                    let keep = is_training.then(|| &keep_all[n * C * P2..][..C * P2]);
+                    pool1_window(k, x, w1, bias1, &norm1, keep, scale, slab);
+                    conv2_window(k, slab, w2, bias2, z2);
+                    *sums = [[0.0; C]; 3];
+                    if stats2 {
+                        for cells in z2.chunks_exact(6) {
+                            add_sums(sums, cells);
+                        }
                     }
-                }
+                })
             });
         self.norm2 = statistics(&mut self.bn2, stats2.then_some((&b.sums[..batch], P2)), eps);
 
@@ -308,7 +316,7 @@ impl ConvFeatures {
             .par_chunks_mut(OUT)
             .zip(b.z2[..batch * P2].par_chunks(P2))
             .zip(b.win2[..batch * H3 * W3].par_chunks_mut(H3 * W3))
-            .for_each(|((out, z2), win)| pool2_window(z2, &norm2, out, win));
+            .for_each(|((out, z2), win)| on_isa(k, || pool2_window(z2, &norm2, out, win)));
         self.trained_batch = if is_training { batch } else { 0 };
     }
 }

@@ -129,6 +129,39 @@ struct Buffers {
     dw1: Vec<Cell>,
 }
 
+/// Runs `f` compiled for the kernels' instruction set: the element-wise
+/// loops of the passes (inlined into `f`) then vectorize at its width.
+/// No result changes with the width: Rust never contracts `a * b + c`
+/// into a fused multiply-add, so every value is rounded as on the
+/// portable path.
+#[inline(always)]
+fn on_isa<R>(k: Kernels, f: impl FnOnce() -> R) -> R {
+    #[cfg(target_arch = "x86_64")]
+    {
+        use crate::backend::cpu::kernels::Isa;
+        // SAFETY: `Kernels` exists only for an ISA this machine runs.
+        match k.isa() {
+            Isa::Avx512 => return unsafe { x86::avx512(f) },
+            Isa::Avx2 => return unsafe { x86::avx2(f) },
+            _ => {}
+        }
+    }
+    let _ = k;
+    f()
+}
+
+#[cfg(target_arch = "x86_64")]
+mod x86 {
+    #[target_feature(enable = "avx512f,avx512bw,avx512dq,avx512vl,avx2,fma")]
+    pub(super) unsafe fn avx512<R>(f: impl FnOnce() -> R) -> R {
+        f()
+    }
+    #[target_feature(enable = "avx2,fma")]
+    pub(super) unsafe fn avx2<R>(f: impl FnOnce() -> R) -> R {
+        f()
+    }
+}
+
 fn grow<T: Clone>(v: &mut Vec<T>, len: usize, zero: T) {
     if v.len() < len {
         v.resize(len, zero);
@@ -233,6 +266,7 @@ impl ConvFeatures {
         };
         let conv1 = conv(1)?;
         let conv2_etc = |rest: &mut std::iter::Peekable<std::slice::Iter<'_, Layer>>,
+                         conv: &str,
                          after_pool: bool|
          -> Result<(Option<BatchNorm>, Option<f32>)> {
             let bn = match rest.peek() {
@@ -249,7 +283,7 @@ impl ConvFeatures {
                     _ => false,
                 };
                 if !ok {
-                    return Err(invalid(format!("expected {want} after {}", conv1.0)));
+                    return Err(invalid(format!("expected {want} after {conv}")));
                 }
             }
             let dropout = match (after_pool, rest.next()) {
@@ -268,7 +302,7 @@ impl ConvFeatures {
             };
             Ok((bn, dropout))
         };
-        let (bn1, rate) = conv2_etc(&mut rest, true)?;
+        let (bn1, rate) = conv2_etc(&mut rest, &conv1.0, true)?;
         let conv2 = match rest.next() {
             Some(Layer::Conv2d(
                 c @ Conv2d {
@@ -287,13 +321,13 @@ impl ConvFeatures {
                 )))
             }
         };
-        let (bn2, _) = conv2_etc(&mut rest, false)?;
+        let (bn2, _) = conv2_etc(&mut rest, &conv2.0, false)?;
         if let Some(extra) = rest.next() {
             return Err(invalid(format!(
                 "unexpected layer {extra:?} after the flatten"
             )));
         }
-        if !(bn_eps > 0.0) {
+        if bn_eps.is_nan() || bn_eps <= 0.0 {
             return Err(invalid(format!(
                 "batch-norm eps must be positive, is {bn_eps}"
             )));

@@ -428,3 +428,105 @@ fn tensors_round_trip_and_bad_tensors_are_named() {
         .unwrap();
     assert!(err.to_string().contains("convolution"), "{err}");
 }
+
+#[test]
+fn timing_probe() {
+    use std::time::Instant;
+    let batch = 64;
+    let tensors = random_tensors(true, 51);
+    let x = random_windows(batch, 52);
+    let d_out = loss_weights(batch, 53);
+    let k = Kernels::best();
+    for threads in [1, 2] {
+        let pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(threads)
+            .build()
+            .unwrap();
+        pool.install(|| {
+            let mut block = ConvFeatures::new(&block_layers(true), &tensors, EPS).unwrap();
+            let mut rng = SplitMix64::new(1);
+            let mut out = Vec::new();
+            let (mut tf, mut tb) = (0.0, 0.0);
+            for i in 0..6 {
+                let t0 = Instant::now();
+                block.forward(&mut Pass { kernels: k, training: Some(&mut rng) }, &x, batch, &mut out);
+                let t1 = Instant::now();
+                block.backward(k, &d_out, batch, None);
+                let t2 = Instant::now();
+                if i > 0 {
+                    tf += (t1 - t0).as_secs_f64();
+                    tb += (t2 - t1).as_secs_f64();
+                }
+            }
+            let (tf, tb) = (tf / 5.0, tb / 5.0);
+            eprintln!(
+                "{} threads, {:?}: forward {:.1} ms ({:.0} windows/s), backward {:.1} ms ({:.0} windows/s), step {:.0} windows/s",
+                threads, k.isa(), tf * 1e3, batch as f64 / tf, tb * 1e3, batch as f64 / tb, batch as f64 / (tf + tb)
+            );
+        });
+    }
+    // One thread: each conv2 GEMM alone over one window, and the FMA ceiling.
+    let mut block = ConvFeatures::new(&block_layers(true), &tensors, EPS).unwrap();
+    let mut rng = SplitMix64::new(1);
+    let mut out = Vec::new();
+    block.forward(
+        &mut Pass {
+            kernels: k,
+            training: Some(&mut rng),
+        },
+        &x,
+        batch,
+        &mut out,
+    );
+    block.backward(k, &d_out, batch, None);
+    let reps = 200;
+    let b = &block.buffers;
+    let mut z2 = vec![[0.0f32; C]; P2];
+    let bias = [0.0f32; C];
+    let t0 = Instant::now();
+    for r in 0..reps {
+        forward::conv2_window(
+            k,
+            &b.slab[(r % batch) * SLAB..][..SLAB],
+            &block.w2_forward,
+            &bias,
+            &mut z2,
+        );
+    }
+    let fwd = t0.elapsed().as_secs_f64() / reps as f64;
+    let mut dw2 = vec![[0.0f32; C]; 9 * C];
+    let t0 = Instant::now();
+    for r in 0..reps {
+        let n = r % batch;
+        backward::dw2_window(
+            k,
+            &b.dz_t[n * C * QT..][..C * QT],
+            &b.slab[n * SLAB..][..SLAB],
+            &mut dw2,
+        );
+    }
+    let dw = t0.elapsed().as_secs_f64() / reps as f64;
+    let t0 = Instant::now();
+    let mut sink = 0.0f32;
+    for r in 0..reps {
+        let n = r % batch;
+        for t in 0..H2 / 2 {
+            sink += backward::input_grad_tile(
+                k,
+                b.dz_slab[n * SLAB..][..SLAB].as_flattened(),
+                &block.w2_input_grad,
+                t,
+            )[0][0];
+        }
+    }
+    let ig = t0.elapsed().as_secs_f64() / reps as f64;
+    let flops = 2.0 * (P2 * 9 * C * C) as f64;
+    let iters = 50_000_000;
+    let t0 = Instant::now();
+    sink += k.fma_loop(iters);
+    let ceiling = (iters * k.fma_loop_flops_per_iteration()) as f64 / t0.elapsed().as_secs_f64();
+    eprintln!(
+        "1 thread: conv2 forward {:.1} GFLOP/s, input gradient {:.1}, weight gradient {:.1} (useful FLOPs; {:.1} counting the 4/3 padding); FMA ceiling {:.1} GFLOP/s ({sink})",
+        flops / fwd / 1e9, flops / ig / 1e9, flops / dw / 1e9, flops * 4.0 / 3.0 / dw / 1e9, ceiling / 1e9
+    );
+}
