@@ -41,6 +41,7 @@ use net::Net;
 
 mod conv;
 mod dense;
+mod gemm;
 pub mod layer;
 mod loss;
 mod recurrent;
