@@ -138,26 +138,25 @@ impl Dense {
             });
         self.dz_t_panels
             .resize(panels * cpanels * PANEL * PANEL, 0.0);
+        let dzp = &self.dz_panels;
         self.dz_t_panels
             .par_chunks_mut(PANEL * PANEL)
             .enumerate()
             .for_each(|(pc, block)| {
                 let (p, c) = (pc / cpanels, pc % cpanels);
-                for (j, row) in block.chunks_exact_mut(PANEL).enumerate() {
-                    let n = p * PANEL + j;
-                    for (i, v) in row.iter_mut().enumerate() {
-                        let b = c * PANEL + i;
-                        *v = if n < n_out && b < batch {
-                            dz(b, n)
-                        } else {
-                            0.0
-                        };
+                let windows = PANEL.min(batch - c * PANEL);
+                if windows < PANEL {
+                    block.fill(0.0);
+                }
+                let panel = &dzp[(p * batch + c * PANEL) * PANEL..][..windows * PANEL];
+                for (i, row) in panel.chunks_exact(PANEL).enumerate() {
+                    for (j, v) in row.iter().enumerate() {
+                        block[j * PANEL + i] = *v;
                     }
                 }
             });
         let d_bias = &mut self.params[1].grad;
         d_bias.fill(0.0);
-        let dzp = &self.dz_panels;
         for b in 0..batch {
             for (n, g) in d_bias.iter_mut().enumerate() {
                 *g += dzp[((n / PANEL) * batch + b) * PANEL + n % PANEL];

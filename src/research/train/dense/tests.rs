@@ -8,7 +8,7 @@ use candle_core::{DType, Device, Tensor as CTensor, Var};
 use candle_nn::Module;
 
 use super::Dense;
-use crate::backend::cpu::kernels::Kernels;
+use crate::backend::cpu::kernels::{Isa, Kernels};
 use crate::core::model::{Activation, Dense as DenseSpec};
 use crate::core::rng::SplitMix64;
 use crate::core::weights::Tensor;
@@ -143,20 +143,25 @@ fn reference_backward(c: &Case, relu: bool) -> (Vec<f64>, Vec<f64>, Vec<f64>) {
 }
 
 /// The fast path: `(y, dW [out][in], db, dX)` in f32.
-fn fast(c: &Case, relu: bool, want_dx: bool) -> (Vec<f32>, Vec<f32>, Vec<f32>, Vec<f32>) {
+fn fast(
+    kernels: Kernels,
+    c: &Case,
+    relu: bool,
+    want_dx: bool,
+) -> (Vec<f32>, Vec<f32>, Vec<f32>, Vec<f32>) {
     let mut layer = Dense::new(&spec("fc", c.n_in, c.n_out), relu, &c.tensors("fc")).unwrap();
     assert_eq!((layer.input_len(), layer.output_len()), (c.n_in, c.n_out));
     let x: Vec<f32> = c.x.iter().map(|&v| v as f32).collect();
     let dy: Vec<f32> = c.dy.iter().map(|&v| v as f32).collect();
     let mut rng = SplitMix64::new(7);
     let mut pass = Pass {
-        kernels: Kernels::best(),
+        kernels,
         training: Some(&mut rng),
     };
     let mut y = Vec::new();
     layer.forward(&mut pass, &x, c.batch, &mut y);
     let mut dx = Vec::new();
-    layer.backward(Kernels::best(), &dy, c.batch, want_dx.then_some(&mut dx));
+    layer.backward(kernels, &dy, c.batch, want_dx.then_some(&mut dx));
     // The gradients, back in PyTorch layout, through the same conversion as the values.
     for p in layer.params.iter_mut() {
         std::mem::swap(&mut p.value, &mut p.grad);
@@ -189,10 +194,22 @@ fn assert_close(what: &str, fast: &[f32], reference: &[f64], tol: f64) {
 }
 
 fn check_fast_against_reference(n_in: usize, n_out: usize, batch: usize, relu: bool, tol: f64) {
+    check_on(Kernels::best(), n_in, n_out, batch, relu, tol);
+}
+
+/// Every ISA this machine runs (the AVX2 and portable tiles as well as the best).
+fn every_isa() -> Vec<Kernels> {
+    [Isa::Avx512, Isa::Avx2, Isa::Neon, Isa::Portable]
+        .into_iter()
+        .filter_map(Kernels::new)
+        .collect()
+}
+
+fn check_on(kernels: Kernels, n_in: usize, n_out: usize, batch: usize, relu: bool, tol: f64) {
     let c = Case::random(n_in, n_out, batch, (n_in * 31 + n_out * 7 + batch) as u64).rounded();
-    let (y, dw, db, dx) = fast(&c, relu, true);
+    let (y, dw, db, dx) = fast(kernels, &c, relu, true);
     let (rdw, rdb, rdx) = reference_backward(&c, relu);
-    let tag = format!("{n_in}→{n_out} batch {batch} relu {relu}");
+    let tag = format!("{} {n_in}→{n_out} batch {batch} relu {relu}", kernels.isa());
     assert_close(&format!("{tag} y"), &y, &reference_forward(&c, relu), tol);
     assert_close(&format!("{tag} dW"), &dw, &rdw, tol);
     assert_close(&format!("{tag} db"), &db, &rdb, tol);
@@ -251,10 +268,13 @@ fn reference_gradients_match_central_finite_differences() {
 fn fast_path_matches_reference_on_small_shapes() {
     // Partial panels (5, 70 outputs), more than one forward block (300
     // inputs), partial tiles (3, 7 windows), two window panels (70).
-    for &(n_in, n_out, batch) in &[(7, 5, 3), (300, 70, 7), (130, 64, 2), (20, 129, 70)] {
-        for relu in [false, true] {
-            check_fast_against_reference(n_in, n_out, batch, relu, 1e-5);
+    for kernels in every_isa() {
+        for &(n_in, n_out, batch) in &[(7, 5, 3), (300, 70, 7), (130, 64, 2), (20, 129, 70)] {
+            for relu in [false, true] {
+                check_on(kernels, n_in, n_out, batch, relu, 1e-5);
+            }
         }
+        check_on(kernels, 1024, 128, 64, true, 1e-5);
     }
 }
 
@@ -273,7 +293,7 @@ fn fast_path_matches_reference_on_the_models_shapes() {
 #[test]
 fn the_first_layer_skips_the_input_gradient() {
     let c = Case::random(40, 10, 4, 3).rounded();
-    let (y, dw, db, dx) = fast(&c, true, false);
+    let (y, dw, db, dx) = fast(Kernels::best(), &c, true, false);
     let (rdw, rdb, _) = reference_backward(&c, true);
     assert!(dx.is_empty());
     assert_close("y", &y, &reference_forward(&c, true), 1e-5);
