@@ -15,10 +15,14 @@
 //!   steps (`grads`), each output tile summed in window order, so no
 //!   gradient depends on how the pieces were spread over threads.
 
+#[cfg(test)]
+mod bench_tmp;
 mod cell;
 mod grads;
+mod layout;
 #[cfg(test)]
 mod reference;
+mod steps;
 #[cfg(test)]
 mod tests;
 
@@ -31,7 +35,8 @@ use crate::backend::cpu::kernels::Kernels;
 use crate::core::model::{recurrent_tensor_names, Recurrent, WINDOW_SAMPLES};
 use crate::core::weights::Tensor;
 use crate::error::{Error, Result};
-use cell::{BackwardPiece, Dims, ForwardPiece, Packed, GROUP};
+use layout::{Dims, Packed};
+use steps::{BackwardPiece, ForwardPiece, GROUP};
 
 /// A recurrent layer over a window's 400 steps of 6 axes; gives the last
 /// hidden state of each direction, forward first.
@@ -61,11 +66,8 @@ struct Kept {
     cells: Vec<Vec<f32>>,
     /// Per direction: the hidden state before each time, `[window][hidden][time]`.
     before: Vec<Vec<f32>>,
-    /// Per direction: the hidden side's gate gradients (LSTM's input side
-    /// too), `[window][panel][time][PANEL]`.
-    grad_h: Vec<Vec<f32>>,
-    /// Per direction, GRU only: the input side's gate gradients.
-    grad_x: Vec<Vec<f32>>,
+    /// Per direction: the gate sums' gradients, `[window][panel][time][PANEL]`.
+    grads: Vec<Vec<f32>>,
 }
 
 /// Resizes `v` to `len` values (contents unspecified: every pass
@@ -94,7 +96,7 @@ impl RecurrentLayer {
             )));
         }
         let dims = Dims::new(spec.cell, steps, spec.input_size, spec.hidden);
-        let rows = dims.rows;
+        let rows = dims.gate_rows();
         let mut params = Vec::new();
         for &reverse in spec.directions() {
             let shapes = [
@@ -186,12 +188,7 @@ impl TrainLayer for RecurrentLayer {
                     }
                 }
             }
-            for list in [
-                &mut kept.cells,
-                &mut kept.before,
-                &mut kept.grad_h,
-                &mut kept.grad_x,
-            ] {
+            for list in [&mut kept.cells, &mut kept.before, &mut kept.grads] {
                 list.resize_with(directions, Vec::new);
             }
             for dir in 0..directions {
@@ -226,7 +223,7 @@ impl TrainLayer for RecurrentLayer {
         let kernels = pass.kernels;
         let lasts: Vec<Vec<f32>> = pieces
             .into_par_iter()
-            .map(|piece| cell::forward(kernels, piece))
+            .map(|piece| steps::forward(kernels, piece))
             .collect();
         output.clear();
         output.resize(batch * width, 0.0);
@@ -262,33 +259,24 @@ impl TrainLayer for RecurrentLayer {
         );
         let d = self.dims;
         let (hd, steps) = (d.hidden, d.steps);
-        let gru = d.cell == crate::core::model::RecurrentCell::Gru;
         let kept = &mut self.kept;
         let window_grads = d.gate_grad_len();
-        for dir in 0..self.reverse.len() {
-            sized(&mut kept.grad_h[dir], batch * window_grads);
-            sized(
-                &mut kept.grad_x[dir],
-                if gru { batch * window_grads } else { 0 },
-            );
-        }
         let mut pieces = Vec::new();
-        let per_direction = kept
-            .cells
-            .iter()
-            .zip(kept.grad_h.iter_mut().zip(kept.grad_x.iter_mut()));
-        for (dir, ((&reverse, packed), (cells, (grad_h, grad_x)))) in self
+        let per_direction = kept.cells.iter().zip(kept.grads.iter_mut());
+        for (dir, ((&reverse, packed), (cells, grads))) in self
             .reverse
             .iter()
             .zip(&self.packed)
             .zip(per_direction)
             .enumerate()
         {
+            sized(grads, batch * window_grads);
             let cells = cells.chunks(GROUP * steps * d.kept());
-            let grad_h = grad_h.chunks_mut(GROUP * window_grads);
-            let mut grad_x = grad_x.chunks_mut(GROUP * window_grads);
-            for (group, (cells, grad_h)) in cells.zip(grad_h).enumerate() {
-                let count = grad_h.len() / window_grads;
+            for (group, (cells, grads)) in cells
+                .zip(grads.chunks_mut(GROUP * window_grads))
+                .enumerate()
+            {
+                let count = grads.len() / window_grads;
                 let mut d_last = Vec::with_capacity(count * hd);
                 for w in group * GROUP..group * GROUP + count {
                     d_last.extend_from_slice(&d_output[w * width + dir * hd..][..hd]);
@@ -300,25 +288,19 @@ impl TrainLayer for RecurrentLayer {
                     count,
                     d_last,
                     kept: cells,
-                    grad_h,
-                    grad_x: if gru { grad_x.next() } else { None },
+                    grads,
                 });
             }
         }
         pieces
             .into_par_iter()
-            .for_each(|piece| cell::backward(kernels, piece));
+            .for_each(|piece| steps::backward(kernels, piece));
         let kept = &self.kept;
         let sources: Vec<grads::Sources<'_>> = (0..self.reverse.len())
             .map(|dir| grads::Sources {
                 inputs: &kept.inputs,
                 before: &kept.before[dir],
-                grad_h: &kept.grad_h[dir],
-                grad_x: if gru {
-                    &kept.grad_x[dir]
-                } else {
-                    &kept.grad_h[dir]
-                },
+                grads: &kept.grads[dir],
             })
             .collect();
         let gradients = grads::weight_gradients(kernels, &d, batch, &sources);
@@ -340,10 +322,10 @@ impl TrainLayer for RecurrentLayer {
         let mut out = BTreeMap::new();
         for (dir, &reverse) in self.reverse.iter().enumerate() {
             let shapes = [
-                vec![d.rows, d.input],
-                vec![d.rows, d.hidden],
-                vec![d.rows],
-                vec![d.rows],
+                vec![d.gate_rows(), d.input],
+                vec![d.gate_rows(), d.hidden],
+                vec![d.gate_rows()],
+                vec![d.gate_rows()],
             ];
             let names = recurrent_tensor_names(reverse);
             for ((tensor, shape), param) in names.iter().zip(shapes).zip(self.direction_params(dir))
