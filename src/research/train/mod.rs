@@ -42,6 +42,7 @@ use crate::research::synth::Example;
 pub mod bench;
 mod conv;
 mod dense;
+mod gemm;
 pub mod layer;
 mod loss;
 pub mod optimizer;
