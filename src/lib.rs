@@ -20,6 +20,11 @@
 //! reference and CPU backends and no GPU crate; `--features gpu` adds the
 //! GPU backend (`backend::gpu`, wgpu and naga).
 
+// The unit tests share the integration tests' candle oracle
+// (`tests/train_oracle/candle_net.rs`), which names this crate `rlcnn`.
+#[cfg(test)]
+extern crate self as rlcnn;
+
 pub mod backend;
 pub mod core;
 pub mod diagnostics;

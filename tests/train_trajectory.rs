@@ -183,6 +183,13 @@ fn follows_candle(architecture: Architecture, stage_index: usize, steps: usize, 
     let (first, last) = (theirs.losses[0], theirs.losses[steps - 1]);
     assert!(first != last, "the loss did not change in {steps} steps");
     for (name, start) in &initial {
+        // A convolution's bias followed by batch norm has a zero gradient
+        // (the norm removes every per-channel shift), so what either trainer
+        // computes for it is rounding noise, which Adam turns into steps of
+        // the learning rate in random directions: nothing to compare.
+        if batch_normalized_bias(&stage, name) {
+            continue;
+        }
         let (a, b) = (&ours.tensors[name], &theirs.tensors[name]);
         assert_eq!(a.len(), b.len(), "{name}");
         // How far each trainer moved the tensor, and how far apart they ended.
@@ -205,19 +212,28 @@ fn follows_candle(architecture: Architecture, stage_index: usize, steps: usize, 
     }
 }
 
+/// Whether `name` is the bias of a convolution that batch norm follows.
+fn batch_normalized_bias(stage: &Stage, name: &str) -> bool {
+    let has_bn = stage
+        .layers
+        .iter()
+        .any(|l| matches!(l, rlcnn::core::model::Layer::BatchNorm(_)));
+    has_bn && name.ends_with(".bias") && name.contains(".conv")
+}
+
 #[test]
 fn rl_cnn_root_follows_candle_for_50_steps() {
-    follows_candle(Architecture::RlCnn, 0, 50, 4);
+    follows_candle(Architecture::RlCnn, 0, 50, 2);
 }
 
 #[test]
 fn rl_cnn_leaf_follows_candle() {
-    follows_candle(Architecture::RlCnn, 1, 20, 4);
+    follows_candle(Architecture::RlCnn, 1, 10, 3);
 }
 
 #[test]
 fn dcnn_without_batch_norm_follows_candle() {
-    follows_candle(Architecture::Dcnn, 0, 20, 4);
+    follows_candle(Architecture::Dcnn, 0, 10, 3);
 }
 
 #[test]

@@ -15,8 +15,6 @@
 //!   steps (`grads`), each output tile summed in window order, so no
 //!   gradient depends on how the pieces were spread over threads.
 
-#[cfg(test)]
-mod bench_tmp;
 mod cell;
 mod grads;
 mod layout;
