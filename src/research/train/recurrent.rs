@@ -3,20 +3,22 @@
 //! and PyTorch's tensors, layouts and gate orders.
 //!
 //! Where the time goes: the matrices are tiny (30 hidden units, 120 or 90
-//! gate rows) and the 400 steps sequential, so the work is arranged to
-//! leave nothing per step but the recurrence itself:
+//! gate rows) and the 400 steps sequential, so per-step overhead, not
+//! arithmetic, sets the pace. The work is arranged to leave nothing per step
+//! but the recurrence itself:
 //! - forward, per direction and group of up to 6 windows (one register
-//!   tile row each): every step's gate sums from two tile calls per panel
-//!   (input and hidden side), then the cell in loops over the hidden units
-//!   that vectorize (polynomial sigmoid and tanh, `cell`);
-//! - backward, per direction and group: the gate gradients step by step
-//!   (one tile call per step for `dh = dA · W_hh`), stored for all steps;
+//!   tile row each): a step's gate sums from one tile call per panel of 64
+//!   gate rows on the row `[x_t | h]`, then the cell in loops over whole
+//!   vectors of hidden units (polynomial sigmoid and tanh; `cell`, `steps`);
+//! - backward, per direction and group: the gate gradients step by step,
+//!   with one tile call per step for `dh = dA · W_hh`, stored for all steps;
 //! - the weight and bias gradients afterwards as GEMMs over all windows and
 //!   steps (`grads`), each output tile summed in window order, so no
 //!   gradient depends on how the pieces were spread over threads.
+//!
+//! The internal layouts (four gate blocks padded to whole vectors) are
+//! `layout`'s; only the parameters and their gradients are in PyTorch's.
 
-#[cfg(test)]
-mod bench_tmp;
 mod cell;
 mod grads;
 mod layout;
@@ -55,19 +57,60 @@ pub struct RecurrentLayer {
     kept: Kept,
 }
 
-/// Buffers kept between steps (sized for the largest batch seen).
+/// What a training forward pass keeps for its backward pass; the buffers
+/// stay allocated from one training step to the next.
 #[derive(Default)]
 struct Kept {
     /// Windows of the training forward pass these hold, 0 after evaluation.
     batch: usize,
     /// The input transposed, `[window][input][time]`.
     inputs: Vec<f32>,
-    /// Per direction: the cell's values, `[window][time][kept]`.
+    /// Per direction: the cell's values, per group of windows `[time][window][kept]`.
     cells: Vec<Vec<f32>>,
     /// Per direction: the hidden state before each time, `[window][hidden][time]`.
     before: Vec<Vec<f32>>,
     /// Per direction: the gate sums' gradients, `[window][panel][time][PANEL]`.
     grads: Vec<Vec<f32>>,
+}
+
+/// How a batch is split into groups of windows (each group one piece per
+/// direction): as few groups of at most [`GROUP`] as the batch needs, an
+/// even number where there are several (so that two threads share them
+/// evenly), sizes as equal as possible. The batch size alone fixes them, and
+/// no window's values depend on its group (each is its own tile row).
+fn group_sizes(batch: usize) -> Vec<usize> {
+    let mut groups = batch.div_ceil(GROUP);
+    if groups > 1 && groups % 2 == 1 {
+        groups += 1;
+    }
+    let groups = groups.min(batch);
+    (0..groups)
+        .map(|g| batch / groups + usize::from(g < batch % groups))
+        .collect()
+}
+
+/// `s` cut into consecutive pieces of `sizes[i] · stride` values.
+fn split_mut<'a>(mut s: &'a mut [f32], sizes: &[usize], stride: usize) -> Vec<&'a mut [f32]> {
+    sizes
+        .iter()
+        .map(|&n| {
+            let (piece, rest) = std::mem::take(&mut s).split_at_mut(n * stride);
+            s = rest;
+            piece
+        })
+        .collect()
+}
+
+/// `s` cut as [`split_mut`] does.
+fn split<'a>(mut s: &'a [f32], sizes: &[usize], stride: usize) -> Vec<&'a [f32]> {
+    sizes
+        .iter()
+        .map(|&n| {
+            let (piece, rest) = s.split_at(n * stride);
+            s = rest;
+            piece
+        })
+        .collect()
 }
 
 /// Resizes `v` to `len` values (contents unspecified: every pass
@@ -198,18 +241,19 @@ impl TrainLayer for RecurrentLayer {
         }
         // One piece per direction and group of windows: shapes alone fix them.
         let mut pieces = Vec::new();
-        let groups = input.chunks(GROUP * window_len);
+        let sizes = group_sizes(batch);
+        let groups = split(input, &sizes, window_len);
         let mut stores = kept.cells.iter_mut().zip(kept.before.iter_mut());
         for (&reverse, packed) in self.reverse.iter().zip(&self.packed) {
             let keeps: Vec<Option<(&mut [f32], &mut [f32])>> = match stores.next() {
-                Some((cells, before)) if training => cells
-                    .chunks_mut(GROUP * steps * d.kept())
-                    .zip(before.chunks_mut(GROUP * hd * steps))
+                Some((cells, before)) if training => split_mut(cells, &sizes, steps * d.kept())
+                    .into_iter()
+                    .zip(split_mut(before, &sizes, hd * steps))
                     .map(Some)
                     .collect(),
-                _ => groups.clone().map(|_| None).collect(),
+                _ => sizes.iter().map(|_| None).collect(),
             };
-            for (windows, keep) in groups.clone().zip(keeps) {
+            for (&windows, keep) in groups.iter().zip(keeps) {
                 pieces.push(ForwardPiece {
                     dims: d,
                     packed,
@@ -227,11 +271,14 @@ impl TrainLayer for RecurrentLayer {
             .collect();
         output.clear();
         output.resize(batch * width, 0.0);
-        let group_count = batch.div_ceil(GROUP);
+        let starts: Vec<usize> = sizes
+            .iter()
+            .scan(0, |at, &n| Some(std::mem::replace(at, *at + n)))
+            .collect();
         for (i, last) in lasts.iter().enumerate() {
-            let (dir, group) = (i / group_count, i % group_count);
+            let (dir, group) = (i / sizes.len(), i % sizes.len());
             for (r, h) in last.chunks_exact(hd).enumerate() {
-                let w = group * GROUP + r;
+                let w = starts[group] + r;
                 output[w * width + dir * hd..][..hd].copy_from_slice(h);
             }
         }
@@ -261,6 +308,7 @@ impl TrainLayer for RecurrentLayer {
         let (hd, steps) = (d.hidden, d.steps);
         let kept = &mut self.kept;
         let window_grads = d.gate_grad_len();
+        let sizes = group_sizes(batch);
         let mut pieces = Vec::new();
         let per_direction = kept.cells.iter().zip(kept.grads.iter_mut());
         for (dir, ((&reverse, packed), (cells, grads))) in self
@@ -271,14 +319,17 @@ impl TrainLayer for RecurrentLayer {
             .enumerate()
         {
             sized(grads, batch * window_grads);
-            let cells = cells.chunks(GROUP * steps * d.kept());
-            for (group, (cells, grads)) in cells
-                .zip(grads.chunks_mut(GROUP * window_grads))
-                .enumerate()
+            let cells = split(cells, &sizes, steps * d.kept());
+            let mut first = 0;
+            for (cells, grads) in cells
+                .into_iter()
+                .zip(split_mut(grads, &sizes, window_grads))
             {
                 let count = grads.len() / window_grads;
                 let mut d_last = Vec::with_capacity(count * hd);
-                for w in group * GROUP..group * GROUP + count {
+                let windows = first..first + count;
+                first += count;
+                for w in windows {
                     d_last.extend_from_slice(&d_output[w * width + dir * hd..][..hd]);
                 }
                 pieces.push(BackwardPiece {

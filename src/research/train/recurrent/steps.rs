@@ -25,7 +25,8 @@ pub(super) struct ForwardPiece<'a> {
     pub windows: &'a [f32],
     /// Windows in the group, at most [`GROUP`].
     pub count: usize,
-    /// Training: the kept values `[window][time][kept]` and the hidden
+    /// Training: the kept values `[time][window][kept]` (one stream for the
+    /// backward pass to walk) and the hidden
     /// state before each time `[window][hidden][time]`.
     pub keep: Option<(&'a mut [f32], &'a mut [f32])>,
 }
@@ -96,7 +97,7 @@ fn forward_generic(kernels: Kernels, piece: ForwardPiece<'_>) -> Vec<f32> {
                     for (k, &v) in h_r[..hd].iter().enumerate() {
                         before[k * steps + t] = v;
                     }
-                    &mut kept[(r * steps + t) * kept_len..][..kept_len]
+                    &mut kept[(t * count + r) * kept_len..][..kept_len]
                 }
                 None => &mut scratch_kept,
             };
@@ -123,7 +124,7 @@ pub(super) struct BackwardPiece<'a> {
     pub count: usize,
     /// d(loss)/d(last hidden state), `count × hidden`.
     pub d_last: Vec<f32>,
-    /// What the forward pass kept, `[window][time][kept]`.
+    /// What the forward pass kept, `[time][window][kept]`.
     pub kept: &'a [f32],
     /// Out: the gate sums' gradients, `[window][panel][time][PANEL]`.
     pub grads: &'a mut [f32],
@@ -166,14 +167,14 @@ fn backward_generic(kernels: Kernels, piece: BackwardPiece<'_>) {
     for s in (0..steps).rev() {
         let t = d.time(reverse, s);
         for r in 0..count {
-            let k = &kept[(r * steps + t) * kept_len..][..kept_len];
+            let k = &kept[(t * count + r) * kept_len..][..kept_len];
             let dh_r = &mut dh[r * hp..(r + 1) * hp];
             let da_r = &mut da[r * rows..(r + 1) * rows];
             match d.cell {
                 RecurrentCell::Lstm => {
                     let c_prev = if s > 0 {
                         let tp = d.time(reverse, s - 1);
-                        &kept[(r * steps + tp) * kept_len + 4 * hp..][..hp]
+                        &kept[(tp * count + r) * kept_len + 4 * hp..][..hp]
                     } else {
                         &zeros[..]
                     };

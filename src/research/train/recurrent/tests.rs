@@ -9,7 +9,7 @@ use std::collections::BTreeMap;
 
 use super::reference::{self, Direction};
 use super::RecurrentLayer;
-use crate::backend::cpu::kernels::Kernels;
+use crate::backend::cpu::kernels::{Isa, Kernels};
 use crate::core::model::{
     recurrent_tensor_names, Recurrent, RecurrentCell, AXES, RECURRENT_HIDDEN, WINDOW_SAMPLES,
 };
@@ -101,14 +101,14 @@ pub(super) struct Run {
     pub d_input: Vec<f32>,
 }
 
-pub(super) fn run(
+pub(super) fn run_on(
+    kernels: Kernels,
     layer: &mut RecurrentLayer,
     x: &[f32],
     batch: usize,
     d_out: &[f32],
     want_dx: bool,
 ) -> Run {
-    let kernels = Kernels::best();
     let mut rng = SplitMix64::new(0);
     let mut out = Vec::new();
     let mut pass = Pass {
@@ -128,6 +128,17 @@ pub(super) fn run(
         grads,
         d_input,
     }
+}
+
+/// [`run_on`] with the best kernels this machine runs.
+pub(super) fn run(
+    layer: &mut RecurrentLayer,
+    x: &[f32],
+    batch: usize,
+    d_out: &[f32],
+    want_dx: bool,
+) -> Run {
+    run_on(Kernels::best(), layer, x, batch, d_out, want_dx)
 }
 
 /// The reference's output, gradients (in `params_mut` order) and d(input)
@@ -259,6 +270,7 @@ fn reference_gradients_match_finite_differences() {
 
 /// The fast path against the reference on `steps × input` windows.
 fn check_against_reference(
+    kernels: Kernels,
     steps: usize,
     input: usize,
     hidden: usize,
@@ -273,11 +285,12 @@ fn check_against_reference(
         let mut rng = SplitMix64::new(seed + 1);
         let x = uniform(&mut rng, batch * steps * input, 2.0);
         let d_out = uniform(&mut rng, batch * s.output_features(), 1.0);
-        let fast = run(&mut layer, &x, batch, &d_out, true);
+        let fast = run_on(kernels, &mut layer, &x, batch, &d_out, true);
         let (out, grads, dx) =
             reference_run(&reference_layer(&s, steps, &tensors), &x, batch, &d_out);
         let what = format!(
-            "{cell} bidirectional={bidirectional} batch {batch} steps {steps} hidden {hidden}"
+            "{cell} bidirectional={bidirectional} batch {batch} steps {steps} hidden {hidden} on {}",
+            kernels.isa()
         );
         assert_close(&format!("{what} output"), &fast.out, &out, 4e-6);
         for (k, (g, want)) in fast.grads.iter().zip(&grads).enumerate() {
@@ -300,14 +313,49 @@ fn tensor_label(s: &Recurrent, k: usize) -> String {
 fn fast_path_matches_reference_on_small_shapes() {
     // 7 windows: a full group and a partial one; 70 hidden units: two
     // hidden-unit panels and gate rows across five panels.
-    check_against_reference(5, 2, 3, 7, 0.9, 21);
-    check_against_reference(4, 3, 70, 2, 0.3, 22);
+    let best = Kernels::best();
+    check_against_reference(best, 5, 2, 3, 7, 0.9, 21);
+    check_against_reference(best, 4, 3, 70, 2, 0.3, 22);
 }
 
 #[test]
 fn fast_path_matches_reference_on_real_shapes() {
     for (batch, seed) in [(1, 31), (3, 32), (16, 33)] {
-        check_against_reference(WINDOW_SAMPLES, AXES, RECURRENT_HIDDEN, batch, 0.4, seed);
+        check_against_reference(
+            Kernels::best(),
+            WINDOW_SAMPLES,
+            AXES,
+            RECURRENT_HIDDEN,
+            batch,
+            0.4,
+            seed,
+        );
+    }
+}
+
+#[test]
+fn every_isa_matches_reference() {
+    let isas = [Isa::Avx512, Isa::Avx2, Isa::Neon, Isa::Portable];
+    let kernels: Vec<Kernels> = isas.into_iter().filter_map(Kernels::new).collect();
+    assert!(kernels.iter().any(|k| k.isa() == Isa::Portable));
+    for k in kernels {
+        check_against_reference(k, WINDOW_SAMPLES, AXES, RECURRENT_HIDDEN, 2, 0.4, 34);
+    }
+}
+
+#[test]
+fn groups_cover_the_batch() {
+    for batch in 1..=40 {
+        let sizes = super::group_sizes(batch);
+        assert_eq!(sizes.iter().sum::<usize>(), batch);
+        assert!(
+            sizes.iter().all(|&n| (1..=super::GROUP).contains(&n)),
+            "{batch}: {sizes:?}"
+        );
+        assert!(
+            sizes.iter().max().unwrap() - sizes.iter().min().unwrap() <= 1,
+            "{batch}: {sizes:?}"
+        );
     }
 }
 
