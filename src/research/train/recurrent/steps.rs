@@ -166,6 +166,13 @@ fn backward_generic(kernels: Kernels, piece: BackwardPiece<'_>) {
     let mut acc = vec![[0.0f32; PANEL]; d.hidden_panels * GROUP];
     for s in (0..steps).rev() {
         let t = d.time(reverse, s);
+        if s >= PREFETCH_STEPS {
+            // The forward pass wrote these long ago: fetch them ahead.
+            let ahead = d.time(reverse, s - PREFETCH_STEPS);
+            for line in kept[ahead * count * kept_len..][..count * kept_len].chunks(16) {
+                prefetch(line.as_ptr());
+            }
+        }
         for r in 0..count {
             let k = &kept[(t * count + r) * kept_len..][..kept_len];
             let dh_r = &mut dh[r * hp..(r + 1) * hp];
@@ -211,6 +218,23 @@ fn backward_generic(kernels: Kernels, piece: BackwardPiece<'_>) {
             }
         }
     }
+}
+
+/// Steps ahead the backward pass prefetches what the forward pass kept
+/// (a step of a group takes microseconds, well over a memory latency).
+const PREFETCH_STEPS: usize = 2;
+
+/// A hint to bring `p`'s cache line in; no effect on memory.
+#[inline(always)]
+fn prefetch(p: *const f32) {
+    #[cfg(target_arch = "x86_64")]
+    // SAFETY: `_mm_prefetch` only hints; it never faults or writes.
+    unsafe {
+        use std::arch::x86_64::{_mm_prefetch, _MM_HINT_T0};
+        _mm_prefetch::<_MM_HINT_T0>(p as *const i8)
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    let _ = p;
 }
 
 #[cfg(target_arch = "x86_64")]
