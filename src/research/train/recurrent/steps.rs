@@ -25,7 +25,8 @@ pub(super) struct ForwardPiece<'a> {
     pub windows: &'a [f32],
     /// Windows in the group, at most [`GROUP`].
     pub count: usize,
-    /// Training: the kept values `[window][time][kept]` and the hidden
+    /// Training: the kept values `[time][window][kept]` (one stream for the
+    /// backward pass to walk) and the hidden
     /// state before each time `[window][hidden][time]`.
     pub keep: Option<(&'a mut [f32], &'a mut [f32])>,
 }
@@ -96,7 +97,7 @@ fn forward_generic(kernels: Kernels, piece: ForwardPiece<'_>) -> Vec<f32> {
                     for (k, &v) in h_r[..hd].iter().enumerate() {
                         before[k * steps + t] = v;
                     }
-                    &mut kept[(r * steps + t) * kept_len..][..kept_len]
+                    &mut kept[(t * count + r) * kept_len..][..kept_len]
                 }
                 None => &mut scratch_kept,
             };
@@ -123,7 +124,7 @@ pub(super) struct BackwardPiece<'a> {
     pub count: usize,
     /// d(loss)/d(last hidden state), `count × hidden`.
     pub d_last: Vec<f32>,
-    /// What the forward pass kept, `[window][time][kept]`.
+    /// What the forward pass kept, `[time][window][kept]`.
     pub kept: &'a [f32],
     /// Out: the gate sums' gradients, `[window][panel][time][PANEL]`.
     pub grads: &'a mut [f32],
@@ -165,15 +166,22 @@ fn backward_generic(kernels: Kernels, piece: BackwardPiece<'_>) {
     let mut acc = vec![[0.0f32; PANEL]; d.hidden_panels * GROUP];
     for s in (0..steps).rev() {
         let t = d.time(reverse, s);
+        if s >= PREFETCH_STEPS {
+            // The forward pass wrote these long ago: fetch them ahead.
+            let ahead = d.time(reverse, s - PREFETCH_STEPS);
+            for line in kept[ahead * count * kept_len..][..count * kept_len].chunks(16) {
+                prefetch(line.as_ptr());
+            }
+        }
         for r in 0..count {
-            let k = &kept[(r * steps + t) * kept_len..][..kept_len];
+            let k = &kept[(t * count + r) * kept_len..][..kept_len];
             let dh_r = &mut dh[r * hp..(r + 1) * hp];
             let da_r = &mut da[r * rows..(r + 1) * rows];
             match d.cell {
                 RecurrentCell::Lstm => {
                     let c_prev = if s > 0 {
                         let tp = d.time(reverse, s - 1);
-                        &kept[(r * steps + tp) * kept_len + 4 * hp..][..hp]
+                        &kept[(tp * count + r) * kept_len + 4 * hp..][..hp]
                     } else {
                         &zeros[..]
                     };
@@ -210,6 +218,23 @@ fn backward_generic(kernels: Kernels, piece: BackwardPiece<'_>) {
             }
         }
     }
+}
+
+/// Steps ahead the backward pass prefetches what the forward pass kept
+/// (a step of a group takes microseconds, well over a memory latency).
+const PREFETCH_STEPS: usize = 2;
+
+/// A hint to bring `p`'s cache line in; no effect on memory.
+#[inline(always)]
+fn prefetch(p: *const f32) {
+    #[cfg(target_arch = "x86_64")]
+    // SAFETY: `_mm_prefetch` only hints; it never faults or writes.
+    unsafe {
+        use std::arch::x86_64::{_mm_prefetch, _MM_HINT_T0};
+        _mm_prefetch::<_MM_HINT_T0>(p as *const i8)
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    let _ = p;
 }
 
 #[cfg(target_arch = "x86_64")]
