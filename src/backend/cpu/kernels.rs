@@ -4,20 +4,33 @@
 //! that any target runs. On aarch64, NEON is part of the baseline, so the
 //! portable code with fused multiply-adds is the NEON path.
 //!
-//! Why not intrinsics throughout: the register-blocked tile below
-//! autovectorizes to 24 zmm accumulators under `avx512f` (measured ~150
+//! The register tile has one shape per ISA, picked from its register count
+//! when each ISA's copy is compiled: 6 × 64 on AVX-512 (24 of 32 zmm),
+//! 6 × 16 over the panel's four 16-column quarters on AVX2 (12 of 16 ymm)
+//! and NEON (24 of 32 q); `kernels/tile.rs` says why each has its shape.
+//!
+//! Why not intrinsics throughout: the register-blocked tile autovectorizes
+//! to those accumulators under each ISA's features (AVX-512 measured ~150
 //! GFLOP/s on one Sapphire Rapids core, 80 % of its FMA peak), and one
 //! source for every ISA keeps the paths from drifting apart. Intrinsics are
-//! used only for the f16 → f32 widening, which LLVM cannot infer.
+//! used only for the f16 → f32 widening, which LLVM cannot infer, and the
+//! ceilings' loops.
+//!
+//! # The register tile
+//!
+//! `acc[r][j] += Σ_k a[r][k] · b[k][j]` over a `[kc][64]` panel block, for
+//! up to [`MAX_TILE_ROWS`] rows; each value is one chain of multiply-adds in
+//! k order, so results do not depend on the row count or the ISA's shape.
 
 use std::fmt;
 
 /// Output columns per packed weight panel: four 16-lane AVX-512 vectors.
 pub const PANEL: usize = 64;
-/// Most rows (windows, or conv output positions) one tile call computes: 6 ×
-/// 4 accumulators = 24 of the 32 zmm registers, leaving room for the panel
-/// row and the broadcast.
-pub const MAX_TILE_ROWS: usize = 6;
+use tile::tile_for;
+pub use tile::MAX_TILE_ROWS;
+
+/// The register tile, one shape per ISA (see its module docs).
+mod tile;
 
 /// The instruction set a kernel runs on.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
@@ -83,13 +96,11 @@ impl Isa {
             .find(|i| i.as_str() == s)
     }
 
-    /// Rows per tile call: AVX2 has 16 vector registers, so one row of four
-    /// 8-lane pairs (8 accumulators) is what fits without spilling.
+    /// Rows per tile call: [`MAX_TILE_ROWS`] on every ISA, each with its
+    /// own column width so that the accumulators stay in registers (6 × 16
+    /// on AVX2 and NEON, 6 × 64 on AVX-512).
     pub fn tile_rows(self) -> usize {
-        match self {
-            Isa::Avx2 => 1,
-            _ => MAX_TILE_ROWS,
-        }
+        MAX_TILE_ROWS
     }
 }
 
@@ -117,44 +128,6 @@ impl MulAdd for Unfused {
     fn mul_add(a: f32, b: f32, c: f32) -> f32 {
         a * b + c
     }
-}
-
-/// `acc[r][j] += Σ_k a[r][k] · b[k][j]` for `k < kc = b.len() / PANEL`.
-///
-/// `b` is a `[kc][PANEL]` block of a packed panel; each `a[r]` holds at least
-/// `kc` values. The sum runs in k order for every row, whatever `R` is, so a
-/// window's result does not depend on how many windows share the tile.
-#[inline(always)]
-fn tile_generic<const R: usize, const STREAM: bool, M: MulAdd>(
-    a: [&[f32]; R],
-    b: &[f32],
-    acc: &mut [[f32; PANEL]; R],
-) {
-    let kc = b.len() / PANEL;
-    for row in &a {
-        assert!(row.len() >= kc, "tile row shorter than the panel block");
-    }
-    let mut t = *acc;
-    for (k, bk) in b.chunks_exact(PANEL).enumerate() {
-        let bk: &[f32; PANEL] = bk.try_into().expect("chunks_exact gives PANEL values");
-        if STREAM && R == 1 {
-            // One row streams the block from memory (the batch-1 GEMV):
-            // keep lines ahead in flight. More rows reuse it from L1, and a
-            // block widened into scratch is in L1 already.
-            for line in 0..PANEL / 16 {
-                prefetch_hint(bk[line * 16..].as_ptr(), PREFETCH_BYTES);
-            }
-        }
-        for r in 0..R {
-            // SAFETY: k < kc ≤ a[r].len(), asserted above. The checked index
-            // costs half the tile's speed: its branch sits between the FMAs.
-            let av = unsafe { *a[r].get_unchecked(k) };
-            for j in 0..PANEL {
-                t[r][j] = M::mul_add(av, bk[j], t[r][j]);
-            }
-        }
-    }
-    *acc = t;
 }
 
 /// Geometry of the two convolution blocks of every CNN in the model: a
@@ -256,6 +229,7 @@ fn conv1_pool_generic<M: MulAdd>(
 /// `[576 taps (ky, kx, c)][64]`.
 #[inline(always)]
 fn conv2_pool_generic<M: MulAdd>(
+    tile_floats: usize,
     slab: &[f32],
     weights: &[f32],
     bias: &[f32],
@@ -271,7 +245,7 @@ fn conv2_pool_generic<M: MulAdd>(
                 &slab[((2 * i + dy + ky) * SLAB_W + w) * CHANNELS..][..CONV2_KY_SPAN]
             });
             let block = &weights[ky * CONV2_KY_SPAN * PANEL..][..CONV2_KY_SPAN * PANEL];
-            tile_generic::<6, false, M>(patches, block, &mut acc);
+            tile_for::<6, false, M>(tile_floats, patches, block, &mut acc);
         }
         // 'same' pooling of 3 columns: (0, 1) and (2, padding).
         let o = &mut out[i * POOL2_W * CHANNELS..][..POOL2_W * CHANNELS];
@@ -325,7 +299,7 @@ fn widen_i8_generic(src: &[i8], dst: &mut [f32]) {
 /// above. The functions are `unsafe` only because the `#[target_feature]`
 /// copies need the features present; [`Kernels`] checks that once.
 macro_rules! entry_points {
-    ($name:ident, $madd:ty $(, $features:literal)?) => {
+    ($name:ident, $madd:ty, $tile_floats:expr $(, $features:literal)?) => {
         #[allow(clippy::too_many_arguments)]
         mod $name {
             use super::*;
@@ -336,7 +310,7 @@ macro_rules! entry_points {
                 b: &[f32],
                 acc: &mut [[f32; PANEL]; R],
             ) {
-                tile_generic::<R, STREAM, $madd>(a, b, acc)
+                tile_for::<R, STREAM, $madd>($tile_floats, a, b, acc)
             }
 
             $(#[target_feature(enable = $features)])?
@@ -360,7 +334,7 @@ macro_rules! entry_points {
                 rows: usize,
                 out: &mut [f32],
             ) {
-                conv2_pool_generic::<$madd>(slab, weights, bias, rows, out)
+                conv2_pool_generic::<$madd>($tile_floats, slab, weights, bias, rows, out)
             }
 
             #[allow(dead_code)] // AVX-512 has its own
@@ -378,13 +352,18 @@ macro_rules! entry_points {
     };
 }
 
-entry_points!(portable, Unfused);
+entry_points!(portable, Unfused, tile::PORTABLE_TILE_FLOATS);
 #[cfg(target_arch = "aarch64")]
-entry_points!(neon, Fused);
+entry_points!(neon, Fused, tile::NEON_TILE_FLOATS);
 #[cfg(target_arch = "x86_64")]
-entry_points!(avx512, Fused, "avx512f,avx512vl,fma");
+entry_points!(
+    avx512,
+    Fused,
+    tile::AVX512_TILE_FLOATS,
+    "avx512f,avx512vl,fma"
+);
 #[cfg(target_arch = "x86_64")]
-entry_points!(avx2, Fused, "avx2,fma,f16c");
+entry_points!(avx2, Fused, tile::AVX2_TILE_FLOATS, "avx2,fma,f16c");
 
 /// Bytes ahead of the read position that the widening loops prefetch. Their
 /// loads are few per cache line next to the conversions and stores, so the
@@ -468,8 +447,9 @@ impl Kernels {
         self.isa
     }
 
-    /// `acc[r] += a[r] · b` for the `[kc][PANEL]` block `b` (see
-    /// `tile_generic`): one tile of at most [`MAX_TILE_ROWS`] rows.
+    /// `acc[r][j] += Σ_k a[r][k] · b[k][j]` for the `[kc][PANEL]` block `b`
+    /// (`kc = b.len() / PANEL`, each `a[r]` at least `kc` long): one tile of
+    /// at most [`MAX_TILE_ROWS`] rows, in this ISA's register shape.
     pub fn tile<const R: usize>(&self, a: [&[f32]; R], b: &[f32], acc: &mut [[f32; PANEL]; R]) {
         self.tile_with::<R, false>(a, b, acc)
     }
