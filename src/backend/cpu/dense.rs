@@ -65,6 +65,16 @@ impl CpuBackend {
                     };
                     for t in (0..rows).step_by(tile_rows) {
                         let n = tile_rows.min(rows - t);
+                        // The next tile's rows: a short run of lines each,
+                        // a row (in_features values) apart, which the
+                        // hardware prefetcher does not follow in time.
+                        // Fetched while this tile computes.
+                        for i in t + n..(t + n + tile_rows).min(rows) {
+                            let row = &x[(r0 + i) * k_len + kb..][..kc];
+                            for line in (0..kc).step_by(16) {
+                                kernels::prefetch_hint(row[line..].as_ptr(), 0);
+                            }
+                        }
                         let mut a: [&[f32]; kernels::MAX_TILE_ROWS] = [&[]; kernels::MAX_TILE_ROWS];
                         for (i, row) in a.iter_mut().take(n).enumerate() {
                             *row = &x[(r0 + t + i) * k_len + kb..][..kc];

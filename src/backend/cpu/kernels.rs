@@ -376,7 +376,7 @@ const PREFETCH_BYTES: usize = 4096;
 /// address arithmetic defined past the slice's end). SSE, so every x86-64
 /// has it; a no-op elsewhere.
 #[inline(always)]
-fn prefetch_hint<T>(p: *const T, bytes_ahead: usize) {
+pub(super) fn prefetch_hint<T>(p: *const T, bytes_ahead: usize) {
     #[cfg(target_arch = "x86_64")]
     // SAFETY: see above; `_mm_prefetch` has no memory effect.
     unsafe {
