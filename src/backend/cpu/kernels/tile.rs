@@ -5,17 +5,20 @@
 //! Each ISA gets its own tile shape, chosen from how many accumulators its
 //! vector registers hold, while every ISA reads the same `[kc][64]` panels:
 //!
-//! - **AVX-512** (32 zmm): 6 rows × 64 columns. 24 accumulators, plus the
-//!   four zmm of the panel row; the row's value arrives as an embedded
-//!   broadcast operand of each FMA. Every panel value loaded feeds 6 FMAs.
+//! - **AVX-512** (32 zmm): 6 rows × 64 columns. 24 accumulators, the four
+//!   zmm of the panel row and one broadcast: 29 registers. Every panel
+//!   value loaded feeds 6 FMAs.
 //! - **AVX2 + FMA** (16 ymm): 6 rows × 16 columns, looping over the panel's
 //!   four 16-column quarters. 12 accumulators, 2 ymm for the quarter's panel
-//!   row (one 64-byte line per k) and one broadcast: 15 registers. The 6 × 64
-//!   tile needs 48 ymm accumulators and spilled on every FMA; the 1 × 64 tile
-//!   that replaced it loaded the panel row once per FMA. 6 × 16 is the shape
-//!   BLIS and MLAS use for Haswell-class cores.
+//!   row (one 64-byte line per k) and one broadcast: 15 registers. A 6 × 64
+//!   tile needs 48 ymm accumulators: compiled for AVX2 it put a stack load
+//!   and store around most FMAs, and a 1 × 64 tile feeds each panel load to
+//!   one FMA only. 6 × 16 is the shape BLIS and MLAS use for Haswell-class
+//!   cores; each panel load feeds 6 FMAs.
 //! - **NEON** (aarch64, 32 × 128-bit): 6 rows × 16 columns too: 24
-//!   accumulators, 4 registers of panel row, and room for the broadcast.
+//!   accumulators, 4 registers of panel row, and the row's value as the
+//!   scalar operand of `fmla` by element (checked in the aarch64 assembly;
+//!   not run: no aarch64 machine measured it).
 //! - **Portable** (SSE2 baseline, unfused): unchanged, 6 × 64; it is the
 //!   scalar reference of the fast backend, not a speed path.
 //!
