@@ -67,12 +67,10 @@ impl StageNet {
                     layers.push(Box::new(RecurrentLayer::new(r, &local)?));
                     i += 1;
                 }
-                other => {
-                    return Err(Error::InvalidArgument(format!(
+                other => return Err(Error::InvalidArgument(format!(
                     "stage {}: the native trainer has no {other:?} outside the convolution blocks",
                     stage.name
-                )))
-                }
+                ))),
             }
         }
         let outputs = layers.last().map_or(0, |l| l.output_len());
