@@ -1,6 +1,7 @@
 //! An independent f64 model of the convolution blocks for the tests:
 //! channels-first, plain loops, any input size and channel counts, the
 //! textbook backward pass (checked against finite differences).
+#![allow(clippy::needless_range_loop)] // index loops mirror the formulas
 
 /// The block's shapes.
 #[derive(Clone, Copy)]

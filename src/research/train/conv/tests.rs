@@ -12,6 +12,9 @@ use crate::core::rng::SplitMix64;
 
 pub(super) const EPS: f64 = 1e-5;
 
+/// One parameter vector of the f64 model.
+type Field = fn(&mut Params) -> &mut Vec<f64>;
+
 /// The block's layers (conv1 through the flatten) of a CNN's first stage.
 pub(super) fn block_layers(batch_norm: bool) -> Vec<Layer> {
     let arch = if batch_norm {
@@ -215,7 +218,7 @@ fn reference_backward_matches_finite_differences() {
                 );
             }
         };
-        let params: [(&str, fn(&mut Params) -> &mut Vec<f64>, &Vec<f64>); 8] = [
+        let params: [(&str, Field, &Vec<f64>); 8] = [
             ("w1", |p| &mut p.w1, &g.w1),
             ("b1", |p| &mut p.b1, &g.b1),
             ("g1", |p| &mut p.g1, &g.g1),
@@ -226,7 +229,7 @@ fn reference_backward_matches_finite_differences() {
             ("be2", |p| &mut p.be2, &g.be2),
         ];
         for (name, field, analytic) in params {
-            if !batch_norm && name.starts_with('g') || !batch_norm && name.starts_with("be") {
+            if !batch_norm && (name.starts_with('g') || name.starts_with("be")) {
                 continue;
             }
             check(name, analytic, &|i| {
