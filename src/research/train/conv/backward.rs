@@ -69,24 +69,43 @@ fn norm_backward(bn: &mut Option<BatchNorm>, norm: &Norm, sums: &[Sums], count: 
     back
 }
 
+/// The output's gradient at pool2 window `(h, w3)`, per channel.
+#[inline(always)]
+fn pooled_gradient(d: &[f32], h: usize, w3: usize) -> Cell {
+    std::array::from_fn(|c| d[c * H3 * W3 + h * W3 + w3])
+}
+
+/// `dp` where candidate `i` won the pool window, else 0 (a mask, not a
+/// branch, so that the loop vectorizes).
+#[inline(always)]
+fn winner_only(dp: &Cell, win: &[u8; C], i: usize) -> Cell {
+    std::array::from_fn(|c| {
+        f32::from_bits(dp[c].to_bits() & u32::from(win[c] == i as u8).wrapping_neg())
+    })
+}
+
 /// Σ dy and Σ dy·xhat of bn2 over one window: dy is the output's gradient
 /// at each pool2 winner.
 #[inline(always)]
 fn bn2_sums(z2: &[Cell], win2: &[[u8; C]], d: &[f32], norm: &Norm, sums: &mut Sums) {
     *sums = [[0.0; C]; 3];
     for h in 0..H3 {
+        let (mut s0, mut s1) = ([0.0f32; C], [0.0f32; C]);
         for w3 in 0..W3 {
-            let (cells, _) = pool2_cells(h, w3);
-            let wn = &win2[h * W3 + w3];
-            for c in 0..C {
-                if wn[c] != u8::MAX {
-                    let z = z2[cells[wn[c] as usize]][c];
-                    let xhat = (z - norm.mean[c]) * norm.invstd[c];
-                    let dy = d[c * H3 * W3 + h * W3 + w3];
-                    sums[0][c] += dy as f64;
-                    sums[1][c] += (dy * xhat) as f64;
+            let (cells, n) = pool2_cells(h, w3);
+            let dp = pooled_gradient(d, h, w3);
+            for (i, &p) in cells[..n].iter().enumerate() {
+                let dy = winner_only(&dp, &win2[h * W3 + w3], i);
+                let xhat = norm.xhat(&z2[p]);
+                for c in 0..C {
+                    s0[c] += dy[c];
+                    s1[c] += dy[c] * xhat[c];
                 }
             }
+        }
+        for c in 0..C {
+            sums[0][c] += s0[c] as f64;
+            sums[1][c] += s1[c] as f64;
         }
     }
 }
@@ -106,18 +125,13 @@ fn dz2_window(
     dz_t: &mut [f32],
     bias_sum: &mut [f64; C],
 ) {
-    for y in 0..H2 {
-        dz_slab[(y + 1) * SW + 1..][..W2].fill([0.0; C]);
-    }
+    // Every real cell is a candidate of exactly one pool2 window.
     for h in 0..H3 {
         for w3 in 0..W3 {
-            let (cells, _) = pool2_cells(h, w3);
-            let wn = &win2[h * W3 + w3];
-            for c in 0..C {
-                if wn[c] != u8::MAX {
-                    let p = cells[wn[c] as usize];
-                    dz_slab[(p / W2 + 1) * SW + p % W2 + 1][c] = d[c * H3 * W3 + h * W3 + w3];
-                }
+            let (cells, n) = pool2_cells(h, w3);
+            let dp = pooled_gradient(d, h, w3);
+            for (i, &p) in cells[..n].iter().enumerate() {
+                dz_slab[(p / W2 + 1) * SW + p % W2 + 1] = winner_only(&dp, &win2[h * W3 + w3], i);
             }
         }
     }
@@ -222,31 +236,40 @@ fn input_grad_window(
                     &rows[1][2 * w],
                     &rows[1][2 * w + 1],
                 ];
-                let mut best = b1.norm1.apply(cells[0]);
-                let mut arg = [0u8; C];
-                for (i, z) in cells.iter().enumerate().skip(1) {
-                    let y = b1.norm1.apply(z);
+                // Selects, not branches, so that the loops vectorize.
+                let norm = b1.norm1;
+                let xs = cells.map(|z| norm.xhat(z));
+                let ys: [Cell; 4] = std::array::from_fn(|i| {
+                    std::array::from_fn(|c| xs[i][c] * norm.gamma[c] + norm.beta[c])
+                });
+                let mut best = ys[0];
+                for y in &ys[1..] {
                     for c in 0..C {
-                        if y[c] > best[c] {
-                            best[c] = y[c];
-                            arg[c] = i as u8;
-                        }
+                        best[c] = best[c].max(y[c]);
                     }
                 }
-                let norm = b1.norm1;
+                // The first cell holding the maximum, from the last one back.
+                let (mut xbest, mut arg) = (xs[3], [3u32; C]);
+                for i in (0..3).rev() {
+                    for c in 0..C {
+                        let m = u32::from(ys[i][c] == best[c]).wrapping_neg();
+                        xbest[c] =
+                            f32::from_bits((xs[i][c].to_bits() & m) | (xbest[c].to_bits() & !m));
+                        arg[c] = (i as u32 & m) | (arg[c] & !m);
+                    }
+                }
+                let mut code = [0u32; C];
                 for c in 0..C {
                     // Kept by dropout and positive after ReLU: the gradient passes.
-                    if kept[c] > 0.0 {
-                        let v = g[c] * scale;
-                        dy1[q][c] = v;
-                        win1[q][c] = arg[c];
-                        let xhat = (cells[arg[c] as usize][c] - norm.mean[c]) * norm.invstd[c];
-                        s0[c] += v;
-                        s1[c] += v * xhat;
-                    } else {
-                        dy1[q][c] = 0.0;
-                        win1[q][c] = u8::MAX;
-                    }
+                    let m = u32::from(kept[c] > 0.0).wrapping_neg();
+                    let v = f32::from_bits((g[c] * scale).to_bits() & m);
+                    dy1[q][c] = v;
+                    code[c] = (arg[c] & m) | (u8::MAX as u32 & !m);
+                    s0[c] += v;
+                    s1[c] += v * xbest[c];
+                }
+                for c in 0..C {
+                    win1[q][c] = code[c] as u8;
                 }
             }
             for c in 0..C {
@@ -280,8 +303,11 @@ fn dw1_window(
             for xp in 0..W1 {
                 let q = h * W2 + xp / 2;
                 let cell = (dy * 2 + xp % 2) as u8;
-                let g: Cell =
-                    std::array::from_fn(|c| if win1[q][c] == cell { dy1[q][c] } else { 0.0 });
+                // A mask, not a branch (a quarter of the cells match, at random).
+                let (w, dq) = (&win1[q], &dy1[q]);
+                let g: Cell = std::array::from_fn(|c| {
+                    f32::from_bits(dq[c].to_bits() & u32::from(w[c] == cell).wrapping_neg())
+                });
                 let i = dy * W1 + xp;
                 dz[i] = back.dz(&g, &b1.norm1.xhat(&z[xp]));
                 for tap in 0..9 {

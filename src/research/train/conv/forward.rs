@@ -208,21 +208,29 @@ fn pool2_window(z2: &[Cell], norm: &Norm, out: &mut [f32], win: &mut [[u8; C]]) 
     for h in 0..H3 {
         for w3 in 0..W3 {
             let (cells, n) = pool2_cells(h, w3);
-            let mut best = norm.apply(&z2[cells[0]]);
-            let mut arg = [0u8; C];
-            for (i, &p) in cells[1..n].iter().enumerate() {
-                let y = norm.apply(&z2[p]);
+            let ys: [Cell; 4] = std::array::from_fn(|i| norm.apply(&z2[cells[i.min(n - 1)]]));
+            let mut best = ys[0];
+            for y in &ys[1..n] {
                 for c in 0..C {
-                    if y[c] > best[c] {
-                        best[c] = y[c];
-                        arg[c] = i as u8 + 1;
-                    }
+                    best[c] = best[c].max(y[c]);
+                }
+            }
+            // The first cell holding the maximum, from the last one back,
+            // with masks rather than branches so that the loops vectorize.
+            let mut arg = [n as u32 - 1; C];
+            for i in (0..n - 1).rev() {
+                for c in 0..C {
+                    let m = u32::from(ys[i][c] == best[c]).wrapping_neg();
+                    arg[c] = (i as u32 & m) | (arg[c] & !m);
                 }
             }
             let wn = &mut win[h * W3 + w3];
             for c in 0..C {
+                let m = u32::from(best[c] > 0.0).wrapping_neg();
+                wn[c] = ((arg[c] & m) | (u8::MAX as u32 & !m)) as u8;
+            }
+            for c in 0..C {
                 out[c * H3 * W3 + h * W3 + w3] = best[c].max(0.0);
-                wn[c] = if best[c] > 0.0 { arg[c] } else { u8::MAX };
             }
         }
     }
