@@ -40,15 +40,15 @@ use crate::error::{Error, Result};
 use crate::research::synth::Example;
 
 pub mod bench;
-/// candle's autograd over the same stage: the layers' tests' oracle.
-#[cfg(test)]
-#[path = "../../../tests/train_oracle/candle_net.rs"]
-mod net;
 mod conv;
 mod dense;
 mod gemm;
 pub mod layer;
 mod loss;
+/// candle's autograd over the same stage: the layers' tests' oracle.
+#[cfg(test)]
+#[path = "../../../tests/train_oracle/candle_net.rs"]
+mod net;
 pub mod optimizer;
 mod recurrent;
 pub mod stage;
