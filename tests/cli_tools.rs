@@ -294,6 +294,60 @@ fn bench_reports_latency_throughput_and_memory_as_json() {
     assert!(stderr(&o).contains("--budget-s"), "{}", stderr(&o));
 }
 
+/// `bench --train` times a training step per layer and writes the figures
+/// to put beside PyTorch's; its options need `--train` and are range-checked.
+#[test]
+fn bench_train_times_a_training_step_and_writes_json() {
+    let dir = tempfile::tempdir().unwrap();
+    let json = dir.path().join("train.json");
+    let o = rlcnn(&[
+        "bench",
+        "--train",
+        "--architecture",
+        "bn-dcnn",
+        "--batch",
+        "3",
+        "--steps",
+        "1",
+        "--threads",
+        "2",
+        "--json",
+        s(&json),
+    ]);
+    let out = String::from_utf8(o.stdout.clone()).unwrap();
+    assert!(o.status.success(), "{out}{}", stderr(&o));
+    assert!(out.contains("windows/s") && out.contains("fc1"), "{out}");
+    let v: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
+    assert_eq!(v["architecture"], "bn-dcnn");
+    assert_eq!(
+        (v["batch"].as_u64(), v["threads"].as_u64()),
+        (Some(3), Some(2))
+    );
+    assert!(v["train_windows_per_s"].as_f64().unwrap() > 0.0);
+    assert!(v["fma_ceiling_gflop_s"].as_f64().unwrap() > 0.0);
+    // conv2 forward alone is 44 MFLOP a window; the step is about 3 times the forward.
+    let flop = v["flop_per_window"].as_f64().unwrap();
+    assert!((2.0e8..2.5e8).contains(&flop), "{flop}");
+    let layers: Vec<&str> = v["layers"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|l| l["layer"].as_str().unwrap())
+        .collect();
+    assert_eq!(layers, ["conv", "fc1", "fc2"]);
+    let o = rlcnn(&["bench", "--train", "--batch", "1"]);
+    assert_eq!(o.status.code(), Some(2), "a usage error: {}", stderr(&o));
+    assert!(stderr(&o).contains("--batch"), "{}", stderr(&o));
+    let o = rlcnn(&["bench", "--architecture", "gru"]);
+    assert_eq!(
+        o.status.code(),
+        Some(2),
+        "--architecture needs --train: {}",
+        stderr(&o)
+    );
+}
+
 #[test]
 fn a_recurrent_baseline_scores_and_verifies_through_the_cli() {
     let dir = tempfile::tempdir().unwrap();

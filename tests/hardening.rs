@@ -548,6 +548,18 @@ fn case08_every_numeric_option_has_a_range() {
             ],
             "--lstm-forget-bias",
         ),
+        (
+            vec!["train", "--data", o_, "--out", o_, "--weight-decay", "2"],
+            "--weight-decay",
+        ),
+        (
+            vec!["train", "--data", o_, "--out", o_, "--optimizer", "sgd"],
+            "--optimizer",
+        ),
+        (
+            vec!["train", "--data", o_, "--out", o_, "--threads", "100000"],
+            "--threads",
+        ),
     ];
     for (args, option) in cases {
         let o = rlcnn(&args);
