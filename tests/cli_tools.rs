@@ -346,6 +346,25 @@ fn bench_train_times_a_training_step_and_writes_json() {
         "--architecture needs --train: {}",
         stderr(&o)
     );
+    let o = rlcnn(&["bench", "--train", "--backend", "gpu"]);
+    assert_eq!(
+        o.status.code(),
+        Some(2),
+        "inference options refused: {}",
+        stderr(&o)
+    );
+    // The instruction set the environment names is the one the step and
+    // its ceiling run on (portable: every machine has it).
+    let o = Command::new(env!("CARGO_BIN_EXE_rlcnn"))
+        .args(["bench", "--train", "--architecture", "gru", "--batch", "2"])
+        .args(["--steps", "1", "--json", s(&json)])
+        .env("RLCNN_CPU_ISA", "portable")
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", stderr(&o));
+    let v: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
+    assert_eq!(v["isa"], "portable");
 }
 
 #[test]

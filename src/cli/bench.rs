@@ -72,7 +72,7 @@ pub struct Args {
     /// Time one stage's training step (forward, backward, optimizer) on
     /// random windows instead of inference, on the CPU; with the FMA ceiling
     /// of the same threads and kernels.
-    #[arg(long)]
+    #[arg(long, conflicts_with_all = ["weights", "backend", "adapter", "adapter_index", "runs", "warmup", "batches", "budget_s", "precision", "kernels", "max_batch", "profile_batches"])]
     train: bool,
     /// With --train: the architecture whose root stage is timed.
     #[arg(long, value_enum, default_value_t = super::ArchitectureArg::RlCnn, requires = "train")]

@@ -32,7 +32,7 @@ pub struct Args {
     #[arg(long)]
     json: Option<PathBuf>,
     /// Write the confusion matrices as PREFIX-regions.png and PREFIX-halves.png
-    /// (needs `--features train`).
+    /// (needs `--features figures`).
     #[arg(long)]
     png_prefix: Option<PathBuf>,
     #[command(flatten)]
@@ -43,7 +43,7 @@ pub fn run(args: Args) -> rlcnn::Result<ExitCode> {
     if args.png_prefix.is_some() && !cfg!(feature = "figures") {
         // Refused before the evaluation runs, not after.
         return Err(Error::InvalidArgument(
-            "--png-prefix needs an rlcnn built with `--features train`".into(),
+            "--png-prefix needs an rlcnn built with `--features figures`".into(),
         ));
     }
     let mut guard = PathGuard::default();
@@ -192,5 +192,5 @@ pub(super) fn draw(
     _case: usize,
     _split: &str,
 ) -> rlcnn::Result<()> {
-    unreachable!("run() refuses --png-prefix without the train feature")
+    unreachable!("run() refuses --png-prefix without the figures feature")
 }

@@ -75,7 +75,7 @@ enum Command {
     Segment(segment::Args),
     /// Generate the synthetic collision data set: recordings, their windows and labels, and the five zero-shot cases.
     Synth(synth::Args),
-    /// Train RL-CNN or one of its six baselines on a case of a data set into a weights file (needs `--features train`).
+    /// Train RL-CNN or one of its six baselines on a case of a data set into a weights file.
     Train(train::Args),
     /// Evaluate weights on a case's zero-shot (or other) windows through the engine: accuracy, F-scores, confusion matrices.
     Eval(eval::Args),

@@ -15,7 +15,7 @@ pub struct Args {
     /// Also draw each evaluation's confusion matrices from its JSON, as
     /// `DIR/<name>-regions.png` and `DIR/<name>-halves.png` for
     /// `<name>.eval.json` (dots in the name as dashes), as `eval
-    /// --png-prefix` draws them (needs `--features train`).
+    /// --png-prefix` draws them (needs `--features figures`).
     #[arg(long, value_name = "DIR")]
     png_dir: Option<PathBuf>,
 }
@@ -46,7 +46,7 @@ pub fn run(args: Args) -> rlcnn::Result<ExitCode> {
     if let Some(dir) = &args.png_dir {
         if !cfg!(feature = "figures") {
             return Err(rlcnn::Error::InvalidArgument(
-                "--png-dir needs an rlcnn built with `--features train`".into(),
+                "--png-dir needs an rlcnn built with `--features figures`".into(),
             ));
         }
         for e in &args.evaluations {

@@ -23,7 +23,7 @@ pub struct Args {
     #[arg(long)]
     no_recordings: bool,
     /// Draw one window per region (the outermost point's first trial) as PNG
-    /// (needs `--features train`).
+    /// (needs `--features figures`).
     #[arg(long)]
     picture: Option<PathBuf>,
 }
@@ -49,14 +49,14 @@ fn draw(path: &std::path::Path, set: &synth::DataSet) -> rlcnn::Result<()> {
 
 #[cfg(not(feature = "figures"))]
 fn draw(_path: &std::path::Path, _set: &synth::DataSet) -> rlcnn::Result<()> {
-    unreachable!("run() refuses --picture without the train feature")
+    unreachable!("run() refuses --picture without the figures feature")
 }
 
 pub fn run(args: Args) -> rlcnn::Result<ExitCode> {
     if args.picture.is_some() && !cfg!(feature = "figures") {
         // Refused before anything is generated, not after.
         return Err(Error::InvalidArgument(
-            "--picture needs an rlcnn built with `--features train`".into(),
+            "--picture needs an rlcnn built with `--features figures`".into(),
         ));
     }
     let mut params = match &args.params {

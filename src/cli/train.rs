@@ -38,7 +38,9 @@ pub struct Args {
     /// Overrides the preset's learning rate.
     #[arg(long, value_parser = super::ranges::learning_rate)]
     learning_rate: Option<f64>,
-    #[arg(long, value_parser = clap::value_parser!(u32).range(1..=65_536))]
+    /// Overrides the preset's windows per step (2 to 4 096: batch norm needs
+    /// two windows; the convolution buffers take about 1.2 MB a window).
+    #[arg(long, value_parser = clap::value_parser!(u32).range(2..=4096))]
     batch_size: Option<u32>,
     /// Overrides how the training windows are scaled (fitted on them and
     /// recorded in the weights).
@@ -232,7 +234,7 @@ pub fn run(args: Args) -> rlcnn::Result<ExitCode> {
         weights.save(copy, StorageDtype::F16)?;
     }
     eprintln!(
-        "trained {} on case {} ({} training, {} validation windows) in {seconds:.1} s; validation accuracy {:.2}% (8 regions, through the CPU engine); wrote {}",
+        "trained {} on case {} ({} training, {} validation windows) in {seconds:.1} s; validation accuracy {:.2}% (8 regions, through the reference engine); wrote {}",
         weights.model.architecture,
         args.case,
         train_set.len(),

@@ -148,6 +148,23 @@ fn lock<T>(m: &Mutex<T>) -> MutexGuard<'_, T> {
     m.lock().unwrap_or_else(|e| e.into_inner())
 }
 
+/// The instruction set asked for: `isa` where given, else what
+/// [`ISA_ENV`] names, else `None` (the best this machine has). Training
+/// resolves its kernels the same way.
+pub fn requested_isa(isa: Option<Isa>) -> Result<Option<Isa>> {
+    match isa {
+        Some(isa) => Ok(Some(isa)),
+        None => match std::env::var(ISA_ENV) {
+            Ok(name) => Ok(Some(Isa::parse(&name).ok_or_else(|| {
+                Error::InvalidArgument(format!(
+                    "{ISA_ENV}={name}: expected avx512, avx2, neon or portable"
+                ))
+            })?)),
+            Err(_) => Ok(None),
+        },
+    }
+}
+
 impl CpuBackend {
     /// Every core, f32, the best ISA.
     pub fn new(weights: Arc<ModelWeights>) -> Result<Self> {
@@ -156,17 +173,7 @@ impl CpuBackend {
 
     /// The backend with the given threads, precision and ISA.
     pub fn with_options(weights: &ModelWeights, options: CpuOptions) -> Result<Self> {
-        let isa = match options.isa {
-            Some(isa) => Some(isa),
-            None => match std::env::var(ISA_ENV) {
-                Ok(name) => Some(Isa::parse(&name).ok_or_else(|| {
-                    Error::InvalidArgument(format!(
-                        "{ISA_ENV}={name}: expected avx512, avx2, neon or portable"
-                    ))
-                })?),
-                Err(_) => None,
-            },
-        };
+        let isa = requested_isa(options.isa)?;
         let kernels = match isa {
             None => Kernels::best(),
             Some(isa) => Kernels::new(isa).ok_or_else(|| {

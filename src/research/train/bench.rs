@@ -7,7 +7,7 @@ use std::time::Instant;
 
 use serde::Serialize;
 
-use super::optimizer::{Adam, AdamConfig, OptimizerKind};
+use super::optimizer::{Adam, AdamConfig};
 use super::stage::StageNet;
 use super::{initial_weights, Machine, TrainConfig};
 use crate::backend::cpu::kernels::Isa;
@@ -118,10 +118,14 @@ pub fn layer_flops(stage: &Stage) -> Vec<(f64, f64)> {
             }
             Layer::Recurrent(r) => {
                 let directions = 1 + r.bidirectional as usize;
-                let f = 2.0
-                    * (WINDOW_SAMPLES * directions * r.cell.gates() * r.hidden) as f64
-                    * (r.input_size + r.hidden) as f64;
-                out.push((f, 2.0 * f));
+                let per_unit =
+                    2.0 * (WINDOW_SAMPLES * directions * r.cell.gates() * r.hidden) as f64;
+                let (input, hidden) = (r.input_size as f64, r.hidden as f64);
+                let f = per_unit * (input + hidden);
+                // Weight gradients (as the forward), the hidden state's
+                // gradient through time, and the input's unless first.
+                let b = f + per_unit * hidden + if first { 0.0 } else { per_unit * input };
+                out.push((f, b));
                 first = false;
             }
             _ => {}
@@ -206,11 +210,7 @@ pub fn bench_training_step(options: &TrainBenchOptions) -> Result<TrainBenchRepo
     Ok(TrainBenchReport {
         architecture: options.architecture.as_str().into(),
         stage: stage.name.clone(),
-        optimizer: match config.optimizer {
-            OptimizerKind::Adam => "adam",
-            OptimizerKind::AdamW => "adamw",
-        }
-        .into(),
+        optimizer: config.optimizer.as_str().into(),
         batch: options.batch,
         threads: machine.pool.current_num_threads(),
         isa: kernels.isa().as_str().into(),

@@ -295,7 +295,7 @@ struct Machine {
 
 impl Machine {
     fn new(threads: Option<usize>, isa: Option<Isa>) -> Result<Self> {
-        let kernels = match isa {
+        let kernels = match crate::backend::cpu::requested_isa(isa)? {
             None => Kernels::best(),
             Some(isa) => Kernels::new(isa).ok_or_else(|| {
                 Error::InvalidArgument(format!("this machine cannot run the {isa} kernels"))
@@ -364,7 +364,9 @@ fn train_stage(
         let validation_accuracy = machine
             .pool
             .install(|| accuracy(&mut net, kernels, validation));
-        let improved = validation_accuracy > best_accuracy;
+        // Without validation windows there is nothing to select on: the
+        // last epoch is kept.
+        let improved = validation.len() == 0 || validation_accuracy > best_accuracy;
         if improved {
             best = net.tensors();
             best_accuracy = validation_accuracy;
