@@ -10,8 +10,8 @@ mod common;
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
+use common::bad_input::HEADER;
 use common::cli::{answers, init_weights, rlcnn, s, score_input as score, stderr, stdout};
-use common::hardening::HEADER;
 use rlcnn::pipeline::recording::{encode_imu, Recording};
 
 const IMU: &str = "sensor_msgs/msg/Imu";

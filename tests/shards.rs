@@ -9,8 +9,8 @@ mod common;
 
 use std::path::{Path, PathBuf};
 
+use common::bad_input::{csv_timed, HEADER};
 use common::cli::{init_weights, rlcnn, s, stderr};
-use common::hardening::{csv_timed, HEADER};
 use rlcnn::pipeline::collisions::{Collision, CollisionScanner};
 use rlcnn::pipeline::resample::{AtModelRate, RecordingOptions};
 use rlcnn::pipeline::segment::DetectorParams;

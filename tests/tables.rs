@@ -12,8 +12,8 @@ use std::sync::Arc;
 
 use arrow_array::{ArrayRef, Float32Array, Float64Array, Int64Array, RecordBatch, StringArray};
 use arrow_schema::{DataType, Field, Schema};
+use common::bad_input::HEADER;
 use common::cli::{answers, init_weights, score_input as score, stderr, stdout};
-use common::hardening::HEADER;
 use rlcnn::pipeline::recording::Recording;
 
 fn recording() -> Recording {

@@ -60,7 +60,7 @@ fn null_pointers_and_bad_options_are_refused_with_a_message() {
             last_error()
         );
         assert!(localizer.is_null());
-        // A path is any bytes (capi/tests/hardening.rs loads one); an
+        // A path is any bytes (capi/tests/bad_input.rs loads one); an
         // adapter name must be UTF-8.
         let bad_utf8 = [0xffu8, 0xfe, 0];
         let mut options = rlcnn_options_default();

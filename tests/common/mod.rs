@@ -2,8 +2,8 @@
 #![allow(dead_code)]
 
 pub mod alloc;
+pub mod bad_input;
 pub mod cli;
-pub mod hardening;
 
 use rlcnn::backend::{Backend, BatchOutputs};
 use rlcnn::core::model::Architecture;

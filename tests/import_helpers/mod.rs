@@ -1,4 +1,4 @@
-//! Helpers of the import hardening tests: safetensors files as PyTorch
+//! Helpers of the import bad-input tests: safetensors files as PyTorch
 //! writes them, the command line, bounded messages.
 #![allow(dead_code)]
 

@@ -1,4 +1,4 @@
-//! What `hardening_onsets.rs` and `hardening_onsets_inputs.rs` share:
+//! What `bad_input_onsets.rs` and `bad_input_onsets_inputs.rs` share:
 //! recordings written as CSV, MCAP or Parquet with chosen time stamps, a
 //! still quantized sensor, and `segment` / `score` runs read back.
 
@@ -8,8 +8,8 @@
 use std::path::Path;
 use std::process::Output;
 
+use crate::common::bad_input::HEADER;
 use crate::common::cli::{rlcnn, s, stderr, stdout};
-use crate::common::hardening::HEADER;
 use rlcnn::core::rng::SplitMix64;
 
 pub type Sample = [f32; 6];

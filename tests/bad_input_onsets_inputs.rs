@@ -3,13 +3,13 @@
 //! ends, a constant-zero recording, seconds at full scale, epoch time
 //! stamps, a --rate-hz that the stamps contradict, --resample at the
 //! model's rate, a gap among the first rows (cases 4–15; cases 1–3 are in
-//! `hardening_onsets.rs`).
+//! `bad_input_onsets.rs`).
 
 mod common;
 mod onsets;
 
+use common::bad_input::gru_weights;
 use common::cli::{s, stderr};
-use common::hardening::gru_weights;
 use onsets::*;
 
 #[test]

@@ -3,16 +3,16 @@
 //! found (one cut short included), waits take any timeout without a panic,
 //! a batch too large for memory is an error, and one bound on CPU threads
 //! (with 0 meaning every core) holds for the library, `--threads`, Python
-//! and C alike. The bindings' own cases are in `python/tests/test_hardening.py`
-//! and `capi/tests/hardening.rs`.
+//! and C alike. The bindings' own cases are in `python/tests/test_bad_input.py`
+//! and `capi/tests/bad_input.rs`.
 
 mod common;
 
 use std::sync::Arc;
 use std::time::Duration;
 
+use common::bad_input::{gru_weights, score_cpu, write_recording};
 use common::cli::{s, stderr};
-use common::hardening::{gru_weights, score_cpu, write_recording};
 use rlcnn::backend::{available_cores, cpu_threads, max_cpu_threads, BackendChoice};
 use rlcnn::core::window::{Rejection, Sample};
 use rlcnn::monitor::detector::{CausalDetector, DetectorParams};

@@ -1,4 +1,4 @@
-"""Hostile use of the Python module: every array layout numpy hands over
+"""Misuse of the Python module: every array layout numpy hands over
 gives the C-ordered answer, the end of a stream reports the collision it
 cut short, no call raises a PanicException or aborts the process, and the
 thread count has the library's bound with 0 meaning every core.
@@ -152,7 +152,7 @@ def test_15_an_array_too_large_for_memory_raises_memory_error(loc):
 
 
 def test_15_no_call_leaves_a_panic_exception(loc):
-    # A PanicException is a BaseException: run hostile calls in a child
+    # A PanicException is a BaseException: run the misusing calls in a child
     # process and check that each ends in an ordinary exception or a value.
     code = f"""
 import numpy as np, rlcnn

@@ -14,8 +14,8 @@ mod common;
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 
+use common::bad_input::*;
 use common::cli::{s, stderr};
-use common::hardening::*;
 
 fn windows_input(dir: &Path, n: usize) -> PathBuf {
     let input = dir.join("w.npy");

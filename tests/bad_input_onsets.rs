@@ -2,15 +2,15 @@
 //! every format, resampled, sharded, the monitor), a still quantized or
 //! clipped sensor (no invented collisions), and a file failing part-way
 //! (its earlier collisions kept, one input or several): cases 1–3. The
-//! other hostile inputs of this area are in `hardening_onsets_inputs.rs`.
+//! other bad inputs of this area are in `bad_input_onsets_inputs.rs`.
 
 mod common;
 mod onsets;
 
 use std::path::PathBuf;
 
+use common::bad_input::gru_weights;
 use common::cli::{rlcnn, s, stderr, stdout};
-use common::hardening::gru_weights;
 use onsets::*;
 use rlcnn::core::rng::SplitMix64;
 

@@ -1,5 +1,5 @@
 //! `rlcnn import` of the sources other than a PyTorch `state_dict`: ONNX
-//! graphs as torch 2.x exports them and hostile ones (external data read
+//! graphs as torch 2.x exports them and malicious ones (external data read
 //! from beside the model only, a whole model in one graph, ops rlcnn's
 //! model has not), and Keras dumps numbered against their order.
 
@@ -21,7 +21,7 @@ use rlcnn::interop::{import, ImportOptions};
 
 /// One node of a test graph: its op, its weights' shapes, its attributes.
 type Op = (&'static str, Vec<Vec<usize>>, Vec<AttributeProto>);
-/// A hostile variant: its name, the external-data entries changed, what the error says.
+/// A malicious variant: its name, the external-data entries changed, what the error says.
 type Variant<'a> = (&'a str, Vec<(&'a str, String)>, &'a str);
 
 /// The model at `dir/root.onnx` rewritten with every initializer of more
@@ -82,7 +82,7 @@ fn case11_onnx_external_data_beside_the_model_is_read_and_nothing_else() {
     let o = rlcnn(&["import", s(&ext.join("root.onnx")), "--out", s(&out)]);
     assert!(o.status.success(), "{}", stderr(&o));
 
-    // Hostile: each variant of the first external tensor.
+    // Malicious: each variant of the first external tensor.
     std::fs::write(
         dir.path().join("root.onnx.data"),
         std::fs::read(ext.join("root.onnx.data")).unwrap(),

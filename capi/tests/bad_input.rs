@@ -1,4 +1,4 @@
-//! Hostile calls into the C API, made as C makes them (through the rlib):
+//! Misusing calls into the C API, made as C makes them (through the rlib):
 //! a stream's end reports the collision it cut short, counts and timeouts
 //! past what can be done get a status (never an abort or a panic), the
 //! thread count has the library's bound, freed handles are refused, and

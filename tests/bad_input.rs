@@ -3,12 +3,12 @@
 //! or overwritten data, a panic or a hang. The book's table (docs/src/bad-input.md)
 //! "What rlcnn does with bad input" lists the same cases by number: cases
 //! 1–8 (files, recordings, headers, options) here, 9–16 (weights, devices,
-//! exit codes, outputs, folders, shards) in `hardening_runs.rs`.
+//! exit codes, outputs, folders, shards) in `bad_input_runs.rs`.
 
 mod common;
 
+use common::bad_input::*;
 use common::cli::{rlcnn, s, stderr, stdout};
-use common::hardening::*;
 
 #[test]
 fn case01_no_output_ever_replaces_an_input_the_weights_or_another_output() {

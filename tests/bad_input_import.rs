@@ -1,7 +1,7 @@
 //! `rlcnn import` of PyTorch `state_dict` files written the way PyTorch
-//! users write them, and of hostile files: layers placed by what the file
+//! users write them, and of malicious files: layers placed by what the file
 //! proves (never by sorting names), messages in PyTorch terms and bounded
-//! in length. The ONNX cases are in `hardening_import_onnx.rs`.
+//! in length. The ONNX cases are in `bad_input_import_onnx.rs`.
 
 mod common;
 mod import_helpers;

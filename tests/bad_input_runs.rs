@@ -1,5 +1,5 @@
 //! Bad input and failures end to end, cases 9–16 of the table in docs/src/bad-input.md
-//! "What rlcnn does with bad input" (cases 1–8 are in `hardening.rs`):
+//! "What rlcnn does with bad input" (cases 1–8 are in `bad_input.rs`):
 //! weights, a device that hangs, exit codes, how outputs are written,
 //! folders and shards.
 
@@ -8,8 +8,8 @@ mod common;
 use std::path::Path;
 use std::process::Command;
 
+use common::bad_input::*;
 use common::cli::{rlcnn, s, stderr, stdout};
-use common::hardening::*;
 
 #[test]
 fn case09_weights_that_are_not_a_regular_file_or_lie_about_their_size_are_refused() {

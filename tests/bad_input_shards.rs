@@ -1,4 +1,4 @@
-//! Hardening of sharded runs (`score --shard K/N`) and `rlcnn merge`:
+//! Bad input to sharded runs (`score --shard K/N`) and `rlcnn merge`:
 //! every collision is scored by exactly one part wherever the cuts fall,
 //! whatever the rows' widths, and `merge` refuses parts that are not the
 //! whole parts of one run (other weights, other options, cut off, edited
@@ -10,14 +10,14 @@ mod common;
 use std::path::{Path, PathBuf};
 use std::process::Output;
 
+use common::bad_input::gru_weights;
 use common::cli::{init_weights, rlcnn, s, stderr};
-use common::hardening::gru_weights;
 use rlcnn::pipeline::merge::{manifest_path, ShardManifest};
 use rlcnn::pipeline::output::OutputFormat;
 use rlcnn::pipeline::shard::Shard;
 
 // Cases 1 and 2 (cuts at every row, N parts cut anywhere).
-#[path = "hardening_shards/cuts.rs"]
+#[path = "bad_input_shards/cuts.rs"]
 mod cuts;
 
 /// The shipped sample trials laid end to end in files of `trials` trials
@@ -141,7 +141,7 @@ fn data_set(dir: &Path) -> PathBuf {
     std::fs::create_dir_all(&data).unwrap();
     for (i, samples) in [(0usize, 6_000usize), (1, 9_000), (2, 3_000)] {
         let onsets: Vec<usize> = (0..samples / 1200).map(|k| 600 + k * 1100).collect();
-        common::hardening::write_recording(
+        common::bad_input::write_recording(
             &data.join(format!("rec-{i}.csv")),
             samples,
             &onsets,

@@ -1,5 +1,5 @@
 //! How outputs are written, end to end: devices, FIFOs and symbolic links
-//! as outputs, kept permissions, signals, and hostile output paths (the
+//! as outputs, kept permissions, signals, and awkward output paths (the
 //! numbered cases of this file in docs/src/bad-input.md, "Outputs, signals").
 
 mod common;
@@ -8,8 +8,8 @@ use std::path::{Path, PathBuf};
 use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
+use common::bad_input::*;
 use common::cli::{rlcnn, s, stderr, stdout};
-use common::hardening::*;
 
 /// Pre-segmented windows to score (the fastest input).
 fn windows_input(dir: &Path, n: usize) -> PathBuf {

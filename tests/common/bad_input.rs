@@ -1,4 +1,4 @@
-//! What the end-to-end hardening tests (`tests/hardening*.rs`) share: a
+//! What the end-to-end bad-input tests (`tests/bad_input*.rs`) share: a
 //! small model, recordings written as CSV, and reading the outputs back.
 
 use std::path::{Path, PathBuf};
