@@ -4,7 +4,7 @@
 //! External data is read only from regular files inside the model's own
 //! folder (no absolute path, no `..`, no link that leads out), only the
 //! region the tensor names, and only after its length is checked against
-//! the file's size and the tensor's shape: a hostile file cannot make
+//! the file's size and the tensor's shape: a malicious file cannot make
 //! rlcnn read elsewhere or allocate more than the data file holds.
 
 use std::collections::BTreeMap;
