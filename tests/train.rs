@@ -5,7 +5,7 @@ use std::sync::Arc;
 
 use rlcnn::core::model::Architecture;
 use rlcnn::core::weights::{Normalization, Provenance, StorageDtype};
-use rlcnn::research::synth::{self, SynthParams};
+use rlcnn::research::synth::{self, Example, SynthParams};
 use rlcnn::research::train::{train, TrainConfig};
 use rlcnn::{Localizer, ModelWeights};
 
@@ -21,16 +21,30 @@ fn provenance() -> Provenance {
     }
 }
 
-#[test]
-fn a_tiny_rl_cnn_run_writes_weights_the_engine_scores() {
-    let params = SynthParams {
+/// One trial per point.
+fn tiny_params() -> SynthParams {
+    SynthParams {
         trials_per_point: 1,
         ..SynthParams::default()
-    };
-    let set = synth::generate(&params, |_| Ok(())).unwrap();
-    let split = synth::split_case(&params, &set.examples, 0);
+    }
+}
+
+/// A data set of one trial per point.
+fn tiny_set() -> synth::DataSet {
+    synth::generate(&tiny_params(), |_| Ok(())).unwrap()
+}
+
+/// Case 1's training and validation windows of `set`.
+fn case_1(set: &synth::DataSet) -> (Vec<&Example>, Vec<&Example>) {
+    let split = synth::split_case(&tiny_params(), &set.examples, 0);
     let pick = |ix: &[usize]| ix.iter().map(|&i| &set.examples[i]).collect::<Vec<_>>();
-    let (tr, va) = (pick(&split.train), pick(&split.validation));
+    (pick(&split.train), pick(&split.validation))
+}
+
+#[test]
+fn a_tiny_rl_cnn_run_writes_weights_the_engine_scores() {
+    let set = tiny_set();
+    let (tr, va) = case_1(&set);
     let config = TrainConfig {
         epochs: 1,
         batch_size: 8,
@@ -333,14 +347,8 @@ fn lstm_forget_bias_sets_only_the_forget_gates() {
 /// on a second run: every reduction's order is fixed by the shapes.
 #[test]
 fn training_is_bit_identical_across_thread_counts() {
-    let params = SynthParams {
-        trials_per_point: 1,
-        ..SynthParams::default()
-    };
-    let set = synth::generate(&params, |_| Ok(())).unwrap();
-    let split = synth::split_case(&params, &set.examples, 0);
-    let pick = |ix: &[usize]| ix.iter().map(|&i| &set.examples[i]).collect::<Vec<_>>();
-    let (tr, va) = (pick(&split.train), pick(&split.validation));
+    let set = tiny_set();
+    let (tr, va) = case_1(&set);
     let tr: Vec<_> = tr.into_iter().step_by(4).collect();
     let run = |architecture: Architecture, threads: usize| {
         let config = TrainConfig {

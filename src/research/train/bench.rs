@@ -2,18 +2,16 @@
 //! random windows, after warm-up: what `rlcnn bench --train` reports, to be
 //! put beside a PyTorch twin of the same network and batch.
 
-use std::collections::BTreeMap;
 use std::time::Instant;
 
 use serde::Serialize;
 
-use super::optimizer::{Adam, AdamConfig};
+use super::optimizer::Adam;
 use super::stage::StageNet;
-use super::{initial_weights, Machine, TrainConfig};
+use super::{adam_config, initial_stage_tensors, Machine, TrainConfig, BN_EPS};
 use crate::backend::cpu::kernels::Isa;
 use crate::core::model::{Architecture, Layer, Model, Stage, AXES, WINDOW_SAMPLES};
 use crate::core::rng::SplitMix64;
-use crate::core::weights::Tensor;
 use crate::error::{Error, Result};
 
 /// What to time.
@@ -152,15 +150,9 @@ pub fn bench_training_step(options: &TrainBenchOptions) -> Result<TrainBenchRepo
     let machine = Machine::new(config.threads, config.isa)?;
     let model = Model::new(options.architecture);
     let stage = &model.root;
-    let initial: BTreeMap<String, Tensor> = initial_weights(&config, 1)
-        .tensors()
-        .map(|(k, v)| (k.clone(), v.clone()))
-        .collect();
-    let mut net = StageNet::new(stage, &initial, 1e-5)?;
-    let mut optimizer = Adam::new(
-        AdamConfig::new(config.optimizer, config.learning_rate, config.weight_decay),
-        &net.params_mut(),
-    );
+    let initial = initial_stage_tensors(&config, stage, 1);
+    let mut net = StageNet::new(stage, &initial, BN_EPS)?;
+    let mut optimizer = Adam::new(adam_config(&config), &net.params_mut());
     let mut rng = SplitMix64::new(7);
     let values = WINDOW_SAMPLES * AXES;
     let windows: Vec<f32> = (0..options.batch * values)

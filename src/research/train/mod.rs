@@ -311,6 +311,24 @@ impl Machine {
     }
 }
 
+/// Batch norm's eps in training (written to the weights' metadata).
+const BN_EPS: f64 = 1e-5;
+
+/// The starting tensors of `stage` (full names): its share of
+/// [`initial_weights`] for `seed`.
+fn initial_stage_tensors(
+    config: &TrainConfig,
+    stage: &Stage,
+    seed: u64,
+) -> BTreeMap<String, Tensor> {
+    let prefix = format!("{}.", stage.name);
+    initial_weights(config, seed)
+        .tensors()
+        .filter(|(name, _)| name.starts_with(&prefix))
+        .map(|(name, t)| (name.clone(), t.clone()))
+        .collect()
+}
+
 /// The optimizer `config` asks for.
 fn adam_config(config: &TrainConfig) -> AdamConfig {
     AdamConfig::new(config.optimizer, config.learning_rate, config.weight_decay)
@@ -409,7 +427,7 @@ pub fn train(
     };
     let train_windows = normalized_windows(train, &normalization);
     let validation_windows = normalized_windows(validation, &normalization);
-    let bn_eps = 1e-5;
+    let bn_eps = BN_EPS;
     let mut tensors = BTreeMap::new();
     let mut stage_validation_accuracy = BTreeMap::new();
     let mut stage_best_epoch = BTreeMap::new();
@@ -433,11 +451,7 @@ pub fn train(
             )));
         }
         let seed = config.seed.wrapping_add(k as u64 * 0x9E37);
-        let initial = initial_weights(config, seed);
-        let initial: BTreeMap<String, Tensor> = initial
-            .tensors()
-            .map(|(k, v)| (k.clone(), v.clone()))
-            .collect();
+        let initial = initial_stage_tensors(config, stage, seed);
         let (best, acc, epoch) = train_stage(
             &machine,
             stage,
