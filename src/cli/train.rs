@@ -28,6 +28,11 @@ pub struct Args {
     /// Zero-shot case (1–5): its collision points train, its zero-shot points are never seen.
     #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u8).range(1..=5))]
     case: u8,
+    /// Repeat of the case (1 to 100): each repeat validates on another
+    /// split of the case's collision points and trains from seed `--seed` +
+    /// repeat − 1, so the paper's five cross-validations are `--repeat 1`…`5`.
+    #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u32).range(1..=100))]
+    repeat: u32,
     #[arg(long, value_enum, default_value_t = ArchitectureArg::RlCnn)]
     architecture: ArchitectureArg,
     #[arg(long, value_enum, default_value_t = PresetArg::Default)]
@@ -106,7 +111,8 @@ pub fn run(args: Args) -> rlcnn::Result<ExitCode> {
         guard.output("--f16-copy", copy)?;
     }
     let set = rlcnn::research::dataset::read(&args.data)?;
-    let split = set.split(args.case as usize)?;
+    let split = set.split_repeat(args.case as usize, args.repeat as usize)?;
+    let seed = args.seed.wrapping_add(u64::from(args.repeat) - 1);
     let pick = |indices: &[usize]| -> Vec<&rlcnn::research::synth::Example> {
         indices.iter().map(|&i| &set.examples[i]).collect()
     };
@@ -121,7 +127,7 @@ pub fn run(args: Args) -> rlcnn::Result<ExitCode> {
         PresetArg::Default => TrainConfig::new(architecture),
         PresetArg::Paper => TrainConfig::paper(architecture),
     };
-    config.seed = args.seed;
+    config.seed = seed;
     if let Some(bias) = args.lstm_forget_bias {
         if !matches!(
             architecture.recurrent(),
@@ -183,7 +189,7 @@ pub fn run(args: Args) -> rlcnn::Result<ExitCode> {
         case: Some(args.case as u32),
         epochs: None,
         val_accuracy: None,
-        seed: Some(args.seed),
+        seed: Some(seed),
         command: Some(command),
     };
     let trained = train(&config, &train_set, &validation, provenance, &mut |r| {
@@ -225,6 +231,10 @@ pub fn run(args: Args) -> rlcnn::Result<ExitCode> {
         .metadata
         .extra
         .insert("train_seconds".into(), format!("{seconds:.1}"));
+    weights
+        .metadata
+        .extra
+        .insert("repeat".into(), args.repeat.to_string());
     let dtype = match args.dtype {
         DtypeArg::F32 => StorageDtype::F32,
         DtypeArg::F16 => StorageDtype::F16,

@@ -59,15 +59,27 @@ pub struct LabeledSet {
 impl LabeledSet {
     /// The train / validation / test indices of case `case` (1-based).
     pub fn split(&self, case: usize) -> Result<CaseSplit> {
+        self.split_repeat(case, 1)
+    }
+
+    /// The split of case `case` in repeat `repeat` (both 1-based): the same
+    /// test set, another train / validation split per repeat.
+    pub fn split_repeat(&self, case: usize, repeat: usize) -> Result<CaseSplit> {
+        if repeat == 0 {
+            return Err(Error::InvalidArgument(
+                "repeat 0: repeats count from 1".into(),
+            ));
+        }
         if !(1..=CASES).contains(&case) {
             return Err(Error::InvalidArgument(format!(
                 "case {case}: expected 1 to {CASES}"
             )));
         }
-        Ok(synth::split_case(
+        Ok(synth::split_case_repeat(
             &self.manifest.params,
             &self.examples,
             case - 1,
+            repeat - 1,
         ))
     }
 }

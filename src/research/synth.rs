@@ -450,14 +450,37 @@ pub struct CaseSplit {
 }
 
 /// Splits `examples` for `case` (0-based): the zero-shot points' windows are the test set.
+/// The first repeat's split; [`split_case_repeat`] gives the others.
 pub fn split_case(params: &SynthParams, examples: &[Example], case: usize) -> CaseSplit {
+    split_case_repeat(params, examples, case, 0)
+}
+
+/// Splits `examples` for `case` and `repeat` (both 0-based). The test set is
+/// the case's zero-shot points' windows whatever the repeat; the repeats
+/// differ in which of the other windows validate (each trial's windows go to
+/// one side together, about 2 in 10 trials to validation). Repeat 0 draws
+/// the same split as every earlier version of this function.
+pub fn split_case_repeat(
+    params: &SynthParams,
+    examples: &[Example],
+    case: usize,
+    repeat: usize,
+) -> CaseSplit {
     let zero_shot = zero_shot_points(params, case);
-    let mut rng = SplitMix64::new(params.seed).fork(0xCA5E_0000 + case as u64);
+    // Repeat 0 keeps the stream the single split always used.
+    let stream = 0xCA5E_0000 + case as u64 + ((repeat as u64) << 20);
+    let mut rng = SplitMix64::new(params.seed).fork(stream);
     let (mut train, mut validation, mut test) = (Vec::new(), Vec::new(), Vec::new());
+    // One draw per trial (point, trial number), in the order trials first
+    // appear, so a trial's windows never straddle train and validation.
+    let mut side = std::collections::HashMap::new();
     for (i, e) in examples.iter().enumerate() {
         if zero_shot.contains(&e.point) {
             test.push(i);
-        } else if rng.uniform() < 0.2 {
+        } else if *side
+            .entry((e.point, e.trial))
+            .or_insert_with(|| rng.uniform() < 0.2)
+        {
             validation.push(i);
         } else {
             train.push(i);
