@@ -51,9 +51,10 @@ impl fmt::Display for Half {
 pub struct Region(u8);
 
 impl Region {
-    /// Region from its zero-based index (0 → R1 … 7 → R8).
+    /// Region from its zero-based global index in its layout (0 → R1 … 7 →
+    /// R8 in the paper's); `None` past the largest layout's 256 regions.
     pub fn from_index(index: usize) -> Option<Self> {
-        (index < 2 * REGIONS_PER_HALF).then_some(Region(index as u8))
+        u8::try_from(index).ok().map(Region)
     }
 
     /// Region from the half and the leaf's class (0..4).

@@ -4,6 +4,7 @@
 //! file writing ([`files`]). Depends on nothing else in the crate.
 
 pub mod files;
+pub mod layout;
 pub mod localization;
 pub mod model;
 pub mod rng;

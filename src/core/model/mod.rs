@@ -219,6 +219,16 @@ pub struct Model {
     pub leaves: Vec<Stage>,
 }
 
+/// The name of group `group`'s leaf among `groups`: `upper` and `lower`
+/// for two groups (the paper's tensor names), `leaf1` … otherwise.
+pub fn leaf_name(groups: usize, group: usize) -> String {
+    match (groups, group) {
+        (2, 0) => "upper".into(),
+        (2, _) => "lower".into(),
+        _ => format!("leaf{}", group + 1),
+    }
+}
+
 /// Threshold on the root's P(upper) at and above which the upper leaf runs.
 pub const UPPER_THRESHOLD: f32 = 0.5;
 
@@ -246,51 +256,99 @@ const FLAT_FEATURES: usize = 64 * 100 * 2;
 pub const RECURRENT_HIDDEN: usize = 30;
 
 impl Model {
-    /// The model of `architecture`.
+    /// The model of `architecture` over the paper's 2 × 4 layout.
     pub fn new(architecture: Architecture) -> Self {
-        match architecture {
+        Model::for_shape(architecture, &[REGIONS_PER_HALF, REGIONS_PER_HALF])
+            .expect("the paper's shape builds every architecture")
+    }
+
+    /// The model of `architecture` over a layout with `regions_per_group[g]`
+    /// regions in group `g` (a [`Layout`](crate::core::layout::Layout)'s
+    /// [`shape`](crate::core::layout::Layout::shape)).
+    ///
+    /// RL-CNN: a root over the groups (one sigmoid output, P(first group),
+    /// for 2 groups; a softmax over them otherwise) and one leaf per group,
+    /// a softmax over that group's regions. Its leaves are named `upper` and
+    /// `lower` for 2 groups (the paper's tensor names), `leaf1` … otherwise.
+    /// The single-stage models end in one softmax over every region.
+    ///
+    /// ```
+    /// use rlcnn::core::model::{Architecture, Head, Model};
+    /// let model = Model::for_shape(Architecture::RlCnn, &[4, 2, 3]).unwrap();
+    /// assert_eq!(model.root.head(), Some(Head::Classes(3)));
+    /// assert_eq!(model.leaves[2].head(), Some(Head::Classes(3)));
+    /// assert_eq!(model.leaves[1].name, "leaf2");
+    /// assert_eq!(model.region_shape(), vec![4, 2, 3]);
+    /// ```
+    pub fn for_shape(
+        architecture: Architecture,
+        regions_per_group: &[usize],
+    ) -> Result<Self, String> {
+        use crate::core::layout::{MAX_GROUPS, MAX_REGIONS_PER_GROUP};
+        let groups = regions_per_group.len();
+        if groups == 0 || groups > MAX_GROUPS {
+            return Err(format!("{groups} groups: expected 1 to {MAX_GROUPS}"));
+        }
+        if let Some(g) = regions_per_group
+            .iter()
+            .position(|&r| r == 0 || r > MAX_REGIONS_PER_GROUP)
+        {
+            return Err(format!(
+                "group {} has {} regions: expected 1 to {MAX_REGIONS_PER_GROUP}",
+                g + 1,
+                regions_per_group[g]
+            ));
+        }
+        let regions: usize = regions_per_group.iter().sum();
+        let stage = |name: &str, layers: Vec<Layer>| Stage {
+            name: name.into(),
+            input: WINDOW_SHAPE,
+            layers,
+        };
+        let model = match architecture {
             Architecture::RlCnn => {
+                if groups < 2 {
+                    return Err(
+                        "rl-cnn routes between groups: its layout needs at least 2 groups".into(),
+                    );
+                }
                 let mut root = feature_extractor(true);
                 root.extend([
                     Layer::dense("fc1", FLAT_FEATURES, 1024, Activation::Relu),
                     Layer::dense("fc2", 1024, 128, Activation::Relu),
-                    Layer::dense("fc3", 128, 1, Activation::Sigmoid),
+                    if groups == 2 {
+                        Layer::dense("fc3", 128, 1, Activation::Sigmoid)
+                    } else {
+                        Layer::dense("fc3", 128, groups, Activation::Softmax)
+                    },
                 ]);
-                let leaf = |name: &str| {
+                let leaf = |g: usize, classes: usize| {
                     let mut layers = feature_extractor(true);
                     layers.extend([
                         Layer::dense("fc1", FLAT_FEATURES, 1024, Activation::Relu),
-                        Layer::dense("fc2", 1024, REGIONS_PER_HALF, Activation::Softmax),
+                        Layer::dense("fc2", 1024, classes, Activation::Softmax),
                     ]);
-                    Stage {
-                        name: name.into(),
-                        input: WINDOW_SHAPE,
-                        layers,
-                    }
+                    stage(&leaf_name(groups, g), layers)
                 };
                 Model {
                     architecture,
-                    root: Stage {
-                        name: "root".into(),
-                        input: WINDOW_SHAPE,
-                        layers: root,
-                    },
-                    leaves: vec![leaf("upper"), leaf("lower")],
+                    root: stage("root", root),
+                    leaves: regions_per_group
+                        .iter()
+                        .enumerate()
+                        .map(|(g, &r)| leaf(g, r))
+                        .collect(),
                 }
             }
             Architecture::Dcnn | Architecture::BnDcnn => {
                 let mut layers = feature_extractor(architecture == Architecture::BnDcnn);
                 layers.extend([
                     Layer::dense("fc1", FLAT_FEATURES, 1024, Activation::Relu),
-                    Layer::dense("fc2", 1024, REGIONS, Activation::Softmax),
+                    Layer::dense("fc2", 1024, regions, Activation::Softmax),
                 ]);
                 Model {
                     architecture,
-                    root: Stage {
-                        name: "root".into(),
-                        input: WINDOW_SHAPE,
-                        layers,
-                    },
+                    root: stage("root", layers),
                     leaves: Vec::new(),
                 }
             }
@@ -299,10 +357,9 @@ impl Model {
                 let features = RECURRENT_HIDDEN * (1 + bidirectional as usize);
                 Model {
                     architecture,
-                    root: Stage {
-                        name: "root".into(),
-                        input: WINDOW_SHAPE,
-                        layers: vec![
+                    root: stage(
+                        "root",
+                        vec![
                             Layer::Recurrent(Recurrent {
                                 name: "rnn".into(),
                                 cell,
@@ -310,13 +367,30 @@ impl Model {
                                 hidden: RECURRENT_HIDDEN,
                                 bidirectional,
                             }),
-                            Layer::dense("fc", features, REGIONS, Activation::Softmax),
+                            Layer::dense("fc", features, regions, Activation::Softmax),
                         ],
-                    },
+                    ),
                     leaves: Vec::new(),
                 }
             }
+        };
+        Ok(model)
+    }
+
+    /// Regions per group as the heads give them: each leaf's classes for a
+    /// two-stage model, `[regions]` (one group) for a single-stage one. The
+    /// groups of a single-stage model come from its layout, not its heads.
+    pub fn region_shape(&self) -> Vec<usize> {
+        if self.leaves.is_empty() {
+            vec![self.root.output_len()]
+        } else {
+            self.leaves.iter().map(Stage::output_len).collect()
         }
+    }
+
+    /// Regions the model tells apart.
+    pub fn region_count(&self) -> usize {
+        self.region_shape().iter().sum()
     }
 
     /// All stages, root first.
@@ -360,21 +434,23 @@ impl Model {
                 ));
             }
         }
-        match (self.leaves.len(), self.root.head()) {
-            (0, Some(Head::Classes(REGIONS))) => Ok(()),
-            (2, Some(Head::Binary)) => {
-                for leaf in &self.leaves {
-                    if leaf.head() != Some(Head::Classes(REGIONS_PER_HALF)) {
-                        return Err(format!(
-                            "leaf {} must end in a {REGIONS_PER_HALF}-way softmax",
-                            leaf.name
-                        ));
-                    }
+        let leaf_heads_ok = || {
+            for leaf in &self.leaves {
+                if !matches!(leaf.head(), Some(Head::Classes(n)) if n >= 1) {
+                    return Err(format!(
+                        "leaf {} must end in a softmax over its regions",
+                        leaf.name
+                    ));
                 }
-                Ok(())
             }
+            Ok(())
+        };
+        match (self.leaves.len(), self.root.head()) {
+            (0, Some(Head::Classes(n))) if n >= 1 => Ok(()),
+            (2, Some(Head::Binary)) => leaf_heads_ok(),
+            (n, Some(Head::Classes(g))) if n >= 3 && g == n => leaf_heads_ok(),
             (n, head) => Err(format!(
-                "a root with head {head:?} and {n} leaves does not localize {REGIONS} regions"
+                "a root with head {head:?} and {n} leaves does not route: two leaves need a sigmoid-1 root, three or more a softmax over as many"
             )),
         }
     }
