@@ -3,6 +3,7 @@
 use std::collections::BTreeMap;
 
 use super::{Metadata, ModelWeights, Provenance, StorageDtype, Tensor};
+use crate::core::layout::Layout;
 use crate::core::model::{Architecture, Model};
 use crate::core::rng::SplitMix64;
 
@@ -30,7 +31,21 @@ impl ModelWeights {
     /// assert!(w.metadata.provenance.untrained);
     /// ```
     pub fn random(architecture: Architecture, options: InitOptions) -> ModelWeights {
-        let model = Model::new(architecture);
+        Self::random_for_layout(architecture, &Layout::paper(), options)
+            .expect("every architecture takes the paper's layout")
+    }
+
+    /// [`ModelWeights::random`] for a model over `layout` (its shape decides
+    /// the tree, [`Model::for_shape`]); the layout is recorded in the
+    /// metadata. Fails when the architecture cannot take the layout (one
+    /// group for rl-cnn) or the layout is invalid.
+    pub fn random_for_layout(
+        architecture: Architecture,
+        layout: &Layout,
+        options: InitOptions,
+    ) -> Result<ModelWeights, String> {
+        layout.validate()?;
+        let model = Model::for_shape(architecture, &layout.shape())?;
         let mut tensors = BTreeMap::new();
         let root_rng = SplitMix64::new(options.seed);
         let recurrent = model.recurrent_layers();
@@ -97,11 +112,12 @@ impl ModelWeights {
                 },
             );
         }
-        ModelWeights {
-            metadata: Metadata::paper_defaults(architecture, Provenance::untrained(options.seed)),
+        Ok(ModelWeights {
+            metadata: Metadata::paper_defaults(architecture, Provenance::untrained(options.seed))
+                .with_layout(layout.clone()),
             model,
             stored_as: StorageDtype::F32,
             tensors,
-        }
+        })
     }
 }

@@ -2,6 +2,7 @@
 
 use std::collections::BTreeMap;
 
+use crate::core::layout::Layout;
 use crate::core::model::{Architecture, AXES, AXIS_NAMES, REGIONS, WINDOW_SAMPLES};
 use crate::core::window::Window;
 
@@ -37,6 +38,9 @@ pub mod keys {
     pub const NORMALIZATION_STD: &str = "normalization_std";
     /// Metadata key: the class names.
     pub const CLASSES: &str = "classes";
+    /// Metadata key: the port layout (one line of JSON), written only when
+    /// it is not the paper's (a file without it has the paper's layout).
+    pub const LAYOUT: &str = "layout";
     /// Metadata key: the provenance: trained or untrained.
     pub const PROVENANCE: &str = "provenance";
     /// Metadata key: the data set trained on.
@@ -285,8 +289,11 @@ pub struct Metadata {
     pub axes: Vec<String>,
     /// How windows are normalized before the model.
     pub normalization: Normalization,
-    /// The class names (regions), in output order.
+    /// The class names (regions), in output order: the layout's region names.
     pub classes: Vec<String>,
+    /// The port layout the model localizes on: its groups are the root's
+    /// classes, each group's regions one leaf's.
+    pub layout: Layout,
     /// Where the weights came from.
     pub provenance: Provenance,
     /// Keys this version does not know, kept so a load/save round trip loses nothing.
@@ -320,9 +327,21 @@ impl Metadata {
             axes: AXIS_NAMES.iter().map(|s| s.to_string()).collect(),
             normalization: Normalization::None,
             classes: region_class_names(),
+            layout: Layout::paper(),
             provenance,
             extra: BTreeMap::new(),
         }
+    }
+
+    /// Sets the layout, and the class names to its region names.
+    pub fn with_layout(mut self, layout: Layout) -> Self {
+        self.classes = layout
+            .region_names()
+            .into_iter()
+            .map(str::to_string)
+            .collect();
+        self.layout = layout;
+        self
     }
 
     /// The string map stored in the file (`flatten` is always written as `chw`).
@@ -347,6 +366,9 @@ impl Metadata {
             put(k, v);
         }
         put(keys::CLASSES, self.classes.join(","));
+        if self.layout != Layout::paper() {
+            put(keys::LAYOUT, self.layout.to_json());
+        }
         let p = &self.provenance;
         put(
             keys::PROVENANCE,
@@ -423,7 +445,20 @@ impl Metadata {
                 ));
             }
         }
-        let classes = p.list(keys::CLASSES, REGIONS);
+        let layout = match p.optional(keys::LAYOUT) {
+            None => Some(Layout::paper()),
+            Some(text) => match Layout::from_json(text) {
+                Ok(layout) => Some(layout),
+                Err(e) => {
+                    p.problem(format!("metadata `{}`: {e}", keys::LAYOUT));
+                    None
+                }
+            },
+        };
+        let classes = p.list(
+            keys::CLASSES,
+            layout.as_ref().map_or(REGIONS, Layout::region_count),
+        );
         let normalization = match p.required(keys::NORMALIZATION) {
             None => None,
             Some("none") => Some(Normalization::None),
@@ -512,6 +547,7 @@ impl Metadata {
             keys::NORMALIZATION_STD,
             keys::NORMALIZATION_MAX,
             keys::CLASSES,
+            keys::LAYOUT,
             keys::PROVENANCE,
             keys::DATASET,
             keys::CASE,
@@ -541,6 +577,7 @@ impl Metadata {
                 axes: axes?,
                 normalization: normalization?,
                 classes: classes?,
+                layout: layout?,
                 provenance: provenance?,
                 extra,
             },

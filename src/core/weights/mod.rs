@@ -140,7 +140,15 @@ impl ModelWeights {
             .as_ref()
             .map(|(m, _)| m.architecture)
             .unwrap_or_else(|| guess_architecture(&st));
-        let model = Model::new(architecture);
+        // The layout's shape decides the tree; a layout the architecture
+        // cannot take (one group for rl-cnn) is reported with the rest.
+        let shape = parsed
+            .as_ref()
+            .map_or_else(|| vec![4, 4], |(m, _)| m.layout.shape());
+        let model = Model::for_shape(architecture, &shape).unwrap_or_else(|e| {
+            problems.push(format!("metadata `layout`: {e}"));
+            Model::new(architecture)
+        });
         let tensors = read_tensors(&st, &model, &mut problems);
         let stored_as = stored_dtype(&st);
 
@@ -168,7 +176,8 @@ impl ModelWeights {
     /// Builds weights from tensors in memory (e.g. from a trainer); validates
     /// names, shapes and values like [`ModelWeights::load`].
     pub fn from_tensors(metadata: Metadata, tensors: BTreeMap<String, Tensor>) -> Result<Self> {
-        let model = Model::new(metadata.architecture);
+        let model = Model::for_shape(metadata.architecture, &metadata.layout.shape())
+            .map_err(|e| Error::InvalidArgument(format!("layout: {e}")))?;
         let mut problems = Vec::new();
         let expected: BTreeMap<String, Vec<usize>> = model
             .stages()
