@@ -149,14 +149,11 @@ impl Layout {
         let two = regions_per_group.len() == 2;
         let mut next = 0;
         Layout {
-            name: format!(
-                "{}",
-                regions_per_group
-                    .iter()
-                    .map(usize::to_string)
-                    .collect::<Vec<_>>()
-                    .join("+")
-            ),
+            name: regions_per_group
+                .iter()
+                .map(usize::to_string)
+                .collect::<Vec<_>>()
+                .join("+"),
             groups: regions_per_group
                 .iter()
                 .enumerate()
