@@ -6,6 +6,7 @@ use crate::backend::reference::ReferenceBackend;
 use crate::backend::{
     Backend, BackendChoice, BatchOutputs, BuildEvent, BuildOptions, OutputShape, Precision,
 };
+use crate::core::layout::Layout;
 use crate::core::localization::Localization;
 use crate::core::model::AXES;
 use crate::core::weights::ModelWeights;
@@ -29,12 +30,27 @@ pub type Scored = std::result::Result<Localization, Rejection>;
 /// ```
 pub struct Localizer {
     weights: Arc<ModelWeights>,
+    /// Regions per group of the answers ([`ModelWeights::region_shape`]).
+    region_shape: Vec<usize>,
+    /// The layout those groups and regions are named from.
+    layout: Layout,
     backend: Box<dyn Backend>,
     /// Per-axis full scale of the sensor, in recorded units; windows reaching
     /// it are rejected as clipped. `None`: no check.
     full_scale: Option<[f32; AXES]>,
     /// The hot path's buffers, kept and grown between calls.
     hot: Mutex<HotPath>,
+}
+
+/// The layout answers of `weights` are named from: the metadata's when it
+/// fits the model, else names only for the model's own shape.
+fn answer_layout(weights: &ModelWeights) -> Layout {
+    let shape = weights.region_shape();
+    if weights.metadata.layout.shape() == shape {
+        weights.metadata.layout.clone()
+    } else {
+        Layout::from_shape(&shape)
+    }
 }
 
 /// What [`Localizer::localize_into`] keeps between calls so that it
@@ -64,6 +80,8 @@ impl Localizer {
             outputs: BatchOutputs::new(OutputShape::of(&weights.model)),
         };
         Localizer {
+            layout: answer_layout(&weights),
+            region_shape: weights.region_shape(),
             weights,
             backend,
             full_scale: None,
@@ -93,6 +111,19 @@ impl Localizer {
     /// The weights (model, normalization, provenance).
     pub fn weights(&self) -> &ModelWeights {
         &self.weights
+    }
+
+    /// The port layout the answers' groups and regions belong to (names
+    /// for outputs: [`Localization`]'s indices are this layout's): the
+    /// weights' metadata layout, or one of names only
+    /// ([`Layout::from_shape`]) when that does not fit the model.
+    pub fn layout(&self) -> &Layout {
+        &self.layout
+    }
+
+    /// Regions per group of the answers (the layout's shape).
+    pub fn region_shape(&self) -> &[usize] {
+        &self.region_shape
     }
 
     /// The backend that runs the model.
@@ -185,7 +216,7 @@ impl Localizer {
         outputs.resize(valid_at.len())?;
         self.backend.run(normalized, outputs.as_mut())?;
         for (k, &i) in valid_at.iter().enumerate() {
-            out[i] = Ok(outputs.localization(k));
+            out[i] = Ok(outputs.localization(k, &self.region_shape));
         }
         Ok(())
     }

@@ -33,8 +33,8 @@ fn routing_runs_the_leaf_of_the_half_the_root_chose() {
             for (a, b) in out.leaf_probabilities.iter().zip(&leaf[i * 4..i * 4 + 4]) {
                 assert_eq!(*a, *b as f32);
             }
-            let l = out.localization();
-            assert_eq!(l.half, half);
+            let l = out.localization(&[4, 4]);
+            assert_eq!(l.half(), Some(half));
             assert_eq!(l.region.half(), half);
         }
     }
@@ -120,7 +120,7 @@ fn single_stage_baselines_localize_eight_regions() {
         assert_eq!(root.len(), 8);
         assert!(out.leaf_ran.is_none() && out.leaf_probabilities.is_empty());
         assert!((root.iter().sum::<f32>() - 1.0).abs() < 1e-5);
-        let l = out.localization();
+        let l = out.localization(&[4, 4]);
         let best = root.iter().cloned().fold(f32::MIN, f32::max);
         assert_eq!(root[l.region.index()], best);
         assert_eq!(l.p_region, best);

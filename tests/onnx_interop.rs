@@ -193,7 +193,7 @@ fn compare(
         };
         if !tie {
             regions_compared += 1;
-            let region = out.localization().region.number();
+            let region = out.localization(&[4, 4]).region.number();
             if region != ort_region {
                 problems.push(format!(
                     "window {i}: rlcnn region R{region}, ONNX Runtime R{ort_region}"

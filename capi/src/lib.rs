@@ -31,7 +31,7 @@ use std::sync::{Arc, Mutex};
 
 use rlcnn::backend::{BackendChoice, Precision};
 use rlcnn::core::window::WINDOW_VALUES;
-use rlcnn::{Half, Localization, Localizer, Rejection, Scored};
+use rlcnn::{Localizer, Rejection, Scored};
 
 use handles::Kind;
 
@@ -217,23 +217,21 @@ pub(crate) fn no_answer() -> RlcnnResult {
 pub(crate) fn result_of(answer: &Scored) -> RlcnnResult {
     let empty = no_answer();
     match answer {
-        Ok(Localization {
-            p_upper,
-            half,
-            p_leaf,
-            region,
-            p_region,
-        }) => RlcnnResult {
-            p_upper: *p_upper,
-            half: match half {
-                Half::Upper => 0,
-                Half::Lower => 1,
-            },
-            p_leaf: *p_leaf,
-            region: region.index() as i32,
-            p_region: *p_region,
-            ..empty
-        },
+        Ok(l) => {
+            // The paper's 2 × 4 fields: the first four leaf probabilities.
+            let mut p_leaf = [0.0; 4];
+            for (o, p) in p_leaf.iter_mut().zip(&l.p_leaf) {
+                *o = *p;
+            }
+            RlcnnResult {
+                p_upper: l.p_upper,
+                half: l.group as i32,
+                p_leaf,
+                region: l.region.index() as i32,
+                p_region: l.p_region,
+                ..empty
+            }
+        }
         Err(Rejection::NonFinite { sample, axis }) => RlcnnResult {
             rejection: RlcnnRejection::NonFinite,
             sample: *sample as u64,

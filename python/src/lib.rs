@@ -286,8 +286,13 @@ impl Columns {
             match answer {
                 Ok(l) => {
                     c.p_upper.push(l.p_upper);
-                    c.half.push(l.half.label().to_string());
-                    c.leaf.extend(l.p_leaf);
+                    c.half.push(
+                        l.half()
+                            .map_or_else(|| format!("G{}", l.group + 1), |h| h.label().to_string()),
+                    );
+                    // The paper's four leaf columns (0.0 past a smaller leaf).
+                    c.leaf
+                        .extend((0..4).map(|k| l.p_leaf.get(k).copied().unwrap_or(0.0)));
                     c.region.push(l.region.index() as i64);
                     c.p_region.push(l.p_region);
                     c.reason.push(String::new());

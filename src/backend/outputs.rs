@@ -24,12 +24,16 @@ pub const NO_LEAF: u32 = u32::MAX;
 /// default: no outputs).
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Hash)]
 pub struct OutputShape {
-    /// Values the root writes per window: 1 (P(upper)) for a two-stage
-    /// model's sigmoid root, the number of classes for a softmax root.
+    /// Values the root writes per window: 1 (P(group 0), the paper's
+    /// P(upper)) for a sigmoid root over two groups, the number of classes
+    /// for a softmax root (one per group, or one per region for a
+    /// single-stage model).
     pub root_values: usize,
     /// The number of leaves (0 for a single-stage model).
     pub leaves: usize,
-    /// Values the leaf that ran writes per window (0 without leaves).
+    /// Values per window of the leaf that ran: the largest leaf's class
+    /// count (0 without leaves). A window whose leaf has fewer classes has
+    /// its entries past them written as 0.0.
     pub leaf_values: usize,
 }
 
@@ -50,7 +54,7 @@ impl OutputShape {
         OutputShape {
             root_values: head_values(&model.root),
             leaves: model.leaves.len(),
-            leaf_values: model.leaves.first().map_or(0, head_values),
+            leaf_values: model.leaves.iter().map(head_values).max().unwrap_or(0),
         }
     }
 
@@ -69,12 +73,14 @@ pub struct BatchOutputsMut<'a> {
     pub root_probabilities: &'a mut [f32],
     /// The root's logits (before its sigmoid or softmax), as many.
     pub root_logits: &'a mut [f32],
-    /// The leaf that ran on each window (0 = upper, 1 = lower, … as in
-    /// [`Model::leaves`]), or [`NO_LEAF`]: `N` values.
+    /// The leaf that ran on each window, its group index (0 = upper,
+    /// 1 = lower in the paper's layout, as in [`Model::leaves`]), or
+    /// [`NO_LEAF`]: `N` values.
     pub leaf_ran: &'a mut [u32],
-    /// The probabilities of the leaf that ran: `N` × [`OutputShape::leaf_values`].
+    /// The probabilities of the leaf that ran: `N` × [`OutputShape::leaf_values`],
+    /// 0.0 past that leaf's classes.
     pub leaf_probabilities: &'a mut [f32],
-    /// That leaf's logits (before its softmax), as many.
+    /// That leaf's logits (before its softmax), as many, 0.0 past its classes.
     pub leaf_logits: &'a mut [f32],
 }
 
@@ -168,22 +174,20 @@ pub struct WindowOutputs<'a> {
 }
 
 impl WindowOutputs<'_> {
-    /// The answer these outputs give.
-    pub fn localization(&self) -> Localization {
-        // A validated model's leaves write four probabilities and a
-        // single-stage root eight: what `Localization` holds today.
-        if self.leaf_ran.is_some() {
-            let p_leaf = self
-                .leaf_probabilities
-                .try_into()
-                .expect("a leaf of a validated model writes 4 probabilities");
-            Localization::from_two_stage(self.root_probabilities[0], p_leaf)
-        } else {
-            let p = self
-                .root_probabilities
-                .try_into()
-                .expect("a validated single-stage model writes 8 probabilities");
-            Localization::from_eight_regions(p)
+    /// The answer these outputs give, for a model over `region_shape`
+    /// (regions per group: the weights' layout's
+    /// [`shape`](crate::core::layout::Layout::shape), which also groups a
+    /// single-stage model's regions). Panics when the outputs do not fit
+    /// the shape (a validated model's always do).
+    pub fn localization(&self, region_shape: &[usize]) -> Localization {
+        match self.leaf_ran {
+            Some(leaf) => Localization::two_stage(
+                region_shape,
+                self.root_probabilities,
+                leaf,
+                self.leaf_probabilities,
+            ),
+            None => Localization::single_stage(region_shape, self.root_probabilities),
         }
     }
 }
@@ -299,8 +303,10 @@ impl BatchOutputs {
         }
     }
 
-    /// Window `i`'s answer. Panics when `i` ≥ [`BatchOutputs::len`].
-    pub fn localization(&self, i: usize) -> Localization {
-        self.window(i).localization()
+    /// Window `i`'s answer for a model over `region_shape` (see
+    /// [`WindowOutputs::localization`]). Panics when `i` ≥
+    /// [`BatchOutputs::len`].
+    pub fn localization(&self, i: usize, region_shape: &[usize]) -> Localization {
+        self.window(i).localization(region_shape)
     }
 }

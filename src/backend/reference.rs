@@ -12,7 +12,7 @@ pub mod ops;
 
 use std::sync::{Arc, Mutex};
 
-use crate::core::localization::Half;
+use crate::core::localization::route;
 use crate::core::model::{recurrent_tensor_names, Activation, Layer, Stage, BATCH_NORM_TENSORS};
 use crate::core::weights::ModelWeights;
 use crate::core::window::{Window, WINDOW_VALUES};
@@ -305,34 +305,30 @@ impl ReferenceBackend {
             if model.leaves.is_empty() {
                 continue;
             }
-            for half in [Half::Upper, Half::Lower] {
-                let leaf = half.leaf_index();
+            for (leaf, stage) in model.leaves.iter().enumerate() {
                 members.clear();
-                members.extend((0..m).filter(|&b| {
-                    Half::from_p_upper(out.root_probabilities[(start + b) * r]) == half
-                }));
+                members.extend(
+                    (0..m).filter(|&b| {
+                        route(&out.root_probabilities[(start + b) * r..][..r]) == leaf
+                    }),
+                );
                 if members.is_empty() {
                     continue;
                 }
-                self.stage_into(
-                    &model.leaves[leaf],
-                    &self.names[1 + leaf],
-                    chunk,
-                    members,
-                    s,
-                );
+                // This leaf's classes; the currency's entries past them are 0.
+                let classes = self.stage_into(stage, &self.names[1 + leaf], chunk, members, s);
                 for (k, &b) in members.iter().enumerate() {
                     let at = (start + b) * l;
-                    for (o, v) in out.leaf_probabilities[at..at + l]
-                        .iter_mut()
-                        .zip(&s.maps[k * l..])
-                    {
+                    let (p, logits) = (
+                        &mut out.leaf_probabilities[at..at + l],
+                        &mut out.leaf_logits[at..at + l],
+                    );
+                    p.fill(0.0);
+                    logits.fill(0.0);
+                    for (o, v) in p.iter_mut().zip(&s.maps[k * classes..][..classes]) {
                         *o = *v as f32;
                     }
-                    for (o, v) in out.leaf_logits[at..at + l]
-                        .iter_mut()
-                        .zip(&s.logits[k * l..])
-                    {
+                    for (o, v) in logits.iter_mut().zip(&s.logits[k * classes..][..classes]) {
                         *o = *v as f32;
                     }
                     out.leaf_ran[start + b] = leaf as u32;

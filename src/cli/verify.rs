@@ -2,7 +2,7 @@ use std::path::PathBuf;
 use std::process::ExitCode;
 use std::sync::Arc;
 
-use rlcnn::diagnostics::verify::{compare, Tolerance, COLUMNS};
+use rlcnn::diagnostics::verify::{compare, Tolerance};
 use rlcnn::pipeline::input::NpyWindows;
 use rlcnn::{Localizer, ModelWeights};
 
@@ -90,7 +90,7 @@ pub fn run(args: Args) -> rlcnn::Result<ExitCode> {
         abs: args.abs_tol,
         rel: args.rel_tol,
     };
-    let c = compare(&reference, &other, tolerance);
+    let c = compare(cpu.layout(), &reference, &other, tolerance);
     println!("reference: {}", cpu.backend().describe());
     println!("compared:  {}", gpu.backend().describe());
     println!("windows: {} ({} scored by both)", c.windows, c.compared);
@@ -98,7 +98,7 @@ pub fn run(args: Args) -> rlcnn::Result<ExitCode> {
         "max abs difference per column (tolerance {} + {} × |reference|):",
         tolerance.abs, tolerance.rel
     );
-    for (name, v) in COLUMNS.iter().zip(c.max_abs) {
+    for (name, v) in c.columns.iter().zip(&c.max_abs) {
         println!("  {name:<9} {v:.3e}");
     }
     println!("values beyond tolerance: {}", c.beyond_tolerance);

@@ -114,6 +114,12 @@ fn npy_row(scored: &Scored) -> [f32; 6] {
     }
 }
 
+/// `U`/`L` for a two-group answer, else `G1`, `G2`, … .
+fn group_label(l: &crate::core::localization::Localization) -> String {
+    l.half()
+        .map_or_else(|| format!("G{}", l.group + 1), |h| h.label().to_string())
+}
+
 struct TextRows<W: Write> {
     format: OutputFormat,
     out: W,
@@ -155,7 +161,7 @@ impl<W: Write> RowSink for TextRows<W> {
             match scored {
                 Ok(l) => {
                     row["p_upper"] = l.p_upper.into();
-                    row["half"] = l.half.label().into();
+                    row["half"] = group_label(l).into();
                     row["p_leaf"] = serde_json::json!(l.p_leaf);
                     row["region"] = l.region.to_string().into();
                     row["p_region"] = l.p_region.into();
@@ -174,7 +180,7 @@ impl<W: Write> RowSink for TextRows<W> {
                 self.out,
                 "{index},{source},{w},{onset_sample},{onset_time},{},{},{},{},{},{},{},{},",
                 l.p_upper,
-                l.half,
+                group_label(l),
                 l.p_leaf[0],
                 l.p_leaf[1],
                 l.p_leaf[2],

@@ -154,7 +154,7 @@ pub fn nan_and_clipped_windows_are_rejected(backend: &BackendUnderTest) {
                 within(g.p_upper, w.p_upper),
                 "{name}: window {i}: {g:?} vs {w:?}"
             );
-            if g.half == w.half {
+            if g.group == w.group {
                 for (x, y) in g.p_leaf.iter().zip(&w.p_leaf) {
                     assert!(within(*x, *y), "{name}: window {i}: {g:?} vs {w:?}");
                 }

@@ -309,7 +309,7 @@ pub fn assert_conforms(
                 continue;
             }
         }
-        let (lg, lw) = (g.localization(), w.localization());
+        let (lg, lw) = (g.localization(&[4, 4]), w.localization(&[4, 4]));
         if lg.region != lw.region {
             let mut p = lw.p_leaf;
             p.sort_by(|x, y| y.total_cmp(x));

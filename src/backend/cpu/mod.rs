@@ -23,7 +23,7 @@ use std::sync::{Arc, Mutex, MutexGuard};
 use rayon::prelude::*;
 
 use crate::backend::lowering::Precision;
-use crate::core::localization::Half;
+use crate::core::localization::{route, Probabilities};
 use crate::core::model::{Activation, Architecture, RecurrentCell};
 use crate::core::weights::ModelWeights;
 use crate::core::window::WINDOW_VALUES;
@@ -88,17 +88,19 @@ struct ThreadScratch {
 /// a batch size, a call allocates nothing.
 #[derive(Default)]
 struct Buffers {
-    members: [Vec<usize>; 3],
+    /// The windows each stage runs on: the root's, then each leaf's.
+    members: Vec<Vec<usize>>,
     features: Vec<f32>,
     acc: Vec<f32>,
     act: [Vec<f32>; 2],
     /// The pass's root logits, `[window][root outputs]`.
     root_out: Vec<f32>,
     leaf_out: Vec<f32>,
-    /// The pass's leaf logits, `[window][leaf outputs]`, and which leaf ran
-    /// on each window (two-stage models).
+    /// The pass's leaf logits, `[window][largest leaf's outputs]` (0.0
+    /// past the classes of the leaf that ran), and which leaf ran on each
+    /// window (two-stage models).
     pass_leaf: Vec<f32>,
-    pass_half: Vec<Half>,
+    pass_leaf_ran: Vec<u32>,
 }
 
 /// The windows a pass reads: [`WINDOW_VALUES`] values each, back to back.
@@ -125,7 +127,7 @@ impl Contiguous<'_> {
 /// let backend = CpuBackend::with_options(&weights, options)?;
 /// let mut outputs = BatchOutputs::new(OutputShape::of(&weights.model));
 /// outputs.run(&backend, &[0.5; 2400])?;
-/// // A single-stage model: 8 region probabilities, no leaf.
+/// // A single-stage model over the paper's layout: 8 region probabilities, no leaf.
 /// assert_eq!(outputs.window(0).root_probabilities.len(), 8);
 /// assert_eq!(outputs.window(0).leaf_ran, None);
 /// # Ok::<(), rlcnn::Error>(())
@@ -490,37 +492,46 @@ impl CpuBackend {
 
     /// Both stages (and the routing) for the `n` windows of one pass: the
     /// root logits are left in `bufs.root_out`, and for two-stage models the
-    /// leaf that ran on each window in `bufs.pass_half` and its logits in
-    /// `bufs.pass_leaf`.
+    /// leaf that ran on each window in `bufs.pass_leaf_ran` and its logits in
+    /// `bufs.pass_leaf`. A window goes to the leaf its root probabilities
+    /// route to ([`route`]: the sigmoid's threshold, or a softmax root's
+    /// argmax, the first on ties), computed as [`CpuBackend::write_pass`]
+    /// writes them.
     fn run_pass(&self, windows: Contiguous<'_>, n: usize, bufs: &mut Buffers) {
         let mut members = std::mem::take(&mut bufs.members);
+        if members.len() < 1 + self.leaves.len() {
+            members.resize_with(1 + self.leaves.len(), Vec::new);
+        }
         let mut root_out = std::mem::take(&mut bufs.root_out);
         members[0].clear();
         members[0].extend(0..n);
         self.run_stage(&self.root, windows, &members[0], bufs, &mut root_out);
         if self.architecture.is_two_stage() {
-            let leaf_len = self.shape.leaf_values;
-            bufs.pass_half.clear();
-            bufs.pass_half.extend(
-                root_out[..n]
-                    .iter()
-                    .map(|&logit| Half::from_p_upper(sigmoid(logit))),
-            );
+            let (r, leaf_len) = (self.shape.root_values, self.shape.leaf_values);
+            bufs.pass_leaf_ran.clear();
+            bufs.pass_leaf_ran
+                .extend(root_out[..n * r].chunks_exact(r).map(|logits| {
+                    let mut p = Probabilities::from_slice(logits);
+                    head_probabilities_into(&self.root, logits, &mut p);
+                    route(&p) as u32
+                }));
             grow(&mut bufs.pass_leaf, n * leaf_len);
-            for half in [Half::Upper, Half::Lower] {
-                let mut ids = std::mem::take(&mut members[1 + half.leaf_index()]);
+            for (leaf_index, leaf) in self.leaves.iter().enumerate() {
+                let mut ids = std::mem::take(&mut members[1 + leaf_index]);
                 ids.clear();
-                ids.extend((0..n).filter(|&i| bufs.pass_half[i] == half));
+                ids.extend((0..n).filter(|&i| bufs.pass_leaf_ran[i] as usize == leaf_index));
                 if !ids.is_empty() {
-                    let leaf = &self.leaves[half.leaf_index()];
+                    let classes = leaf.output_len();
                     let mut leaf_out = std::mem::take(&mut bufs.leaf_out);
                     self.run_stage(leaf, windows, &ids, bufs, &mut leaf_out);
-                    for (&i, logits) in ids.iter().zip(leaf_out.chunks_exact(leaf_len)) {
-                        bufs.pass_leaf[i * leaf_len..][..leaf_len].copy_from_slice(logits);
+                    for (&i, logits) in ids.iter().zip(leaf_out.chunks_exact(classes)) {
+                        let row = &mut bufs.pass_leaf[i * leaf_len..][..leaf_len];
+                        row[..classes].copy_from_slice(logits);
+                        row[classes..].fill(0.0);
                     }
                     bufs.leaf_out = leaf_out;
                 }
-                members[1 + half.leaf_index()] = ids;
+                members[1 + leaf_index] = ids;
             }
         }
         bufs.members = members;
@@ -529,7 +540,8 @@ impl CpuBackend {
 
     /// What [`CpuBackend::run_pass`] left in `bufs`, written into `out`
     /// (the pass's windows): the logits as they are, the probabilities
-    /// through each head's sigmoid or softmax.
+    /// through each head's sigmoid or softmax (0.0 past the classes of the
+    /// leaf that ran).
     fn write_pass(&self, bufs: &Buffers, out: BatchOutputsMut<'_>) {
         let (r, l) = (self.shape.root_values, self.shape.leaf_values);
         let n = out.leaf_ran.len();
@@ -547,14 +559,17 @@ impl CpuBackend {
             return;
         }
         out.leaf_logits.copy_from_slice(&bufs.pass_leaf[..n * l]);
-        for (i, half) in bufs.pass_half[..n].iter().enumerate() {
-            let leaf = half.leaf_index();
-            out.leaf_ran[i] = leaf as u32;
+        for (i, &leaf) in bufs.pass_leaf_ran[..n].iter().enumerate() {
+            out.leaf_ran[i] = leaf;
+            let stage = &self.leaves[leaf as usize];
+            let classes = stage.output_len();
+            let p = &mut out.leaf_probabilities[i * l..][..l];
             head_probabilities_into(
-                &self.leaves[leaf],
-                &bufs.pass_leaf[i * l..][..l],
-                &mut out.leaf_probabilities[i * l..][..l],
+                stage,
+                &bufs.pass_leaf[i * l..][..classes],
+                &mut p[..classes],
             );
+            p[classes..].fill(0.0);
         }
     }
 }

@@ -25,10 +25,6 @@ pub const PRE_TRIGGER_SAMPLES: usize = 30;
 pub const AXES: usize = 6;
 /// Axis order of every window: accelerometer x, y, z then gyroscope x, y, z.
 pub const AXIS_NAMES: [&str; AXES] = ["ax", "ay", "az", "gx", "gy", "gz"];
-/// Number of radial regions on the port face.
-pub const REGIONS: usize = 8;
-/// Regions per half (and classes per leaf).
-pub const REGIONS_PER_HALF: usize = 4;
 
 /// What the last layer of a stage produces.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -141,7 +137,7 @@ impl Architecture {
         Architecture::BiGru,
     ];
 
-    /// Whether a root routes to leaves (RL-CNN) or one stage gives the 8 regions.
+    /// Whether a root routes to leaves (RL-CNN) or one stage gives every region.
     pub fn is_two_stage(&self) -> bool {
         *self == Architecture::RlCnn
     }
@@ -212,10 +208,12 @@ impl fmt::Display for Architecture {
 pub struct Model {
     /// Which architecture this is.
     pub architecture: Architecture,
-    /// The first stage (RL-CNN: upper or lower half; baselines: all 8 regions).
+    /// The first stage (RL-CNN: the group of regions, in the paper's layout
+    /// upper or lower half; single-stage models: every region).
     pub root: Stage,
-    /// Empty for single-stage models; otherwise `[upper, lower]`: the upper leaf
-    /// (R1–R4) runs when the root's P(upper) ≥ 0.5.
+    /// Empty for single-stage models; otherwise one leaf per group (the
+    /// paper's `[upper, lower]`): a window runs the leaf its root routes to
+    /// (P(group 0) ≥ 0.5 for a sigmoid root, else the argmax).
     pub leaves: Vec<Stage>,
 }
 
@@ -258,7 +256,7 @@ pub const RECURRENT_HIDDEN: usize = 30;
 impl Model {
     /// The model of `architecture` over the paper's 2 × 4 layout.
     pub fn new(architecture: Architecture) -> Self {
-        Model::for_shape(architecture, &[REGIONS_PER_HALF, REGIONS_PER_HALF])
+        Model::for_shape(architecture, &[4, 4])
             .expect("the paper's shape builds every architecture")
     }
 

@@ -3,7 +3,7 @@
 use std::collections::BTreeMap;
 
 use crate::core::layout::Layout;
-use crate::core::model::{Architecture, AXES, AXIS_NAMES, REGIONS, WINDOW_SAMPLES};
+use crate::core::model::{Architecture, AXES, AXIS_NAMES, WINDOW_SAMPLES};
 use crate::core::window::Window;
 
 /// Metadata keys, documented in docs/src/weights.md.
@@ -309,9 +309,13 @@ pub enum FlattenOrder {
     Hwc,
 }
 
-/// Class names of the eight regions, in output order.
+/// Class names of the paper layout's eight regions, in output order.
 pub fn region_class_names() -> Vec<String> {
-    (1..=REGIONS).map(|i| format!("R{i}")).collect()
+    Layout::paper()
+        .region_names()
+        .into_iter()
+        .map(String::from)
+        .collect()
 }
 
 impl Metadata {
@@ -457,7 +461,9 @@ impl Metadata {
         };
         let classes = p.list(
             keys::CLASSES,
-            layout.as_ref().map_or(REGIONS, Layout::region_count),
+            layout
+                .as_ref()
+                .map_or_else(|| Layout::paper().region_count(), Layout::region_count),
         );
         let normalization = match p.required(keys::NORMALIZATION) {
             None => None,

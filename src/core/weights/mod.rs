@@ -220,6 +220,25 @@ impl ModelWeights {
         }
     }
 
+    /// Regions per group of the model's answers: the metadata layout's
+    /// [`shape`](crate::core::layout::Layout::shape) (which also groups a
+    /// single-stage model's regions), or the model's own
+    /// [`region_shape`](Model::region_shape) when the layout does not fit
+    /// the model (weights assembled by hand).
+    pub fn region_shape(&self) -> Vec<usize> {
+        let layout = self.metadata.layout.shape();
+        let fits = if self.model.leaves.is_empty() {
+            layout.iter().sum::<usize>() == self.model.region_count()
+        } else {
+            layout == self.model.region_shape()
+        };
+        if fits {
+            layout
+        } else {
+            self.model.region_shape()
+        }
+    }
+
     /// The tensor of that full name (e.g. `root.fc1.weight`).
     ///
     /// # Panics
