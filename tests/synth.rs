@@ -45,8 +45,8 @@ fn labels_follow_the_geometry() {
     for e in &set.examples {
         assert_eq!(e.region, points[e.point].region);
         assert!(
-            e.onset_sample.abs_diff(e.true_onset_sample) <= 2,
-            "onset {} vs contact {}",
+            e.onset_sample.abs_diff(e.true_onset_sample.unwrap()) <= 2,
+            "onset {} vs contact {:?}",
             e.onset_sample,
             e.true_onset_sample
         );
@@ -154,11 +154,11 @@ fn the_data_set_reads_back_as_written() {
     let params = small(6);
     let set = synth::generate(&params, |_| Ok(())).unwrap();
     let dir = tempfile::tempdir().unwrap();
-    let manifest = rlcnn::research::dataset::write(dir.path(), &params, &set).unwrap();
+    let manifest = rlcnn::research::dataset::write(dir.path(), &params, &set, Vec::new()).unwrap();
     assert_eq!(manifest.cases.len(), CASES);
     let back = rlcnn::research::dataset::read(dir.path()).unwrap();
     assert_eq!(back.examples, set.examples);
-    assert_eq!(back.manifest.params, params);
+    assert_eq!(back.manifest.synth_params, Some(params.clone()));
     assert_eq!(
         back.split(2).unwrap(),
         synth::split_case(&params, &set.examples, 1)

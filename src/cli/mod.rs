@@ -3,6 +3,7 @@
 
 mod bench;
 mod bench_train;
+mod dataset;
 mod eval;
 mod export_onnx;
 mod import;
@@ -75,6 +76,8 @@ enum Command {
     Segment(segment::Args),
     /// Generate the synthetic collision data set: recordings, their windows and labels, and the five zero-shot cases.
     Synth(synth::Args),
+    /// Build a data set from a lab's recordings, a labels table and a port layout (`rlcnn dataset build`).
+    Dataset(dataset::Args),
     /// Train RL-CNN or one of its six baselines on a case of a data set into a weights file.
     Train(train::Args),
     /// Evaluate weights on a case's zero-shot (or other) windows through the engine: accuracy, F-scores, confusion matrices.
@@ -416,6 +419,7 @@ pub fn run(cli: Cli) -> rlcnn::Result<ExitCode> {
         Command::Bench(a) => bench::run(a),
         Command::Segment(a) => segment::run(a),
         Command::Synth(a) => synth::run(a),
+        Command::Dataset(a) => dataset::run(a),
         Command::Train(a) => train::run(a),
         Command::Eval(a) => eval::run(a),
         Command::Report(a) => report::run(a),

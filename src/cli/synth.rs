@@ -6,7 +6,8 @@ use rlcnn::Error;
 
 #[derive(clap::Args, Debug)]
 pub struct Args {
-    /// Folder for windows.npy, labels.csv, dataset.json and recordings/.
+    /// Folder for layout.toml, windows.npy, labels.csv, dataset.json and recordings/
+    /// (the data-set format of docs/src/datasets.md).
     #[arg(long)]
     out: PathBuf,
     #[arg(long, default_value_t = SynthParams::default().seed)]
@@ -91,18 +92,22 @@ pub fn run(args: Args) -> rlcnn::Result<ExitCode> {
         })?;
     }
     let progress = indicatif::ProgressBar::new((synth::POINTS * params.trials_per_point) as u64);
+    // Each recording is hashed as written, so the manifest says what the
+    // windows were cut from.
+    let mut sources = Vec::new();
     let set = synth::generate(&params, |trial| {
         progress.inc(1);
         if args.no_recordings {
             return Ok(());
         }
-        synth::write_recording_csv(
-            &recordings.join(trial.recording.source.clone()),
-            &trial.recording,
-        )
+        let name = synth::trial_recording_path(trial.point, trial.trial);
+        let path = args.out.join(&name);
+        synth::write_recording_csv(&path, &trial.recording)?;
+        sources.push(rlcnn::research::dataset::sha256_of_file(&path, &name)?);
+        Ok(())
     })?;
     progress.finish_and_clear();
-    let manifest = rlcnn::research::dataset::write(&args.out, &params, &set)?;
+    let manifest = rlcnn::research::dataset::write(&args.out, &params, &set, sources)?;
     if let Some(picture) = &args.picture {
         draw(picture, &set)?;
     }
@@ -115,8 +120,11 @@ pub fn run(args: Args) -> rlcnn::Result<ExitCode> {
     );
     for c in &manifest.cases {
         eprintln!(
-            "case {}: {} zero-shot windows (points {:?}), {} collision-point windows",
-            c.case, c.zero_shot_windows, c.zero_shot_points, c.collision_point_windows
+            "case {}: {} zero-shot windows (points {}), {} collision-point windows",
+            c.case,
+            c.test_windows,
+            c.points.join(" "),
+            c.other_windows
         );
     }
     Ok(ExitCode::SUCCESS)

@@ -40,7 +40,6 @@ use serde::{Deserialize, Serialize};
 use crate::core::localization::Region;
 use crate::core::model::AXES;
 use crate::core::rng::SplitMix64;
-use crate::core::window::Window;
 use crate::pipeline::recording::{Recording, Sample};
 use crate::pipeline::segment::{segment, DetectorParams};
 
@@ -366,21 +365,12 @@ pub fn trial_file_name(point: Point, trial: usize) -> String {
     format!("p{:02}-t{trial:03}.csv", point.index)
 }
 
-/// One window of the data set with its labels.
-#[derive(Clone, Debug, PartialEq)]
-pub struct Example {
-    /// The window cut at the detected onset.
-    pub window: Window,
-    /// The point hit.
-    pub point: usize,
-    /// Its region (the label).
-    pub region: Region,
-    /// The trial's number.
-    pub trial: usize,
-    /// The detected onset, samples.
-    pub onset_sample: usize,
-    /// The true onset, samples.
-    pub true_onset_sample: usize,
+pub use crate::research::dataset::Example;
+
+/// `recordings/p07-t012.csv`: where a data set holds the trial's recording,
+/// and what its windows' `recording` label says.
+pub fn trial_recording_path(point: Point, trial: usize) -> String {
+    format!("recordings/{}", trial_file_name(point, trial))
 }
 
 /// Segments a trial with the shipped detector: its one window, or none
@@ -397,9 +387,13 @@ pub fn cut(params: &SynthParams, trial: &Trial) -> crate::error::Result<Option<E
             window,
             point: trial.point.index,
             region: trial.point.region,
-            trial: trial.trial,
+            group: trial.point.region.half().leaf_index(),
+            recording: trial_recording_path(trial.point, trial.trial),
+            trial: Some(trial.trial.to_string()),
+            configuration: None,
             onset_sample: only.onset_sample,
-            true_onset_sample: trial.true_onset_sample,
+            true_onset_sample: Some(trial.true_onset_sample),
+            extra: Vec::new(),
         }),
         _ => None,
     })
@@ -478,7 +472,7 @@ pub fn split_case_repeat(
         if zero_shot.contains(&e.point) {
             test.push(i);
         } else if *side
-            .entry((e.point, e.trial))
+            .entry((e.point, e.trial.as_deref()))
             .or_insert_with(|| rng.uniform() < 0.2)
         {
             validation.push(i);
