@@ -1,6 +1,7 @@
 use std::path::PathBuf;
 use std::process::ExitCode;
 
+use rlcnn::core::layout::Layout;
 use rlcnn::core::model::{Architecture, Model};
 use rlcnn::ModelWeights;
 
@@ -38,6 +39,37 @@ fn print_model(model: &Model) {
     }
 }
 
+/// The layout's groups, regions and points (positions in mm).
+fn print_layout(layout: &Layout) {
+    println!(
+        "layout: {} ({} groups, {} regions: {}; {} points)",
+        layout.name,
+        layout.group_count(),
+        layout.region_count(),
+        super::init_weights::shape_text(&layout.shape()),
+        layout.point_count()
+    );
+    for group in &layout.groups {
+        println!("  group {} ({} regions)", group.name, group.regions.len());
+        for region in &group.regions {
+            let points: Vec<String> = region
+                .points
+                .iter()
+                .map(|p| format!("{} ({:.1}, {:.1})", p.name, p.x_mm, p.y_mm))
+                .collect();
+            match points.is_empty() {
+                true => println!("    region {}: no points", region.name),
+                false => println!(
+                    "    region {}: {} points, x/y mm: {}",
+                    region.name,
+                    points.len(),
+                    points.join(", ")
+                ),
+            }
+        }
+    }
+}
+
 pub fn run(args: Args) -> rlcnn::Result<ExitCode> {
     match &args.weights {
         Some(path) => {
@@ -48,12 +80,16 @@ pub fn run(args: Args) -> rlcnn::Result<ExitCode> {
                 weights.stored_as.as_str()
             );
             print_model(&weights.model);
+            print_layout(&weights.metadata.layout);
             println!("metadata:");
             for (k, v) in weights.metadata.to_map() {
                 println!("  {k} = {v}");
             }
         }
-        None => print_model(&Model::new(Architecture::RlCnn)),
+        None => {
+            print_model(&Model::new(Architecture::RlCnn));
+            print_layout(&Layout::paper());
+        }
     }
     println!(
         "cpu backend: {} kernels, {} threads by default",

@@ -23,7 +23,10 @@ pub fn looks_like_own_output(path: &Path) -> bool {
         let mut head = std::io::BufReader::new(std::io::Read::take(file, 4096));
         let _ = std::io::BufRead::read_line(&mut head, &mut first);
         let first = first.trim_end();
-        return first == rlcnn::pipeline::output::CSV_COLUMNS.join(",")
+        // A score CSV of any layout: its first five columns and `reason` last.
+        let score = rlcnn::pipeline::output::CSV_COLUMNS;
+        return (first.starts_with(&(score[..5].join(",") + ","))
+            && first.ends_with(",region,p_region,reason"))
             || first == INDEX_COLUMNS.join(",");
     }
     let Ok(header) = rlcnn::pipeline::npy::read_npy_header(path) else {

@@ -6,7 +6,7 @@ use std::time::Instant;
 
 use rlcnn::core::files::{PathGuard, PendingFile};
 use rlcnn::pipeline::input::Layout;
-use rlcnn::pipeline::output::{self, OutputFormat, Provenance, RowSink};
+use rlcnn::pipeline::output::{self, OutputColumns, OutputFormat, Provenance, RowSink};
 use rlcnn::pipeline::scorer::{BatchScorer, FileOutcome, ScoreOptions};
 use rlcnn::{Error, Localizer, ModelWeights, Scored};
 
@@ -129,13 +129,15 @@ pub fn run(args: Args) -> rlcnn::Result<ExitCode> {
         FormatArg::Jsonl => OutputFormat::Jsonl,
         FormatArg::Npy => OutputFormat::Npy,
     };
+    // Columns named from the model's layout (the paper's: today's columns).
+    let columns = OutputColumns::for_layout(localizer.layout());
     let mut sink: Box<dyn RowSink> = match &pending_output {
         Some(pending) if pending.is_seekable() => {
-            output::file_rows(format, pending.writer()?).map_err(io_err)?
+            output::file_rows(format, columns, pending.writer()?).map_err(io_err)?
         }
         // A FIFO or terminal: NPY rows are held until the end, as for stdout.
-        Some(pending) => output::stream_rows(format, pending.writer()?),
-        None => output::stream_rows(format, BufWriter::new(std::io::stdout().lock())),
+        Some(pending) => output::stream_rows(format, columns, pending.writer()?),
+        None => output::stream_rows(format, columns, BufWriter::new(std::io::stdout().lock())),
     };
     for note in &notes {
         eprintln!("note: {note}");

@@ -2,6 +2,8 @@
 
 use std::io::{self, Seek, Write};
 
+use crate::core::layout::Layout;
+use crate::core::localization::Localization;
 use crate::localizer::Scored;
 use crate::pipeline::npy::NpyStreamWriter;
 
@@ -12,17 +14,18 @@ pub enum OutputFormat {
     Csv,
     /// One JSON object per line.
     Jsonl,
-    /// NPY `[N, 6]` float32, one row per window: p_upper, p_leaf_1..4, region
-    /// number (1–8); NaN throughout for a rejected window. Written at the end.
+    /// NPY `[N, C]` float32, one row per window ([`OutputColumns::npy`]:
+    /// for the paper's layout `[N, 6]`: p_upper, p_leaf_1..4, region number
+    /// 1–8); NaN throughout for a rejected window. Written at the end.
     Npy,
 }
 
-/// Columns of the NPY output.
+/// Columns of the NPY output for the paper's layout.
 pub const NPY_COLUMNS: [&str; 6] = [
     "p_upper", "p_leaf_1", "p_leaf_2", "p_leaf_3", "p_leaf_4", "region",
 ];
 
-/// CSV column names, in order.
+/// CSV column names for the paper's layout, in order.
 pub const CSV_COLUMNS: [&str; 14] = [
     "index",
     "source",
@@ -39,6 +42,118 @@ pub const CSV_COLUMNS: [&str; 14] = [
     "p_region",
     "reason",
 ];
+
+/// The output columns of a model over one port layout (decision of the
+/// file formats: the paper's layout gives exactly [`CSV_COLUMNS`],
+/// [`NPY_COLUMNS`] and today's JSON keys).
+///
+/// For another layout: the root's column is `p_upper` (P(group 0)) for up
+/// to two groups and `p_group` (the chosen group's probability) for more;
+/// `half` holds the group's name; `p_leaf_1` … `p_leaf_M` with M the
+/// largest group's region count (empty in CSV, NaN in NPY past the chosen
+/// group's regions); `region` the region's name (NPY: its global number,
+/// 1-based). JSON rows of a layout not named as the paper's carry `group`,
+/// `p_groups` and `region` by name.
+#[derive(Clone, Debug, PartialEq)]
+pub struct OutputColumns {
+    groups: Vec<String>,
+    regions: Vec<String>,
+    widest: usize,
+    paper: bool,
+}
+
+/// Whether `a` and `b` name the same groups and regions (points aside).
+fn same_names(a: &Layout, b: &Layout) -> bool {
+    a.shape() == b.shape()
+        && a.group_names() == b.group_names()
+        && a.region_names() == b.region_names()
+}
+
+impl OutputColumns {
+    /// The columns for answers over `layout`.
+    pub fn for_layout(layout: &Layout) -> Self {
+        OutputColumns {
+            groups: layout.group_names().into_iter().map(String::from).collect(),
+            regions: layout
+                .region_names()
+                .into_iter()
+                .map(String::from)
+                .collect(),
+            widest: layout.shape().into_iter().max().unwrap_or(0),
+            paper: same_names(layout, &Layout::paper()),
+        }
+    }
+
+    /// The paper's layout's columns.
+    pub fn paper() -> Self {
+        OutputColumns::for_layout(&Layout::paper())
+    }
+
+    /// The root's column: `p_upper` up to two groups, `p_group` beyond.
+    fn root_column(&self) -> &'static str {
+        if self.groups.len() <= 2 {
+            "p_upper"
+        } else {
+            "p_group"
+        }
+    }
+
+    fn root_value(&self, l: &Localization) -> f32 {
+        if self.groups.len() <= 2 {
+            l.p_upper
+        } else {
+            l.p_group()
+        }
+    }
+
+    fn leaf_columns(&self) -> impl Iterator<Item = String> + '_ {
+        (1..=self.widest).map(|k| format!("p_leaf_{k}"))
+    }
+
+    /// CSV column names, in order.
+    pub fn csv(&self) -> Vec<String> {
+        let mut c: Vec<String> = CSV_COLUMNS[..5].iter().map(|s| s.to_string()).collect();
+        c.push(self.root_column().into());
+        c.push("half".into());
+        c.extend(self.leaf_columns());
+        c.extend(["region", "p_region", "reason"].map(String::from));
+        c
+    }
+
+    /// NPY column names, in order.
+    pub fn npy(&self) -> Vec<String> {
+        let mut c = vec![self.root_column().to_string()];
+        c.extend(self.leaf_columns());
+        c.push("region".into());
+        c
+    }
+
+    fn group_name(&self, l: &Localization) -> String {
+        self.groups
+            .get(l.group)
+            .cloned()
+            .unwrap_or_else(|| format!("G{}", l.group + 1))
+    }
+
+    fn region_name(&self, l: &Localization) -> String {
+        self.regions
+            .get(l.region.index())
+            .cloned()
+            .unwrap_or_else(|| l.region.to_string())
+    }
+
+    /// The NPY row of one answer; NaN throughout for a rejected window.
+    fn npy_row(&self, scored: &Scored, row: &mut Vec<f32>) {
+        match scored {
+            Ok(l) => {
+                row.push(self.root_value(l));
+                row.extend((0..self.widest).map(|k| l.p_leaf.get(k).copied().unwrap_or(f32::NAN)));
+                row.push(l.region.number() as f32);
+            }
+            Err(_) => row.extend(std::iter::repeat_n(f32::NAN, self.widest + 2)),
+        }
+    }
+}
 
 /// Where a row's window came from.
 #[derive(Clone, Debug, PartialEq)]
@@ -66,13 +181,18 @@ pub trait RowSink {
 /// Rows to a stream that cannot seek (standard output): NPY rows are held in
 /// memory until [`RowSink::finish`], since the header needs their count
 /// (24 bytes a row).
-pub fn stream_rows<W: Write + 'static>(format: OutputFormat, out: W) -> Box<dyn RowSink> {
+pub fn stream_rows<W: Write + 'static>(
+    format: OutputFormat,
+    columns: OutputColumns,
+    out: W,
+) -> Box<dyn RowSink> {
     match format {
         OutputFormat::Npy => Box::new(BufferedNpyRows {
             out,
+            columns,
             values: Vec::new(),
         }),
-        _ => Box::new(TextRows::new(format, out)),
+        _ => Box::new(TextRows::new(format, columns, out)),
     }
 }
 
@@ -80,13 +200,16 @@ pub fn stream_rows<W: Write + 'static>(format: OutputFormat, out: W) -> Box<dyn 
 /// the header at the end, so memory stays flat whatever the row count.
 pub fn file_rows<W: Write + Seek + 'static>(
     format: OutputFormat,
+    columns: OutputColumns,
     out: W,
 ) -> io::Result<Box<dyn RowSink>> {
     Ok(match format {
         OutputFormat::Npy => Box::new(StreamedNpyRows {
-            npy: NpyStreamWriter::new(out, &[NPY_COLUMNS.len() as u64])?,
+            npy: NpyStreamWriter::new(out, &[columns.npy().len() as u64])?,
+            columns,
+            row: Vec::new(),
         }),
-        _ => Box::new(TextRows::new(format, out)),
+        _ => Box::new(TextRows::new(format, columns, out)),
     })
 }
 
@@ -98,38 +221,18 @@ fn csv_quote(s: &str) -> String {
     }
 }
 
-/// The NPY row of one answer: p_upper, p_leaf_1..4, region number; NaN
-/// throughout for a rejected window.
-fn npy_row(scored: &Scored) -> [f32; 6] {
-    match scored {
-        Ok(l) => [
-            l.p_upper,
-            l.p_leaf[0],
-            l.p_leaf[1],
-            l.p_leaf[2],
-            l.p_leaf[3],
-            l.region.number() as f32,
-        ],
-        Err(_) => [f32::NAN; 6],
-    }
-}
-
-/// `U`/`L` for a two-group answer, else `G1`, `G2`, … .
-fn group_label(l: &crate::core::localization::Localization) -> String {
-    l.half()
-        .map_or_else(|| format!("G{}", l.group + 1), |h| h.label().to_string())
-}
-
 struct TextRows<W: Write> {
     format: OutputFormat,
+    columns: OutputColumns,
     out: W,
     header_done: bool,
 }
 
 impl<W: Write> TextRows<W> {
-    fn new(format: OutputFormat, out: W) -> Self {
+    fn new(format: OutputFormat, columns: OutputColumns, out: W) -> Self {
         TextRows {
             format,
+            columns,
             out,
             header_done: false,
         }
@@ -137,7 +240,7 @@ impl<W: Write> TextRows<W> {
 
     fn header(&mut self) -> io::Result<()> {
         if !self.header_done && self.format == OutputFormat::Csv {
-            writeln!(self.out, "{}", CSV_COLUMNS.join(","))?;
+            writeln!(self.out, "{}", self.columns.csv().join(","))?;
         }
         self.header_done = true;
         Ok(())
@@ -158,12 +261,21 @@ impl<W: Write> RowSink for TextRows<W> {
                 row["onset_sample"] = sample.into();
                 row["onset_time_s"] = time.into();
             }
+            let c = &self.columns;
             match scored {
-                Ok(l) => {
+                Ok(l) if c.paper => {
                     row["p_upper"] = l.p_upper.into();
-                    row["half"] = group_label(l).into();
+                    row["half"] = c.group_name(l).into();
                     row["p_leaf"] = serde_json::json!(l.p_leaf);
-                    row["region"] = l.region.to_string().into();
+                    row["region"] = c.region_name(l).into();
+                    row["p_region"] = l.p_region.into();
+                }
+                Ok(l) => {
+                    row[c.root_column()] = c.root_value(l).into();
+                    row["group"] = c.group_name(l).into();
+                    row["p_groups"] = serde_json::json!(l.p_groups);
+                    row["p_leaf"] = serde_json::json!(l.p_leaf);
+                    row["region"] = c.region_name(l).into();
                     row["p_region"] = l.p_region.into();
                 }
                 Err(r) => {
@@ -175,24 +287,33 @@ impl<W: Write> RowSink for TextRows<W> {
         }
         let source = csv_quote(&from.source);
         let w = from.window;
+        let c = &self.columns;
+        write!(
+            self.out,
+            "{index},{source},{w},{onset_sample},{onset_time},"
+        )?;
         match scored {
-            Ok(l) => writeln!(
-                self.out,
-                "{index},{source},{w},{onset_sample},{onset_time},{},{},{},{},{},{},{},{},",
-                l.p_upper,
-                group_label(l),
-                l.p_leaf[0],
-                l.p_leaf[1],
-                l.p_leaf[2],
-                l.p_leaf[3],
-                l.region,
-                l.p_region
-            ),
-            Err(r) => writeln!(
-                self.out,
-                "{index},{source},{w},{onset_sample},{onset_time},,,,,,,,,{}",
-                csv_quote(&r.to_string())
-            ),
+            Ok(l) => {
+                write!(
+                    self.out,
+                    "{},{},",
+                    c.root_value(l),
+                    csv_quote(&c.group_name(l))
+                )?;
+                for k in 0..c.widest {
+                    match l.p_leaf.get(k) {
+                        Some(p) => write!(self.out, "{p},")?,
+                        None => write!(self.out, ",")?,
+                    }
+                }
+                writeln!(self.out, "{},{},", csv_quote(&c.region_name(l)), l.p_region)
+            }
+            Err(r) => {
+                for _ in 0..c.widest + 4 {
+                    write!(self.out, ",")?;
+                }
+                writeln!(self.out, "{}", csv_quote(&r.to_string()))
+            }
         }
     }
 
@@ -204,17 +325,18 @@ impl<W: Write> RowSink for TextRows<W> {
 
 struct BufferedNpyRows<W: Write> {
     out: W,
+    columns: OutputColumns,
     values: Vec<f32>,
 }
 
 impl<W: Write> RowSink for BufferedNpyRows<W> {
     fn write_row(&mut self, _: usize, _: &Provenance, scored: &Scored) -> io::Result<()> {
-        self.values.extend(npy_row(scored));
+        self.columns.npy_row(scored, &mut self.values);
         Ok(())
     }
 
     fn finish(mut self: Box<Self>) -> io::Result<()> {
-        let columns = NPY_COLUMNS.len();
+        let columns = self.columns.npy().len();
         crate::pipeline::npy::write_f32_array(
             &mut self.out,
             &[columns as u64],
@@ -227,11 +349,15 @@ impl<W: Write> RowSink for BufferedNpyRows<W> {
 
 struct StreamedNpyRows<W: Write + Seek> {
     npy: NpyStreamWriter<W>,
+    columns: OutputColumns,
+    row: Vec<f32>,
 }
 
 impl<W: Write + Seek> RowSink for StreamedNpyRows<W> {
     fn write_row(&mut self, _: usize, _: &Provenance, scored: &Scored) -> io::Result<()> {
-        self.npy.write_row(&npy_row(scored))
+        self.row.clear();
+        self.columns.npy_row(scored, &mut self.row);
+        self.npy.write_row(&self.row)
     }
 
     fn finish(self: Box<Self>) -> io::Result<()> {

@@ -220,9 +220,11 @@ pub fn outputs_of(backend: &dyn Backend, shape: OutputShape, windows: &[f32]) ->
 #[derive(Debug, Default)]
 pub struct Agreement {
     pub windows: usize,
-    /// Windows each leaf ran on, in the backend's outputs.
+    /// Windows each leaf ran on, in the backend's outputs: the first leaf,
+    /// any other, and per leaf.
     pub upper: usize,
     pub lower: usize,
+    pub per_leaf: Vec<usize>,
     pub max_probability_error: f32,
     pub max_logit_error: f32,
     /// Windows routed or localized differently, each on a near-tie.
@@ -240,11 +242,36 @@ pub fn assert_conforms(
     want: &BatchOutputs,
     tol: Tolerance,
 ) -> Agreement {
+    assert_conforms_over(what, got, want, tol, &[4, 4])
+}
+
+/// [`assert_conforms`] for a model over a layout of `region_shape`
+/// (regions per group): a softmax root may route differently where the
+/// reference's top two group probabilities nearly tie, and a smaller
+/// leaf's padding must be 0.0 on both.
+pub fn assert_conforms_over(
+    what: &str,
+    got: &BatchOutputs,
+    want: &BatchOutputs,
+    tol: Tolerance,
+    region_shape: &[usize],
+) -> Agreement {
     assert_eq!(got.shape(), want.shape(), "{what}: output shape");
     assert_eq!(got.len(), want.len(), "{what}: windows");
     let mut a = Agreement {
         windows: got.len(),
+        per_leaf: vec![0; got.shape().leaves],
         ..Agreement::default()
+    };
+    let count = |a: &mut Agreement, leaf: Option<usize>| {
+        if let Some(leaf) = leaf {
+            a.per_leaf[leaf] += 1;
+            if leaf == 0 {
+                a.upper += 1;
+            } else {
+                a.lower += 1;
+            }
+        }
     };
     for i in 0..got.len() {
         let (g, w) = (got.window(i), want.window(i));
@@ -271,11 +298,7 @@ pub fn assert_conforms(
         );
         match (g.leaf_ran, w.leaf_ran) {
             (Some(gl), Some(wl)) if gl == wl => {
-                if gl == 0 {
-                    a.upper += 1;
-                } else {
-                    a.lower += 1;
-                }
+                count(&mut a, Some(gl));
                 let pairs = g.leaf_probabilities.iter().zip(w.leaf_probabilities);
                 for (k, (x, y)) in pairs.enumerate() {
                     a.max_probability_error = a.max_probability_error.max((x - y).abs());
@@ -294,27 +317,35 @@ pub fn assert_conforms(
             }
             (None, None) => {}
             (gl, wl) => {
-                let p_upper = w.root_probabilities[0];
+                let root = w.root_probabilities;
+                let tie = match root {
+                    [p_upper] => (p_upper - 0.5).abs() <= tol.routing_tie(),
+                    _ => {
+                        let mut p = root.to_vec();
+                        p.sort_by(|x, y| y.total_cmp(x));
+                        p[0] - p[1] <= 2.0 * tol.probability_abs + tol.probability_rel
+                    }
+                };
                 assert!(
-                    wl.is_some() && (p_upper - 0.5).abs() <= tol.routing_tie(),
+                    wl.is_some() && gl.is_some() && tie,
                     "{what}: window {i}: leaf {gl:?} vs reference {wl:?} away from a tie \
-                     (P(upper) {p_upper})"
+                     (root {root:?})"
                 );
-                if gl == Some(0) {
-                    a.upper += 1;
-                } else {
-                    a.lower += 1;
-                }
+                count(&mut a, gl);
                 a.near_ties += 1;
                 continue;
             }
         }
-        let (lg, lw) = (g.localization(&[4, 4]), w.localization(&[4, 4]));
+        let (lg, lw) = (g.localization(region_shape), w.localization(region_shape));
         if lg.region != lw.region {
-            let mut p = lw.p_leaf;
+            // Single-stage: the top two over every region.
+            let mut p = match w.leaf_ran {
+                Some(_) => lw.p_leaf.to_vec(),
+                None => w.root_probabilities.to_vec(),
+            };
             p.sort_by(|x, y| y.total_cmp(x));
             assert!(
-                p[0] - p[1] <= 2.0 * tol.probability_abs + tol.probability_rel,
+                p.len() >= 2 && p[0] - p[1] <= 2.0 * tol.probability_abs + tol.probability_rel,
                 "{what}: window {i}: region {} vs reference {} away from a tie",
                 lg.region,
                 lw.region
