@@ -2,13 +2,15 @@
 // turn logits into probabilities and write them into the results buffer,
 // scattered back to each window's position in the whole batch.
 //
-// Results are RESULT_STRIDE (16) floats per window; each head writes its
-// probabilities from its result offset and its logits LOGIT_OFFSET further on:
+// Results are result_stride floats per window; each head writes its
+// probabilities from its result offset and its logits logit_offset further
+// on (the host's ResultLayout). For the paper's models (stride 16, logits
+// from 8):
 //   two-stage model: [p_upper, p_leaf_1..4, leaf (0 upper, 1 lower), 0, 0,
 //                     logit_upper, logit_leaf_1..4, 0, 0, 0]
 //   single-stage:    [p_R1..p_R8, logit_R1..logit_R8]
-
-const LOGIT_OFFSET: u32 = 8u;
+// Other layouts: the root's G values, the largest leaf's M, the leaf that
+// ran, the logits from the next multiple of 4.
 
 struct ActivationParams {
     // relu: values per window; heads: classes (1 for sigmoid).
@@ -22,7 +24,8 @@ struct ActivationParams {
     leaf_slot: u32,
     leaf_id: u32,
     result_stride: u32,
-    _pad0: u32,
+    // How far after its probabilities the head writes its logits.
+    logit_offset: u32,
 }
 
 @group(0) @binding(0) var<uniform> p: ActivationParams;
@@ -61,7 +64,7 @@ fn sigmoid_head(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_work
     for (var k = 0u; k < p.per_window; k++) {
         let logit = data[b * p.per_window + k];
         results[base + k] = 1.0 / (1.0 + exp(-logit));
-        results[base + LOGIT_OFFSET + k] = logit;
+        results[base + p.logit_offset + k] = logit;
     }
 }
 
@@ -83,6 +86,6 @@ fn softmax_head(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_work
     let base = result_base(b);
     for (var k = 0u; k < p.per_window; k++) {
         results[base + k] = exp(data[row + k] - m) / sum;
-        results[base + LOGIT_OFFSET + k] = data[row + k];
+        results[base + p.logit_offset + k] = data[row + k];
     }
 }

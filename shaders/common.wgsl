@@ -4,9 +4,10 @@
 //   workgroup, dispatched as (x, y) workgroups with x ≤ 65 535; the linear
 //   index is gid.x + gid.y · (num_workgroups.x · 64).
 // - The batch size is read from `batch_info[batch_slot]`, written by the host
-//   (slot 0: the whole batch) or by the routing kernel (slots 1, 2: the windows
-//   routed to the upper and lower leaf), so one recorded command buffer serves
-//   every batch and the leaves run on GPU-side counts.
+//   (slot 0: the whole batch) or by the routing kernel (slot 1 + g: the
+//   windows routed to leaf g; upper 0 and lower 1 in the 2 × 4 model), so one
+//   recorded command buffer serves every batch and the leaves run on
+//   GPU-side counts.
 
 const WORKGROUP: u32 = 64u;
 const NONE: u32 = 0xffffffffu;

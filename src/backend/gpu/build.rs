@@ -5,7 +5,6 @@
 
 use crate::core::window::WINDOW_VALUES;
 
-use super::params::RESULT_STRIDE;
 use super::pipelines::{scratch_buffer, storage_buffer, uniform_bytes, Pipelines};
 use super::plan::{Binding, Cost, Loc, Plan, PlannedStep};
 use super::shaders::Kernel;
@@ -111,17 +110,23 @@ impl BatchBuffers {
         let b = plan.max_batch as u64;
         let usage = wgpu::BufferUsages::empty();
         let per_window = plan.activation_floats;
+        let result_bytes = b * plan.results.stride as u64 * 4;
         BatchBuffers {
             input: scratch_buffer(device, "input windows", b * WINDOW_VALUES as u64 * 4, usage),
             ping: scratch_buffer(device, "activations ping", b * per_window * 4, usage),
             pong: scratch_buffer(device, "activations pong", b * per_window * 4, usage),
-            batch_info: scratch_buffer(device, "batch info", 16, usage),
-            indices: scratch_buffer(device, "leaf window lists", 2 * b * 4, usage),
-            results: scratch_buffer(device, "results", b * RESULT_STRIDE as u64 * 4, usage),
+            batch_info: scratch_buffer(device, "batch info", plan.batch_info_words() * 4, usage),
+            indices: scratch_buffer(
+                device,
+                "leaf window lists",
+                plan.list_count() * b * 4,
+                usage,
+            ),
+            results: scratch_buffer(device, "results", result_bytes, usage),
             staging: ["results read-back 0", "results read-back 1"].map(|label| {
                 device.create_buffer(&wgpu::BufferDescriptor {
                     label: Some(label),
-                    size: b * RESULT_STRIDE as u64 * 4,
+                    size: result_bytes,
                     usage: wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST,
                     mapped_at_creation: false,
                 })

@@ -1,6 +1,6 @@
 //! The GPU backend: the model lowered to a plan ([`super::plan`]), the plan
 //! built on the device ([`super::build`]), and per batch one submission
-//! running root → routing → both leaves ([`super::run`]).
+//! running root → routing → every leaf ([`super::run`]).
 
 use std::sync::{Arc, Mutex};
 
@@ -11,9 +11,9 @@ use crate::error::{Error, Result};
 
 use super::build::{build, BatchBuffers, Built, MemoryUse, Step};
 use super::context::GpuContext;
-use super::params::{KernelVariant, Precision};
+use super::params::{KernelVariant, Precision, ResultLayout};
 use super::pipelines::Pipelines;
-use super::plan::{lower, max_batch_for, LowerOptions};
+use super::plan::{leaf_classes, lower, max_batch_for, output_shape, LowerOptions};
 use super::shaders::Kernel;
 
 /// Batch size the engine is built for unless told otherwise; larger inputs
@@ -29,11 +29,16 @@ pub struct GpuBackend {
     pub(super) architecture: Architecture,
     /// What the model writes per window.
     pub(super) shape: OutputShape,
+    /// Where each window's values lie in the results buffer.
+    pub(super) results: ResultLayout,
+    /// Each leaf's class count (the entries it writes of `shape.leaf_values`).
+    pub(super) leaf_classes: Vec<usize>,
     pub(super) max_batch: u32,
     pub(super) buffers: BatchBuffers,
     pub(super) root: Vec<Step>,
     pub(super) route: Option<Step>,
-    /// Upper then lower leaf; their workgroup counts come from `dispatch_args`.
+    /// Each leaf's steps, in the model's order; their workgroup counts come
+    /// from `dispatch_args`.
     pub(super) leaves: Vec<Vec<Step>>,
     pub(super) memory: MemoryUse,
     pub(super) precision: Precision,
@@ -128,7 +133,9 @@ impl GpuBackend {
         })?;
         Ok(GpuBackend {
             architecture: weights.model.architecture,
-            shape: OutputShape::of(&weights.model),
+            shape: output_shape(&weights.model),
+            results: plan.results,
+            leaf_classes: leaf_classes(&weights.model),
             max_batch,
             buffers: batch,
             root,

@@ -9,7 +9,6 @@ use crate::error::{Error, Result};
 
 use super::build::Step;
 use super::engine::GpuBackend;
-use super::params::{LEAF_SLOT, LOGIT_OFFSET, RESULT_STRIDE};
 use super::plan::Cost;
 use super::timing::PassTimer;
 
@@ -158,8 +157,10 @@ impl GpuBackend {
             self.ctx.queue.submit([encoder.finish()]);
             self.ctx.wait("profiling a batch")?;
             let ms = timer.read_ms(&self.ctx)?;
+            let info_bytes = self.buffers.batch_info.size();
             let info: Vec<u32> =
-                bytemuck::cast_slice(&self.ctx.read_back(&self.buffers.batch_info, 16)?).to_vec();
+                bytemuck::cast_slice(&self.ctx.read_back(&self.buffers.batch_info, info_bytes)?)
+                    .to_vec();
             let args_bytes = self.buffers.dispatch_args.size();
             let indirect: Vec<u32> = bytemuck::cast_slice(
                 &self
@@ -209,7 +210,8 @@ impl GpuBackend {
         })
     }
 
-    /// FLOPs and weight bytes of one inference: the root plus one leaf.
+    /// FLOPs and weight bytes of one inference: the root plus one leaf
+    /// (the first; leaves differ only in their last layer's size).
     pub fn inference_cost(&self) -> Cost {
         // A layer with a small- and a large-batch step counts once.
         let sum = |steps: &[Step]| {
@@ -247,7 +249,7 @@ impl GpuBackend {
             static ZERO_WINDOW: [f32; WINDOW_VALUES] = [0.0; WINDOW_VALUES];
             self.upload(&ZERO_WINDOW);
             let mut encoder = self.ctx.device.create_command_encoder(&Default::default());
-            let bytes = RESULT_STRIDE as u64 * 4;
+            let bytes = self.results.stride as u64 * 4;
             let staging = &self.buffers.staging[0];
             encoder.copy_buffer_to_buffer(&self.buffers.results, 0, staging, 0, bytes);
             self.ctx.queue.submit([encoder.finish()]);
@@ -263,7 +265,7 @@ impl GpuBackend {
         self.upload(windows);
         let mut encoder = self.ctx.device.create_command_encoder(&Default::default());
         self.encode(&mut encoder, n, None);
-        let bytes = n as u64 * RESULT_STRIDE as u64 * 4;
+        let bytes = n as u64 * self.results.stride as u64 * 4;
         let staging = &self.buffers.staging[slot];
         encoder.copy_buffer_to_buffer(&self.buffers.results, 0, staging, 0, bytes);
         self.ctx.queue.submit([encoder.finish()])
@@ -271,29 +273,40 @@ impl GpuBackend {
 
     /// Decodes a submitted chunk's results into `out` (its windows), once
     /// its submission (not the ones after it) is done, straight from the
-    /// mapped read-back buffer. Each window's row holds the probabilities
-    /// from slot 0 (the root's, then for two-stage models the leaf's), the
-    /// leaf that ran at [`LEAF_SLOT`], and the logits in the same order from
-    /// [`LOGIT_OFFSET`].
+    /// mapped read-back buffer. Each window's row
+    /// ([`ResultLayout`](super::params::ResultLayout)) holds
+    /// the root's probabilities from slot 0, for two-stage models then the
+    /// leaf's and which leaf ran, and the logits in the same order from the
+    /// logit offset. A leaf with fewer classes than the largest leaves the
+    /// entries beyond its own as 0.0.
     fn collect_chunk(&self, chunk: SubmittedChunk, out: BatchOutputsMut<'_>) -> Result<()> {
-        let bytes = chunk.windows as u64 * RESULT_STRIDE as u64 * 4;
+        let layout = self.results;
+        let stride = layout.stride as usize;
+        let bytes = chunk.windows as u64 * stride as u64 * 4;
         let (r, l) = (self.shape.root_values, self.shape.leaf_values);
         let two_stage = self.shape.is_two_stage();
-        let logits = LOGIT_OFFSET as usize;
+        let logits = layout.logit_offset as usize;
+        let (leaf_at, leaf_slot) = (layout.leaf_offset as usize, layout.leaf_slot as usize);
         self.ctx.map_and_read_with(
             &self.buffers.staging[chunk.slot],
             bytes,
             Some(chunk.submission),
             |raw| {
                 let results: &[f32] = bytemuck::cast_slice(raw);
-                for (i, row) in results.chunks_exact(RESULT_STRIDE as usize).enumerate() {
+                for (i, row) in results.chunks_exact(stride).enumerate() {
                     out.root_probabilities[i * r..][..r].copy_from_slice(&row[..r]);
                     out.root_logits[i * r..][..r].copy_from_slice(&row[logits..logits + r]);
                     if two_stage {
-                        out.leaf_ran[i] = row[LEAF_SLOT as usize] as u32;
-                        out.leaf_probabilities[i * l..][..l].copy_from_slice(&row[r..r + l]);
-                        out.leaf_logits[i * l..][..l]
-                            .copy_from_slice(&row[logits + r..logits + r + l]);
+                        let leaf = row[leaf_slot] as u32;
+                        out.leaf_ran[i] = leaf;
+                        let classes = self.leaf_classes.get(leaf as usize).map_or(0, |&c| c);
+                        let probabilities = &mut out.leaf_probabilities[i * l..][..l];
+                        probabilities[..classes].copy_from_slice(&row[leaf_at..leaf_at + classes]);
+                        probabilities[classes..].fill(0.0);
+                        let leaf_logits = &mut out.leaf_logits[i * l..][..l];
+                        let from = logits + leaf_at;
+                        leaf_logits[..classes].copy_from_slice(&row[from..from + classes]);
+                        leaf_logits[classes..].fill(0.0);
                     } else {
                         out.leaf_ran[i] = NO_LEAF;
                     }

@@ -215,6 +215,8 @@ impl GpuOps {
             result_offset,
             leaf_slot: if scatter.is_some() { LEAF_SLOT } else { NONE },
             leaf_id: 1,
+            result_stride: RESULT_STRIDE,
+            logit_offset: LOGIT_OFFSET,
         };
         let mut tensors = Vec::new();
         let step = Self::lowering(&mut tensors, Precision::F32, KernelVariant::Tiled).head(

@@ -29,7 +29,11 @@ pub struct GpuOps {
     pipelines: Pipelines,
 }
 
-/// What the routing kernel produced.
+/// Words of the single-kernel runs' `batch_info`: the batch, then up to
+/// [`MAX_LEAVES`] leaves' counts, padded to 16 bytes.
+const BATCH_INFO_WORDS: usize = (1 + MAX_LEAVES as usize).div_ceil(4) * 4;
+
+/// What the routing kernel produced for a two-leaf model.
 #[derive(Clone, Debug, PartialEq, Eq)]
 pub struct Routed {
     /// Windows routed to the upper leaf.
@@ -37,6 +41,17 @@ pub struct Routed {
     /// Windows routed to the lower leaf.
     pub lower: Vec<u32>,
     /// Indirect dispatch arguments (x, y, z) per plan entry: upper leaf's, then lower's.
+    pub dispatch_args: Vec<[u32; 3]>,
+}
+
+/// What the routing kernel produced for any number of leaves.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct RoutedLeaves {
+    /// Each leaf's windows, in window order.
+    pub lists: Vec<Vec<u32>>,
+    /// Each leaf's window count, as the kernel stored it for the leaf's kernels.
+    pub counts: Vec<u32>,
+    /// Indirect dispatch arguments (x, y, z) per plan entry, leaf 0's first.
     pub dispatch_args: Vec<[u32; 3]>,
 }
 
@@ -153,7 +168,10 @@ impl GpuOps {
             let d = &self.ctx.device;
             let input = storage_buffer(d, "input", host.input);
             let output = storage_buffer(d, "output", &host.output);
-            let batch_info = storage_buffer(d, "batch info", &[host.windows, 0, 0, 0]);
+            // The batch's window count, then room for every leaf's.
+            let mut info = vec![0u32; BATCH_INFO_WORDS];
+            info[0] = host.windows;
+            let batch_info = storage_buffer(d, "batch info", &info);
             let indices = storage_buffer(d, "indices", &host.indices);
             let results = storage_buffer(d, "results", &host.results);
             let args = scratch_buffer(
@@ -209,7 +227,7 @@ impl GpuOps {
             let words = |bytes: Vec<u8>| bytemuck::cast_slice::<u8, u32>(&bytes).to_vec();
             let (batch_info, indices) = if read_lists {
                 (
-                    words(self.ctx.read_back(&batch_info, 16)?),
+                    words(self.ctx.read_back(&batch_info, batch_info.size())?),
                     words(self.ctx.read_back(&indices, indices.size())?),
                 )
             } else {
@@ -462,28 +480,67 @@ impl GpuOps {
         Ok(floats(self.run(&[step], &tensors, host, false)?.output))
     }
 
-    /// Routes windows by P(upper) (`p_upper[b]`), with a dispatch plan.
+    /// Routes windows by P(upper) (`p_upper[b]`) between two leaves with
+    /// the same dispatch plan.
     pub fn route(&self, p_upper: &[f32], plan: &[DispatchSize]) -> Result<Routed> {
-        let n = p_upper.len();
-        let mut results = vec![0.0f32; n.max(1) * RESULT_STRIDE as usize];
-        for (b, p) in p_upper.iter().enumerate() {
-            results[b * RESULT_STRIDE as usize] = *p;
+        let routed = self.route_leaves(p_upper, 1, &[plan.to_vec(), plan.to_vec()])?;
+        let [upper, lower]: [Vec<u32>; 2] = routed.lists.try_into().expect("two leaves");
+        Ok(Routed {
+            upper,
+            lower,
+            dispatch_args: routed.dispatch_args,
+        })
+    }
+
+    /// Routes windows by the root's output `root` (`root_classes` values
+    /// per window: 1 for a sigmoid root's P(group 0), which routes between
+    /// two leaves; else a softmax root's probabilities, one leaf per class)
+    /// into the leaves' lists, and writes the indirect arguments of each
+    /// leaf's own dispatch plan (`plans[leaf]`).
+    pub fn route_leaves(
+        &self,
+        root: &[f32],
+        root_classes: usize,
+        plans: &[Vec<DispatchSize>],
+    ) -> Result<RoutedLeaves> {
+        let n = root.len() / root_classes;
+        let stride = (root_classes.div_ceil(4) * 4).max(RESULT_STRIDE as usize);
+        let mut results = vec![0.0f32; n.max(1) * stride];
+        for (b, values) in root.chunks_exact(root_classes).enumerate() {
+            results[b * stride..][..root_classes].copy_from_slice(values);
         }
-        let tensors = vec![dispatch_plan_table(plan)];
-        let step = route_step(n as u32, plan.len() as u32, Binding::Tensor(0));
+        let tensors = vec![dispatch_plan_table(plans)];
+        let plan_len: usize = plans.iter().map(Vec::len).sum();
+        let leaves = plans.len();
+        let params = RoutingParams::new(
+            stride as u32,
+            n as u32,
+            plan_len as u32,
+            leaves as u32,
+            if root_classes == 1 {
+                0
+            } else {
+                root_classes as u32
+            },
+        );
+        let step = route_step(params, Binding::Tensor(0));
         let mut host = HostBuffers::new(n as u32, &[0.0], 0);
         host.results = results;
-        host.indices = vec![u32::MAX; 2 * n.max(1)];
-        host.dispatch_arg_bytes = (plan.len() * 24).max(16) as u64;
+        host.indices = vec![u32::MAX; leaves.max(1) * n.max(1)];
+        host.dispatch_arg_bytes = (plan_len * 12).max(16) as u64;
         let read = self.run(&[step], &tensors, host, true)?;
-        let (up, down) = (read.batch_info[1] as usize, read.batch_info[2] as usize);
-        Ok(Routed {
-            upper: read.indices[..up].to_vec(),
-            lower: read.indices[n..n + down].to_vec(),
+        let counts: Vec<u32> = read.batch_info[1..=leaves].to_vec();
+        Ok(RoutedLeaves {
+            lists: counts
+                .iter()
+                .enumerate()
+                .map(|(leaf, &count)| read.indices[leaf * n..][..count as usize].to_vec())
+                .collect(),
+            counts,
             dispatch_args: read
                 .output
                 .chunks_exact(3)
-                .take(2 * plan.len())
+                .take(plan_len)
                 .map(|c| [c[0], c[1], c[2]])
                 .collect(),
         })

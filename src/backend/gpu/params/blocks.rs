@@ -7,14 +7,58 @@ use bytemuck::{Pod, Zeroable};
 /// Marks "no index list" / "no leaf slot" (WGSL `NONE`).
 pub const NONE: u32 = u32::MAX;
 
-/// Floats per window in the results buffer (WGSL `result_stride`):
-/// probabilities from slot 0, logits from [`LOGIT_OFFSET`].
+/// Floats per window in the results buffer of the paper's 2 × 4 model and
+/// of an 8-region single-stage model (see [`ResultLayout`]): probabilities
+/// from slot 0, logits from [`LOGIT_OFFSET`].
 pub const RESULT_STRIDE: u32 = 16;
-/// How far after its probabilities a head writes its logits (WGSL
-/// `LOGIT_OFFSET` in activation.wgsl).
+/// How far after its probabilities a head writes its logits in those
+/// models' results ([`ResultLayout::logit_offset`]).
 pub const LOGIT_OFFSET: u32 = 8;
-/// Where a two-stage result records which leaf ran.
+/// Where the 2 × 4 model's result records which leaf ran
+/// ([`ResultLayout::leaf_slot`]).
 pub const LEAF_SLOT: u32 = 5;
+/// Most leaves the routing kernel lists windows for (WGSL `MAX_LEAVES` in
+/// routing.wgsl): a layout's most groups.
+pub const MAX_LEAVES: u32 = crate::core::layout::MAX_GROUPS as u32;
+
+/// Where each value of a window's row in the results buffer lies, from the
+/// model's output shape: the root's probabilities from slot 0, then the
+/// leaf's (the largest leaf's class count of slots), then which leaf ran;
+/// the logits in the same order from `logit_offset`, a multiple of 4 past
+/// all of them. For the 2 × 4 model that is [`RESULT_STRIDE`],
+/// [`LOGIT_OFFSET`] and [`LEAF_SLOT`]:
+/// `[p_upper, p_leaf_1..4, leaf, 0, 0, logit_upper, logit_leaf_1..4, 0, 0, 0]`.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct ResultLayout {
+    /// Floats per window.
+    pub stride: u32,
+    /// Where the logits start.
+    pub logit_offset: u32,
+    /// Where the leaf's probabilities start (after the root's).
+    pub leaf_offset: u32,
+    /// Where the leaf that ran is recorded; [`NONE`] for single-stage models.
+    pub leaf_slot: u32,
+}
+
+impl ResultLayout {
+    /// The layout for a model whose root writes `root_values` values per
+    /// window and whose largest leaf `leaf_values` (0: single-stage).
+    pub fn new(root_values: usize, leaf_values: usize) -> Self {
+        let two_stage = leaf_values > 0;
+        let probabilities = root_values + leaf_values;
+        let logit_offset = (probabilities + two_stage as usize).div_ceil(4) * 4;
+        ResultLayout {
+            stride: 2 * logit_offset as u32,
+            logit_offset: logit_offset as u32,
+            leaf_offset: root_values as u32,
+            leaf_slot: if two_stage {
+                probabilities as u32
+            } else {
+                NONE
+            },
+        }
+    }
+}
 
 #[repr(C)]
 #[derive(Clone, Copy, Debug, Pod, Zeroable)]
@@ -212,8 +256,8 @@ pub struct ActivationParams {
     pub leaf_id: u32,
     /// Values per window in the result buffer.
     pub result_stride: u32,
-    /// Padding to 16 bytes.
-    pub _pad: u32,
+    /// How far after its probabilities the head writes its logits.
+    pub logit_offset: u32,
 }
 
 impl ActivationParams {
@@ -227,7 +271,7 @@ impl ActivationParams {
             leaf_slot: NONE,
             leaf_id: 0,
             result_stride: RESULT_STRIDE,
-            _pad: 0,
+            logit_offset: LOGIT_OFFSET,
         }
     }
 }
@@ -238,15 +282,23 @@ impl ActivationParams {
 pub struct RoutingParams {
     /// Values per window in the result buffer.
     pub result_stride: u32,
-    /// Where the lower leaf's list starts.
-    pub lower_offset: u32,
-    /// Windows in the batch.
+    /// Entries between one leaf's window list and the next's.
+    pub list_stride: u32,
+    /// Entries in the dispatch plan: every leaf's kernels, leaf 0's first.
     pub plan_len: u32,
-    /// P(upper) at or above which a window goes to the upper leaf.
+    /// A sigmoid root: P(group 0) at or above which a window goes to leaf 0.
     pub threshold: f32,
+    /// Leaves (window lists), at most [`MAX_LEAVES`].
+    pub leaves: u32,
+    /// 0 for a sigmoid root; else a softmax root's classes, routed by
+    /// argmax (the first on ties).
+    pub root_classes: u32,
+    /// Padding to 16 bytes.
+    pub _pad: [u32; 2],
 }
 
-/// How one leaf kernel's workgroup count follows from its window count (WGSL `PlanEntry`).
+/// How one leaf kernel's workgroup count follows from its leaf's window
+/// count (WGSL `PlanEntry`).
 #[repr(C)]
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Pod, Zeroable)]
 pub struct PlanEntry {
@@ -258,6 +310,8 @@ pub struct PlanEntry {
     pub divisor: u32,
     /// A fixed count in x, when not derived.
     pub fixed_x: u32,
+    /// The leaf whose window count sizes the kernel.
+    pub leaf: u32,
 }
 
 #[repr(C)]

@@ -6,7 +6,7 @@ use crate::backend::lowering::Precision;
 use super::super::shaders::{ShaderFile, ROUTE_WORKGROUP, WORKGROUP};
 use super::blocks::{
     ActivationParams, BatchNormParams, CeilingParams, Conv2dParams, DenseParams, MaxPoolParams,
-    PlanEntry, RecurrentParams, RoutingParams, LOGIT_OFFSET, NONE, RECURRENT_MAX_HIDDEN,
+    PlanEntry, RecurrentParams, RoutingParams, MAX_LEAVES, NONE, RECURRENT_MAX_HIDDEN,
 };
 use super::dispatch::{
     CONV_CO_BLOCK, CONV_GEMM_GROUPS, CONV_GEMM_QUADS, CONV_POS_BLOCK, DENSE_GEMM_TILE, DENSE_ROWS,
@@ -60,7 +60,7 @@ pub const SHARED_CONSTANTS: [SharedConstant; 20] = [
         ShaderFile::Recurrent,
         RECURRENT_MAX_HIDDEN as u32,
     ),
-    shared("LOGIT_OFFSET", ShaderFile::Activation, LOGIT_OFFSET),
+    shared("MAX_LEAVES", ShaderFile::Routing, MAX_LEAVES),
     shared("MAX_X", ShaderFile::Routing, MAX_WORKGROUPS),
     shared("ROUTE_WG", ShaderFile::Routing, ROUTE_WORKGROUP),
     shared(
@@ -127,11 +127,11 @@ pub fn uniform_layouts() -> Vec<UniformLayout> {
             in_features, out_features, batch_slot, relu, splits),
         uniform_layout!(ActivationParams, "ActivationParams" in ShaderFile::Activation;
             per_window, batch_slot, scatter_offset, result_offset, leaf_slot, leaf_id,
-            result_stride),
+            result_stride, logit_offset),
         uniform_layout!(RoutingParams, "RoutingParams" in ShaderFile::Routing;
-            result_stride, lower_offset, plan_len, threshold),
+            result_stride, list_stride, plan_len, threshold, leaves, root_classes),
         uniform_layout!(PlanEntry, "PlanEntry" in ShaderFile::Routing;
-            mode, per_window, divisor, fixed_x),
+            mode, per_window, divisor, fixed_x, leaf),
         uniform_layout!(CeilingParams, "CeilingParams" in ShaderFile::Ceiling; n),
     ]
 }

@@ -160,38 +160,44 @@ impl DispatchSize {
         }
     }
 
-    /// The same rule for the routing kernel to apply on the GPU.
-    pub fn plan_entry(&self) -> PlanEntry {
+    /// The same rule for the routing kernel to apply on the GPU, for a
+    /// kernel of `leaf`.
+    pub fn plan_entry(&self, leaf: u32) -> PlanEntry {
         match *self {
             DispatchSize::Elementwise { per_window } => PlanEntry {
                 mode: 0,
                 per_window,
                 divisor: WORKGROUP,
                 fixed_x: 0,
+                leaf,
             },
             DispatchSize::Dense { rows } => PlanEntry {
                 mode: 1,
                 per_window: 1,
                 divisor: DENSE_TILE,
                 fixed_x: rows.div_ceil(DENSE_ROWS),
+                leaf,
             },
             DispatchSize::DenseSubgroup { rows } => PlanEntry {
                 mode: 1,
                 per_window: 1,
                 divisor: DENSE_SUBGROUP_TILE,
                 fixed_x: rows.div_ceil(DENSE_SUBGROUP_ROWS),
+                leaf,
             },
             DispatchSize::DenseGemv { rows, splits } => PlanEntry {
                 mode: 1,
                 per_window: splits,
                 divisor: GEMV_WINDOWS,
                 fixed_x: rows.div_ceil(GEMV_ROWS),
+                leaf,
             },
             DispatchSize::DenseGemm { rows } => PlanEntry {
                 mode: 1,
                 per_window: 1,
                 divisor: DENSE_GEMM_TILE,
                 fixed_x: rows.div_ceil(DENSE_GEMM_TILE),
+                leaf,
             },
             DispatchSize::ConvGemm {
                 groups,
@@ -201,16 +207,18 @@ impl DispatchSize {
                 per_window: groups,
                 divisor: CONV_GEMM_GROUPS,
                 fixed_x: channel_tiles,
+                leaf,
             },
             DispatchSize::WorkgroupPerWindow => DispatchSize::Elementwise {
                 per_window: WORKGROUP,
             }
-            .plan_entry(),
+            .plan_entry(leaf),
             DispatchSize::Single => PlanEntry {
                 mode: 2,
                 per_window: 0,
                 divisor: 1,
                 fixed_x: 1,
+                leaf,
             },
         }
     }

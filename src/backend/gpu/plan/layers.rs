@@ -357,8 +357,8 @@ impl StageLowering<'_> {
             result_offset: target.result_offset,
             leaf_slot: target.leaf_slot,
             leaf_id: target.leaf_id,
-            result_stride: RESULT_STRIDE,
-            _pad: 0,
+            result_stride: target.result_stride,
+            logit_offset: target.logit_offset,
         };
         self.step(
             kernel,

@@ -3,7 +3,7 @@
 
 use std::ops::RangeInclusive;
 
-use super::super::params::{DispatchSize, KernelVariant, Precision, NONE};
+use super::super::params::{DispatchSize, KernelVariant, Precision, ResultLayout, NONE};
 use super::super::shaders::Kernel;
 
 /// Which activation buffer a step reads or writes.
@@ -38,7 +38,7 @@ pub enum Binding {
     Indices,
     /// An activation buffer.
     Activation(Loc),
-    /// [`RESULT_STRIDE`](crate::backend::gpu::params::RESULT_STRIDE) floats per window.
+    /// The results: [`ResultLayout::stride`] floats per window.
     Results,
     /// A prepared tensor, by its index in the plan's (or lowering's) list.
     Tensor(usize),
@@ -115,8 +115,7 @@ pub struct Cost {
 pub const ALL_BATCHES: RangeInclusive<u32> = 0..=u32::MAX;
 
 /// Where a stage's head writes its probabilities (and logits, from
-/// [`LOGIT_OFFSET`](crate::backend::gpu::params::LOGIT_OFFSET) further on) in each
-/// window's results.
+/// `logit_offset` further on) in each window's results.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub struct HeadTarget {
     /// `NONE`, or the offset in `indices` mapping the stage's compact rows
@@ -128,16 +127,25 @@ pub struct HeadTarget {
     pub leaf_slot: u32,
     /// The leaf's number, for leaf heads.
     pub leaf_id: u32,
+    /// Floats per window of the results.
+    pub result_stride: u32,
+    /// How far after the probabilities the logits go.
+    pub logit_offset: u32,
 }
 
 impl HeadTarget {
-    /// The root of a model: rows are batch windows, results from slot 0.
-    pub const ROOT: HeadTarget = HeadTarget {
-        scatter_offset: NONE,
-        result_offset: 0,
-        leaf_slot: NONE,
-        leaf_id: 0,
-    };
+    /// The root of a model whose results are laid out as `results`: rows
+    /// are batch windows, results from slot 0.
+    pub fn root(results: ResultLayout) -> HeadTarget {
+        HeadTarget {
+            scatter_offset: NONE,
+            result_offset: 0,
+            leaf_slot: NONE,
+            leaf_id: 0,
+            result_stride: results.stride,
+            logit_offset: results.logit_offset,
+        }
+    }
 }
 
 /// How to lower a model.
