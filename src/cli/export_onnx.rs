@@ -2,6 +2,8 @@ use std::path::PathBuf;
 use std::process::ExitCode;
 
 use rlcnn::core::files::PathGuard;
+use rlcnn::core::layout::Layout;
+use rlcnn::interop::onnx::output_names;
 use rlcnn::interop::{export_onnx, ExportOptions};
 use rlcnn::ModelWeights;
 
@@ -12,7 +14,8 @@ pub struct Args {
     /// The rlcnn weights file to export.
     #[arg(long)]
     weights: PathBuf,
-    /// The folder to write root.onnx (and upper.onnx, lower.onnx for RL-CNN) into.
+    /// The folder to write root.onnx (and for RL-CNN one graph per leaf:
+    /// upper.onnx and lower.onnx for two groups, leaf1.onnx … for more) into.
     #[arg(long)]
     out: PathBuf,
     /// The order fc1 reads the flattened features in: chw flattens NCHW maps
@@ -61,8 +64,26 @@ pub fn run(args: Args) -> rlcnn::Result<ExitCode> {
         fold_batch_norm: args.fold_batch_norm,
     };
     let written = export_onnx(&weights, &args.out, options)?;
-    for path in &written {
-        eprintln!("wrote {}", path.display());
+    let paper = weights.metadata.layout == Layout::paper();
+    for (path, stage) in written.iter().zip(weights.model.stages()) {
+        if paper {
+            eprintln!("wrote {}", path.display());
+        } else {
+            // Another port's layout: what each graph's outputs are.
+            let names = output_names(&weights, stage).join(", ");
+            let root_of_two = stage.name == "root" && weights.model.leaves.len() == 2;
+            eprintln!(
+                "wrote {} (probabilities of {})",
+                path.display(),
+                if root_of_two {
+                    format!("{names}: the first group; its leaf runs at 0.5 and above")
+                } else if stage.name == "root" && weights.model.leaves.len() > 2 {
+                    format!("{names}; the most probable group's leaf runs")
+                } else {
+                    names
+                }
+            );
+        }
     }
     eprintln!(
         "{} as ONNX opset {}: input `window` [batch, 400, 6] in {}, outputs `logits` and `probabilities`",

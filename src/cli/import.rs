@@ -2,6 +2,7 @@ use std::path::PathBuf;
 use std::process::ExitCode;
 
 use rlcnn::core::files::PathGuard;
+use rlcnn::core::layout::Layout;
 use rlcnn::core::model::AXES;
 use rlcnn::core::weights::{FlattenOrder, Normalization, StorageDtype};
 use rlcnn::interop::{self, ImportOptions};
@@ -73,6 +74,12 @@ pub struct Args {
     /// P(upper), 0 or 1 (1 when left out, and import says so).
     #[arg(long, value_parser = clap::value_parser!(u8).range(0..=1))]
     root_upper_unit: Option<u8>,
+    /// The port layout the model localizes on (TOML: groups, regions,
+    /// points); recorded in the weights. Without it: the layout an rlcnn
+    /// ONNX export records, else the groups and regions the tensors' heads
+    /// give (the paper's layout for 2 × 4).
+    #[arg(long, value_name = "FILE.toml")]
+    layout: Option<PathBuf>,
 }
 
 /// `STAGE=PREFIX`: a stage rlcnn has and a tensor-name prefix, ending at a
@@ -81,9 +88,16 @@ fn stage_prefix(v: &str) -> Result<(String, String), String> {
     let (stage, prefix) = v
         .split_once('=')
         .ok_or("takes STAGE=PREFIX, e.g. root=model_root.")?;
-    if !["root", "upper", "lower"].contains(&stage) {
+    let numbered_leaf = stage
+        .strip_prefix("leaf")
+        .and_then(|n| n.parse::<usize>().ok())
+        .is_some_and(|n| {
+            (1..=rlcnn::core::layout::MAX_GROUPS).contains(&n) && stage == format!("leaf{n}")
+        });
+    if !["root", "upper", "lower"].contains(&stage) && !numbered_leaf {
         return Err(format!(
-            "stage `{stage}` is not one of rlcnn's: root, upper, lower"
+            "stage `{stage}` is not one of rlcnn's: root, upper, lower (two groups), leaf1 … leaf{} (more)",
+            rlcnn::core::layout::MAX_GROUPS
         ));
     }
     if prefix.is_empty() || prefix == "." {
@@ -143,6 +157,9 @@ pub fn run(args: Args) -> rlcnn::Result<ExitCode> {
     if let Some(fit) = &args.fit_normalization {
         guard.input("--fit-normalization", fit)?;
     }
+    if let Some(layout) = &args.layout {
+        guard.input("--layout", layout)?;
+    }
     guard.output("--out", &args.out)?;
     for (i, (stage, prefix)) in args.stage_prefixes.iter().enumerate() {
         for (other, other_prefix) in &args.stage_prefixes[..i] {
@@ -171,6 +188,7 @@ pub fn run(args: Args) -> rlcnn::Result<ExitCode> {
         stage_prefixes: args.stage_prefixes.clone(),
         layers: args.layers.clone(),
         root_upper_unit: args.root_upper_unit.map(usize::from),
+        layout: args.layout.as_deref().map(read_layout).transpose()?,
     };
     let imported = interop::import(&args.input, &options)?;
     let dtype = match args.dtype {
@@ -187,6 +205,16 @@ pub fn run(args: Args) -> rlcnn::Result<ExitCode> {
         dtype.as_str(),
         w.metadata.normalization.kind()
     );
+    if w.metadata.layout != Layout::paper() {
+        let l = &w.metadata.layout;
+        eprintln!(
+            "layout `{}`: {} group(s) ({}), regions {}",
+            l.name,
+            l.group_count(),
+            l.group_names().join(", "),
+            l.region_names().join(", ")
+        );
+    }
     for a in &imported.assumptions {
         eprintln!("assumed {a}");
     }
@@ -194,6 +222,19 @@ pub fn run(args: Args) -> rlcnn::Result<ExitCode> {
         eprintln!("note: {n}");
     }
     Ok(ExitCode::SUCCESS)
+}
+
+/// A layout TOML file, read and validated; the error names the file.
+pub fn read_layout(path: &std::path::Path) -> rlcnn::Result<Layout> {
+    rlcnn::core::files::require_regular_file(path)?;
+    let text = std::fs::read_to_string(path).map_err(|e| Error::InvalidInput {
+        path: path.to_path_buf(),
+        reason: format!("cannot read the layout: {e}"),
+    })?;
+    Layout::from_toml_str(&text).map_err(|e| Error::InvalidInput {
+        path: path.to_path_buf(),
+        reason: format!("not a layout: {e}"),
+    })
 }
 
 /// The normalization the options give, fitted or stated; `None` when none

@@ -16,12 +16,14 @@ mod hints;
 mod keras;
 pub mod onnx;
 mod order;
+mod shape;
 mod state_dict;
 mod structure;
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
+use crate::core::layout::Layout;
 use crate::core::model::{Architecture, Model};
 use crate::core::weights::{
     flatten_site, keys, reorder_flattened_columns, FlattenOrder, Metadata, ModelWeights,
@@ -63,6 +65,12 @@ pub struct ImportOptions {
     /// For a root ending in two softmax units: the unit that is P(upper)
     /// (0 or 1; taken as 1, and said, when `None`).
     pub root_upper_unit: Option<usize>,
+    /// The port layout the model localizes on (its groups the root's
+    /// classes, each group's regions a leaf's): wins over the one an rlcnn
+    /// export records; without either, the tensors' heads give the shape
+    /// (`Layout::from_shape`; the paper's layout for 2 × 4). The tensors
+    /// must fit it.
+    pub layout: Option<Layout>,
 }
 
 /// What a source file holds, before the rlcnn metadata is complete.
@@ -168,7 +176,7 @@ fn refuse_state_dict_options(source: &Path, options: &ImportOptions, what: &str)
 /// Fills the rlcnn metadata of `foreign` (options first, then what the
 /// source says, then stated defaults), converts `fc1` to channel-major
 /// order, and validates the whole like a weights file.
-pub fn complete(foreign: ForeignModel, options: &ImportOptions) -> Result<Imported> {
+pub fn complete(mut foreign: ForeignModel, options: &ImportOptions) -> Result<Imported> {
     let origin = foreign
         .files
         .first()
@@ -191,7 +199,20 @@ pub fn complete(foreign: ForeignModel, options: &ImportOptions) -> Result<Import
             )))
         }
     };
-    let model = Model::new(architecture);
+    let mut notes = Vec::new();
+    if architecture == Architecture::RlCnn {
+        notes.extend(shape::two_numbered_leaves_as_paper_names(
+            &mut foreign.tensors,
+        ));
+    }
+    let layout = layout_of(&foreign, options, architecture, &origin, &mut assumptions)?;
+    let model = Model::for_shape(architecture, &layout.shape()).map_err(|e| {
+        Error::InvalidArgument(format!(
+            "{}: the layout `{}` does not make a {architecture} model: {e}",
+            origin.display(),
+            layout.name
+        ))
+    })?;
     let has_flatten = model.stages().any(|s| flatten_site(s).is_some());
 
     let mut map = BTreeMap::new();
@@ -261,12 +282,20 @@ pub fn complete(foreign: ForeignModel, options: &ImportOptions) -> Result<Import
             crate::core::model::WINDOW_SAMPLES.to_string(),
         ),
         (keys::AXES, crate::core::model::AXIS_NAMES.join(",")),
-        (
-            keys::CLASSES,
-            crate::core::weights::region_class_names().join(","),
-        ),
     ] {
         map.insert(key.to_string(), source_meta(key).unwrap_or(default));
+    }
+    // The paper's layout is not written (files as before); any other is,
+    // and its region names are the classes.
+    if layout == Layout::paper() {
+        map.insert(
+            keys::CLASSES.to_string(),
+            source_meta(keys::CLASSES)
+                .unwrap_or_else(|| crate::core::weights::region_class_names().join(",")),
+        );
+    } else {
+        map.insert(keys::CLASSES.to_string(), layout.region_names().join(","));
+        map.insert(keys::LAYOUT.to_string(), layout.to_json());
     }
     match (&options.normalization, source_meta(keys::NORMALIZATION)) {
         (Some(n), _) => {
@@ -348,8 +377,17 @@ pub fn complete(foreign: ForeignModel, options: &ImportOptions) -> Result<Import
     }
 
     let mut tensors = foreign.tensors;
-    let mut notes = foreign.notes;
-    if architecture == Architecture::RlCnn {
+    notes.splice(0..0, foreign.notes);
+    if architecture == Architecture::RlCnn && layout.group_count() > 2 {
+        if options.root_upper_unit.is_some() {
+            return Err(Error::InvalidArgument(format!(
+                "{}: --root-upper-unit is for a root over two groups; this layout has {} ({}), whose root's softmax routes to the most probable",
+                origin.display(),
+                layout.group_count(),
+                layout.group_names().join(", ")
+            )));
+        }
+    } else if architecture == Architecture::RlCnn {
         let unit = options.root_upper_unit.unwrap_or(1);
         match hints::softmax_root_as_sigmoid(&mut tensors, unit) {
             Some(Ok(note)) if options.root_upper_unit.is_none() => assumptions.push(note),
@@ -401,6 +439,56 @@ pub fn complete(foreign: ForeignModel, options: &ImportOptions) -> Result<Import
         assumptions,
         notes,
     })
+}
+
+/// The layout of the imported model: `options.layout`, else the source's
+/// (an rlcnn export records it), else the one the tensors' heads imply
+/// (said among the assumptions unless it is the paper's). Refused where
+/// the tensors do not fit it, naming the tensor.
+fn layout_of(
+    foreign: &ForeignModel,
+    options: &ImportOptions,
+    architecture: Architecture,
+    origin: &Path,
+    assumptions: &mut Vec<String>,
+) -> Result<Layout> {
+    let (layout, whose) = match (&options.layout, foreign.metadata.get(keys::LAYOUT)) {
+        (Some(given), _) => (given.clone(), format!("--layout `{}`", given.name)),
+        (None, Some(json)) => match Layout::from_json(json) {
+            Ok(layout) => (layout, "the file's metadata `layout`".to_string()),
+            Err(e) => {
+                return Err(Error::InvalidWeights {
+                    path: origin.to_path_buf(),
+                    problems: vec![format!("metadata `{}`: {e}", keys::LAYOUT)],
+                })
+            }
+        },
+        (None, None) => {
+            // Heads that make no model (a transposed weight's 1024
+            // "regions") leave the paper's layout, and validation names
+            // the tensor.
+            let found = shape::of_tensors(architecture, &foreign.tensors)
+                .filter(|s| Model::for_shape(architecture, s).is_ok())
+                .unwrap_or_else(|| vec![4, 4]);
+            let layout = shape::implied(architecture, &found);
+            if layout != Layout::paper() {
+                assumptions.push(format!(
+                    "layout: {} group(s) of {} region(s), named {} (from the tensors' heads; give --layout FILE.toml for the port's own groups, regions and points)",
+                    found.len(),
+                    found.iter().map(usize::to_string).collect::<Vec<_>>().join(", "),
+                    layout.region_names().join(",")
+                ));
+            }
+            return Ok(layout);
+        }
+    };
+    match shape::misfit(architecture, &foreign.tensors, &layout, &whose) {
+        Some(why) => Err(Error::InvalidArgument(format!(
+            "{}: {why}",
+            origin.display()
+        ))),
+        None => Ok(layout),
+    }
 }
 
 /// Metadata key recording what an imported file was converted from.

@@ -7,7 +7,7 @@ use std::collections::BTreeMap;
 use std::path::Path;
 
 use super::order::{place, Module, Pins};
-use super::structure::{architecture_of, name_stage, FoundLayer};
+use super::structure::{architecture_of, is_stage_name, name_stage, stage_order, FoundLayer};
 use super::{
     parse_safetensors, safetensors_f32, safetensors_metadata, ForeignModel, ImportOptions,
 };
@@ -136,7 +136,7 @@ fn stage_tensors(
     }
     let staged = |ts: &BTreeMap<String, Tensor>| {
         ts.keys()
-            .any(|n| STAGES.iter().any(|s| n.starts_with(&format!("{s}."))))
+            .any(|n| n.split_once('.').is_some_and(|(s, _)| is_stage_name(s)))
     };
     let identity = |ts: &BTreeMap<String, Tensor>| -> BTreeMap<String, String> {
         ts.keys().map(|n| (n.clone(), n.clone())).collect()
@@ -158,7 +158,7 @@ fn stage_tensors(
     if staged(&tensors) {
         let unknown: Vec<String> = stage_like(&tensors)
             .into_iter()
-            .filter(|p| !STAGES.iter().any(|s| *p == format!("{s}.")))
+            .filter(|p| !is_stage_name(p.trim_end_matches('.')))
             .collect();
         if !unknown.is_empty() {
             let missing: Vec<&str> = STAGES
@@ -269,8 +269,16 @@ pub(super) fn bounded_list(items: &[String], max: usize) -> String {
     }
 }
 
-/// The architecture rlcnn's tensor names say.
+/// The architecture rlcnn's tensor names say (leaves `leaf1.` … are an
+/// RL-CNN's over three or more groups).
 fn infer_architecture(tensors: &BTreeMap<String, Tensor>) -> Option<Architecture> {
+    let numbered_leaves = tensors.keys().any(|n| {
+        n.split_once('.')
+            .is_some_and(|(s, _)| super::structure::leaf_number(s).is_some())
+    });
+    if numbered_leaves {
+        return Some(Architecture::RlCnn);
+    }
     crate::core::weights::architecture_from_names(
         tensors
             .iter()
@@ -278,12 +286,17 @@ fn infer_architecture(tensors: &BTreeMap<String, Tensor>) -> Option<Architecture
     )
 }
 
-/// Whether the tensors carry exactly the names `architecture`'s model expects.
+/// Whether the tensors carry exactly the names `architecture`'s model
+/// expects, for the groups and regions the tensors' heads give.
 fn has_rlcnn_names(tensors: &BTreeMap<String, Tensor>, architecture: Option<Architecture>) -> bool {
     let Some(architecture) = architecture else {
         return false;
     };
-    let model = Model::new(architecture);
+    // Heads that make no model (a transposed weight) are checked against
+    // the paper's shape: the names are what matters here.
+    let model = super::shape::of_tensors(architecture, tensors)
+        .and_then(|shape| Model::for_shape(architecture, &shape).ok())
+        .unwrap_or_else(|| Model::new(architecture));
     let expected: Vec<String> = model
         .stages()
         .flat_map(|s| s.tensors())
@@ -357,7 +370,7 @@ fn map_by_structure(
     };
     // rlcnn's stages first, in its order, so a question is asked of the root first.
     let mut stages: Vec<(String, StageModules)> = stages.into_iter().collect();
-    stages.sort_by_key(|(s, _)| STAGES.iter().position(|r| r == s).unwrap_or(STAGES.len()));
+    stages.sort_by_key(|(s, _)| stage_order(s));
     let mut questions: Vec<(String, String)> = Vec::new();
     for (stage, modules) in stages {
         let mut found = Vec::new();

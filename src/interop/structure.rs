@@ -25,15 +25,55 @@ pub enum FoundLayer {
     },
 }
 
-/// What one stage's layers make.
+/// What one stage's layers make, with the number of its outputs.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum StageKind {
-    /// RL-CNN's root: two convs, three dense layers ending in one output.
-    RlCnnRoot,
-    /// An RL-CNN leaf: two convs, two dense layers ending in four outputs.
-    RlCnnLeaf,
-    /// A whole single-stage model.
-    SingleStage(Architecture),
+    /// RL-CNN's root: two convs with batch norms, three dense layers ending
+    /// in one output (two groups; or two softmax units) or one per group.
+    RlCnnRoot {
+        /// The last dense layer's outputs.
+        outputs: usize,
+    },
+    /// Two convs (with batch norms or not) and two dense layers: an RL-CNN
+    /// leaf over its group's regions, or a whole BN-DCNN / DCNN (as the
+    /// root) over every region.
+    Cnn {
+        /// Whether the convolutions have batch norms.
+        batch_norm: bool,
+        /// The last dense layer's outputs (regions).
+        outputs: usize,
+    },
+    /// A whole recurrent single-stage model over `outputs` regions.
+    Recurrent {
+        /// LSTM, GRU or their bidirectional forms.
+        architecture: Architecture,
+        /// The dense head's outputs (regions).
+        outputs: usize,
+    },
+}
+
+/// Whether `name` is a stage of an RL-CNN: `root`, `upper`, `lower` (two
+/// groups) or `leaf1` … `leaf16`.
+pub fn is_stage_name(name: &str) -> bool {
+    matches!(name, "root" | "upper" | "lower") || leaf_number(name).is_some()
+}
+
+/// `N` of a stage named `leafN` (1 ≤ N ≤ the most groups a layout has).
+pub fn leaf_number(name: &str) -> Option<usize> {
+    let n: usize = name.strip_prefix("leaf")?.parse().ok()?;
+    let canonical = name == format!("leaf{n}");
+    (canonical && (1..=crate::core::layout::MAX_GROUPS).contains(&n)).then_some(n)
+}
+
+/// The order stages are listed and read in: the root, the paper's leaves,
+/// then `leaf1`, `leaf2`, … by number; other names last.
+pub fn stage_order(name: &str) -> usize {
+    match name {
+        "root" => 0,
+        "upper" => 1,
+        "lower" => 2,
+        other => leaf_number(other).map_or(usize::MAX, |n| 2 + n),
+    }
 }
 
 /// A stage named: its kind, its tensors under the stage prefix, and the
@@ -50,8 +90,10 @@ pub struct NamedStage {
 }
 
 /// The stage's kind and its tensors named under `prefix`. RL-CNN stages
-/// without batch norms are taken as exported with the batch norms folded
-/// into the convolutions (as `torch.onnx.export` does in eval mode).
+/// without batch norms (a root of three dense layers; any stage but the
+/// root with two) are taken as exported with the batch norms folded into
+/// the convolutions (as `torch.onnx.export` does in eval mode); a root of
+/// two dense layers without them is a DCNN.
 pub fn name_stage(prefix: &str, mut layers: Vec<FoundLayer>) -> Result<NamedStage, String> {
     let convs_only = layers
         .iter()
@@ -66,8 +108,13 @@ pub fn name_stage(prefix: &str, mut layers: Vec<FoundLayer>) -> Result<NamedStag
         })
         .collect();
     // A root may end in two softmax units instead of one sigmoid
-    // (`crate::interop::complete` converts it exactly).
-    let rl_cnn_stage = matches!(dense_outputs.as_slice(), [_, _, 1 | 2] | [_, 4]);
+    // (`crate::interop::complete` converts it exactly), or in one unit per
+    // group; a leaf in one unit per region of its group.
+    let rl_cnn_stage = match dense_outputs.as_slice() {
+        [_, _, _] => true,
+        [_, _] => prefix != "root",
+        _ => false,
+    };
     let mut folded_batch_norms = Vec::new();
     if convs_only && rl_cnn_stage {
         folded_batch_norms = insert_identity_batch_norms(&mut layers)
@@ -136,21 +183,30 @@ fn name_layers(
         },
         last_outputs.map_or("none".to_string(), |n| n.to_string())
     );
+    let most = crate::core::layout::MAX_GROUPS * crate::core::layout::MAX_REGIONS_PER_GROUP;
     let kind = match (recurrent, convs, bns, denses, last_outputs) {
-        (Some((cell, d)), 0, 0, 1, Some(8)) => StageKind::SingleStage(match (cell, d) {
-            (RecurrentCell::Lstm, 1) => Architecture::Lstm,
-            (RecurrentCell::Lstm, _) => Architecture::BiLstm,
-            (RecurrentCell::Gru, 1) => Architecture::Gru,
-            (RecurrentCell::Gru, _) => Architecture::BiGru,
-        }),
-        (None, 2, 2, 3, Some(1 | 2)) => StageKind::RlCnnRoot,
-        (None, 2, 2, 2, Some(4)) => StageKind::RlCnnLeaf,
-        (None, 2, 2, 2, Some(8)) => StageKind::SingleStage(Architecture::BnDcnn),
-        (None, 2, 0, 2, Some(8)) => StageKind::SingleStage(Architecture::Dcnn),
+        (Some((cell, d)), 0, 0, 1, Some(outputs @ 1..)) if outputs <= most => {
+            StageKind::Recurrent {
+                architecture: match (cell, d) {
+                    (RecurrentCell::Lstm, 1) => Architecture::Lstm,
+                    (RecurrentCell::Lstm, _) => Architecture::BiLstm,
+                    (RecurrentCell::Gru, 1) => Architecture::Gru,
+                    (RecurrentCell::Gru, _) => Architecture::BiGru,
+                },
+                outputs,
+            }
+        }
+        (None, 2, 2, 3, Some(outputs @ 1..)) if outputs <= crate::core::layout::MAX_GROUPS => {
+            StageKind::RlCnnRoot { outputs }
+        }
+        (None, 2, 2 | 0, 2, Some(outputs @ 1..)) if outputs <= most => StageKind::Cnn {
+            batch_norm: bns == 2,
+            outputs,
+        },
         _ => {
             let whole = convs > 2 || denses > 3;
             return Err(format!(
-                "found {summary}{}: not a stage of any of rlcnn's architectures (RL-CNN root: 2 conv + 2 batch norm + 3 dense ending in 1; leaf: 2 + 2 + 2 ending in 4; BN-DCNN/DCNN: 2 conv (+ 2 batch norm) + 2 dense ending in 8; LSTM/GRU (bidirectional or not) + 1 dense ending in 8)",
+                "found {summary}{}: not a stage of any of rlcnn's architectures (RL-CNN root: 2 conv + 2 batch norm + 3 dense ending in 1, or one per group for 3 or more; leaf: 2 + 2 + 2 ending in its group's regions, 4 in the paper; BN-DCNN/DCNN: 2 conv (+ 2 batch norm) + 2 dense ending in the regions, 8 in the paper; LSTM/GRU (bidirectional or not) + 1 dense ending in the regions)",
                 if whole {
                     " (more layers than one stage has: is this a whole RL-CNN in one graph or module? rlcnn reads one per stage: root, upper and lower, e.g. torch.onnx.export(model.root, x, \"onnx/root.onnx\") and the same for model.upper and model.lower, then import the folder)"
                 } else {
@@ -200,19 +256,65 @@ fn name_layers(
     Ok((kind, tensors))
 }
 
-/// The architecture of a model whose stages are `kinds`, by prefix.
+/// The architecture of a model whose stages are `kinds`, by prefix: an
+/// RL-CNN's root with its leaves (`upper` and `lower` for two groups, or
+/// `leaf1` … `leafG`, one per root output for three or more), or one
+/// single-stage root.
 pub fn architecture_of(kinds: &BTreeMap<String, StageKind>) -> Result<Architecture, String> {
     let get = |k: &str| kinds.get(k).copied();
-    match (get("root"), get("upper"), get("lower"), kinds.len()) {
-        (Some(StageKind::RlCnnRoot), Some(StageKind::RlCnnLeaf), Some(StageKind::RlCnnLeaf), 3) => {
+    let leaves: Vec<(&String, StageKind)> = kinds
+        .iter()
+        .filter(|(name, _)| name.as_str() != "root")
+        .map(|(name, kind)| (name, *kind))
+        .collect();
+    let all_leaves = leaves.iter().all(|(_, k)| {
+        matches!(
+            k,
+            StageKind::Cnn {
+                batch_norm: true,
+                ..
+            }
+        )
+    });
+    let numbered: Vec<usize> = leaves.iter().filter_map(|(n, _)| leaf_number(n)).collect();
+    let numbered_in_order =
+        numbered.len() == leaves.len() && (1..=numbered.len()).all(|n| numbered.contains(&n));
+    match (get("root"), get("upper"), get("lower")) {
+        (Some(StageKind::RlCnnRoot { outputs: 1 | 2 }), Some(_), Some(_))
+            if leaves.len() == 2 && all_leaves =>
+        {
             Ok(Architecture::RlCnn)
         }
-        (Some(StageKind::SingleStage(a)), None, None, 1) => Ok(a),
-        (Some(StageKind::RlCnnRoot), _, _, _) => Err(
-            "the root is RL-CNN's, so the upper and lower leaves must come with it (root, upper, lower): a folder of root.onnx, upper.onnx and lower.onnx, one graph per stage (torch.onnx.export(model.root, x, \"onnx/root.onnx\"), the same for model.upper and model.lower), or a state_dict with all three".into(),
+        (Some(StageKind::RlCnnRoot { outputs }), None, None)
+            if numbered_in_order && all_leaves && leaves.len() >= 2 =>
+        {
+            let groups = leaves.len();
+            if outputs == groups || (groups == 2 && outputs <= 2) {
+                Ok(Architecture::RlCnn)
+            } else {
+                Err(format!(
+                    "the root routes between {outputs} groups (its last layer's outputs), but there are {groups} leaves (leaf1 … leaf{groups}): an RL-CNN has one leaf per group"
+                ))
+            }
+        }
+        (Some(StageKind::Cnn { batch_norm: true, .. }), None, None) if kinds.len() == 1 => {
+            Ok(Architecture::BnDcnn)
+        }
+        (Some(StageKind::Cnn { batch_norm: false, .. }), None, None) if kinds.len() == 1 => {
+            Ok(Architecture::Dcnn)
+        }
+        (Some(StageKind::Recurrent { architecture, .. }), None, None) if kinds.len() == 1 => {
+            Ok(architecture)
+        }
+        (Some(StageKind::RlCnnRoot { .. }), _, _) if leaves.is_empty() => Err(
+            "the root is RL-CNN's, so the upper and lower leaves must come with it (root, upper, lower; or leaf1 … leafG for 3 or more groups): a folder of root.onnx, upper.onnx and lower.onnx, one graph per stage (torch.onnx.export(model.root, x, \"onnx/root.onnx\"), the same for model.upper and model.lower), or a state_dict with all three".into(),
         ),
+        (Some(StageKind::RlCnnRoot { .. }), _, _) => Err(format!(
+            "stages {:?} do not make an RL-CNN: its leaves are upper and lower (two groups) or leaf1 … leafG (one per group, numbered from 1), each 2 conv + 2 batch norm + 2 dense",
+            kinds
+        )),
         _ => Err(format!(
-            "stages {:?} do not make a model: RL-CNN needs root, upper and lower; the baselines one root",
+            "stages {:?} do not make a model: RL-CNN needs root, upper and lower (or leaf1 … leafG); the baselines one root",
             kinds
         )),
     }

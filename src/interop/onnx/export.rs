@@ -11,6 +11,7 @@ use super::proto::{
     TypeProto, TypeProtoTensor, ValueInfoProto,
 };
 use super::{gates, meta_keys, INPUT_NAME, LOGITS_NAME, OPSET, PROBABILITIES_NAME};
+use crate::core::layout::Layout;
 use crate::core::model::{
     recurrent_tensor_names, Activation, Layer, Shape, Stage, AXES, BATCH_NORM_TENSORS,
     WINDOW_SAMPLES,
@@ -51,7 +52,8 @@ impl Default for ExportOptions {
 }
 
 /// Writes each stage of `weights` as an ONNX model under `dir` (created if
-/// missing): `root.onnx`, and for RL-CNN `upper.onnx` and `lower.onnx`.
+/// missing): `root.onnx`, and for RL-CNN one file per leaf, `upper.onnx`
+/// and `lower.onnx` for two groups, `leaf1.onnx` … for more.
 /// Each takes `window` `[batch, 400, 6]` (f32) and gives `logits` and
 /// `probabilities` `[batch, outputs]`. Returns the files written; an existing
 /// file is replaced only through a temporary file renamed when whole.
@@ -266,14 +268,15 @@ pub fn stage_model(weights: &ModelWeights, stage: &Stage, options: ExportOptions
             value_info_2d(PROBABILITIES_NAME, outputs_len),
         ],
         doc_string: format!(
-            "rlcnn {} stage `{}`: window [batch, 400, 6] ({}) → logits and probabilities [batch, {outputs_len}]",
+            "rlcnn {} stage `{}`: window [batch, 400, 6] ({}) → logits and probabilities [batch, {outputs_len}]{}",
             weights.model.architecture.paper_name(),
             stage.name,
             if options.normalization_in_graph {
                 "recorded units; the graph normalizes"
             } else {
                 "normalized as the metadata says"
-            }
+            },
+            layout_note(weights, stage)
         ),
     };
     ModelProto {
@@ -320,8 +323,57 @@ fn weight_shape(d: &crate::core::model::Dense) -> [usize; 2] {
     [d.out_features, d.in_features]
 }
 
+/// What each of `stage`'s outputs is, by the layout's names: the root of a
+/// two-group RL-CNN gives P(first group); one over more groups a
+/// probability per group; a leaf one per region of its group; a
+/// single-stage model one per region of the face.
+pub fn output_names(weights: &ModelWeights, stage: &Stage) -> Vec<String> {
+    let layout = &weights.metadata.layout;
+    let model = &weights.model;
+    let owned = |names: Vec<&str>| names.into_iter().map(str::to_string).collect();
+    if model.leaves.is_empty() {
+        return owned(layout.region_names());
+    }
+    match model.leaves.iter().position(|l| l.name == stage.name) {
+        Some(g) => layout
+            .groups
+            .get(g)
+            .map(|group| group.regions.iter().map(|r| r.name.clone()).collect())
+            .unwrap_or_default(),
+        None if layout.group_count() == 2 => owned(layout.group_names()[..1].to_vec()),
+        None => owned(layout.group_names()),
+    }
+}
+
+/// For a layout other than the paper's (whose files stay as they were):
+/// what the outputs are, and how a root over three or more groups routes.
+fn layout_note(weights: &ModelWeights, stage: &Stage) -> String {
+    if weights.metadata.layout == Layout::paper() {
+        return String::new();
+    }
+    let names = output_names(weights, stage).join(", ");
+    let model = &weights.model;
+    let routing = if stage.name == model.root.name && model.leaves.len() > 2 {
+        "; the leaf of the most probable group runs (argmax, the first on ties)"
+    } else if stage.name == model.root.name && model.leaves.len() == 2 {
+        "; the first group's leaf runs when it is at least 0.5"
+    } else {
+        ""
+    };
+    let what = if stage.name == model.root.name && model.leaves.len() == 2 {
+        format!("P({names})")
+    } else {
+        names
+    };
+    format!(
+        " ({what} of layout `{}`{routing})",
+        weights.metadata.layout.name
+    )
+}
+
 /// The weights' metadata with the graph's own facts: which stage, in which
-/// flatten order, and whether the graph normalizes.
+/// flatten order, and whether the graph normalizes; for a layout other
+/// than the paper's, what the outputs are.
 fn metadata_props(
     weights: &ModelWeights,
     stage: &Stage,
@@ -338,6 +390,12 @@ fn metadata_props(
         meta_keys::NORMALIZATION_IN_GRAPH.into(),
         options.normalization_in_graph.to_string(),
     );
+    if weights.metadata.layout != Layout::paper() {
+        map.insert(
+            meta_keys::OUTPUTS.into(),
+            output_names(weights, stage).join(","),
+        );
+    }
     map.into_iter()
         .map(|(key, value)| StringStringEntryProto { key, value })
         .collect()

@@ -7,7 +7,7 @@ pub mod proto;
 mod read;
 mod tensor;
 
-pub use export::{export_onnx, stage_model, ExportOptions};
+pub use export::{export_onnx, output_names, stage_model, ExportOptions};
 pub use read::read_onnx;
 
 /// The opset the graphs are written for: 17 has every op used (LSTM/GRU,
@@ -18,15 +18,20 @@ pub const OPSET: i64 = 17;
 pub const INPUT_NAME: &str = "window";
 /// The graphs' first output: the head's logits (before sigmoid or softmax).
 pub const LOGITS_NAME: &str = "logits";
-/// The graphs' second output: P(upper) for the root, class probabilities otherwise.
+/// The graphs' second output: P(upper) (the first group) for a two-group
+/// root, class probabilities otherwise (see `meta_keys::OUTPUTS`).
 pub const PROBABILITIES_NAME: &str = "probabilities";
 
 /// Metadata keys that exist only in the ONNX files (besides the weights file's).
 pub mod meta_keys {
-    /// The stage the graph is (`root`, `upper`, `lower`).
+    /// The stage the graph is (`root`, `upper`, `lower`, `leaf1`, …).
     pub const STAGE: &str = "rlcnn_stage";
     /// `true` when the graph normalizes its input itself.
     pub const NORMALIZATION_IN_GRAPH: &str = "rlcnn_normalization_in_graph";
+    /// What each output is, comma-separated, by the layout's names (the
+    /// groups for a root, the group's regions for a leaf); written only for
+    /// a layout other than the paper's.
+    pub const OUTPUTS: &str = "rlcnn_outputs";
 }
 
 /// Gate orders of the recurrent cells in each framework, and the

@@ -27,10 +27,11 @@ const STAGE_FILES: [(&str, &[&str]); 3] = [
 ];
 
 /// Reads one `.onnx` file (a single-stage model, or one stage) or a folder
-/// of stage files.
+/// of stage files (`root.onnx` with `upper.onnx` and `lower.onnx`, or with
+/// `leaf1.onnx` … `leafG.onnx` for three or more groups).
 pub fn read_onnx(source: &Path) -> Result<ForeignModel> {
     let files: Vec<(String, PathBuf)> = if source.is_dir() {
-        let found: Vec<(String, PathBuf)> = STAGE_FILES
+        let mut found: Vec<(String, PathBuf)> = STAGE_FILES
             .iter()
             .filter_map(|(stage, names)| {
                 names
@@ -40,6 +41,26 @@ pub fn read_onnx(source: &Path) -> Result<ForeignModel> {
                     .map(|p| (stage.to_string(), p))
             })
             .collect();
+        // Numbered leaves, from leaf1 on until one is missing; a later one
+        // past the gap is named so the model is not read short.
+        let numbered = |n: usize| source.join(format!("leaf{n}.onnx"));
+        let mut n = 1;
+        while n <= crate::core::layout::MAX_GROUPS && numbered(n).is_file() {
+            found.push((format!("leaf{n}"), numbered(n)));
+            n += 1;
+        }
+        if let Some(after_gap) = (n + 1..=crate::core::layout::MAX_GROUPS)
+            .map(numbered)
+            .find(|p| p.is_file())
+        {
+            return Err(Error::input(
+                source,
+                format!(
+                    "the folder holds {} but no leaf{n}.onnx: the leaves are numbered leaf1 … leafG without a gap, one per group",
+                    after_gap.display()
+                ),
+            ));
+        }
         if found.is_empty() {
             return Err(Error::input(
                 source,
