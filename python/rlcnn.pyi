@@ -33,7 +33,22 @@ class Answers(TypedDict):
     leaf_probs: npt.NDArray[np.float32]
     region: npt.NDArray[np.int64]
     p_region: npt.NDArray[np.float32]
+    group: npt.NDArray[np.int64]
+    group_name: npt.NDArray[np.str_]
+    p_group: npt.NDArray[np.float32]
+    region_name: npt.NDArray[np.str_]
     reason: npt.NDArray[np.str_]
+
+class LayoutGroup(TypedDict):
+    name: str
+    regions: list[str]
+
+class Layout(TypedDict):
+    name: str
+    groups: list[LayoutGroup]
+    group_names: list[str]
+    region_names: list[str]
+    shape: list[int]
 
 class Event:
     """One collision the monitor found."""
@@ -41,7 +56,10 @@ class Event:
     onset_sample: int
     onset_time_s: float
     region: Optional[int]
+    region_name: Optional[str]
     p_region: Optional[float]
+    group: Optional[int]
+    group_name: Optional[str]
     p_upper: Optional[float]
     reason: str
     decision_latency_ms: Optional[float]
@@ -66,6 +84,9 @@ class Localizer:
     """Validates, normalizes (as the weights' metadata says) and localizes windows."""
 
     backend: str
+    layout: Layout
+    """The port layout: groups and their regions, named; ``region_names``
+    in global order (an answer's ``region`` indexes it)."""
     def __init__(
         self,
         weights_path: str,
@@ -80,8 +101,12 @@ class Localizer:
         core; at most 4 per core (at least 8), else ``ValueError``."""
     def localize(self, x: npt.ArrayLike) -> Union[Answers, dict]:
         """Localizes ``[N, 400, 6]`` windows (or one ``[400, 6]``, returning
-        scalars). Rejected windows have region -1, NaN probabilities, half ""
-        and the reason; scored ones reason "". The GIL is released meanwhile."""
+        scalars). ``half``/``group_name`` name the group, ``region_name`` the
+        region, from the layout; ``leaf_probs`` has a column per region of
+        the largest group (4 in the paper's layout; NaN past a smaller
+        group's). Rejected windows have region and group -1, NaN
+        probabilities, half "" and the reason; scored ones reason "". The
+        GIL is released meanwhile."""
     def monitor(self, inline: bool = False) -> Monitor:
         """A collision monitor on this localizer (``inline``: localize in the
         push that completes a window instead of on the monitor's thread)."""

@@ -114,3 +114,71 @@ fn monitor_reports_bad_input_with_its_exit_code() {
         stderr(&out)
     );
 }
+
+#[test]
+fn monitor_names_the_groups_and_regions_of_another_layout() {
+    use rlcnn::core::layout::Layout;
+    use rlcnn::core::model::Architecture;
+    use rlcnn::core::weights::{InitOptions, ModelWeights, StorageDtype};
+    let dir = tempfile::tempdir().unwrap();
+    let mut layout = Layout::from_shape(&[4, 2, 3]);
+    layout.name = "three-face".into();
+    for (g, group) in layout.groups.iter_mut().enumerate() {
+        group.name = ["top", "side", "bottom"][g].into();
+        for (k, region) in group.regions.iter_mut().enumerate() {
+            region.name = format!("{}{}", &group.name[..1], k + 1);
+        }
+    }
+    let mut w = ModelWeights::random_for_layout(
+        Architecture::RlCnn,
+        &layout,
+        InitOptions {
+            seed: 3,
+            randomize_statistics: true,
+        },
+    )
+    .unwrap();
+    w.metadata.normalization = ModelWeights::load(SHIPPED).unwrap().metadata.normalization;
+    let weights = dir.path().join("three.safetensors");
+    w.save(&weights, StorageDtype::F16).unwrap();
+    let json = dir.path().join("monitor.json");
+    let out = rlcnn(&[
+        "monitor",
+        "weights/samples/p01-t000.csv",
+        "--weights",
+        s(&weights),
+        "--pace",
+        "fast",
+        "--backend",
+        "cpu",
+        "--threads",
+        "1",
+        "--json",
+        s(&json),
+    ]);
+    assert!(out.status.success(), "{}", stderr(&out));
+    let text = stdout(&out);
+    let line = text
+        .lines()
+        .find(|l| l.contains("collision at sample 560 ("))
+        .unwrap_or_else(|| panic!("{text}"));
+    // `… : B2 p=0.412 (group bottom P=0.377), decided in …`
+    let answer = line.split("s): ").nth(1).unwrap();
+    let region = answer.split(' ').next().unwrap();
+    let index = layout
+        .region_index(region)
+        .unwrap_or_else(|| panic!("{region} is not the layout's: {line}"));
+    let (group, _) = layout.group_of_region(index).unwrap();
+    assert!(
+        answer.contains(&format!("(group {} P=", layout.groups[group].name)),
+        "{line}"
+    );
+    let report: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
+    assert_eq!(report["layout"]["name"], "three-face");
+    assert_eq!(report["layout"]["groups"][2]["name"], "bottom");
+    assert_eq!(
+        report["layout"]["groups"][1]["regions"],
+        serde_json::json!(["s1", "s2"])
+    );
+}

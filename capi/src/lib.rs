@@ -19,8 +19,10 @@
 //! cbindgen (`capi/cbindgen.toml`).
 
 mod handles;
+mod layout;
 mod monitor;
 
+pub use layout::*;
 pub use monitor::*;
 
 use std::cell::RefCell;
@@ -34,6 +36,7 @@ use rlcnn::core::window::WINDOW_VALUES;
 use rlcnn::{Localizer, Rejection, Scored};
 
 use handles::Kind;
+use layout::LayoutNames;
 
 /// Values in one window: 400 samples × 6 axes, sample-major.
 pub const RLCNN_WINDOW_VALUES: usize = 2400;
@@ -120,32 +123,61 @@ pub enum RlcnnRejection {
     TooCloseToEdge = 3,
 }
 
-/// One window's answer.
+/// The version of this header's structs and calls: 2 since `RlcnnResult`
+/// holds any port layout's answer (16 leaf probabilities and their count,
+/// the group). A program built against another version must be rebuilt;
+/// compare with `rlcnn_abi_version()` at run time.
+pub const RLCNN_ABI_VERSION: u32 = 2;
+/// The most groups a layout has (the root's classes).
+pub const RLCNN_MAX_GROUPS: usize = 16;
+/// The most regions one group has (one leaf's classes): `p_leaf`'s capacity.
+pub const RLCNN_MAX_REGIONS_PER_GROUP: usize = 16;
+
+const _: () = assert!(RLCNN_MAX_GROUPS == rlcnn::core::layout::MAX_GROUPS);
+const _: () = assert!(RLCNN_MAX_REGIONS_PER_GROUP == rlcnn::core::layout::MAX_REGIONS_PER_GROUP);
+
+/// One window's answer. Groups and regions are the model's layout's
+/// (`rlcnn_localizer_layout` names them); for the paper's 2 × 4 layout
+/// every field means what it did before `group` came.
 #[repr(C)]
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct RlcnnResult {
     /// `RLCNN_REJECTION_NONE` when scored; else why not, and the other
-    /// fields but `sample` and `axis` are zero (region -1).
+    /// fields but `sample` and `axis` are zero (region and group -1).
     pub rejection: RlcnnRejection,
     /// Rejected: the first bad value's sample (or the onset); else 0.
     pub sample: u64,
     /// Rejected for a value: its axis (0–5); else -1.
     pub axis: i32,
-    /// P(upper half), the root's output.
+    /// P(upper half), the root's output: the probability of group 0.
     pub p_upper: f32,
-    /// The half: 0 upper, 1 lower.
+    /// The half: 0 upper, 1 lower; for a layout of other than two groups,
+    /// the group (as `group`).
     pub half: i32,
-    /// The leaf's four region probabilities, in region order within the half.
-    pub p_leaf: [f32; 4],
-    /// The region, 0 (R1) to 7 (R8); -1 when rejected.
+    /// The chosen group's region probabilities, in region order within the
+    /// group: the first `p_leaf_count`, the rest 0.
+    pub p_leaf: [f32; RLCNN_MAX_REGIONS_PER_GROUP],
+    /// How many of `p_leaf` hold the group's regions (4 in the paper's layout).
+    pub p_leaf_count: u32,
+    /// The region, a global index in the layout (0 (R1) to 7 (R8) in the
+    /// paper's); -1 when rejected.
     pub region: i32,
     /// Probability of `region` within its leaf.
     pub p_region: f32,
+    /// The group the answer lies in (the leaf that ran), 0-based; -1 when
+    /// rejected.
+    pub group: i32,
+    /// Probability of `group`: the root's (for a single-stage model the
+    /// summed probability of the group's regions).
+    pub p_group: f32,
 }
 
 /// A localizer (opaque).
 pub struct RlcnnLocalizer {
     localizer: Arc<Localizer>,
+    /// The layout's names as C strings, made once (`rlcnn_localizer_layout`
+    /// hands out pointers into them).
+    names: LayoutNames,
     /// Kept between calls so a batch call allocates nothing once it has
     /// seen a batch size.
     answers: Mutex<Vec<Scored>>,
@@ -208,9 +240,12 @@ pub(crate) fn no_answer() -> RlcnnResult {
         axis: -1,
         p_upper: 0.0,
         half: 0,
-        p_leaf: [0.0; 4],
+        p_leaf: [0.0; RLCNN_MAX_REGIONS_PER_GROUP],
+        p_leaf_count: 0,
         region: -1,
         p_region: 0.0,
+        group: -1,
+        p_group: 0.0,
     }
 }
 
@@ -218,8 +253,7 @@ pub(crate) fn result_of(answer: &Scored) -> RlcnnResult {
     let empty = no_answer();
     match answer {
         Ok(l) => {
-            // The paper's 2 × 4 fields: the first four leaf probabilities.
-            let mut p_leaf = [0.0; 4];
+            let mut p_leaf = [0.0; RLCNN_MAX_REGIONS_PER_GROUP];
             for (o, p) in p_leaf.iter_mut().zip(&l.p_leaf) {
                 *o = *p;
             }
@@ -227,8 +261,11 @@ pub(crate) fn result_of(answer: &Scored) -> RlcnnResult {
                 p_upper: l.p_upper,
                 half: l.group as i32,
                 p_leaf,
+                p_leaf_count: l.p_leaf.len() as u32,
                 region: l.region.index() as i32,
                 p_region: l.p_region,
+                group: l.group as i32,
+                p_group: l.p_group(),
                 ..empty
             }
         }
@@ -377,8 +414,10 @@ pub unsafe extern "C" fn rlcnn_localizer_new(
         // 0 (every core) and the bound are the library's, as for the CLI.
         builder = builder.threads(options.threads as usize);
         let localizer = builder.build().map_err(failed)?;
+        let names = LayoutNames::of(localizer.layout());
         let handle = Box::into_raw(Box::new(RlcnnLocalizer {
             localizer: Arc::new(localizer),
+            names,
             answers: Mutex::new(Vec::new()),
         }));
         handles::register(handle, Kind::Localizer);

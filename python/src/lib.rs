@@ -17,6 +17,7 @@
 //!   checked first, and allocations that scale with the input are fallible.
 
 mod arrays;
+mod columns;
 
 use std::path::PathBuf;
 use std::sync::{Arc, Mutex};
@@ -28,7 +29,9 @@ use pyo3::prelude::*;
 use pyo3::types::{PyDict, PyList};
 
 use arrays::read_array;
+use columns::{layout_dict, Columns};
 use rlcnn::backend::{BackendChoice, Precision};
+use rlcnn::core::layout::Layout;
 use rlcnn::core::model::{AXES, WINDOW_SAMPLES};
 use rlcnn::core::window::WINDOW_VALUES;
 use rlcnn::monitor::{wait_timeout_s, Execution};
@@ -171,12 +174,26 @@ impl PyLocalizer {
         self.inner.backend().describe()
     }
 
+    /// The port layout the model localizes on: a dict with `name`,
+    /// `groups` (each `{"name": …, "regions": [...]}`), `group_names`,
+    /// `region_names` (global order: `localize`'s `region` indexes it) and
+    /// `shape` (regions per group).
+    #[getter]
+    fn layout<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyDict>> {
+        layout_dict(py, self.inner.layout())
+    }
+
     /// Localizes `x`, float32 or float64, `[N, 400, 6]` or `[400, 6]`.
-    /// Returns a dict: `p_upper` [N], `half` [N] ("U", "L"; "" when
-    /// rejected), `leaf_probs` [N, 4], `region` [N] (0 = R1 … 7 = R8; -1
-    /// when rejected), `p_region` [N], `reason` [N] ("" when scored). For a
-    /// `[400, 6]` input the leading axis is dropped. Rejected windows hold
-    /// NaN probabilities.
+    /// Returns a dict: `p_upper` [N] (P(group 0)), `half` [N] (the group's
+    /// name: "U", "L" in the paper's layout; "" when rejected), `leaf_probs`
+    /// [N, M] (the chosen group's region probabilities; M the largest
+    /// group's region count, 4 in the paper's layout; NaN past a smaller
+    /// group's), `region` [N] (global index into `layout["region_names"]`:
+    /// 0 = R1 … 7 = R8 in the paper's; -1 when rejected), `p_region` [N],
+    /// `group` [N] (-1 when rejected), `group_name` [N], `p_group` [N],
+    /// `region_name` [N], `reason` [N] ("" when scored). For a `[400, 6]`
+    /// input the leading axis is dropped. Rejected windows hold NaN
+    /// probabilities.
     fn localize<'py>(
         &self,
         py: Python<'py>,
@@ -199,7 +216,7 @@ impl PyLocalizer {
                 rlcnn::error::try_reserve_for(&mut answers, n, "the answers")?;
                 answers.resize(n, Err(rlcnn::Rejection::NonFinite { sample: 0, axis: 0 }));
                 self.inner.localize_into(flat, &mut answers[..n])?;
-                Ok(Columns::of(&answers[..n]))
+                Ok(Columns::of(&answers[..n], self.inner.layout()))
             })
             .map_err(to_py)?;
         columns.into_dict(py, leading.is_none())
@@ -253,90 +270,12 @@ impl PyLocalizer {
         let monitor = CollisionMonitor::new(self.inner.clone(), options).map_err(to_py)?;
         Ok(PyMonitor {
             inner: Mutex::new(monitor),
+            layout: self.inner.layout().clone(),
         })
     }
 
     fn __repr__(&self) -> String {
         format!("rlcnn.Localizer({})", self.inner.backend().describe())
-    }
-}
-
-/// A batch's answers as plain columns (made without the GIL).
-struct Columns {
-    p_upper: Vec<f32>,
-    half: Vec<String>,
-    leaf: Vec<f32>,
-    region: Vec<i64>,
-    p_region: Vec<f32>,
-    reason: Vec<String>,
-}
-
-impl Columns {
-    fn of(answers: &[Scored]) -> Self {
-        let n = answers.len();
-        let mut c = Columns {
-            p_upper: Vec::with_capacity(n),
-            half: Vec::with_capacity(n),
-            leaf: Vec::with_capacity(n * 4),
-            region: Vec::with_capacity(n),
-            p_region: Vec::with_capacity(n),
-            reason: Vec::with_capacity(n),
-        };
-        for answer in answers {
-            match answer {
-                Ok(l) => {
-                    c.p_upper.push(l.p_upper);
-                    c.half.push(
-                        l.half()
-                            .map_or_else(|| format!("G{}", l.group + 1), |h| h.label().to_string()),
-                    );
-                    // The paper's four leaf columns (0.0 past a smaller leaf).
-                    c.leaf
-                        .extend((0..4).map(|k| l.p_leaf.get(k).copied().unwrap_or(0.0)));
-                    c.region.push(l.region.index() as i64);
-                    c.p_region.push(l.p_region);
-                    c.reason.push(String::new());
-                }
-                Err(r) => {
-                    c.p_upper.push(f32::NAN);
-                    c.half.push(String::new());
-                    c.leaf.extend([f32::NAN; 4]);
-                    c.region.push(-1);
-                    c.p_region.push(f32::NAN);
-                    c.reason.push(r.to_string());
-                }
-            }
-        }
-        c
-    }
-
-    /// The dict `localize` returns; for one window, scalars and a [4] array.
-    fn into_dict(self, py: Python<'_>, single: bool) -> PyResult<Bound<'_, PyDict>> {
-        let n = self.region.len();
-        let dict = PyDict::new(py);
-        if single {
-            dict.set_item("p_upper", self.p_upper[0])?;
-            dict.set_item("half", &self.half[0])?;
-            dict.set_item("leaf_probs", PyArray1::from_slice(py, &self.leaf[..4]))?;
-            dict.set_item("region", self.region[0])?;
-            dict.set_item("p_region", self.p_region[0])?;
-            dict.set_item("reason", &self.reason[0])?;
-            return Ok(dict);
-        }
-        let numpy = py.import("numpy")?;
-        let strings = |values: Vec<String>, dtype: &str| -> PyResult<Bound<'_, PyAny>> {
-            numpy.call_method1("array", (PyList::new(py, values)?, dtype))
-        };
-        dict.set_item("p_upper", PyArray1::from_vec(py, self.p_upper))?;
-        dict.set_item("half", strings(self.half, "U1")?)?;
-        dict.set_item(
-            "leaf_probs",
-            PyArray1::from_vec(py, self.leaf).reshape([n, 4])?,
-        )?;
-        dict.set_item("region", PyArray1::from_vec(py, self.region))?;
-        dict.set_item("p_region", PyArray1::from_vec(py, self.p_region))?;
-        dict.set_item("reason", strings(self.reason, "U")?)?;
-        Ok(dict)
     }
 }
 
@@ -348,11 +287,18 @@ struct PyEvent {
     onset_sample: u64,
     /// The onset in seconds since the first sample.
     onset_time_s: f64,
-    /// The region, 0 (R1) to 7 (R8), or None when there is none.
+    /// The region, a global index in the layout (0 (R1) to 7 (R8) in the
+    /// paper's), or None when there is none.
     region: Option<i64>,
-    /// Probability of the region within its half; None when there is none.
+    /// The region's name in the layout; None when there is none.
+    region_name: Option<String>,
+    /// Probability of the region within its group; None when there is none.
     p_region: Option<f32>,
-    /// P(upper half); None when there is none.
+    /// The group (the leaf that ran), 0-based; None when there is none.
+    group: Option<i64>,
+    /// The group's name ("U", "L" in the paper's layout); None when there is none.
+    group_name: Option<String>,
+    /// P(upper half): the probability of group 0; None when there is none.
     p_upper: Option<f32>,
     /// "" when localized; else why not (a bad value, the stream's end, or
     /// the backend's error).
@@ -367,9 +313,11 @@ impl PyEvent {
     fn __repr__(&self) -> String {
         match self.region {
             Some(r) => format!(
-                "Event(onset_sample={}, region=R{}, p_region={:.3})",
+                "Event(onset_sample={}, region={}, p_region={:.3})",
                 self.onset_sample,
-                r + 1,
+                self.region_name
+                    .clone()
+                    .unwrap_or_else(|| format!("R{}", r + 1)),
                 self.p_region.unwrap_or(f32::NAN)
             ),
             None => format!(
@@ -380,7 +328,9 @@ impl PyEvent {
     }
 }
 
-fn events_of(events: Vec<MonitorEvent>) -> Vec<PyEvent> {
+fn events_of(events: Vec<MonitorEvent>, layout: &Layout) -> Vec<PyEvent> {
+    let (groups, regions) = (layout.group_names(), layout.region_names());
+    let name = |names: &[&str], i: usize| names.get(i).map(|s| s.to_string());
     events
         .into_iter()
         .filter_map(|event| match event {
@@ -389,7 +339,10 @@ fn events_of(events: Vec<MonitorEvent>) -> Vec<PyEvent> {
                     onset_sample: c.onset_sample as u64,
                     onset_time_s: c.onset_time_s,
                     region: Some(l.region.index() as i64),
+                    region_name: name(&regions, l.region.index()),
                     p_region: Some(l.p_region),
+                    group: Some(l.group as i64),
+                    group_name: name(&groups, l.group),
                     p_upper: Some(l.p_upper),
                     reason: String::new(),
                     decision_latency_ms: c.decision_latency.map(|d| d.as_secs_f64() * 1e3),
@@ -398,7 +351,10 @@ fn events_of(events: Vec<MonitorEvent>) -> Vec<PyEvent> {
                     onset_sample: c.onset_sample as u64,
                     onset_time_s: c.onset_time_s,
                     region: None,
+                    region_name: None,
                     p_region: None,
+                    group: None,
+                    group_name: None,
                     p_upper: None,
                     reason: r.to_string(),
                     decision_latency_ms: c.decision_latency.map(|d| d.as_secs_f64() * 1e3),
@@ -411,7 +367,10 @@ fn events_of(events: Vec<MonitorEvent>) -> Vec<PyEvent> {
                 onset_sample: onset_sample as u64,
                 onset_time_s: f64::NAN,
                 region: None,
+                region_name: None,
                 p_region: None,
+                group: None,
+                group_name: None,
                 p_upper: None,
                 reason: format!("localization failed: {error}"),
                 decision_latency_ms: None,
@@ -425,6 +384,8 @@ fn events_of(events: Vec<MonitorEvent>) -> Vec<PyEvent> {
 #[pyclass(name = "Monitor", module = "rlcnn", frozen)]
 struct PyMonitor {
     inner: Mutex<CollisionMonitor>,
+    /// The localizer's layout, naming the events' groups and regions.
+    layout: Layout,
 }
 
 #[pymethods]
@@ -449,7 +410,7 @@ impl PyMonitor {
             monitor.push(samples, &mut events);
             Ok(())
         })?;
-        Ok(events_of(events))
+        Ok(events_of(events, &self.layout))
     }
 
     /// Waits up to `timeout_s` (0 to 86400 seconds) for the localizations
@@ -465,7 +426,7 @@ impl PyMonitor {
             monitor.wait(timeout, &mut events)
         })
         .map_err(to_py)?;
-        Ok(events_of(events))
+        Ok(events_of(events, &self.layout))
     }
 
     /// Ends the stream and returns every collision not yet returned: waits
@@ -481,7 +442,7 @@ impl PyMonitor {
             let mut monitor = self.inner.lock().unwrap_or_else(|p| p.into_inner());
             monitor.end_stream(timeout, &mut events)
         });
-        Ok(events_of(events))
+        Ok(events_of(events, &self.layout))
     }
 
     /// Samples pushed so far.

@@ -8,6 +8,7 @@ use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use rlcnn::core::files::{PathGuard, PendingFile};
+use rlcnn::core::layout::Layout;
 use rlcnn::core::window::Sample;
 use rlcnn::core::window::WINDOW_VALUES;
 use rlcnn::diagnostics::replay::{Pace, Percentiles, Replay, ReplayStats};
@@ -92,6 +93,40 @@ struct Report {
     /// `localize_one` on the same localizer, after the replays.
     batch1_latency: Percentiles,
     streams: Vec<StreamReport>,
+    /// The port layout the events name, when it is not the paper's.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    layout: Option<LayoutReport>,
+}
+
+/// A layout's names, for `--json`.
+#[derive(serde::Serialize)]
+struct LayoutReport {
+    name: String,
+    /// Each group's name and its regions' names, in the model's order.
+    groups: Vec<GroupReport>,
+}
+
+#[derive(serde::Serialize)]
+struct GroupReport {
+    name: String,
+    regions: Vec<String>,
+}
+
+impl LayoutReport {
+    /// `None` for the paper's layout (the report stays as it was).
+    fn of(layout: &Layout) -> Option<Self> {
+        (*layout != Layout::paper()).then(|| LayoutReport {
+            name: layout.name.clone(),
+            groups: layout
+                .groups
+                .iter()
+                .map(|g| GroupReport {
+                    name: g.name.clone(),
+                    regions: g.regions.iter().map(|r| r.name.clone()).collect(),
+                })
+                .collect(),
+        })
+    }
 }
 
 #[derive(serde::Serialize)]
@@ -175,7 +210,11 @@ pub fn run(args: Args) -> rlcnn::Result<ExitCode> {
                             let time_s = |n: usize| {
                                 track.time_s(n).unwrap_or_else(|| clock.locate(n).1) - file_start_s
                             };
-                            println!("{}: {}", path.display(), describe(event, &clock, time_s));
+                            println!(
+                                "{}: {}",
+                                path.display(),
+                                describe(event, &clock, time_s, &weights.metadata.layout)
+                            );
                         }
                     };
                     let next_run = loop {
@@ -250,6 +289,7 @@ pub fn run(args: Args) -> rlcnn::Result<ExitCode> {
             localizes_off_thread: options.execution == Execution::Thread,
             batch1_latency: batch1,
             streams,
+            layout: LayoutReport::of(&weights.metadata.layout),
         };
         let text = serde_json::to_string_pretty(&report).expect("serializable");
         pending.write_all_and_commit(text.as_bytes())?;
@@ -344,13 +384,34 @@ fn summary(stats: &ReplayStats, chunk: usize, first_sample: usize) -> String {
 }
 
 /// An event as a line; `time_s` gives a stream sample's time, seconds from
-/// the file's first time stamp.
-fn describe(event: &MonitorEvent, clock: &OnsetClock, time_s: impl Fn(usize) -> f64) -> String {
+/// the file's first time stamp. Regions and groups are named from
+/// `layout` (the paper's read as they always did).
+fn describe(
+    event: &MonitorEvent,
+    clock: &OnsetClock,
+    time_s: impl Fn(usize) -> f64,
+    layout: &Layout,
+) -> String {
     match event {
         MonitorEvent::Collision(c) => {
             let (sample, time_s) = (clock.locate(c.onset_sample).0, time_s(c.onset_sample));
             let at = format!("collision at sample {sample} ({time_s:.4} s)");
             match &c.answer {
+                Ok(l) if *layout != Layout::paper() => {
+                    let name = |names: Vec<&str>, i: usize| {
+                        names
+                            .get(i)
+                            .map_or_else(|| format!("#{i}"), |n| n.to_string())
+                    };
+                    format!(
+                        "{at}: {} p={:.3} (group {} P={:.3}), decided in {}",
+                        name(layout.region_names(), l.region.index()),
+                        l.p_region,
+                        name(layout.group_names(), l.group),
+                        l.p_group(),
+                        c.decision_latency.map(ms).unwrap_or_default()
+                    )
+                }
                 Ok(l) => format!(
                     "{at}: {} p={:.3} (P(upper)={:.3}), decided in {}",
                     l.region,
