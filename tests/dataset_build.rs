@@ -581,14 +581,21 @@ fn the_build_holds_a_chunk_of_a_recording_not_the_recording_nor_the_set() {
         let labels = dir.path().join(format!("labels-{recordings}.csv"));
         std::fs::write(&labels, rows).unwrap();
         let out = dir.path().join(format!("set-{recordings}"));
-        let (built, peak) = peak_heap_bytes(|| {
-            dataset::build::build(&labels, &layout, &out, &BuildOptions::default()).unwrap()
-        });
+        // The detector runs over all of it: the ringing 400 samples after
+        // this onset is not another collision. Its own state is about one
+        // noise block (65 536 samples by default, a few MB whatever the
+        // recording's length); a smaller one keeps the bound below tight.
+        let mut options = BuildOptions::default();
+        options.detector.refractory_samples = 1_000;
+        options.detector.noise_block_samples = 8_192;
+        let (built, peak) =
+            peak_heap_bytes(|| dataset::build::build(&labels, &layout, &out, &options).unwrap());
         assert_eq!(
             built.manifest.windows, recordings,
             "{:?}",
             built.manifest.rejected
         );
+        eprintln!("{recordings} recording(s): peak {peak} B");
         peaks.push(peak);
     }
     // Far below one recording's samples, and no more for three recordings
