@@ -15,7 +15,7 @@ pub struct Inputs {
     pub notes: Vec<String>,
 }
 
-/// Expands folders into their recordings: `.csv`, `.npy`, `.mcap`, Parquet
+/// Expands folders into their recordings: `.csv`, `.npy`, `.mcap`, `.db3`, Parquet
 /// and Arrow IPC files and rosbag2 folders (any case: `B.CSV`),
 /// sorted by name, leaving out hidden files (a run's temporary files start
 /// with a dot) and the run's own outputs, which `guard` already holds. Each

@@ -49,11 +49,12 @@ pub struct RecordingArgs {
     /// recording is split there and each part segmented on its own.
     #[arg(long, default_value_t = DEFAULT_MAX_GAP_PERIODS, value_parser = ranges::gap_periods)]
     pub max_gap_periods: f64,
-    /// The topic of an MCAP recording or rosbag2 folder (default: its one
-    /// sensor_msgs/msg/Imu topic).
+    /// The topic of a ROS 2 recording: an MCAP or .db3 file or a rosbag2
+    /// folder (default: its one sensor_msgs/msg/Imu topic).
     #[arg(long)]
     pub topic: Option<String>,
-    /// Time of each ROS 2 sample: the message's header stamp or the MCAP log time.
+    /// Time of each ROS 2 sample: the message's header stamp, or when the
+    /// recorder received it (the MCAP log time, a .db3 bag's timestamp).
     #[arg(long, value_enum, default_value_t = TimeSourceArg::Header)]
     pub time_source: TimeSourceArg,
 }

@@ -21,7 +21,7 @@ pub struct Args {
     weights: PathBuf,
     /// Inputs, one or more (files or folders): pre-segmented windows (NPY
     /// [N, 400, 6], f32/f64) or continuous recordings (CSV, NPY [T, 6],
-    /// MCAP or a rosbag2 folder, Parquet, Arrow IPC), which are segmented
+    /// MCAP, .db3 or a rosbag2 folder, Parquet, Arrow IPC), which are segmented
     /// first. A folder means its recordings and window files (any case),
     /// hidden files and the run's own outputs left out.
     #[arg(long, num_args = 1.., required = true)]

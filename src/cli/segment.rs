@@ -18,7 +18,7 @@ use super::{EXIT_INPUTS_FAILED, EXIT_REJECTED};
 #[derive(clap::Args, Debug)]
 pub struct Args {
     /// Recordings: CSV (header with t, ax, ay, az, gx, gy, gz), NPY [T, 6],
-    /// MCAP or a rosbag2 folder, Parquet or Arrow IPC; a folder means every
+    /// MCAP, .db3 or a rosbag2 folder, Parquet or Arrow IPC; a folder means every
     /// recording in it (any case), in name order, hidden files and the run's
     /// own outputs left out.
     #[arg(required = true)]

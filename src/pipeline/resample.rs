@@ -359,16 +359,12 @@ impl AtModelRate {
 }
 
 /// Opens a recording of any format by its name: a ROS 2 recording (`.mcap`,
-/// a rosbag2 folder), Parquet or Arrow IPC, NPY `[T, 6]` or CSV.
+/// `.db3`, a rosbag2 folder), Parquet or Arrow IPC, NPY `[T, 6]` or CSV.
 fn open_any(path: &Path, options: &RecordingOptions) -> Result<Box<dyn SampleSource>> {
     use crate::pipeline::recording as rec;
     if rec::is_ros_recording(path) {
         #[cfg(feature = "mcap")]
-        return Ok(Box::new(rec::open_mcap(
-            path,
-            &options.mcap,
-            options.csv.max_gap_periods,
-        )?));
+        return rec::open_ros_recording(path, &options.mcap, options.csv.max_gap_periods);
         #[cfg(not(feature = "mcap"))]
         return Err(crate::error::Error::input(
             path,

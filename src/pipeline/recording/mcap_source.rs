@@ -1,11 +1,10 @@
-//! ROS 2 recordings: MCAP files (rosbag2's default storage since Iron) and
-//! rosbag2 folders (`metadata.yaml` beside the `.mcap` files), whose
-//! `sensor_msgs/msg/Imu` messages are the samples: linear acceleration as
-//! ax, ay, az and angular velocity as gx, gy, gz, the orientation ignored.
+//! ROS 2 recordings in MCAP files (rosbag2's default storage since Iron),
+//! alone or in rosbag2 folders (`metadata.yaml` beside the `.mcap` files),
+//! whose `sensor_msgs/msg/Imu` messages are the samples (decoded from CDR in
+//! `ros_bag.rs`, as for the sqlite3 storage).
 //!
 //! The `mcap` crate reads the container (chunks, zstd and lz4 compression)
-//! a record at a time from the file, so memory stays at about one chunk;
-//! the messages are CDR (XCDR1, either byte order), decoded here.
+//! a record at a time from the file, so memory stays at about one chunk.
 
 use std::collections::{BTreeMap, HashMap};
 use std::fs::File;
@@ -19,74 +18,37 @@ use crate::error::{Error, Result};
 use super::timed::{TimedRows, TimedSource};
 use super::*;
 
-/// The ROS 2 IMU message type, as rosbag2 names its schema.
-pub const IMU_TYPE: &str = "sensor_msgs/msg/Imu";
-
 /// An MCAP file or rosbag2 folder read as a [`SampleSource`].
 pub type McapSource = TimedSource<McapRows>;
 
-/// Opens `path` (an `.mcap` file or a rosbag2 folder) with `options`; `max_gap_periods` as for CSV.
+/// Opens `path` (an `.mcap` file or a rosbag2 folder in the mcap storage)
+/// with `options`; `max_gap_periods` as for CSV. A folder in the sqlite3
+/// storage is refused here: [`open_ros_recording`] reads either.
 pub fn open_mcap(path: &Path, options: &McapOptions, max_gap_periods: f64) -> Result<McapSource> {
-    let files = bag_files(path)?;
+    let bag = bag_files(path)?;
+    if bag.storage != BagStorage::Mcap {
+        return Err(Error::input(
+            path,
+            "a rosbag2 bag in the sqlite3 storage, not MCAP (open_ros_recording reads both)",
+        ));
+    }
+    open_mcap_files(path, bag.files, options, max_gap_periods)
+}
+
+/// [`open_mcap`] of the recording at `path` stored in `files`, in order.
+pub(crate) fn open_mcap_files(
+    path: &Path,
+    files: Vec<PathBuf>,
+    options: &McapOptions,
+    max_gap_periods: f64,
+) -> Result<McapSource> {
     let mut topics: BTreeMap<String, String> = BTreeMap::new();
     for file in &files {
         for (topic, schema) in file_topics(file)? {
             topics.entry(topic).or_insert(schema);
         }
     }
-    let listing = || {
-        if topics.is_empty() {
-            "the recording has no topic".to_string()
-        } else {
-            format!(
-                "its topics: {}",
-                topics
-                    .iter()
-                    .map(|(t, s)| format!("{t} ({s})"))
-                    .collect::<Vec<_>>()
-                    .join(", ")
-            )
-        }
-    };
-    let topic = match &options.topic {
-        Some(topic) if topics.contains_key(topic) => topic.clone(),
-        Some(topic) => {
-            return Err(Error::input(
-                path,
-                format!("no topic {topic:?}; {}", listing()),
-            ))
-        }
-        None => {
-            let imu: Vec<&String> = topics
-                .iter()
-                .filter(|(_, s)| s.as_str() == IMU_TYPE)
-                .map(|(t, _)| t)
-                .collect();
-            match imu.as_slice() {
-                [one] => (*one).clone(),
-                [] => {
-                    return Err(Error::input(
-                        path,
-                        format!("no {IMU_TYPE} topic; {} (name one with --topic)", listing()),
-                    ))
-                }
-                several => {
-                    return Err(Error::input(
-                        path,
-                        format!(
-                            "{} {IMU_TYPE} topics: {}; name one with --topic",
-                            several.len(),
-                            several
-                                .iter()
-                                .map(|t| t.as_str())
-                                .collect::<Vec<_>>()
-                                .join(", ")
-                        ),
-                    ))
-                }
-            }
-        }
-    };
+    let topic = choose_topic(path, &topics, options)?;
     let rows = McapRows {
         files: files.into_iter().collect(),
         current: None,
@@ -97,53 +59,6 @@ pub fn open_mcap(path: &Path, options: &McapOptions, max_gap_periods: f64) -> Re
         messages: 0,
     };
     TimedSource::open(path, rows, max_gap_periods)
-}
-
-/// The `.mcap` files of a recording, in order: the file itself, or a
-/// rosbag2 folder's `relative_file_paths` from its `metadata.yaml`.
-fn bag_files(path: &Path) -> Result<Vec<PathBuf>> {
-    if !path.is_dir() {
-        crate::core::files::require_regular_file(path)?;
-        return Ok(vec![path.to_path_buf()]);
-    }
-    let metadata = path.join("metadata.yaml");
-    let text = std::fs::read_to_string(&metadata).map_err(|e| Error::io(&metadata, e))?;
-    // The one list rlcnn needs, read without a YAML parser: the items under
-    // `relative_file_paths:`, one `- name` per line.
-    let mut files = Vec::new();
-    let mut in_list = false;
-    for line in text.lines() {
-        let trimmed = line.trim();
-        if trimmed.starts_with("relative_file_paths:") {
-            in_list = true;
-            continue;
-        }
-        if in_list {
-            match trimmed.strip_prefix("- ") {
-                Some(name) => files.push(path.join(name.trim().trim_matches(['"', '\'']))),
-                None if trimmed.is_empty() => {}
-                None => break,
-            }
-        }
-    }
-    if files.is_empty() {
-        return Err(Error::input(
-            &metadata,
-            "no relative_file_paths: a rosbag2 metadata.yaml lists its storage files there",
-        ));
-    }
-    for file in &files {
-        if !has_extension(file, "mcap") {
-            return Err(Error::input(
-                &metadata,
-                format!(
-                    "{} is not an MCAP file (rlcnn reads rosbag2's mcap storage, not sqlite3)",
-                    file.display()
-                ),
-            ));
-        }
-    }
-    Ok(files)
 }
 
 /// (topic, schema name) of each channel of `file`: from its summary, or
@@ -415,107 +330,4 @@ impl TimedRows for McapRows {
     fn position(&self) -> String {
         format!("message {} on {}", self.messages, self.topic)
     }
-}
-
-/// A decoded `sensor_msgs/msg/Imu`.
-#[derive(Clone, Copy, Debug, PartialEq)]
-pub struct ImuMessage {
-    /// `header.stamp`, seconds.
-    pub stamp_s: f64,
-    /// linear_acceleration x, y, z, then angular_velocity x, y, z.
-    pub sample: Sample,
-}
-
-/// Decodes a CDR-encoded `sensor_msgs/msg/Imu` (with its 4-byte
-/// encapsulation header, little- or big-endian XCDR1).
-pub fn decode_imu(data: &[u8]) -> std::result::Result<ImuMessage, String> {
-    let need = |what: &str| format!("{} bytes end before its {what}", data.len());
-    let kind = data.get(..4).ok_or_else(|| need("CDR header"))?;
-    let little = match (kind[0], kind[1]) {
-        (0, 1) | (0, 3) => true,
-        (0, 0) | (0, 2) => false,
-        _ => {
-            return Err(format!(
-                "CDR encapsulation {:02x}{:02x} is not XCDR1",
-                kind[0], kind[1]
-            ))
-        }
-    };
-    // Alignment is relative to the payload, after the encapsulation header.
-    let body = &data[4..];
-    let u32_at = |at: usize| -> std::result::Result<u32, String> {
-        let b: [u8; 4] = body
-            .get(at..at + 4)
-            .ok_or_else(|| need("header"))?
-            .try_into()
-            .expect("4 bytes");
-        Ok(if little {
-            u32::from_le_bytes(b)
-        } else {
-            u32::from_be_bytes(b)
-        })
-    };
-    let sec = u32_at(0)? as i32;
-    let nanosec = u32_at(4)?;
-    let frame_id_len = u32_at(8)? as usize;
-    let after_frame_id = 12usize
-        .checked_add(frame_id_len)
-        .filter(|&e| e <= body.len())
-        .ok_or_else(|| need("frame_id"))?;
-    let base = after_frame_id.next_multiple_of(8);
-    let f64_at = |i: usize| -> std::result::Result<f64, String> {
-        let at = base + 8 * i;
-        let b: [u8; 8] = body
-            .get(at..at + 8)
-            .ok_or_else(|| need("vectors (an Imu message has 37 float64 after its header)"))?
-            .try_into()
-            .expect("8 bytes");
-        Ok(if little {
-            f64::from_le_bytes(b)
-        } else {
-            f64::from_be_bytes(b)
-        })
-    };
-    // orientation (4), its covariance (9), angular_velocity (3) at 13, its
-    // covariance (9), linear_acceleration (3) at 25, its covariance (9).
-    f64_at(36)?;
-    let angular: [f64; 3] = [f64_at(13)?, f64_at(14)?, f64_at(15)?];
-    let linear: [f64; 3] = [f64_at(25)?, f64_at(26)?, f64_at(27)?];
-    Ok(ImuMessage {
-        stamp_s: sec as f64 + nanosec as f64 * 1e-9,
-        sample: [
-            linear[0] as f32,
-            linear[1] as f32,
-            linear[2] as f32,
-            angular[0] as f32,
-            angular[1] as f32,
-            angular[2] as f32,
-        ],
-    })
-}
-
-/// Encodes a `sensor_msgs/msg/Imu` as little-endian CDR (for tests and
-/// tools that write MCAP): `stamp_s` as `header.stamp`, the sample's
-/// accelerations and rates, zero orientation and covariances.
-pub fn encode_imu(stamp_s: f64, frame_id: &str, sample: &Sample) -> Vec<u8> {
-    let mut out = vec![0u8, 1, 0, 0];
-    let sec = stamp_s.floor();
-    out.extend((sec as i32).to_le_bytes());
-    out.extend((((stamp_s - sec) * 1e9).round().min(999_999_999.0) as u32).to_le_bytes());
-    out.extend((frame_id.len() as u32 + 1).to_le_bytes());
-    out.extend(frame_id.as_bytes());
-    out.push(0);
-    while !(out.len() - 4).is_multiple_of(8) {
-        out.push(0);
-    }
-    let mut values = [0f64; 37];
-    values[3] = 1.0; // orientation w
-    for a in 0..3 {
-        values[13 + a] = sample[3 + a] as f64;
-        values[25 + a] = sample[a] as f64;
-    }
-    for v in values {
-        out.extend(v.to_le_bytes());
-    }
-    out
 }

@@ -16,6 +16,14 @@ pub use csv_source::*;
 mod mcap_source;
 #[cfg(feature = "mcap")]
 pub use mcap_source::*;
+#[cfg(feature = "mcap")]
+mod ros_bag;
+#[cfg(feature = "mcap")]
+pub use ros_bag::*;
+#[cfg(feature = "rosbag2-sqlite")]
+mod sqlite_source;
+#[cfg(feature = "rosbag2-sqlite")]
+pub use sqlite_source::*;
 #[cfg(feature = "parquet")]
 mod table_source;
 #[cfg(feature = "parquet")]
@@ -29,7 +37,8 @@ pub enum TimeSource {
     /// The message's `header.stamp` (when the IMU sampled).
     #[default]
     Header,
-    /// The MCAP log time (when the recorder received it).
+    /// The time the recorder received the message: the MCAP log time, the
+    /// sqlite3 storage's `timestamp` column.
     Log,
 }
 
@@ -50,9 +59,12 @@ pub fn is_table_recording(path: &Path) -> bool {
         .any(|e| has_extension(path, e))
 }
 
-/// Whether `path` is a ROS 2 recording: an `.mcap` file or a rosbag2 folder.
+/// Whether `path` is a ROS 2 recording: an `.mcap` file, a `.db3` file
+/// (rosbag2's sqlite3 storage) or a rosbag2 folder.
 pub fn is_ros_recording(path: &Path) -> bool {
-    has_extension(path, "mcap") || (path.is_dir() && path.join("metadata.yaml").is_file())
+    has_extension(path, "mcap")
+        || has_extension(path, "db3")
+        || (path.is_dir() && path.join("metadata.yaml").is_file())
 }
 
 /// One recording: samples at a fixed rate, axis order ax, ay, az, gx, gy, gz.
