@@ -137,7 +137,11 @@ fn lab_folder(dir: &Path) -> (PathBuf, Vec<(usize, &'static str)>) {
     let onset_a = synth::cut(&params(), &a).unwrap().unwrap().onset_sample;
     let onset_b = 1_200 + synth::cut(&params(), &b).unwrap().unwrap().onset_sample;
     rows.push(format!("recs/two.csv,B1,{onset_a},3,,ann"));
-    rows.push(format!("recs/two.csv,B2,{onset_b},3,,ann"));
+    // The second by its time: seconds from the recording's first sample.
+    rows.push(format!(
+        "recs/two.csv,B2,,3,,ann,{:.6}",
+        onset_b as f64 / 1_500.0
+    ));
     let bad_rows: Vec<(&str, &'static str)> = vec![
         // The same two-collision recording without an onset.
         (
@@ -164,6 +168,10 @@ fn lab_folder(dir: &Path) -> (PathBuf, Vec<(usize, &'static str)>) {
             "recs/A1-1.csv,E1,notanumber,11,,ann",
             "onset_sample \"notanumber\"",
         ),
+        (
+            "recs/A1-1.csv,E1,700,12,,ann,0.5",
+            "both onset_s 0.5 and onset_sample 700",
+        ),
     ];
     let quiet = synth::trial(
         &SynthParams {
@@ -187,6 +195,13 @@ fn lab_folder(dir: &Path) -> (PathBuf, Vec<(usize, &'static str)>) {
     for (row, reason) in bad_rows {
         rows.push(row.into());
         expected.push((rows.len(), reason));
+    }
+    // onset_s last: every row without one gets its empty field.
+    rows[0] += ",onset_s";
+    for row in &mut rows[1..] {
+        if row.matches(',').count() == 5 {
+            *row += ",";
+        }
     }
     let labels = dir.join("labels.csv");
     std::fs::write(&labels, rows.join("\n") + "\n").unwrap();
@@ -322,7 +337,7 @@ fn the_command_summarizes_refuses_and_names_the_file_and_line() {
     // Written, with rows rejected: exit 3, each count and rejection listed.
     assert_eq!(o.status.code(), Some(3), "{err}");
     assert!(
-        err.contains("15 windows from 24 label rows (9 rejected)"),
+        err.contains("15 windows from 25 label rows (10 rejected)"),
         "{err}"
     );
     assert!(
@@ -366,7 +381,7 @@ fn the_command_summarizes_refuses_and_names_the_file_and_line() {
     let err = String::from_utf8_lossy(&o.stderr);
     assert_eq!(o.status.code(), Some(1), "{err}");
     assert!(
-        err.contains("none of its 24 label rows gave a window")
+        err.contains("none of its 25 label rows gave a window")
             && err.contains("line 2: recs/A1-1.csv: point \"A1\" is not in the layout"),
         "{err}"
     );

@@ -109,12 +109,6 @@ pub(super) fn read_labels(path: &Path, layout: &Layout) -> Result<LabelsTable> {
         }
     };
     let (onset_s, onset_sample) = (column("onset_s"), column("onset_sample"));
-    if onset_s.is_some() && onset_sample.is_some() {
-        return Err(Error::input(
-            path,
-            "line 1: give the onset as onset_s or as onset_sample, not both",
-        ));
-    }
     let (trial, configuration) = (column("trial"), column("configuration"));
     let extra: Vec<usize> = (0..header.len())
         .filter(|&i| !KNOWN.contains(&header[i].as_str()))
@@ -171,7 +165,7 @@ pub(super) fn read_labels(path: &Path, layout: &Layout) -> Result<LabelsTable> {
                     continue;
                 }
             },
-            (_, n) => match n.parse::<usize>() {
+            ("", n) => match n.parse::<usize>() {
                 Ok(v) => Some(Onset::Sample(v)),
                 Err(_) => {
                     reject(format!(
@@ -180,10 +174,20 @@ pub(super) fn read_labels(path: &Path, layout: &Layout) -> Result<LabelsTable> {
                     continue;
                 }
             },
+            (s, n) => {
+                reject(format!(
+                    "gives both onset_s {s} and onset_sample {n}: give one"
+                ));
+                continue;
+            }
         };
         let key = (
             recording_name.clone(),
-            format!("{}{}", get(onset_s), get(onset_sample)),
+            match (get(onset_s), get(onset_sample)) {
+                ("", "") => String::new(),
+                ("", n) => format!("sample {n}"),
+                (s, _) => format!("{s} s"),
+            },
         );
         if let Some(first) = seen.get(&key) {
             reject(format!(
