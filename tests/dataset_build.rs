@@ -588,10 +588,15 @@ fn the_build_holds_a_chunk_of_a_recording_not_the_recording_nor_the_set() {
     }
     let layout = Layout::from_toml_str(&two_by_three_toml()).unwrap();
     let mut peaks = Vec::new();
-    for recordings in [1, 3] {
-        let mut rows = String::from("recording,point\n");
+    // One, three recordings; then one with 200 onsets (their windows,
+    // 1.9 MB, are written as they are cut, not held).
+    for recordings in [1, 3, 200] {
+        let mut rows = String::from("recording,point,onset_sample\n");
         for r in 1..=recordings {
-            rows += &format!("long-{r}.csv,A1\n");
+            match recordings {
+                200 => rows += &format!("long-1.csv,A2,{}\n", r * 1_990),
+                _ => rows += &format!("long-{r}.csv,A1,\n"),
+            }
         }
         let labels = dir.path().join(format!("labels-{recordings}.csv"));
         std::fs::write(&labels, rows).unwrap();
@@ -610,7 +615,7 @@ fn the_build_holds_a_chunk_of_a_recording_not_the_recording_nor_the_set() {
             "{:?}",
             built.manifest.rejected
         );
-        eprintln!("{recordings} recording(s): peak {peak} B");
+        eprintln!("{recordings} label row(s): peak {peak} B");
         peaks.push(peak);
     }
     // Far below one recording's samples, and no more for three recordings
@@ -622,4 +627,5 @@ fn the_build_holds_a_chunk_of_a_recording_not_the_recording_nor_the_set() {
         );
     }
     assert!(peaks[1] < peaks[0] + 200_000, "peaks {peaks:?}");
+    assert!(peaks[2] < peaks[0] + 500_000, "peaks {peaks:?}");
 }

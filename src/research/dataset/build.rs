@@ -114,25 +114,33 @@ pub fn build(labels: &Path, layout: &Layout, out: &Path, options: &BuildOptions)
     }
     for (recording, rows) in &order {
         let path = base.join(recording);
-        let outcomes = match source_files(&path, recording) {
+        // Each window goes to the writer as soon as it is cut.
+        let mut emit = |row: &LabelRow, outcome: Outcome| -> Result<()> {
+            match outcome {
+                Ok((window, onset_sample)) => {
+                    writer.push(&example(layout, row, window, onset_sample))
+                }
+                Err(reason) => {
+                    rejected.push(RejectedRow {
+                        line: row.line,
+                        recording: row.recording.clone(),
+                        reason,
+                    });
+                    Ok(())
+                }
+            }
+        };
+        match source_files(&path, recording) {
             Ok(files) => {
                 for (file, name) in files {
                     sources.push(sha256_of_file(&file, &name)?);
                 }
-                cut_recording(&path, rows, options)
+                cut_recording(&path, rows, options, &mut emit)?;
             }
-            Err(reason) => rows.iter().map(|_| Err(reason.clone())).collect(),
-        };
-        for (row, outcome) in rows.iter().zip(outcomes) {
-            match outcome {
-                Ok((window, onset_sample)) => {
-                    writer.push(&example(layout, row, window, onset_sample))?
+            Err(reason) => {
+                for row in rows {
+                    emit(row, Err(reason.clone()))?;
                 }
-                Err(reason) => rejected.push(RejectedRow {
-                    line: row.line,
-                    recording: row.recording.clone(),
-                    reason,
-                }),
             }
         }
     }
@@ -244,44 +252,47 @@ fn example(layout: &Layout, row: &LabelRow, window: Window, onset_sample: usize)
 
 type Outcome = std::result::Result<(Window, usize), String>;
 
-/// Each row's window (and its onset) or why it has none: the recording read
-/// once for its row without an onset, once for its rows with one.
-fn cut_recording(path: &Path, rows: &[&LabelRow], options: &BuildOptions) -> Vec<Outcome> {
-    let mut outcomes: Vec<Option<Outcome>> = vec![None; rows.len()];
+/// Gives each row its window (and its onset) or why it has none, each window
+/// as soon as it is cut: the recording read once for its row without an
+/// onset, once for its rows with one. `Err` only when `emit` fails.
+fn cut_recording(
+    path: &Path,
+    rows: &[&LabelRow],
+    options: &BuildOptions,
+    emit: &mut dyn FnMut(&LabelRow, Outcome) -> Result<()>,
+) -> Result<()> {
     let unreadable = |e: Error| format!("cannot be read: {e}");
-    if let Some(i) = rows.iter().position(|r| r.onset.is_none()) {
-        outcomes[i] = Some(
+    if let Some(row) = rows.iter().find(|r| r.onset.is_none()) {
+        emit(
+            row,
             detect_one(path, options)
                 .map_err(unreadable)
                 .and_then(|r| r),
-        );
+        )?;
     }
-    let cuts: Vec<usize> = (0..rows.len())
-        .filter(|&i| rows[i].onset.is_some())
-        .collect();
-    if !cuts.is_empty() {
-        let onsets: Vec<Onset> = cuts
-            .iter()
-            .map(|&i| rows[i].onset.expect("filtered"))
-            .collect();
-        match cut_at(path, &onsets, options) {
-            Ok(windows) => {
-                for (&i, w) in cuts.iter().zip(windows) {
-                    outcomes[i] = Some(w);
-                }
-            }
-            Err(e) => {
-                let reason = unreadable(e);
-                for &i in &cuts {
-                    outcomes[i] = Some(Err(reason.clone()));
-                }
-            }
+    let cuts: Vec<&LabelRow> = rows.iter().copied().filter(|r| r.onset.is_some()).collect();
+    if cuts.is_empty() {
+        return Ok(());
+    }
+    let mut done = vec![false; cuts.len()];
+    let mut failed_emit = None;
+    let read = cut_at(path, &cuts, options, &mut |i, outcome| {
+        done[i] = true;
+        if failed_emit.is_none() {
+            failed_emit = emit(cuts[i], outcome).err();
+        }
+    });
+    if let Some(e) = failed_emit {
+        return Err(e);
+    }
+    if let Err(e) = read {
+        // What was cut before the failure stays; the rest cannot be.
+        let reason = unreadable(e);
+        for (row, _) in cuts.iter().zip(&done).filter(|(_, done)| !**done) {
+            emit(row, Err(reason.clone()))?;
         }
     }
-    outcomes
-        .into_iter()
-        .map(|o| o.expect("every row has an outcome"))
-        .collect()
+    Ok(())
 }
 
 /// The recording's one collision, found by the detector.
@@ -319,37 +330,56 @@ fn detect_one(path: &Path, options: &BuildOptions) -> Result<Outcome> {
     })
 }
 
-/// The windows at `onsets`, read in one pass a chunk at a time.
-fn cut_at(path: &Path, onsets: &[Onset], options: &BuildOptions) -> Result<Vec<Outcome>> {
+/// One window to cut.
+struct Cut {
+    /// Its row among the recording's rows with an onset.
+    row: usize,
+    onset: usize,
+    start: usize,
+    values: Vec<f32>,
+}
+
+/// Cuts the window of each of `rows` at its onset, in one pass over the
+/// recording a chunk at a time, calling `emit` with each row's outcome as
+/// soon as it is known (in onset order). Only the windows under way are
+/// held, however many the recording has. `Err`: the recording failed to
+/// read (the rows not yet emitted have no outcome).
+fn cut_at(
+    path: &Path,
+    rows: &[&LabelRow],
+    options: &BuildOptions,
+    emit: &mut dyn FnMut(usize, Outcome),
+) -> Result<()> {
     let mut recording = AtModelRate::open(path, &options.recording, SAMPLE_RATE_HZ)?;
     let rate = recording.source.sample_rate_hz();
     let pre = options.pre_trigger_samples;
-    struct Cut {
-        onset: usize,
-        start: usize,
-        values: Vec<f32>,
-        outcome: Option<Outcome>,
+    let edge = |onset: usize, end: usize| {
+        format!(
+            "window too close to the recording's edge: onset at sample {onset}, the recording ends at sample {end}"
+        )
+    };
+    let mut pending: Vec<Cut> = Vec::new();
+    for (row, r) in rows.iter().enumerate() {
+        let onset = match r.onset.expect("rows with an onset") {
+            Onset::Sample(n) => n,
+            Onset::Seconds(s) => (s * rate).round() as usize,
+        };
+        if onset < pre {
+            emit(row, Err(format!(
+                "window too close to the recording's edge: onset at sample {onset}, {pre} samples of the window come before it"
+            )));
+            continue;
+        }
+        pending.push(Cut {
+            row,
+            onset,
+            start: onset - pre,
+            values: Vec::new(),
+        });
     }
-    let mut cuts: Vec<Cut> = onsets
-        .iter()
-        .map(|o| {
-            let onset = match *o {
-                Onset::Sample(n) => n,
-                Onset::Seconds(s) => (s * rate).round() as usize,
-            };
-            let outcome = (onset < pre).then(|| {
-                Err(format!(
-                    "window too close to the recording's edge: onset at sample {onset}, {pre} samples of the window come before it"
-                ))
-            });
-            Cut {
-                onset,
-                start: onset.saturating_sub(pre),
-                values: Vec::new(),
-                outcome,
-            }
-        })
-        .collect();
+    // Latest start first, so the next to begin is at the end.
+    pending.sort_by_key(|c| std::cmp::Reverse((c.start, c.row)));
+    let mut active: Vec<Cut> = Vec::new();
     let mut chunk: Vec<Sample> = Vec::with_capacity(options.chunk_samples);
     // The file's sample number of the chunk's first sample.
     let mut at = 0usize;
@@ -361,19 +391,13 @@ fn cut_at(path: &Path, onsets: &[Onset], options: &BuildOptions) -> Result<Vec<O
         if n == 0 {
             // A gap in time ends the run: a window begun in it cannot go on.
             let next = recording.source.next_run()?;
-            for cut in cuts
-                .iter_mut()
-                .filter(|c| c.outcome.is_none() && !c.values.is_empty())
-            {
-                cut.outcome = Some(Err(match next {
+            for cut in active.drain(..) {
+                emit(cut.row, Err(match next {
                     Some(run) => format!(
                         "window at onset sample {} crosses a gap in the recording's time (sample {})",
                         cut.onset, run.first_sample
                     ),
-                    None => format!(
-                        "window too close to the recording's edge: onset at sample {}, the recording ends at sample {at}",
-                        cut.onset
-                    ),
+                    None => edge(cut.onset, at),
                 }));
             }
             match next {
@@ -385,39 +409,50 @@ fn cut_at(path: &Path, onsets: &[Onset], options: &BuildOptions) -> Result<Vec<O
             }
         }
         let end = at + n;
-        for cut in cuts.iter_mut().filter(|c| c.outcome.is_none()) {
-            let have = cut.values.len() / AXES;
-            let from = cut.start + have;
-            // `from < at`: the window began before this run; refused below.
-            if from >= end || from < at {
-                continue;
+        while pending.last().is_some_and(|c| c.start < end) {
+            let cut = pending.pop().expect("checked");
+            if cut.start < at {
+                // It began before this run (in a gap, or a run too short).
+                emit(
+                    cut.row,
+                    Err(format!(
+                    "window at onset sample {} crosses a gap in the recording's time (sample {at})",
+                    cut.onset
+                )),
+                );
+            } else {
+                active.push(cut);
             }
+        }
+        let mut i = 0;
+        while i < active.len() {
+            let cut = &mut active[i];
+            let from = cut.start + cut.values.len() / AXES;
             let hi = (cut.start + WINDOW_SAMPLES).min(end);
             for s in &chunk[from - at..hi - at] {
                 cut.values.extend_from_slice(s);
             }
-            if cut.values.len() == WINDOW_SAMPLES * AXES {
-                let values = std::mem::take(&mut cut.values);
-                cut.outcome = Some(match check_values(&values, None) {
+            if cut.values.len() < WINDOW_SAMPLES * AXES {
+                i += 1;
+                continue;
+            }
+            // In start order: windows are written in onset order.
+            let cut = active.remove(i);
+            emit(
+                cut.row,
+                match check_values(&cut.values, None) {
                     Some(rejection) => Err(format!("window refused: {rejection}")),
                     None => Ok((
-                        Window::from_values(values).expect("a whole window"),
+                        Window::from_values(cut.values).expect("a whole window"),
                         cut.onset,
                     )),
-                });
-            }
+                },
+            );
         }
         at = end;
     }
-    Ok(cuts
-        .into_iter()
-        .map(|c| {
-            c.outcome.unwrap_or_else(|| {
-                Err(format!(
-                    "window too close to the recording's edge: onset at sample {}, the recording ends at sample {at}",
-                    c.onset
-                ))
-            })
-        })
-        .collect())
+    for cut in pending.into_iter().rev() {
+        emit(cut.row, Err(edge(cut.onset, at)));
+    }
+    Ok(())
 }
