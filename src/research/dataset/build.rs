@@ -112,13 +112,14 @@ pub fn build(labels: &Path, layout: &Layout, out: &Path, options: &BuildOptions)
         });
         order[i].1.push(row);
     }
+    let places = places(layout);
     for (recording, rows) in &order {
         let path = base.join(recording);
         // Each window goes to the writer as soon as it is cut.
         let mut emit = |row: &LabelRow, outcome: Outcome| -> Result<()> {
             match outcome {
                 Ok((window, onset_sample)) => {
-                    writer.push(&example(layout, row, window, onset_sample))
+                    writer.push(&example(&places, row, window, onset_sample))
                 }
                 Err(reason) => {
                     rejected.push(RejectedRow {
@@ -234,13 +235,30 @@ fn source_files(path: &Path, name: &str) -> std::result::Result<Vec<(PathBuf, St
     Ok(files)
 }
 
-fn example(layout: &Layout, row: &LabelRow, window: Window, onset_sample: usize) -> Example {
-    let p = layout.points()[row.point];
+/// (region, group) of each point, in layout order.
+fn places(layout: &Layout) -> Vec<(Region, usize)> {
+    layout
+        .points()
+        .iter()
+        .map(|p| {
+            let region = Region::from_index(p.region).expect("a layout's region index fits");
+            (region, p.group)
+        })
+        .collect()
+}
+
+fn example(
+    places: &[(Region, usize)],
+    row: &LabelRow,
+    window: Window,
+    onset_sample: usize,
+) -> Example {
+    let (region, group) = places[row.point];
     Example {
         window,
         point: row.point,
-        region: Region::from_index(p.region).expect("a layout's region index fits"),
-        group: p.group,
+        region,
+        group,
         recording: row.recording.clone(),
         trial: row.trial.clone(),
         configuration: row.configuration.clone(),

@@ -21,6 +21,8 @@ use crate::research::synth::{self, SynthParams, CASES};
 pub struct DatasetWriter {
     dir: PathBuf,
     layout: Layout,
+    /// (point, region, group) names of each point, in layout order.
+    names: Vec<[String; 3]>,
     extra_columns: Vec<String>,
     npy_file: PendingFile,
     npy: NpyStreamWriter<BufWriter<File>>,
@@ -51,6 +53,17 @@ impl DatasetWriter {
         Ok(DatasetWriter {
             dir: dir.to_path_buf(),
             layout: layout.clone(),
+            names: layout
+                .points()
+                .iter()
+                .map(|p| {
+                    [
+                        p.spec.name.clone(),
+                        layout.region_names()[p.region].to_string(),
+                        layout.groups[p.group].name.clone(),
+                    ]
+                })
+                .collect(),
             extra_columns: extra_columns.to_vec(),
             npy_file,
             npy,
@@ -64,12 +77,11 @@ impl DatasetWriter {
     /// Appends one window and its label row.
     pub fn push(&mut self, e: &Example) -> Result<()> {
         let labels_path = self.dir.join("labels.csv");
-        let points = self.layout.points();
-        let point = points.get(e.point).ok_or_else(|| {
+        let [point, region, group] = self.names.get(e.point).ok_or_else(|| {
             Error::InvalidArgument(format!(
                 "point index {} outside the layout's {} points",
                 e.point,
-                points.len()
+                self.names.len()
             ))
         })?;
         if e.extra.len() != self.extra_columns.len() {
@@ -79,12 +91,10 @@ impl DatasetWriter {
                 self.extra_columns.len()
             )));
         }
-        let region = &self.layout.region_names()[point.region];
-        let group = &self.layout.groups[point.group].name;
         let row = [
             self.examples_written.to_string(),
-            point.spec.name.clone(),
-            region.to_string(),
+            point.clone(),
+            region.clone(),
             group.clone(),
             e.recording.clone(),
             e.trial.clone().unwrap_or_default(),
