@@ -431,24 +431,26 @@ fn gpu_backend(
     .unwrap_or_else(|e| panic!("{}: {e}", fixture.name))
 }
 
-/// The RL-CNN fixture of `shape`, built once per test binary.
-fn rl_cnn(shape: &'static [usize]) -> &'static Fixture {
-    static FIXTURES: OnceLock<std::sync::Mutex<Vec<(&'static [usize], &'static Fixture)>>> =
-        OnceLock::new();
-    let fixtures = FIXTURES.get_or_init(Default::default);
-    let mut list = fixtures.lock().unwrap_or_else(|e| e.into_inner());
-    if let Some((_, f)) = list.iter().find(|(s, _)| *s == shape) {
-        return f;
-    }
-    let seed = 70 + shape.iter().fold(0, |a, &r| a * 17 + r as u64);
-    let fixture: &'static Fixture = Box::leak(Box::new(Fixture::new(
-        Architecture::RlCnn,
-        shape,
-        8 * shape.len(),
-        seed,
-    )));
-    list.push((shape, fixture));
-    fixture
+/// The RL-CNN layouts checked: the paper's, 2 × 3, 3 × 4, 4 × 2, a
+/// group of one region, and leaves of 4, 2 and 3 classes.
+const RL_CNN_SHAPES: [&[usize]; 6] = [
+    &[4, 4],
+    &[3, 3],
+    &[4, 4, 4],
+    &[2, 2, 2, 2],
+    &[1, 3],
+    &[4, 2, 3],
+];
+
+/// The RL-CNN fixture of `shape` (one of [`RL_CNN_SHAPES`]), built once
+/// per test binary.
+fn rl_cnn(shape: &[usize]) -> &'static Fixture {
+    static FIXTURES: [OnceLock<Fixture>; 6] = [const { OnceLock::new() }; 6];
+    let slot = RL_CNN_SHAPES.iter().position(|s| *s == shape).unwrap();
+    FIXTURES[slot].get_or_init(|| {
+        let seed = 70 + shape.iter().fold(0, |a, &r| a * 17 + r as u64);
+        Fixture::new(Architecture::RlCnn, shape, 8 * shape.len(), seed)
+    })
 }
 
 /// A batch of 7 and then of 1, f32 weights, the adapter's preferred
@@ -456,7 +458,7 @@ fn rl_cnn(shape: &'static [usize]) -> &'static Fixture {
 /// on leaf 0 where the 7's first window ran the last leaf: a leaf with
 /// fewer classes than the one before it in that row must still write 0.0
 /// beyond its own.
-fn check_rl_cnn(shape: &'static [usize]) {
+fn check_rl_cnn(shape: &[usize]) {
     let fixture = rl_cnn(shape);
     let gpu = gpu_backend(fixture, Precision::F32, None, 8);
     fixture.check(&gpu, Precision::F32, 7, shape.len() - 1);

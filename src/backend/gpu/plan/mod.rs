@@ -244,7 +244,7 @@ pub fn dispatch_plan_table(leaves: &[Vec<DispatchSize>]) -> PreparedTensor {
         .iter()
         .enumerate()
         .flat_map(|(leaf, sizes)| sizes.iter().map(move |s| s.plan_entry(leaf as u32)))
-        .flat_map(|entry| bytemuck::cast::<PlanEntry, [u32; 5]>(entry))
+        .flat_map(bytemuck::cast::<PlanEntry, [u32; 5]>)
         .collect();
     if words.is_empty() {
         words.push(0);
