@@ -2,16 +2,17 @@
 //! with a sigmoid root over 2 groups or a softmax root over 3 and more
 //! (leaves of different class counts among them), and single-stage models
 //! over any number of regions, against the f64 reference, at the batch
-//! sizes where the kernels change (1, 7 and more than a routing chunk of
-//! 256). The routing kernel is also checked on its own: G window lists in
-//! window order, argmax with the first index on ties, and each leaf's own
-//! indirect arguments.
+//! sizes where the kernels change (1, 7 and 12 windows for RL-CNN; 300, more
+//! than a routing chunk of 256, for a GRU, since RL-CNN at 300 windows takes
+//! minutes on lavapipe). The routing kernel is also checked on its own, at
+//! 1 to 600 windows: G window lists in window order, argmax with the first
+//! index on ties, each leaf's count and its own indirect arguments.
 //!
 //! The expected outputs are the reference backend's stage outputs
-//! (`run_stage_with_logits`), routed as DESIGN's batch currency says: a
-//! sigmoid root sends P(group 0) ≥ 0.5 to leaf 0, a softmax root its
-//! argmax, first index on ties; leaf values are as many as the largest
-//! leaf's classes, 0.0 beyond the leaf that ran.
+//! (`run_stage_with_logits`), routed as the batch currency
+//! (`backend::outputs`) says: a sigmoid root sends P(group 0) ≥ 0.5 to
+//! leaf 0, a softmax root its argmax, first index on ties; leaf values are
+//! as many as the largest leaf's classes, 0.0 beyond the leaf that ran.
 
 mod common;
 
@@ -132,8 +133,8 @@ fn to_f32(v: &[f64]) -> Vec<f32> {
     v.iter().map(|x| *x as f32).collect()
 }
 
-/// The leaf a root's outputs route to (DESIGN decision 2), and how clear
-/// of a tie the logits are.
+/// The leaf a root's outputs route to (the batch currency's rule), and
+/// how clear of a tie the logits are.
 fn route(head: Head, probabilities: &[f32], logits: &[f64]) -> (usize, f64) {
     match head {
         Head::Binary => (
