@@ -2,16 +2,17 @@
 //! with a sigmoid root over 2 groups or a softmax root over 3 and more
 //! (leaves of different class counts among them), and single-stage models
 //! over any number of regions, against the f64 reference, at the batch
-//! sizes where the kernels change (1, 7 and more than a routing chunk of
-//! 256). The routing kernel is also checked on its own: G window lists in
-//! window order, argmax with the first index on ties, and each leaf's own
-//! indirect arguments.
+//! sizes where the kernels change (1, 7 and 12 windows for RL-CNN; 300, more
+//! than a routing chunk of 256, for a GRU, since RL-CNN at 300 windows takes
+//! minutes on lavapipe). The routing kernel is also checked on its own, at
+//! 1 to 600 windows: G window lists in window order, argmax with the first
+//! index on ties, each leaf's count and its own indirect arguments.
 //!
 //! The expected outputs are the reference backend's stage outputs
-//! (`run_stage_with_logits`), routed as DESIGN's batch currency says: a
-//! sigmoid root sends P(group 0) ≥ 0.5 to leaf 0, a softmax root its
-//! argmax, first index on ties; leaf values are as many as the largest
-//! leaf's classes, 0.0 beyond the leaf that ran.
+//! (`run_stage_with_logits`), routed as the batch currency
+//! (`backend::outputs`) says: a sigmoid root sends P(group 0) ≥ 0.5 to
+//! leaf 0, a softmax root its argmax, first index on ties; leaf values are
+//! as many as the largest leaf's classes, 0.0 beyond the leaf that ran.
 
 mod common;
 
@@ -132,8 +133,8 @@ fn to_f32(v: &[f64]) -> Vec<f32> {
     v.iter().map(|x| *x as f32).collect()
 }
 
-/// The leaf a root's outputs route to (DESIGN decision 2), and how clear
-/// of a tie the logits are.
+/// The leaf a root's outputs route to (the batch currency's rule), and
+/// how clear of a tie the logits are.
 fn route(head: Head, probabilities: &[f32], logits: &[f64]) -> (usize, f64) {
     match head {
         Head::Binary => (
@@ -431,24 +432,26 @@ fn gpu_backend(
     .unwrap_or_else(|e| panic!("{}: {e}", fixture.name))
 }
 
-/// The RL-CNN fixture of `shape`, built once per test binary.
-fn rl_cnn(shape: &'static [usize]) -> &'static Fixture {
-    static FIXTURES: OnceLock<std::sync::Mutex<Vec<(&'static [usize], &'static Fixture)>>> =
-        OnceLock::new();
-    let fixtures = FIXTURES.get_or_init(Default::default);
-    let mut list = fixtures.lock().unwrap_or_else(|e| e.into_inner());
-    if let Some((_, f)) = list.iter().find(|(s, _)| *s == shape) {
-        return f;
-    }
-    let seed = 70 + shape.iter().fold(0, |a, &r| a * 17 + r as u64);
-    let fixture: &'static Fixture = Box::leak(Box::new(Fixture::new(
-        Architecture::RlCnn,
-        shape,
-        8 * shape.len(),
-        seed,
-    )));
-    list.push((shape, fixture));
-    fixture
+/// The RL-CNN layouts checked: the paper's, 2 × 3, 3 × 4, 4 × 2, a
+/// group of one region, and leaves of 4, 2 and 3 classes.
+const RL_CNN_SHAPES: [&[usize]; 6] = [
+    &[4, 4],
+    &[3, 3],
+    &[4, 4, 4],
+    &[2, 2, 2, 2],
+    &[1, 3],
+    &[4, 2, 3],
+];
+
+/// The RL-CNN fixture of `shape` (one of [`RL_CNN_SHAPES`]), built once
+/// per test binary.
+fn rl_cnn(shape: &[usize]) -> &'static Fixture {
+    static FIXTURES: [OnceLock<Fixture>; 6] = [const { OnceLock::new() }; 6];
+    let slot = RL_CNN_SHAPES.iter().position(|s| *s == shape).unwrap();
+    FIXTURES[slot].get_or_init(|| {
+        let seed = 70 + shape.iter().fold(0, |a, &r| a * 17 + r as u64);
+        Fixture::new(Architecture::RlCnn, shape, 8 * shape.len(), seed)
+    })
 }
 
 /// A batch of 7 and then of 1, f32 weights, the adapter's preferred
@@ -456,7 +459,7 @@ fn rl_cnn(shape: &'static [usize]) -> &'static Fixture {
 /// on leaf 0 where the 7's first window ran the last leaf: a leaf with
 /// fewer classes than the one before it in that row must still write 0.0
 /// beyond its own.
-fn check_rl_cnn(shape: &'static [usize]) {
+fn check_rl_cnn(shape: &[usize]) {
     let fixture = rl_cnn(shape);
     let gpu = gpu_backend(fixture, Precision::F32, None, 8);
     fixture.check(&gpu, Precision::F32, 7, shape.len() - 1);
