@@ -118,11 +118,11 @@ fn case_r4_to_r6_corrupt_messages_an_empty_topic_and_a_cut_log_are_named_and_the
     let d = dir.path();
     let weights = gru_weights(d);
     let rec = recording();
-    // R4. A message cut short deep in the file: the collision before it
-    // keeps its row, the file is listed as failed (exit 4), naming the row.
+    // R4. A message cut short deep in the file (after the rate probe's
+    // 4 096): the collisions before it keep their rows, the file is listed as failed (exit 4), naming the row.
     let corrupt = d.join("corrupt.db3");
     let mut messages = imu_messages(&rec, 0..rec.len(), 1, 0);
-    messages[2_500].2.truncate(40);
+    messages[5_000].2.truncate(40);
     write_db3(&corrupt, &[(1, "/imu", IMU)], &messages, true);
     let before = snapshot(d);
     let (code, err, out) = run(&weights, &corrupt, &[]);
@@ -130,13 +130,13 @@ fn case_r4_to_r6_corrupt_messages_an_empty_topic_and_a_cut_log_are_named_and_the
     assert!(
         err.contains("corrupt.db3")
             && err.contains(
-                "message 2501 on /imu (messages row id 2501): 40 bytes end before its vectors"
+                "message 5001 on /imu (messages row id 5001): 40 bytes end before its vectors"
             ),
         "{err}"
     );
     assert_eq!(
         out.lines().filter(|l| l.contains("corrupt.db3")).count(),
-        1,
+        2,
         "{out}"
     );
     // A message compressed by the recorder (--compression-mode message), at the start.

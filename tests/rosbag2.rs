@@ -155,7 +155,6 @@ fn a_bag_rosbags_writes_in_sqlite3_scores_as_in_mcap_and_as_the_csv_and_is_left_
             s(&windows),
             "--index",
             s(&index),
-            "-q",
         ]);
         assert!(o.status.success(), "{name}: {}", stderr(&o));
         std::fs::read(&windows).unwrap()
