@@ -118,13 +118,51 @@ fn case_r4_to_r6_corrupt_messages_an_empty_topic_and_a_cut_log_are_named_and_the
     let d = dir.path();
     let weights = gru_weights(d);
     let rec = recording();
+    let imu = [(1, "/imu", IMU)];
     // R4. A message cut short deep in the file (after the rate probe's
-    // 4 096): the collisions before it keep their rows, the file is listed as failed (exit 4), naming the row.
+    // 4 096); a message compressed by the recorder (--compression-mode
+    // message), at the start.
     let corrupt = d.join("corrupt.db3");
     let mut messages = imu_messages(&rec, 0..rec.len(), 1, 0);
     messages[5_000].2.truncate(40);
-    write_db3(&corrupt, &[(1, "/imu", IMU)], &messages, true);
+    write_db3(&corrupt, &imu, &messages, true);
+    let zstd = d.join("zstd.db3");
+    let mut messages = imu_messages(&rec, 0..rec.len(), 1, 0);
+    messages[1].2 = [0x28, 0xb5, 0x2f, 0xfd, 0, 0, 0, 0].repeat(40);
+    write_db3(&zstd, &imu, &messages, true);
+    // R5. A topic with no message.
+    let empty_topic = d.join("empty_topic.db3");
+    write_db3(&empty_topic, &imu, &[], true);
+    // R6. A bag whose recorder died in WAL mode: the database and its -wal
+    // copied while the writer still had them open, so the messages (the
+    // tables too) are only in the -wal; and a hot rollback journal.
+    let live = d.join("live");
+    std::fs::create_dir(&live).unwrap();
+    let mut writer = rusqlite::Connection::open(live.join("wal.db3")).unwrap();
+    let mode: String = writer
+        .query_row("PRAGMA journal_mode = WAL", [], |r| r.get(0))
+        .unwrap();
+    assert_eq!(mode, "wal");
+    writer
+        .execute_batch("PRAGMA wal_autocheckpoint = 0")
+        .unwrap();
+    fill_db3(
+        &mut writer,
+        &imu,
+        &imu_messages(&rec, 0..rec.len(), 1, 0),
+        true,
+    );
+    let wal_db = d.join("wal.db3");
+    std::fs::copy(live.join("wal.db3"), &wal_db).unwrap();
+    std::fs::copy(live.join("wal.db3-wal"), d.join("wal.db3-wal")).unwrap();
+    drop(writer);
+    let journal_db = d.join("journal.db3");
+    write_imu_db3(&journal_db, &rec);
+    std::fs::write(d.join("journal.db3-journal"), [1u8; 512]).unwrap();
     let before = snapshot(d);
+
+    // R4: the collisions before the cut message keep their rows, the file
+    // is listed as failed (exit 4), naming the row.
     let (code, err, out) = run(&weights, &corrupt, &[]);
     assert_eq!(code, Some(4), "{err}");
     assert!(
@@ -134,53 +172,31 @@ fn case_r4_to_r6_corrupt_messages_an_empty_topic_and_a_cut_log_are_named_and_the
             ),
         "{err}"
     );
-    assert_eq!(
-        out.lines().filter(|l| l.contains("corrupt.db3")).count(),
-        2,
-        "{out}"
-    );
-    // A message compressed by the recorder (--compression-mode message), at the start.
-    let mut messages = imu_messages(&rec, 0..rec.len(), 1, 0);
-    messages[1].2 = [0x28, 0xb5, 0x2f, 0xfd, 0, 0, 0, 0].repeat(40);
-    let zstd = d.join("zstd.db3");
-    write_db3(&zstd, &[(1, "/imu", IMU)], &messages, true);
+    let kept = out.lines().filter(|l| l.contains("corrupt.db3")).count();
+    assert_eq!(kept, 2, "{out}");
     assert_refused(
         run(&weights, &zstd, &[]),
         "zstd.db3",
         "message 2 on /imu (messages row id 2): CDR encapsulation 28b5 is not XCDR1 (the data is zstd-compressed",
     );
-    // R5. A topic with no message.
-    let empty_topic = d.join("empty_topic.db3");
-    write_db3(&empty_topic, &[(1, "/imu", IMU)], &[], true);
     assert_refused(
         run(&weights, &empty_topic, &[]),
         "empty_topic.db3",
         "no message on /imu: the topic is in the topics table, but no row of messages is on it",
     );
-    // R6. A -wal file beside the database (a recorder that died in WAL
-    // mode): refused, since reading immutably would not see what it holds.
-    let wal_db = d.join("wal.db3");
-    write_imu_db3(&wal_db, &rec);
-    std::fs::write(d.join("wal.db3-wal"), [1u8; 64]).unwrap();
+    // R6: refused naming the file beside, which an immutable read would not see.
     assert_refused(
         run(&weights, &wal_db, &[]),
         "wal.db3-wal",
-        "beside it holds writes not yet merged",
+        "beside it holds writes not yet merged into the database (a recording in WAL mode that was not closed)",
+    );
+    assert_refused(
+        run(&weights, &journal_db, &[]),
+        "journal.db3-journal",
+        "beside it holds an unfinished transaction",
     );
     // No run changed a byte of a bag or left a file beside one.
-    let after = snapshot(d);
-    for (path, bytes) in &before {
-        assert_eq!(after.get(path), Some(bytes), "{} changed", path.display());
-    }
-    for path in after.keys() {
-        let name = path.file_name().unwrap().to_string_lossy();
-        assert!(
-            !name.ends_with("-shm")
-                && !name.ends_with("-journal")
-                && (name == "wal.db3-wal" || !name.ends_with("-wal")),
-            "{name} was written beside a bag"
-        );
-    }
+    assert_eq!(snapshot(d), before);
 }
 
 #[test]

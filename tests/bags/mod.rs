@@ -37,6 +37,16 @@ pub const HUMBLE_SCHEMA: &str = "
 /// `timestamp_idx` when `indexed`.
 pub fn write_db3(path: &Path, topics: &[Topic], messages: &[Message], indexed: bool) {
     let mut db = rusqlite::Connection::open(path).unwrap();
+    fill_db3(&mut db, topics, messages, indexed);
+}
+
+/// [`write_db3`] into the open database `db`.
+pub fn fill_db3(
+    db: &mut rusqlite::Connection,
+    topics: &[Topic],
+    messages: &[Message],
+    indexed: bool,
+) {
     db.execute_batch(HUMBLE_SCHEMA).unwrap();
     if indexed {
         db.execute_batch("CREATE INDEX timestamp_idx ON messages (timestamp ASC);")

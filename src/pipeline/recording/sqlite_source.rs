@@ -147,22 +147,34 @@ fn immutable_uri(file: &Path) -> String {
 }
 
 /// Opens `file` read-only and immutable, after checking that it is a
-/// regular file and that no unmerged `-wal` file lies beside it (an
-/// immutable database is read without its write-ahead log).
+/// regular file and that no `-wal` or `-journal` file with something in it
+/// lies beside it (an immutable database is read without either, so what
+/// they hold would be missed, or half a transaction read).
 fn open_database(file: &Path) -> Result<Connection> {
     crate::core::files::require_regular_file(file)?;
-    let mut wal = file.as_os_str().to_owned();
-    wal.push("-wal");
-    if std::fs::metadata(&wal).is_ok_and(|m| m.len() > 0) {
-        return Err(Error::input(
-            file,
-            format!(
-                "{} beside it holds writes not yet merged into the database (a recording in WAL mode that was not closed): \
-                 rlcnn reads bags read-only and does not replay the log; merge it first (sqlite3 FILE 'PRAGMA wal_checkpoint;', \
-                 on a copy if the bag must stay as recorded)",
-                Path::new(&wal).display()
-            ),
-        ));
+    for (suffix, holds) in [
+        (
+            "-wal",
+            "writes not yet merged into the database (a recording in WAL mode that was not closed)",
+        ),
+        (
+            "-journal",
+            "an unfinished transaction (a recording stopped while writing)",
+        ),
+    ] {
+        let mut beside = file.as_os_str().to_owned();
+        beside.push(suffix);
+        if std::fs::metadata(&beside).is_ok_and(|m| m.len() > 0) {
+            return Err(Error::input(
+                file,
+                format!(
+                    "{} beside it holds {holds}: rlcnn reads bags read-only and immutable, without it; \
+                     open the database once with sqlite3 first (sqlite3 FILE 'PRAGMA quick_check;' applies it), \
+                     on a copy if the bag must stay as recorded",
+                    Path::new(&beside).display()
+                ),
+            ));
+        }
     }
     let flags = OpenFlags::SQLITE_OPEN_READ_ONLY
         | OpenFlags::SQLITE_OPEN_URI
