@@ -3,7 +3,7 @@
 //! schema, bag folders with their `metadata.yaml`, and a bag's bytes and
 //! folder listing, to show a run left them as they were.
 
-// Each test file uses a part of these helpers.
+// Each test file uses a part of these.
 #![allow(dead_code)]
 
 use std::collections::BTreeMap;

@@ -264,7 +264,8 @@ struct MessageRow {
     data: Vec<u8>,
 }
 
-/// What a reading thread sends: a batch of rows in order, or why it stopped.
+/// What a reading thread sends: a batch of rows in order (empty: the end),
+/// or why it stopped.
 type Batch = std::result::Result<Vec<MessageRow>, String>;
 
 /// The topic's messages of one file, in `timestamp` order, read by a
@@ -286,13 +287,16 @@ impl FileStream {
         std::thread::Builder::new()
             .name("rlcnn-db3".into())
             .spawn(move || {
-                // An error ends the stream; a receiver gone (the recording
-                // dropped) ends the thread at its next send.
-                if let Err(e) = stream_rows(&connection, &topic_ids, &mut |batch| {
+                // An empty batch ends the stream, an error ends it early; a
+                // receiver gone (the recording dropped) ends the thread at
+                // its next send.
+                let last = match stream_rows(&connection, &topic_ids, &mut |batch| {
                     sender.send(Ok(batch)).is_ok()
                 }) {
-                    let _ = sender.send(Err(e));
-                }
+                    Ok(()) => Ok(Vec::new()),
+                    Err(e) => Err(e),
+                };
+                let _ = sender.send(last);
             })
             .map_err(|e| Error::io(&file, e))?;
         Ok(FileStream {
@@ -309,12 +313,20 @@ impl FileStream {
     fn front(&mut self) -> Result<Option<(i64, i64)>> {
         while self.pending.is_empty() && !self.done {
             match self.batches.recv() {
+                Ok(Ok(batch)) if batch.is_empty() => self.done = true,
                 Ok(Ok(batch)) => self.pending.extend(batch),
                 Ok(Err(e)) => {
                     self.done = true;
                     return Err(Error::input(&self.file, e));
                 }
-                Err(_) => self.done = true,
+                // Gone without its end: never taken for the end of the file.
+                Err(_) => {
+                    self.done = true;
+                    return Err(Error::input(
+                        &self.file,
+                        "the thread reading this file stopped before the end of its messages",
+                    ));
+                }
             }
         }
         Ok(self.pending.front().map(|r| (r.timestamp_ns, r.id)))
