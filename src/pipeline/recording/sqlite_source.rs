@@ -147,22 +147,34 @@ fn immutable_uri(file: &Path) -> String {
 }
 
 /// Opens `file` read-only and immutable, after checking that it is a
-/// regular file and that no unmerged `-wal` file lies beside it (an
-/// immutable database is read without its write-ahead log).
+/// regular file and that no `-wal` or `-journal` file with something in it
+/// lies beside it (an immutable database is read without either, so what
+/// they hold would be missed, or half a transaction read).
 fn open_database(file: &Path) -> Result<Connection> {
     crate::core::files::require_regular_file(file)?;
-    let mut wal = file.as_os_str().to_owned();
-    wal.push("-wal");
-    if std::fs::metadata(&wal).is_ok_and(|m| m.len() > 0) {
-        return Err(Error::input(
-            file,
-            format!(
-                "{} beside it holds writes not yet merged into the database (a recording in WAL mode that was not closed): \
-                 rlcnn reads bags read-only and does not replay the log; merge it first (sqlite3 FILE 'PRAGMA wal_checkpoint;', \
-                 on a copy if the bag must stay as recorded)",
-                Path::new(&wal).display()
-            ),
-        ));
+    for (suffix, holds) in [
+        (
+            "-wal",
+            "writes not yet merged into the database (a recording in WAL mode that was not closed)",
+        ),
+        (
+            "-journal",
+            "an unfinished transaction (a recording stopped while writing)",
+        ),
+    ] {
+        let mut beside = file.as_os_str().to_owned();
+        beside.push(suffix);
+        if std::fs::metadata(&beside).is_ok_and(|m| m.len() > 0) {
+            return Err(Error::input(
+                file,
+                format!(
+                    "{} beside it holds {holds}: rlcnn reads bags read-only and immutable, without it; \
+                     open the database once with sqlite3 first (sqlite3 FILE 'PRAGMA quick_check;' applies it), \
+                     on a copy if the bag must stay as recorded",
+                    Path::new(&beside).display()
+                ),
+            ));
+        }
     }
     let flags = OpenFlags::SQLITE_OPEN_READ_ONLY
         | OpenFlags::SQLITE_OPEN_URI
@@ -252,7 +264,8 @@ struct MessageRow {
     data: Vec<u8>,
 }
 
-/// What a reading thread sends: a batch of rows in order, or why it stopped.
+/// What a reading thread sends: a batch of rows in order (empty: the end),
+/// or why it stopped.
 type Batch = std::result::Result<Vec<MessageRow>, String>;
 
 /// The topic's messages of one file, in `timestamp` order, read by a
@@ -274,13 +287,16 @@ impl FileStream {
         std::thread::Builder::new()
             .name("rlcnn-db3".into())
             .spawn(move || {
-                // An error ends the stream; a receiver gone (the recording
-                // dropped) ends the thread at its next send.
-                if let Err(e) = stream_rows(&connection, &topic_ids, &mut |batch| {
+                // An empty batch ends the stream, an error ends it early; a
+                // receiver gone (the recording dropped) ends the thread at
+                // its next send.
+                let last = match stream_rows(&connection, &topic_ids, &mut |batch| {
                     sender.send(Ok(batch)).is_ok()
                 }) {
-                    let _ = sender.send(Err(e));
-                }
+                    Ok(()) => Ok(Vec::new()),
+                    Err(e) => Err(e),
+                };
+                let _ = sender.send(last);
             })
             .map_err(|e| Error::io(&file, e))?;
         Ok(FileStream {
@@ -297,12 +313,20 @@ impl FileStream {
     fn front(&mut self) -> Result<Option<(i64, i64)>> {
         while self.pending.is_empty() && !self.done {
             match self.batches.recv() {
+                Ok(Ok(batch)) if batch.is_empty() => self.done = true,
                 Ok(Ok(batch)) => self.pending.extend(batch),
                 Ok(Err(e)) => {
                     self.done = true;
                     return Err(Error::input(&self.file, e));
                 }
-                Err(_) => self.done = true,
+                // Gone without its end: never taken for the end of the file.
+                Err(_) => {
+                    self.done = true;
+                    return Err(Error::input(
+                        &self.file,
+                        "the thread reading this file stopped before the end of its messages",
+                    ));
+                }
             }
         }
         Ok(self.pending.front().map(|r| (r.timestamp_ns, r.id)))
