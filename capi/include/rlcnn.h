@@ -16,6 +16,18 @@
 // Axes per sample: ax, ay, az, gx, gy, gz.
 #define RLCNN_AXES 6
 
+// The version of this header's structs and calls: 2 since `RlcnnResult`
+// holds any port layout's answer (16 leaf probabilities and their count,
+// the group). A program built against another version must be rebuilt;
+// compare with `rlcnn_abi_version()` at run time.
+#define RLCNN_ABI_VERSION 2
+
+// The most groups a layout has (the root's classes).
+#define RLCNN_MAX_GROUPS 16
+
+// The most regions one group has (one leaf's classes): `p_leaf`'s capacity.
+#define RLCNN_MAX_REGIONS_PER_GROUP 16
+
 // What a call returned.
 typedef enum {
   // Done.
@@ -91,26 +103,58 @@ typedef struct {
   uint32_t threads;
 } RlcnnOptions;
 
-// One window's answer.
+// One window's answer. Groups and regions are the model's layout's
+// (`rlcnn_localizer_layout` names them); for the paper's 2 × 4 layout
+// every field means what it did before `group` came.
 typedef struct {
   // `RLCNN_REJECTION_NONE` when scored; else why not, and the other
-  // fields but `sample` and `axis` are zero (region -1).
+  // fields but `sample` and `axis` are zero (region and group -1).
   RlcnnRejection rejection;
   // Rejected: the first bad value's sample (or the onset); else 0.
   uint64_t sample;
   // Rejected for a value: its axis (0–5); else -1.
   int32_t axis;
-  // P(upper half), the root's output.
+  // P(upper half), the root's output: the probability of group 0.
   float p_upper;
-  // The half: 0 upper, 1 lower.
+  // The half: 0 upper, 1 lower; for a layout of other than two groups,
+  // the group (as `group`).
   int32_t half;
-  // The leaf's four region probabilities, in region order within the half.
-  float p_leaf[4];
-  // The region, 0 (R1) to 7 (R8); -1 when rejected.
+  // The chosen group's region probabilities, in region order within the
+  // group: the first `p_leaf_count`, the rest 0.
+  float p_leaf[RLCNN_MAX_REGIONS_PER_GROUP];
+  // How many of `p_leaf` hold the group's regions (4 in the paper's layout).
+  uint32_t p_leaf_count;
+  // The region, a global index in the layout (0 (R1) to 7 (R8) in the
+  // paper's); -1 when rejected.
   int32_t region;
   // Probability of `region` within its leaf.
   float p_region;
+  // The group the answer lies in (the leaf that ran), 0-based; -1 when
+  // rejected.
+  int32_t group;
+  // Probability of `group`: the root's (for a single-stage model the
+  // summed probability of the group's regions).
+  float p_group;
 } RlcnnResult;
+
+// What a localizer's model tells apart, its port layout: groups (the
+// root's classes) and their regions, named. The strings live as long as
+// the localizer.
+typedef struct {
+  // The layout's name, NUL-terminated (`paper` for the paper's).
+  const char *name;
+  // Groups, 1 to `RLCNN_MAX_GROUPS`.
+  uint32_t group_count;
+  // Regions over the whole face.
+  uint32_t region_count;
+  // Regions of each group (the first `group_count`; the rest 0).
+  uint32_t regions_per_group[RLCNN_MAX_GROUPS];
+  // Each group's name, NUL-terminated (the first `group_count`; the rest NULL).
+  const char *group_names[RLCNN_MAX_GROUPS];
+  // `region_count` NUL-terminated region names, in global order (a
+  // region's index in `RlcnnResult.region`).
+  const char *const *region_names;
+} RlcnnLayout;
 
 // One collision the monitor found.
 typedef struct {
@@ -181,6 +225,17 @@ RlcnnStatus rlcnn_localize(const RlcnnLocalizer *localizer,
 // `localizer` is NULL or a handle from `rlcnn_localizer_new`, not used by
 // another thread meanwhile.
 void rlcnn_localizer_free(RlcnnLocalizer *localizer);
+
+// `RLCNN_ABI_VERSION` of the library itself: a program whose header says
+// another must not use it.
+uint32_t rlcnn_abi_version(void);
+
+// The port layout of `localizer`'s model into `*out`: its groups and
+// regions, counted and named (pointers valid while the localizer lives).
+//
+// # Safety
+// `localizer` is a handle from `rlcnn_localizer_new`; `out` a valid pointer.
+RlcnnStatus rlcnn_localizer_layout(const RlcnnLocalizer *localizer, RlcnnLayout *out);
 
 // A collision monitor over `localizer` with the default detector, into
 // `*out`. With `inline_localization` non-zero, a collision is localized in

@@ -105,7 +105,11 @@ fn a_three_group_model_answers_with_its_group_and_names_its_layout() {
         .unwrap();
     for (i, r) in results.iter().enumerate() {
         let want = rust
-            .localize_one(&x[i * RLCNN_WINDOW_VALUES..(i + 1) * RLCNN_WINDOW_VALUES])
+            .localize_one(
+                x[i * RLCNN_WINDOW_VALUES..(i + 1) * RLCNN_WINDOW_VALUES]
+                    .try_into()
+                    .unwrap(),
+            )
             .unwrap()
             .unwrap();
         assert_eq!(r.rejection, RlcnnRejection::None);
