@@ -424,7 +424,7 @@ fn paper_exports_write_no_layout_of_their_own() {
         }
         let back = import(&out, &ImportOptions::default()).unwrap();
         assert_eq!(back.weights.metadata.layout, Layout::paper());
-        assert!(back.weights.metadata.to_map().get("layout").is_none());
+        assert!(!back.weights.metadata.to_map().contains_key("layout"));
     }
 }
 
