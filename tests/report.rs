@@ -264,3 +264,277 @@ fn results_md_tables_are_the_report_of_the_evaluation_files_they_name() {
     regenerated = regenerated.replace(&format!("{}/", root.display()), "");
     assert_eq!(shipped, regenerated);
 }
+
+/// An `eval --json` document of a repeated run: `right` of 100 windows of
+/// every region right, the rest sent to the mirror region.
+fn repeated_eval_json(architecture: &str, case: usize, repeat: usize, right: u64) -> String {
+    let mut value: serde_json::Value =
+        serde_json::from_str(&eval_json(architecture, case, right, 100)).unwrap();
+    value["repeat"] = serde_json::json!(repeat);
+    value["hold_out"] = serde_json::json!(format!("case:{case}"));
+    value["region_names"] = serde_json::json!(["R1", "R2", "R3", "R4", "R5", "R6", "R7", "R8"]);
+    value["group_names"] = serde_json::json!(["U", "L"]);
+    value["regions_per_group"] = serde_json::json!([4, 4]);
+    value.to_string()
+}
+
+#[test]
+fn repeats_give_mean_and_sample_sd_with_the_papers_figures_beside() {
+    let mut cells = Vec::new();
+    // GRU on case 1: 60, 70, 80 % over three repeats (mean 70, sd 10);
+    // on case 2: 50 % twice (sd 0). RL-CNN on case 1 only, 90 % once.
+    for (repeat, right) in [(1, 60), (2, 70), (3, 80)] {
+        let name = format!("gru-case1-r{repeat}.eval.json");
+        cells.push(parse(&name, &repeated_eval_json("gru", 1, repeat, right)).unwrap());
+    }
+    for repeat in [1, 2] {
+        cells.push(parse("g2", &repeated_eval_json("gru", 2, repeat, 50)).unwrap());
+    }
+    cells.push(parse("r1", &repeated_eval_json("rl-cnn", 1, 1, 90)).unwrap());
+    let report = Report::new(cells).unwrap();
+    assert!(!report.is_single_run());
+    let markdown = report.to_markdown();
+    let line = |prefix: &str| {
+        markdown
+            .lines()
+            .find(|l| l.starts_with(prefix))
+            .unwrap_or_else(|| panic!("no line {prefix:?} in\n{markdown}"))
+            .to_string()
+    };
+    assert_eq!(
+        line("| hold-out "),
+        "| hold-out | windows | repeats | RL-CNN | GRU |"
+    );
+    assert_eq!(
+        line("| 1 |"),
+        "| 1 | 800 | 1–3 | **90.00 %** | 70.00 ± 10.00 % |"
+    );
+    assert_eq!(line("| 2 |"), "| 2 | 800 | 2 | – | **50.00 ± 0.00 %** |");
+    // The paper's Table 5 beside: RL-CNN 85.33 %, GRU 75.04 % on case 1.
+    assert_eq!(
+        line("| 1, the paper |"),
+        "| 1, the paper | | | 85.33 % | 75.04 % |"
+    );
+    // Mean of the two cases per repeat (GRU: 55, 60; repeat 3 lacks case 2).
+    assert_eq!(
+        line("| mean of the 2 |"),
+        "| mean of the 2 | | | – | **57.50 ± 3.54 %** |"
+    );
+    // Per repeat.
+    assert_eq!(line("| 1 | 3 |"), "| 1 | 3 | – | **80.00 %** |");
+    // Table 6 averages each repeat's cases: R1 F-score is its accuracy here
+    // (mirror errors): GRU repeats (60+50)/2, (70+50)/2, 80.
+    assert_eq!(line("| R1 |"), "| R1 | **90.00 %** | 65.00 ± 13.23 % |");
+    assert_eq!(
+        line("| R4, the paper |"),
+        "| R4, the paper | 70.29 % | 22.76 % |"
+    );
+    assert_eq!(line("| L |"), "| L | **90.00 %** | 65.00 ± 13.23 % |");
+}
+
+#[test]
+fn the_paired_comparison_gives_differences_their_mean_and_a_bootstrap_interval() {
+    let mut cells = Vec::new();
+    // RL-CNN 81–84 % against BN-DCNN's 80 %: differences 1, 2, 3, 4 points.
+    for repeat in 1..=4 {
+        cells.push(
+            parse(
+                "a",
+                &repeated_eval_json("rl-cnn", 1, repeat, 80 + repeat as u64),
+            )
+            .unwrap(),
+        );
+        cells.push(parse("b", &repeated_eval_json("bn-dcnn", 1, repeat, 80)).unwrap());
+    }
+    // A repeat only one model has is no pair.
+    cells.push(parse("c", &repeated_eval_json("rl-cnn", 1, 5, 99)).unwrap());
+    let report = Report::new(cells).unwrap();
+    let pairing = rlcnn::research::report::paired::compare(
+        &report,
+        Architecture::RlCnn,
+        Architecture::BnDcnn,
+    )
+    .unwrap();
+    let c = &pairing.comparison;
+    assert_eq!(c.differences.len(), 4);
+    for (d, want) in c.differences.iter().zip([0.01, 0.02, 0.03, 0.04]) {
+        assert!((d - want).abs() < 1e-12, "{d}");
+    }
+    assert!((c.mean - 0.025).abs() < 1e-12);
+    assert!((c.sd.unwrap() - 0.012_910).abs() < 1e-6);
+    let (lo, hi) = c.interval_95;
+    assert!(
+        0.01 - 1e-12 <= lo && lo < c.mean && c.mean < hi && hi <= 0.04 + 1e-12,
+        "{lo} {hi}"
+    );
+    assert_eq!((c.resamples, c.seed), (10_000, 1));
+    let md = rlcnn::research::report::paired::markdown(&pairing);
+    assert!(
+        md.contains("| `case:1` | 3 | 83.00 % | 80.00 % | +3.00 |"),
+        "{md}"
+    );
+    assert!(
+        md.contains("mean difference **+2.50 points** (sd 1.29)"),
+        "{md}"
+    );
+    let err =
+        rlcnn::research::report::paired::compare(&report, Architecture::Gru, Architecture::BnDcnn)
+            .unwrap_err()
+            .to_string();
+    assert!(err.contains("gru,bn-dcnn"), "{err}");
+}
+
+#[test]
+fn the_cli_writes_paired_comparisons_and_json() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut files = Vec::new();
+    for repeat in 1..=4 {
+        for (model, right) in [
+            ("rl-cnn", 80 + repeat as u64),
+            ("bn-dcnn", 80),
+            ("dcnn", 70),
+        ] {
+            let f = dir
+                .path()
+                .join(format!("{model}-case1-r{repeat}.eval.json"));
+            std::fs::write(&f, repeated_eval_json(model, 1, repeat, right)).unwrap();
+            files.push(f);
+        }
+    }
+    let json = dir.path().join("report.json");
+    let o = Command::new(env!("CARGO_BIN_EXE_rlcnn"))
+        .arg("report")
+        .args(&files)
+        .args([
+            "--paired",
+            "rl-cnn,bn-dcnn",
+            "--paired",
+            "bn-dcnn,dcnn",
+            "--json",
+        ])
+        .arg(&json)
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let markdown = String::from_utf8_lossy(&o.stdout);
+    assert!(
+        markdown.contains("### Paired comparison: RL-CNN − BN-DCNN, accuracy"),
+        "{markdown}"
+    );
+    assert!(
+        markdown.contains("mean difference **+10.00 points** (sd 0.00)"),
+        "{markdown}"
+    );
+    let value: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
+    let runs = value["runs"].as_array().unwrap();
+    assert_eq!(runs.len(), 3);
+    let rl = runs.iter().find(|r| r["model"] == "rl-cnn").unwrap();
+    assert_eq!(rl["repeats"], serde_json::json!([1, 2, 3, 4]));
+    assert!((rl["accuracy_summary"]["mean"].as_f64().unwrap() - 0.825).abs() < 1e-12);
+    assert!((rl["paper_accuracy"].as_f64().unwrap() - 0.8533).abs() < 1e-12);
+    assert!((value["paired"][0]["comparison"]["mean"].as_f64().unwrap() - 0.025).abs() < 1e-12);
+    assert_eq!(value["group_names"], serde_json::json!(["U", "L"]));
+    // A model not evaluated is refused, naming the pair.
+    let o = Command::new(env!("CARGO_BIN_EXE_rlcnn"))
+        .arg("report")
+        .args(&files)
+        .args(["--paired", "gru,dcnn"])
+        .output()
+        .unwrap();
+    assert!(!o.status.success());
+    assert!(String::from_utf8_lossy(&o.stderr).contains("gru,dcnn"));
+    let o = Command::new(env!("CARGO_BIN_EXE_rlcnn"))
+        .arg("report")
+        .args(&files)
+        .args(["--paired", "gru"])
+        .output()
+        .unwrap();
+    assert!(!o.status.success());
+    assert!(String::from_utf8_lossy(&o.stderr).contains("--paired"));
+}
+
+#[test]
+fn eval_json_records_the_repeat_the_hold_out_and_the_layouts_names() {
+    use rlcnn::core::weights::{InitOptions, ModelWeights, StorageDtype};
+    let dir = tempfile::tempdir().unwrap();
+    let data = dir.path().join("data");
+    let o = Command::new(env!("CARGO_BIN_EXE_rlcnn"))
+        .args([
+            "synth",
+            "--trials-per-point",
+            "1",
+            "--no-recordings",
+            "--out",
+        ])
+        .arg(&data)
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let mut weights = ModelWeights::random(
+        Architecture::Dcnn,
+        InitOptions {
+            seed: 3,
+            randomize_statistics: false,
+        },
+    );
+    weights.metadata.extra.insert("repeat".into(), "2".into());
+    weights
+        .metadata
+        .extra
+        .insert("hold_out".into(), "case:3".into());
+    let w = dir.path().join("w.safetensors");
+    weights.save(&w, StorageDtype::F32).unwrap();
+    let json = dir.path().join("e.eval.json");
+    let o = Command::new(env!("CARGO_BIN_EXE_rlcnn"))
+        .args(["eval", "--backend", "cpu", "--weights"])
+        .arg(&w)
+        .arg("--data")
+        .arg(&data)
+        .arg("--json")
+        .arg(&json)
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    assert!(String::from_utf8_lossy(&o.stdout).contains("on case 3, repeat 2, Test split"));
+    let value: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
+    assert_eq!(value["repeat"], 2);
+    assert_eq!(value["hold_out"], "case:3");
+    assert_eq!(value["case"], 3);
+    assert_eq!(
+        value["region_names"],
+        serde_json::json!(["R1", "R2", "R3", "R4", "R5", "R6", "R7", "R8"])
+    );
+    assert_eq!(value["group_names"], serde_json::json!(["U", "L"]));
+    // One window per point: the 8 held-out points' windows.
+    assert_eq!(value["evaluation"]["windows"], 8);
+    let cell = CaseEvaluation::read(&json).unwrap();
+    assert_eq!(
+        (cell.case, cell.repeat, cell.hold_out.as_str()),
+        (3, 2, "case:3")
+    );
+    // `--hold-out` overrides what the weights record.
+    let o = Command::new(env!("CARGO_BIN_EXE_rlcnn"))
+        .args([
+            "eval",
+            "--backend",
+            "cpu",
+            "--hold-out",
+            "points:R1.1,R8.6",
+            "--weights",
+        ])
+        .arg(&w)
+        .arg("--data")
+        .arg(&data)
+        .arg("--json")
+        .arg(&json)
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let value: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
+    assert_eq!(value["hold_out"], "points:R1.1,R8.6");
+    assert_eq!(value["case"], serde_json::Value::Null);
+    assert_eq!(value["evaluation"]["windows"], 2);
+}

@@ -3,14 +3,16 @@ use std::process::ExitCode;
 use std::sync::Arc;
 
 use rlcnn::core::files::{PathGuard, PendingFile};
+use rlcnn::core::layout::Layout;
 use rlcnn::research::metrics::Evaluation;
+use rlcnn::research::protocol::{self, HoldOut};
 use rlcnn::{Error, ModelWeights};
 
 use super::BackendOptions;
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
 pub enum SplitArg {
-    /// The case's zero-shot points (the paper's test set).
+    /// The held-out windows (a case's zero-shot points: the paper's test set).
     Test,
     Validation,
     Train,
@@ -20,12 +22,16 @@ pub enum SplitArg {
 pub struct Args {
     #[arg(long)]
     weights: PathBuf,
-    /// Data set folder written by `rlcnn synth`.
+    /// Data set folder (written by `rlcnn synth` or `rlcnn dataset build`).
     #[arg(long)]
     data: PathBuf,
-    /// Zero-shot case (1–5); default: the case recorded in the weights.
-    #[arg(long, value_parser = clap::value_parser!(u8).range(1..=5))]
+    /// Zero-shot case (1–5): short for `--hold-out case:N`.
+    #[arg(long, value_parser = clap::value_parser!(u8).range(1..=5), conflicts_with = "hold_out")]
     case: Option<u8>,
+    /// The hold-out to evaluate on (as `train --hold-out`); default: the one
+    /// recorded in the weights by `rlcnn train`.
+    #[arg(long, value_parser = |t: &str| HoldOut::parse(t))]
+    hold_out: Option<HoldOut>,
     #[arg(long, value_enum, default_value_t = SplitArg::Test)]
     split: SplitArg,
     /// Write the figures as JSON.
@@ -63,18 +69,23 @@ pub fn run(args: Args) -> rlcnn::Result<ExitCode> {
         }
     }
     let weights = Arc::new(ModelWeights::load(&args.weights)?);
-    let case = args
-        .case
-        .map(usize::from)
-        .or(weights.metadata.provenance.case.map(|c| c as usize))
-        .ok_or_else(|| {
-            Error::InvalidArgument(format!(
-                "{} records no case: pass --case 1..5",
-                args.weights.display()
-            ))
-        })?;
+    let hold_out = hold_out_of(&args, &weights)?;
+    let repeat = repeat_of(&args.weights, &weights)?;
     let set = rlcnn::research::dataset::read(&args.data)?;
-    let split = set.split(case)?;
+    let layout = weights.metadata.layout.clone();
+    let data_layout = protocol::dataset_layout(&set);
+    if data_layout.region_names() != layout.region_names() {
+        return Err(Error::InvalidArgument(format!(
+            "{} localizes on regions {} (layout {:?}); {} labels regions {} (layout {:?})",
+            args.weights.display(),
+            layout.region_names().join(","),
+            layout.name,
+            args.data.display(),
+            data_layout.region_names().join(","),
+            data_layout.name
+        )));
+    }
+    let split = protocol::split_set(&set, &hold_out, repeat)?;
     let indices = match args.split {
         SplitArg::Test => &split.test,
         SplitArg::Validation => &split.validation,
@@ -91,20 +102,22 @@ pub fn run(args: Args) -> rlcnn::Result<ExitCode> {
             .collect();
         for (answer, &i) in localizer.localize(windows)?.into_iter().zip(chunk) {
             match answer {
-                Ok(l) => pairs.push((set.examples[i].region, l.region)),
+                Ok(l) => pairs.push((set.examples[i].region.index(), l.region.index())),
                 Err(_) => rejected += 1,
             }
         }
     }
     let seconds = started.elapsed().as_secs_f64();
-    let evaluation = Evaluation::from_pairs(pairs);
+    let evaluation = Evaluation::from_layout_pairs(&layout, pairs)
+        .map_err(|e| Error::InvalidArgument(format!("{}: {e}", args.weights.display())))?;
+    let on = on_what(&hold_out, repeat);
     let title = format!(
-        "{} on case {case}, {:?} split ({})",
+        "{} on {on}, {:?} split ({})",
         weights.model.architecture,
         args.split,
         args.weights.display()
     );
-    println!("{}", evaluation.to_markdown(&title));
+    println!("{}", evaluation.to_markdown_for(&title, &layout));
     println!(
         "{rejected} window(s) rejected; {seconds:.2} s on {}",
         localizer.backend().describe()
@@ -113,8 +126,14 @@ pub fn run(args: Args) -> rlcnn::Result<ExitCode> {
         let json = serde_json::json!({
             "weights": args.weights.display().to_string(),
             "architecture": weights.model.architecture.to_string(),
-            "case": case,
+            "case": hold_out.case(),
+            "hold_out": hold_out.describe(),
+            "repeat": repeat,
             "split": format!("{:?}", args.split).to_lowercase(),
+            "layout": layout.name,
+            "region_names": layout.region_names(),
+            "group_names": layout.group_names(),
+            "regions_per_group": layout.shape(),
             "rejected": rejected,
             "seconds": seconds,
             "backend": localizer.backend().describe(),
@@ -127,9 +146,11 @@ pub fn run(args: Args) -> rlcnn::Result<ExitCode> {
         draw(
             prefix,
             &evaluation,
-            weights.model.architecture,
-            case,
-            &split,
+            &layout,
+            &format!(
+                "{} on {on}, {split} split",
+                weights.model.architecture.paper_name()
+            ),
         )?;
     }
     Ok(if rejected > 0 {
@@ -137,6 +158,59 @@ pub fn run(args: Args) -> rlcnn::Result<ExitCode> {
     } else {
         ExitCode::SUCCESS
     })
+}
+
+/// The hold-out to evaluate on: `--hold-out`, `--case`, or what the weights record.
+fn hold_out_of(args: &Args, weights: &ModelWeights) -> rlcnn::Result<HoldOut> {
+    if let Some(h) = &args.hold_out {
+        return Ok(h.clone());
+    }
+    if let Some(c) = args.case {
+        return Ok(HoldOut::Case(c.into()));
+    }
+    if let Some(text) = weights.metadata.extra.get(protocol::HOLD_OUT_KEY) {
+        return HoldOut::parse(text).map_err(|e| Error::InvalidInput {
+            path: args.weights.clone(),
+            reason: format!("metadata `{}`: {e}", protocol::HOLD_OUT_KEY),
+        });
+    }
+    match weights.metadata.provenance.case {
+        Some(c) => Ok(HoldOut::Case(c as usize)),
+        None => Err(Error::InvalidArgument(format!(
+            "{} records no hold-out or case: pass --hold-out or --case 1..5",
+            args.weights.display()
+        ))),
+    }
+}
+
+/// The repeat the weights record (`rlcnn train --repeat`); 1 when none.
+fn repeat_of(path: &std::path::Path, weights: &ModelWeights) -> rlcnn::Result<usize> {
+    match weights.metadata.extra.get(protocol::REPEAT_KEY) {
+        None => Ok(1),
+        Some(text) => match text.parse::<usize>() {
+            Ok(r) if r >= 1 => Ok(r),
+            _ => Err(Error::InvalidInput {
+                path: path.to_path_buf(),
+                reason: format!(
+                    "metadata `{}` is {text:?}, not a repeat (1, 2, …)",
+                    protocol::REPEAT_KEY
+                ),
+            }),
+        },
+    }
+}
+
+/// "case 2" or "points:R1.1,R2.3", with ", repeat K" beyond the first.
+fn on_what(hold_out: &HoldOut, repeat: usize) -> String {
+    let base = match hold_out.case() {
+        Some(c) => format!("case {c}"),
+        None => hold_out.describe(),
+    };
+    if repeat == 1 {
+        base
+    } else {
+        format!("{base}, repeat {repeat}")
+    }
 }
 
 /// The files `--png-prefix P` writes: P-regions.png and P-halves.png.
@@ -148,37 +222,38 @@ pub(super) fn with_suffix(prefix: &std::path::Path, suffix: &str) -> PathBuf {
     PathBuf::from(name)
 }
 
-/// Both confusion matrices of an evaluation, titled with the model, case
-/// and split (`eval --png-prefix`, `report --png-dir`).
+/// Both confusion matrices of an evaluation, titled `title` (model, hold-out
+/// and split) and labelled with `layout`'s names (`eval --png-prefix`,
+/// `report --png-dir`).
 #[cfg(feature = "figures")]
 pub(super) fn draw(
     prefix: &std::path::Path,
     evaluation: &Evaluation,
-    architecture: rlcnn::core::model::Architecture,
-    case: usize,
-    split: &str,
+    layout: &Layout,
+    title: &str,
 ) -> rlcnn::Result<()> {
-    let model = format!(
-        "{} on case {case}, {split} split",
-        architecture.paper_name()
-    );
-    let regions: Vec<String> = (1..=8).map(|i| format!("R{i}")).collect();
+    let names = |v: Vec<&str>| v.into_iter().map(str::to_string).collect::<Vec<_>>();
     let halves = &evaluation.halves;
+    let groups = if layout.group_names() == ["U", "L"] {
+        "halves"
+    } else {
+        "groups"
+    };
     rlcnn::research::plot::confusion_png(
         &with_suffix(prefix, PNG_SUFFIXES[0]),
         &evaluation.regions,
-        &regions,
+        &names(layout.region_names()),
         &format!(
-            "{model}: regions, accuracy {:.2} %",
+            "{title}: regions, accuracy {:.2} %",
             100.0 * evaluation.accuracy
         ),
     )?;
     rlcnn::research::plot::confusion_png(
         &with_suffix(prefix, PNG_SUFFIXES[1]),
         halves,
-        &["U".into(), "L".into()],
+        &names(layout.group_names()),
         &format!(
-            "{model}: halves, accuracy {:.2} %",
+            "{title}: {groups}, accuracy {:.2} %",
             100.0 * halves.accuracy()
         ),
     )
@@ -188,9 +263,8 @@ pub(super) fn draw(
 pub(super) fn draw(
     _prefix: &std::path::Path,
     _evaluation: &Evaluation,
-    _architecture: rlcnn::core::model::Architecture,
-    _case: usize,
-    _split: &str,
+    _layout: &Layout,
+    _title: &str,
 ) -> rlcnn::Result<()> {
     unreachable!("run() refuses --png-prefix without the figures feature")
 }

@@ -1,6 +1,8 @@
 use std::path::PathBuf;
 use std::process::ExitCode;
 
+use rlcnn::research::protocol::{self, HoldOut};
+
 use super::{ArchitectureArg, DtypeArg};
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
@@ -22,15 +24,21 @@ pub enum InputScalingArg {
 
 #[derive(clap::Args, Debug)]
 pub struct Args {
-    /// Data set folder written by `rlcnn synth`.
+    /// Data set folder (written by `rlcnn synth` or `rlcnn dataset build`).
     #[arg(long)]
     data: PathBuf,
-    /// Zero-shot case (1–5): its collision points train, its zero-shot points are never seen.
-    #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u8).range(1..=5))]
-    case: u8,
-    /// Repeat of the case (1 to 100): each repeat validates on another
-    /// split of the case's collision points and trains from seed `--seed` +
-    /// repeat − 1, so the paper's five cross-validations are `--repeat 1`…`5`.
+    /// Zero-shot case of the synthetic set (1–5): short for `--hold-out case:N`.
+    #[arg(long, value_parser = clap::value_parser!(u8).range(1..=5), conflicts_with = "hold_out")]
+    case: Option<u8>,
+    /// What is never trained or validated on (the test set): `case:N` (the
+    /// data set's preset N), `points:R1.2,R5.3`, `one-per-region:SEED` (one
+    /// random point of every region) or `configurations:A,B` (every window
+    /// recorded in those joint configurations). Default: `case:1`.
+    #[arg(long, value_parser = hold_out_arg)]
+    hold_out: Option<HoldOut>,
+    /// Repeat of the hold-out (1 to 100): each repeat validates on another
+    /// split of the other windows and trains from seed `--seed` + repeat −
+    /// 1, so the paper's five cross-validations are `--repeat 1`…`5`.
     #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u32).range(1..=100))]
     repeat: u32,
     #[arg(long, value_enum, default_value_t = ArchitectureArg::RlCnn)]
@@ -94,6 +102,11 @@ pub enum OptimizerArg {
     Adamw,
 }
 
+/// `--hold-out`'s parser.
+fn hold_out_arg(text: &str) -> Result<HoldOut, String> {
+    HoldOut::parse(text)
+}
+
 pub fn run(args: Args) -> rlcnn::Result<ExitCode> {
     use rlcnn::core::weights::{Provenance, StorageDtype};
     use rlcnn::research::train::{train, TrainConfig};
@@ -110,8 +123,13 @@ pub fn run(args: Args) -> rlcnn::Result<ExitCode> {
     if let Some(copy) = &args.f16_copy {
         guard.output("--f16-copy", copy)?;
     }
+    let hold_out = match (&args.hold_out, args.case) {
+        (Some(h), _) => h.clone(),
+        (None, c) => HoldOut::Case(c.map_or(1, usize::from)),
+    };
     let set = rlcnn::research::dataset::read(&args.data)?;
-    let split = set.split_repeat(args.case as usize, args.repeat as usize)?;
+    let layout = protocol::dataset_layout(&set);
+    let split = protocol::split_set(&set, &hold_out, args.repeat as usize)?;
     let seed = args.seed.wrapping_add(u64::from(args.repeat) - 1);
     let pick = |indices: &[usize]| -> Vec<&rlcnn::research::synth::Example> {
         indices.iter().map(|&i| &set.examples[i]).collect()
@@ -128,6 +146,7 @@ pub fn run(args: Args) -> rlcnn::Result<ExitCode> {
         PresetArg::Paper => TrainConfig::paper(architecture),
     };
     config.seed = seed;
+    config.layout = layout.clone();
     if let Some(bias) = args.lstm_forget_bias {
         if !matches!(
             architecture.recurrent(),
@@ -166,7 +185,15 @@ pub fn run(args: Args) -> rlcnn::Result<ExitCode> {
             InputScalingArg::Standard => rlcnn::research::train::InputScaling::Standard,
         };
     }
-    let stages = rlcnn::core::model::Model::new(architecture)
+    let stages = rlcnn::core::model::Model::for_shape(architecture, &layout.shape())
+        .map_err(|e| {
+            rlcnn::Error::InvalidArgument(format!(
+                "--architecture {}: {e} (layout {:?} of {})",
+                architecture.as_str(),
+                layout.name,
+                args.data.display()
+            ))
+        })?
         .stages()
         .count();
     let progress = if args.quiet {
@@ -186,7 +213,7 @@ pub fn run(args: Args) -> rlcnn::Result<ExitCode> {
     let provenance = Provenance {
         untrained: false,
         dataset: Some(args.data.display().to_string()),
-        case: Some(args.case as u32),
+        case: hold_out.case().map(|c| c as u32),
         epochs: None,
         val_accuracy: None,
         seed: Some(seed),
@@ -234,7 +261,11 @@ pub fn run(args: Args) -> rlcnn::Result<ExitCode> {
     weights
         .metadata
         .extra
-        .insert("repeat".into(), args.repeat.to_string());
+        .insert(protocol::REPEAT_KEY.into(), args.repeat.to_string());
+    weights
+        .metadata
+        .extra
+        .insert(protocol::HOLD_OUT_KEY.into(), hold_out.describe());
     let dtype = match args.dtype {
         DtypeArg::F32 => StorageDtype::F32,
         DtypeArg::F16 => StorageDtype::F16,
@@ -244,12 +275,23 @@ pub fn run(args: Args) -> rlcnn::Result<ExitCode> {
         weights.save(copy, StorageDtype::F16)?;
     }
     eprintln!(
-        "trained {} on case {} ({} training, {} validation windows) in {seconds:.1} s; validation accuracy {:.2}% (8 regions, through the reference engine); wrote {}",
+        "trained {} holding out {} (repeat {}; {} training, {} validation, {} held-out windows{}) in {seconds:.1} s; validation accuracy {:.2}% ({} regions, through the reference engine); wrote {}",
         weights.model.architecture,
-        args.case,
+        hold_out.describe(),
+        args.repeat,
         train_set.len(),
         validation.len(),
+        split.test.len(),
+        if split.excluded.is_empty() {
+            String::new()
+        } else {
+            format!(
+                ", {} more set aside for sharing a recording with them",
+                split.excluded.len()
+            )
+        },
         100.0 * val_accuracy,
+        layout.region_count(),
         args.out.display()
     );
     Ok(ExitCode::SUCCESS)

@@ -1,10 +1,12 @@
-//! Classification metrics as the paper reports them: accuracy over the 8
-//! regions (Table 5), F-score per region (Table 6), F-score for U and L
-//! (Table 7), and the confusion matrices behind them.
+//! Classification metrics as the paper reports them, over a port layout's
+//! regions and groups: accuracy over the regions (Table 5), F-score per
+//! region (Table 6), F-score per group (Table 7; the paper's U and L), and
+//! the confusion matrices behind them.
 
 use serde::{Deserialize, Serialize};
 
-use crate::core::localization::{Half, Region};
+use crate::core::layout::Layout;
+use crate::core::localization::Region;
 
 /// Counts of (truth, prediction) pairs over `classes` classes.
 ///
@@ -102,25 +104,29 @@ fn ratio(a: u64, b: u64) -> f64 {
     }
 }
 
-/// The paper's figures for one model on one set of windows.
+/// The paper's figures for one model on one set of windows, over a
+/// layout's regions and groups. The group figures keep the paper's names
+/// (`half_f_score`, `halves`): for its layout the groups are the halves U
+/// and L.
 #[derive(Clone, Debug, PartialEq, Serialize)]
 pub struct Evaluation {
     /// Windows evaluated.
     pub windows: u64,
-    /// Table 5: accuracy over the 8 regions.
+    /// Table 5: accuracy over the regions.
     pub accuracy: f64,
-    /// Table 6: F-score of R1…R8.
+    /// Table 6: F-score of each region, in global order.
     pub region_f_score: Vec<f64>,
-    /// Table 7: F-score of U and L.
+    /// Table 7: F-score of each group (U and L for the paper's layout).
     pub half_f_score: Vec<f64>,
-    /// The 8-region confusion matrix.
+    /// The region confusion matrix.
     pub regions: Confusion,
-    /// The upper/lower confusion matrix.
+    /// The group confusion matrix (upper/lower for the paper's layout).
     pub halves: Confusion,
 }
 
 impl Evaluation {
-    /// From (truth, prediction) region pairs; halves follow from regions.
+    /// From (truth, prediction) region pairs on the paper's layout; halves
+    /// follow from regions.
     pub fn from_pairs(pairs: impl IntoIterator<Item = (Region, Region)>) -> Self {
         let mut regions = Confusion::new(8);
         for (truth, predicted) in pairs {
@@ -136,42 +142,101 @@ impl Evaluation {
     /// When `regions` is not 8×8 (callers reading files check that first).
     pub fn from_regions(regions: Confusion) -> Self {
         assert_eq!(regions.classes(), 8, "a region confusion matrix is 8×8");
-        let half =
-            |i: usize| usize::from(Region::from_index(i).expect("index < 8").half() == Half::Lower);
-        let mut halves = Confusion::new(2);
-        for (truth, row) in regions.counts.iter().enumerate() {
-            for (predicted, &n) in row.iter().enumerate() {
-                halves.counts[half(truth)][half(predicted)] += n;
-            }
-        }
-        Evaluation {
-            windows: regions.total(),
-            accuracy: regions.accuracy(),
-            region_f_score: (0..8).map(|c| regions.f_score(c)).collect(),
-            half_f_score: (0..2).map(|c| halves.f_score(c)).collect(),
-            regions,
-            halves,
-        }
+        Self::for_layout(regions, &Layout::paper()).expect("8 regions fit the paper's layout")
     }
 
-    /// Markdown: the three tables' figures and both confusion matrices.
+    /// From (truth, prediction) pairs of global region indices of `layout`.
+    /// Fails when an index is outside the layout.
+    pub fn from_layout_pairs(
+        layout: &Layout,
+        pairs: impl IntoIterator<Item = (usize, usize)>,
+    ) -> Result<Self, String> {
+        let n = layout.region_count();
+        let mut regions = Confusion::new(n);
+        for (truth, predicted) in pairs {
+            if truth >= n || predicted >= n {
+                return Err(format!(
+                    "region index {} is outside layout {:?}'s {n} regions",
+                    truth.max(predicted),
+                    layout.name
+                ));
+            }
+            regions.add(truth, predicted);
+        }
+        Self::for_layout(regions, layout)
+    }
+
+    /// From a region confusion matrix over `layout`'s regions (global
+    /// order); the groups' matrix and every figure follow from it. Fails
+    /// when the matrix is not square over the layout's regions.
+    pub fn for_layout(regions: Confusion, layout: &Layout) -> Result<Self, String> {
+        let n = layout.region_count();
+        if regions.classes() != n || regions.counts.iter().any(|row| row.len() != n) {
+            return Err(format!(
+                "the region confusion matrix is not {n}×{n} (layout {:?}: {})",
+                layout.name,
+                layout.region_names().join(", ")
+            ));
+        }
+        let group_of: Vec<usize> = (0..n)
+            .map(|r| layout.group_of_region(r).map_or(0, |(g, _)| g))
+            .collect();
+        let mut groups = Confusion::new(layout.group_count());
+        for (truth, row) in regions.counts.iter().enumerate() {
+            for (predicted, &count) in row.iter().enumerate() {
+                groups.counts[group_of[truth]][group_of[predicted]] += count;
+            }
+        }
+        Ok(Evaluation {
+            windows: regions.total(),
+            accuracy: regions.accuracy(),
+            region_f_score: (0..n).map(|c| regions.f_score(c)).collect(),
+            half_f_score: (0..groups.classes()).map(|c| groups.f_score(c)).collect(),
+            regions,
+            halves: groups,
+        })
+    }
+
+    /// Markdown on the paper's layout: the three tables' figures and both
+    /// confusion matrices.
     pub fn to_markdown(&self, title: &str) -> String {
+        self.to_markdown_for(title, &Layout::paper())
+    }
+
+    /// Markdown with `layout`'s region and group names (the layout this
+    /// evaluation was made over).
+    pub fn to_markdown_for(&self, title: &str, layout: &Layout) -> String {
         let pct = |v: f64| format!("{:.2}%", 100.0 * v);
-        let region_labels: Vec<String> = (1..=8).map(|i| format!("R{i}")).collect();
+        let region_labels: Vec<String> = layout
+            .region_names()
+            .into_iter()
+            .map(str::to_string)
+            .collect();
+        let group_labels: Vec<String> = layout
+            .group_names()
+            .into_iter()
+            .map(str::to_string)
+            .collect();
         let mut out = format!(
-            "## {title}\n\n{} windows, accuracy over 8 regions **{}**\n\n| | {} | U | L |\n|---|{}---:|---:|\n| F-score |",
+            "## {title}\n\n{} windows, accuracy over {} regions **{}**\n\n| | {} | {} |\n|---|{}\n| F-score |",
             self.windows,
+            region_labels.len(),
             pct(self.accuracy),
             region_labels.join(" | "),
-            "---:|".repeat(8)
+            group_labels.join(" | "),
+            "---:|".repeat(region_labels.len() + group_labels.len())
         );
         for f in self.region_f_score.iter().chain(&self.half_f_score) {
             out += &format!(" {} |", pct(*f));
         }
         out += "\n\nRegions:\n\n";
         out += &self.regions.to_markdown(&region_labels);
-        out += "\nHalves:\n\n";
-        out += &self.halves.to_markdown(&["U".into(), "L".into()]);
+        out += if layout.is_paper_shape() && group_labels == ["U", "L"] {
+            "\nHalves:\n\n"
+        } else {
+            "\nGroups:\n\n"
+        };
+        out += &self.halves.to_markdown(&group_labels);
         out
     }
 }

@@ -8,6 +8,7 @@ pub mod dataset;
 pub mod metrics;
 #[cfg(feature = "figures")]
 pub mod plot;
+pub mod protocol;
 pub mod report;
 pub mod synth;
 pub mod train;

@@ -150,7 +150,7 @@ pub fn bench_training_step(options: &TrainBenchOptions) -> Result<TrainBenchRepo
     let machine = Machine::new(config.threads, config.isa)?;
     let model = Model::new(options.architecture);
     let stage = &model.root;
-    let initial = initial_stage_tensors(&config, stage, 1);
+    let initial = initial_stage_tensors(&config, stage, 1)?;
     let mut net = StageNet::new(stage, &initial, BN_EPS)?;
     let mut optimizer = Adam::new(adam_config(&config), &net.params_mut());
     let mut rng = SplitMix64::new(7);

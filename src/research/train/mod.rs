@@ -14,8 +14,10 @@
 //!
 //! Protocol (paper Section 5.1): only a case's collision points train; an 8:2
 //! train/validation split selects the epoch (best validation accuracy); the
-//! case's zero-shot points are never seen. For RL-CNN the root trains on U/L
-//! and each leaf on its half's four regions, each with its own selection.
+//! case's zero-shot points are never seen ([`crate::research::protocol`]).
+//! The tree follows the port layout ([`TrainConfig::layout`]): for RL-CNN
+//! the root trains on the layout's groups (U/L for the paper's) and each
+//! leaf on its group's regions, each with its own selection.
 //! Normalization is fitted on the training windows: a per-axis min-max to
 //! [0, 1] for the CNNs (the paper's), a per-axis standardization for the
 //! recurrent baselines.
@@ -27,7 +29,7 @@
 use std::collections::BTreeMap;
 
 use crate::backend::cpu::kernels::{Isa, Kernels};
-use crate::core::localization::Half;
+use crate::core::layout::Layout;
 use crate::core::model::{
     recurrent_directions, recurrent_tensor_names, Architecture, Model, RecurrentCell, Stage, AXES,
     WINDOW_SAMPLES,
@@ -94,6 +96,10 @@ pub struct TrainConfig {
     pub threads: Option<usize>,
     /// The instruction set of the kernels (`None`: the best this machine has).
     pub isa: Option<Isa>,
+    /// The port layout the model localizes on (the data set's): its shape
+    /// is the tree's, its groups the root's classes, and it is recorded in
+    /// the weights. The paper's by default.
+    pub layout: Layout,
 }
 
 impl TrainConfig {
@@ -119,6 +125,7 @@ impl TrainConfig {
             lstm_forget_bias: None,
             threads: None,
             isa: None,
+            layout: Layout::paper(),
         }
     }
 
@@ -255,23 +262,35 @@ fn accuracy(net: &mut StageNet, kernels: Kernels, data: &StageData) -> f64 {
 }
 
 /// The weights training starts from: the engine's seeded initialization
-/// (`init-weights`), with [`TrainConfig::lstm_forget_bias`] applied.
+/// (`init-weights`) for [`TrainConfig::layout`], with
+/// [`TrainConfig::lstm_forget_bias`] applied.
 ///
 /// The forget-gate bias is split as PyTorch's two biases would carry it:
 /// `bias_ih` holds it and `bias_hh` is 0 in the forget block, so their sum,
 /// which is all the cell sees, is the bias asked for.
+///
+/// # Panics
+/// When the architecture cannot take the layout (an invalid layout, or one
+/// group for RL-CNN); [`try_initial_weights`] returns that as an error.
 pub fn initial_weights(config: &TrainConfig, seed: u64) -> ModelWeights {
-    let mut weights = ModelWeights::random(
+    try_initial_weights(config, seed).unwrap_or_else(|e| panic!("{e}"))
+}
+
+/// [`initial_weights`], failing when the architecture cannot take the layout.
+pub fn try_initial_weights(config: &TrainConfig, seed: u64) -> Result<ModelWeights> {
+    let mut weights = ModelWeights::random_for_layout(
         config.architecture,
+        &config.layout,
         InitOptions {
             seed,
             randomize_statistics: false,
         },
-    );
+    )
+    .map_err(|e| Error::InvalidArgument(format!("layout {:?}: {e}", config.layout.name)))?;
     let (Some(bias), Some((RecurrentCell::Lstm, _))) =
         (config.lstm_forget_bias, config.architecture.recurrent())
     else {
-        return weights;
+        return Ok(weights);
     };
     for (prefix, hidden, bidirectional) in weights.model.recurrent_layers() {
         for &reverse in recurrent_directions(bidirectional) {
@@ -284,7 +303,7 @@ pub fn initial_weights(config: &TrainConfig, seed: u64) -> ModelWeights {
             }
         }
     }
-    weights
+    Ok(weights)
 }
 
 /// The kernels and the pool a training run computes on.
@@ -320,13 +339,13 @@ fn initial_stage_tensors(
     config: &TrainConfig,
     stage: &Stage,
     seed: u64,
-) -> BTreeMap<String, Tensor> {
+) -> Result<BTreeMap<String, Tensor>> {
     let prefix = format!("{}.", stage.name);
-    initial_weights(config, seed)
+    Ok(try_initial_weights(config, seed)?
         .tensors()
         .filter(|(name, _)| name.starts_with(&prefix))
         .map(|(name, t)| (name.clone(), t.clone()))
-        .collect()
+        .collect())
 }
 
 /// The optimizer `config` asks for.
@@ -402,9 +421,12 @@ fn train_stage(
     Ok((best, best_accuracy.max(0.0), best_epoch))
 }
 
-/// Trains `config.architecture` on `train` (selection on `validation`).
-/// `provenance` is recorded in the weights (its `epochs` and
-/// `val_accuracy` are filled in here).
+/// Trains `config.architecture` over `config.layout` on `train` (selection
+/// on `validation`). Each stage's class of a window comes from the layout:
+/// the root's is the window's group, a leaf's its index in the leaf's
+/// group, a single-stage model's its global region. `provenance` and the
+/// layout are recorded in the weights (its `epochs` and `val_accuracy` are
+/// filled in here).
 pub fn train(
     config: &TrainConfig,
     train: &[&Example],
@@ -417,8 +439,24 @@ pub fn train(
             "training needs windows, at least one epoch and a batch of at least 2".into(),
         ));
     }
+    let layout = &config.layout;
+    let bad_layout = |e: String| Error::InvalidArgument(format!("layout {:?}: {e}", layout.name));
+    layout.validate().map_err(bad_layout)?;
+    let model = Model::for_shape(config.architecture, &layout.shape()).map_err(bad_layout)?;
+    let regions = layout.region_count();
+    if let Some(e) = train
+        .iter()
+        .chain(validation)
+        .find(|e| e.region.index() >= regions)
+    {
+        return Err(Error::InvalidArgument(format!(
+            "a window of region {} (index {}) is outside layout {:?}'s {regions} regions",
+            e.region,
+            e.region.index(),
+            layout.name
+        )));
+    }
     let machine = Machine::new(config.threads, config.isa)?;
-    let model = Model::new(config.architecture);
     // The CNNs take the paper's [0, 1] inputs; the recurrent baselines get
     // zero-mean, unit-variance inputs, without which they did not learn.
     let normalization = match config.input_scaling {
@@ -431,15 +469,18 @@ pub fn train(
     let mut tensors = BTreeMap::new();
     let mut stage_validation_accuracy = BTreeMap::new();
     let mut stage_best_epoch = BTreeMap::new();
-    let upper = |e: &Example| e.region.half() == Half::Upper;
+    let single_stage = model.leaves.is_empty();
     for (k, stage) in model.stages().enumerate() {
-        // Which windows a stage sees, and their class in its head.
+        // Which windows a stage sees, and their class in its head: stage 0
+        // is the root (or the single stage), stage k ≥ 1 group k − 1's leaf.
+        // For the paper's layout the root's class 0 is U: P(upper).
         let class_of = |e: &Example| -> Option<u32> {
-            match (model.leaves.len(), stage.name.as_str()) {
-                (0, _) => Some(e.region.index() as u32),
-                (_, "root") => Some(u32::from(!upper(e))),
-                (_, "upper") => upper(e).then(|| e.region.index() as u32),
-                _ => (!upper(e)).then(|| e.region.index() as u32 - 4),
+            let region = e.region.index();
+            let (group, in_group) = layout.group_of_region(region)?;
+            match k {
+                0 if single_stage => Some(region as u32),
+                0 => Some(group as u32),
+                leaf => (group == leaf - 1).then_some(in_group as u32),
             }
         };
         let train_data = stage_data(train, &train_windows, class_of);
@@ -451,7 +492,7 @@ pub fn train(
             )));
         }
         let seed = config.seed.wrapping_add(k as u64 * 0x9E37);
-        let initial = initial_stage_tensors(config, stage, seed);
+        let initial = initial_stage_tensors(config, stage, seed)?;
         let (best, acc, epoch) = train_stage(
             &machine,
             stage,
@@ -470,7 +511,8 @@ pub fn train(
     provenance.untrained = false;
     provenance.epochs = Some(config.epochs as u32);
     provenance.seed = Some(config.seed);
-    let mut metadata = Metadata::paper_defaults(config.architecture, provenance);
+    let mut metadata =
+        Metadata::paper_defaults(config.architecture, provenance).with_layout(layout.clone());
     metadata.bn_eps = bn_eps;
     metadata.normalization = normalization;
     for (stage, acc) in &stage_validation_accuracy {

@@ -1,30 +1,49 @@
 //! The paper's Tables 5–7 over many evaluations: `rlcnn eval --json` files
-//! (one per model and case) in, one Markdown document out.
+//! (one per model, hold-out and repeat) in, one Markdown document out.
 //!
 //! RESULTS.md's tables are made this way, so the figures a reader sees are
 //! the figures of the evaluation files beside them, not copies typed by hand.
 //! Every figure is recomputed from the region confusion matrix of each file,
 //! and a file whose stored accuracy disagrees with its matrix is refused.
+//!
+//! With one evaluation per model and case the tables are the paper's
+//! ([`Report::to_markdown`]); with repeats each cell is the mean ± sample
+//! standard deviation over them, with the per-repeat figures and the
+//! paper's numbers beside ([`repeats`]), and two models compare over the
+//! same (hold-out, repeat) pairs ([`paired`]).
 
 use std::path::{Path, PathBuf};
 
 use serde::Deserialize;
 
+use crate::core::layout::Layout;
 use crate::core::model::Architecture;
 use crate::error::{Error, Result};
 use crate::research::metrics::{Confusion, Evaluation};
+use crate::research::protocol::HoldOut;
+
+pub mod paired;
+pub mod paper;
+pub mod repeats;
 
 /// The paper's zero-shot cases (Table 1), numbered 1..=CASES.
 pub const CASES: usize = 5;
 
-/// One model's evaluation on one case's zero-shot points, read from an
-/// `rlcnn eval --json` file.
+/// One model's evaluation on one hold-out's windows in one repeat, read
+/// from an `rlcnn eval --json` file.
 #[derive(Clone, Debug, PartialEq)]
 pub struct CaseEvaluation {
     /// The architecture evaluated.
     pub architecture: Architecture,
-    /// 1..=[`CASES`].
+    /// The case (1-based) when the hold-out is one of the data set's cases;
+    /// 0 for another hold-out.
     pub case: usize,
+    /// The hold-out ([`HoldOut::describe`]; `case:N` for a case).
+    pub hold_out: String,
+    /// The repeat (1-based).
+    pub repeat: usize,
+    /// The layout's names (regions, groups; no points) the matrix is over.
+    pub layout: Layout,
     /// What it reached.
     pub evaluation: Evaluation,
     /// The file it was read from, as given.
@@ -34,9 +53,65 @@ pub struct CaseEvaluation {
 #[derive(Deserialize)]
 struct EvalFile {
     architecture: String,
-    case: usize,
+    case: Option<usize>,
+    #[serde(default)]
+    hold_out: Option<String>,
+    #[serde(default)]
+    repeat: Option<usize>,
+    #[serde(default)]
+    region_names: Option<Vec<String>>,
+    #[serde(default)]
+    group_names: Option<Vec<String>>,
+    #[serde(default)]
+    regions_per_group: Option<Vec<usize>>,
     split: String,
     evaluation: EvalFigures,
+}
+
+/// The names-only layout an evaluation file describes; the paper's when it
+/// names none (every file written before layouts were recorded).
+fn file_layout(file: &EvalFile, bad: &dyn Fn(String) -> Error) -> Result<Layout> {
+    let (regions, groups, shape) = match (
+        &file.region_names,
+        &file.group_names,
+        &file.regions_per_group,
+    ) {
+        (None, None, None) => {
+            let mut paper = Layout::paper();
+            for group in &mut paper.groups {
+                for region in &mut group.regions {
+                    region.points.clear();
+                }
+            }
+            return Ok(paper);
+        }
+        (Some(r), Some(g), Some(s)) => (r, g, s),
+        _ => {
+            return Err(bad(
+                "region_names, group_names and regions_per_group come together".into(),
+            ))
+        }
+    };
+    if groups.len() != shape.len() || shape.iter().sum::<usize>() != regions.len() {
+        return Err(bad(format!(
+            "regions_per_group {shape:?} does not fit {} group_names and {} region_names",
+            groups.len(),
+            regions.len()
+        )));
+    }
+    let mut layout = Layout::from_shape(shape);
+    layout.name = "evaluated".into();
+    let mut names = regions.iter();
+    for (group, name) in layout.groups.iter_mut().zip(groups) {
+        group.name = name.clone();
+        for region in &mut group.regions {
+            region.name = names.next().expect("counted above").clone();
+        }
+    }
+    layout
+        .validate()
+        .map_err(|e| bad(format!("its layout: {e}")))?;
+    Ok(layout)
 }
 
 #[derive(Deserialize)]
@@ -65,22 +140,41 @@ impl CaseEvaluation {
                 Architecture::names()
             ))
         })?;
-        if !(1..=CASES).contains(&file.case) {
-            return Err(bad(format!("case {} is not one of 1..={CASES}", file.case)));
-        }
+        // A file without a hold-out is one case of the paper's five.
+        let (case, hold_out) = match (&file.hold_out, file.case) {
+            (None, Some(c)) if (1..=CASES).contains(&c) => (c, format!("case:{c}")),
+            (None, Some(c)) => return Err(bad(format!("case {c} is not one of 1..={CASES}"))),
+            (None, None) => return Err(bad("names neither a case nor a hold_out".into())),
+            (Some(text), case) => {
+                let parsed = HoldOut::parse(text).map_err(|e| bad(format!("hold_out: {e}")))?;
+                if parsed.case() != case {
+                    return Err(bad(format!(
+                        "case {case:?} disagrees with hold_out {text:?}"
+                    )));
+                }
+                (case.unwrap_or(0), parsed.describe())
+            }
+        };
+        let repeat = match file.repeat {
+            None => 1,
+            Some(0) => return Err(bad("repeat 0: repeats count from 1".into())),
+            Some(r) => r,
+        };
         if file.split != "test" {
             return Err(bad(format!(
                 "split {:?}: the tables are over a case's zero-shot points, written by `rlcnn eval --split test`",
                 file.split
             )));
         }
-        let counts = &file.evaluation.regions.counts;
-        if counts.len() != 8 || counts.iter().any(|row| row.len() != 8) {
-            return Err(bad(
-                "evaluation.regions.counts is not an 8×8 matrix (R1…R8)".into(),
-            ));
-        }
-        let evaluation = Evaluation::from_regions(file.evaluation.regions);
+        let layout = file_layout(&file, &bad)?;
+        let evaluation =
+            Evaluation::for_layout(file.evaluation.regions, &layout).map_err(|_| {
+                let n = layout.region_count();
+                bad(format!(
+                    "evaluation.regions.counts is not an {n}×{n} matrix ({})",
+                    layout.region_names().join(", ")
+                ))
+            })?;
         if evaluation.windows != file.evaluation.windows
             || (evaluation.accuracy - file.evaluation.accuracy).abs() > 1e-9
         {
@@ -94,15 +188,19 @@ impl CaseEvaluation {
         }
         Ok(CaseEvaluation {
             architecture,
-            case: file.case,
+            case,
+            hold_out,
+            repeat,
+            layout,
             evaluation,
             source: path.to_path_buf(),
         })
     }
 }
 
-/// Evaluations of up to seven models on up to five cases, at most one per
-/// (model, case), rendered as the paper's Tables 5–7.
+/// Evaluations of up to seven models on hold-outs (the paper's five cases,
+/// or any other) and repeats, at most one per (model, hold-out, repeat),
+/// rendered as the paper's Tables 5–7.
 ///
 /// ```
 /// use rlcnn::research::metrics::{Confusion, Evaluation};
@@ -117,6 +215,9 @@ impl CaseEvaluation {
 /// let cell = CaseEvaluation {
 ///     architecture: Architecture::Gru,
 ///     case: 2,
+///     hold_out: "case:2".into(),
+///     repeat: 1,
+///     layout: rlcnn::core::layout::Layout::paper(),
 ///     evaluation: Evaluation::from_regions(regions),
 ///     source: "gru-case2.eval.json".into(),
 /// };
@@ -126,26 +227,87 @@ impl CaseEvaluation {
 /// ```
 #[derive(Clone, Debug)]
 pub struct Report {
-    /// Sorted by case, then by the paper's column order.
+    /// Sorted by case (then hold-out), repeat, then the paper's column order.
     cells: Vec<CaseEvaluation>,
 }
 
+impl CaseEvaluation {
+    /// What was evaluated on: "case 2", "case 2, repeat 3" or
+    /// "one-per-region:4, repeat 3".
+    pub fn on_what(&self) -> String {
+        let base = if self.case > 0 {
+            format!("case {}", self.case)
+        } else {
+            self.hold_out.clone()
+        };
+        if self.repeat == 1 {
+            base
+        } else {
+            format!("{base}, repeat {}", self.repeat)
+        }
+    }
+}
+
 impl Report {
-    /// Refuses two evaluations of the same model on the same case, naming both files.
+    /// Refuses two evaluations of the same model on the same hold-out and
+    /// repeat, and evaluations over different layouts, naming both files.
     pub fn new(mut cells: Vec<CaseEvaluation>) -> Result<Self> {
-        cells.sort_by_key(|c| (c.case, column(c.architecture)));
+        cells.sort_by(|a, b| {
+            (a.case, &a.hold_out, a.repeat, column(a.architecture)).cmp(&(
+                b.case,
+                &b.hold_out,
+                b.repeat,
+                column(b.architecture),
+            ))
+        });
         for pair in cells.windows(2) {
-            if (pair[0].case, pair[0].architecture) == (pair[1].case, pair[1].architecture) {
+            let key = |c: &CaseEvaluation| (c.hold_out.clone(), c.repeat, c.architecture);
+            if key(&pair[0]) == key(&pair[1]) {
                 return Err(Error::InvalidArgument(format!(
-                    "{} and {} both evaluate {} on case {}: pass one of them",
+                    "{} and {} both evaluate {} on {}: pass one of them",
                     pair[0].source.display(),
                     pair[1].source.display(),
                     pair[0].architecture,
-                    pair[0].case
+                    pair[0].on_what()
                 )));
             }
         }
+        let names = |c: &CaseEvaluation| {
+            (
+                c.layout.region_names().join(","),
+                c.layout.group_names().join(","),
+                c.layout.shape(),
+            )
+        };
+        if let Some(other) = cells.iter().find(|c| names(c) != names(&cells[0])) {
+            return Err(Error::InvalidArgument(format!(
+                "{} evaluates regions {} (groups {}), {} regions {} (groups {}): one report is over one layout",
+                cells[0].source.display(),
+                cells[0].layout.region_names().join(","),
+                cells[0].layout.group_names().join(","),
+                other.source.display(),
+                other.layout.region_names().join(","),
+                other.layout.group_names().join(",")
+            )));
+        }
         Ok(Report { cells })
+    }
+
+    /// Every evaluation, sorted by case (then hold-out), repeat and model.
+    pub fn cells(&self) -> &[CaseEvaluation] {
+        &self.cells
+    }
+
+    /// Whether these are the paper's tables: one evaluation per model and
+    /// case, repeat 1, on the paper's layout. [`Report::to_markdown`] then
+    /// prints the tables as they always were; otherwise over repeats.
+    pub fn is_single_run(&self) -> bool {
+        self.cells.iter().all(|c| {
+            c.repeat == 1
+                && c.case > 0
+                && c.layout.region_names() == Layout::paper().region_names()
+                && c.layout.group_names() == ["U", "L"]
+        })
     }
 
     /// Reads every file, then checks as [`Report::new`] does.
@@ -184,11 +346,21 @@ impl Report {
         cases
     }
 
+    /// The tables: [`Report::single_run_markdown`] for one run per model
+    /// and case ([`Report::is_single_run`]), else [`repeats::markdown`].
+    pub fn to_markdown(&self) -> String {
+        if self.is_single_run() {
+            self.single_run_markdown()
+        } else {
+            repeats::markdown(self)
+        }
+    }
+
     /// Table 5 (accuracy per case, with the mean over the five cases for the
     /// models evaluated on all of them), then Tables 6 and 7 for each case.
     /// The best figure of each row is bold; a model not evaluated on a case
     /// shows "–".
-    pub fn to_markdown(&self) -> String {
+    pub fn single_run_markdown(&self) -> String {
         let models = self.models(None);
         let mut out = String::from("### Table 5: zero-shot accuracy over the 8 regions\n\n");
         out += &header("case | windows", &models);
@@ -247,7 +419,13 @@ impl Report {
                 out += &row(label, &figures);
             }
         }
-        out += "\nGenerated by `rlcnn report";
+        out += &self.generated_by();
+        out
+    }
+
+    /// The closing line naming every file read.
+    pub(crate) fn generated_by(&self) -> String {
+        let mut out = String::from("\nGenerated by `rlcnn report");
         for cell in &self.cells {
             out += &format!(" {}", cell.source.display());
         }
@@ -256,18 +434,18 @@ impl Report {
     }
 }
 
-fn column(architecture: Architecture) -> usize {
+pub(crate) fn column(architecture: Architecture) -> usize {
     Architecture::ALL
         .iter()
         .position(|&a| a == architecture)
         .expect("ALL lists every architecture")
 }
 
-fn percent(value: f64) -> String {
+pub(crate) fn percent(value: f64) -> String {
     format!("{:.2} %", 100.0 * value)
 }
 
-fn header(first: &str, models: &[Architecture]) -> String {
+pub(crate) fn header(first: &str, models: &[Architecture]) -> String {
     let columns = first.split(" | ").count() + models.len();
     let mut out = format!("| {first} |");
     for &a in models {
@@ -281,7 +459,7 @@ fn header(first: &str, models: &[Architecture]) -> String {
 
 /// A row of percentages; the best (as printed, so ties at two decimals are
 /// all bold) in bold, a missing figure as "–".
-fn row(first: &str, figures: &[Option<f64>]) -> String {
+pub(crate) fn row(first: &str, figures: &[Option<f64>]) -> String {
     let best = figures
         .iter()
         .flatten()
