@@ -224,7 +224,7 @@ fn the_paper_cases_reproduce_the_synthetic_splits() {
     };
     let dir = tempfile::tempdir().unwrap();
     let generated = synth::generate(&params, |_| Ok(())).unwrap();
-    rlcnn::research::dataset::write(dir.path(), &params, &generated).unwrap();
+    rlcnn::research::dataset::write(dir.path(), &params, &generated, Vec::new()).unwrap();
     let set = rlcnn::research::dataset::read(dir.path()).unwrap();
     for case in 1..=synth::CASES {
         for repeat in 1..=3 {
@@ -337,4 +337,170 @@ fn the_bootstrap_interval_brackets_the_mean_within_the_range() {
         (0.1, 0.1)
     );
     assert_eq!(paired(Vec::new(), 100, 1), None);
+}
+
+/// A 2 × 3 data set from the synthetic generator's windows: regions R1–R3
+/// become A1–A3, R5–R7 B1–B3, their two innermost points each, 6 trials a
+/// point, each trial its own recording, configurations alternating.
+fn write_2x3_set(dir: &std::path::Path) -> Layout {
+    use rlcnn::research::dataset::{DatasetWriter, Manifest};
+    let layout = layout_2x3();
+    let params = SynthParams {
+        trials_per_point: 6,
+        ..SynthParams::default()
+    };
+    let generated = synth::generate(&params, |_| Ok(())).unwrap();
+    std::fs::create_dir_all(dir).unwrap();
+    let mut writer = DatasetWriter::create(dir, &layout, &[]).unwrap();
+    for e in &generated.examples {
+        let (region, radial) = (e.point / 6, e.point % 6);
+        let new_region = match region {
+            0..=2 => region,
+            4..=6 => region - 1,
+            _ => continue,
+        };
+        if radial >= 2 {
+            continue;
+        }
+        let point = new_region * 2 + radial;
+        let mut relabelled = e.clone();
+        relabelled.point = point;
+        relabelled.region = rlcnn::Region::from_index(new_region).unwrap();
+        relabelled.group = new_region / 3;
+        relabelled.configuration = Some(
+            if e.trial.as_deref() < Some("3") {
+                "up"
+            } else {
+                "down"
+            }
+            .into(),
+        );
+        writer.push(&relabelled).unwrap();
+    }
+    writer
+        .finish(Manifest {
+            format: 2,
+            generator: "tests/protocol.rs".into(),
+            synth_params: None,
+            windows: 0,
+            windows_per_point: Vec::new(),
+            extra_columns: Vec::new(),
+            sources: Vec::new(),
+            rejected: Vec::new(),
+            dropped_trials: 0,
+            cases: Vec::new(),
+        })
+        .unwrap();
+    layout
+}
+
+fn rlcnn_cli(args: &[&std::ffi::OsStr]) -> std::process::Output {
+    std::process::Command::new(env!("CARGO_BIN_EXE_rlcnn"))
+        .args(args)
+        .output()
+        .unwrap()
+}
+
+#[test]
+fn a_2x3_set_trains_and_evaluates_end_to_end() {
+    use std::ffi::OsStr;
+    let dir = tempfile::tempdir().unwrap();
+    let data = dir.path().join("data");
+    let layout = write_2x3_set(&data);
+    let weights = dir.path().join("w.safetensors");
+    let json = dir.path().join("e.eval.json");
+    let o = rlcnn_cli(&[
+        OsStr::new("train"),
+        OsStr::new("--data"),
+        data.as_os_str(),
+        OsStr::new("--hold-out"),
+        OsStr::new("one-per-region:1"),
+        OsStr::new("--repeat"),
+        OsStr::new("2"),
+        OsStr::new("--epochs"),
+        OsStr::new("1"),
+        OsStr::new("--max-train-windows"),
+        OsStr::new("24"),
+        OsStr::new("--quiet"),
+        OsStr::new("--out"),
+        weights.as_os_str(),
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let w = rlcnn::ModelWeights::load(&weights).unwrap();
+    assert_eq!(w.metadata.layout, layout);
+    assert_eq!(w.model.region_shape(), vec![3, 3]);
+    assert_eq!(w.metadata.extra["hold_out"], "one-per-region:1");
+    assert_eq!(w.metadata.extra["repeat"], "2");
+    let o = rlcnn_cli(&[
+        OsStr::new("eval"),
+        OsStr::new("--backend"),
+        OsStr::new("cpu"),
+        OsStr::new("--weights"),
+        weights.as_os_str(),
+        OsStr::new("--data"),
+        data.as_os_str(),
+        OsStr::new("--json"),
+        json.as_os_str(),
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let value: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
+    assert_eq!(value["hold_out"], "one-per-region:1");
+    assert_eq!(value["repeat"], 2);
+    assert_eq!(
+        value["region_names"],
+        serde_json::json!(["A1", "A2", "A3", "B1", "B2", "B3"])
+    );
+    assert_eq!(value["group_names"], serde_json::json!(["A", "B"]));
+    // One point of each of the 6 regions, 6 trials each.
+    assert_eq!(value["evaluation"]["windows"], 36);
+    assert_eq!(
+        value["evaluation"]["regions"]["counts"]
+            .as_array()
+            .unwrap()
+            .len(),
+        6
+    );
+    // The report reads it back over the same layout.
+    let o = rlcnn_cli(&[OsStr::new("report"), json.as_os_str()]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let md = String::from_utf8_lossy(&o.stdout);
+    assert!(
+        md.contains("over the 6 regions") && md.contains("| B3 |"),
+        "{md}"
+    );
+    // A configuration hold-out trains too, and eval finds it in the weights.
+    let o = rlcnn_cli(&[
+        OsStr::new("train"),
+        OsStr::new("--data"),
+        data.as_os_str(),
+        OsStr::new("--hold-out"),
+        OsStr::new("configurations:down"),
+        OsStr::new("--architecture"),
+        OsStr::new("gru"),
+        OsStr::new("--epochs"),
+        OsStr::new("1"),
+        OsStr::new("--max-train-windows"),
+        OsStr::new("16"),
+        OsStr::new("--quiet"),
+        OsStr::new("--out"),
+        weights.as_os_str(),
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let o = rlcnn_cli(&[
+        OsStr::new("eval"),
+        OsStr::new("--backend"),
+        OsStr::new("reference"),
+        OsStr::new("--weights"),
+        weights.as_os_str(),
+        OsStr::new("--data"),
+        data.as_os_str(),
+        OsStr::new("--json"),
+        json.as_os_str(),
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let value: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
+    // Trials 3–5 of each of the 12 points.
+    assert_eq!(value["evaluation"]["windows"], 36);
 }

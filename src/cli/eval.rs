@@ -30,7 +30,7 @@ pub struct Args {
     case: Option<u8>,
     /// The hold-out to evaluate on (as `train --hold-out`); default: the one
     /// recorded in the weights by `rlcnn train`.
-    #[arg(long, value_parser = |t: &str| HoldOut::parse(t))]
+    #[arg(long, value_parser = HoldOut::parse)]
     hold_out: Option<HoldOut>,
     #[arg(long, value_enum, default_value_t = SplitArg::Test)]
     split: SplitArg,

@@ -131,7 +131,7 @@ pub fn run(args: Args) -> rlcnn::Result<ExitCode> {
     let layout = protocol::dataset_layout(&set);
     let split = protocol::split_set(&set, &hold_out, args.repeat as usize)?;
     let seed = args.seed.wrapping_add(u64::from(args.repeat) - 1);
-    let pick = |indices: &[usize]| -> Vec<&rlcnn::research::synth::Example> {
+    let pick = |indices: &[usize]| -> Vec<&rlcnn::research::dataset::Example> {
         indices.iter().map(|&i| &set.examples[i]).collect()
     };
     let mut train_set = pick(&split.train);

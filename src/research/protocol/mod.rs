@@ -28,29 +28,36 @@ pub const REPEAT_KEY: &str = "repeat";
 
 /// The layout of a data set's windows.
 pub fn dataset_layout(set: &LabeledSet) -> Layout {
-    let p = &set.manifest.params;
-    Layout::paper_with(p.inner_radius_mm, p.point_spacing_mm)
+    set.layout.clone()
 }
 
 /// The data set's named presets, as point names: case `n` is `[n − 1]`.
 pub fn dataset_cases(set: &LabeledSet) -> Vec<Vec<String>> {
-    let layout = dataset_layout(set);
-    let points = layout.points();
-    set.manifest
+    let mut cases: Vec<(usize, Vec<String>)> = set
+        .manifest
         .cases
         .iter()
-        .map(|c| {
-            c.zero_shot_points
-                .iter()
-                .filter_map(|&i| points.get(i).map(|p| p.spec.name.clone()))
-                .collect()
-        })
-        .collect()
+        .map(|c| (c.case, c.points.clone()))
+        .collect();
+    cases.sort_by_key(|(case, _)| *case);
+    cases.into_iter().map(|(_, points)| points).collect()
 }
 
-/// The seed a data set's splits draw from (the synthetic set's generator seed).
+/// The seed a data set's splits draw from: the synthetic set's generator
+/// seed, else a hash of its source files' SHA-256 (the same set splits the
+/// same way wherever it is read).
 pub fn dataset_seed(set: &LabeledSet) -> u64 {
-    set.manifest.params.seed
+    match &set.manifest.synth_params {
+        Some(params) => params.seed,
+        None => {
+            let mut text = set.manifest.generator.clone();
+            for source in &set.manifest.sources {
+                text.push('\n');
+                text.push_str(&source.sha256);
+            }
+            fnv1a(text.as_bytes())
+        }
+    }
 }
 
 /// The split of `set` for `hold_out` in `repeat` (1-based).
@@ -60,27 +67,18 @@ pub fn split_set(set: &LabeledSet, hold_out: &HoldOut, repeat: usize) -> Result<
             "repeat 0: repeats count from 1".into(),
         ));
     }
-    let layout = dataset_layout(set);
     let resolved = hold_out
-        .resolve(&layout, &dataset_cases(set))
+        .resolve(&set.layout, &dataset_cases(set))
         .map_err(|e| Error::input(&set.dir, e))?;
-    let points = crate::research::synth::points(&set.manifest.params);
-    let recordings: Vec<String> = set
-        .examples
-        .iter()
-        .map(|e| crate::research::synth::trial_file_name(points[e.point], e.trial))
-        .collect();
-    let trials: Vec<String> = set.examples.iter().map(|e| e.trial.to_string()).collect();
     let keys: Vec<ExampleKey> = set
         .examples
         .iter()
-        .zip(recordings.iter().zip(&trials))
-        .map(|(e, (recording, trial))| ExampleKey {
+        .map(|e| ExampleKey {
             point: e.point,
             region: e.region.index(),
-            recording,
-            trial: Some(trial),
-            configuration: None,
+            recording: &e.recording,
+            trial: e.trial.as_deref(),
+            configuration: e.configuration.as_deref(),
         })
         .collect();
     split(

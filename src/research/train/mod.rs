@@ -39,7 +39,7 @@ use crate::core::weights::{
     InitOptions, Metadata, ModelWeights, Normalization, Provenance, Tensor,
 };
 use crate::error::{Error, Result};
-use crate::research::synth::Example;
+use crate::research::dataset::Example;
 
 pub mod bench;
 mod conv;
