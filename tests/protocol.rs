@@ -319,7 +319,10 @@ fn the_bootstrap_interval_brackets_the_mean_within_the_range() {
     let c = paired(d.clone(), 10_000, 1).unwrap();
     assert_eq!(c.mean, 2.5);
     let (lo, hi) = c.interval_95;
-    assert!(1.0 <= lo && lo < 2.5 && 2.5 < hi && hi <= 4.0, "{lo} {hi}");
+    assert!(
+        (1.0..2.5).contains(&lo) && 2.5 < hi && hi <= 4.0,
+        "{lo} {hi}"
+    );
     // Means of 4 draws from 1..4 step by 0.25; the 95 % interval of the
     // resampled means is about mean ± 1.96 · sd/√n = 2.5 ± 1.1.
     assert!(

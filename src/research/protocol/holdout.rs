@@ -152,7 +152,7 @@ impl HoldOut {
 /// One point of every region, drawn uniformly with `seed` (each region from
 /// its own stream, so a region's pick does not depend on the others').
 pub fn one_per_region(layout: &Layout, seed: u64) -> Result<Vec<usize>, String> {
-    let rng = SplitMix64::new(seed).fork(0x0E_0F_5E6);
+    let rng = SplitMix64::new(seed).fork(0x00E0_F5E6);
     let points = layout.points();
     let mut picked = Vec::with_capacity(layout.region_count());
     for (region, _, spec) in layout.regions() {
