@@ -1,8 +1,9 @@
 //! Port layouts other than the paper's through `export_onnx` and `import`:
 //! a 3-group [4, 2, 3] RL-CNN and a 2 × 3 BN-DCNN exported to ONNX, run in
 //! ONNX Runtime (the cached environment of tools/python-env.sh, as in
-//! tests/onnx_interop.rs) and compared with the reference backend, every
-//! stage and the routing; imported back with the layout and the tensors
+//! tests/onnx_interop.rs) and compared with the reference backend (every
+//! stage on every window) and with the reference, CPU and GPU backends (the
+//! whole model's routing and answers); imported back with the layout and the tensors
 //! kept; PyTorch `state_dict` files of other shapes imported with the
 //! layout their heads give or the one the user names.
 
@@ -15,6 +16,8 @@ use std::process::Command;
 use std::sync::{Arc, OnceLock};
 
 use prost::Message;
+use rlcnn::backend::cpu::CpuBackend;
+use rlcnn::backend::gpu::GpuBackend;
 use rlcnn::backend::reference::ReferenceBackend;
 use rlcnn::core::layout::Layout;
 use rlcnn::core::localization::argmax;
@@ -282,47 +285,26 @@ fn three_group_rlcnn_matches_onnx_runtime_and_imports_back_with_its_layout() {
             );
         }
     }
-    // The whole model: the root's softmax over 3 groups, the leaf its
-    // argmax picks, the region it gives.
-    let reference = common::run(&ReferenceBackend::new(Arc::new(w.clone())), &norm);
-    let mut ran = [0usize; 3];
-    let mut compared = 0;
-    for i in 0..windows.len() {
-        let out = reference.window(i);
-        let (root_p, root_z) = (
-            root_row(&ort, "probabilities", i),
-            root_row(&ort, "logits", i),
-        );
-        assert_close(&format!("root window {i}"), out.root_probabilities, &root_p);
-        assert_close(&format!("root logits window {i}"), out.root_logits, &root_z);
-        let (group, group_tie) = best(&root_p);
-        let leaf = &ort[&format!("leaf{}", group + 1)];
-        let leaf_p = leaf.row(&leaf.probabilities, i);
-        let (in_group, leaf_tie) = best(leaf_p);
-        if group_tie || leaf_tie {
-            continue;
-        }
-        compared += 1;
-        assert_eq!(out.leaf_ran, Some(group), "window {i}: the leaf that ran");
-        ran[group] += 1;
-        let regions = leaf.width;
-        assert_close(
-            &format!("leaf that ran, window {i}"),
-            &out.leaf_probabilities[..regions],
-            leaf_p,
-        );
-        // Beyond the group's regions the batch holds zeros.
-        assert!(out.leaf_probabilities[regions..].iter().all(|&v| v == 0.0));
-        let region = layout.region_offset(group) + in_group;
-        assert_eq!(
-            layout.region_offset(group) + argmax(&out.leaf_probabilities[..regions]),
-            region,
-            "window {i}: region {}",
-            layout.region_names()[region]
-        );
+    // The whole model on every backend: the root's softmax over 3 groups,
+    // the leaf its argmax picks, the region it gives.
+    let shared = Arc::new(w.clone());
+    let runs = [
+        (
+            "reference",
+            common::run(&ReferenceBackend::new(shared.clone()), &norm),
+        ),
+        (
+            "cpu",
+            common::run(&CpuBackend::new(shared.clone()).unwrap(), &norm),
+        ),
+        (
+            "gpu",
+            common::run(&GpuBackend::new(common::gpu(), &shared, 5).unwrap(), &norm),
+        ),
+    ];
+    for (backend, outputs) in &runs {
+        whole_model_matches(backend, outputs, &ort, &layout, windows.len());
     }
-    assert!(compared >= windows.len() / 2, "{compared} compared");
-    assert!(ran.iter().all(|&n| n > 0), "every leaf ran: {ran:?}");
 
     // Back in: the folder, no options; the layout and tensors kept.
     let back = import(&model_dir, &ImportOptions::default()).unwrap();
@@ -345,6 +327,57 @@ fn three_group_rlcnn_matches_onnx_runtime_and_imports_back_with_its_layout() {
     assert!(
         err.contains("leaf3.onnx") && err.contains("leaf2.onnx"),
         "{err}"
+    );
+}
+
+/// One backend's outputs of a layout's whole model against ONNX Runtime's
+/// stages, routed as ONNX Runtime's root says; every leaf must run.
+fn whole_model_matches(
+    backend: &str,
+    outputs: &rlcnn::backend::BatchOutputs,
+    ort: &BTreeMap<String, OrtStage>,
+    layout: &Layout,
+    windows: usize,
+) {
+    let mut ran = vec![0usize; layout.group_count()];
+    let mut compared = 0;
+    for i in 0..windows {
+        let out = outputs.window(i);
+        let what = |w: &str| format!("{backend}: {w} window {i}");
+        let (root_p, root_z) = (
+            root_row(ort, "probabilities", i),
+            root_row(ort, "logits", i),
+        );
+        assert_close(&what("root"), out.root_probabilities, &root_p);
+        assert_close(&what("root logits"), out.root_logits, &root_z);
+        let (group, group_tie) = best(&root_p);
+        let leaf = &ort[&format!("leaf{}", group + 1)];
+        let leaf_p = leaf.row(&leaf.probabilities, i);
+        let (in_group, leaf_tie) = best(leaf_p);
+        if group_tie || leaf_tie {
+            continue;
+        }
+        compared += 1;
+        assert_eq!(out.leaf_ran, Some(group), "{}", what("the leaf that ran"));
+        ran[group] += 1;
+        let regions = leaf.width;
+        assert_close(&what("leaf"), &out.leaf_probabilities[..regions], leaf_p);
+        // Beyond the group's regions the batch holds zeros.
+        assert!(out.leaf_probabilities[regions..].iter().all(|&v| v == 0.0));
+        let region = layout.region_offset(group) + in_group;
+        let l = out.localization(&layout.shape());
+        assert_eq!(
+            (l.group, l.region.index()),
+            (group, region),
+            "{}: region {}",
+            what("localization"),
+            layout.region_names()[region]
+        );
+    }
+    assert!(compared >= windows / 2, "{backend}: {compared} compared");
+    assert!(
+        ran.iter().all(|&n| n > 0),
+        "{backend}: every leaf ran: {ran:?}"
     );
 }
 
@@ -373,19 +406,38 @@ fn two_by_three_bn_dcnn_matches_onnx_runtime_and_imports_back_with_its_layout() 
     let ort = run_ort(&model_dir, &windows, dir.path());
     let o = &ort["root"];
     assert_eq!(o.width, 6);
-    let reference = common::run(&ReferenceBackend::new(Arc::new(w.clone())), &norm);
-    for i in 0..windows.len() {
-        let out = reference.window(i);
-        assert_close(
-            &format!("window {i}"),
-            out.root_probabilities,
-            o.row(&o.probabilities, i),
-        );
-        assert_close(
-            &format!("window {i} logits"),
-            out.root_logits,
-            o.row(&o.logits, i),
-        );
+    let shared = Arc::new(w.clone());
+    let runs = [
+        (
+            "reference",
+            common::run(&ReferenceBackend::new(shared.clone()), &norm),
+        ),
+        (
+            "cpu",
+            common::run(&CpuBackend::new(shared.clone()).unwrap(), &norm),
+        ),
+        (
+            "gpu",
+            common::run(&GpuBackend::new(common::gpu(), &shared, 5).unwrap(), &norm),
+        ),
+    ];
+    for (backend, outputs) in &runs {
+        for i in 0..windows.len() {
+            let out = outputs.window(i);
+            let p = o.row(&o.probabilities, i);
+            assert_close(&format!("{backend} window {i}"), out.root_probabilities, p);
+            assert_close(
+                &format!("{backend} window {i} logits"),
+                out.root_logits,
+                o.row(&o.logits, i),
+            );
+            let (region, tie) = best(p);
+            let l = out.localization(&layout.shape());
+            if !tie {
+                assert_eq!(l.region.index(), region, "{backend} window {i}");
+                assert_eq!(l.group, region / 3, "{backend} window {i}");
+            }
+        }
     }
     for source in [model_dir.clone(), model_dir.join("root.onnx")] {
         let back = import(&source, &ImportOptions::default()).unwrap();
