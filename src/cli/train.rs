@@ -294,5 +294,15 @@ pub fn run(args: Args) -> rlcnn::Result<ExitCode> {
         layout.region_count(),
         args.out.display()
     );
+    // The points a lab scores as zero-shot after training: by name.
+    let points = layout.points();
+    let held_out: Vec<&str> = split
+        .held_out_points
+        .iter()
+        .map(|&p| points[p].spec.name.as_str())
+        .collect();
+    if !held_out.is_empty() {
+        eprintln!("held-out points: {}", held_out.join(", "));
+    }
     Ok(ExitCode::SUCCESS)
 }
