@@ -53,8 +53,15 @@ fn the_lab_recipe_runs_from_recordings_to_scored_held_out_recordings() {
         Layout::from_toml_str(&std::fs::read_to_string(lab.join("layout.toml")).unwrap()).unwrap();
     assert_eq!(layout.shape(), [3, 3]);
     let labels = std::fs::read_to_string(lab.join("labels.csv")).unwrap();
-    assert_eq!(labels.lines().count(), 1 + 36 * 3, "one label row per collision");
-    assert_eq!(std::fs::read_dir(lab.join("recordings")).unwrap().count(), 36);
+    assert_eq!(
+        labels.lines().count(),
+        1 + 36 * 3,
+        "one label row per collision"
+    );
+    assert_eq!(
+        std::fs::read_dir(lab.join("recordings")).unwrap().count(),
+        36
+    );
 
     // 2. The data set: every label row becomes a window, 3 per point.
     let set_dir = tmp.path().join("lab-set");
@@ -74,7 +81,11 @@ fn the_lab_recipe_runs_from_recordings_to_scored_held_out_recordings() {
     let set = dataset::read(&set_dir).unwrap();
     assert_eq!(set.examples.len(), 108);
     assert_eq!(set.layout, layout);
-    assert!(set.manifest.rejected.is_empty(), "{:?}", set.manifest.rejected);
+    assert!(
+        set.manifest.rejected.is_empty(),
+        "{:?}",
+        set.manifest.rejected
+    );
     let counts = dataset::count_per_point(&set.layout, &set.examples);
     assert_eq!(counts.len(), 36);
     assert!(counts.iter().all(|c| c.windows == 3), "{counts:?}");
@@ -101,7 +112,10 @@ fn the_lab_recipe_runs_from_recordings_to_scored_held_out_recordings() {
         ]),
     );
     let trained = rlcnn::ModelWeights::load(&weights).unwrap();
-    assert_eq!(trained.metadata.layout, layout, "the weights carry the lab's layout");
+    assert_eq!(
+        trained.metadata.layout, layout,
+        "the weights carry the lab's layout"
+    );
     assert_eq!(trained.model.leaves.len(), 2);
 
     // 4. Evaluate on the held-out points: one point per region, 3 windows each.
@@ -150,9 +164,16 @@ fn the_lab_recipe_runs_from_recordings_to_scored_held_out_recordings() {
     let rows = ok("score", rlcnn(&args));
     let mut lines = rows.lines();
     let header: Vec<&str> = lines.next().expect("a header").split(',').collect();
-    let region = header.iter().position(|c| *c == "region").expect("a region column");
+    let region = header
+        .iter()
+        .position(|c| *c == "region")
+        .expect("a region column");
     let rows: Vec<Vec<&str>> = lines.map(|l| l.split(',').collect()).collect();
-    assert_eq!(rows.len(), 18, "3 collisions in each of the 6 held-out recordings");
+    assert_eq!(
+        rows.len(),
+        18,
+        "3 collisions in each of the 6 held-out recordings"
+    );
     let names = layout.region_names();
     for row in &rows {
         assert!(names.contains(&row[region]), "{row:?}");

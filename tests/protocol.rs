@@ -160,15 +160,27 @@ fn a_recording_and_trial_never_straddle_train_and_validation() {
             split_seed(repeat as u64, &hold_out, repeat),
         )
         .unwrap();
-        let mut side: HashMap<(&str, Option<&str>), bool> = HashMap::new();
+        // One side per recording (whatever trials it holds), and one side
+        // per trial at a point (whatever recordings it spans).
+        let mut by_recording: HashMap<&str, bool> = HashMap::new();
+        let mut by_trial: HashMap<(usize, &str), bool> = HashMap::new();
         for (part, validating) in [(&s.train, false), (&s.validation, true)] {
             for &i in part {
-                let group = (keys[i].recording, keys[i].trial);
+                let k = &keys[i];
                 assert_eq!(
-                    *side.entry(group).or_insert(validating),
+                    *by_recording.entry(k.recording).or_insert(validating),
                     validating,
-                    "repeat {repeat}: {group:?} on both sides"
+                    "repeat {repeat}: recording {} on both sides",
+                    k.recording
                 );
+                if let Some(trial) = k.trial {
+                    assert_eq!(
+                        *by_trial.entry((k.point, trial)).or_insert(validating),
+                        validating,
+                        "repeat {repeat}: trial {trial} at point {} on both sides",
+                        k.point
+                    );
+                }
             }
         }
         shares.push(s.validation.len() as f64 / (s.train.len() + s.validation.len()) as f64);

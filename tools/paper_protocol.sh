@@ -4,12 +4,13 @@
 # the settings of RESULTS.md's Table 5 (the CNNs 8 epochs, AdamW lr 1e-4,
 # batch 64, min-max inputs; the recurrent models the default 12 epochs,
 # AdamW lr 1e-2, batch 16, standardized inputs), then every model evaluated
-# on its case's zero-shot points and the tables written.
+# on its case's zero-shot points (`rlcnn report OUT/eval/*.json` then
+# writes the tables).
 #
 #   tools/paper_protocol.sh DATA OUT [REPEATS]
 #
-# DATA: a data set folder (`rlcnn synth --out DATA --no-recordings`, or
-# `rlcnn dataset build`); OUT: where the weights (OUT/weights, large), the
+# DATA: a data set with the paper's five case presets (`rlcnn synth --out
+# DATA --no-recordings`); OUT: where the weights (OUT/weights, large), the
 # evaluations (OUT/eval) and the logs go. REPEATS defaults to 5.
 # Resumable: a run whose weights exist is not trained again, so the script
 # can be stopped and started again. Set RLCNN=path/to/rlcnn to pick the

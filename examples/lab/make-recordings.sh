@@ -5,7 +5,7 @@
 # synthetic generator because the recipe needs recordings nobody has to
 # download. Each point's trials are one continuous CSV recording (several
 # collisions, 0.8 s apart), and labels.csv names each collision's recording,
-# its onset in the recording's own clock, the point, the trial and an
+# its onset in seconds from the recording's first sample, the point, the trial and an
 # operator column a lab might keep.
 #
 #   examples/lab/make-recordings.sh OUT [TRIALS_PER_POINT]

@@ -74,14 +74,19 @@ pub fn run(args: Args) -> rlcnn::Result<ExitCode> {
     let set = rlcnn::research::dataset::read(&args.data)?;
     let layout = weights.metadata.layout.clone();
     let data_layout = protocol::dataset_layout(&set);
-    if data_layout.region_names() != layout.region_names() {
+    if data_layout.region_names() != layout.region_names()
+        || data_layout.shape() != layout.shape()
+        || data_layout.group_names() != layout.group_names()
+    {
         return Err(Error::InvalidArgument(format!(
-            "{} localizes on regions {} (layout {:?}); {} labels regions {} (layout {:?})",
+            "{} localizes on regions {} in groups {} (layout {:?}); {} labels regions {} in groups {} (layout {:?})",
             args.weights.display(),
             layout.region_names().join(","),
+            group_summary(&layout),
             layout.name,
             args.data.display(),
             data_layout.region_names().join(","),
+            group_summary(&data_layout),
             data_layout.name
         )));
     }
@@ -91,6 +96,15 @@ pub fn run(args: Args) -> rlcnn::Result<ExitCode> {
         SplitArg::Validation => &split.validation,
         SplitArg::Train => &split.train,
     };
+    if indices.is_empty() {
+        return Err(Error::InvalidArgument(format!(
+            "{}: the {} split of {} on {} holds no windows: nothing to evaluate",
+            args.weights.display(),
+            format!("{:?}", args.split).to_lowercase(),
+            hold_out.describe(),
+            args.data.display()
+        )));
+    }
     let localizer = args.backend.localizer(weights.clone())?;
     let started = std::time::Instant::now();
     let mut pairs = Vec::with_capacity(indices.len());
@@ -267,4 +281,14 @@ pub(super) fn draw(
     _title: &str,
 ) -> rlcnn::Result<()> {
     unreachable!("run() refuses --png-prefix without the figures feature")
+}
+
+/// `U:4,L:4`: each group's name and region count, for messages.
+fn group_summary(layout: &rlcnn::core::layout::Layout) -> String {
+    layout
+        .groups
+        .iter()
+        .map(|g| format!("{}:{}", g.name, g.regions.len()))
+        .collect::<Vec<_>>()
+        .join(",")
 }

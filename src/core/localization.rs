@@ -238,7 +238,10 @@ pub fn argmax(values: &[f32]) -> usize {
 /// else to group 1; a softmax root to its [`argmax`] (the first on ties).
 pub fn route(root_probabilities: &[f32]) -> usize {
     match root_probabilities {
-        [p] => usize::from(*p < UPPER_THRESHOLD),
+        // Group 0 only at or above the threshold, so a NaN goes to group 1,
+        // as the GPU routing kernel and `Half::from_p_upper` send it.
+        [p] if *p >= UPPER_THRESHOLD => 0,
+        [_] => 1,
         p => argmax(p),
     }
 }

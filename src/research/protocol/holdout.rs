@@ -129,12 +129,18 @@ impl HoldOut {
             HoldOut::Points(list) => (by_name(list)?, Vec::new()),
             HoldOut::Case(n) => {
                 let preset = cases.get(n.wrapping_sub(1)).ok_or_else(|| {
-                    format!(
-                        "hold-out case:{n}: the data set has {} case{} (1 to {})",
-                        cases.len(),
-                        if cases.len() == 1 { "" } else { "s" },
-                        cases.len()
-                    )
+                    if cases.is_empty() {
+                        format!(
+                            "hold-out case:{n}: the data set has no case presets (a set made by `dataset build`); hold points out with --hold-out points:NAME,…, one-per-region:SEED or configurations:NAME,…"
+                        )
+                    } else {
+                        format!(
+                            "hold-out case:{n}: the data set has {} case{} (1 to {})",
+                            cases.len(),
+                            if cases.len() == 1 { "" } else { "s" },
+                            cases.len()
+                        )
+                    }
                 })?;
                 (by_name(preset)?, Vec::new())
             }

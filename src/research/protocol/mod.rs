@@ -70,6 +70,25 @@ pub fn split_set(set: &LabeledSet, hold_out: &HoldOut, repeat: usize) -> Result<
     let resolved = hold_out
         .resolve(&set.layout, &dataset_cases(set))
         .map_err(|e| Error::input(&set.dir, e))?;
+    // A held-out point without windows would make an empty or partial
+    // test set that still reports an accuracy: refuse it by name.
+    let points = set.layout.points();
+    let empty: Vec<&str> = resolved
+        .points
+        .iter()
+        .filter(|&&p| !set.examples.iter().any(|e| e.point == p))
+        .map(|&p| points[p].spec.name.as_str())
+        .collect();
+    if !empty.is_empty() {
+        return Err(Error::input(
+            &set.dir,
+            format!(
+                "hold-out {}: the data set has no window at {} (hold out points it has windows at, e.g. with points:NAME,…)",
+                hold_out.describe(),
+                empty.join(", ")
+            ),
+        ));
+    }
     let keys: Vec<ExampleKey> = set
         .examples
         .iter()

@@ -69,10 +69,43 @@ pub struct Split {
     pub held_out_points: Vec<usize>,
 }
 
+/// The group of each window: windows that share a recording, or a trial at
+/// the same point, are one group, transitively (a union-find), so a
+/// recording of several trials and a trial over several recordings each
+/// stay on one side of the split. Numbered by first window.
+fn groups(keys: &[ExampleKey]) -> Vec<usize> {
+    fn find(parent: &mut [usize], mut i: usize) -> usize {
+        while parent[i] != i {
+            parent[i] = parent[parent[i]];
+            i = parent[i];
+        }
+        i
+    }
+    let mut parent: Vec<usize> = (0..keys.len()).collect();
+    let mut first_of_recording: HashMap<&str, usize> = HashMap::new();
+    let mut first_of_trial: HashMap<(usize, &str), usize> = HashMap::new();
+    for (i, k) in keys.iter().enumerate() {
+        let join = |j: usize, parent: &mut Vec<usize>| {
+            let (a, b) = (find(parent, i), find(parent, j));
+            // The smaller index stays the root: a group is named by its
+            // first window.
+            parent[a.max(b)] = a.min(b);
+        };
+        let r = *first_of_recording.entry(k.recording).or_insert(i);
+        join(r, &mut parent);
+        if let Some(trial) = k.trial {
+            let t = *first_of_trial.entry((k.point, trial)).or_insert(i);
+            join(t, &mut parent);
+        }
+    }
+    (0..keys.len()).map(|i| find(&mut parent, i)).collect()
+}
+
 /// Splits windows: those `hold_out` holds are the test set; every other
 /// window of a recording that holds one is excluded; the rest go to
-/// training or validation by group (recording, and trial where given), one
-/// draw per group in the order groups first appear, about
+/// training or validation by group (windows sharing a recording, or a trial
+/// at one point, transitively), one draw per group in the order groups
+/// first appear, about
 /// [`VALIDATION_SHARE`] of them to validation. Fails when a held-out
 /// configuration names none of the windows, or nothing is left to train.
 pub fn split(
@@ -94,8 +127,9 @@ pub fn split(
         .filter(|k| held(k))
         .map(|k| k.recording)
         .collect();
+    let group = groups(keys);
     let mut rng = SplitMix64::new(seed.dataset).fork(seed.stream);
-    let mut side: HashMap<(&str, Option<&str>), bool> = HashMap::new();
+    let mut side: HashMap<usize, bool> = HashMap::new();
     let mut out = Split {
         train: Vec::new(),
         validation: Vec::new(),
@@ -109,7 +143,7 @@ pub fn split(
         } else if held_recordings.contains(k.recording) {
             out.excluded.push(i);
         } else if *side
-            .entry((k.recording, k.trial))
+            .entry(group[i])
             .or_insert_with(|| rng.uniform() < VALIDATION_SHARE)
         {
             out.validation.push(i);

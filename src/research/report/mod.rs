@@ -175,6 +175,13 @@ impl CaseEvaluation {
                     layout.region_names().join(", ")
                 ))
             })?;
+        if evaluation.windows == 0 {
+            // An accuracy over no windows is no figure: averaging it in
+            // would pull every mean and paired difference toward 0.
+            return Err(bad(
+                "evaluation.windows is 0: the evaluation scored no windows".into(),
+            ));
+        }
         if evaluation.windows != file.evaluation.windows
             || (evaluation.accuracy - file.evaluation.accuracy).abs() > 1e-9
         {
