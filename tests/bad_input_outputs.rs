@@ -281,19 +281,30 @@ fn case5_sigint_and_sigterm_remove_the_temporary_file_and_keep_the_earlier_outpu
     let input = windows_input(dir.path(), 3000);
     let out = dir.path().join("scores.csv");
     for signal in [libc::SIGINT, libc::SIGTERM, libc::SIGHUP] {
-        std::fs::write(&out, "an earlier run's scores\n").unwrap();
-        let mut child = Command::new(env!("CARGO_BIN_EXE_rlcnn"))
-            .args(["score", "--weights", s(&weights), "--input", s(&input)])
-            .args(["--backend", "reference", "--batch-size", "1", "-q"])
-            .args(["--output", s(&out)])
-            .stdout(Stdio::null())
-            .stderr(Stdio::piped())
-            .spawn()
-            .unwrap();
-        wait_for_rows_in_a_temporary_file(dir.path(), &mut child);
-        // SAFETY: signals a child process of this test.
-        assert_eq!(unsafe { libc::kill(child.id() as i32, signal) }, 0);
-        let o = child.wait_with_output().unwrap();
+        // On a loaded machine the run can finish between the check that it
+        // is writing and the signal: such a run (exit 0, its output whole)
+        // tests nothing, so the signal is sent to a fresh run, up to three.
+        let mut attempt = 0;
+        let o = loop {
+            attempt += 1;
+            std::fs::write(&out, "an earlier run's scores\n").unwrap();
+            let mut child = Command::new(env!("CARGO_BIN_EXE_rlcnn"))
+                .args(["score", "--weights", s(&weights), "--input", s(&input)])
+                .args(["--backend", "reference", "--batch-size", "1", "-q"])
+                .args(["--output", s(&out)])
+                .stdout(Stdio::null())
+                .stderr(Stdio::piped())
+                .spawn()
+                .unwrap();
+            wait_for_rows_in_a_temporary_file(dir.path(), &mut child);
+            // SAFETY: signals a child process of this test.
+            assert_eq!(unsafe { libc::kill(child.id() as i32, signal) }, 0);
+            let o = child.wait_with_output().unwrap();
+            if o.status.success() && attempt < 3 {
+                continue;
+            }
+            break o;
+        };
         assert_eq!(
             o.status.signal(),
             Some(signal),

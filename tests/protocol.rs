@@ -147,7 +147,7 @@ fn nothing_held_out_reaches_training_or_validation() {
 }
 
 #[test]
-fn a_recording_and_trial_never_straddle_train_and_validation() {
+fn a_recording_never_straddles_train_and_validation() {
     let set = LabSet::new();
     let keys = set.keys();
     let hold_out = HoldOut::Points(vec!["B1.1".into()]);
@@ -160,10 +160,8 @@ fn a_recording_and_trial_never_straddle_train_and_validation() {
             split_seed(repeat as u64, &hold_out, repeat),
         )
         .unwrap();
-        // One side per recording (whatever trials it holds), and one side
-        // per trial at a point (whatever recordings it spans).
+        // One side per recording, whatever trials it holds.
         let mut by_recording: HashMap<&str, bool> = HashMap::new();
-        let mut by_trial: HashMap<(usize, &str), bool> = HashMap::new();
         for (part, validating) in [(&s.train, false), (&s.validation, true)] {
             for &i in part {
                 let k = &keys[i];
@@ -173,14 +171,6 @@ fn a_recording_and_trial_never_straddle_train_and_validation() {
                     "repeat {repeat}: recording {} on both sides",
                     k.recording
                 );
-                if let Some(trial) = k.trial {
-                    assert_eq!(
-                        *by_trial.entry((k.point, trial)).or_insert(validating),
-                        validating,
-                        "repeat {repeat}: trial {trial} at point {} on both sides",
-                        k.point
-                    );
-                }
             }
         }
         shares.push(s.validation.len() as f64 / (s.train.len() + s.validation.len()) as f64);

@@ -6,6 +6,7 @@
 //! [`crate::pipeline`] and the public API; inference never depends on it.
 
 pub mod dataset;
+pub mod example;
 pub mod metrics;
 #[cfg(feature = "figures")]
 pub mod plot;

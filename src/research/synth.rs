@@ -365,7 +365,7 @@ pub fn trial_file_name(point: Point, trial: usize) -> String {
     format!("p{:02}-t{trial:03}.csv", point.index)
 }
 
-pub use crate::research::dataset::Example;
+pub use crate::research::example::Example;
 
 /// `recordings/p07-t012.csv`: where a data set holds the trial's recording,
 /// and what its windows' `recording` label says.

@@ -69,43 +69,22 @@ pub struct Split {
     pub held_out_points: Vec<usize>,
 }
 
-/// The group of each window: windows that share a recording, or a trial at
-/// the same point, are one group, transitively (a union-find), so a
-/// recording of several trials and a trial over several recordings each
-/// stay on one side of the split. Numbered by first window.
+/// The group of each window: the windows of one recording are one group
+/// (whatever trials it holds), numbered by the recording's first window. A
+/// trial lies within a recording: labs number trials per point or per
+/// recording, so one trial label across recordings names no single trial.
 fn groups(keys: &[ExampleKey]) -> Vec<usize> {
-    fn find(parent: &mut [usize], mut i: usize) -> usize {
-        while parent[i] != i {
-            parent[i] = parent[parent[i]];
-            i = parent[i];
-        }
-        i
-    }
-    let mut parent: Vec<usize> = (0..keys.len()).collect();
     let mut first_of_recording: HashMap<&str, usize> = HashMap::new();
-    let mut first_of_trial: HashMap<(usize, &str), usize> = HashMap::new();
-    for (i, k) in keys.iter().enumerate() {
-        let join = |j: usize, parent: &mut Vec<usize>| {
-            let (a, b) = (find(parent, i), find(parent, j));
-            // The smaller index stays the root: a group is named by its
-            // first window.
-            parent[a.max(b)] = a.min(b);
-        };
-        let r = *first_of_recording.entry(k.recording).or_insert(i);
-        join(r, &mut parent);
-        if let Some(trial) = k.trial {
-            let t = *first_of_trial.entry((k.point, trial)).or_insert(i);
-            join(t, &mut parent);
-        }
-    }
-    (0..keys.len()).map(|i| find(&mut parent, i)).collect()
+    keys.iter()
+        .enumerate()
+        .map(|(i, k)| *first_of_recording.entry(k.recording).or_insert(i))
+        .collect()
 }
 
 /// Splits windows: those `hold_out` holds are the test set; every other
 /// window of a recording that holds one is excluded; the rest go to
-/// training or validation by group (windows sharing a recording, or a trial
-/// at one point, transitively), one draw per group in the order groups
-/// first appear, about
+/// training or validation by recording (its windows and trials together),
+/// one draw per recording in the order recordings first appear, about
 /// [`VALIDATION_SHARE`] of them to validation. Fails when a held-out
 /// configuration names none of the windows, or nothing is left to train.
 pub fn split(
