@@ -276,9 +276,17 @@ fn wait_for_rows_in_a_temporary_file(dir: &Path, child: &mut std::process::Child
 fn case5_sigint_and_sigterm_remove_the_temporary_file_and_keep_the_earlier_output() {
     use std::os::unix::process::ExitStatusExt;
     let dir = tempfile::tempdir().unwrap();
-    let weights = gru_weights(dir.path());
-    // Slow enough on the f64 reference to be signalled while writing rows.
-    let input = windows_input(dir.path(), 3000);
+    // A CNN on the f64 reference (tens of ms a window) is slow enough to be
+    // signalled while writing rows even when a loaded machine delays the
+    // test; the GRU's 3 000 windows could finish first.
+    let weights = dir.path().join("dcnn.safetensors");
+    let made = Command::new(env!("CARGO_BIN_EXE_rlcnn"))
+        .args(["init-weights", "--seed", "3", "--architecture", "dcnn"])
+        .args(["--out", s(&weights)])
+        .output()
+        .unwrap();
+    assert!(made.status.success(), "{}", stderr(&made));
+    let input = windows_input(dir.path(), 600);
     let out = dir.path().join("scores.csv");
     for signal in [libc::SIGINT, libc::SIGTERM, libc::SIGHUP] {
         // On a loaded machine the run can finish between the check that it
