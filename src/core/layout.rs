@@ -4,7 +4,7 @@
 //!
 //! The paper's face is [`Layout::paper`]: 2 groups × 4 regions × 6 points
 //! 1 mm apart. A lab describes its own port in a TOML file
-//! ([`Layout::from_toml_str`], with the `formats` feature) of this shape:
+//! (`Layout::from_toml_str`, with the `formats` feature) of this shape:
 //!
 //! ```toml
 //! name = "two-by-three"

@@ -32,7 +32,7 @@ use crate::research::synth::{self, CaseSplit, SynthParams, CASES};
 pub use read::read;
 pub use write::{sha256_of_file, write, DatasetWriter};
 
-/// The format [`write`] and [`DatasetWriter`] write.
+/// The format [`write()`] and [`DatasetWriter`] write.
 pub const FORMAT: u32 = 2;
 
 /// The fixed columns of `labels.csv`, in order; extra columns follow.
