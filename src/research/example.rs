@@ -21,8 +21,8 @@ pub struct Example {
     /// The recording the window was cut from, as the labels table names it
     /// (relative to the table; `recordings/…` for `rlcnn synth`).
     pub recording: String,
-    /// The trial, where the labels say (windows of one trial never straddle
-    /// a train/validation split).
+    /// The trial, where the labels say (kept as metadata; a trial lies
+    /// within its recording, which the train/validation split keeps whole).
     pub trial: Option<String>,
     /// The joint configuration, where the labels say.
     pub configuration: Option<String>,

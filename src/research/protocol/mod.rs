@@ -1,6 +1,6 @@
 //! The zero-shot protocol: what a run holds out ([`HoldOut`]), how the rest
-//! splits into training and validation ([`split()`], grouped by recording
-//! and trial so near-duplicate windows never straddle the split), and the
+//! splits into training and validation ([`split()`], each recording
+//! whole, so near-duplicate windows never straddle the split), and the
 //! statistics of repeated runs ([`stats`]).
 //!
 //! The test set is every window at a held-out point (or recorded in a

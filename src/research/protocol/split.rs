@@ -1,4 +1,4 @@
-//! Train / validation / test splits grouped by recording and trial.
+//! Train / validation / test splits, each recording kept whole.
 
 use std::collections::{HashMap, HashSet};
 
