@@ -276,43 +276,27 @@ fn wait_for_rows_in_a_temporary_file(dir: &Path, child: &mut std::process::Child
 fn case5_sigint_and_sigterm_remove_the_temporary_file_and_keep_the_earlier_output() {
     use std::os::unix::process::ExitStatusExt;
     let dir = tempfile::tempdir().unwrap();
-    // A CNN on the f64 reference (tens of ms a window) is slow enough to be
-    // signalled while writing rows even when a loaded machine delays the
-    // test; the GRU's 3 000 windows could finish first.
-    let weights = dir.path().join("dcnn.safetensors");
-    let made = Command::new(env!("CARGO_BIN_EXE_rlcnn"))
-        .args(["init-weights", "--seed", "3", "--architecture", "dcnn"])
-        .args(["--out", s(&weights)])
-        .output()
-        .unwrap();
-    assert!(made.status.success(), "{}", stderr(&made));
-    let input = windows_input(dir.path(), 600);
+    let weights = gru_weights(dir.path());
+    // Slow enough on the f64 reference to be signalled while writing rows.
+    let input = windows_input(dir.path(), 3000);
     let out = dir.path().join("scores.csv");
+    // A test run started as a non-interactive shell's background job
+    // inherits SIGINT ignored, and rlcnn keeps an ignored signal ignored
+    // (src/cli/process.rs): run this test in the foreground.
     for signal in [libc::SIGINT, libc::SIGTERM, libc::SIGHUP] {
-        // On a loaded machine the run can finish between the check that it
-        // is writing and the signal: such a run (exit 0, its output whole)
-        // tests nothing, so the signal is sent to a fresh run, up to three.
-        let mut attempt = 0;
-        let o = loop {
-            attempt += 1;
-            std::fs::write(&out, "an earlier run's scores\n").unwrap();
-            let mut child = Command::new(env!("CARGO_BIN_EXE_rlcnn"))
-                .args(["score", "--weights", s(&weights), "--input", s(&input)])
-                .args(["--backend", "reference", "--batch-size", "1", "-q"])
-                .args(["--output", s(&out)])
-                .stdout(Stdio::null())
-                .stderr(Stdio::piped())
-                .spawn()
-                .unwrap();
-            wait_for_rows_in_a_temporary_file(dir.path(), &mut child);
-            // SAFETY: signals a child process of this test.
-            assert_eq!(unsafe { libc::kill(child.id() as i32, signal) }, 0);
-            let o = child.wait_with_output().unwrap();
-            if o.status.success() && attempt < 3 {
-                continue;
-            }
-            break o;
-        };
+        std::fs::write(&out, "an earlier run's scores\n").unwrap();
+        let mut child = Command::new(env!("CARGO_BIN_EXE_rlcnn"))
+            .args(["score", "--weights", s(&weights), "--input", s(&input)])
+            .args(["--backend", "reference", "--batch-size", "1", "-q"])
+            .args(["--output", s(&out)])
+            .stdout(Stdio::null())
+            .stderr(Stdio::piped())
+            .spawn()
+            .unwrap();
+        wait_for_rows_in_a_temporary_file(dir.path(), &mut child);
+        // SAFETY: signals a child process of this test.
+        assert_eq!(unsafe { libc::kill(child.id() as i32, signal) }, 0);
+        let o = child.wait_with_output().unwrap();
         assert_eq!(
             o.status.signal(),
             Some(signal),
