@@ -2,7 +2,8 @@
 //! trees of shape [4, 4], [3, 3], [4, 4, 4], [2, 2, 2, 2] and [1, 3],
 //! RL-CNN (a sigmoid root for two groups, a softmax root beyond) and the
 //! single-stage models (BN-DCNN, a GRU) on seeded random weights; the
-//! native CPU backend on every instruction set this machine runs against
+//! native CPU backend on every instruction set this machine runs (on one
+//! thread; the best one on three too) against
 //! the f64 reference at batches 1, 7 and 72 whose windows route to every
 //! leaf; forced routing to each leaf; the weights' metadata keeping the
 //! layout; and `score`, `info` and `init-weights --layout` naming
@@ -129,50 +130,68 @@ fn batches(reference: &BatchOutputs, leaves: usize) -> Vec<Vec<usize>> {
     out
 }
 
+// One test per architecture, so that the three run side by side.
 #[test]
-fn cpu_matches_the_reference_on_every_layout_isa_and_batch() {
+fn cpu_matches_the_reference_on_every_layout_isa_and_batch_rl_cnn() {
+    cpu_matches_the_reference_on_every_layout_isa_and_batch(0);
+}
+
+#[test]
+fn cpu_matches_the_reference_on_every_layout_isa_and_batch_bn_dcnn() {
+    cpu_matches_the_reference_on_every_layout_isa_and_batch(1);
+}
+
+#[test]
+fn cpu_matches_the_reference_on_every_layout_isa_and_batch_gru() {
+    cpu_matches_the_reference_on_every_layout_isa_and_batch(2);
+}
+
+/// ARCHITECTURES[a_i] over every shape: every ISA on one thread, and the
+/// best ISA on three too (the split of a batch over threads is the same
+/// code whatever the kernels, and each ISA's kernels are the same code
+/// whatever the thread count).
+fn cpu_matches_the_reference_on_every_layout_isa_and_batch(a_i: usize) {
     let isas = cpu_isas();
+    let architecture = ARCHITECTURES[a_i];
     for (s_i, shape) in SHAPES.iter().enumerate() {
-        for (a_i, &architecture) in ARCHITECTURES.iter().enumerate() {
-            let seed = 100 + 10 * s_i as u64 + a_i as u64;
-            let mut weights = weights_for(architecture, shape, seed);
-            let windows = pool(POOL, seed + 1000);
-            if architecture.is_two_stage() {
-                spread_root(&mut weights, &windows);
+        let seed = 100 + 10 * s_i as u64 + a_i as u64;
+        let mut weights = weights_for(architecture, shape, seed);
+        let windows = pool(POOL, seed + 1000);
+        if architecture.is_two_stage() {
+            spread_root(&mut weights, &windows);
+        }
+        let out_shape = OutputShape::of(&weights.model);
+        let reference = ReferenceBackend::with_threads(Arc::new(weights.clone()), 2);
+        let all = outputs_of(&reference, out_shape, &windows);
+        let what = format!("{architecture} over {shape:?}");
+        if architecture.is_two_stage() {
+            // The pool routes to every leaf, each with its own class count.
+            assert_eq!(out_shape.leaves, shape.len(), "{what}");
+            assert_eq!(out_shape.leaf_values, *shape.iter().max().unwrap());
+            for leaf in 0..shape.len() {
+                let ran = (0..POOL)
+                    .filter(|&i| all.window(i).leaf_ran == Some(leaf))
+                    .count();
+                assert!(ran > 0, "{what}: no pool window routes to leaf {leaf}");
             }
-            let out_shape = OutputShape::of(&weights.model);
-            let reference = ReferenceBackend::with_threads(Arc::new(weights.clone()), 2);
-            let all = outputs_of(&reference, out_shape, &windows);
-            let what = format!("{architecture} over {shape:?}");
-            if architecture.is_two_stage() {
-                // The pool routes to every leaf, each with its own class count.
-                assert_eq!(out_shape.leaves, shape.len(), "{what}");
-                assert_eq!(out_shape.leaf_values, *shape.iter().max().unwrap());
-                for leaf in 0..shape.len() {
-                    let ran = (0..POOL)
-                        .filter(|&i| all.window(i).leaf_ran == Some(leaf))
-                        .count();
-                    assert!(ran > 0, "{what}: no pool window routes to leaf {leaf}");
-                }
-            } else {
-                assert_eq!(out_shape.root_values, shape.iter().sum::<usize>());
-            }
-            for isa in &isas {
-                for threads in [1, 3] {
-                    let backend = cpu(&weights, Precision::F32, *isa, threads);
-                    let tol = tolerance(Kind::Cpu { threads }, Precision::F32);
-                    for indices in batches(&all, out_shape.leaves) {
-                        let got = outputs_of(&backend, out_shape, &windows_at(&windows, &indices));
-                        let want = select(&all, &indices);
-                        let label =
-                            format!("{what}: {}, batch {}", backend.describe(), indices.len());
-                        let a = assert_conforms_over(&label, &got, &want, tol, shape);
-                        if architecture.is_two_stage() && indices.len() >= 7 {
-                            let leaves_seen = a.per_leaf.iter().filter(|&&n| n > 0).count();
-                            assert_eq!(leaves_seen, shape.len(), "{label}: {a:?}");
-                        }
-                        check_answers(&label, &got, shape);
+        } else {
+            assert_eq!(out_shape.root_values, shape.iter().sum::<usize>());
+        }
+        for (i_i, isa) in isas.iter().enumerate() {
+            let thread_counts: &[usize] = if i_i == 0 { &[1, 3] } else { &[1] };
+            for &threads in thread_counts {
+                let backend = cpu(&weights, Precision::F32, *isa, threads);
+                let tol = tolerance(Kind::Cpu { threads }, Precision::F32);
+                for indices in batches(&all, out_shape.leaves) {
+                    let got = outputs_of(&backend, out_shape, &windows_at(&windows, &indices));
+                    let want = select(&all, &indices);
+                    let label = format!("{what}: {}, batch {}", backend.describe(), indices.len());
+                    let a = assert_conforms_over(&label, &got, &want, tol, shape);
+                    if architecture.is_two_stage() && indices.len() >= 7 {
+                        let leaves_seen = a.per_leaf.iter().filter(|&&n| n > 0).count();
+                        assert_eq!(leaves_seen, shape.len(), "{label}: {a:?}");
                     }
+                    check_answers(&label, &got, shape);
                 }
             }
         }

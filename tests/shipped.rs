@@ -106,7 +106,10 @@ fn recurrent_baseline_results_reach_their_stated_accuracy() {
             .iter()
             .map(|&i| set.examples[i].window.clone())
             .collect();
-        let answers = Localizer::reference(weights).localize(windows).unwrap();
+        // The CPU engine, as the doc says: the recurrent models through the
+        // f64 reference took 40 s of the suite, and the CPU backend is
+        // checked against the reference elsewhere.
+        let answers = Localizer::cpu(weights).unwrap().localize(windows).unwrap();
         let correct = answers
             .iter()
             .zip(&split.test)

@@ -110,29 +110,39 @@ fn small_blocks() -> DetectorParams {
 //    width, the part owning the file's start included, gives every
 //    collision to exactly one part (the part read from the file's start
 //    used to take its end from the rows read ahead at open, 4 096 rows).
+//    One test per detector setting, so the two run side by side: one
+//    noise block (the part owning the start reads from it), and blocks of
+//    512 samples (the later parts resume a few blocks back).
 #[test]
 fn every_cut_of_a_ragged_csv_gives_each_collision_to_one_part() {
+    every_cut_gives_each_collision_to_one_part(DetectorParams::default(), 1);
+}
+
+#[test]
+fn every_third_cut_with_small_noise_blocks_gives_each_collision_to_one_part() {
+    every_cut_gives_each_collision_to_one_part(small_blocks(), 3);
+}
+
+/// Cuts at every `every`-th row start (and inside every fifth row) of a
+/// ragged CSV, with `params`.
+fn every_cut_gives_each_collision_to_one_part(params: DetectorParams, every: usize) {
     let dir = tempfile::tempdir().unwrap();
     let path = dir.path().join("ragged.csv");
     let rows = ragged_csv(&path, 1800, &[350, 800, 1250], 7, "\n");
-    // One noise block (the part owning the start reads from it), and blocks
-    // of 512 samples (the later parts resume a few blocks back).
-    for (params, every) in [(DetectorParams::default(), 1), (small_blocks(), 3)] {
-        let whole = scan(&path, params, None);
-        assert!(whole.len() >= 3, "the bursts are found: {whole:?}");
-        for (r, &start) in rows.iter().enumerate().step_by(every) {
-            // A row's start, and a byte inside every fifth row.
-            let mut cuts = vec![start];
-            if r % 5 == 0 {
-                cuts.push(start + 1 + (r as u64 % 17));
-            }
-            for cut in cuts {
-                assert_eq!(
-                    union_of_parts(&path, params, &[cut]),
-                    whole,
-                    "cut at byte {cut} (row {r}), {params:?}"
-                );
-            }
+    let whole = scan(&path, params, None);
+    assert!(whole.len() >= 3, "the bursts are found: {whole:?}");
+    for (r, &start) in rows.iter().enumerate().step_by(every) {
+        // A row's start, and a byte inside every fifth row.
+        let mut cuts = vec![start];
+        if r % 5 == 0 {
+            cuts.push(start + 1 + (r as u64 % 17));
+        }
+        for cut in cuts {
+            assert_eq!(
+                union_of_parts(&path, params, &[cut]),
+                whole,
+                "cut at byte {cut} (row {r}), {params:?}"
+            );
         }
     }
 }
