@@ -309,20 +309,94 @@ fn merged_parts_equal_one_run_byte_for_byte_in_every_format() {
     let dir = tempfile::tempdir().unwrap();
     let weights = init_weights(dir.path());
     let data = data_set(dir.path());
+    merged_parts_equal_one_run(dir.path(), &weights, &data);
+}
+
+/// A layout of three unequal groups (TOML, as a data set's `layout.toml`).
+const THREE_GROUPS: &str = r#"
+name = "three-unequal"
+[[groups]]
+name = "left"
+[[groups.regions]]
+name = "A1"
+points = [{ name = "a1", x_mm = -4.0, y_mm = 0.0 }]
+[[groups]]
+name = "middle"
+[[groups.regions]]
+name = "B1"
+points = [{ name = "b1", x_mm = 0.0, y_mm = 4.0 }]
+[[groups.regions]]
+name = "B2"
+points = [{ name = "b2", x_mm = 0.0, y_mm = -4.0 }]
+[[groups]]
+name = "right"
+[[groups.regions]]
+name = "C1"
+points = [{ name = "c1", x_mm = 4.0, y_mm = 1.0 }]
+[[groups.regions]]
+name = "C2"
+points = [{ name = "c2", x_mm = 4.0, y_mm = 0.0 }]
+[[groups.regions]]
+name = "C3"
+points = [{ name = "c3", x_mm = 4.0, y_mm = -1.0 }]
+"#;
+
+/// Weights over a port layout that is not the paper's have their own
+/// columns (named groups and regions, `p_group_*` for three groups, as many
+/// leaf columns as the widest group): their parts merge to one run too.
+#[test]
+fn merged_parts_of_other_layouts_equal_one_run_in_every_format() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = data_set(dir.path());
+    let three = dir.path().join("three.toml");
+    std::fs::write(&three, THREE_GROUPS).unwrap();
+    let lab = Path::new(env!("CARGO_MANIFEST_DIR")).join("examples/lab/layout.toml");
+    for (k, layout) in [lab.as_path(), three.as_path()].into_iter().enumerate() {
+        let run = dir.path().join(format!("layout-{k}"));
+        std::fs::create_dir(&run).unwrap();
+        let weights = run.join("w.safetensors");
+        let o = rlcnn(&[
+            "init-weights",
+            "--seed",
+            "7",
+            "--layout",
+            s(layout),
+            "--dtype",
+            "f16",
+            "--out",
+            s(&weights),
+        ]);
+        assert!(o.status.success(), "{}", stderr(&o));
+        merged_parts_equal_one_run(&run, &weights, &data);
+        let header = std::fs::read_to_string(run.join("single.csv")).unwrap();
+        let header = header.lines().next().unwrap();
+        assert_ne!(
+            header,
+            rlcnn::pipeline::output::CSV_COLUMNS.join(","),
+            "{}",
+            layout.display()
+        );
+    }
+}
+
+/// `data` scored whole and in 5 shards (given to merge out of order) with
+/// `weights`: the merged parts are the whole run's bytes, in CSV, JSON
+/// lines and NPY.
+fn merged_parts_equal_one_run(dir: &Path, weights: &Path, data: &Path) {
     for format in ["csv", "jsonl", "npy"] {
-        let single = dir.path().join(format!("single.{format}"));
-        score(&weights, &data, format, None, &single);
+        let single = dir.join(format!("single.{format}"));
+        score(weights, data, format, None, &single);
         let n = 5;
         // Given out of order: merge orders them by their manifests.
         let parts: Vec<PathBuf> = (1..=n)
             .rev()
             .map(|k| {
-                let part = dir.path().join(format!("part-{k}.{format}"));
-                score(&weights, &data, format, Some(&format!("{k}/{n}")), &part);
+                let part = dir.join(format!("part-{k}.{format}"));
+                score(weights, data, format, Some(&format!("{k}/{n}")), &part);
                 part
             })
             .collect();
-        let merged = dir.path().join(format!("merged.{format}"));
+        let merged = dir.join(format!("merged.{format}"));
         let mut args = vec!["merge", "--output", s(&merged), "-q"];
         args.extend(parts.iter().map(|p| s(p)));
         let o = rlcnn(&args);

@@ -15,7 +15,7 @@ use std::io::{Read, Seek, Write};
 use std::path::{Path, PathBuf};
 
 use crate::error::{Error, Result};
-use crate::pipeline::output::{CSV_COLUMNS, NPY_COLUMNS};
+use crate::pipeline::output::CSV_COLUMNS;
 
 pub use manifest::{
     file_sha256, manifest_path, ManifestInput, ShardManifest, MANIFEST_KIND, WHOLE_HASH_BYTES,
@@ -108,7 +108,14 @@ fn rows_differ(part: &Path, rows: usize, expected: u64) -> Error {
 /// Rewrites `index` and `window` of every row; the rest of each row is
 /// copied as it is.
 fn merge_text(parts: &[(PathBuf, u64)], out: &mut dyn Write, csv: bool) -> Result<usize> {
-    let header = CSV_COLUMNS.join(",");
+    // The columns follow the weights' layout (`score` names them from it),
+    // and the manifests have checked that every part was scored with the
+    // same weights: the first part's header is every part's.
+    let header = if csv {
+        csv_header_of(&parts[0].0)?
+    } else {
+        String::new()
+    };
     let mut index = 0usize;
     let mut windows: HashMap<String, usize> = HashMap::new();
     // (source, onset sample or, for NPY windows, the file's window number)
@@ -275,10 +282,46 @@ fn csv_record_end(text: &str) -> Option<(usize, &str)> {
     }
 }
 
-/// Concatenates `[n, 6]` float32 parts into one array, streamed the way
-/// `score` streams its own (the row count patched into the header at the end).
+/// The header of `score`'s CSV output `part` (its first line): the
+/// columns merge rewrites first, then the layout's.
+fn csv_header_of(part: &Path) -> Result<String> {
+    use std::io::BufRead;
+    let file = std::fs::File::open(part).map_err(|e| Error::io(part, e))?;
+    let mut first = String::new();
+    std::io::BufReader::new(file)
+        .take(1 << 16)
+        .read_line(&mut first)
+        .map_err(|e| Error::io(part, e))?;
+    let header = first.strip_suffix('\n').unwrap_or(&first);
+    let leading = CSV_COLUMNS[..4].join(",");
+    if !header.starts_with(&format!("{leading},")) {
+        return Err(Error::input(
+            part,
+            format!(
+                "line 1: expected the header of `score`'s CSV, starting {leading:?} (the paper's layout: {:?})",
+                CSV_COLUMNS.join(",")
+            ),
+        ));
+    }
+    Ok(header.to_string())
+}
+
+/// Concatenates `[n, C]` float32 parts into one array, streamed the way
+/// `score` streams its own (the row count patched into the header at the
+/// end). C follows the weights' layout ([`crate::pipeline::output::NPY_COLUMNS`]
+/// for the paper's):
+/// the first part's, which every part must have.
 fn merge_npy<W: Write + Seek>(parts: &[(PathBuf, u64)], out: W) -> Result<usize> {
-    let columns = NPY_COLUMNS.len();
+    let columns = {
+        let first = crate::pipeline::npy::NpyArray::open(&parts[0].0, "rows", |shape| {
+            // At most a few dozen columns: 16 groups' probabilities, the
+            // widest leaf's and the region.
+            (shape.len() == 2 && (2..=256).contains(&shape[1]))
+                .then_some(())
+                .ok_or_else(|| "expected [N, C] (rows of `score --format npy`)".to_string())
+        })?;
+        first.shape[1] as usize
+    };
     let err = |e| Error::io(Path::new("<merge output>"), e);
     let mut writer =
         crate::pipeline::npy::NpyStreamWriter::new(out, &[columns as u64]).map_err(err)?;
