@@ -506,6 +506,40 @@ fn score_of_three_unequal_groups_writes_p_group_and_empty_leaf_columns() {
     assert!(bad.contains("bad-layout.toml"), "{bad}");
 }
 
+/// A folder scored into an NPY inside it, with weights over layouts other
+/// than the paper's (other row widths, NaN in the leaf columns a smaller
+/// group leaves empty): run again, the output is recognised as the run's
+/// own and not read back as input.
+#[test]
+fn a_folder_scored_again_skips_its_own_npy_rows_of_any_layout() {
+    let dir = tempfile::tempdir().unwrap();
+    for (k, toml) in [
+        TWO_BY_THREE.to_string(),
+        Layout::from_shape(&[1, 3, 2]).to_toml_string(),
+    ]
+    .iter()
+    .enumerate()
+    {
+        let run = dir.path().join(format!("run-{k}"));
+        let data = run.join("data");
+        std::fs::create_dir_all(&data).unwrap();
+        rlcnn::pipeline::input::write_npy_windows(
+            data.join("windows.npy"),
+            &common::random_windows(5, 23),
+        )
+        .unwrap();
+        let w = init_weights_with_layout(&run, toml, "rl-cnn");
+        let out = data.join("rows.npy");
+        let score = || {
+            let o = common::cli::score_input(&w, &data, &["--format", "npy", "--output", s(&out)]);
+            assert!(o.status.success(), "{}", stderr(&o));
+            std::fs::read(&out).unwrap()
+        };
+        let first = score();
+        assert_eq!(score(), first, "layout {k}: rows.npy was read back");
+    }
+}
+
 /// `init-weights --layout` of a file that is no layout: the error.
 fn init_weights_with_layout_error(dir: &std::path::Path) -> String {
     let layout = dir.join("bad-layout.toml");

@@ -11,9 +11,11 @@ pub const INDEX_COLUMNS: [&str; 5] = ["window", "source", "onset_sample", "onset
 
 /// Whether `path` is what an rlcnn run writes: a `score` CSV or a `segment`
 /// index (by their header line), or an NPY of `segment` windows
-/// (`[N, 400, 6]` float32) or of `score --format npy` rows (`[N, 6]` float32
-/// whose first rows hold probabilities and a region number 1–8, which no
-/// recording does).
+/// (`[N, 400, 6]` float32) or of `score --format npy` rows (`[N, C]` float32
+/// whose first rows hold probabilities (`p_upper` or `p_group`, then the
+/// widest leaf's, NaN past a smaller group's) and a region number, which
+/// no recording does; six columns for the paper's layout, and for any
+/// other C − 2 is the widest group's region count).
 pub fn looks_like_own_output(path: &Path) -> bool {
     if has_extension(path, "csv") {
         let Ok(file) = std::fs::File::open(path) else {
@@ -37,20 +39,27 @@ pub fn looks_like_own_output(path: &Path) -> bool {
     }
     match header.shape.as_slice() {
         [_, 400, 6] => true,
-        [n, 6] => {
+        &[n, columns] if (3..=64).contains(&columns) => {
+            let columns = columns as usize;
             let Ok(mut npy) = rlcnn::pipeline::npy::NpyArray::open(path, "rows", |_| Ok(())) else {
                 return false;
             };
-            let rows = (*n).min(1024) as usize;
+            let rows = n.min(1024) as usize;
             let mut values = Vec::new();
-            if npy.read_values(rows * 6, &mut values).is_err() {
+            if npy.read_values(rows * columns, &mut values).is_err() {
                 return false;
             }
-            values.chunks_exact(6).all(|r| {
+            // At most 16 groups of the widest leaf's regions.
+            let most_regions = (16 * (columns - 2)) as f32;
+            values.chunks_exact(columns).all(|r| {
+                let (probabilities, region) = r.split_at(columns - 1);
                 r.iter().all(|v| v.is_nan())
-                    || (r[..5].iter().all(|p| (0.0..=1.0).contains(p))
-                        && (1.0..=8.0).contains(&r[5])
-                        && r[5].fract() == 0.0)
+                    || ((0.0..=1.0).contains(&probabilities[0])
+                        && probabilities[1..]
+                            .iter()
+                            .all(|p| p.is_nan() || (0.0..=1.0).contains(p))
+                        && (1.0..=most_regions).contains(&region[0])
+                        && region[0].fract() == 0.0)
             })
         }
         _ => false,
