@@ -274,25 +274,35 @@ fn wait_for_rows_in_a_temporary_file(dir: &Path, child: &mut std::process::Child
 #[test]
 #[cfg(target_os = "linux")]
 fn case5_sigint_and_sigterm_remove_the_temporary_file_and_keep_the_earlier_output() {
-    use std::os::unix::process::ExitStatusExt;
+    use std::os::unix::process::{CommandExt, ExitStatusExt};
     let dir = tempfile::tempdir().unwrap();
     let weights = gru_weights(dir.path());
     // Slow enough on the f64 reference to be signalled while writing rows.
     let input = windows_input(dir.path(), 3000);
     let out = dir.path().join("scores.csv");
-    // A test run started as a non-interactive shell's background job
-    // inherits SIGINT ignored, and rlcnn keeps an ignored signal ignored
-    // (src/cli/process.rs): run this test in the foreground.
     for signal in [libc::SIGINT, libc::SIGTERM, libc::SIGHUP] {
         std::fs::write(&out, "an earlier run's scores\n").unwrap();
-        let mut child = Command::new(env!("CARGO_BIN_EXE_rlcnn"))
-            .args(["score", "--weights", s(&weights), "--input", s(&input)])
+        let mut cmd = Command::new(env!("CARGO_BIN_EXE_rlcnn"));
+        cmd.args(["score", "--weights", s(&weights), "--input", s(&input)])
             .args(["--backend", "reference", "--batch-size", "1", "-q"])
             .args(["--output", s(&out)])
             .stdout(Stdio::null())
-            .stderr(Stdio::piped())
-            .spawn()
-            .unwrap();
+            .stderr(Stdio::piped());
+        // rlcnn keeps an ignored signal ignored (src/cli/process.rs, the
+        // test below), and a test run may inherit some ignored: SIGINT in a
+        // non-interactive shell's background job, SIGHUP under nohup. The
+        // child starts with the three at their defaults, however the tests
+        // were started.
+        // SAFETY: only async-signal-safe calls between fork and exec.
+        unsafe {
+            cmd.pre_exec(|| {
+                for signal in [libc::SIGINT, libc::SIGTERM, libc::SIGHUP] {
+                    libc::signal(signal, libc::SIG_DFL);
+                }
+                Ok(())
+            });
+        }
+        let mut child = cmd.spawn().unwrap();
         wait_for_rows_in_a_temporary_file(dir.path(), &mut child);
         // SAFETY: signals a child process of this test.
         assert_eq!(unsafe { libc::kill(child.id() as i32, signal) }, 0);
