@@ -271,6 +271,18 @@ fn wait_for_rows_in_a_temporary_file(dir: &Path, child: &mut std::process::Child
     }
 }
 
+/// `score` on the f64 reference one window a batch (slow enough to be
+/// signalled while it writes rows) into `out`, stderr captured.
+fn reference_score_one_window_a_batch(weights: &Path, input: &Path, out: &Path) -> Command {
+    let mut cmd = Command::new(env!("CARGO_BIN_EXE_rlcnn"));
+    cmd.args(["score", "--weights", s(weights), "--input", s(input)])
+        .args(["--backend", "reference", "--batch-size", "1", "-q"])
+        .args(["--output", s(out)])
+        .stdout(Stdio::null())
+        .stderr(Stdio::piped());
+    cmd
+}
+
 #[test]
 #[cfg(target_os = "linux")]
 fn case5_sigint_and_sigterm_remove_the_temporary_file_and_keep_the_earlier_output() {
@@ -282,12 +294,7 @@ fn case5_sigint_and_sigterm_remove_the_temporary_file_and_keep_the_earlier_outpu
     let out = dir.path().join("scores.csv");
     for signal in [libc::SIGINT, libc::SIGTERM, libc::SIGHUP] {
         std::fs::write(&out, "an earlier run's scores\n").unwrap();
-        let mut cmd = Command::new(env!("CARGO_BIN_EXE_rlcnn"));
-        cmd.args(["score", "--weights", s(&weights), "--input", s(&input)])
-            .args(["--backend", "reference", "--batch-size", "1", "-q"])
-            .args(["--output", s(&out)])
-            .stdout(Stdio::null())
-            .stderr(Stdio::piped());
+        let mut cmd = reference_score_one_window_a_batch(&weights, &input, &out);
         // rlcnn keeps an ignored signal ignored (src/cli/process.rs, the
         // test below), and a test run may inherit some ignored: SIGINT in a
         // non-interactive shell's background job, SIGHUP under nohup. The
@@ -571,12 +578,7 @@ fn case15_a_run_started_with_sighup_ignored_as_by_nohup_goes_on_after_a_hangup()
     let weights = gru_weights(dir.path());
     let input = windows_input(dir.path(), 300);
     let out = dir.path().join("scores.csv");
-    let mut cmd = Command::new(env!("CARGO_BIN_EXE_rlcnn"));
-    cmd.args(["score", "--weights", s(&weights), "--input", s(&input)])
-        .args(["--backend", "reference", "--batch-size", "1", "-q"])
-        .args(["--output", s(&out)])
-        .stdout(Stdio::null())
-        .stderr(Stdio::piped());
+    let mut cmd = reference_score_one_window_a_batch(&weights, &input, &out);
     // SAFETY: only async-signal-safe calls between fork and exec.
     unsafe {
         cmd.pre_exec(|| {

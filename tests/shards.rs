@@ -10,7 +10,8 @@ mod common;
 use std::path::{Path, PathBuf};
 
 use common::bad_input::{csv_timed, HEADER};
-use common::cli::{init_weights, rlcnn, s, stderr};
+use common::cli::{init_weights, init_weights_with, rlcnn, s, stderr};
+use rlcnn::core::layout::Layout;
 use rlcnn::pipeline::collisions::{Collision, CollisionScanner};
 use rlcnn::pipeline::resample::{AtModelRate, RecordingOptions};
 use rlcnn::pipeline::segment::DetectorParams;
@@ -312,35 +313,6 @@ fn merged_parts_equal_one_run_byte_for_byte_in_every_format() {
     merged_parts_equal_one_run(dir.path(), &weights, &data);
 }
 
-/// A layout of three unequal groups (TOML, as a data set's `layout.toml`).
-const THREE_GROUPS: &str = r#"
-name = "three-unequal"
-[[groups]]
-name = "left"
-[[groups.regions]]
-name = "A1"
-points = [{ name = "a1", x_mm = -4.0, y_mm = 0.0 }]
-[[groups]]
-name = "middle"
-[[groups.regions]]
-name = "B1"
-points = [{ name = "b1", x_mm = 0.0, y_mm = 4.0 }]
-[[groups.regions]]
-name = "B2"
-points = [{ name = "b2", x_mm = 0.0, y_mm = -4.0 }]
-[[groups]]
-name = "right"
-[[groups.regions]]
-name = "C1"
-points = [{ name = "c1", x_mm = 4.0, y_mm = 1.0 }]
-[[groups.regions]]
-name = "C2"
-points = [{ name = "c2", x_mm = 4.0, y_mm = 0.0 }]
-[[groups.regions]]
-name = "C3"
-points = [{ name = "c3", x_mm = 4.0, y_mm = -1.0 }]
-"#;
-
 /// Weights over a port layout that is not the paper's have their own
 /// columns (named groups and regions, `p_group_*` for three groups, as many
 /// leaf columns as the widest group): their parts merge to one run too.
@@ -349,24 +321,12 @@ fn merged_parts_of_other_layouts_equal_one_run_in_every_format() {
     let dir = tempfile::tempdir().unwrap();
     let data = data_set(dir.path());
     let three = dir.path().join("three.toml");
-    std::fs::write(&three, THREE_GROUPS).unwrap();
+    std::fs::write(&three, Layout::from_shape(&[1, 2, 3]).to_toml_string()).unwrap();
     let lab = Path::new(env!("CARGO_MANIFEST_DIR")).join("examples/lab/layout.toml");
     for (k, layout) in [lab.as_path(), three.as_path()].into_iter().enumerate() {
         let run = dir.path().join(format!("layout-{k}"));
         std::fs::create_dir(&run).unwrap();
-        let weights = run.join("w.safetensors");
-        let o = rlcnn(&[
-            "init-weights",
-            "--seed",
-            "7",
-            "--layout",
-            s(layout),
-            "--dtype",
-            "f16",
-            "--out",
-            s(&weights),
-        ]);
-        assert!(o.status.success(), "{}", stderr(&o));
+        let weights = init_weights_with(&run, &["--layout", s(layout)]);
         merged_parts_equal_one_run(&run, &weights, &data);
         let header = std::fs::read_to_string(run.join("single.csv")).unwrap();
         let header = header.lines().next().unwrap();

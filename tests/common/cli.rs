@@ -26,8 +26,13 @@ pub fn stdout(o: &Output) -> String {
 
 /// Seeded RL-CNN weights (f16) in `dir`, made by `rlcnn init-weights`.
 pub fn init_weights(dir: &Path) -> PathBuf {
+    init_weights_with(dir, &[])
+}
+
+/// As [`init_weights`], with `extra` arguments (`--layout FILE`, say).
+pub fn init_weights_with(dir: &Path, extra: &[&str]) -> PathBuf {
     let w = dir.join("w.safetensors");
-    let o = rlcnn(&[
+    let mut args = vec![
         "init-weights",
         "--seed",
         "5",
@@ -35,7 +40,9 @@ pub fn init_weights(dir: &Path) -> PathBuf {
         s(&w),
         "--dtype",
         "f16",
-    ]);
+    ];
+    args.extend_from_slice(extra);
+    let o = rlcnn(&args);
     assert!(o.status.success(), "{}", stderr(&o));
     w
 }
